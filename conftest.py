@@ -1,0 +1,152 @@
+"""Test isolation for the whole suite: ROS domain, log folder, discovery range, processes.
+
+- Each pytest process (the run, or each xdist worker) takes a ``ROS_DOMAIN_ID`` in 1–100
+  that no other running test process on this machine holds (a lock file per id), so
+  concurrent runs never see each other's nodes.
+- ``ROS_LOG_DIR`` points into a temporary folder; ``ROS_AUTOMATIC_DISCOVERY_RANGE`` is
+  ``LOCALHOST`` unless the user set it.
+- ``suite_process`` starts executables of the suite and stops them after the test; every
+  test fails if it leaves a child process running.
+"""
+
+from __future__ import annotations
+
+import fcntl
+import os
+import tempfile
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import pytest
+
+from couch_interfaces.environment import suite_environment
+from couch_interfaces.processes import NodeProcess, find_executable
+
+_DOMAIN_LOCK_DIR = Path(tempfile.gettempdir()) / 'couch-ros-domain-locks'
+_held_lock: int | None = None
+
+
+def _claim_domain_id() -> int:
+    """Lock and return a ROS domain id in 1–100 that no other test process holds."""
+    global _held_lock
+    _DOMAIN_LOCK_DIR.mkdir(exist_ok=True)
+    start = os.getpid() % 100
+    for offset in range(100):
+        domain_id = (start + offset) % 100 + 1
+        fd = os.open(_DOMAIN_LOCK_DIR / f'{domain_id}.lock', os.O_CREAT | os.O_RDWR, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            os.close(fd)
+            continue
+        _held_lock = fd  # held until this process exits
+        return domain_id
+    msg = 'all ROS domain ids 1-100 are held by other test processes'
+    raise RuntimeError(msg)
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    """Set the isolated ROS environment before any test imports rclpy."""
+    os.environ['ROS_DOMAIN_ID'] = str(_claim_domain_id())
+    log_dir = tempfile.mkdtemp(prefix='couch-test-ros-log-')
+    os.environ['ROS_LOG_DIR'] = log_dir
+    os.environ.update(suite_environment())
+
+
+def _live_children() -> set[int]:
+    """Pids of this process's children that are still running (not zombies)."""
+    me = os.getpid()
+    children = set()
+    for entry in Path('/proc').iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            stat = (entry / 'stat').read_text()
+        except OSError:
+            continue
+        # Fields after the parenthesised command: state, ppid, ...
+        state, ppid = stat.rsplit(')', 1)[1].split()[:2]
+        if int(ppid) == me and state != 'Z':
+            children.add(int(entry.name))
+    return children
+
+
+@pytest.fixture(autouse=True)
+def _no_leaked_processes() -> Iterator[None]:
+    before = _live_children()
+    yield
+    leaked = _live_children() - before
+    assert not leaked, f'test left child processes running: {sorted(leaked)}'
+
+
+@pytest.fixture
+def domain_id() -> int:
+    """This test process's ROS domain id."""
+    return int(os.environ['ROS_DOMAIN_ID'])
+
+
+@pytest.fixture
+def suite_process() -> Iterator[Callable[..., NodeProcess]]:
+    """Factory: ``suite_process(package, executable, *args, env=None)`` starts a child.
+
+    Everything started is stopped after the test (SIGINT, then SIGTERM, then SIGKILL
+    followed by a clean-up of the shared-memory segments it left).
+    """
+    started: list[NodeProcess] = []
+
+    def start(
+        package: str, executable: str, *args: str, env: dict[str, str] | None = None
+    ) -> NodeProcess:
+        process = NodeProcess(
+            executable,
+            [find_executable(package, executable), *args],
+            env=env,
+            echo=None,
+        )
+        started.append(process)
+        return process
+
+    yield start
+    for process in reversed(started):
+        process.stop()
+
+
+@pytest.fixture
+def ros_node() -> Iterator[object]:
+    """An rclpy node in this test process, on the test domain, in its own context."""
+    import rclpy
+
+    context = rclpy.Context()
+    rclpy.init(context=context, domain_id=int(os.environ['ROS_DOMAIN_ID']))
+    node = rclpy.create_node('couch_test_probe', context=context)
+    try:
+        yield node
+    finally:
+        node.destroy_node()
+        context.try_shutdown()
+
+
+def _spin_until(node: object, condition: Callable[[], bool], timeout_s: float) -> bool:
+    """Spin ``node`` until ``condition()`` holds; False after ``timeout_s``."""
+    import time
+
+    from rclpy.executors import SingleThreadedExecutor
+
+    executor = SingleThreadedExecutor(context=node.context)  # type: ignore[attr-defined]
+    executor.add_node(node)
+    try:
+        deadline = time.monotonic() + timeout_s
+        while not condition():
+            if time.monotonic() > deadline:
+                return False
+            executor.spin_once(timeout_sec=0.05)
+        return True
+    finally:
+        executor.remove_node(node)
+        executor.shutdown()
+
+
+@pytest.fixture
+def spin_until() -> Callable[[object, Callable[[], bool], float], bool]:
+    """``spin_until(node, condition, timeout_s)``: spin until the condition holds."""
+    return _spin_until

@@ -1,0 +1,1 @@
+"""Serial protocol, driver, mock device and bridge node for couch hardware."""

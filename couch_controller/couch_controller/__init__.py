@@ -1,0 +1,1 @@
+"""Nodes that decide where the couch goes and when it may move."""

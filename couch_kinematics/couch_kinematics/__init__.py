@@ -1,0 +1,1 @@
+"""Kinematics of the three couch designs of the seed papers. Pure numpy/scipy, no ROS."""

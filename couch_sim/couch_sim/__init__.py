@@ -1,0 +1,1 @@
+"""The simulated couch: plant, trace replay, recording and the treatment-room demo."""

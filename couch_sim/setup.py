@@ -1,0 +1,26 @@
+from setuptools import find_packages, setup
+
+package_name = 'couch_sim'
+
+setup(
+    name=package_name,
+    version='0.1.0',
+    packages=find_packages(exclude=['test']),
+    data_files=[
+        ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
+        ('share/' + package_name, ['package.xml']),
+    ],
+    install_requires=['setuptools'],
+    zip_safe=True,
+    maintainer='couch developers',
+    maintainer_email='couch@example.org',
+    description='Simulated couch plant with its internal controller at 1 kHz, respiratory-trace replay, recording and the treatment-room demo.',
+    license='Apache-2.0',
+    tests_require=['pytest'],
+    entry_points={
+        'console_scripts': [
+            'couch_ideal_plant = couch_sim.ideal_plant_node:main',
+            'couch_demo = couch_sim.demo:main',
+        ],
+    },
+)
