@@ -1,0 +1,68 @@
+"""The environment every process of the suite runs with.
+
+Plain Python. ``suite_environment`` is for starting child processes, ``apply_suite_defaults``
+for the current one (each node's ``main`` calls it before ``rclpy.init``):
+
+- ``ROS_AUTOMATIC_DISCOVERY_RANGE`` defaults to ``LOCALHOST``: ROS 2's default (SUBNET)
+  multicasts on the network card, and the suite's traffic stays on this machine unless the
+  user sets the variable.
+- ``ROS_LOG_DIR`` defaults to ROS's own place (``$ROS_HOME/log`` or ``~/.ros/log``) when that
+  is writable, else to a folder in the temporary directory: ``rclpy.init`` fails without a
+  writable log directory.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from collections.abc import Mapping, MutableMapping
+from pathlib import Path
+
+DISCOVERY_RANGE_VAR = 'ROS_AUTOMATIC_DISCOVERY_RANGE'
+DEFAULT_DISCOVERY_RANGE = 'LOCALHOST'
+LOG_DIR_VAR = 'ROS_LOG_DIR'
+
+
+def _writable_dir(path: Path) -> bool:
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError:
+        return False
+    return os.access(path, os.W_OK | os.X_OK)
+
+
+def default_log_dir(env: Mapping[str, str]) -> str:
+    """Return the log folder to use when ``ROS_LOG_DIR`` is not set in ``env``."""
+    candidates = []
+    if env.get('ROS_HOME'):
+        candidates.append(Path(env['ROS_HOME']) / 'log')
+    if env.get('HOME'):
+        candidates.append(Path(env['HOME']) / '.ros' / 'log')
+    for candidate in candidates:
+        if _writable_dir(candidate):
+            return str(candidate)
+    fallback = Path(tempfile.gettempdir()) / f'couch-ros-log-{os.getuid()}'
+    fallback.mkdir(parents=True, exist_ok=True)
+    return str(fallback)
+
+
+def _fill_defaults(env: MutableMapping[str, str]) -> None:
+    if not env.get(DISCOVERY_RANGE_VAR):
+        env[DISCOVERY_RANGE_VAR] = DEFAULT_DISCOVERY_RANGE
+    if not env.get(LOG_DIR_VAR):
+        env[LOG_DIR_VAR] = default_log_dir(env)
+
+
+def suite_environment(base: Mapping[str, str] | None = None) -> dict[str, str]:
+    """Return a copy of ``base`` (default: ``os.environ``) with the suite's defaults set.
+
+    Values the user set are kept; only unset or empty variables get defaults.
+    """
+    env = dict(os.environ if base is None else base)
+    _fill_defaults(env)
+    return env
+
+
+def apply_suite_defaults() -> None:
+    """Set the suite's defaults in this process's environment (before ``rclpy.init``)."""
+    _fill_defaults(os.environ)

@@ -1,0 +1,115 @@
+"""Topic, service and frame names, and the joints of each couch model.
+
+Plain Python, no ROS imports: this is the table of DESIGN.md in code. Positions of
+prismatic joints are in m, of revolute joints in rad.
+"""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass
+
+from couch_interfaces.errors import UnknownModelError
+
+# Frames (IEC 61217). ``table_top`` coincides with ``iec_fixed`` at the zero position.
+FRAME_ROOM = 'iec_fixed'
+FRAME_TABLE_TOP = 'table_top'
+
+# Topics.
+TOPIC_CORRECTION_REQUEST = '/couch/correction_request'
+TOPIC_CORRECTION_STATUS = '/couch/correction_status'
+TOPIC_SETPOINT = '/couch/setpoint'
+TOPIC_REFERENCE_POSE = '/couch/reference_pose'
+TOPIC_JOINT_STATES = '/couch/joint_states'
+TOPIC_TABLE_TOP_POSE = '/couch/table_top_pose'
+TOPIC_TUMOR_POSITION = '/patient/tumor_position'
+TOPIC_TRACKING_ERROR = '/couch/tracking_error'
+TOPIC_DIAGNOSTICS = '/diagnostics'
+TOPIC_CLOCK = '/clock'
+
+# Services.
+SERVICE_ENABLE = '/couch/enable'
+SERVICE_STOP = '/couch/stop'
+SERVICE_ESTOP = '/couch/estop'
+SERVICE_RESET = '/couch/reset'
+
+
+class CouchModel(enum.Enum):
+    """The three couch designs of the seed papers."""
+
+    TILT_ROLL = 'tilt_roll'  # Litzenberg et al. 1999
+    HEXAPOD = 'hexapod'  # CIVCO Protura, Jöhl et al. 2016
+    PPS = 'pps'  # NPTC patient positioner, Flanz et al.
+
+    @classmethod
+    def parse(cls, value: str | CouchModel) -> CouchModel:
+        """Return the model for a name such as ``'hexapod'``.
+
+        Raises:
+            UnknownModelError: for any other name.
+        """
+        if isinstance(value, cls):
+            return value
+        try:
+            return cls(value)
+        except ValueError as err:
+            known = ', '.join(m.value for m in cls)
+            msg = f'unknown couch model {value!r}; expected one of {known}'
+            raise UnknownModelError(msg) from err
+
+
+class JointKind(enum.Enum):
+    """How a joint moves, which fixes the SI unit of its position."""
+
+    PRISMATIC = 'prismatic'
+    REVOLUTE = 'revolute'
+
+    @property
+    def unit(self) -> str:
+        """The SI unit of a position of this kind: ``'m'`` or ``'rad'``."""
+        return 'm' if self is JointKind.PRISMATIC else 'rad'
+
+
+@dataclass(frozen=True)
+class JointSpec:
+    """One joint of a couch model."""
+
+    name: str
+    kind: JointKind
+
+
+_P = JointKind.PRISMATIC
+_R = JointKind.REVOLUTE
+
+JOINTS: dict[CouchModel, tuple[JointSpec, ...]] = {
+    # Pedestal translations, floor turntable, and the two tilt/roll actuator lengths.
+    CouchModel.TILT_ROLL: (
+        JointSpec('pedestal_x', _P),
+        JointSpec('pedestal_y', _P),
+        JointSpec('pedestal_z', _P),
+        JointSpec('turntable', _R),
+        JointSpec('actuator_1', _P),
+        JointSpec('actuator_2', _P),
+    ),
+    # Positions of the six sliding base joints along their guides.
+    CouchModel.HEXAPOD: tuple(JointSpec(f'base_leg_{i}', _P) for i in range(1, 7)),
+    # The serial chain from the floor to the table top.
+    CouchModel.PPS: (
+        JointSpec('lateral', _P),
+        JointSpec('longitudinal', _P),
+        JointSpec('vertical', _P),
+        JointSpec('rotation', _R),
+        JointSpec('pitch', _R),
+        JointSpec('roll', _R),
+    ),
+}
+
+
+def joint_specs(model: str | CouchModel) -> tuple[JointSpec, ...]:
+    """Return the joints of ``model`` in contract order."""
+    return JOINTS[CouchModel.parse(model)]
+
+
+def joint_names(model: str | CouchModel) -> tuple[str, ...]:
+    """Return the joint names of ``model`` in contract order."""
+    return tuple(spec.name for spec in joint_specs(model))

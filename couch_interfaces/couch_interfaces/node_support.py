@@ -1,0 +1,55 @@
+"""The ``main`` of every node: environment defaults, init, spin, clean shutdown."""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable, Sequence
+
+import rclpy
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.node import Node
+
+from couch_interfaces.errors import ContractError
+from couch_interfaces.environment import DISCOVERY_RANGE_VAR, apply_suite_defaults
+
+
+def init_ros(args: Sequence[str] | None = None) -> None:
+    """Apply the suite's environment defaults, then ``rclpy.init``."""
+    apply_suite_defaults()
+    rclpy.init(args=None if args is None else list(args))
+
+
+def log_environment(node: Node) -> None:
+    """Log the discovery range and domain this process uses (tests look for this line)."""
+    node.get_logger().info(
+        f'discovery range {os.environ[DISCOVERY_RANGE_VAR]}, '
+        f'domain id {node.context.get_domain_id()}'
+    )
+
+
+def run_node(factory: Callable[[], Node], args: Sequence[str] | None = None) -> int:
+    """Create the node from ``factory`` and spin it until SIGINT, SIGTERM or shutdown.
+
+    Returns:
+        The process exit code: 0 after a requested shutdown, 2 when the node refused its
+        parameters.
+    """
+    init_ros(args)
+    node = None
+    try:
+        try:
+            node = factory()
+        except ContractError as err:
+            rclpy.logging.get_logger('couch').fatal(f'cannot start: {err}')
+            return 2
+        log_environment(node)
+        executor = SingleThreadedExecutor()
+        executor.add_node(node)
+        executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return 0

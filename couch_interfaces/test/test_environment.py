@@ -1,0 +1,54 @@
+"""The suite's environment defaults: localhost discovery and a writable log folder."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+from couch_interfaces.environment import apply_suite_defaults, default_log_dir, suite_environment
+
+
+def test_discovery_defaults_to_localhost() -> None:
+    env = suite_environment({'HOME': '/nonexistent'})
+    assert env['ROS_AUTOMATIC_DISCOVERY_RANGE'] == 'LOCALHOST'
+
+
+def test_empty_discovery_range_counts_as_unset() -> None:
+    env = suite_environment({'ROS_AUTOMATIC_DISCOVERY_RANGE': '', 'ROS_LOG_DIR': '/x'})
+    assert env['ROS_AUTOMATIC_DISCOVERY_RANGE'] == 'LOCALHOST'
+
+
+def test_user_choices_are_kept() -> None:
+    base = {'ROS_AUTOMATIC_DISCOVERY_RANGE': 'SUBNET', 'ROS_LOG_DIR': '/my/logs', 'A': 'b'}
+    assert suite_environment(base) == base
+
+
+def test_base_is_not_modified() -> None:
+    base = {'HOME': '/nonexistent'}
+    suite_environment(base)
+    assert base == {'HOME': '/nonexistent'}
+
+
+def test_log_dir_is_ros_home_when_writable(tmp_path: Path) -> None:
+    assert default_log_dir({'ROS_HOME': str(tmp_path)}) == str(tmp_path / 'log')
+    assert default_log_dir({'HOME': str(tmp_path)}) == str(tmp_path / '.ros' / 'log')
+
+
+def test_log_dir_falls_back_when_home_cannot_hold_it(tmp_path: Path) -> None:
+    home = tmp_path / 'home_is_a_file'
+    home.write_text('')
+    assert 'couch-ros-log-' in default_log_dir({'HOME': str(home)})
+
+
+def test_log_dir_falls_back_without_home() -> None:
+    assert 'couch-ros-log-' in default_log_dir({'HOME': '/proc/no-such-home'})
+
+
+def test_apply_sets_this_process(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.delenv('ROS_AUTOMATIC_DISCOVERY_RANGE', raising=False)
+    monkeypatch.setenv('ROS_LOG_DIR', '/tmp/x')
+    apply_suite_defaults()
+    assert os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] == 'LOCALHOST'
+    assert os.environ['ROS_LOG_DIR'] == '/tmp/x'
