@@ -1,0 +1,201 @@
+"""``couch_send_setpoint``: move named joints of the couch and, optionally, wait for them.
+
+Reads the current joint states, replaces the joints named on the command line, publishes
+the full setpoint on ``/couch/setpoint`` and, with ``--wait``, waits until every joint is
+within tolerance, printing the residuals. Positions are given in mm or degrees
+(``--joint-mm base_leg_1=5``, ``--joint-deg turntable=2``) or in SI (``--joint NAME=VALUE``,
+m or rad).
+
+Exit status: 0 on success, 1 when the couch does not answer or settle in time, 2 for
+invalid input (nothing is published then).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+from collections.abc import Sequence
+
+import numpy as np
+import rclpy
+from rclpy.node import Node
+from sensor_msgs.msg import JointState
+
+from couch_interfaces import names, qos
+from couch_interfaces.conversions import JointSample, joint_state_from_msg, joint_state_to_msg
+from couch_interfaces.errors import ContractError
+from couch_interfaces.node_support import init_ros, log_environment
+
+EXIT_OK = 0
+EXIT_TIMEOUT = 1
+EXIT_INVALID = 2
+
+
+class SetpointError(ContractError):
+    """A joint assignment on the command line that cannot be sent."""
+
+
+def parse_assignment(text: str, scale: float) -> tuple[str, float]:
+    """Parse ``NAME=VALUE`` and return (name, VALUE * scale).
+
+    Raises:
+        SetpointError: for a missing ``=``, an empty name or a non-finite number.
+    """
+    name, sep, value = text.partition('=')
+    if not sep or not name:
+        msg = f'joint assignment {text!r}: expected NAME=VALUE'
+        raise SetpointError(msg)
+    try:
+        number = float(value)
+    except ValueError as err:
+        msg = f'joint assignment {text!r}: {value!r} is not a number'
+        raise SetpointError(msg) from err
+    if not math.isfinite(number):
+        msg = f'joint assignment {text!r}: {value!r} is not a finite number'
+        raise SetpointError(msg)
+    return name, number * scale
+
+
+def requested_positions(
+    model: names.CouchModel,
+    si: Sequence[str],
+    mm: Sequence[str],
+    deg: Sequence[str],
+) -> dict[str, float]:
+    """Return the requested SI positions by joint name, checking names and units.
+
+    Raises:
+        SetpointError: unknown joint, a joint given twice, or mm for a revolute / degrees
+            for a prismatic joint.
+    """
+    specs = {spec.name: spec for spec in names.joint_specs(model)}
+    wanted: dict[str, float] = {}
+    for texts, scale, unit in ((si, 1.0, None), (mm, 1e-3, 'm'), (deg, math.pi / 180, 'rad')):
+        for text in texts:
+            name, value = parse_assignment(text, scale)
+            if name not in specs:
+                msg = f'unknown joint {name!r} for the {model.value} couch; expected {list(specs)}'
+                raise SetpointError(msg)
+            if unit is not None and specs[name].kind.unit != unit:
+                given = 'mm' if unit == 'm' else 'degrees'
+                msg = f'joint {name!r} is {specs[name].kind.value}: {given} do not apply'
+                raise SetpointError(msg)
+            if name in wanted:
+                msg = f'joint {name!r} is given twice'
+                raise SetpointError(msg)
+            wanted[name] = value
+    if not wanted:
+        msg = 'no joint given: use --joint, --joint-mm or --joint-deg'
+        raise SetpointError(msg)
+    return wanted
+
+
+class SetpointClient(Node):
+    """Publishes one setpoint and follows the joint states."""
+
+    def __init__(self, model: names.CouchModel) -> None:
+        super().__init__('couch_send_setpoint')
+        self.joint_names = names.joint_names(model)
+        self.latest: JointSample | None = None
+        self.publisher = self.create_publisher(JointState, names.TOPIC_SETPOINT, qos.COMMAND)
+        self.create_subscription(JointState, names.TOPIC_JOINT_STATES, self._on_state, qos.STATE)
+
+    def _on_state(self, msg: JointState) -> None:
+        try:
+            self.latest = joint_state_from_msg(
+                msg, expected_names=self.joint_names, now_ns=None
+            )
+        except ContractError as err:
+            self.get_logger().warning(f'ignoring joint state: {err}')
+
+    def spin_until(self, condition: object, timeout_s: float) -> bool:
+        """Spin until ``condition()`` is true or ``timeout_s`` passes."""
+        deadline = time.monotonic() + timeout_s
+        while not condition():  # type: ignore[operator]
+            remaining = deadline - time.monotonic()
+            if remaining <= 0.0:
+                return False
+            rclpy.spin_once(self, timeout_sec=min(0.05, remaining))
+        return True
+
+
+def _tolerances(joint_names: Sequence[str], model: names.CouchModel, tol_m: float, tol_rad: float) -> np.ndarray:
+    kinds = {spec.name: spec.kind for spec in names.joint_specs(model)}
+    return np.array(
+        [tol_m if kinds[n] is names.JointKind.PRISMATIC else tol_rad for n in joint_names]
+    )
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The command-line interface."""
+    parser = argparse.ArgumentParser(prog='couch_send_setpoint', description=__doc__.split('\n')[0])
+    parser.add_argument('--model', default='hexapod', choices=[m.value for m in names.CouchModel])
+    parser.add_argument('--joint', action='append', default=[], metavar='NAME=VALUE',
+                        help='position in SI (m or rad)')
+    parser.add_argument('--joint-mm', action='append', default=[], metavar='NAME=MM')
+    parser.add_argument('--joint-deg', action='append', default=[], metavar='NAME=DEG')
+    parser.add_argument('--wait', action='store_true', help='wait for the joints to settle')
+    parser.add_argument('--timeout-s', type=float, default=10.0)
+    parser.add_argument('--tolerance-mm', type=float, default=0.1)
+    parser.add_argument('--tolerance-deg', type=float, default=0.01)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the client; see the module docstring for the exit status."""
+    args = build_parser().parse_args(argv)
+    model = names.CouchModel.parse(args.model)
+    try:
+        wanted = requested_positions(model, args.joint, args.joint_mm, args.joint_deg)
+    except SetpointError as err:
+        print(f'couch_send_setpoint: {err}', file=sys.stderr)
+        return EXIT_INVALID
+
+    init_ros()
+    node = SetpointClient(model)
+    log_environment(node)
+    try:
+        if not node.spin_until(lambda: node.latest is not None, args.timeout_s):
+            print(f'couch_send_setpoint: no {names.TOPIC_JOINT_STATES} within '
+                  f'{args.timeout_s:g} s', file=sys.stderr)
+            return EXIT_TIMEOUT
+        if not node.spin_until(lambda: node.publisher.get_subscription_count() > 0, args.timeout_s):
+            print(f'couch_send_setpoint: nobody subscribes to {names.TOPIC_SETPOINT}',
+                  file=sys.stderr)
+            return EXIT_TIMEOUT
+        assert node.latest is not None
+        target = node.latest.position.copy()
+        for i, name in enumerate(node.joint_names):
+            target[i] = wanted.get(name, target[i])
+        setpoint = JointSample(
+            names=node.joint_names, position=target, stamp_ns=node.get_clock().now().nanoseconds
+        )
+        node.publisher.publish(joint_state_to_msg(setpoint))
+        print(f'sent {names.TOPIC_SETPOINT}: ' + ', '.join(
+            f'{n}={v:.6g}' for n, v in zip(node.joint_names, target)))
+        if not args.wait:
+            return EXIT_OK
+        tolerance = _tolerances(node.joint_names, model, args.tolerance_mm * 1e-3,
+                                math.radians(args.tolerance_deg))
+
+        def settled() -> bool:
+            return node.latest is not None and bool(
+                np.all(np.abs(node.latest.position - target) <= tolerance))
+
+        started = time.monotonic()
+        ok = node.spin_until(settled, args.timeout_s)
+        residual = node.latest.position - target
+        print(('settled' if ok else 'NOT settled') + f' after {time.monotonic() - started:.3f} s; '
+              'residual: ' + ', '.join(f'{n}={r:.3g}' for n, r in zip(node.joint_names, residual)))
+        return EXIT_OK if ok else EXIT_TIMEOUT
+    except KeyboardInterrupt:
+        return EXIT_TIMEOUT
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())

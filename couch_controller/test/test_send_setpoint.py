@@ -1,0 +1,59 @@
+"""The setpoint client's command line: parsing, units, refusals (no ROS needed)."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from couch_controller.send_setpoint import (
+    EXIT_INVALID,
+    SetpointError,
+    main,
+    parse_assignment,
+    requested_positions,
+)
+from couch_interfaces.names import CouchModel
+
+
+def test_mm_and_degrees_become_si() -> None:
+    wanted = requested_positions(CouchModel.PPS, ['vertical=0.01'], ['lateral=2.5'], ['rotation=90'])
+    assert wanted == {'vertical': 0.01, 'lateral': 0.0025, 'rotation': math.pi / 2}
+
+
+@pytest.mark.parametrize(
+    ('text', 'pattern'),
+    [('lateral', 'expected NAME=VALUE'), ('=3', 'expected NAME=VALUE'),
+     ('lateral=abc', "'abc' is not a number"), ('lateral=nan', 'not a finite number'),
+     ('lateral=inf', 'not a finite number')],
+)
+def test_malformed_assignment_is_refused(text: str, pattern: str) -> None:
+    with pytest.raises(SetpointError, match=pattern):
+        parse_assignment(text, 1.0)
+
+
+def test_unknown_joint_is_refused() -> None:
+    with pytest.raises(SetpointError, match="unknown joint 'base_leg_1' for the pps couch"):
+        requested_positions(CouchModel.PPS, [], ['base_leg_1=1'], [])
+
+
+def test_wrong_unit_is_refused() -> None:
+    with pytest.raises(SetpointError, match="'rotation' is revolute: mm do not apply"):
+        requested_positions(CouchModel.PPS, [], ['rotation=1'], [])
+    with pytest.raises(SetpointError, match="'lateral' is prismatic: degrees do not apply"):
+        requested_positions(CouchModel.PPS, [], [], ['lateral=1'])
+
+
+def test_joint_given_twice_is_refused() -> None:
+    with pytest.raises(SetpointError, match="'lateral' is given twice"):
+        requested_positions(CouchModel.PPS, ['lateral=0.1'], ['lateral=1'], [])
+
+
+def test_no_joint_is_refused() -> None:
+    with pytest.raises(SetpointError, match='no joint given'):
+        requested_positions(CouchModel.HEXAPOD, [], [], [])
+
+
+def test_invalid_input_exits_2_without_starting_ros(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(['--model', 'hexapod', '--joint-deg', 'base_leg_1=3']) == EXIT_INVALID
+    assert 'prismatic: degrees do not apply' in capsys.readouterr().err

@@ -1,0 +1,148 @@
+"""An ideal couch: its joints are wherever the last valid setpoint put them.
+
+Like ros2_control's mock hardware, it mirrors commands to states, with no dynamics, so
+that a controller can be tested without the full plant. A setpoint that breaks the
+contract (unknown or missing joint, NaN, mismatched lengths, zero or stale stamp) is
+refused with the reason logged and published on ``/diagnostics``; the joints hold.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+from diagnostic_msgs.msg import DiagnosticArray
+from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from sensor_msgs.msg import JointState
+
+from couch_interfaces import names, qos
+from couch_interfaces.conversions import (
+    JointSample,
+    Level,
+    Status,
+    joint_state_from_msg,
+    joint_state_to_msg,
+    status_to_msg,
+    time_from_ns,
+)
+from couch_interfaces.errors import ContractError
+from couch_interfaces.node_support import run_node
+
+
+class IdealPlantNode(Node):
+    """Publishes ``/couch/joint_states`` equal to the last accepted ``/couch/setpoint``."""
+
+    def __init__(self) -> None:
+        super().__init__('couch_ideal_plant')
+        model = self.declare_parameter(
+            'model',
+            names.CouchModel.HEXAPOD.value,
+            ParameterDescriptor(
+                description='couch model: tilt_roll, hexapod or pps', read_only=True
+            ),
+        ).value
+        self.model = names.CouchModel.parse(model)
+        self.publish_rate_hz = self.declare_parameter(
+            'publish_rate_hz', 100.0, ParameterDescriptor(description='joint state rate, Hz')
+        ).value
+        self.max_setpoint_age_s = self.declare_parameter(
+            'max_setpoint_age_s',
+            0.5,
+            ParameterDescriptor(description='oldest accepted setpoint stamp, s'),
+        ).value
+        self._check_rate(self.publish_rate_hz)
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+
+        self.joint_names = names.joint_names(self.model)
+        self.position = np.zeros(len(self.joint_names))
+        self.accepted = 0
+        self.rejected = 0
+        self.last_rejection = ''
+
+        self._state_pub = self.create_publisher(JointState, names.TOPIC_JOINT_STATES, qos.STATE)
+        self._diag_pub = self.create_publisher(
+            DiagnosticArray, names.TOPIC_DIAGNOSTICS, qos.STATE
+        )
+        self.create_subscription(JointState, names.TOPIC_SETPOINT, self._on_setpoint, qos.COMMAND)
+        self._state_timer = self.create_timer(1.0 / self.publish_rate_hz, self._publish_state)
+        self.create_timer(1.0, self._publish_diagnostics)
+        self.get_logger().info(
+            f'ideal {self.model.value} couch, joints {list(self.joint_names)}, '
+            f'publishing at {self.publish_rate_hz:g} Hz'
+        )
+
+    @staticmethod
+    def _check_rate(rate_hz: float) -> None:
+        if not 0.0 < rate_hz <= 1000.0:
+            msg = f'publish_rate_hz is {rate_hz!r}; expected 0 < rate <= 1000 Hz'
+            raise ContractError(msg)
+
+    def _on_set_parameters(self, params: Sequence[Parameter]) -> SetParametersResult:
+        for param in params:
+            if param.name == 'publish_rate_hz':
+                try:
+                    self._check_rate(float(param.value))
+                except (ContractError, TypeError, ValueError) as err:
+                    return SetParametersResult(successful=False, reason=str(err))
+            if param.name == 'max_setpoint_age_s' and not float(param.value) > 0.0:
+                return SetParametersResult(
+                    successful=False, reason=f'max_setpoint_age_s must be > 0 s, got {param.value}'
+                )
+        for param in params:
+            if param.name == 'publish_rate_hz':
+                self.publish_rate_hz = float(param.value)
+                self._state_timer.timer_period_ns = int(1e9 / self.publish_rate_hz)
+            elif param.name == 'max_setpoint_age_s':
+                self.max_setpoint_age_s = float(param.value)
+        return SetParametersResult(successful=True)
+
+    def _on_setpoint(self, msg: JointState) -> None:
+        try:
+            sample = joint_state_from_msg(
+                msg,
+                expected_names=self.joint_names,
+                now_ns=self.get_clock().now().nanoseconds,
+                max_age_s=self.max_setpoint_age_s,
+            )
+        except ContractError as err:
+            self.rejected += 1
+            self.last_rejection = str(err)
+            self.get_logger().warning(f'setpoint refused, joints hold: {err}')
+            self._publish_diagnostics()
+            return
+        self.accepted += 1
+        self.position = sample.position.copy()
+
+    def _publish_state(self) -> None:
+        sample = JointSample(
+            names=self.joint_names,
+            position=self.position,
+            velocity=np.zeros_like(self.position),
+            stamp_ns=self.get_clock().now().nanoseconds,
+        )
+        self._state_pub.publish(joint_state_to_msg(sample))
+
+    def _publish_diagnostics(self) -> None:
+        level = Level.WARN if self.last_rejection else Level.OK
+        status = Status(
+            level=level,
+            name=f'{self.get_name()}: setpoints',
+            message=self.last_rejection or 'no setpoint refused',
+            hardware_id=f'ideal_{self.model.value}',
+            values={'accepted': self.accepted, 'rejected': self.rejected},
+        )
+        array = DiagnosticArray()
+        array.header.stamp = time_from_ns(self.get_clock().now().nanoseconds)
+        array.status = [status_to_msg(status)]
+        self._diag_pub.publish(array)
+
+
+def main(args: Sequence[str] | None = None) -> int:
+    """Run the ideal plant node."""
+    return run_node(IdealPlantNode, args)
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())
