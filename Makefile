@@ -18,7 +18,10 @@ export AMENT_PREFIX_PATH ?= $(CURDIR)/$(VENV)
 setup: $(STAMP)
 
 # Reruns only when a dependency list or a package's metadata changed; pip then
-# installs only what is missing or differs from the pins.
+# installs only what is missing or differs from the pins. Editable installs use path
+# entries (editable_mode=compat): with setuptools' default import hook, the package
+# folders at the top of the checkout would shadow the packages as empty namespace
+# packages whenever the checkout is the working directory.
 $(STAMP): requirements.txt constraints.txt Makefile \
 		$(foreach p,$(PACKAGES),$(p)/setup.py $(p)/setup.cfg $(p)/package.xml)
 	test -x $(VENV)/bin/python || $(PYTHON) -m venv $(VENV)
@@ -26,6 +29,7 @@ $(STAMP): requirements.txt constraints.txt Makefile \
 		-c constraints.txt -r requirements.txt
 	$(VENV)/bin/python -m pip install --disable-pip-version-check -q \
 		--no-build-isolation --no-deps -c constraints.txt \
+		--config-settings editable_mode=compat \
 		$(foreach p,$(PACKAGES),-e ./$(p))
 	touch $@
 

@@ -19,6 +19,13 @@ from pathlib import Path
 
 import pytest
 
+# Import the real packages before collection: pytest's importlib mode names a test module
+# after its path (couch_kinematics.test.test_poses) and puts an empty placeholder module
+# for each missing parent into sys.modules, which would shadow the installed package.
+import couch_bridge  # noqa: F401
+import couch_controller  # noqa: F401
+import couch_kinematics  # noqa: F401
+import couch_sim  # noqa: F401
 from couch_interfaces.environment import suite_environment
 from couch_interfaces.processes import NodeProcess, find_executable
 
