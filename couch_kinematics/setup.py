@@ -1,3 +1,5 @@
+from glob import glob
+
 from setuptools import find_packages, setup
 
 package_name = 'couch_kinematics'
@@ -6,9 +8,11 @@ setup(
     name=package_name,
     version='0.1.0',
     packages=find_packages(exclude=['test']),
+    package_data={package_name: ['geometry/*.yaml']},
     data_files=[
         ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
         ('share/' + package_name, ['package.xml']),
+        ('share/' + package_name + '/geometry', glob('couch_kinematics/geometry/*.yaml')),
     ],
     install_requires=['setuptools'],
     zip_safe=True,
@@ -19,6 +23,7 @@ setup(
     tests_require=['pytest'],
     entry_points={
         'console_scripts': [
+            'couch_correct = couch_kinematics.cli:main',
         ],
     },
 )
