@@ -104,36 +104,13 @@ def error_matrices(errors: npt.ArrayLike) -> np.ndarray:
     return out
 
 
-def chain_frames(pps: SerialPPS, joints: npt.ArrayLike) -> np.ndarray:
-    """Flanz's A_1 … A_7 for joints of shape (m, 6), as an array (m, 7, 4, 4)."""
-    q = np.atleast_2d(np.asarray(joints, dtype=np.float64))
-    m = len(q)
-    frames = np.tile(np.eye(4), (m, 7, 1, 1))
-    frames[:, 0, :3, 3] = pps.column_base_m
-    frames[:, 0, 0, 3] += q[:, 0]
-    frames[:, 1, 1, 3] = q[:, 1]
-    frames[:, 2, 2, 3] = q[:, 2]
-    offsets = (pps.rotary_axis_m - pps.column_base_m, pps.pitch_axis_m - pps.rotary_axis_m,
-               pps.roll_axis_m - pps.pitch_axis_m)
-    for index, (axis, offset) in enumerate(zip((2, 0, 1), offsets), start=3):
-        c, s = np.cos(q[:, index]), np.sin(q[:, index])
-        i, j = [(1, 2), (2, 0), (0, 1)][axis]
-        frames[:, index, i, i] = c
-        frames[:, index, j, j] = c
-        frames[:, index, i, j] = -s
-        frames[:, index, j, i] = s
-        frames[:, index, :3, 3] = offset
-    frames[:, 6, :3, 3] = -pps.roll_axis_m
-    return frames
-
-
 def pose_with_errors(pps: SerialPPS, joints: npt.ArrayLike, errors: npt.ArrayLike) -> np.ndarray:
     """A1·E1·…·A6·E6·A7 for joints (m, 6) and generalized errors (m, 6, 6) or (6, 6).
 
     Returns:
         Poses, shape (m, 4, 4).
     """
-    frames = chain_frames(pps, joints)
+    frames = pps.chain(joints)
     e = error_matrices(np.broadcast_to(errors, (len(frames), 6, 6)))
     pose = frames[:, 0] @ e[:, 0]
     for i in range(1, 6):

@@ -175,9 +175,22 @@ def pose_residual(a2room: np.ndarray, b2room: np.ndarray) -> tuple[float, float]
     return translation_m, rotation_rad
 
 
-def skew(v: np.ndarray) -> np.ndarray:
-    """Return the 3x3 cross-product matrix of a (3,) vector."""
-    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+def rot_x(angle_rad: float) -> np.ndarray:
+    """3x3 rotation about X."""
+    c, s = math.cos(angle_rad), math.sin(angle_rad)
+    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
+
+
+def rot_y(angle_rad: float) -> np.ndarray:
+    """3x3 rotation about Y."""
+    c, s = math.cos(angle_rad), math.sin(angle_rad)
+    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+
+
+def rot_z(angle_rad: float) -> np.ndarray:
+    """3x3 rotation about Z."""
+    c, s = math.cos(angle_rad), math.sin(angle_rad)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
 def pose_bringing_target_to_isocentre(

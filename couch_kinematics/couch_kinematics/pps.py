@@ -38,24 +38,9 @@ import numpy.typing as npt
 
 from couch_kinematics.base import CouchKinematics, Limit
 from couch_kinematics.geometry import array, limit_pair, load_geometry
-from couch_kinematics.poses import rigid_entries
+from couch_kinematics.poses import rigid_entries, rot_x, rot_y, rot_z
 
 JOINT_NAMES = ('lateral', 'longitudinal', 'vertical', 'rotation', 'pitch', 'roll')
-
-
-def _translation(v: npt.ArrayLike) -> np.ndarray:
-    m = np.eye(4)
-    m[:3, 3] = v
-    return m
-
-
-def _rotation(axis: int, angle: float) -> np.ndarray:
-    c, s = math.cos(angle), math.sin(angle)
-    m = np.eye(4)
-    i, j = [(1, 2), (2, 0), (0, 1)][axis]
-    m[i, i] = m[j, j] = c
-    m[i, j], m[j, i] = -s, s
-    return m
 
 
 class SerialPPS(CouchKinematics):
@@ -98,20 +83,31 @@ class SerialPPS(CouchKinematics):
             Limit('pitch', *limit_pair(data, 'pitch_deg', origin, deg), 'rad'),
             Limit('roll', *limit_pair(data, 'roll_deg', origin, deg), 'rad'),
         )
-        self._a7 = _translation(-self.roll_axis_m)
+
+    def chain(self, joints: npt.ArrayLike) -> np.ndarray:
+        """Flanz's A_1 … A_7 for joints of shape (m, 6) (or (6,)), as (m, 7, 4, 4)."""
+        q = np.atleast_2d(np.asarray(joints, dtype=np.float64))
+        frames = np.tile(np.eye(4), (len(q), 7, 1, 1))
+        frames[:, 0, :3, 3] = self.column_base_m
+        frames[:, 0, 0, 3] += q[:, 0]
+        frames[:, 1, 1, 3] = q[:, 1]
+        frames[:, 2, 2, 3] = q[:, 2]
+        offsets = (self.rotary_axis_m - self.column_base_m, self.pitch_axis_m - self.rotary_axis_m,
+                   self.roll_axis_m - self.pitch_axis_m)
+        # A4, A5, A6 rotate about Z, X, Y: (row, column) of the cosines in the 3x3 block.
+        for index, (i, j), offset in zip((3, 4, 5), ((0, 1), (1, 2), (2, 0)), offsets):
+            c, s = np.cos(q[:, index]), np.sin(q[:, index])
+            frames[:, index, i, i] = c
+            frames[:, index, j, j] = c
+            frames[:, index, i, j] = -s
+            frames[:, index, j, i] = s
+            frames[:, index, :3, 3] = offset
+        frames[:, 6, :3, 3] = -self.roll_axis_m
+        return frames
 
     def frames(self, joints: npt.ArrayLike) -> list[np.ndarray]:
-        """Flanz's A_1 … A_7 for a joint vector (A_7 fixed), each 4x4."""
-        q = self.check_joints(joints, limits=False)
-        return [
-            _translation(self.column_base_m + [q[0], 0.0, 0.0]),
-            _translation([0.0, q[1], 0.0]),
-            _translation([0.0, 0.0, q[2]]),
-            _translation(self.rotary_axis_m - self.column_base_m) @ _rotation(2, q[3]),
-            _translation(self.pitch_axis_m - self.rotary_axis_m) @ _rotation(0, q[4]),
-            _translation(self.roll_axis_m - self.pitch_axis_m) @ _rotation(1, q[5]),
-            self._a7,
-        ]
+        """Flanz's A_1 … A_7 for one joint vector (A_7 fixed), each 4x4."""
+        return list(self.chain(self.check_joints(joints, limits=False))[0])
 
     def forward(self, joints: npt.ArrayLike) -> np.ndarray:
         """Table-top pose: the product A_1 … A_7."""
@@ -130,10 +126,9 @@ class SerialPPS(CouchKinematics):
         for limit, value in zip(self.joint_limits[3:], (rotation, pitch, roll)):
             limit.check(value)
         # Position of the treatment point: t = q_xyz + rotary + Rz·(p - r + Rx·(l - p + Ry·(-l))).
-        rz, rx, ry = _rotation(2, rotation)[:3, :3], _rotation(0, pitch)[:3, :3], _rotation(1, roll)[:3, :3]
-        lever = rz @ (
+        lever = rot_z(rotation) @ (
             self.pitch_axis_m - self.rotary_axis_m
-            + rx @ (self.roll_axis_m - self.pitch_axis_m + ry @ -self.roll_axis_m)
+            + rot_x(pitch) @ (self.roll_axis_m - self.pitch_axis_m + rot_y(roll) @ -self.roll_axis_m)
         )
         xyz = np.array([tx, ty, tz]) - self.rotary_axis_m - lever
         joints = np.array([*xyz, rotation, pitch, roll])

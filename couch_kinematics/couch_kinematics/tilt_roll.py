@@ -40,28 +40,13 @@ import numpy.typing as npt
 from couch_kinematics.base import CouchKinematics, Limit
 from couch_kinematics.errors import ConvergenceError, GeometryError, WorkspaceError
 from couch_kinematics.geometry import array, limit_pair, load_geometry
-from couch_kinematics.poses import check_pose
+from couch_kinematics.poses import check_pose, rot_x, rot_y, rot_z
 
 JOINT_NAMES = ('pedestal_x', 'pedestal_y', 'pedestal_z', 'turntable', 'actuator_1', 'actuator_2')
 
 #: Newton's method on the actuator lengths: stop below this step (rad), give up after this many.
 FK_TOLERANCE_RAD = 1e-14
 FK_MAX_ITERATIONS = 50
-
-
-def _rx(a: float) -> np.ndarray:
-    c, s = math.cos(a), math.sin(a)
-    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
-
-
-def _ry(a: float) -> np.ndarray:
-    c, s = math.cos(a), math.sin(a)
-    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
-
-
-def _rz(a: float) -> np.ndarray:
-    c, s = math.cos(a), math.sin(a)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
 _EX_CROSS = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
@@ -125,8 +110,8 @@ class TiltRollTable(CouchKinematics):
         self.tilt_limit.check(alpha)
         self.roll_limit.check(gamma)
         self.joint_limits[3].check(beta)
-        tilt_roll = _rx(alpha) @ _ry(gamma)
-        pedestal = _rz(beta).T @ t + tilt_roll @ self.universal_joint_m - self.universal_joint_m
+        tilt_roll = rot_x(alpha) @ rot_y(gamma)
+        pedestal = rot_z(beta).T @ t + tilt_roll @ self.universal_joint_m - self.universal_joint_m
         delta_l = self._lengths(tilt_roll) - self.lengths_m
         joints = np.array([*pedestal, beta, *delta_l])
         for limit, value in zip(self.joint_limits, joints.tolist()):
@@ -148,7 +133,7 @@ class TiltRollTable(CouchKinematics):
         target_sq = (self.lengths_m + np.asarray(delta_l_m, dtype=np.float64)) ** 2
         alpha = gamma = 0.0
         for _ in range(FK_MAX_ITERATIONS):
-            w = self.top_mounts_m @ (_rx(alpha) @ _ry(gamma)).T - self.bottom_mounts_m
+            w = self.top_mounts_m @ (rot_x(alpha) @ rot_y(gamma)).T - self.bottom_mounts_m
             residual = np.einsum('ij,ij->i', w, w) - target_sq
             step = np.linalg.solve(self._length_jacobian(alpha, gamma), residual)
             alpha -= step[0]
@@ -170,7 +155,7 @@ class TiltRollTable(CouchKinematics):
 
     def _length_jacobian(self, alpha: float, gamma: float) -> np.ndarray:
         """d(|w_n|^2)/d(alpha, gamma), shape (2, 2), with w_n = Rx Ry a_nt - a_nb."""
-        rx, ry = _rx(alpha), _ry(gamma)
+        rx, ry = rot_x(alpha), rot_y(gamma)
         top = self.top_mounts_m @ (rx @ ry).T
         w = top - self.bottom_mounts_m
         d_alpha = top @ _EX_CROSS.T  # Ex x (Rx Ry a)
@@ -183,8 +168,8 @@ class TiltRollTable(CouchKinematics):
         """Table-top pose for joints (pedestal, turntable, actuator changes)."""
         q = self.check_joints(joints, limits=False)
         alpha, gamma = self.tilt_roll_from_lengths(q[4:6])
-        tilt_roll = _rx(alpha) @ _ry(gamma)
-        turn = _rz(q[3])
+        tilt_roll = rot_x(alpha) @ rot_y(gamma)
+        turn = rot_z(q[3])
         pose = np.eye(4)
         pose[:3, :3] = turn @ tilt_roll
         pose[:3, 3] = turn @ (q[:3] + self.universal_joint_m - tilt_roll @ self.universal_joint_m)
