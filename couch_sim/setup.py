@@ -6,6 +6,7 @@ setup(
     name=package_name,
     version='0.1.0',
     packages=find_packages(exclude=['test']),
+    package_data={package_name: ['params/*.yaml']},
     data_files=[
         ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
         ('share/' + package_name, ['package.xml']),
@@ -21,6 +22,9 @@ setup(
         'console_scripts': [
             'couch_ideal_plant = couch_sim.ideal_plant_node:main',
             'couch_demo = couch_sim.demo:main',
+            'couch_plant = couch_sim.plant_node:main',
+            'couch_chirp = couch_sim.chirp_cli:main',
+            'couch_fit_plant = couch_sim.fit_plant:main',
         ],
     },
 )

@@ -30,6 +30,7 @@ from typing import Any
 
 import numpy as np
 import numpy.typing as npt
+from scipy.spatial.transform import Rotation
 
 from couch_kinematics.base import LIMIT_ROUNDING, CouchKinematics, Limit
 from couch_kinematics.errors import (
@@ -190,19 +191,7 @@ class Hexapod(CouchKinematics):
             InvalidPoseError, WorkspaceError, JointLimitError: naming the first bad pose.
         """
         poses = check_poses(table_top2room)
-        n = len(poses)
-        # With w_i = R·j_i + t - B_i (j_i = J_i0), expand w_i·d_i and |w_i|^2 so that every
-        # term is one matrix product of the flattened R (n, 9) or t (n, 3) with constants:
-        # d_i^T R j_i = R9 @ (d_i ⊗ j_i), t·(R j_i) = (R^T t)·j_i, B_i^T R j_i = R9 @ (B_i ⊗ j_i).
-        rotation = poses[:, :3, :3]
-        r9 = rotation.reshape(n, 9)
-        t = poses[:, :3, 3]
-        rt_t = np.einsum('nab,na->nb', rotation, t)
-        wd = r9 @ self._dj + t @ self._d_t - self._bd
-        ww = (self._jj + (t * t).sum(axis=1)[:, None] + 2.0 * (rt_t @ self._j0_t)
-              - 2.0 * (r9 @ self._bj) - 2.0 * (t @ self._b0_t) + self._bb)
-        disc = wd * wd - ww + self._l2
-        u = wd - self._sigma * np.sqrt(np.maximum(disc, 0.0))
+        u, disc = self.solve_batch(poses[:, :3, :3], poses[:, :3, 3])
         bad = (disc < self._min_disc).any(axis=1)
         bad |= ((u < self._low) | (u > self._high)).any(axis=1)
         if bad.any():
@@ -212,6 +201,59 @@ class Hexapod(CouchKinematics):
             error.args = (f'poses[{index}]: {error}',)
             raise error
         return u
+
+    def solve_batch(self, rotation: np.ndarray, translation: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(u, disc) for rotations (n, 3, 3) and translations (n, 3), without checks.
+
+        A negative disc marks a leg with no real solution (its u is then meaningless).
+        """
+        n = len(rotation)
+        # With w_i = R·j_i + t - B_i (j_i = J_i0), expand w_i·d_i and |w_i|^2 so that every
+        # term is one matrix product of the flattened R (n, 9) or t (n, 3) with constants:
+        # d_i^T R j_i = R9 @ (d_i ⊗ j_i), t·(R j_i) = (R^T t)·j_i, B_i^T R j_i = R9 @ (B_i ⊗ j_i).
+        r9 = rotation.reshape(n, 9)
+        rt_t = np.einsum('nab,na->nb', rotation, translation)
+        wd = r9 @ self._dj + translation @ self._d_t - self._bd
+        ww = (self._jj + (translation * translation).sum(axis=1)[:, None]
+              + 2.0 * (rt_t @ self._j0_t) - 2.0 * (r9 @ self._bj)
+              - 2.0 * (translation @ self._b0_t) + self._bb)
+        disc = wd * wd - ww + self._l2
+        return wd - self._sigma * np.sqrt(np.maximum(disc, 0.0)), disc
+
+    def jacobian_batch(
+        self, rotation: np.ndarray, translation: np.ndarray, joints: np.ndarray
+    ) -> np.ndarray:
+        """du/dx for n poses (rotations (n, 3, 3), translations (n, 3)) and their joints (n, 6).
+
+        Returns:
+            Shape (n, 6, 6), as ``jacobian``. No checks: pass joints from ``solve_batch``.
+        """
+        r = np.einsum('nab,ib->nia', rotation, self.platform_joints_m)  # J_i - t
+        v = r + translation[:, None, :] - self.base_joints_m - joints[..., None] * self.slide_directions
+        vd = (v * self.slide_directions).sum(axis=-1)
+        return np.concatenate([v, np.cross(r, v)], axis=-1) / vd[..., None]
+
+    def forward_batch(
+        self, joints: np.ndarray, rotation: np.ndarray, translation: np.ndarray, iterations: int = 3
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Newton's forward kinematics for n joint vectors from n seed poses, fixed iterations.
+
+        For tracking a moving couch from its last pose (a few mm away), where three
+        iterations reach rounding level; the caller checks the returned residual.
+
+        Returns:
+            (rotations (n, 3, 3), translations (n, 3), max |u(x) - joints| per pose (n,), m).
+        """
+        rotation, translation = rotation.copy(), translation.copy()
+        for _ in range(iterations):
+            u, _ = self.solve_batch(rotation, translation)
+            jac = self.jacobian_batch(rotation, translation, u)
+            step = np.linalg.solve(jac, (u - joints)[..., None])[..., 0]
+            translation -= step[:, :3]
+            rotation = Rotation.from_rotvec(-step[:, 3:]).as_matrix() @ rotation
+        u, disc = self.solve_batch(rotation, translation)
+        residual = np.where((disc < 0.0).any(axis=1), np.inf, np.abs(u - joints).max(axis=1))
+        return rotation, translation, residual
 
     # ---------------------------------------------------------------- Jacobian
 

@@ -1,0 +1,157 @@
+#!/usr/bin/env python3
+"""Plant benchmark: core step cost, offline chirp, batch plants, and the real-time node.
+
+Prints one JSON object:
+- ``core``: µs per 1 ms step of one hexapod plant following a moving reference;
+- ``chirp``: real-time factor of the 200 s longitudinal chirp run offline;
+- ``batch``: aggregate real-time factor of N plants stepped together (N = 100);
+- ``node``: ``couch_plant`` run for ``--node-seconds`` with this process subscribed to its
+  joint states from another process: achieved step rate, wake-up lateness p50/p99/p99.9
+  (from the node's /diagnostics), late steps, delivered publish rate and the node's CPU.
+
+    .venv/bin/python bench/bench_plant.py [--node-seconds 60] [--skip-node]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+import numpy as np
+
+from couch_kinematics.poses import pose_from_correction
+from couch_sim.chirp import Chirp, run_chirp
+from couch_sim.plant import Plant, default_parameters
+
+TARGETS = {'core_us_per_step': 50.0, 'chirp_real_time_factor': 20.0, 'batch_real_time_factor': 1000.0,
+           'node_steps_per_s': 999.0, 'node_lateness_p99_us': 250.0, 'node_cpu_percent': 50.0}
+
+
+def bench_core(steps: int = 20000) -> float:
+    """µs per step of one hexapod plant following a 0.2 Hz reference."""
+    plant = Plant(default_parameters())
+    plant.run(10)  # compiled code warm
+    poses = [pose_from_correction([0.0, 0.005 * np.sin(0.2 * 2 * np.pi * k * 1e-3), 0.0], [0, 0, 0])
+             for k in range(steps)]
+    started = time.perf_counter()
+    for pose in poses:
+        plant.set_pose_reference(pose)
+        plant.step()
+    return (time.perf_counter() - started) / steps * 1e6
+
+
+def bench_batch(n: int = 100, steps: int = 5000) -> float:
+    """Aggregate real-time factor of n plants: n × simulated time / wall time."""
+    plant = Plant(default_parameters(), n=n)
+    plant.set_pose_reference(np.stack([pose_from_correction([0.0, 0.0, 1e-4 * k], [0, 0, 0])
+                                       for k in range(n)]))
+    plant.run(10)
+    started = time.perf_counter()
+    plant.run(steps)
+    return n * steps * plant.params.step_s / (time.perf_counter() - started)
+
+
+def _cpu_s(pid: int) -> float:
+    fields = open(f'/proc/{pid}/stat').read().rsplit(')', 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf('SC_CLK_TCK')
+
+
+def bench_node(seconds: float) -> dict[str, float]:
+    """Run couch_plant for ``seconds`` and measure it from this process."""
+    import rclpy
+    from diagnostic_msgs.msg import DiagnosticArray
+    from rclpy.executors import SingleThreadedExecutor
+    from sensor_msgs.msg import JointState
+
+    from couch_interfaces import names, qos
+    from couch_interfaces.conversions import status_from_msg
+    from couch_interfaces.environment import suite_environment
+    from couch_interfaces.processes import NodeProcess, find_executable
+
+    env = suite_environment()
+    env.setdefault('ROS_DOMAIN_ID', str(90 + os.getpid() % 10))
+    os.environ['ROS_DOMAIN_ID'] = env['ROS_DOMAIN_ID']
+    node_process = NodeProcess('plant', [find_executable('couch_sim', 'couch_plant')], env=env,
+                               echo=None)
+    context = rclpy.Context()
+    rclpy.init(context=context, domain_id=int(env['ROS_DOMAIN_ID']))
+    node = rclpy.create_node('bench_plant_probe', context=context)
+    received = []
+    stats: dict[str, float] = {}
+
+    def on_state(_msg: JointState) -> None:
+        received.append(time.monotonic())
+
+    def on_diag(msg: DiagnosticArray) -> None:
+        for status in msg.status:
+            s = status_from_msg(status)
+            if s.name == 'couch_plant':
+                stats.update({k: float(v) for k, v in s.values.items() if k != 'mode'})
+
+    node.create_subscription(JointState, names.TOPIC_JOINT_STATES, on_state, qos.STATE)
+    node.create_subscription(DiagnosticArray, names.TOPIC_DIAGNOSTICS, on_diag, qos.STATE)
+    executor = SingleThreadedExecutor(context=context)
+    executor.add_node(node)
+    try:
+        deadline = time.monotonic() + 30.0
+        while not received and time.monotonic() < deadline:
+            executor.spin_once(timeout_sec=0.1)
+        cpu0, wall0, count0 = _cpu_s(node_process.pid), time.monotonic(), len(received)
+        steps0 = stats.get('steps', 0.0)
+        while time.monotonic() - wall0 < seconds:
+            executor.spin_once(timeout_sec=0.1)
+        wall = time.monotonic() - wall0
+        cpu = _cpu_s(node_process.pid) - cpu0
+        delivered = (len(received) - count0) / wall
+        for _ in range(15):  # the next diagnostics (1 Hz) for the lateness figures
+            executor.spin_once(timeout_sec=0.1)
+        return {
+            'seconds': wall,
+            'steps_per_s': (stats.get('steps', 0.0) - steps0) / wall if steps0 else stats.get('step_rate_hz', 0.0),
+            'late_steps': stats.get('late_steps', -1.0),
+            'lateness_p50_us': stats.get('lateness_p50_us', -1.0),
+            'lateness_p99_us': stats.get('lateness_p99_us', -1.0),
+            'lateness_p999_us': stats.get('lateness_p999_us', -1.0),
+            'lateness_max_us': stats.get('lateness_max_us', -1.0),
+            'delivered_publish_hz': delivered,
+            'cpu_percent': 100.0 * cpu / wall,
+        }
+    finally:
+        executor.shutdown()
+        node.destroy_node()
+        context.try_shutdown()
+        node_process.stop()
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split('\n')[0])
+    parser.add_argument('--node-seconds', type=float, default=60.0)
+    parser.add_argument('--skip-node', action='store_true')
+    parser.add_argument('--chirp-seconds', type=float, default=200.0)
+    args = parser.parse_args()
+    report: dict[str, object] = {}
+    report['core_us_per_step'] = bench_core()
+    run = run_chirp(default_parameters(), 'longitudinal', Chirp(duration_s=args.chirp_seconds))
+    report['chirp_real_time_factor'] = run.real_time_factor
+    report['batch_real_time_factor'] = bench_batch()
+    if not args.skip_node:
+        node = bench_node(args.node_seconds)
+        report['node'] = node
+        report['node_steps_per_s'] = node['steps_per_s']
+        report['node_lateness_p99_us'] = node['lateness_p99_us']
+        report['node_cpu_percent'] = node['cpu_percent']
+    report['targets'] = {
+        key: {'target': target, 'measured': report[key],
+              'met': (report[key] <= target) if key in ('core_us_per_step', 'node_lateness_p99_us',
+                                                        'node_cpu_percent') else report[key] >= target}
+        for key, target in TARGETS.items() if key in report
+    }
+    json.dump(report, sys.stdout, indent=2)
+    print()
+
+
+if __name__ == '__main__':
+    main()

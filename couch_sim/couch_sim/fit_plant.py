@@ -1,0 +1,181 @@
+"""``couch_fit_plant``: identify the parameters the paper does not give, against its figures.
+
+Jöhl et al. identified the speed and acceleration limits from the chirps (20.09 mm/s,
+72.93 mm/s², which the plant uses as they are), then the friction coefficients and PID
+parameters. The paper publishes neither; this script finds values that reproduce what it
+does publish, by minimizing (scipy.optimize, Nelder–Mead on log-parameters):
+
+- the phase at 0.10 Hz of each chirp direction: longitudinal -4.31°, vertical -6.65°,
+  both -7.05° (weight 1 per degree);
+- the maximum base-leg speed and acceleration of each chirp, Table 1's means (weights 1 per
+  mm/s and 1 per 5 mm/s²);
+- no overshoot of a 10 mm vertical step (1 per 0.02 mm beyond 0.02 mm).
+
+For speed each evaluation runs short experiments rather than three 200 s chirps: a 0.10 Hz
+sine of the chirp's amplitude for the phase, and the chirp's last part (0.4 → 1 Hz over
+40 s), where the maxima occur. ``couch_chirp`` then checks the result
+on the full chirps. The command delay, PID gains, friction and the platform mass are fitted.
+
+    couch_fit_plant --out fitted.yaml [--max-evaluations 150]
+
+Reproducible: the experiments are deterministic and Nelder–Mead starts from the packaged
+parameters.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import multiprocessing
+import os
+import sys
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+import yaml
+from scipy.optimize import minimize
+
+from couch_sim.chirp import DIRECTIONS, Chirp, ChirpRun, bode, local_derivatives, run_chirp
+from couch_kinematics.poses import pose_from_correction
+
+from couch_sim.plant import Plant, PlantParameters, default_parameters
+
+#: The paper's figures: Bode phase at 0.10 Hz (deg), Table 1 base-leg maxima (mm/s, mm/s²).
+PAPER_PHASE_DEG = {'longitudinal': -4.31, 'vertical': -6.65, 'both': -7.05}
+PAPER_SPEED_MM_S = {'longitudinal': (20.09, 1.28), 'vertical': (19.37, 1.29), 'both': (18.79, 0.29)}
+PAPER_ACCEL_MM_S2 = {'longitudinal': (56.18, 4.78), 'vertical': (72.93, 6.16), 'both': (55.80, 4.13)}
+
+#: Fitted parameters: (name, getter, setter) on PlantParameters.
+FITTED = ('command_delay_s', 'kp', 'ki', 'kd', 'viscous_friction_n_s_m', 'coulomb_friction_n',
+          'platform_mass_kg')
+
+
+def get_values(params: PlantParameters) -> np.ndarray:
+    """The fitted parameters' current values."""
+    mech = params.mechanics
+    return np.array([params.command_delay_s, params.kp[0], params.ki[0], params.kd[0],
+                     mech['viscous_friction_n_s_m'], mech['coulomb_friction_n'],
+                     mech['platform_mass_kg']], dtype=np.float64)
+
+
+def with_values(params: PlantParameters, values: Sequence[float]) -> PlantParameters:
+    """``params`` with the fitted parameters set to ``values``."""
+    delay, kp, ki, kd, viscous, coulomb, mass = (float(v) for v in values)
+    mech = {**params.mechanics, 'viscous_friction_n_s_m': viscous, 'coulomb_friction_n': coulomb,
+            'platform_mass_kg': mass}
+    full = lambda v: np.full(6, v)  # noqa: E731
+    return params.with_values(command_delay_s=delay, kp=full(kp), ki=full(ki), kd=full(kd),
+                              mechanics=mech)
+
+
+def direction_metrics(params: PlantParameters, direction: str,
+                      amplitude_m: float = 0.01) -> dict[str, float]:
+    """Phase at 0.10 Hz and base-leg speed/acceleration maxima of one direction."""
+    # A 0.10 Hz sine for 20 s; the phase from its last 10 s (the first 10 s settle).
+    sine = Chirp(amplitude_m=amplitude_m, f0_hz=0.1, f1_hz=0.1 + 1e-12, duration_s=20.0)
+    run = run_chirp(params, direction, sine)  # type: ignore[arg-type]
+    late = run.t_s > 10.0 - 1e-9
+    trimmed = ChirpRun(run.direction, run.chirp, run.t_s[late], run.reference_m[late],
+                       run.platform_m[late], run.joints_m[late], run.extension_rad[late],
+                       run.real_time_factor)
+    axis = 1 if direction == 'longitudinal' else 2
+    _, phase = bode(trimmed, trimmed.platform_m[:, axis], np.array([0.1]), min_window_s=9.99,
+                    centre_s=15.0)
+    # The end of the chirp, where the maxima are: 0.4 -> 1 Hz.
+    tail = Chirp(amplitude_m=amplitude_m, f0_hz=0.4, f1_hz=1.0, duration_s=40.0)
+    run = run_chirp(params, direction, tail)  # type: ignore[arg-type]
+    sample_s = float(run.t_s[1] - run.t_s[0])
+    speed, accel = local_derivatives(run.joints_m, sample_s)
+    edge = int(round(2.0 / sample_s))
+    return {
+        'phase_deg': float(phase[0]),
+        'max_speed_mm_s': float(np.abs(speed[edge:-edge]).max() * 1e3),
+        'max_accel_mm_s2': float(np.abs(accel[edge:-edge]).max() * 1e3),
+    }
+
+
+def step_overshoot_m(params: PlantParameters, height_m: float = 0.01) -> float:
+    """Overshoot of the platform after a vertical step of ``height_m``, m (0 if none)."""
+    plant = Plant(params)
+    plant.set_pose_reference(pose_from_correction([0.0, 0.0, height_m], [0.0, 0.0, 0.0]))
+    highest = 0.0
+    for _ in range(4000):
+        plant.step()
+        highest = max(highest, float(plant.hexapod.translation[0, 2]))
+    return max(highest - height_m, 0.0)
+
+
+def quick_metrics(params: PlantParameters, pool: Any = None) -> dict[str, dict[str, float]]:
+    """``direction_metrics`` of the three directions (in a process pool if given), and the
+    overshoot of a 10 mm vertical step."""
+    if pool is None:
+        results = [direction_metrics(params, d) for d in DIRECTIONS]
+    else:
+        results = pool.starmap(direction_metrics, [(params, d) for d in DIRECTIONS])
+    metrics = dict(zip(DIRECTIONS, results))
+    metrics['step'] = {'overshoot_mm': step_overshoot_m(params) * 1e3}
+    return metrics
+
+
+def cost(metrics: dict[str, dict[str, float]]) -> float:
+    """Squared weighted misfit to the paper's figures."""
+    total = 0.0
+    for d in DIRECTIONS:
+        m = metrics[d]
+        total += (m['phase_deg'] - PAPER_PHASE_DEG[d]) ** 2
+        total += (m['max_speed_mm_s'] - PAPER_SPEED_MM_S[d][0]) ** 2
+        total += ((m['max_accel_mm_s2'] - PAPER_ACCEL_MM_S2[d][0]) / 5.0) ** 2
+    # A step must settle without overshoot: 1 per 0.02 mm above 0.02 mm.
+    total += (max(metrics['step']['overshoot_mm'] - 0.02, 0.0) / 0.02) ** 2
+    return total
+
+
+def fit(start: PlantParameters, max_evaluations: int, log: Any = sys.stderr,
+        pool: Any = None) -> tuple[PlantParameters, dict]:
+    """Nelder–Mead on log-parameters from ``start``; returns the best parameters and metrics."""
+    x0 = np.log(get_values(start))
+    best: dict[str, Any] = {'cost': math.inf}
+
+    def objective(x: np.ndarray) -> float:
+        try:
+            params = with_values(start, np.exp(x))
+            metrics = quick_metrics(params, pool)
+        except Exception as err:  # noqa: BLE001 - an unstable candidate is just a bad one
+            print(f'  candidate refused: {err}', file=log)
+            return 1e6
+        value = cost(metrics)
+        if value < best['cost']:
+            best.update(cost=value, x=x.copy(), metrics=metrics)
+            print(f'  cost {value:9.3f}  ' + json.dumps(
+                {d: {k: round(v, 2) for k, v in m.items()} for d, m in metrics.items()}), file=log)
+            log.flush()
+        return value
+
+    minimize(objective, x0, method='Nelder-Mead',
+             options={'maxfev': max_evaluations, 'xatol': 1e-3, 'fatol': 1e-3,
+                      'initial_simplex': x0 + np.vstack([np.zeros(len(x0)), 0.3 * np.eye(len(x0))])})
+    return with_values(start, np.exp(best['x'])), best
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the fit and write the fitted values as YAML."""
+    parser = argparse.ArgumentParser(prog='couch_fit_plant', description=__doc__.split('\n')[0])
+    parser.add_argument('--params', help='starting parameter file (default: the packaged hexapod)')
+    parser.add_argument('--out', required=True, help='YAML file for the fitted values')
+    parser.add_argument('--max-evaluations', type=int, default=150)
+    args = parser.parse_args(argv)
+    start = PlantParameters.load(args.params) if args.params else default_parameters('hexapod')
+    with multiprocessing.Pool(min(2, os.cpu_count() or 1)) as pool:
+        params, best = fit(start, args.max_evaluations, pool=pool)
+    values = dict(zip(FITTED, (float(v) for v in get_values(params))))
+    with open(args.out, 'w') as f:
+        yaml.safe_dump({'fitted': values, 'cost': float(best['cost']),
+                        'metrics': best['metrics']}, f, sort_keys=False)
+    print(json.dumps({'fitted': values, 'cost': best['cost']}, indent=2))
+    return 0
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())

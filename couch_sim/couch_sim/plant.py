@@ -1,0 +1,424 @@
+"""The simulated couch: internal controller and mechanics, stepped at a fixed 1 ms.
+
+Signal flow (Jöhl et al., Fig. 2 and 4): table-top pose reference (or joint setpoint) →
+command transport delay → reference conversion (inverse kinematics) → trajectory
+generator (per-joint speed and acceleration limits) → PID per joint + feedforward of the
+static load at the reference → mechanics → measured joints, table-top pose, extension
+angle φ. n independent couches are stepped at once (arrays of shape (n, 6)), so one
+implementation serves the real-time node (n = 1) and vectorized batches.
+
+Time is the step count: ``time_s`` = steps × ``step_s``, exactly; nothing reads a clock
+and nothing is random, so the same commands give bit-identical outputs.
+
+Integrator: semi-implicit (symplectic) Euler at 1 ms. Its stability limit for a mode of
+angular frequency ω is ω·Δt < 2; the stiffest modes of the default parameters are the
+position loops (about 30 rad/s), the extension joint (about 13 rad/s) and the friction
+smoothing (rate below 500 1/s), all far inside it, and it neither adds nor removes energy
+from the oscillating modes as explicit or implicit Euler would.
+"""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass, field, replace
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+import yaml
+
+from couch_kinematics.base import CouchKinematics
+from couch_kinematics.errors import KinematicsError
+from couch_kinematics.hexapod import Hexapod
+from couch_kinematics.models import load_model
+
+from couch_sim.errors import CommandError, ParameterError
+from couch_sim.kernels import hexapod_step, serial_step
+from couch_sim.mechanics import Extension, Friction, HexapodState, RigidBody
+from couch_sim.pid import filter_coefficient
+
+
+class PlantMode(enum.Enum):
+    """What the couch's internal controller is doing."""
+
+    RUNNING = 'running'  # following references
+    STOPPED = 'stopped'  # controlled stop: decelerating or holding, references refused
+    ESTOPPED = 'estopped'  # brakes on, references refused until reset
+
+
+@dataclass(frozen=True)
+class PlantParameters:
+    """Everything that defines a simulated couch; see ``couch_sim/params/*.yaml``."""
+
+    model: str
+    step_s: float
+    command_delay_s: float
+    speed_limit: np.ndarray
+    accel_limit: np.ndarray
+    kp: np.ndarray
+    ki: np.ndarray
+    kd: np.ndarray
+    derivative_filter_s: float
+    force_limit: np.ndarray
+    mechanics: dict[str, Any]
+    kv: np.ndarray = field(default_factory=lambda: np.zeros(6))
+    integrate_while_moving: bool = True
+    ka: np.ndarray = field(default_factory=lambda: np.zeros(6))
+    extension: dict[str, Any] = field(default_factory=dict)
+    refresh_steps: int = 4
+    synchronize: bool = True
+    geometry: str | None = None
+    source: str = ''
+
+    @classmethod
+    def load(cls, path: str | Path | None = None, model: str = 'hexapod') -> PlantParameters:
+        """Read a parameter file (None: the packaged one of ``model``).
+
+        Raises:
+            ParameterError: a missing file or key, or an invalid value.
+        """
+        if path is None:
+            text = (resources.files('couch_sim') / 'params' / f'{model}.yaml').read_text()
+            source = f'couch_sim/params/{model}.yaml'
+        else:
+            try:
+                text = Path(path).read_text()
+            except OSError as err:
+                msg = f'cannot read plant parameters {path}: {err.strerror}'
+                raise ParameterError(msg) from err
+            source = str(path)
+        try:
+            data = yaml.safe_load(text)
+            return cls.from_dict(data, source)
+        except yaml.YAMLError as err:
+            msg = f'{source} is not valid YAML: {err}'
+            raise ParameterError(msg) from err
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any], source: str = '') -> PlantParameters:
+        """Build from a mapping with the layout of the YAML files."""
+        try:
+            trajectory, pid = data['trajectory'], data['pid']
+            speed = trajectory.get('speed_limit', trajectory.get('speed_limit_m_s'))
+            accel = trajectory.get('accel_limit', trajectory.get('accel_limit_m_s2'))
+            vector = lambda v: np.broadcast_to(np.asarray(v, dtype=np.float64), (6,)).copy()  # noqa: E731
+            params = cls(
+                model=str(data['model']),
+                step_s=float(data['step_s']),
+                command_delay_s=float(data['command_delay_s']),
+                speed_limit=vector(speed),
+                accel_limit=vector(accel),
+                kp=vector(pid['kp']),
+                ki=vector(pid['ki']),
+                kd=vector(pid['kd']),
+                derivative_filter_s=float(pid['derivative_filter_s']),
+                force_limit=vector(pid.get('force_limit_n', pid.get('force_limit'))),
+                kv=vector(pid.get('kv', 0.0)),
+                integrate_while_moving=bool(pid.get('integrate_while_moving', True)),
+                ka=vector(pid.get('ka', 0.0)),
+                mechanics=dict(data['mechanics']),
+                extension=dict(data.get('extension', {})),
+                refresh_steps=int(data.get('refresh_steps', 4)),
+                synchronize=bool(trajectory.get('synchronize', True)),
+                geometry=data.get('geometry'),
+                source=source,
+            )
+        except (KeyError, TypeError, ValueError) as err:
+            msg = f'{source or "plant parameters"}: missing or malformed {err}'
+            raise ParameterError(msg) from err
+        params.validate()
+        return params
+
+    def validate(self) -> None:
+        """Raise ParameterError for values that cannot describe a couch."""
+        problems = []
+        if not 0.0 < self.step_s <= 0.01:
+            problems.append(f'step_s = {self.step_s} (expected 0 < step_s <= 0.01 s)')
+        if not 0.0 <= self.command_delay_s <= 2.0:
+            problems.append(f'command_delay_s = {self.command_delay_s} (expected 0 ... 2 s)')
+        for name in ('speed_limit', 'accel_limit', 'force_limit'):
+            values = getattr(self, name)
+            if not (np.isfinite(values).all() and (values > 0.0).all()):
+                problems.append(f'{name} = {values.tolist()} (expected finite > 0)')
+        for name in ('kp', 'ki', 'kd'):
+            values = getattr(self, name)
+            if not (np.isfinite(values).all() and (values >= 0.0).all()):
+                problems.append(f'{name} = {values.tolist()} (expected finite >= 0)')
+        if self.refresh_steps < 1:
+            problems.append(f'refresh_steps = {self.refresh_steps} (expected >= 1)')
+        if problems:
+            msg = f'{self.source or "plant parameters"}: ' + '; '.join(problems)
+            raise ParameterError(msg)
+
+    def with_values(self, **changes: Any) -> PlantParameters:
+        """A copy with some fields replaced (for fits), validated."""
+        params = replace(self, **changes)
+        params.validate()
+        return params
+
+    @property
+    def delay_steps(self) -> int:
+        """The command delay in whole steps."""
+        return int(round(self.command_delay_s / self.step_s))
+
+
+class Plant:
+    """n simulated couches of one model, stepped together.
+
+    Args:
+        params: the couch's parameters.
+        n: number of independent couches.
+    """
+
+    def __init__(self, params: PlantParameters, n: int = 1) -> None:
+        self.params = params
+        self.n = n
+        self.kinematics: CouchKinematics = load_model(params.model, params.geometry)
+        self.joint_names = self.kinematics.joint_names
+        self.is_hexapod = isinstance(self.kinematics, Hexapod)
+        self._alpha = filter_coefficient(params.derivative_filter_s, params.step_s)
+        mech = params.mechanics
+        try:
+            if self.is_hexapod:
+                self.friction = Friction(
+                    np.full(6, float(mech['viscous_friction_n_s_m'])),
+                    np.full(6, float(mech['coulomb_friction_n'])),
+                    float(mech['coulomb_velocity_m_s']),
+                )
+                self.extension = Extension.from_dict(params.extension)
+                self._extension_array = self.extension.as_array()
+                self.hexapod = HexapodState(
+                    self.kinematics, n, RigidBody.from_dict(mech),  # type: ignore[arg-type]
+                    float(mech['slider_mass_kg']), float(mech['gravity_m_s2']), self.extension)
+            else:
+                self.friction = Friction(
+                    np.asarray(mech['viscous_friction'], dtype=np.float64),
+                    np.asarray(mech['coulomb_friction'], dtype=np.float64),
+                    float(mech['coulomb_velocity']),
+                )
+                self.joint_mass = np.asarray(mech['mass'], dtype=np.float64)
+                self.static_load = np.asarray(mech['static_load'], dtype=np.float64)
+                self._static_load_n = np.tile(self.static_load, (n, 1))
+        except (KeyError, TypeError, ValueError) as err:
+            msg = f'{params.source or "plant parameters"}: missing or malformed mechanics {err}'
+            raise ParameterError(msg) from err
+        shape = (n, 6)
+        self.joints = np.zeros(shape)
+        self.joint_velocities = np.zeros(shape)
+        self.joint_accelerations = np.zeros(shape)
+        self.force = np.zeros(shape)
+        self.trajectory_position = np.zeros(shape)
+        self.trajectory_velocity = np.zeros(shape)
+        self._trajectory_last = np.zeros(shape)
+        self._pid_state = np.zeros((n, 6, 3))
+        self.extension_angle_rad = np.zeros(n)
+        self.extension_rate_rad_s = np.zeros(n)
+        self.platform_acceleration = np.zeros(shape)
+        self._delay = max(params.delay_steps, 0)
+        self.reset()
+
+    # ------------------------------------------------------------------ state
+
+    def reset(self, joints: npt.ArrayLike | None = None) -> None:
+        """Back to rest at ``joints`` (default home), time zero, mode RUNNING."""
+        q = np.zeros((self.n, 6)) if joints is None else np.broadcast_to(
+            np.asarray(joints, dtype=np.float64), (self.n, 6)).copy()
+        for array in (self.joint_velocities, self.joint_accelerations, self.force,
+                      self.trajectory_velocity, self._pid_state, self.extension_angle_rad,
+                      self.extension_rate_rad_s, self.platform_acceleration):
+            array[...] = 0.0
+        self.joints[...] = q
+        self.trajectory_position[...] = q
+        self._trajectory_last[...] = q
+        if self.is_hexapod:
+            self.hexapod.home()
+            self.hexapod.refresh(self.joints, self.trajectory_position)
+            self._countdown = self.params.refresh_steps
+        self.steps = 0
+        self.mode = PlantMode.RUNNING
+        self._hold(q)
+
+    def _hold(self, joints: np.ndarray) -> None:
+        """Make ``joints`` the reference at once (bypassing the command delay)."""
+        self.reference = joints.copy()
+        self._queue = np.repeat(self.reference[None], self._delay + 1, axis=0)
+        self._queue_index = 0
+
+    @property
+    def time_s(self) -> float:
+        """Simulated time, s (steps × step_s)."""
+        return self.steps * self.params.step_s
+
+    def platform_poses(self) -> np.ndarray:
+        """The platforms' poses (n, 4, 4): forward kinematics of the measured joints."""
+        poses = np.tile(np.eye(4), (self.n, 1, 1))
+        if self.is_hexapod:
+            # Forward kinematics from the last refresh's pose, which the plant keeps.
+            hx = self.hexapod
+            rotation, translation, _ = self.kinematics.forward_batch(  # type: ignore[attr-defined]
+                self.joints, hx.rotation, hx.translation)
+            poses[:, :3, :3] = rotation
+            poses[:, :3, 3] = translation
+            poses[:, :3, 3] = self.hexapod.translation
+            return poses
+        return np.stack([self.kinematics.forward(q) for q in self.joints])
+
+    def table_top_poses(self) -> np.ndarray:
+        """Poses (n, 4, 4) of the table top where the patient lies.
+
+        For the hexapod this is the extension: the platform's pose turned by φ about the
+        lateral axis through the hinge E. For the other couches it is the platform's.
+        """
+        poses = self.platform_poses()
+        if not self.is_hexapod:
+            return poses
+        out = np.empty_like(poses)
+        hinge = self.extension.joint_m
+        for i, phi in enumerate(self.extension_angle_rad):
+            c, s = np.cos(phi), np.sin(phi)
+            tilt = np.eye(4)
+            tilt[1:3, 1:3] = [[c, -s], [s, c]]
+            tilt[:3, 3] = hinge - tilt[:3, :3] @ hinge
+            out[i] = poses[i] @ tilt
+        return out
+
+    # ------------------------------------------------------------------ commands
+
+    def _check_running(self) -> None:
+        if self.mode is not PlantMode.RUNNING:
+            msg = f'the couch is {self.mode.value}: references are refused until reset'
+            raise CommandError(msg)
+
+    def set_pose_reference(self, table_top2room: npt.ArrayLike) -> None:
+        """Command platform poses: (4, 4) for every couch or (n, 4, 4).
+
+        Raises:
+            CommandError: when stopped or e-stopped, or for a pose the kinematics refuse
+                (with the kinematics' own message); the reference then holds.
+        """
+        self._check_running()
+        poses = np.asarray(table_top2room, dtype=np.float64)
+        if poses.shape == (4, 4):
+            poses = np.broadcast_to(poses, (self.n, 4, 4))
+        try:
+            if self.n == 1:
+                joints = self.kinematics.inverse(poses[0])[None]
+            elif self.is_hexapod:
+                joints = self.kinematics.inverse_batch(poses)  # type: ignore[attr-defined]
+            else:
+                joints = np.stack([self.kinematics.inverse(p) for p in poses])
+        except KinematicsError as err:
+            raise CommandError(str(err)) from err
+        self.reference = joints
+
+    def set_joint_reference(self, joints: npt.ArrayLike) -> None:
+        """Command joint positions: (6,) for every couch or (n, 6), m or rad.
+
+        Raises:
+            CommandError: when stopped or e-stopped, or for a wrong shape, a non-finite
+                value or a joint out of its limits; the reference then holds.
+        """
+        self._check_running()
+        q = np.asarray(joints, dtype=np.float64)
+        if q.shape == (6,):
+            q = np.broadcast_to(q, (self.n, 6))
+        if q.shape != (self.n, 6):
+            msg = f'joint reference: expected shape (6,) or ({self.n}, 6), got {q.shape}'
+            raise CommandError(msg)
+        try:
+            for row in q:
+                self.kinematics.check_joints(row)
+        except KinematicsError as err:
+            raise CommandError(str(err)) from err
+        self.reference = q.copy()
+
+    def stop(self) -> None:
+        """Controlled stop: decelerate at the acceleration limits and hold; refuse references.
+
+        It acts at once (it bypasses the command delay).
+        """
+        if self.mode is PlantMode.ESTOPPED:
+            return
+        v = self.trajectory_velocity
+        braking = np.sign(v) * v * v / (2.0 * self.params.accel_limit)
+        self._hold(self.trajectory_position + braking)
+        self.mode = PlantMode.STOPPED
+
+    def estop(self) -> None:
+        """Emergency stop: brakes on (all velocities zero now), hold; refuse references."""
+        self.joint_velocities[...] = 0.0
+        self.extension_rate_rad_s[...] = 0.0
+        self._freeze_at(self.joints.copy())
+        self.mode = PlantMode.ESTOPPED
+
+    def reset_mode(self) -> None:
+        """Leave STOPPED or ESTOPPED: hold where the couch is, accept references again."""
+        self._freeze_at(self.joints.copy())
+        self.mode = PlantMode.RUNNING
+
+    def _freeze_at(self, here: np.ndarray) -> None:
+        self.trajectory_position[...] = here
+        self.trajectory_velocity[...] = 0.0
+        self._trajectory_last[...] = here
+        self._pid_state[...] = 0.0
+        self._hold(here)
+
+    # ------------------------------------------------------------------ stepping
+
+    def step(self) -> None:
+        """Advance all couches by exactly one step."""
+        # Command delay: a ring of delay+1 slots; the slot after the one written is the
+        # reference written delay steps ago.
+        slot = self._queue_index
+        self._queue[slot] = self.reference
+        slot = (slot + 1) % len(self._queue)
+        self._queue_index = slot
+        delayed = self._queue[slot]
+        p = self.params
+        if self.mode is PlantMode.ESTOPPED:
+            self.force[...] = 0.0  # brakes hold the couch
+        elif self.is_hexapod:
+            # Feedforward of the static load at the trajectory generator's output, kept
+            # current by the refresh (a step in it when a new reference arrives would jolt
+            # the couch against the direction of motion).
+            hx, fr = self.hexapod, self.friction
+            hexapod_step(
+                delayed, hx.feedforward, self.joints, self.joint_velocities,
+                self.joint_accelerations, self.force, self.trajectory_position,
+                self.trajectory_velocity, self._trajectory_last, self._pid_state,
+                self.extension_angle_rad, self.extension_rate_rad_s, self.platform_acceleration,
+                hx.twist, hx.jacobian, hx.mass_inverse, hx.gravity_wrench, hx.hinge,
+                p.speed_limit, p.accel_limit, p.kp, p.ki, p.kd, p.kv, p.ka, self._alpha,
+                p.force_limit, fr.viscous,
+                fr.coulomb, fr.coulomb_velocity, self._extension_array, p.step_s,
+                p.synchronize)
+            self._countdown -= 1
+            if self._countdown <= 0:
+                hx.refresh(self.joints, self.trajectory_position, p.refresh_steps * p.step_s)
+                self._countdown = p.refresh_steps
+        else:
+            fr = self.friction
+            serial_step(
+                delayed, self._static_load_n, self.joints, self.joint_velocities,
+                self.joint_accelerations, self.force, self.trajectory_position,
+                self.trajectory_velocity, self._trajectory_last, self._pid_state,
+                p.speed_limit, p.accel_limit, p.kp, p.ki, p.kd, p.kv, p.ka, self._alpha,
+                p.force_limit,
+                fr.viscous, fr.coulomb, fr.coulomb_velocity, self.joint_mass,
+                self.static_load, p.step_s, p.synchronize, not p.integrate_while_moving)
+        self.steps += 1
+
+    def run(self, steps: int) -> None:
+        """Advance by ``steps`` steps."""
+        for _ in range(steps):
+            self.step()
+
+
+def default_parameters(model: str = 'hexapod') -> PlantParameters:
+    """The packaged parameters of ``model``."""
+    return PlantParameters.load(None, model)
+
+
+

@@ -1,0 +1,321 @@
+"""``couch_plant``: the simulated couch in real time, 1 kHz, behind the suite's topics.
+
+A dedicated thread steps the plant core (``couch_sim.plant``): it sleeps until shortly
+before each 1 ms deadline and then waits actively (the rclpy timer alone is not precise
+enough), so simulated time advances exactly 1 ms a step. Steps that come late (a stall of
+the virtual machine, a long callback) are caught up at once and counted; none is skipped,
+so no simulated time is lost. Joint states and the table-top pose are published every
+1000/``publish_rate_hz`` steps; ``/diagnostics`` reports the step rate, wake-up lateness
+and late steps every second.
+
+Inputs are validated by couch_interfaces and the kinematics; a refused setpoint or pose
+reference is logged and reported on ``/diagnostics`` and the couch holds its reference.
+``/couch/stop`` decelerates and holds, ``/couch/estop`` brakes at once, ``/couch/reset``
+clears either; while stopped or e-stopped, references are refused.
+"""
+
+from __future__ import annotations
+
+import collections
+import threading
+import time
+from collections.abc import Sequence
+
+import numpy as np
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import PoseStamped
+from rcl_interfaces.msg import ParameterDescriptor
+from rclpy.node import Node
+from rosgraph_msgs.msg import Clock
+from sensor_msgs.msg import JointState
+from std_srvs.srv import Trigger
+
+from couch_interfaces import names, qos
+from couch_interfaces.conversions import (
+    JointSample,
+    Level,
+    Status,
+    StampedTransform,
+    joint_state_from_msg,
+    joint_state_to_msg,
+    pose_from_msg,
+    pose_to_msg,
+    status_to_msg,
+    time_from_ns,
+)
+from couch_interfaces.errors import ContractError
+from couch_interfaces.node_support import run_node
+
+from couch_sim.errors import PlantError
+from couch_sim.plant import Plant, PlantMode, PlantParameters
+
+#: The pacing thread sleeps until this long before a deadline, then waits actively, ns.
+SPIN_BEFORE_NS = 300_000
+
+
+class Pacer:
+    """Fixed-rate stepping on the monotonic clock, with catch-up and lateness statistics.
+
+    Args:
+        period_ns: step period.
+        window: how many recent wake-up latenesses to keep for percentiles.
+    """
+
+    def __init__(self, period_ns: int, window: int = 60_000) -> None:
+        self.period_ns = period_ns
+        self.start_ns = time.monotonic_ns()
+        self.steps = 0
+        self.late_steps = 0  # steps that started more than one period after their deadline
+        self.lateness_ns: collections.deque[int] = collections.deque(maxlen=window)
+
+    def wait(self) -> int:
+        """Block until the next step is due; return how many steps are due now (>= 1)."""
+        deadline = self.start_ns + (self.steps + 1) * self.period_ns
+        now = time.monotonic_ns()
+        if deadline - now > SPIN_BEFORE_NS:
+            time.sleep((deadline - now - SPIN_BEFORE_NS) * 1e-9)
+        while (now := time.monotonic_ns()) < deadline:
+            pass
+        self.lateness_ns.append(now - deadline)
+        due = (now - self.start_ns) // self.period_ns - self.steps
+        if due > 1:
+            self.late_steps += int(due) - 1
+        return max(int(due), 1)
+
+    def percentiles_us(self) -> dict[str, float]:
+        """Wake-up lateness p50, p99, p99.9 and max over the window, µs."""
+        if not self.lateness_ns:
+            return {'p50': 0.0, 'p99': 0.0, 'p999': 0.0, 'max': 0.0}
+        values = np.fromiter(self.lateness_ns, dtype=np.int64) * 1e-3
+        p50, p99, p999 = np.percentile(values, [50, 99, 99.9])
+        return {'p50': float(p50), 'p99': float(p99), 'p999': float(p999), 'max': float(values.max())}
+
+
+class PlantNode(Node):
+    """Runs the plant in real time and speaks the suite's topics and services."""
+
+    def __init__(self) -> None:
+        super().__init__('couch_plant')
+        model = self.declare_parameter(
+            'model', 'hexapod',
+            ParameterDescriptor(description='tilt_roll, hexapod or pps', read_only=True)).value
+        params_file = self.declare_parameter(
+            'params_file', '',
+            ParameterDescriptor(description='plant parameter YAML (empty: packaged)',
+                                read_only=True)).value
+        rate = float(self.declare_parameter(
+            'publish_rate_hz', 250.0,
+            ParameterDescriptor(description='state publishing rate, Hz (<= 1000)',
+                                read_only=True)).value)
+        self.publish_clock = bool(self.declare_parameter(
+            'publish_clock', False,
+            ParameterDescriptor(description='publish simulated time on /clock',
+                                read_only=True)).value)
+        self.max_age_s = float(self.declare_parameter(
+            'max_command_age_s', 0.5,
+            ParameterDescriptor(description='oldest accepted command stamp, s')).value)
+        try:
+            params = PlantParameters.load(params_file or None, names.CouchModel.parse(model).value)
+        except PlantError as err:
+            raise ContractError(str(err)) from err
+        if not 0.0 < rate <= 1000.0:
+            msg = f'publish_rate_hz is {rate!r}; expected 0 < rate <= 1000 Hz'
+            raise ContractError(msg)
+        self.plant = Plant(params)
+        self.model = params.model
+        self.joint_names = names.joint_names(self.model)
+        self.step_ns = int(round(params.step_s * 1e9))
+        self.publish_every = max(1, int(round(1000.0 / rate)))
+        self.lock = threading.Lock()
+        self.epoch_ns = self.get_clock().now().nanoseconds
+        self.accepted = 0
+        self.refused = 0
+        self.last_refusal = ''
+
+        self.state_pub = self.create_publisher(JointState, names.TOPIC_JOINT_STATES, qos.STATE)
+        self.pose_pub = self.create_publisher(PoseStamped, names.TOPIC_TABLE_TOP_POSE, qos.STATE)
+        self.diag_pub = self.create_publisher(DiagnosticArray, names.TOPIC_DIAGNOSTICS, qos.STATE)
+        self.clock_pub = self.create_publisher(Clock, names.TOPIC_CLOCK, qos.STATE) \
+            if self.publish_clock else None
+        self.create_subscription(JointState, names.TOPIC_SETPOINT, self.on_setpoint, qos.COMMAND)
+        self.create_subscription(PoseStamped, names.TOPIC_REFERENCE_POSE, self.on_pose,
+                                 qos.COMMAND)
+        self.create_service(Trigger, names.SERVICE_STOP, self.on_stop)
+        self.create_service(Trigger, names.SERVICE_ESTOP, self.on_estop)
+        self.create_service(Trigger, names.SERVICE_RESET, self.on_reset)
+        self.create_timer(1.0, self.publish_diagnostics)
+
+        self.pacer = Pacer(self.step_ns)
+        self.running = True
+        self.thread = threading.Thread(target=self.loop, name='couch-plant-1kHz', daemon=True)
+        self.thread.start()
+        self.get_logger().info(
+            f'{self.model} plant at {1e9 / self.step_ns:.0f} Hz, publishing every '
+            f'{self.publish_every} steps, parameters {params.source}')
+
+    # ------------------------------------------------------------ real-time loop
+
+    def sim_stamp_ns(self) -> int:
+        """ROS time of the plant's current step: start time + steps × 1 ms."""
+        return self.epoch_ns + self.plant.steps * self.step_ns
+
+    def loop(self) -> None:
+        """The pacing thread: step, publish, repeat until ``running`` is cleared."""
+        try:
+            while self.running:
+                due = self.pacer.wait()
+                for _ in range(due):
+                    with self.lock:
+                        self.plant.step()
+                    self.pacer.steps += 1
+                    if self.plant.steps % self.publish_every == 0:
+                        self.publish_state()
+        except PlantError as err:
+            self.get_logger().fatal(f'plant fault, stepping stopped: {err}')
+            self.last_refusal = f'plant fault: {err}'
+
+    def publish_state(self) -> None:
+        """Joint states, table-top pose (and /clock) at the current step."""
+        with self.lock:
+            stamp_ns = self.sim_stamp_ns()
+            sample = JointSample(
+                names=self.joint_names,
+                position=self.plant.joints[0].copy(),
+                velocity=self.plant.joint_velocities[0].copy(),
+                effort=self.plant.force[0].copy(),
+                stamp_ns=stamp_ns,
+            )
+            pose = self.current_table_top_pose()
+        self.state_pub.publish(joint_state_to_msg(sample))
+        self.pose_pub.publish(pose_to_msg(StampedTransform.from_matrix(pose, stamp_ns)))
+        if self.clock_pub is not None:
+            self.clock_pub.publish(Clock(clock=time_from_ns(stamp_ns)))
+
+    def current_table_top_pose(self) -> np.ndarray:
+        """Table-top pose; for the hexapod from the last refresh (at most a few ms old)."""
+        plant = self.plant
+        if not plant.is_hexapod:
+            return plant.kinematics.forward(plant.joints[0])
+        platform = np.eye(4)
+        platform[:3, :3] = plant.hexapod.rotation[0]
+        platform[:3, 3] = plant.hexapod.translation[0]
+        phi = float(plant.extension_angle_rad[0])
+        c, s = np.cos(phi), np.sin(phi)
+        tilt = np.eye(4)
+        tilt[1:3, 1:3] = [[c, -s], [s, c]]
+        hinge = plant.extension.joint_m
+        tilt[:3, 3] = hinge - tilt[:3, :3] @ hinge
+        return platform @ tilt
+
+    # ------------------------------------------------------------ commands
+
+    def refuse(self, what: str, err: Exception) -> None:
+        """Log and report a refused command; the couch holds."""
+        self.refused += 1
+        self.last_refusal = f'{what} refused: {err}'
+        self.get_logger().warning(f'{self.last_refusal}; the couch holds')
+        self.publish_diagnostics()
+
+    def on_setpoint(self, msg: JointState) -> None:
+        """A joint setpoint: validate, then make it the reference."""
+        try:
+            sample = joint_state_from_msg(msg, expected_names=self.joint_names,
+                                          now_ns=self.get_clock().now().nanoseconds,
+                                          max_age_s=self.max_age_s)
+            with self.lock:
+                self.plant.set_joint_reference(sample.position)
+        except (ContractError, PlantError) as err:
+            self.refuse('setpoint', err)
+            return
+        self.accepted += 1
+
+    def on_pose(self, msg: PoseStamped) -> None:
+        """A table-top pose reference: validate, convert, make it the reference."""
+        try:
+            pose = pose_from_msg(msg, now_ns=self.get_clock().now().nanoseconds,
+                                 max_age_s=self.max_age_s)
+            with self.lock:
+                self.plant.set_pose_reference(pose.matrix)
+        except (ContractError, PlantError) as err:
+            self.refuse('pose reference', err)
+            return
+        self.accepted += 1
+
+    def on_stop(self, _request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
+        """Controlled stop."""
+        with self.lock:
+            self.plant.stop()
+        response.success, response.message = True, f'couch {self.plant.mode.value}'
+        self.get_logger().info('stop: decelerating and holding')
+        return response
+
+    def on_estop(self, _request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
+        """Emergency stop: brakes now."""
+        with self.lock:
+            self.plant.estop()
+        response.success, response.message = True, 'couch estopped: brakes on'
+        self.get_logger().warning('e-stop: brakes on')
+        return response
+
+    def on_reset(self, _request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
+        """Leave stop or e-stop, holding where the couch is."""
+        with self.lock:
+            previous = self.plant.mode
+            self.plant.reset_mode()
+        response.success = True
+        response.message = f'couch was {previous.value}, now {self.plant.mode.value}'
+        return response
+
+    # ------------------------------------------------------------ diagnostics
+
+    def publish_diagnostics(self) -> None:
+        """Step statistics, mode and the last refusal on /diagnostics."""
+        pacer = self.pacer
+        elapsed_s = max((time.monotonic_ns() - pacer.start_ns) * 1e-9, 1e-9)
+        lateness = pacer.percentiles_us()
+        mode = self.plant.mode
+        level = Level.OK
+        if mode is not PlantMode.RUNNING or self.last_refusal:
+            level = Level.WARN
+        if not self.thread.is_alive():
+            level = Level.ERROR
+        status = Status(
+            level=level,
+            name='couch_plant',
+            message=self.last_refusal or f'{mode.value}',
+            hardware_id=f'simulated_{self.model}',
+            values={
+                'mode': mode.value,
+                'steps': pacer.steps,
+                'sim_time_s': self.plant.time_s,
+                'step_rate_hz': pacer.steps / elapsed_s,
+                'late_steps': pacer.late_steps,
+                'lateness_p50_us': lateness['p50'],
+                'lateness_p99_us': lateness['p99'],
+                'lateness_p999_us': lateness['p999'],
+                'lateness_max_us': lateness['max'],
+                'accepted_commands': self.accepted,
+                'refused_commands': self.refused,
+                'extension_angle_rad': float(self.plant.extension_angle_rad[0]),
+            },
+        )
+        array = DiagnosticArray()
+        array.header.stamp = time_from_ns(self.get_clock().now().nanoseconds)
+        array.status = [status_to_msg(status)]
+        self.diag_pub.publish(array)
+
+    def destroy_node(self) -> None:
+        """Stop the pacing thread before the node goes."""
+        self.running = False
+        if self.thread.is_alive():
+            self.thread.join(timeout=2.0)
+        super().destroy_node()
+
+
+def main(args: Sequence[str] | None = None) -> int:
+    """Run the plant node."""
+    return run_node(PlantNode, args)
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())

@@ -1,0 +1,177 @@
+"""The plant core: determinism, step response, extension, stop/e-stop, refusals, batches."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from couch_kinematics.hexapod import Hexapod
+from couch_kinematics.poses import pose_from_correction
+from couch_sim.errors import CommandError, ParameterError
+from couch_sim.kernels import _legs
+from couch_sim.mechanics import HexapodState
+from couch_sim.plant import Plant, PlantMode, PlantParameters, default_parameters
+
+PARAMS = default_parameters()
+UP_10_MM = pose_from_correction([0.0, 0.0, 0.01], [0.0, 0.0, 0.0])
+
+
+def _step_log(plant: Plant, steps: int) -> tuple[np.ndarray, np.ndarray]:
+    z, phi = [], []
+    for _ in range(steps):
+        plant.step()
+        z.append(plant.hexapod.translation[0, 2])
+        phi.append(plant.extension_angle_rad[0])
+    return np.array(z), np.array(phi)
+
+
+def test_same_inputs_give_bit_identical_outputs() -> None:
+    runs = []
+    for _ in range(2):
+        plant = Plant(PARAMS)
+        plant.set_pose_reference(pose_from_correction([0.003, -0.004, 0.006], np.radians([0.5, -0.3, 0.2])))
+        plant.run(1500)
+        runs.append((plant.joints.copy(), plant.extension_angle_rad.copy(), plant.force.copy()))
+    for a, b in zip(*runs):
+        assert np.array_equal(a, b)
+
+
+def test_time_advances_exactly_one_step_at_a_time() -> None:
+    plant = Plant(PARAMS)
+    plant.run(1234)
+    assert plant.steps == 1234
+    assert plant.time_s == 1234 * PARAMS.step_s
+
+
+def test_vertical_step_settles_without_overshoot() -> None:
+    plant = Plant(PARAMS)
+    plant.set_pose_reference(UP_10_MM)
+    z, _ = _step_log(plant, 5000)
+    assert z.max() <= 0.01 + 5e-5  # less than 0.05 mm above the target
+    assert z.min() >= -5e-5  # no dip against the motion
+    assert abs(z[-1] - 0.01) < 2e-5
+    settled = np.flatnonzero(np.abs(z - 0.01) > 1e-4)[-1] * PARAMS.step_s
+    assert settled < 2.5
+
+
+def test_a_vertical_step_tilts_the_extension() -> None:
+    plant = Plant(PARAMS)
+    plant.set_pose_reference(pose_from_correction([0.0, 0.0, 0.02], [0.0, 0.0, 0.0]))
+    _, phi = _step_log(plant, 6000)
+    assert np.abs(phi).max() > 2e-4  # the extension swings while the platform accelerates
+    assert abs(phi[-1]) < 0.3 * np.abs(phi).max()  # and comes back as it stops
+    poses = plant.table_top_poses()
+    assert poses.shape == (1, 4, 4)
+
+
+def test_command_delay_holds_the_reference_back() -> None:
+    plant = Plant(PARAMS)
+    plant.set_pose_reference(UP_10_MM)
+    plant.run(PARAMS.delay_steps)
+    assert np.array_equal(plant.trajectory_position, np.zeros((1, 6)))
+    plant.run(2)
+    assert np.abs(plant.trajectory_position).max() > 0.0
+
+
+def test_batch_plants_equal_single_plants() -> None:
+    poses = np.stack([pose_from_correction([0.0, 0.0, 0.004 * k], [0.0, 0.0, 0.0]) for k in range(3)])
+    batch = Plant(PARAMS, n=3)
+    batch.set_pose_reference(poses)
+    batch.run(800)
+    for k in range(3):
+        single = Plant(PARAMS)
+        single.set_pose_reference(poses[k])
+        single.run(800)
+        np.testing.assert_allclose(batch.joints[k], single.joints[0], rtol=0, atol=1e-15)
+
+
+def test_refused_pose_leaves_the_reference_alone() -> None:
+    plant = Plant(PARAMS)
+    plant.set_pose_reference(UP_10_MM)
+    before = plant.reference.copy()
+    with pytest.raises(CommandError, match='base_leg_.* outside its limit'):
+        plant.set_pose_reference(pose_from_correction([0.0, 0.4, 0.0], [0.0, 0.0, 0.0]))
+    nan_pose = np.eye(4)
+    nan_pose[0, 3] = math.nan
+    with pytest.raises(CommandError, match='non-finite'):
+        plant.set_pose_reference(nan_pose)
+    with pytest.raises(CommandError, match=r'expected shape \(6,\)'):
+        plant.set_joint_reference([0.0] * 5)
+    with pytest.raises(CommandError, match='base_leg_2 is nan'):
+        plant.set_joint_reference([0.0, math.nan, 0.0, 0.0, 0.0, 0.0])
+    assert np.array_equal(plant.reference, before)
+
+
+def test_stop_decelerates_and_holds() -> None:
+    plant = Plant(PARAMS)
+    plant.set_pose_reference(pose_from_correction([0.0, 0.02, 0.0], [0.0, 0.0, 0.0]))
+    plant.run(600)
+    moving = plant.trajectory_velocity.copy()
+    assert np.abs(moving).max() > 0.005
+    plant.stop()
+    assert plant.mode is PlantMode.STOPPED
+    with pytest.raises(CommandError, match='stopped'):
+        plant.set_pose_reference(UP_10_MM)
+    before = plant.trajectory_velocity.copy()
+    plant.step()
+    assert np.abs(plant.trajectory_velocity - before).max() <= PARAMS.accel_limit[0] * PARAMS.step_s * (1 + 1e-9)
+    plant.run(3000)
+    assert np.abs(plant.joint_velocities).max() < 1e-5
+    plant.reset_mode()
+    plant.set_pose_reference(UP_10_MM)  # accepted again
+
+
+def test_estop_brakes_at_once_and_refuses_until_reset() -> None:
+    plant = Plant(PARAMS)
+    plant.set_pose_reference(pose_from_correction([0.0, 0.02, 0.0], [0.0, 0.0, 0.0]))
+    plant.run(800)
+    plant.estop()
+    frozen = plant.joints.copy()
+    assert (plant.joint_velocities == 0.0).all()
+    plant.run(500)
+    assert np.array_equal(plant.joints, frozen)
+    with pytest.raises(CommandError, match='estopped'):
+        plant.set_joint_reference(np.zeros(6))
+    plant.reset_mode()
+    assert plant.mode is PlantMode.RUNNING
+    plant.run(500)
+    np.testing.assert_allclose(plant.joints, frozen, atol=2e-5)  # holds where it stopped
+
+
+@pytest.mark.parametrize('model', ['pps', 'tilt_roll'])
+def test_serial_plants_follow_joint_setpoints(model: str) -> None:
+    plant = Plant(default_parameters(model))
+    target = np.array([0.01, -0.01, 0.005, 0.02, 0.01, -0.01]) if model == 'pps' else \
+        np.array([0.01, -0.01, 0.005, 0.02, 0.002, -0.002])
+    plant.set_joint_reference(target)
+    plant.run(6000)
+    np.testing.assert_allclose(plant.joints[0], target, atol=1e-5)
+    assert plant.platform_poses().shape == (1, 4, 4)
+
+
+def test_kernel_legs_match_the_kinematics() -> None:
+    hexapod = Hexapod()
+    state = HexapodState.__new__(HexapodState)
+    HexapodState.__init__(state, hexapod, 1, Plant(PARAMS).hexapod.body, 6.0, 9.81,
+                          Plant(PARAMS).extension)
+    pose = pose_from_correction([0.01, -0.02, 0.03], np.radians([1.0, 2.0, -1.5]))
+    u, jac = np.empty(6), np.empty((6, 6))
+    _legs(pose[:3, :3].copy(), pose[:3, 3].copy(), *state._legs, u, jac)
+    np.testing.assert_allclose(u, hexapod.inverse(pose), atol=1e-15)
+    np.testing.assert_allclose(jac, hexapod.jacobian(pose), atol=1e-13)
+
+
+def test_parameter_errors(tmp_path: Path) -> None:
+    with pytest.raises(ParameterError, match='cannot read plant parameters'):
+        PlantParameters.load(tmp_path / 'none.yaml')
+    bad = tmp_path / 'bad.yaml'
+    bad.write_text('model: hexapod\nstep_s: 0.001\n')
+    with pytest.raises(ParameterError, match='missing or malformed'):
+        PlantParameters.load(bad)
+    with pytest.raises(ParameterError, match=r'kp = \[-1.0'):
+        PARAMS.with_values(kp=np.full(6, -1.0))
+    with pytest.raises(ParameterError, match='step_s = 0.5'):
+        PARAMS.with_values(step_s=0.5)
