@@ -3,22 +3,27 @@
 Jöhl et al. identified the speed and acceleration limits from the chirps (20.09 mm/s,
 72.93 mm/s², which the plant uses as they are), then the friction coefficients and PID
 parameters. The paper publishes neither; this script finds values that reproduce what it
-does publish, by minimizing (scipy.optimize, Nelder–Mead on log-parameters):
+does publish, by least squares (scipy.optimize.least_squares on log-parameters):
 
 - the phase at 0.10 Hz of each chirp direction: longitudinal -4.31°, vertical -6.65°,
   both -7.05° (weight 1 per degree);
 - the maximum base-leg speed and acceleration of each chirp, Table 1's means (weights 1 per
   mm/s and 1 per 5 mm/s²);
+- the magnitude at 0.30 Hz of the single directions within ±1 dB (1 per 0.2 dB beyond
+  ±0.7 dB);
 - no overshoot of a 10 mm vertical step (1 per 0.02 mm beyond 0.02 mm).
 
 For speed each evaluation runs short experiments rather than three 200 s chirps: a 0.10 Hz
 sine of the chirp's amplitude for the phase, and the chirp's last part (0.4 → 1 Hz over
 40 s), where the maxima occur. ``couch_chirp`` then checks the result
-on the full chirps. The command delay, PID gains, friction and the platform mass are fitted.
+on the full chirps. Fitted, within physical bounds: the command delay, PID gains, the
+Coulomb friction and the viscous friction of the side legs and of the end legs 1 and 4
+(which slide laterally on guides of their own; the paper singles them out). Masses stay as
+assumed (a free platform mass runs off to a few kg).
 
     couch_fit_plant --out fitted.yaml [--max-evaluations 150]
 
-Reproducible: the experiments are deterministic and Nelder–Mead starts from the packaged
+Reproducible: the experiments are deterministic and the fit starts from the packaged
 parameters.
 """
 
@@ -35,7 +40,7 @@ from typing import Any
 
 import numpy as np
 import yaml
-from scipy.optimize import minimize
+from scipy.optimize import least_squares
 
 from couch_sim.chirp import DIRECTIONS, Chirp, ChirpRun, bode, local_derivatives, run_chirp
 from couch_kinematics.poses import pose_from_correction
@@ -47,24 +52,28 @@ PAPER_PHASE_DEG = {'longitudinal': -4.31, 'vertical': -6.65, 'both': -7.05}
 PAPER_SPEED_MM_S = {'longitudinal': (20.09, 1.28), 'vertical': (19.37, 1.29), 'both': (18.79, 0.29)}
 PAPER_ACCEL_MM_S2 = {'longitudinal': (56.18, 4.78), 'vertical': (72.93, 6.16), 'both': (55.80, 4.13)}
 
-#: Fitted parameters: (name, getter, setter) on PlantParameters.
-FITTED = ('command_delay_s', 'kp', 'ki', 'kd', 'viscous_friction_n_s_m', 'coulomb_friction_n',
-          'platform_mass_kg')
+#: Fitted parameters, in this order.
+FITTED = ('command_delay_s', 'kp', 'ki', 'kd', 'viscous_friction_side_n_s_m',
+          'viscous_friction_end_n_s_m', 'coulomb_friction_n')
+#: Physical bounds of the fitted parameters (the fit stays inside them).
+BOUNDS = ((0.0, 0.3), (1e3, 1e7), (1.0, 1e7), (10.0, 1e6), (10.0, 2e4), (10.0, 2e4), (0.1, 500.0))
+END_LEGS = (0, 3)  # legs 1 and 4
 
 
 def get_values(params: PlantParameters) -> np.ndarray:
     """The fitted parameters' current values."""
     mech = params.mechanics
+    viscous = np.broadcast_to(np.asarray(mech['viscous_friction_n_s_m'], dtype=float), (6,))
+    coulomb = np.broadcast_to(np.asarray(mech['coulomb_friction_n'], dtype=float), (6,))
     return np.array([params.command_delay_s, params.kp[0], params.ki[0], params.kd[0],
-                     mech['viscous_friction_n_s_m'], mech['coulomb_friction_n'],
-                     mech['platform_mass_kg']], dtype=np.float64)
+                     viscous[1], viscous[0], coulomb[0]], dtype=np.float64)
 
 
 def with_values(params: PlantParameters, values: Sequence[float]) -> PlantParameters:
     """``params`` with the fitted parameters set to ``values``."""
-    delay, kp, ki, kd, viscous, coulomb, mass = (float(v) for v in values)
-    mech = {**params.mechanics, 'viscous_friction_n_s_m': viscous, 'coulomb_friction_n': coulomb,
-            'platform_mass_kg': mass}
+    delay, kp, ki, kd, viscous_side, viscous_end, coulomb = (float(v) for v in values)
+    viscous = [viscous_end if i in END_LEGS else viscous_side for i in range(6)]
+    mech = {**params.mechanics, 'viscous_friction_n_s_m': viscous, 'coulomb_friction_n': coulomb}
     full = lambda v: np.full(6, v)  # noqa: E731
     return params.with_values(command_delay_s=delay, kp=full(kp), ki=full(ki), kd=full(kd),
                               mechanics=mech)
@@ -83,6 +92,11 @@ def direction_metrics(params: PlantParameters, direction: str,
     axis = 1 if direction == 'longitudinal' else 2
     _, phase = bode(trimmed, trimmed.platform_m[:, axis], np.array([0.1]), min_window_s=9.99,
                     centre_s=15.0)
+    # A 0.30 Hz sine: the magnitude must stay within ±1 dB there (single directions).
+    sine3 = Chirp(amplitude_m=amplitude_m, f0_hz=0.3, f1_hz=0.3 + 1e-12, duration_s=12.0)
+    run3 = run_chirp(params, direction, sine3)  # type: ignore[arg-type]
+    mag3, _ = bode(run3, run3.platform_m[:, axis], np.array([0.3]), min_window_s=5.99,
+                   centre_s=9.0)
     # The end of the chirp, where the maxima are: 0.4 -> 1 Hz.
     tail = Chirp(amplitude_m=amplitude_m, f0_hz=0.4, f1_hz=1.0, duration_s=40.0)
     run = run_chirp(params, direction, tail)  # type: ignore[arg-type]
@@ -91,6 +105,7 @@ def direction_metrics(params: PlantParameters, direction: str,
     edge = int(round(2.0 / sample_s))
     return {
         'phase_deg': float(phase[0]),
+        'mag_db_0_3_hz': float(mag3[0]),
         'max_speed_mm_s': float(np.abs(speed[edge:-edge]).max() * 1e3),
         'max_accel_mm_s2': float(np.abs(accel[edge:-edge]).max() * 1e3),
     }
@@ -119,43 +134,50 @@ def quick_metrics(params: PlantParameters, pool: Any = None) -> dict[str, dict[s
     return metrics
 
 
-def cost(metrics: dict[str, dict[str, float]]) -> float:
-    """Squared weighted misfit to the paper's figures."""
-    total = 0.0
+def residuals(metrics: dict[str, dict[str, float]]) -> np.ndarray:
+    """Weighted misfits to the paper's figures (deg, mm/s, 5 mm/s², 0.02 mm of overshoot)."""
+    out = []
     for d in DIRECTIONS:
         m = metrics[d]
-        total += (m['phase_deg'] - PAPER_PHASE_DEG[d]) ** 2
-        total += (m['max_speed_mm_s'] - PAPER_SPEED_MM_S[d][0]) ** 2
-        total += ((m['max_accel_mm_s2'] - PAPER_ACCEL_MM_S2[d][0]) / 5.0) ** 2
-    # A step must settle without overshoot: 1 per 0.02 mm above 0.02 mm.
-    total += (max(metrics['step']['overshoot_mm'] - 0.02, 0.0) / 0.02) ** 2
-    return total
+        out += [m['phase_deg'] - PAPER_PHASE_DEG[d],
+                m['max_speed_mm_s'] - PAPER_SPEED_MM_S[d][0],
+                (m['max_accel_mm_s2'] - PAPER_ACCEL_MM_S2[d][0]) / 5.0]
+        if d != 'both':  # within ±1 dB up to 0.3 Hz: 1 per 0.2 dB beyond ±0.7 dB
+            out.append(max(abs(m['mag_db_0_3_hz']) - 0.7, 0.0) / 0.2)
+    out.append(max(metrics['step']['overshoot_mm'] - 0.02, 0.0) / 0.02)
+    return np.array(out)
+
+
+def cost(metrics: dict[str, dict[str, float]]) -> float:
+    """Sum of squared weighted misfits."""
+    return float((residuals(metrics) ** 2).sum())
 
 
 def fit(start: PlantParameters, max_evaluations: int, log: Any = sys.stderr,
         pool: Any = None) -> tuple[PlantParameters, dict]:
-    """Nelder–Mead on log-parameters from ``start``; returns the best parameters and metrics."""
+    """Least squares (scipy, trust region) on log-parameters from ``start``."""
     x0 = np.log(get_values(start))
-    best: dict[str, Any] = {'cost': math.inf}
+    best: dict[str, Any] = {'cost': math.inf, 'x': x0, 'metrics': {}}
 
-    def objective(x: np.ndarray) -> float:
+    def objective(x: np.ndarray) -> np.ndarray:
         try:
-            params = with_values(start, np.exp(x))
-            metrics = quick_metrics(params, pool)
+            metrics = quick_metrics(with_values(start, np.exp(x)), pool)
         except Exception as err:  # noqa: BLE001 - an unstable candidate is just a bad one
             print(f'  candidate refused: {err}', file=log)
-            return 1e6
-        value = cost(metrics)
+            return np.full(12, 1e3)
+        r = residuals(metrics)
+        value = float((r**2).sum())
         if value < best['cost']:
             best.update(cost=value, x=x.copy(), metrics=metrics)
             print(f'  cost {value:9.3f}  ' + json.dumps(
                 {d: {k: round(v, 2) for k, v in m.items()} for d, m in metrics.items()}), file=log)
             log.flush()
-        return value
+        return r
 
-    minimize(objective, x0, method='Nelder-Mead',
-             options={'maxfev': max_evaluations, 'xatol': 1e-3, 'fatol': 1e-3,
-                      'initial_simplex': x0 + np.vstack([np.zeros(len(x0)), 0.3 * np.eye(len(x0))])})
+    low = np.log([max(b[0], 1e-6) for b in BOUNDS])
+    high = np.log([b[1] for b in BOUNDS])
+    least_squares(objective, np.clip(x0, low + 1e-9, high - 1e-9), method='trf', diff_step=0.05,
+                  max_nfev=max_evaluations, x_scale=1.0, bounds=(low, high))
     return with_values(start, np.exp(best['x'])), best
 
 
@@ -164,7 +186,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog='couch_fit_plant', description=__doc__.split('\n')[0])
     parser.add_argument('--params', help='starting parameter file (default: the packaged hexapod)')
     parser.add_argument('--out', required=True, help='YAML file for the fitted values')
-    parser.add_argument('--max-evaluations', type=int, default=150)
+    parser.add_argument('--max-evaluations', type=int, default=60)
     args = parser.parse_args(argv)
     start = PlantParameters.load(args.params) if args.params else default_parameters('hexapod')
     with multiprocessing.Pool(min(2, os.cpu_count() or 1)) as pool:

@@ -14,7 +14,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
+from numba import njit, prange
 
 # ---------------------------------------------------------------- trajectory generator
 
@@ -245,7 +245,8 @@ def hexapod_refresh(joints: np.ndarray, rotation: np.ndarray, translation: np.nd
                     inertia: np.ndarray, slider_mass: float, gravity: float,
                     hinge_local: np.ndarray, twist: np.ndarray, elapsed_s: float,
                     tolerance: float, max_iterations: int, trajectory: np.ndarray,
-                    feedforward: np.ndarray) -> float:
+                    feedforward: np.ndarray, ff_rotation: np.ndarray,
+                    ff_translation: np.ndarray) -> float:
     """Pose by Newton, then J, (M_p + ms·JᵀJ)⁻¹, W_g and the hinge, for all plants.
 
     Newton starts from the last pose moved on by the platform twist (n, 6) over
@@ -260,8 +261,6 @@ def hexapod_refresh(joints: np.ndarray, rotation: np.ndarray, translation: np.nd
         The largest |u(x) - joints| left, m (inf if a leg has no solution).
     """
     n = joints.shape[0]
-    ff_rotation = np.empty((3, 3))
-    ff_translation = np.empty(3)
     wrench = np.empty(6)
     jac_t = np.empty((6, 6))
     u = np.empty(6)
@@ -334,25 +333,25 @@ def hexapod_refresh(joints: np.ndarray, rotation: np.ndarray, translation: np.nd
         gravity_wrench[p, 3] = c[1] * weight_z
         gravity_wrench[p, 4] = -c[0] * weight_z
         gravity_wrench[p, 5] = 0.0
-        # Feedforward at the trajectory generator's output.
-        ff_rotation[:, :] = rotation[p]
-        ff_translation[:] = translation[p]
+        # Feedforward at the trajectory generator's output, whose pose is tracked from the
+        # last refresh (it moved < 0.1 mm); forces need it only to 1e-9 m.
+        fr = ff_rotation[p]
+        ft = ff_translation[p]
         for _ in range(max_iterations):
-            smallest = _legs(ff_rotation, ff_translation, platform, base, slides, lengths_sq,
-                             sigma, u, jac)
+            smallest = _legs(fr, ft, platform, base, slides, lengths_sq, sigma, u, jac)
             off = 0.0
             for i in range(6):
                 u[i] -= trajectory[p, i]
                 off = max(off, abs(u[i]))
-            if off < tolerance or smallest < 0.0:
+            if off < 1e-9 or smallest < 0.0:
                 break
             _solve6(jac, u, step, work)
-            ff_translation[0] -= step[0]
-            ff_translation[1] -= step[1]
-            ff_translation[2] -= step[2]
-            _rotate(ff_rotation, -step[3], -step[4], -step[5])
-        c0 = ff_rotation[0, 0] * cg[0] + ff_rotation[0, 1] * cg[1] + ff_rotation[0, 2] * cg[2]
-        c1 = ff_rotation[1, 0] * cg[0] + ff_rotation[1, 1] * cg[1] + ff_rotation[1, 2] * cg[2]
+            ft[0] -= step[0]
+            ft[1] -= step[1]
+            ft[2] -= step[2]
+            _rotate(fr, -step[3], -step[4], -step[5])
+        c0 = fr[0, 0] * cg[0] + fr[0, 1] * cg[1] + fr[0, 2] * cg[2]
+        c1 = fr[1, 0] * cg[0] + fr[1, 1] * cg[1] + fr[1, 2] * cg[2]
         wrench[0], wrench[1], wrench[2] = 0.0, 0.0, -weight_z
         wrench[3], wrench[4], wrench[5] = -c1 * weight_z, c0 * weight_z, 0.0
         for a in range(6):
@@ -363,7 +362,28 @@ def hexapod_refresh(joints: np.ndarray, rotation: np.ndarray, translation: np.nd
 
 
 @njit(cache=True)
-def hexapod_step(references: np.ndarray, feedforward: np.ndarray, joints: np.ndarray,
+def _internal_controller(p: int, references: np.ndarray, feedforward: np.ndarray,
+                         joints: np.ndarray, force: np.ndarray, tg_position: np.ndarray,
+                         tg_velocity: np.ndarray, tg_last: np.ndarray, pid_state: np.ndarray,
+                         speed_limit: np.ndarray, accel_limit: np.ndarray, kp: np.ndarray,
+                         ki: np.ndarray, kd: np.ndarray, kv: np.ndarray, ka: np.ndarray,
+                         alpha: float, force_limit: np.ndarray, step_s: float,
+                         synchronize: bool, hold_while_moving: bool,
+                         previous_velocity: np.ndarray) -> None:
+    """Couch p's trajectory generator and PID + feedforward: fills force[p]."""
+    for j in range(6):
+        previous_velocity[j] = tg_velocity[p, j]
+    trajectory_synchronized(tg_position[p], tg_velocity[p], tg_last[p], references[p],
+                            speed_limit, accel_limit, step_s, synchronize)
+    for j in range(6):
+        ff = (feedforward[p, j] + kv[j] * tg_velocity[p, j]
+              + ka[j] * (tg_velocity[p, j] - previous_velocity[j]) / step_s)
+        force[p, j] = pid_step(tg_position[p, j] - joints[p, j], ff, pid_state[p, j], kp[j],
+                               ki[j], kd[j], alpha, force_limit[j], step_s,
+                               hold_while_moving and tg_velocity[p, j] != 0.0)
+
+
+def _hexapod_step(references: np.ndarray, feedforward: np.ndarray, joints: np.ndarray,
                  velocity: np.ndarray, acceleration: np.ndarray, force: np.ndarray,
                  tg_position: np.ndarray, tg_velocity: np.ndarray, tg_last: np.ndarray,
                  pid_state: np.ndarray, phi: np.ndarray, phi_dot: np.ndarray,
@@ -373,31 +393,28 @@ def hexapod_step(references: np.ndarray, feedforward: np.ndarray, joints: np.nda
                  ki: np.ndarray, kd: np.ndarray, kv: np.ndarray, ka: np.ndarray, alpha: float,
                  force_limit: np.ndarray, viscous: np.ndarray, coulomb: np.ndarray,
                  coulomb_velocity: float, ext: np.ndarray, step_s: float,
-                 synchronize: bool) -> None:
+                 synchronize: bool, scratch: np.ndarray) -> None:
     """One step of n hexapods: trajectory generator, PID + feedforward, mechanics.
 
     The feedforward is the static load (``feedforward``) plus kv·v and ka·a of the
     trajectory generator's output (both gains zero for the Protura, as in the paper).
 
-    ``ext`` = [mass, cg distance, inertia, stiffness, residual stiffness, damping, play].
+    ``ext`` = [mass, cg distance, inertia, stiffness, residual stiffness, damping, play];
+    ``scratch`` (n, 4, 6) is working memory, one slice per couch so that couches can be
+    stepped in parallel.
     """
     n = joints.shape[0]
     e_mass, e_dist, e_inertia, e_k, e_k0, e_c, e_play = ext[0], ext[1], ext[2], ext[3], ext[4], ext[5], ext[6]
-    net = np.empty(6)
-    rhs = np.empty(6)
-    xdd = np.empty(6)
-    previous_velocity = np.empty(6)
-    for p in range(n):
+    for p in prange(n):
+        net = scratch[p, 0]
+        rhs = scratch[p, 1]
+        xdd = scratch[p, 2]
+        previous_velocity = scratch[p, 3]
+        _internal_controller(p, references, feedforward, joints, force, tg_position,
+                             tg_velocity, tg_last, pid_state, speed_limit, accel_limit, kp, ki,
+                             kd, kv, ka, alpha, force_limit, step_s, synchronize, False,
+                             previous_velocity)
         for j in range(6):
-            previous_velocity[j] = tg_velocity[p, j]
-        trajectory_synchronized(tg_position[p], tg_velocity[p], tg_last[p], references[p],
-                                speed_limit, accel_limit, step_s, synchronize)
-        for j in range(6):
-            ff = (feedforward[p, j] + kv[j] * tg_velocity[p, j]
-                  + ka[j] * (tg_velocity[p, j] - previous_velocity[j]) / step_s)
-            force[p, j] = pid_step(tg_position[p, j] - joints[p, j], ff,
-                                   pid_state[p, j], kp[j], ki[j], kd[j], alpha,
-                                   force_limit[j], step_s)
             v = velocity[p, j]
             net[j] = force[p, j] - viscous[j] * v - coulomb[j] * math.tanh(v / coulomb_velocity)
         f = phi[p]
@@ -429,6 +446,12 @@ def hexapod_step(references: np.ndarray, feedforward: np.ndarray, joints: np.nda
         phi[p] += phi_dot[p] * step_s
 
 
+#: One couch or a few: a plain loop. Many: the same loop across the cores (numba prange;
+#: not cached, since numba keys its cache by function, not by the parallel option).
+hexapod_step = njit(cache=True)(_hexapod_step)
+hexapod_step_parallel = njit(parallel=True)(_hexapod_step)
+
+
 @njit(cache=True)
 def serial_step(references: np.ndarray, feedforward: np.ndarray, joints: np.ndarray,
                 velocity: np.ndarray, acceleration: np.ndarray, force: np.ndarray,
@@ -449,17 +472,11 @@ def serial_step(references: np.ndarray, feedforward: np.ndarray, joints: np.ndar
     n = joints.shape[0]
     previous_velocity = np.empty(6)
     for p in range(n):
+        _internal_controller(p, references, feedforward, joints, force, tg_position,
+                             tg_velocity, tg_last, pid_state, speed_limit, accel_limit, kp, ki,
+                             kd, kv, ka, alpha, force_limit, step_s, synchronize,
+                             hold_while_moving, previous_velocity)
         for j in range(6):
-            previous_velocity[j] = tg_velocity[p, j]
-        trajectory_synchronized(tg_position[p], tg_velocity[p], tg_last[p], references[p],
-                                speed_limit, accel_limit, step_s, synchronize)
-        for j in range(6):
-            ff = (feedforward[p, j] + kv[j] * tg_velocity[p, j]
-                  + ka[j] * (tg_velocity[p, j] - previous_velocity[j]) / step_s)
-            force[p, j] = pid_step(tg_position[p, j] - joints[p, j], ff,
-                                   pid_state[p, j], kp[j], ki[j], kd[j], alpha,
-                                   force_limit[j], step_s,
-                                   hold_while_moving and tg_velocity[p, j] != 0.0)
             v = velocity[p, j]
             acc = (force[p, j] - viscous[j] * v - coulomb[j] * math.tanh(v / coulomb_velocity)
                    - static_load[j]) / joint_mass[j]

@@ -35,9 +35,13 @@ from couch_kinematics.hexapod import Hexapod
 from couch_kinematics.models import load_model
 
 from couch_sim.errors import CommandError, ParameterError
-from couch_sim.kernels import hexapod_step, serial_step
+from couch_sim.kernels import hexapod_step, hexapod_step_parallel, serial_step
 from couch_sim.mechanics import Extension, Friction, HexapodState, RigidBody
 from couch_sim.pid import filter_coefficient
+
+
+#: From this many couches on, the hexapod step runs on all cores.
+PARALLEL_FROM = 16
 
 
 class PlantMode(enum.Enum):
@@ -182,9 +186,12 @@ class Plant:
         mech = params.mechanics
         try:
             if self.is_hexapod:
+                # One value for all legs, or one per leg (legs 1 and 4 at the ends slide
+                # laterally on their own guides and may differ from the others).
+                per_leg = lambda v: np.broadcast_to(np.asarray(v, dtype=np.float64), (6,)).copy()  # noqa: E731
                 self.friction = Friction(
-                    np.full(6, float(mech['viscous_friction_n_s_m'])),
-                    np.full(6, float(mech['coulomb_friction_n'])),
+                    per_leg(mech['viscous_friction_n_s_m']),
+                    per_leg(mech['coulomb_friction_n']),
                     float(mech['coulomb_velocity_m_s']),
                 )
                 self.extension = Extension.from_dict(params.extension)
@@ -216,6 +223,7 @@ class Plant:
         self.extension_angle_rad = np.zeros(n)
         self.extension_rate_rad_s = np.zeros(n)
         self.platform_acceleration = np.zeros(shape)
+        self._scratch = np.zeros((n, 4, 6))
         self._delay = max(params.delay_steps, 0)
         self.reset()
 
@@ -272,17 +280,19 @@ class Plant:
         lateral axis through the hinge E. For the other couches it is the platform's.
         """
         poses = self.platform_poses()
-        if not self.is_hexapod:
-            return poses
-        out = np.empty_like(poses)
+        if self.is_hexapod:
+            for i in range(self.n):
+                poses[i] = self.on_extension(poses[i], float(self.extension_angle_rad[i]))
+        return poses
+
+    def on_extension(self, platform2room: np.ndarray, phi_rad: float) -> np.ndarray:
+        """The extension's pose for a platform pose and extension angle φ (hexapod)."""
+        c, s = np.cos(phi_rad), np.sin(phi_rad)
+        tilt = np.eye(4)
+        tilt[1:3, 1:3] = [[c, -s], [s, c]]
         hinge = self.extension.joint_m
-        for i, phi in enumerate(self.extension_angle_rad):
-            c, s = np.cos(phi), np.sin(phi)
-            tilt = np.eye(4)
-            tilt[1:3, 1:3] = [[c, -s], [s, c]]
-            tilt[:3, 3] = hinge - tilt[:3, :3] @ hinge
-            out[i] = poses[i] @ tilt
-        return out
+        tilt[:3, 3] = hinge - tilt[:3, :3] @ hinge
+        return platform2room @ tilt
 
     # ------------------------------------------------------------------ commands
 
@@ -384,7 +394,8 @@ class Plant:
             # current by the refresh (a step in it when a new reference arrives would jolt
             # the couch against the direction of motion).
             hx, fr = self.hexapod, self.friction
-            hexapod_step(
+            step = hexapod_step_parallel if self.n >= PARALLEL_FROM else hexapod_step
+            step(
                 delayed, hx.feedforward, self.joints, self.joint_velocities,
                 self.joint_accelerations, self.force, self.trajectory_position,
                 self.trajectory_velocity, self._trajectory_last, self._pid_state,
@@ -393,7 +404,7 @@ class Plant:
                 p.speed_limit, p.accel_limit, p.kp, p.ki, p.kd, p.kv, p.ka, self._alpha,
                 p.force_limit, fr.viscous,
                 fr.coulomb, fr.coulomb_velocity, self._extension_array, p.step_s,
-                p.synchronize)
+                p.synchronize, self._scratch)
             self._countdown -= 1
             if self._countdown <= 0:
                 hx.refresh(self.joints, self.trajectory_position, p.refresh_steps * p.step_s)

@@ -17,6 +17,7 @@ clears either; while stopped or e-stopped, references are refused.
 from __future__ import annotations
 
 import collections
+import sys
 import threading
 import time
 from collections.abc import Sequence
@@ -50,7 +51,9 @@ from couch_sim.errors import PlantError
 from couch_sim.plant import Plant, PlantMode, PlantParameters
 
 #: The pacing thread sleeps until this long before a deadline, then waits actively, ns.
-SPIN_BEFORE_NS = 300_000
+SPIN_BEFORE_NS = 380_000
+#: Python's thread switch interval in the node, s (default 5 ms).
+GIL_SWITCH_INTERVAL_S = 0.0001
 
 
 class Pacer:
@@ -145,6 +148,9 @@ class PlantNode(Node):
         self.create_service(Trigger, names.SERVICE_RESET, self.on_reset)
         self.create_timer(1.0, self.publish_diagnostics)
 
+        # The pacing thread must get the GIL back quickly when it wakes: with Python's default
+        # 5 ms switch interval another thread in the interpreter could hold it that long.
+        sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
         self.pacer = Pacer(self.step_ns)
         self.running = True
         self.thread = threading.Thread(target=self.loop, name='couch-plant-1kHz', daemon=True)
@@ -199,13 +205,7 @@ class PlantNode(Node):
         platform = np.eye(4)
         platform[:3, :3] = plant.hexapod.rotation[0]
         platform[:3, 3] = plant.hexapod.translation[0]
-        phi = float(plant.extension_angle_rad[0])
-        c, s = np.cos(phi), np.sin(phi)
-        tilt = np.eye(4)
-        tilt[1:3, 1:3] = [[c, -s], [s, c]]
-        hinge = plant.extension.joint_m
-        tilt[:3, 3] = hinge - tilt[:3, :3] @ hinge
-        return platform @ tilt
+        return plant.on_extension(platform, float(plant.extension_angle_rad[0]))
 
     # ------------------------------------------------------------ commands
 

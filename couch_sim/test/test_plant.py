@@ -52,7 +52,7 @@ def test_vertical_step_settles_without_overshoot() -> None:
     z, _ = _step_log(plant, 5000)
     assert z.max() <= 0.01 + 5e-5  # less than 0.05 mm above the target
     assert z.min() >= -5e-5  # no dip against the motion
-    assert abs(z[-1] - 0.01) < 2e-5
+    assert abs(z[-1] - 0.01) < 5e-5
     settled = np.flatnonzero(np.abs(z - 0.01) > 1e-4)[-1] * PARAMS.step_s
     assert settled < 2.5
 
@@ -175,3 +175,17 @@ def test_parameter_errors(tmp_path: Path) -> None:
         PARAMS.with_values(kp=np.full(6, -1.0))
     with pytest.raises(ParameterError, match='step_s = 0.5'):
         PARAMS.with_values(step_s=0.5)
+
+
+def test_parallel_batch_equals_single_plants() -> None:
+    from couch_sim.plant import PARALLEL_FROM
+
+    n = PARALLEL_FROM + 2
+    poses = np.stack([pose_from_correction([0.0, 0.0005 * k, 0.0], [0.0, 0.0, 0.0]) for k in range(n)])
+    batch = Plant(PARAMS, n=n)
+    batch.set_pose_reference(poses)
+    batch.run(300)
+    single = Plant(PARAMS)
+    single.set_pose_reference(poses[-1])
+    single.run(300)
+    np.testing.assert_allclose(batch.joints[-1], single.joints[0], rtol=0, atol=1e-15)

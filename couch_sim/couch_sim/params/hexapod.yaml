@@ -4,7 +4,8 @@
 # plausible value the paper does not give and the fit does not depend on much.
 model: hexapod
 step_s: 0.001                      # fixed step of the plant
-command_delay_s: 0.09              # fit: transport delay from command to controller
+command_delay_s: 0.0               # fit: transport delay from command to controller (the fit
+                                   # found it below one step: the lag is the loop's own)
 refresh_steps: 4                   # kinematics and mass matrix refreshed every 4 ms
 
 trajectory:
@@ -13,9 +14,9 @@ trajectory:
   synchronize: true                # joints of one couch keep their proportions when limited
 
 pid:
-  kp: 120000.0                     # fit: N/m
-  ki: 100000.0                     # fit: N/(m s)
-  kd: 12000.0                      # fit: N s/m
+  kp: 56703.0                      # fit: N/m
+  ki: 427.0                        # fit: N/(m s)
+  kd: 6480.0                       # fit: N s/m
   derivative_filter_s: 0.01        # assumed
   force_limit_n: 3000.0            # assumed: motor force limit per base-leg joint
 
@@ -29,8 +30,8 @@ mechanics:
   patient_mass_kg: 0.0             # the paper found the patient's weight of little influence
   patient_cg_m: [0.0, 0.2, -0.1]
   slider_mass_kg: 6.0              # assumed
-  viscous_friction_n_s_m: 300.0    # fit
-  coulomb_friction_n: 15.0         # fit
+  viscous_friction_n_s_m: [6473.0, 6051.0, 6051.0, 6473.0, 6051.0, 6051.0]  # fit: legs 1-6
+  coulomb_friction_n: 0.37          # fit (0.370)
   coulomb_velocity_m_s: 0.002      # tanh smoothing of the Coulomb friction
   gravity_m_s2: 9.81
 
