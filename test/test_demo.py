@@ -6,14 +6,17 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 from couch_interfaces.environment import suite_environment
 
 
-def test_demo_moves_the_couch_and_exits_zero(tmp_path: Path) -> None:
+@pytest.mark.parametrize(('model', 'plant'), [('hexapod', 'simulated'), ('pps', 'ideal')])
+def test_demo_moves_the_couch_and_exits_zero(model: str, plant: str) -> None:
     demo = Path(sys.executable).parent / 'couch_demo'
     result = subprocess.run(
-        [str(demo), '--model', 'pps'], env=suite_environment(), capture_output=True,
-        text=True, timeout=120, check=False,
+        [str(demo), '--model', model, '--plant', plant], env=suite_environment(),
+        capture_output=True, text=True, timeout=120, check=False,
     )
     output = result.stdout + result.stderr
     assert result.returncode == 0, output

@@ -1,8 +1,9 @@
 """``couch_demo``: the smallest treatment-room run, two processes of the suite talking.
 
-Starts the ideal couch plant, sends it a setpoint for every joint with
-``couch_send_setpoint --wait``, and stops the plant. Exit status is the client's
-(0 when the couch reached the setpoint).
+Starts the simulated couch (``couch_plant``, the 1 kHz plant with its internal controller;
+``--plant ideal`` for ``couch_ideal_plant``), sends it a setpoint for every joint with
+``couch_send_setpoint --wait``, and stops it. Exit status is the client's (0 when the couch
+reached the setpoint).
 """
 
 from __future__ import annotations
@@ -32,14 +33,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Run the demo."""
     parser = argparse.ArgumentParser(prog='couch_demo', description=__doc__.split('\n')[0])
     parser.add_argument('--model', default='hexapod', choices=[m.value for m in names.CouchModel])
-    parser.add_argument('--timeout-s', type=float, default=20.0)
+    parser.add_argument('--plant', default='simulated', choices=['simulated', 'ideal'])
+    parser.add_argument('--timeout-s', type=float, default=30.0)
     args = parser.parse_args(argv)
     model = names.CouchModel.parse(args.model)
 
+    executable = 'couch_plant' if args.plant == 'simulated' else 'couch_ideal_plant'
     plant = NodeProcess(
         'plant',
-        [find_executable('couch_sim', 'couch_ideal_plant'),
-         '--ros-args', '-p', f'model:={model.value}'],
+        [find_executable('couch_sim', executable), '--ros-args', '-p', f'model:={model.value}'],
     )
     try:
         client = NodeProcess(
