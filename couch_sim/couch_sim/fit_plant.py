@@ -24,7 +24,9 @@ assumed (a free platform mass runs off to a few kg).
     couch_fit_plant --out fitted.yaml [--max-evaluations 150]
 
 Reproducible: the experiments are deterministic and the fit starts from the packaged
-parameters.
+parameters. The packaged values (``params/hexapod_fit_result.yaml`` holds the last run's
+output) came from successive runs started from hand-set values (delay 0.09 s, kp 1.2e5,
+ki 1e5, kd 1.2e4, viscous 300 N·s/m, Coulomb 15 N); a run from them now stays there.
 """
 
 from __future__ import annotations
