@@ -24,8 +24,6 @@ from typing import Any, Literal
 import numpy as np
 from scipy.signal import savgol_filter
 
-from couch_kinematics.poses import pose_from_correction
-
 from couch_sim.plant import Plant, PlantParameters
 
 Direction = Literal['longitudinal', 'vertical', 'both']
@@ -210,11 +208,3 @@ def plot(report: dict[str, Any], path: str) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)
-
-
-def pose_reference(direction: Direction, value_m: float) -> np.ndarray:
-    """The table-top pose commanded for a chirp value (for users driving the plant node)."""
-    t = np.zeros(3)
-    for axis in _axes(direction):
-        t[axis] = value_m
-    return pose_from_correction(t, [0.0, 0.0, 0.0])
