@@ -14,6 +14,7 @@ import enum
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -341,13 +342,17 @@ class StampedVector:
         object.__setattr__(self, 'vector_m', v)
 
 
+def _stamped_xyz(msg: Any, xyz: Any, vector: StampedVector) -> Any:
+    msg.header.stamp = time_from_ns(vector.stamp_ns)
+    msg.header.frame_id = vector.frame_id
+    xyz.x, xyz.y, xyz.z = (float(v) for v in vector.vector_m)
+    return msg
+
+
 def point_to_msg(point: StampedVector) -> PointStamped:
     """Return a ``geometry_msgs/PointStamped``."""
     msg = PointStamped()
-    msg.header.stamp = time_from_ns(point.stamp_ns)
-    msg.header.frame_id = point.frame_id
-    msg.point.x, msg.point.y, msg.point.z = (float(v) for v in point.vector_m)
-    return msg
+    return _stamped_xyz(msg, msg.point, point)
 
 
 def point_from_msg(
@@ -368,10 +373,7 @@ def point_from_msg(
 def vector3_to_msg(vector: StampedVector) -> Vector3Stamped:
     """Return a ``geometry_msgs/Vector3Stamped``."""
     msg = Vector3Stamped()
-    msg.header.stamp = time_from_ns(vector.stamp_ns)
-    msg.header.frame_id = vector.frame_id
-    msg.vector.x, msg.vector.y, msg.vector.z = (float(v) for v in vector.vector_m)
-    return msg
+    return _stamped_xyz(msg, msg.vector, vector)
 
 
 def vector3_from_msg(
