@@ -29,8 +29,9 @@ def test_node_started_with_the_variable_unset_uses_localhost(
     env = _parent_env_without_range()
     env['ROS_LOG_DIR'] = str(tmp_path)
     plant = suite_process('couch_sim', 'couch_ideal_plant', env=env)
-    assert 'ROS_AUTOMATIC_DISCOVERY_RANGE' not in _environ_of(plant.pid)
+    # Read /proc only once the child has exec'd (before that it shows the parent's copy).
     assert plant.wait_for_line('discovery range LOCALHOST', timeout_s=30), plant.output()
+    assert 'ROS_AUTOMATIC_DISCOVERY_RANGE' not in _environ_of(plant.pid)
 
 
 def test_launcher_gives_children_localhost(
@@ -39,8 +40,9 @@ def test_launcher_gives_children_localhost(
     # NodeProcess (used by the demo and the launcher) puts it in the child's environment.
     monkeypatch.delenv('ROS_AUTOMATIC_DISCOVERY_RANGE')
     plant = suite_process('couch_sim', 'couch_ideal_plant')
-    assert _environ_of(plant.pid)['ROS_AUTOMATIC_DISCOVERY_RANGE'] == 'LOCALHOST'
+    # Read /proc only once the child has exec'd (before that it shows the parent's copy).
     assert plant.wait_for_line('discovery range LOCALHOST', timeout_s=30), plant.output()
+    assert _environ_of(plant.pid)['ROS_AUTOMATIC_DISCOVERY_RANGE'] == 'LOCALHOST'
 
 
 def test_user_choice_is_kept(suite_process: Callable[..., NodeProcess]) -> None:
