@@ -8,25 +8,33 @@ does publish, by least squares (scipy.optimize.least_squares on log-parameters):
 - the phase at 0.10 Hz of each chirp direction: longitudinal -4.31°, vertical -6.65°,
   both -7.05° (weight 1 per degree);
 - the maximum base-leg speed and acceleration of each chirp, Table 1's means (weights 1 per
-  mm/s and 1 per 5 mm/s²);
+  mm/s and 1 per 5 mm/s²), plus steep penalties beyond 70 % of the accepted bands
+  (mean ± max(1.3 mm/s, 2 sd) and mean ± (2 sd + 2 mm/s²): 1 per 0.1 mm/s, 1 per 0.5 mm/s²);
 - the magnitude at 0.30 Hz of the single directions within ±1 dB (1 per 0.2 dB beyond
   ±0.7 dB);
 - no overshoot of a 10 mm vertical step (1 per 0.02 mm beyond 0.02 mm).
 
 For speed each evaluation runs short experiments rather than three 200 s chirps: a 0.10 Hz
-sine of the chirp's amplitude for the phase, and the chirp's last part (0.4 → 1 Hz over
-40 s), where the maxima occur. ``couch_chirp`` then checks the result
-on the full chirps. Fitted, within physical bounds: the command delay, PID gains, the
-Coulomb friction and the viscous friction of the side legs and of the end legs 1 and 4
-(which slide laterally on guides of their own; the paper singles them out). Masses stay as
-assumed (a free platform mass runs off to a few kg).
+sine of the chirp's amplitude for the phase, a 0.30 Hz one for the magnitude, and the
+chirp's last part (0.4 → 1 Hz at the full chirp's sweep rate, 121 s), where the maxima
+occur. ``couch_chirp`` then checks the result on the full chirps. Fitted, within physical
+bounds: the command delay, PID gains, the Coulomb friction, the viscous friction of the side
+legs and of the end legs 1 and 4 (which slide laterally on guides of their own; the paper
+singles them out), and a velocity feedforward on the side legs. Masses stay as assumed (a
+free platform mass runs off to a few kg).
 
-    couch_fit_plant --out fitted.yaml [--max-evaluations 150]
+    couch_fit_plant --out fitted.yaml [--params start.yaml] [--max-evaluations 80]
 
-Reproducible: the experiments are deterministic and the fit starts from the packaged
-parameters. The packaged values (``params/hexapod_fit_result.yaml`` holds the last run's
-output) came from successive runs started from hand-set values (delay 0.09 s, kp 1.2e5,
-ki 1e5, kd 1.2e4, viscous 300 N·s/m, Coulomb 15 N); a run from them now stays there.
+Reproducible: the experiments are deterministic and the fit starts from the given (default:
+the packaged) parameters. The packaged values (``params/hexapod_fit_result.yaml`` holds
+their figures) came from successive runs: from hand-set values (delay 0.09 s, kp 1.2e5,
+ki 1e5, kd 1.2e4, viscous 300 N·s/m, Coulomb 15 N) to a point that met everything but the
+longitudinal and combined accelerations; 80 evaluations with the band penalties from there
+(longitudinal and combined accelerations met, vertical magnitude at 0.3 Hz -1.16 dB); then
+the side-leg velocity feedforward, added as a parameter and set by a scan (0, 450, 500, 600
+N·s/m on the full chirps; 500 meets every band), packaged as it is. The fit's weighted cost
+is not the acceptance test: a run from the packaged values may trade inside the bands (its
+penalties start at 70 % of them); check any new result with ``couch_chirp``.
 """
 
 from __future__ import annotations
@@ -56,9 +64,10 @@ PAPER_ACCEL_MM_S2 = {'longitudinal': (56.18, 4.78), 'vertical': (72.93, 6.16), '
 
 #: Fitted parameters, in this order.
 FITTED = ('command_delay_s', 'kp', 'ki', 'kd', 'viscous_friction_side_n_s_m',
-          'viscous_friction_end_n_s_m', 'coulomb_friction_n')
+          'viscous_friction_end_n_s_m', 'coulomb_friction_n', 'velocity_feedforward_side_n_s_m')
 #: Physical bounds of the fitted parameters (the fit stays inside them).
-BOUNDS = ((0.0, 0.3), (1e3, 1e7), (1.0, 1e7), (10.0, 1e6), (10.0, 2e4), (10.0, 2e4), (0.1, 500.0))
+BOUNDS = ((0.0, 0.3), (1e3, 1e7), (1.0, 1e7), (10.0, 1e6), (10.0, 2e4), (10.0, 2e4), (0.1, 500.0),
+          (1.0, 5e3))
 END_LEGS = (0, 3)  # legs 1 and 4
 
 
@@ -68,17 +77,18 @@ def get_values(params: PlantParameters) -> np.ndarray:
     viscous = np.broadcast_to(np.asarray(mech['viscous_friction_n_s_m'], dtype=float), (6,))
     coulomb = np.broadcast_to(np.asarray(mech['coulomb_friction_n'], dtype=float), (6,))
     return np.array([params.command_delay_s, params.kp[0], params.ki[0], params.kd[0],
-                     viscous[1], viscous[0], coulomb[0]], dtype=np.float64)
+                     viscous[1], viscous[0], coulomb[0], params.kv[1]], dtype=np.float64)
 
 
 def with_values(params: PlantParameters, values: Sequence[float]) -> PlantParameters:
     """``params`` with the fitted parameters set to ``values``."""
-    delay, kp, ki, kd, viscous_side, viscous_end, coulomb = (float(v) for v in values)
+    delay, kp, ki, kd, viscous_side, viscous_end, coulomb, kv_side = (float(v) for v in values)
     viscous = [viscous_end if i in END_LEGS else viscous_side for i in range(6)]
+    kv = np.array([0.0 if i in END_LEGS else kv_side for i in range(6)])
     mech = {**params.mechanics, 'viscous_friction_n_s_m': viscous, 'coulomb_friction_n': coulomb}
     full = lambda v: np.full(6, v)  # noqa: E731
     return params.with_values(command_delay_s=delay, kp=full(kp), ki=full(ki), kd=full(kd),
-                              mechanics=mech)
+                              kv=kv, mechanics=mech)
 
 
 def direction_metrics(params: PlantParameters, direction: str,
@@ -99,8 +109,11 @@ def direction_metrics(params: PlantParameters, direction: str,
     run3 = run_chirp(params, direction, sine3)  # type: ignore[arg-type]
     mag3, _ = bode(run3, run3.platform_m[:, axis], np.array([0.3]), min_window_s=5.99,
                    centre_s=9.0)
-    # The end of the chirp, where the maxima are: 0.4 -> 1 Hz.
-    tail = Chirp(amplitude_m=amplitude_m, f0_hz=0.4, f1_hz=1.0, duration_s=40.0)
+    # The end of the chirp, where the maxima are: 0.4 -> 1 Hz at the full chirp's sweep rate
+    # (a faster sweep changes the measured maxima by a few mm/s²).
+    full = Chirp(amplitude_m=amplitude_m)
+    tail = Chirp(amplitude_m=amplitude_m, f0_hz=0.4, f1_hz=1.0,
+                 duration_s=full.time_of(1.0) - full.time_of(0.4))
     run = run_chirp(params, direction, tail)  # type: ignore[arg-type]
     sample_s = float(run.t_s[1] - run.t_s[0])
     speed, accel = local_derivatives(run.joints_m, sample_s)
@@ -136,14 +149,32 @@ def quick_metrics(params: PlantParameters, pool: Any = None) -> dict[str, dict[s
     return metrics
 
 
+def speed_band_mm_s(direction: str) -> float:
+    """Half-width of the accepted band around Table 1's maximum base-leg speed, mm/s."""
+    return max(1.3, 2.0 * PAPER_SPEED_MM_S[direction][1])
+
+
+def accel_band_mm_s2(direction: str) -> float:
+    """Half-width of the accepted band around Table 1's maximum base-leg acceleration."""
+    return 2.0 * PAPER_ACCEL_MM_S2[direction][1] + 2.0
+
+
+def _beyond(value: float, band: float) -> float:
+    """How far |value| exceeds ``band`` (0 inside)."""
+    return max(abs(value) - band, 0.0)
+
+
 def residuals(metrics: dict[str, dict[str, float]]) -> np.ndarray:
-    """Weighted misfits to the paper's figures (deg, mm/s, 5 mm/s², 0.02 mm of overshoot)."""
+    """Weighted misfits to the paper's figures (deg, mm/s, 5 mm/s², 0.02 mm of overshoot),
+    plus steep penalties for leaving 70 % of the accepted bands (speed, acceleration)."""
     out = []
     for d in DIRECTIONS:
         m = metrics[d]
-        out += [m['phase_deg'] - PAPER_PHASE_DEG[d],
-                m['max_speed_mm_s'] - PAPER_SPEED_MM_S[d][0],
-                (m['max_accel_mm_s2'] - PAPER_ACCEL_MM_S2[d][0]) / 5.0]
+        speed_error = m['max_speed_mm_s'] - PAPER_SPEED_MM_S[d][0]
+        accel_error = m['max_accel_mm_s2'] - PAPER_ACCEL_MM_S2[d][0]
+        out += [m['phase_deg'] - PAPER_PHASE_DEG[d], speed_error, accel_error / 5.0,
+                _beyond(speed_error, 0.7 * speed_band_mm_s(d)) / 0.1,
+                _beyond(accel_error, 0.7 * accel_band_mm_s2(d)) / 0.5]
         if d != 'both':  # within ±1 dB up to 0.3 Hz: 1 per 0.2 dB beyond ±0.7 dB
             out.append(max(abs(m['mag_db_0_3_hz']) - 0.7, 0.0) / 0.2)
     out.append(max(metrics['step']['overshoot_mm'] - 0.02, 0.0) / 0.02)
@@ -158,7 +189,7 @@ def cost(metrics: dict[str, dict[str, float]]) -> float:
 def fit(start: PlantParameters, max_evaluations: int, log: Any = sys.stderr,
         pool: Any = None) -> tuple[PlantParameters, dict]:
     """Least squares (scipy, trust region) on log-parameters from ``start``."""
-    x0 = np.log(get_values(start))
+    x0 = np.log(np.maximum(get_values(start), 1e-6))  # a zero delay sits on its bound
     best: dict[str, Any] = {'cost': math.inf, 'x': x0, 'metrics': {}}
 
     def objective(x: np.ndarray) -> np.ndarray:
@@ -166,7 +197,7 @@ def fit(start: PlantParameters, max_evaluations: int, log: Any = sys.stderr,
             metrics = quick_metrics(with_values(start, np.exp(x)), pool)
         except Exception as err:  # noqa: BLE001 - an unstable candidate is just a bad one
             print(f'  candidate refused: {err}', file=log)
-            return np.full(12, 1e3)
+            return np.full(18, 1e3)
         r = residuals(metrics)
         value = float((r**2).sum())
         if value < best['cost']:

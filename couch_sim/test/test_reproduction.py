@@ -1,9 +1,9 @@
 """The default hexapod parameters reproduce Jöhl et al.'s published figures (short runs).
 
-The full 200 s chirps are in the README's table (``couch_chirp``). Two figures are reached
-only approximately and are asserted with the margin stated: the maximum base-leg
-accelerations of the longitudinal and combined chirps exceed Table 1's mean + 2 sd + 2 mm/s²
-by up to 1.3 mm/s², and the vertical magnitude at 0.3 Hz is -1.02 dB instead of within ±1.
+The full 200 s chirps are in the README's table (``couch_chirp``) and in bench/bench_plant.py.
+The bands are the issue's: base-leg maximum speed within Table 1's mean ± max(1.3 mm/s, 2 sd),
+acceleration within mean ± (2 sd + 2 mm/s²), phase at 0.10 Hz within ±2°, magnitude within
+±1 dB up to 0.3 Hz for a single direction.
 """
 
 from __future__ import annotations
@@ -39,7 +39,7 @@ def test_base_leg_maxima_of_table_1(metrics: tuple[str, dict[str, float]]) -> No
     speed, speed_sd = PAPER_SPEED_MM_S[direction]
     accel, accel_sd = PAPER_ACCEL_MM_S2[direction]
     assert m['max_speed_mm_s'] == pytest.approx(speed, abs=max(1.3, 2 * speed_sd))
-    assert m['max_accel_mm_s2'] == pytest.approx(accel, abs=2 * accel_sd + 2.0 + 2.0)
+    assert m['max_accel_mm_s2'] == pytest.approx(accel, abs=2 * accel_sd + 2.0)
 
 
 @pytest.mark.parametrize('direction', ['longitudinal', 'vertical'])
@@ -47,7 +47,7 @@ def test_single_direction_magnitude(direction: str) -> None:
     report = analyse(run_chirp(PARAMS, direction, Chirp(f0_hz=0.05, f1_hz=0.6, duration_s=60.0)),
                      np.array([0.1, 0.2, 0.3, 0.5]))
     mag = report['bode']['mag_db']
-    assert all(abs(m) <= 1.1 for m in mag[:3])  # within ±1 dB up to 0.3 Hz (see above)
+    assert all(abs(m) <= 1.0 for m in mag[:3])  # within ±1 dB up to 0.3 Hz
     assert mag[3] < -1.0  # falling beyond 0.4 Hz
 
 

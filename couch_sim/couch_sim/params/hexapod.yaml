@@ -14,11 +14,13 @@ trajectory:
   synchronize: true                # joints of one couch keep their proportions when limited
 
 pid:
-  kp: 56703.0                      # fit: N/m
+  kp: 47478.4                      # fit: N/m
   ki: 427.0                        # fit: N/(m s)
-  kd: 6480.0                       # fit: N s/m
+  kd: 6473.7                       # fit: N s/m
   derivative_filter_s: 0.01        # assumed
   force_limit_n: 3000.0            # assumed: motor force limit per base-leg joint
+  kv: [0.0, 500.0, 500.0, 0.0, 500.0, 500.0]  # fit: N s/m, velocity feedforward of the
+                                   # trajectory generator's speed, side legs 2, 3, 5, 6
 
 mechanics:
   platform_mass_kg: 120.0          # assumed: platform and extension, no patient (as measured)
@@ -30,7 +32,7 @@ mechanics:
   patient_mass_kg: 0.0             # the paper found the patient's weight of little influence
   patient_cg_m: [0.0, 0.2, -0.1]
   slider_mass_kg: 6.0              # assumed
-  viscous_friction_n_s_m: [6473.0, 6051.0, 6051.0, 6473.0, 6051.0, 6051.0]  # fit: legs 1-6
+  viscous_friction_n_s_m: [9942.4, 6202.6, 6202.6, 9942.4, 6202.6, 6202.6]  # fit: legs 1-6
   coulomb_friction_n: 0.37          # fit (0.370)
   coulomb_velocity_m_s: 0.002      # tanh smoothing of the Coulomb friction
   gravity_m_s2: 9.81

@@ -1,27 +1,28 @@
 fitted:
-  command_delay_s: 1.0000000013815513e-06
-  kp: 56703.25131068846
-  ki: 427.022903976365
-  kd: 6479.894030052873
-  viscous_friction_side_n_s_m: 6050.7563800911175
-  viscous_friction_end_n_s_m: 6472.957049533287
-  coulomb_friction_n: 0.36994742711030665
-cost: 14.667177609225464
+  command_delay_s: 0.0
+  kp: 47478.4
+  ki: 427.0
+  kd: 6473.7
+  viscous_friction_side_n_s_m: 6202.6
+  viscous_friction_end_n_s_m: 9942.4
+  coulomb_friction_n: 0.37
+  velocity_feedforward_side_n_s_m: 500.0
+cost: 36.137966808411406
 metrics:
   longitudinal:
-    phase_deg: -3.815305204473933
-    mag_db_0_3_hz: -0.47908559279802754
-    max_speed_mm_s: 19.049698227381704
-    max_accel_mm_s2: 68.2593172705775
+    phase_deg: -4.281331063869777
+    mag_db_0_3_hz: -0.6370004422516276
+    max_speed_mm_s: 18.870629582759705
+    max_accel_mm_s2: 65.44211594276373
   vertical:
-    phase_deg: -6.683146601743746
-    mag_db_0_3_hz: -1.022096058680269
-    max_speed_mm_s: 19.066790258875127
-    max_accel_mm_s2: 69.45997746654996
+    phase_deg: -6.545180275531322
+    mag_db_0_3_hz: -0.9326074258589814
+    max_speed_mm_s: 17.46488845567286
+    max_accel_mm_s2: 62.2704573032131
   both:
-    phase_deg: -6.469881322031816
-    mag_db_0_3_hz: -0.9425780433619053
-    max_speed_mm_s: 18.524138096537357
-    max_accel_mm_s2: 65.690735873621
+    phase_deg: -6.246029148866882
+    mag_db_0_3_hz: -0.8413765303749127
+    max_speed_mm_s: 18.556145856162555
+    max_accel_mm_s2: 64.48910642611943
   step:
-    overshoot_mm: 0.022467412352346686
+    overshoot_mm: 0.03788262235340269
