@@ -70,6 +70,16 @@ def clean_shared_memory() -> None:
     )
 
 
+def _default_sigint() -> None:
+    """In the child before exec: SIGINT back to its default action.
+
+    A parent started in the background by a non-interactive shell (``make test &``, nohup)
+    ignores SIGINT, children inherit that, and Python then installs no KeyboardInterrupt
+    handler: the polite first stop signal would be lost.
+    """
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 class NodeProcess:
     """One child process of the suite, with prefixed and recorded output.
 
@@ -105,6 +115,7 @@ class NodeProcess:
             text=True,
             bufsize=1,
             start_new_session=True,
+            preexec_fn=_default_sigint,
         )
         self._reader = threading.Thread(target=self._read, name=f'{name}-output', daemon=True)
         self._reader.start()
