@@ -20,6 +20,9 @@ setup(
     entry_points={
         'console_scripts': [
             'couch_send_setpoint = couch_controller.send_setpoint:main',
+            'couch_track = couch_controller.track_cli:main',
+            'couch_controller = couch_controller.controller_node:main',
+            'couch_send_correction = couch_controller.send_correction:main',
         ],
     },
 )

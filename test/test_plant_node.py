@@ -57,7 +57,7 @@ def test_bad_pose_is_refused_and_estop_holds(
     node.create_subscription(Clock, names.TOPIC_CLOCK, lambda m: clocks.append(ns_from_time(m.clock)),
                              qos.STATE_BEST_EFFORT)
     pub = node.create_publisher(PoseStamped, names.TOPIC_REFERENCE_POSE, qos.COMMAND)
-    estop = node.create_client(Trigger, names.SERVICE_ESTOP)
+    estop = node.create_client(Trigger, names.SERVICE_DRIVE_ESTOP)
     assert spin_until(node, lambda: len(states) > 10 and pub.get_subscription_count() > 0
                       and estop.service_is_ready(), 60), plant.output()
     assert len(clocks) > 2 and all(b - a > 0 for a, b in zip(clocks, clocks[1:]))

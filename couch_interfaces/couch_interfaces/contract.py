@@ -44,4 +44,7 @@ SERVICES: dict[str, type] = {
     names.SERVICE_STOP: Trigger,
     names.SERVICE_ESTOP: Trigger,
     names.SERVICE_RESET: Trigger,
+    names.SERVICE_DRIVE_STOP: Trigger,
+    names.SERVICE_DRIVE_ESTOP: Trigger,
+    names.SERVICE_DRIVE_RESET: Trigger,
 }

@@ -27,11 +27,16 @@ TOPIC_TRACKING_ERROR = '/couch/tracking_error'
 TOPIC_DIAGNOSTICS = '/diagnostics'
 TOPIC_CLOCK = '/clock'
 
-# Services.
+# Services. The operator's ones are served by the controller (couch_controller), the one
+# authority over motion; the drive's are served by whatever moves the couch (the plant node
+# or the serial bridge), which the controller calls and an operator may call directly.
 SERVICE_ENABLE = '/couch/enable'
 SERVICE_STOP = '/couch/stop'
 SERVICE_ESTOP = '/couch/estop'
 SERVICE_RESET = '/couch/reset'
+SERVICE_DRIVE_STOP = '/couch/drive/stop'
+SERVICE_DRIVE_ESTOP = '/couch/drive/estop'
+SERVICE_DRIVE_RESET = '/couch/drive/reset'
 
 
 class CouchModel(enum.Enum):

@@ -10,7 +10,7 @@ and late steps every second.
 
 Inputs are validated by couch_interfaces and the kinematics; a refused setpoint or pose
 reference is logged and reported on ``/diagnostics`` and the couch holds its reference.
-``/couch/stop`` decelerates and holds, ``/couch/estop`` brakes at once, ``/couch/reset``
+``/couch/drive/stop`` decelerates and holds, ``/couch/drive/estop`` brakes at once, ``/couch/drive/reset``
 clears either; while stopped or e-stopped, references are refused.
 """
 
@@ -143,9 +143,9 @@ class PlantNode(Node):
         self.create_subscription(JointState, names.TOPIC_SETPOINT, self.on_setpoint, qos.COMMAND)
         self.create_subscription(PoseStamped, names.TOPIC_REFERENCE_POSE, self.on_pose,
                                  qos.COMMAND)
-        self.create_service(Trigger, names.SERVICE_STOP, self.on_stop)
-        self.create_service(Trigger, names.SERVICE_ESTOP, self.on_estop)
-        self.create_service(Trigger, names.SERVICE_RESET, self.on_reset)
+        self.create_service(Trigger, names.SERVICE_DRIVE_STOP, self.on_stop)
+        self.create_service(Trigger, names.SERVICE_DRIVE_ESTOP, self.on_estop)
+        self.create_service(Trigger, names.SERVICE_DRIVE_RESET, self.on_reset)
         self.create_timer(1.0, self.publish_diagnostics)
 
         # The pacing thread must get the GIL back quickly when it wakes: with Python's default
@@ -258,10 +258,11 @@ class PlantNode(Node):
         return response
 
     def on_reset(self, _request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
-        """Leave stop or e-stop, holding where the couch is."""
+        """Leave stop or e-stop, holding where the couch is (nothing to do when running)."""
         with self.lock:
             previous = self.plant.mode
-            self.plant.reset_mode()
+            if previous is not PlantMode.RUNNING:
+                self.plant.reset_mode()
         response.success = True
         response.message = f'couch was {previous.value}, now {self.plant.mode.value}'
         return response

@@ -1,0 +1,474 @@
+"""``couch_controller``: setup correction, tumour tracking and safe motion, in one node.
+
+Correction and tracking share one motion state machine (``couch_controller.motion``), so
+they live in one node: it serves the operator's ``/couch/enable`` (hold-to-run),
+``/couch/stop``, ``/couch/estop`` and ``/couch/reset``, and passes stops on to the drive
+(the plant node or the serial bridge) through ``/couch/drive/{stop,estop,reset}``.
+
+Setup correction: a ``/couch/correction_request`` (TransformStamped, iec_fixed → table_top:
+the motion to apply to the table top from where it is) is validated (frame, finiteness, unit
+quaternion, stamp age, magnitude, the model's joint limits, keep-out zones), planned as a
+time-optimal synchronized joint move, streamed on ``/couch/setpoint`` at the control rate,
+and reported on ``/couch/correction_status``: ``accepted`` (setpoints, predicted move time)
+or ``rejected`` (reason), then ``settled`` (residual, move time), ``not_settled`` or
+``aborted``.
+
+Tracking: ``/patient/tumor_position`` (PointStamped, displacement from the planned position,
+stamped when true) drives ``/couch/reference_pose`` — the baseline pose (where the last
+correction left the table top) minus the forecast displacement in the tracked directions —
+and ``/couch/tracking_error`` (the tumour relative to the beam, from the measured pose).
+Tracking starts when positions arrive while motion is enabled and idle, and holds (ends)
+when they stop arriving for ``tracking_timeout_s``.
+
+Every transition and rejection goes to ``/diagnostics`` and ``/couch/correction_status``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+import yaml
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from geometry_msgs.msg import PointStamped, PoseStamped, TransformStamped, Vector3Stamped
+from rcl_interfaces.msg import ParameterDescriptor
+from rclpy.node import Node
+from sensor_msgs.msg import JointState
+from std_srvs.srv import SetBool, Trigger
+
+from couch_controller.correction import CorrectionPlan, CorrectionPlanner, CorrectionRejected
+from couch_controller.motion import (
+    KeepOutZone,
+    MotionRefused,
+    MotionState,
+    Supervisor,
+    SupervisorSettings,
+    ZoneGuard,
+)
+from couch_controller.prediction import HoldPredictor, make_predictor
+from couch_controller.tracking import TrackingController
+from couch_interfaces import names, qos
+from couch_interfaces.conversions import (
+    JointSample,
+    Level,
+    Status,
+    StampedTransform,
+    StampedVector,
+    joint_state_from_msg,
+    joint_state_to_msg,
+    point_from_msg,
+    pose_from_msg,
+    pose_to_msg,
+    status_to_msg,
+    transform_from_msg,
+    vector3_to_msg,
+)
+from couch_interfaces.errors import ContractError
+from couch_interfaces.node_support import run_node
+from couch_kinematics.errors import KinematicsError
+from couch_kinematics.models import load_model
+from couch_kinematics.poses import pose_residual
+from couch_sim.errors import PlantError
+from couch_sim.plant import PlantParameters
+
+STATUS_CORRECTION = 'couch_controller/correction'
+STATUS_MOTION = 'couch_controller/motion'
+
+
+class ControllerNode(Node):
+    """See the module docstring."""
+
+    def __init__(self) -> None:
+        super().__init__('couch_controller')
+        p = self._declare_parameters()
+        try:
+            self.kinematics = load_model(p['model'], p['geometry_file'] or None)
+            limits = PlantParameters.load(p['plant_params_file'] or None, p['model'])
+            zones = [KeepOutZone.from_dict(z) for z in (yaml.safe_load(p['keep_out_zones']) or [])]
+        except (KinematicsError, PlantError, ValueError, yaml.YAMLError) as err:
+            raise ContractError(f'couch_controller parameters: {err}') from err
+        self.model = self.kinematics.model
+        self.joint_names = names.joint_names(self.model)
+        self.joint_units = self.kinematics.joint_units
+        self.guard = ZoneGuard(zones, buffer_speed_scale=p['buffer_speed_scale'])
+        self.planner = CorrectionPlanner(self.kinematics, limits.speed_limit, limits.accel_limit,
+                                         self.guard, p['max_translation_m'],
+                                         math.radians(p['max_rotation_deg']))
+        following = np.array([p['following_error_m'] if u == 'm' else p['following_error_rad']
+                              for u in self.joint_units])
+        self.supervisor = Supervisor(SupervisorSettings(
+            p['enable_timeout_s'], p['state_timeout_s'], tuple(following)))
+        self.p = p
+        predictor = (HoldPredictor() if p['predictor'] == 'none'
+                     else make_predictor(p['predictor']))
+        self.tracking = TrackingController(predictor, p['directions'], lag_s=p['lag_s'],
+                                           estimate_lag=p['estimate_lag'] and p['predictor'] != 'none',
+                                           stale_after_s=p['tracking_timeout_s'])
+        self.plan: CorrectionPlan | None = None
+        self.settled_since_s: float | None = None
+        self.last_target: np.ndarray | None = None
+        self.joints: JointSample | None = None
+        self.joints_received_s: float | None = None
+        self.pose: np.ndarray | None = None
+        self.last_reference: np.ndarray | None = None
+        self.drive_ready = True
+        self.rejections = 0
+        self.accepted = 0
+
+        self.setpoint_pub = self.create_publisher(JointState, names.TOPIC_SETPOINT, qos.COMMAND)
+        self.reference_pub = self.create_publisher(PoseStamped, names.TOPIC_REFERENCE_POSE,
+                                                   qos.COMMAND)
+        self.status_pub = self.create_publisher(DiagnosticStatus, names.TOPIC_CORRECTION_STATUS,
+                                                qos.LATCHED_STATUS)
+        self.error_pub = self.create_publisher(Vector3Stamped, names.TOPIC_TRACKING_ERROR,
+                                               qos.STATE)
+        self.diag_pub = self.create_publisher(DiagnosticArray, names.TOPIC_DIAGNOSTICS, qos.STATE)
+        self.create_subscription(TransformStamped, names.TOPIC_CORRECTION_REQUEST,
+                                 self.on_request, qos.COMMAND)
+        self.create_subscription(JointState, names.TOPIC_JOINT_STATES, self.on_joints, qos.STATE)
+        self.create_subscription(PoseStamped, names.TOPIC_TABLE_TOP_POSE, self.on_pose, qos.STATE)
+        self.create_subscription(PointStamped, names.TOPIC_TUMOR_POSITION, self.on_tumour,
+                                 qos.STATE)
+        self.create_service(SetBool, names.SERVICE_ENABLE, self.on_enable)
+        self.create_service(Trigger, names.SERVICE_STOP, self.on_stop)
+        self.create_service(Trigger, names.SERVICE_ESTOP, self.on_estop)
+        self.create_service(Trigger, names.SERVICE_RESET, self.on_reset)
+        self.drive = {
+            'stop': self.create_client(Trigger, names.SERVICE_DRIVE_STOP),
+            'estop': self.create_client(Trigger, names.SERVICE_DRIVE_ESTOP),
+            'reset': self.create_client(Trigger, names.SERVICE_DRIVE_RESET),
+        }
+        self.create_timer(1.0 / p['control_rate_hz'], self.on_tick)
+        self.create_timer(1.0, self.publish_diagnostics)
+        self.get_logger().info(
+            f'{self.model} controller: {len(zones)} keep-out zone(s), tracking '
+            f'{"/".join(self.tracking.directions)} with {p["predictor"]} prediction, '
+            f'control at {p["control_rate_hz"]:g} Hz')
+
+    # ------------------------------------------------------------ parameters
+
+    def _declare_parameters(self) -> dict:
+        spec = {
+            'model': ('hexapod', 'tilt_roll, hexapod or pps'),
+            'geometry_file': ('', 'couch geometry YAML (empty: packaged)'),
+            'plant_params_file': ('', 'file with the joint speed/acceleration limits (empty: '
+                                  'couch_sim\'s packaged parameters of the model)'),
+            'control_rate_hz': (100.0, 'setpoint streaming and tracking rate, Hz'),
+            'enable_timeout_s': (0.5, 'hold-to-run: the enable must be refreshed this often, s'),
+            'state_timeout_s': (0.25, 'couch state older than this faults, s'),
+            'max_request_age_s': (0.5, 'oldest accepted correction request stamp, s'),
+            'tracking_timeout_s': (0.5, 'tumour positions older than this hold the couch, s'),
+            'following_error_m': (0.01, 'largest commanded − measured joint position, m'),
+            'following_error_rad': (0.05, 'same for revolute joints, rad'),
+            'tolerance_m': (1e-4, 'settled: table-top residual translation within, m'),
+            'tolerance_rad': (math.radians(0.01), 'settled: residual rotation within, rad'),
+            'settle_hold_s': (0.1, 'settled: within tolerance for this long, s'),
+            'settle_timeout_s': (5.0, 'not settled this long after the predicted end: reported'),
+            'max_translation_m': (0.1, 'largest accepted correction translation, m'),
+            'max_rotation_deg': (10.0, 'largest accepted correction rotation, deg'),
+            'keep_out_zones': ('[]', 'YAML list of {name, low_m: [x,y,z], high_m: [x,y,z], '
+                               'buffer_m} boxes in iec_fixed'),
+            'buffer_speed_scale': (0.25, 'speed fraction for a move through a buffer zone'),
+            'tracking_enabled': (True, 'track when tumour positions arrive'),
+            'directions': (['longitudinal', 'vertical'], 'tracked directions'),
+            'predictor': ('pattern', 'none, velocity, ridge or pattern'),
+            'lag_s': (0.2, 'system latency the forecast covers (initial, s)'),
+            'estimate_lag': (True, 're-estimate the latency from the couch response'),
+        }
+        out = {}
+        for key, (default, text) in spec.items():
+            out[key] = self.declare_parameter(
+                key, default, ParameterDescriptor(description=text, read_only=True)).value
+        for key in ('control_rate_hz', 'enable_timeout_s', 'state_timeout_s', 'max_request_age_s',
+                    'tracking_timeout_s', 'following_error_m', 'following_error_rad',
+                    'tolerance_m', 'tolerance_rad', 'settle_timeout_s', 'max_translation_m',
+                    'max_rotation_deg', 'buffer_speed_scale', 'lag_s', 'settle_hold_s'):
+            value = float(out[key])
+            if not (math.isfinite(value) and value > 0.0) and key != 'lag_s':
+                raise ContractError(f'parameter {key} must be > 0, got {out[key]!r}')
+            out[key] = value
+        return out
+
+    # ------------------------------------------------------------ helpers
+
+    def now_s(self) -> float:
+        return self.get_clock().now().nanoseconds * 1e-9
+
+    def now_ns(self) -> int:
+        return self.get_clock().now().nanoseconds
+
+    def status(self, level: Level, message: str, values: dict | None = None,
+               name: str = STATUS_CORRECTION) -> None:
+        values = dict(values or {})
+        values.setdefault('state', self.supervisor.state.value)
+        msg = status_to_msg(Status(level, name, message, self.model, values))
+        self.status_pub.publish(msg)
+        array = DiagnosticArray()
+        array.header.stamp = self.get_clock().now().to_msg()
+        array.status = [msg]
+        self.diag_pub.publish(array)
+
+    def reject(self, reason: str, stamp_ns: int | None = None) -> None:
+        self.rejections += 1
+        self.get_logger().warning(f'correction rejected: {reason}; the couch holds')
+        values = {'result': 'rejected', 'reason': reason}
+        if stamp_ns is not None:
+            values['request_stamp_ns'] = str(stamp_ns)
+        self.status(Level.ERROR, f'rejected: {reason}', values)
+
+    def flush_transitions(self) -> None:
+        while self.supervisor.transitions:
+            t = self.supervisor.transitions.popleft()
+            level = Level.ERROR if t.new in (MotionState.FAULT, MotionState.ESTOP) else Level.OK
+            text = f'{t.old.value} → {t.new.value}: {t.reason}'
+            self.get_logger().info(f'motion {text}')
+            self.status(level, text, {'from': t.old.value, 'to': t.new.value,
+                                      'reason': t.reason}, name=STATUS_MOTION)
+
+    def run_drive_actions(self) -> None:
+        while self.supervisor.drive_actions:
+            action = self.supervisor.drive_actions.popleft()
+            client = self.drive[action]
+            if not client.service_is_ready():
+                self.get_logger().warning(f'drive {action} service not available')
+                if action == 'reset':
+                    self.drive_ready = True  # nothing to reset: the drive is not there yet
+                continue
+            future = client.call_async(Trigger.Request())
+            if action == 'reset':
+                self.drive_ready = False
+                future.add_done_callback(self._reset_done)
+
+    def _reset_done(self, _future: object) -> None:
+        self.drive_ready = True
+
+    # ------------------------------------------------------------ inputs
+
+    def on_joints(self, msg: JointState) -> None:
+        try:
+            self.joints = joint_state_from_msg(msg, expected_names=self.joint_names,
+                                               now_ns=None)
+            self.joints_received_s = self.now_s()
+        except ContractError as err:
+            self.get_logger().warning(f'joint state ignored: {err}', throttle_duration_sec=5.0)
+
+    def on_pose(self, msg: PoseStamped) -> None:
+        try:
+            self.pose = pose_from_msg(msg, now_ns=None).matrix
+        except ContractError as err:
+            self.get_logger().warning(f'table-top pose ignored: {err}', throttle_duration_sec=5.0)
+
+    def on_request(self, msg: TransformStamped) -> None:
+        now_s = self.now_s()
+        stamp_ns = None
+        try:
+            request = transform_from_msg(msg, now_ns=self.now_ns(),
+                                         max_age_s=self.p['max_request_age_s'])
+            stamp_ns = request.stamp_ns
+        except ContractError as err:
+            raw = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+            self.reject(f'invalid request: {err}', raw)
+            return
+        if not self.supervisor.may_move:
+            self.reject(f'motion not allowed: couch {self.supervisor.state.value} '
+                        f'({self.supervisor.reason})', stamp_ns)
+            return
+        if self.supervisor.state is not MotionState.IDLE:
+            self.reject(f'couch busy: {self.supervisor.state.value}', stamp_ns)
+            return
+        if not self.drive_ready:
+            self.reject('drive not ready (reset pending)', stamp_ns)
+            return
+        if (self.joints is None or self.pose is None or self.joints_received_s is None
+                or now_s - self.joints_received_s > self.p['state_timeout_s']):
+            self.reject('no current couch state', stamp_ns)
+            return
+        try:
+            plan = self.planner.plan(request.matrix, self.pose, self.joints.position, now_s)
+            self.supervisor.begin(now_s, MotionState.MOVING)
+        except (CorrectionRejected, MotionRefused) as err:
+            self.reject(str(err), stamp_ns)
+            return
+        self.plan, self.settled_since_s = plan, None
+        self.request_stamp_ns = stamp_ns
+        self.accepted += 1
+        values = {'result': 'accepted', 'request_stamp_ns': str(stamp_ns)}
+        values.update(plan.describe(self.joint_names, self.joint_units))
+        self.get_logger().info(f'correction accepted: predicted move {plan.predicted_s:.2f} s')
+        self.status(Level.OK, f'accepted: predicted move time {plan.predicted_s:.3f} s', values)
+        self.flush_transitions()
+
+    def on_tumour(self, msg: PointStamped) -> None:
+        try:
+            point = point_from_msg(msg, now_ns=None)
+        except ContractError as err:
+            self.get_logger().warning(f'tumour position ignored: {err}', throttle_duration_sec=5.0)
+            return
+        t_s = point.stamp_ns * 1e-9
+        try:
+            self.tracking.measurement(t_s, point.vector_m)
+        except ValueError as err:
+            self.get_logger().warning(f'tumour position ignored: {err}', throttle_duration_sec=5.0)
+            return
+        pose = self.pose
+        if pose is not None:
+            error = self.tracking.tracking_error_m(point.vector_m, pose)
+            self.error_pub.publish(vector3_to_msg(StampedVector(error, point.stamp_ns)))
+
+    # ------------------------------------------------------------ services
+
+    def on_enable(self, request: SetBool.Request, response: SetBool.Response) -> SetBool.Response:
+        response.success, response.message = self.supervisor.enable(self.now_s(), request.data)
+        self.after_operator()
+        return response
+
+    def on_stop(self, _request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
+        response.success, response.message = self.supervisor.stop(self.now_s())
+        self.after_operator()
+        return response
+
+    def on_estop(self, _request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
+        response.success, response.message = self.supervisor.estop(self.now_s())
+        self.after_operator()
+        return response
+
+    def on_reset(self, _request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
+        state_ok = (self.joints_received_s is not None
+                    and self.now_s() - self.joints_received_s <= self.p['state_timeout_s'])
+        response.success, response.message = self.supervisor.reset(self.now_s(), state_ok)
+        self.after_operator()
+        return response
+
+    def after_operator(self) -> None:
+        self.abort_if_stopped()
+        self.run_drive_actions()
+        self.flush_transitions()
+
+    # ------------------------------------------------------------ the loop
+
+    def abort_if_stopped(self) -> None:
+        state = self.supervisor.state
+        if self.plan is not None and state is not MotionState.MOVING:
+            reason = self.supervisor.reason
+            self.status(Level.ERROR, f'aborted: {reason}',
+                        {'result': 'aborted', 'reason': reason,
+                         'request_stamp_ns': str(self.request_stamp_ns)})
+            self.plan = None
+
+    def on_tick(self) -> None:
+        now_s = self.now_s()
+        age = None if self.joints_received_s is None else now_s - self.joints_received_s
+        following = None
+        if self.plan is not None and self.joints is not None:
+            following = self.plan.move.position(now_s) - self.joints.position
+        self.supervisor.tick(now_s, age, following)
+        self.abort_if_stopped()
+        if self.supervisor.state is MotionState.MOVING and self.plan is not None:
+            self.stream_correction(now_s)
+        self.track(now_s)
+        self.run_drive_actions()
+        self.flush_transitions()
+
+    def stream_correction(self, now_s: float) -> None:
+        """Command the correction; settled when the couch's own pose (forward kinematics of
+        the measured joints) is within tolerance of the target for ``settle_hold_s``."""
+        plan = self.plan
+        assert plan is not None and self.joints is not None
+        # Outside buffers the goal itself is the setpoint: the couch's own trajectory
+        # generator moves time-optimally within the same limits (the plan is what the
+        # following-error watchdog compares with). Through a buffer the controller streams
+        # its slower profile, which the couch then follows exactly.
+        q = plan.move.position(now_s) if plan.in_buffer else plan.move.goal
+        self.setpoint_pub.publish(joint_state_to_msg(JointSample(self.joint_names, q,
+                                                                 stamp_ns=self.now_ns())))
+        if not plan.move.done(now_s):
+            return
+        try:
+            pose = self.kinematics.forward(self.joints.position)
+        except KinematicsError:
+            return
+        translation, rotation = pose_residual(plan.target_pose, pose)
+        within = translation <= self.p['tolerance_m'] and rotation <= self.p['tolerance_rad']
+        if within:
+            if self.settled_since_s is None:
+                self.settled_since_s = now_s
+            if now_s - self.settled_since_s >= self.p['settle_hold_s']:
+                self.finish(now_s, 'settled', Level.OK, translation, rotation)
+            return
+        self.settled_since_s = None
+        if now_s > plan.move.t0_s + plan.predicted_s + self.p['settle_timeout_s']:
+            self.finish(now_s, 'not_settled', Level.ERROR, translation, rotation)
+
+    def finish(self, now_s: float, result: str, level: Level, translation_m: float,
+               rotation_rad: float) -> None:
+        plan = self.plan
+        assert plan is not None
+        took = (self.settled_since_s if result == 'settled' else now_s) - plan.move.t0_s
+        values = {'result': result, 'request_stamp_ns': str(self.request_stamp_ns),
+                  'residual_mm': f'{translation_m * 1e3:.4f}',
+                  'residual_deg': f'{math.degrees(rotation_rad):.5f}',
+                  'move_time_s': f'{took:.3f}', 'predicted_move_time_s': f'{plan.predicted_s:.3f}'}
+        if self.pose is not None:  # the measured table top (for the hexapod: the extension)
+            top_m, top_rad = pose_residual(plan.target_pose, self.pose)
+            values['table_top_residual_mm'] = f'{top_m * 1e3:.4f}'
+            values['table_top_residual_deg'] = f'{math.degrees(top_rad):.5f}'
+        self.last_target = plan.target_pose
+        self.tracking.set_baseline(plan.target_pose)
+        self.plan = None
+        self.supervisor.end(now_s, MotionState.MOVING, f'correction {result}')
+        text = (f'{result}: residual {translation_m * 1e3:.3f} mm, '
+                f'{math.degrees(rotation_rad):.4f}° after {took:.2f} s '
+                f'(predicted {plan.predicted_s:.2f} s)')
+        self.get_logger().info(f'correction {text}')
+        self.status(level, text, values)
+
+    def track(self, now_s: float) -> None:
+        sup, trk = self.supervisor, self.tracking
+        fresh = not trk.is_stale(now_s)
+        if sup.state is MotionState.TRACKING and not fresh:
+            age = (now_s - trk.last_measurement_s) if trk.last_measurement_s is not None else math.inf
+            sup.end(now_s, MotionState.TRACKING,
+                    f'tracking input stale ({age:.2f} s > {self.p["tracking_timeout_s"]:g} s): '
+                    'holding')
+            return
+        if (sup.state is MotionState.IDLE and fresh and self.p['tracking_enabled']
+                and self.drive_ready and self.pose is not None):
+            if self.last_target is None:
+                trk.set_baseline(self.pose)
+            try:
+                sup.begin(now_s, MotionState.TRACKING)
+            except MotionRefused:
+                return
+        if sup.state is not MotionState.TRACKING or self.pose is None:
+            return
+        reference = trk.reference(now_s)
+        zone, _ = self.guard.check_pose(reference)
+        if zone is not None:
+            sup.fault(now_s, f'tracking reference enters keep-out zone {zone!r}')
+            return
+        trk.observe(now_s, reference, self.pose)
+        self.last_reference = reference
+        self.reference_pub.publish(pose_to_msg(StampedTransform.from_matrix(
+            reference, self.now_ns())))
+
+    def publish_diagnostics(self) -> None:
+        sup = self.supervisor
+        values = {'state': sup.state.value, 'reason': sup.reason,
+                  'accepted': str(self.accepted), 'rejected': str(self.rejections),
+                  'tracking_lag_s': f'{self.tracking.lag_s:.3f}',
+                  'drive_ready': str(self.drive_ready).lower()}
+        level = Level.ERROR if sup.state in (MotionState.FAULT, MotionState.ESTOP) else Level.OK
+        array = DiagnosticArray()
+        array.header.stamp = self.get_clock().now().to_msg()
+        array.status = [status_to_msg(Status(level, STATUS_MOTION, sup.reason, self.model,
+                                             values))]
+        self.diag_pub.publish(array)
+
+
+def main(args: Sequence[str] | None = None) -> int:
+    return run_node(ControllerNode, args)
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())

@@ -1,0 +1,390 @@
+"""Safe motion: time-optimal joint moves, keep-out zones and the motion state machine.
+
+After the interlocks of Flanz et al. (Table 4 of the PPS paper: motion only with an enable
+held, permissive zones with reduced speed near obstacles, stop and emergency stop, watchdogs)
+and shared by setup correction and tumour tracking:
+
+- :class:`JointMove`: a straight line in joint space from rest to rest, every joint on one
+  trapezoidal (or triangular) time profile, as fast as the slowest joint allows within its
+  speed and acceleration limits; its duration is the predicted move time.
+- :class:`KeepOutZone` / :class:`ZoneGuard`: boxes in ``iec_fixed`` that protected points of
+  the table top (in ``table_top`` coordinates) must not enter, each with a buffer around it in
+  which the speed is limited. A move whose path enters a box is refused before it starts.
+- :class:`Supervisor`: who may move, and what must happen when something goes wrong. States:
+  ``disabled`` (no enable held), ``idle`` (enabled, holding), ``moving`` (a correction),
+  ``tracking``, ``stopped`` (a soft stop: cleared by releasing and pressing enable again, or
+  by reset), ``fault`` (a watchdog tripped: soft stop, cleared by reset once the cause is
+  gone), ``estop`` (latched until reset). Every transition is recorded with its reason, and
+  the drive actions the node must carry out (``stop``, ``estop``, ``reset`` of the plant or
+  bridge) are queued.
+
+Pure code, no ROS; times are arguments.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from collections import deque
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+import numpy.typing as npt
+
+# ---------------------------------------------------------------- joint moves
+
+
+@dataclass(frozen=True)
+class JointMove:
+    """A synchronized time-optimal move ``start → goal`` beginning at ``t0_s``.
+
+    The joints follow q(t) = start + s(t)·(goal − start) with s rising from 0 to 1 on a
+    trapezoidal profile whose speed and acceleration are the largest every joint can take:
+    ṡ ≤ min(v_i/|d_i|), s̈ ≤ min(a_i/|d_i|).
+    """
+
+    start: np.ndarray
+    goal: np.ndarray
+    speed_limit: np.ndarray
+    accel_limit: np.ndarray
+    t0_s: float = 0.0
+    speed_scale: float = 1.0  # < 1 inside a keep-out zone's buffer
+    _profile: tuple[float, float, float, float] = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        for name in ('start', 'goal', 'speed_limit', 'accel_limit'):
+            value = np.asarray(getattr(self, name), dtype=float).reshape(-1)
+            if not np.all(np.isfinite(value)):
+                raise ValueError(f'move {name} has non-finite entries: {value}')
+            object.__setattr__(self, name, value)
+        if np.any(self.speed_limit <= 0.0) or np.any(self.accel_limit <= 0.0):
+            raise ValueError('speed and acceleration limits must be positive')
+        if not 0.0 < self.speed_scale <= 1.0:
+            raise ValueError(f'speed scale must be in (0, 1], got {self.speed_scale}')
+        distance = np.abs(self.goal - self.start)
+        moving = distance > 0.0
+        if not np.any(moving):
+            object.__setattr__(self, '_profile', (1.0, 1.0, 0.0, 0.0))
+            return
+        v = float(np.min(self.speed_limit[moving] / distance[moving])) * self.speed_scale
+        a = float(np.min(self.accel_limit[moving] / distance[moving]))
+        if v * v / a >= 1.0:  # triangular: the speed limit is never reached
+            v = math.sqrt(a)
+            ramp = v / a
+            cruise = 0.0
+        else:
+            ramp = v / a
+            cruise = 1.0 / v - ramp
+        object.__setattr__(self, '_profile', (v, a, ramp, cruise))
+
+    @property
+    def duration_s(self) -> float:
+        """The move time, s (0 for no move)."""
+        _, _, ramp, cruise = self._profile
+        return 2.0 * ramp + cruise
+
+    def fraction(self, t_s: float) -> float:
+        """s(t): 0 before the start, 1 from the end on."""
+        v, a, ramp, cruise = self._profile
+        tau = t_s - self.t0_s
+        if tau <= 0.0:
+            return 0.0
+        if tau >= 2.0 * ramp + cruise:
+            return 1.0
+        if tau < ramp:
+            return 0.5 * a * tau * tau
+        if tau < ramp + cruise:
+            return 0.5 * a * ramp * ramp + v * (tau - ramp)
+        rest = 2.0 * ramp + cruise - tau
+        return 1.0 - 0.5 * a * rest * rest
+
+    def position(self, t_s: float) -> np.ndarray:
+        """Joint positions at ``t_s``."""
+        return self.start + self.fraction(t_s) * (self.goal - self.start)
+
+    def done(self, t_s: float) -> bool:
+        return t_s >= self.t0_s + self.duration_s
+
+    def path(self, samples: int) -> np.ndarray:
+        """``samples`` joint vectors evenly spaced along the path (both ends included)."""
+        s = np.linspace(0.0, 1.0, max(samples, 2))
+        return self.start[None, :] + s[:, None] * (self.goal - self.start)[None, :]
+
+
+# ---------------------------------------------------------------- keep-out zones
+
+
+@dataclass(frozen=True)
+class KeepOutZone:
+    """An axis-aligned box in ``iec_fixed`` (m) and the buffer around it."""
+
+    name: str
+    low_m: np.ndarray
+    high_m: np.ndarray
+    buffer_m: float = 0.05
+
+    def __post_init__(self) -> None:
+        low = np.asarray(self.low_m, dtype=float).reshape(3)
+        high = np.asarray(self.high_m, dtype=float).reshape(3)
+        if not (np.all(np.isfinite(low)) and np.all(np.isfinite(high)) and np.all(low < high)):
+            raise ValueError(f'keep-out zone {self.name!r}: need finite low < high, got '
+                             f'{low} and {high}')
+        if not (math.isfinite(self.buffer_m) and self.buffer_m >= 0.0):
+            raise ValueError(f'keep-out zone {self.name!r}: buffer must be >= 0 m')
+        object.__setattr__(self, 'low_m', low)
+        object.__setattr__(self, 'high_m', high)
+
+    def distance_m(self, points: np.ndarray) -> np.ndarray:
+        """Distance of each point (k, 3) from the box (0 inside)."""
+        gap = np.maximum(np.maximum(self.low_m - points, points - self.high_m), 0.0)
+        return np.sqrt((gap**2).sum(axis=1))
+
+    @classmethod
+    def from_dict(cls, data: dict) -> KeepOutZone:
+        """From ``{name, low_m: [x, y, z], high_m: [x, y, z], buffer_m}``."""
+        try:
+            return cls(str(data['name']), np.asarray(data['low_m'], dtype=float),
+                       np.asarray(data['high_m'], dtype=float), float(data.get('buffer_m', 0.05)))
+        except (KeyError, TypeError, ValueError) as err:
+            raise ValueError(f'keep-out zone {data!r}: {err}') from None
+
+
+#: Points of the table top guarded against keep-out zones, table_top coordinates (m): the
+#: corners of a 0.53 m × 2.1 m top whose surface is 0.15 m below the isocentre and whose
+#: gantry end reaches 0.6 m past it (a typical patient set-up).
+DEFAULT_GUARDED_POINTS_M = np.array([
+    [-0.265, 0.6, -0.15], [0.265, 0.6, -0.15], [-0.265, -1.5, -0.15], [0.265, -1.5, -0.15],
+    [0.0, 0.6, -0.15], [0.0, -1.5, -0.15],
+])
+
+
+@dataclass(frozen=True)
+class ZoneViolation:
+    """The first place a path enters a keep-out zone."""
+
+    zone: str
+    fraction: float  # along the path, 0..1
+    point_m: np.ndarray  # the guarded point, in iec_fixed
+
+    def __str__(self) -> str:
+        p = ', '.join(f'{1e3 * v:.0f}' for v in self.point_m)
+        return (f'path enters keep-out zone {self.zone!r} at {100 * self.fraction:.0f} % of the '
+                f'move (table-top point at [{p}] mm)')
+
+
+class ZoneGuard:
+    """Checks poses and paths of the table top against keep-out zones."""
+
+    def __init__(self, zones: Sequence[KeepOutZone] = (),
+                 points_m: npt.ArrayLike = DEFAULT_GUARDED_POINTS_M,
+                 buffer_speed_scale: float = 0.25, samples_per_m: float = 500.0):
+        self.zones = tuple(zones)
+        self.points_m = np.asarray(points_m, dtype=float).reshape(-1, 3)
+        self.buffer_speed_scale = buffer_speed_scale
+        self.samples_per_m = samples_per_m
+
+    def _room_points(self, pose: np.ndarray) -> np.ndarray:
+        return self.points_m @ pose[:3, :3].T + pose[:3, 3]
+
+    def check_pose(self, pose: np.ndarray) -> tuple[str | None, bool]:
+        """(zone entered or None, whether a buffer is entered) for one table-top pose."""
+        points = self._room_points(pose)
+        in_buffer = False
+        for zone in self.zones:
+            d = zone.distance_m(points)
+            if np.any(d <= 0.0):
+                return zone.name, True
+            in_buffer |= bool(np.any(d <= zone.buffer_m))
+        return None, in_buffer
+
+    def check_path(self, poses_along: Callable[[int], np.ndarray],
+                   length_m: float) -> tuple[ZoneViolation | None, bool]:
+        """Check the table-top poses (n, 4, 4) that ``poses_along(n)`` returns along a path
+        whose guarded points travel at most ``length_m``; sampled every 2 mm or finer."""
+        if not self.zones:
+            return None, False
+        samples = max(int(math.ceil(length_m * self.samples_per_m)) + 1, 2)
+        poses = poses_along(samples)
+        in_buffer = False
+        for k, pose in enumerate(poses):
+            points = self._room_points(pose)
+            for zone in self.zones:
+                d = zone.distance_m(points)
+                inside = np.flatnonzero(d <= 0.0)
+                if inside.size:
+                    return ZoneViolation(zone.name, k / (len(poses) - 1), points[inside[0]]), True
+                in_buffer |= bool(np.any(d <= zone.buffer_m))
+        return None, in_buffer
+
+    def travel_m(self, start_pose: np.ndarray, goal_pose: np.ndarray) -> float:
+        """Largest straight-line distance a guarded point covers between two poses."""
+        return float(np.max(np.linalg.norm(self._room_points(goal_pose)
+                                           - self._room_points(start_pose), axis=1)))
+
+
+# ---------------------------------------------------------------- the state machine
+
+
+class MotionState(enum.Enum):
+    DISABLED = 'disabled'
+    IDLE = 'idle'
+    MOVING = 'moving'
+    TRACKING = 'tracking'
+    STOPPED = 'stopped'
+    FAULT = 'fault'
+    ESTOP = 'estop'
+
+
+#: States in which motion may be commanded.
+ACTIVE = (MotionState.IDLE, MotionState.MOVING, MotionState.TRACKING)
+
+
+class MotionRefused(Exception):
+    """A motion the supervisor does not allow now; the message says why."""
+
+
+@dataclass(frozen=True)
+class Transition:
+    t_s: float
+    old: MotionState
+    new: MotionState
+    reason: str
+
+
+@dataclass(frozen=True)
+class SupervisorSettings:
+    enable_timeout_s: float = 0.5  # hold-to-run: the enable must be refreshed this often
+    state_timeout_s: float = 0.25  # couch state older than this faults
+    following_error: tuple[float, ...] = (0.01,) * 6  # m or rad per joint; beyond it faults
+
+
+class Supervisor:
+    """The motion state machine; see the module docstring."""
+
+    def __init__(self, settings: SupervisorSettings = SupervisorSettings()):
+        self.settings = settings
+        self.state = MotionState.DISABLED
+        self.reason = 'not enabled yet'
+        self.enabled_until_s = -math.inf
+        self.enable_held = False
+        self.transitions: deque[Transition] = deque(maxlen=1000)
+        self.drive_actions: deque[str] = deque()
+        self._fault_cause: str | None = None
+
+    # -- helpers
+    def _go(self, now_s: float, new: MotionState, reason: str) -> None:
+        if new is self.state and reason == self.reason:
+            return
+        self.transitions.append(Transition(now_s, self.state, new, reason))
+        self.state, self.reason = new, reason
+
+    def _soft_stop(self, now_s: float, new: MotionState, reason: str) -> None:
+        if self.state in (MotionState.MOVING, MotionState.TRACKING, MotionState.IDLE):
+            self.drive_actions.append('stop')
+        self._go(now_s, new, reason)
+
+    @property
+    def may_move(self) -> bool:
+        return self.state in ACTIVE
+
+    # -- operator inputs
+    def enable(self, now_s: float, on: bool) -> tuple[bool, str]:
+        """The hold-to-run input (/couch/enable). Returns (success, message)."""
+        if not on:
+            self.enable_held = False
+            if self.state in ACTIVE:
+                self._soft_stop(now_s, MotionState.DISABLED, 'enable released')
+            elif self.state is MotionState.STOPPED:
+                self._go(now_s, MotionState.DISABLED, 'enable released after a stop')
+            return True, f'motion disabled ({self.state.value})'
+        if self.state is MotionState.ESTOP:
+            return False, 'e-stop latched: reset first'
+        if self.state is MotionState.FAULT:
+            return False, f'fault: {self.reason}; reset first'
+        if self.state is MotionState.STOPPED and self.enable_held:
+            return False, 'stopped: release the enable and press it again, or reset'
+        self.enabled_until_s = now_s + self.settings.enable_timeout_s
+        self.enable_held = True
+        if self.state in (MotionState.DISABLED, MotionState.STOPPED):
+            self.drive_actions.append('reset')
+            self._go(now_s, MotionState.IDLE, 'enabled')
+        return True, f'enabled until {self.enabled_until_s:.3f} s ({self.state.value})'
+
+    def stop(self, now_s: float, reason: str = 'stop requested') -> tuple[bool, str]:
+        """Soft stop (/couch/stop): decelerate at the acceleration limit and hold."""
+        if self.state is MotionState.ESTOP:
+            return True, 'e-stop already latched'
+        if self.state in ACTIVE:
+            self._soft_stop(now_s, MotionState.STOPPED, reason)
+        else:
+            self.drive_actions.append('stop')
+        return True, f'stopped ({self.state.value})'
+
+    def estop(self, now_s: float, reason: str = 'e-stop requested') -> tuple[bool, str]:
+        """Emergency stop (/couch/estop): stop commanding at once, latched until reset."""
+        self.drive_actions.append('estop')
+        self._go(now_s, MotionState.ESTOP, reason)
+        return True, 'e-stop latched until reset'
+
+    def reset(self, now_s: float, state_ok: bool = True) -> tuple[bool, str]:
+        """Reset (/couch/reset): leave e-stop, fault or stop; motion needs enable again."""
+        if self.state is MotionState.FAULT and self._fault_cause and not state_ok:
+            return False, f'cannot reset: {self._fault_cause} persists'
+        if self.state in (MotionState.ESTOP, MotionState.FAULT, MotionState.STOPPED):
+            self.drive_actions.append('reset')
+            self._fault_cause = None
+            self.enable_held = False
+            self._go(now_s, MotionState.DISABLED, 'reset')
+            return True, 'reset: motion disabled until enabled'
+        return True, f'nothing to reset ({self.state.value})'
+
+    # -- motion
+    def begin(self, now_s: float, mode: MotionState) -> None:
+        """Start a correction (MOVING) or tracking (TRACKING); raises MotionRefused."""
+        if mode not in (MotionState.MOVING, MotionState.TRACKING):
+            raise ValueError(f'not a motion mode: {mode}')
+        if not self.may_move:
+            raise MotionRefused(f'motion not allowed: couch {self.state.value} ({self.reason})')
+        if self.state is not MotionState.IDLE and self.state is not mode:
+            raise MotionRefused(f'couch busy: {self.state.value}')
+        self._go(now_s, mode, 'correction started' if mode is MotionState.MOVING
+                 else 'tracking started')
+
+    def end(self, now_s: float, mode: MotionState, reason: str) -> None:
+        """A correction settled or tracking ended: back to IDLE."""
+        if self.state is mode:
+            self._go(now_s, MotionState.IDLE, reason)
+
+    def fault(self, now_s: float, cause: str) -> None:
+        """A fault found outside the supervisor (for example a refused reference)."""
+        if self.state in (MotionState.ESTOP, MotionState.FAULT):
+            return
+        self._fault_cause = cause
+        self._soft_stop(now_s, MotionState.FAULT, cause)
+
+    # -- watchdogs
+    def tick(self, now_s: float, state_age_s: float | None,
+             following_error: np.ndarray | None = None) -> None:
+        """Check the watchdogs at ``now_s``.
+
+        ``state_age_s``: age of the newest couch state (None: never received);
+        ``following_error``: |commanded − measured| per joint while a correction runs.
+        """
+        if self.state in ACTIVE and now_s > self.enabled_until_s:
+            self.enable_held = False
+            self._soft_stop(now_s, MotionState.DISABLED,
+                            f'enable not refreshed within {self.settings.enable_timeout_s:g} s')
+        if self.state in ACTIVE:
+            if state_age_s is None or state_age_s > self.settings.state_timeout_s:
+                age = 'never received' if state_age_s is None else f'{state_age_s:.2f} s old'
+                self.fault(now_s, f'couch state not arriving ({age}, timeout '
+                                  f'{self.settings.state_timeout_s:g} s)')
+                return
+        if self.state is MotionState.MOVING and following_error is not None:
+            limit = np.asarray(self.settings.following_error, dtype=float)
+            over = np.flatnonzero(np.abs(following_error) > limit)
+            if over.size:
+                j = int(over[0])
+                self.fault(now_s, f'following error of joint {j + 1}: '
+                                  f'{abs(float(following_error[j])):.4g} > {limit[j]:.4g}')

@@ -1,0 +1,311 @@
+"""Forecasting the tumour position over the system latency, from irregularly timed samples.
+
+A tracking couch always acts late: the imaging system reports a position some time after it
+was true, and the couch answers its reference with its own lag. A predictor takes the
+measurement history and returns where the tumour will be at a later time.
+
+- :class:`HoldPredictor`: no prediction, the last measured position.
+- :class:`VelocityPredictor`: a local straight-line fit over the last ``window_s``,
+  extrapolated (the simplest model-based alternative).
+- :class:`RidgePredictor`: linear (ridge) regression on recent samples, the family that did
+  best in published comparisons of respiratory prediction filters (Sharp et al. 2004;
+  Krauss et al. 2011; Pohl et al. 2022). The history is resampled on a uniform grid
+  (linear interpolation, which is what makes irregular imaging times of 5–30 Hz usable);
+  the features are the displacements of the last ``taps`` grid points relative to the
+  newest one, the targets the displacements at several horizons ahead (0 to
+  ``max_horizon_s``); the weights are refit every ``refit_s`` on the last ``train_s`` of
+  history by ridge regression (one solve shared by all horizons and axes), and a forecast
+  at any horizon interpolates between the trained ones. Until enough history has been
+  seen it falls back to the velocity predictor.
+
+The README's tracking section compares them on the liver traces. Pure numpy, no ROS; times
+are arguments.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+
+class Predictor(Protocol):
+    """What the tracking controller needs of a predictor."""
+
+    def update(self, t_s: float, position_m: np.ndarray) -> None:
+        """Add a measurement taken at ``t_s`` (times increase)."""
+
+    def predict(self, t_s: float) -> np.ndarray:
+        """The forecast position (3,) at ``t_s`` (at or after the last measurement)."""
+
+    @property
+    def last_time_s(self) -> float | None:
+        """Time of the newest measurement, None before the first."""
+
+
+class _History:
+    """Measurements kept for ``keep_s`` seconds behind the newest one."""
+
+    def __init__(self, keep_s: float):
+        self.keep_s = keep_s
+        self.t: deque[float] = deque()
+        self.x: deque[np.ndarray] = deque()
+
+    def add(self, t_s: float, position_m: np.ndarray) -> None:
+        p = np.asarray(position_m, dtype=float).reshape(3)
+        if not (math.isfinite(t_s) and np.all(np.isfinite(p))):
+            raise ValueError(f'measurement at t={t_s!r}: non-finite time or position {p}')
+        if self.t and t_s <= self.t[-1]:
+            raise ValueError(f'measurement at {t_s:.6f} s is not after the last one '
+                             f'({self.t[-1]:.6f} s)')
+        self.t.append(float(t_s))
+        self.x.append(p)
+        while self.t[-1] - self.t[0] > self.keep_s and len(self.t) > 2:
+            self.t.popleft()
+            self.x.popleft()
+
+    def arrays(self) -> tuple[np.ndarray, np.ndarray]:
+        return np.fromiter(self.t, float, len(self.t)), np.array(self.x).reshape(-1, 3)
+
+    def __len__(self) -> int:
+        return len(self.t)
+
+
+class HoldPredictor:
+    """No prediction: the newest measured position, whatever the time asked."""
+
+    def __init__(self) -> None:
+        self._last: np.ndarray | None = None
+        self._time: float | None = None
+
+    def update(self, t_s: float, position_m: np.ndarray) -> None:
+        p = np.asarray(position_m, dtype=float).reshape(3)
+        if not (math.isfinite(t_s) and np.all(np.isfinite(p))):
+            raise ValueError(f'measurement at t={t_s!r}: non-finite time or position {p}')
+        self._time, self._last = float(t_s), p.copy()
+
+    def predict(self, t_s: float) -> np.ndarray:
+        if self._last is None:
+            return np.zeros(3)
+        return self._last.copy()
+
+    @property
+    def last_time_s(self) -> float | None:
+        return self._time
+
+
+class VelocityPredictor:
+    """Straight-line fit over the last ``window_s`` of measurements, extrapolated by at most
+    ``max_horizon_s`` (beyond it the forecast holds)."""
+
+    def __init__(self, window_s: float = 0.4, max_horizon_s: float = 1.0):
+        self.window_s = window_s
+        self.max_horizon_s = max_horizon_s
+        self._history = _History(window_s)
+
+    def update(self, t_s: float, position_m: np.ndarray) -> None:
+        self._history.add(t_s, position_m)
+
+    def predict(self, t_s: float) -> np.ndarray:
+        if not len(self._history):
+            return np.zeros(3)
+        t, x = self._history.arrays()
+        if t.size < 2:
+            return x[-1].copy()
+        dt = t - t[-1]
+        slope = (dt - dt.mean()) @ (x - x.mean(axis=0)) / max(float(((dt - dt.mean()) ** 2).sum()), 1e-12)
+        intercept = x.mean(axis=0) - slope * dt.mean()
+        horizon = min(max(t_s - t[-1], 0.0), self.max_horizon_s)
+        return intercept + slope * horizon
+
+    @property
+    def last_time_s(self) -> float | None:
+        return self._history.t[-1] if len(self._history) else None
+
+
+@dataclass(frozen=True)
+class RidgeSettings:
+    """Settings of :class:`RidgePredictor` (defaults tuned on the KIM liver traces)."""
+
+    grid_s: float = 0.1  # resampling step of the history
+    taps: int = 16  # grid points of history per feature vector (1.6 s)
+    train_s: float = 40.0  # history the weights are fitted on
+    min_train_s: float = 12.0  # history needed before the regression is used
+    refit_s: float = 1.0  # how often the weights are refitted
+    max_horizon_s: float = 0.8  # farthest horizon trained; beyond it the forecast holds
+    horizon_step_s: float = 0.05  # spacing of the trained horizons
+    ridge: float = 1e-2  # regularization, relative to the features' mean square
+
+
+class RidgePredictor:
+    """Linear (ridge) regression of future displacement on resampled recent history."""
+
+    def __init__(self, settings: RidgeSettings = RidgeSettings()):
+        self.settings = s = settings
+        self._history = _History(s.train_s + s.taps * s.grid_s + s.max_horizon_s + 1.0)
+        self._fallback = VelocityPredictor(max_horizon_s=s.max_horizon_s)
+        self.horizons_s = np.arange(0.0, s.max_horizon_s + 1e-9, s.horizon_step_s)
+        self._weights: np.ndarray | None = None  # (taps, horizons)
+        self._fitted_at = -math.inf
+        self._cache: tuple | None = None
+        self.fits = 0
+
+    @property
+    def trained(self) -> bool:
+        return self._weights is not None
+
+    @property
+    def last_time_s(self) -> float | None:
+        return self._history.t[-1] if len(self._history) else None
+
+    def update(self, t_s: float, position_m: np.ndarray) -> None:
+        self._history.add(t_s, position_m)
+        self._fallback.update(t_s, position_m)
+        span = self._history.t[-1] - self._history.t[0]
+        if span >= self.settings.min_train_s and t_s - self._fitted_at >= self.settings.refit_s:
+            self._fit()
+            self._fitted_at = t_s
+
+    def _features(self, t: np.ndarray, x: np.ndarray, anchors: np.ndarray) -> np.ndarray:
+        """(anchors, axes, taps): displacement of each lag point relative to the anchor."""
+        s = self.settings
+        lags = anchors[:, None] - s.grid_s * np.arange(s.taps)[None, :]  # (a, taps)
+        values = np.stack([np.interp(lags, t, x[:, k]) for k in range(3)], axis=1)  # (a, 3, taps)
+        return values - values[:, :, :1]
+
+    def _training_set(self, anchor_step_s: float) -> tuple[np.ndarray, np.ndarray] | None:
+        """Features (a, 3, taps-1) and future displacements (a, 3, horizons) of past anchors
+        whose futures up to the longest horizon are already measured."""
+        s = self.settings
+        t, x = self._history.arrays()
+        newest = t[-1]
+        first = max(t[0] + (s.taps - 1) * s.grid_s, newest - s.train_s)
+        last = newest - s.max_horizon_s
+        if last - first < 5.0 * s.grid_s:
+            return None
+        anchors = np.arange(last, first, -anchor_step_s)[::-1]
+        feats = self._features(t, x, anchors)[:, :, 1:]  # the anchor's own entry is zero
+        future = anchors[:, None] + self.horizons_s[None, :]
+        targets = np.stack([np.interp(future, t, x[:, k]) for k in range(3)], axis=1)
+        anchor_values = np.stack([np.interp(anchors, t, x[:, k]) for k in range(3)], axis=1)
+        return feats, targets - anchor_values[:, :, None]
+
+    def _fit(self) -> None:
+        s = self.settings
+        data = self._training_set(s.grid_s)
+        if data is None:
+            return
+        feats, targets = data
+        # One model for the three axes (pooled rows): breathing has one shape in every
+        # direction, and pooling triples the data the weights are fitted on.
+        design = feats.reshape(-1, s.taps - 1)
+        design = np.column_stack([design, np.ones(len(design))])
+        y = targets.reshape(-1, self.horizons_s.size)
+        gram = design.T @ design
+        # Shrink the lag weights relative to their features' mean square; not the bias.
+        scale = max(float(np.diag(gram)[:-1].mean()), 1e-18)
+        shrink = np.full(gram.shape[0], s.ridge * scale)
+        shrink[-1] = 1e-12 * gram[-1, -1]
+        gram[np.diag_indices_from(gram)] += shrink
+        self._weights = np.linalg.solve(gram, design.T @ y)
+        self.fits += 1
+
+    def _newest_features(self) -> tuple[np.ndarray, np.ndarray]:
+        t, x = self._history.arrays()
+        return self._features(t, x, np.array([t[-1]]))[0, :, 1:], x[-1]
+
+    def _horizon(self, t_s: float) -> float:
+        newest = self._history.t[-1]
+        return min(max(t_s - newest, 0.0), self.settings.max_horizon_s)
+
+    def predict(self, t_s: float) -> np.ndarray:
+        if not len(self._history):
+            return np.zeros(3)
+        if self._weights is None:
+            return self._fallback.predict(t_s)
+        key = (len(self._history), self._history.t[-1], self.fits)
+        if self._cache is None or self._cache[0] != key:
+            # The forecasts at the trained horizons change only with a new measurement or
+            # a refit; the control loop asks far more often than the imaging system measures.
+            feats, newest = self._newest_features()
+            self._cache = (key, newest, self._ahead(feats))
+        _, newest, ahead = self._cache
+        horizon = self._horizon(t_s)
+        return newest + np.array([np.interp(horizon, self.horizons_s, row) for row in ahead])
+
+    def _ahead(self, feats: np.ndarray) -> np.ndarray:
+        """Displacements (3, horizons) forecast from the newest features (3, taps-1)."""
+        return np.column_stack([feats, np.ones(3)]) @ self._weights
+
+
+@dataclass(frozen=True)
+class PatternSettings(RidgeSettings):
+    """Settings of :class:`PatternPredictor` (defaults tuned on the KIM liver traces)."""
+
+    grid_s: float = 0.2
+    taps: int = 10  # 2 s of history per pattern
+    train_s: float = 600.0  # every breath of the last 10 min is a candidate pattern
+    min_train_s: float = 6.0
+    neighbours: int = 30
+    local_ridge: float = 1.0  # regularization of the local slopes, relative
+
+
+class PatternPredictor(RidgePredictor):
+    """Nearest-neighbour regression (pattern matching) on the same resampled history.
+
+    The recent history, as displacements relative to the newest sample (3 axes × taps),
+    is compared with every past window of the last ``train_s`` (anchors every half grid
+    step); the forecast is what followed the ``neighbours`` most similar windows, from an
+    inverse-distance-weighted local linear fit around the query. Breathing repeats its own
+    shape from cycle to cycle, which one global linear filter of a few taps only
+    approximates.
+    """
+
+    def __init__(self, settings: PatternSettings = PatternSettings()):
+        super().__init__(settings)
+        self._patterns: np.ndarray | None = None
+        self._futures: np.ndarray | None = None
+
+    def _fit(self) -> None:
+        data = self._training_set(0.5 * self.settings.grid_s)
+        if data is None:
+            return
+        feats, targets = data
+        self._patterns = feats.reshape(len(feats), -1)
+        self._futures = targets
+        self._weights = self._patterns  # marks the predictor trained
+        self.fits += 1
+
+    def _ahead(self, feats: np.ndarray) -> np.ndarray:
+        assert self._patterns is not None and self._futures is not None
+        s = self.settings
+        query = feats.reshape(-1)
+        distance = ((self._patterns - query) ** 2).sum(axis=1)
+        k = min(int(s.neighbours), distance.size)  # type: ignore[attr-defined]
+        nearest = np.argpartition(distance, k - 1)[:k]
+        weights = 1.0 / (distance[nearest] + distance[nearest].min() + 1e-18)
+        # A weighted local linear fit around the query (a ridge on the slopes), whose value
+        # at the query is the forecast: less biased than the neighbours' mean where the
+        # query lies off-centre among them.
+        design = np.column_stack([np.ones(k), self._patterns[nearest] - query])
+        targets = self._futures[nearest].reshape(k, -1)
+        gram = design.T @ (design * weights[:, None])
+        scale = float(np.diag(gram)[1:].mean()) + 1e-18
+        gram[1:, 1:] += s.local_ridge * scale * np.eye(design.shape[1] - 1)  # type: ignore[attr-defined]
+        coef = np.linalg.solve(gram, (design * weights[:, None]).T @ targets)
+        return coef[0].reshape(3, -1)
+
+
+PREDICTORS = {'hold': HoldPredictor, 'velocity': VelocityPredictor, 'ridge': RidgePredictor,
+              'pattern': PatternPredictor}
+
+
+def make_predictor(kind: str) -> Predictor:
+    """A fresh predictor by name: ``hold``, ``velocity``, ``ridge`` or ``pattern``."""
+    try:
+        return PREDICTORS[kind]()
+    except KeyError:
+        raise ValueError(f'unknown predictor {kind!r}; known: {", ".join(PREDICTORS)}') from None

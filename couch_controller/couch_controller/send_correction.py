@@ -1,0 +1,182 @@
+"""``couch_send_correction``: send one setup correction and report what became of it.
+
+    couch_send_correction --translation-mm X Y Z --rotation-deg ROT PITCH ROLL
+                          [--wait] [--hold-enable] [--timeout-s 30]
+                          [--tolerance-mm 0.1] [--tolerance-deg 0.01]
+
+Publishes the correction on ``/couch/correction_request`` (the motion to apply to the table
+top, in iec_fixed: translation, then the rotations about the isocentre — ROT about the
+vertical, PITCH about the lateral, ROLL about the longitudinal axis, composed as in
+couch_kinematics' ``pose_from_correction``), waits for the controller's status and prints
+it (accepted with the predicted move time, or rejected with the reason). With ``--wait`` it
+also waits until the couch has settled and prints the final residual, checked against the
+tolerances given here as well. ``--hold-enable`` keeps ``/couch/enable`` pressed while it
+runs (a hold-to-run pendant), and releases it at the end.
+
+Exit status: 0 on success, 1 on rejection, abort or timeout (with the reason), 2 for
+invalid arguments.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+from collections.abc import Sequence
+
+import numpy as np
+import rclpy
+from diagnostic_msgs.msg import DiagnosticStatus
+from geometry_msgs.msg import TransformStamped
+from rclpy.node import Node
+from std_srvs.srv import SetBool
+
+from couch_controller.controller_node import STATUS_CORRECTION
+from couch_interfaces import names, qos
+from couch_interfaces.conversions import (
+    StampedTransform,
+    status_from_msg,
+    transform_to_msg,
+)
+from couch_interfaces.errors import ContractError
+from couch_interfaces.node_support import init_ros, log_environment
+from couch_kinematics.poses import pose_from_correction
+
+EXIT_OK = 0
+EXIT_FAILED = 1
+EXIT_INVALID = 2
+#: How often the enable is refreshed with --hold-enable, s (the controller's default
+#: timeout is 0.5 s).
+ENABLE_PERIOD_S = 0.15
+
+
+class CorrectionClient(Node):
+    def __init__(self) -> None:
+        super().__init__('couch_send_correction')
+        self.statuses: list = []
+        self.publisher = self.create_publisher(TransformStamped, names.TOPIC_CORRECTION_REQUEST,
+                                               qos.COMMAND)
+        self.create_subscription(DiagnosticStatus, names.TOPIC_CORRECTION_STATUS, self._on_status,
+                                 qos.LATCHED_STATUS)
+        self.enable = self.create_client(SetBool, names.SERVICE_ENABLE)
+        self.holding = False
+        self._last_enable = -math.inf
+
+    def _on_status(self, msg: DiagnosticStatus) -> None:
+        try:
+            self.statuses.append(status_from_msg(msg))
+        except ContractError:
+            pass
+
+    def press(self, on: bool) -> None:
+        if self.enable.service_is_ready():
+            self.enable.call_async(SetBool.Request(data=on))
+            self._last_enable = time.monotonic()
+
+    def spin_until(self, condition: object, timeout_s: float) -> bool:
+        deadline = time.monotonic() + timeout_s
+        while not condition():  # type: ignore[operator]
+            remaining = deadline - time.monotonic()
+            if remaining <= 0.0:
+                return False
+            if self.holding and time.monotonic() - self._last_enable >= ENABLE_PERIOD_S:
+                self.press(True)
+            rclpy.spin_once(self, timeout_sec=min(0.02, remaining))
+        return True
+
+    def status_for(self, stamp_ns: int, results: Sequence[str]):  # noqa: ANN201
+        for status in self.statuses:
+            if (status.name == STATUS_CORRECTION
+                    and status.values.get('request_stamp_ns') == str(stamp_ns)
+                    and status.values.get('result') in results):
+                return status
+        return None
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog='couch_send_correction',
+                                     description=__doc__.split('\n')[0])
+    parser.add_argument('--translation-mm', type=float, nargs=3, required=True,
+                        metavar=('X', 'Y', 'Z'))
+    parser.add_argument('--rotation-deg', type=float, nargs=3, default=[0.0, 0.0, 0.0],
+                        metavar=('ROT', 'PITCH', 'ROLL'))
+    parser.add_argument('--wait', action='store_true', help='wait until the couch has settled')
+    parser.add_argument('--hold-enable', action='store_true',
+                        help='hold /couch/enable while running')
+    parser.add_argument('--timeout-s', type=float, default=30.0)
+    parser.add_argument('--tolerance-mm', type=float, default=0.1)
+    parser.add_argument('--tolerance-deg', type=float, default=0.01)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    values = [*args.translation_mm, *args.rotation_deg]
+    if not all(math.isfinite(v) for v in values):
+        print(f'couch_send_correction: non-finite value in {values}', file=sys.stderr)
+        return EXIT_INVALID
+    rot, pitch, roll = (math.radians(v) for v in args.rotation_deg)
+    correction = pose_from_correction(np.asarray(args.translation_mm) * 1e-3, [rot, pitch, roll])
+    init_ros()
+    node = CorrectionClient()
+    log_environment(node)
+    try:
+        if not node.spin_until(lambda: node.publisher.get_subscription_count() > 0,
+                               min(args.timeout_s, 10.0)):
+            print(f'couch_send_correction: nobody subscribes to '
+                  f'{names.TOPIC_CORRECTION_REQUEST} (is couch_controller running?)',
+                  file=sys.stderr)
+            return EXIT_FAILED
+        if args.hold_enable:
+            if not node.spin_until(node.enable.service_is_ready, 10.0):
+                print(f'couch_send_correction: no {names.SERVICE_ENABLE} service',
+                      file=sys.stderr)
+                return EXIT_FAILED
+            node.holding = True
+            node.press(True)
+            node.spin_until(lambda: False, 0.3)  # let the enable land
+        stamp_ns = node.get_clock().now().nanoseconds
+        node.publisher.publish(transform_to_msg(StampedTransform.from_matrix(correction, stamp_ns)))
+        found = node.spin_until(
+            lambda: node.status_for(stamp_ns, ('accepted', 'rejected')) is not None, 5.0)
+        if not found:
+            print('couch_send_correction: no answer from the controller within 5 s',
+                  file=sys.stderr)
+            return EXIT_FAILED
+        answer = node.status_for(stamp_ns, ('accepted', 'rejected'))
+        print(answer.message)
+        if answer.values['result'] == 'rejected':
+            return EXIT_FAILED
+        if not args.wait:
+            return EXIT_OK
+        done = ('settled', 'not_settled', 'aborted')
+        if not node.spin_until(lambda: node.status_for(stamp_ns, done) is not None,
+                               args.timeout_s):
+            print(f'couch_send_correction: not settled within {args.timeout_s:g} s',
+                  file=sys.stderr)
+            return EXIT_FAILED
+        final = node.status_for(stamp_ns, done)
+        print(final.message)
+        if final.values['result'] != 'settled':
+            return EXIT_FAILED
+        residual_mm = float(final.values['residual_mm'])
+        residual_deg = float(final.values['residual_deg'])
+        ok = residual_mm <= args.tolerance_mm and residual_deg <= args.tolerance_deg
+        print(f'residual {residual_mm:.4f} mm, {residual_deg:.5f} deg: '
+              + ('within' if ok else 'OUTSIDE') + f' {args.tolerance_mm:g} mm, '
+              f'{args.tolerance_deg:g} deg')
+        return EXIT_OK if ok else EXIT_FAILED
+    except KeyboardInterrupt:
+        return EXIT_FAILED
+    finally:
+        if node.holding:
+            node.holding = False
+            node.press(False)
+            node.spin_until(lambda: False, 0.1)
+        node.destroy_node()
+        rclpy.try_shutdown()
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())

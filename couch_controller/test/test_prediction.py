@@ -1,0 +1,105 @@
+"""Predictors: exact on signals they model, irregular sample times, refusals, comparison."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from couch_controller.prediction import (
+    HoldPredictor,
+    PatternPredictor,
+    RidgePredictor,
+    VelocityPredictor,
+    make_predictor,
+)
+from couch_sim.traces import load_trace
+
+KIM = Path(__file__).resolve().parents[2].parent / 'shared' / 'data' / 'traces' / 'kim'
+
+
+def breathing(t: np.ndarray) -> np.ndarray:
+    """A 0.25 Hz breathing-like signal (with a harmonic) in three axes, m."""
+    s = np.sin(2 * math.pi * 0.25 * t) + 0.3 * np.sin(2 * math.pi * 0.5 * t + 0.4)
+    return np.column_stack([0.001 * s, 0.005 * s, 0.002 * s])
+
+
+def forecast_rms(predictor, t: np.ndarray, x: np.ndarray, horizon_s: float, after_s: float) -> float:
+    errors = []
+    for ti, xi in zip(t, x):
+        predictor.update(float(ti), xi)
+        if ti > after_s:
+            truth = breathing(np.array([ti + horizon_s]))[0]
+            errors.append(predictor.predict(ti + horizon_s) - truth)
+    return float(np.sqrt((np.array(errors) ** 2).sum(axis=1).mean()))
+
+
+@pytest.mark.parametrize(('kind', 'fraction'), [('ridge', 0.4), ('pattern', 0.1)])
+def test_learned_predictors_beat_holding_on_irregular_samples(kind: str, fraction: float) -> None:
+    rng = np.random.default_rng(3)
+    t = np.cumsum(rng.uniform(1 / 30, 1 / 5, 900))  # imaging at 5-30 Hz, irregular
+    x = breathing(t)
+    hold = forecast_rms(HoldPredictor(), t, x, 0.3, 40.0)
+    learned = forecast_rms(make_predictor(kind), t, x, 0.3, 40.0)
+    assert learned < fraction * hold
+
+
+def test_velocity_predictor_is_exact_on_a_ramp() -> None:
+    p = VelocityPredictor(window_s=0.5)
+    for k in range(10):
+        p.update(0.1 * k, np.array([1.0, 2.0, 3.0]) * 0.1 * k)
+    assert p.predict(1.2) == pytest.approx([1.2, 2.4, 3.6])
+
+
+def test_hold_and_zero_before_any_sample() -> None:
+    for kind in ('hold', 'velocity', 'ridge', 'pattern'):
+        p = make_predictor(kind)
+        assert p.last_time_s is None
+        assert p.predict(1.0) == pytest.approx([0.0, 0.0, 0.0])
+
+
+@pytest.mark.parametrize('kind', ['hold', 'velocity', 'ridge', 'pattern'])
+def test_bad_measurements_are_refused_and_change_nothing(kind: str) -> None:
+    p = make_predictor(kind)
+    p.update(1.0, np.array([0.001, 0.002, 0.003]))
+    with pytest.raises(ValueError, match='non-finite'):
+        p.update(1.1, np.array([np.nan, 0.0, 0.0]))
+    if kind != 'hold':
+        with pytest.raises(ValueError, match='not after the last one'):
+            p.update(0.5, np.array([0.0, 0.0, 0.0]))
+    assert p.predict(1.0) == pytest.approx([0.001, 0.002, 0.003])
+    assert p.last_time_s == 1.0
+
+
+def test_unknown_predictor() -> None:
+    with pytest.raises(ValueError, match='unknown predictor'):
+        make_predictor('kalman')
+
+
+def test_on_a_real_liver_trace_pattern_beats_ridge_beats_hold() -> None:
+    trace = load_trace(KIM / 'LiverTraj_RegularBreathing70s_robot.txt', 'kim').head(120.0)
+    horizon = 0.35
+    scores = {}
+    for kind in ('hold', 'ridge', 'pattern'):
+        p = make_predictor(kind)
+        errors = []
+        for t, x in zip(trace.t_s, trace.position_m):
+            p.update(float(t), x)
+            if 30.0 < t < trace.t_s[-1] - horizon:
+                errors.append(p.predict(t + horizon) - trace.position_at(t + horizon))
+        scores[kind] = float(np.sqrt((np.array(errors) ** 2).sum(axis=1).mean()))
+    assert scores['pattern'] < scores['ridge'] < 0.8 * scores['hold']
+
+
+def test_ridge_refits_periodically() -> None:
+    p = RidgePredictor()
+    t = np.arange(0.0, 30.0, 0.2)
+    for ti, xi in zip(t, breathing(t)):
+        p.update(float(ti), xi)
+    assert p.trained and p.fits >= 10
+    q = PatternPredictor()
+    for ti, xi in zip(t, breathing(t)):
+        q.update(float(ti), xi)
+    assert q.trained

@@ -1,0 +1,93 @@
+"""Tracking controller, latency estimation and the offline evaluator."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from couch_controller.evaluate import evaluate, rms_3d_mm
+from couch_controller.prediction import HoldPredictor
+from couch_controller.tracking import LagEstimator, TrackingController, direction_axes
+from couch_sim.traces import Trace, load_trace
+
+KIM = Path(__file__).resolve().parents[2].parent / 'shared' / 'data' / 'traces' / 'kim'
+
+
+def test_directions() -> None:
+    assert direction_axes(['vertical', 'lateral']) == (0, 2)
+    with pytest.raises(ValueError, match='unknown tracking direction'):
+        direction_axes(['up'])
+    with pytest.raises(ValueError, match='repeated'):
+        direction_axes(['vertical', 'vertical'])
+    with pytest.raises(ValueError, match='at least one'):
+        direction_axes([])
+
+
+def test_reference_moves_against_the_tumour_in_tracked_directions_only() -> None:
+    baseline = np.eye(4)
+    baseline[:3, 3] = [0.01, 0.02, 0.03]
+    ctl = TrackingController(HoldPredictor(), ('longitudinal', 'vertical'), lag_s=0.2,
+                             estimate_lag=False, baseline=baseline)
+    ctl.measurement(1.0, np.array([0.001, 0.002, -0.003]))
+    ref = ctl.reference(1.05)
+    assert ref[:3, 3] == pytest.approx([0.01, 0.018, 0.033])
+    measured = ref.copy()
+    assert ctl.tracking_error_m(np.array([0.001, 0.002, -0.003]), measured) == \
+        pytest.approx([0.001, 0.0, 0.0])
+    assert not ctl.is_stale(1.5) and ctl.is_stale(2.5)
+
+
+def test_lag_estimator_finds_a_pure_delay() -> None:
+    est = LagEstimator(initial_s=0.0)
+    t = np.arange(0.0, 20.0, 0.01)
+    ref = np.column_stack([np.zeros_like(t), 0.005 * np.sin(2 * np.pi * 0.25 * t), np.zeros_like(t)])
+    delayed = np.column_stack([np.zeros_like(t), 0.005 * np.sin(2 * np.pi * 0.25 * (t - 0.173)),
+                               np.zeros_like(t)])
+    for k in range(t.size):
+        est.observe(t[k], ref[k], delayed[k])
+    assert est.estimate_s == pytest.approx(0.173, abs=0.005)
+    assert est.updates > 0
+
+
+def test_lag_estimator_holds_without_motion() -> None:
+    est = LagEstimator(initial_s=0.2)
+    for k in range(2000):
+        est.observe(k * 0.01, np.zeros(3), np.full(3, 1e-6))
+    assert est.estimate_s == 0.2 and est.updates == 0
+    with pytest.raises(ValueError, match='initial lag'):
+        LagEstimator(initial_s=float('nan'))
+
+
+def test_evaluator_on_a_sine_tracks_and_is_deterministic() -> None:
+    t = np.arange(0.0, 40.0, 0.2)
+    pos = np.column_stack([np.zeros_like(t), 0.005 * np.sin(2 * np.pi * 0.2 * t),
+                           0.002 * np.sin(2 * np.pi * 0.2 * t)])
+    trace = Trace('sine', t, pos)
+    a = evaluate(trace, predictor='ridge')
+    b = evaluate(trace, predictor='ridge')
+    assert a.e_rms_tracking_mm == b.e_rms_tracking_mm  # bit-identical
+    assert a.e_rms_static_mm == pytest.approx(rms_3d_mm(pos))
+    assert a.reduction > 0.7
+    assert 0.05 < a.lag_estimate_s < 0.4
+
+
+def test_evaluator_refuses_bad_settings() -> None:
+    trace = Trace('t', np.array([0.0, 1.0]), np.zeros((2, 3)))
+    with pytest.raises(ValueError, match='latency'):
+        evaluate(trace, latency_s=-0.1)
+    with pytest.raises(ValueError, match='imaging rate'):
+        evaluate(trace, imaging_rate_hz=0.0)
+
+
+def test_prediction_recovers_what_latency_loses_on_a_liver_trace() -> None:
+    trace = load_trace(KIM / 'LiverTraj_LargeSI70s_robot.txt', 'kim').head(70.0)
+    three = ('lateral', 'longitudinal', 'vertical')
+    held = evaluate(trace, latency_s=0.2, predict=False, directions=three)
+    predicted = evaluate(trace, latency_s=0.2, predictor='pattern', directions=three)
+    assert held.reduction < predicted.reduction
+    assert predicted.reduction > 0.6
+    summary = predicted.summary()
+    assert set(summary) >= {'e_rms_static_mm', 'e_rms_tracking_mm', 'reduction', 'latency_s',
+                            'predict'}
