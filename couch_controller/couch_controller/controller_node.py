@@ -74,6 +74,8 @@ from couch_sim.plant import PlantParameters
 
 STATUS_CORRECTION = 'couch_controller/correction'
 STATUS_MOTION = 'couch_controller/motion'
+#: How long a correction waits for the drive to answer a reset, s.
+DRIVE_TIMEOUT_S = 2.0
 
 
 class ControllerNode(Node):
@@ -86,7 +88,10 @@ class ControllerNode(Node):
             self.kinematics = load_model(p['model'], p['geometry_file'] or None)
             limits = PlantParameters.load(p['plant_params_file'] or None, p['model'])
             zones = [KeepOutZone.from_dict(z) for z in (yaml.safe_load(p['keep_out_zones']) or [])]
-        except (KinematicsError, PlantError, ValueError, yaml.YAMLError) as err:
+            if p['keep_out_zones_file']:
+                with open(p['keep_out_zones_file'], encoding='utf-8') as f:
+                    zones += [KeepOutZone.from_dict(z) for z in (yaml.safe_load(f) or [])]
+        except (KinematicsError, PlantError, ValueError, OSError, yaml.YAMLError) as err:
             raise ContractError(f'couch_controller parameters: {err}') from err
         self.model = self.kinematics.model
         self.joint_names = names.joint_names(self.model)
@@ -113,6 +118,7 @@ class ControllerNode(Node):
         self.pose: np.ndarray | None = None
         self.last_reference: np.ndarray | None = None
         self.drive_ready = True
+        self.pending: tuple[StampedTransform, float] | None = None
         self.rejections = 0
         self.accepted = 0
 
@@ -169,6 +175,7 @@ class ControllerNode(Node):
             'max_rotation_deg': (10.0, 'largest accepted correction rotation, deg'),
             'keep_out_zones': ('[]', 'YAML list of {name, low_m: [x,y,z], high_m: [x,y,z], '
                                'buffer_m} boxes in iec_fixed'),
+            'keep_out_zones_file': ('', 'YAML file with such a list (added to keep_out_zones)'),
             'buffer_speed_scale': (0.25, 'speed fraction for a move through a buffer zone'),
             'tracking_enabled': (True, 'track when tumour positions arrive'),
             'directions': (['longitudinal', 'vertical'], 'tracked directions'),
@@ -260,7 +267,6 @@ class ControllerNode(Node):
             self.get_logger().warning(f'table-top pose ignored: {err}', throttle_duration_sec=5.0)
 
     def on_request(self, msg: TransformStamped) -> None:
-        now_s = self.now_s()
         stamp_ns = None
         try:
             request = transform_from_msg(msg, now_ns=self.now_ns(),
@@ -270,15 +276,24 @@ class ControllerNode(Node):
             raw = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
             self.reject(f'invalid request: {err}', raw)
             return
+        if self.pending is not None:
+            self.reject('couch busy: another request waits for the drive', stamp_ns)
+            return
+        if not self.drive_ready:
+            # The drive is answering the reset that enabling sent: plan when it has.
+            self.pending = (request, self.now_s())
+            return
+        self.start_correction(request)
+
+    def start_correction(self, request: StampedTransform) -> None:
+        now_s = self.now_s()
+        stamp_ns = request.stamp_ns
         if not self.supervisor.may_move:
             self.reject(f'motion not allowed: couch {self.supervisor.state.value} '
                         f'({self.supervisor.reason})', stamp_ns)
             return
         if self.supervisor.state is not MotionState.IDLE:
             self.reject(f'couch busy: {self.supervisor.state.value}', stamp_ns)
-            return
-        if not self.drive_ready:
-            self.reject('drive not ready (reset pending)', stamp_ns)
             return
         if (self.joints is None or self.pose is None or self.joints_received_s is None
                 or now_s - self.joints_received_s > self.p['state_timeout_s']):
@@ -298,6 +313,19 @@ class ControllerNode(Node):
         self.get_logger().info(f'correction accepted: predicted move {plan.predicted_s:.2f} s')
         self.status(Level.OK, f'accepted: predicted move time {plan.predicted_s:.3f} s', values)
         self.flush_transitions()
+        self.stream_correction(now_s)  # the first setpoint now, not at the next tick
+
+    def serve_pending(self, now_s: float) -> None:
+        if self.pending is None:
+            return
+        request, since_s = self.pending
+        if self.drive_ready:
+            self.pending = None
+            self.start_correction(request)
+        elif now_s - since_s > DRIVE_TIMEOUT_S:
+            self.pending = None
+            self.reject(f'the drive did not answer its reset within {DRIVE_TIMEOUT_S:g} s',
+                        request.stamp_ns)
 
     def on_tumour(self, msg: PointStamped) -> None:
         try:
@@ -318,8 +346,13 @@ class ControllerNode(Node):
 
     # ------------------------------------------------------------ services
 
+    def state_ok(self) -> bool:
+        return (self.joints_received_s is not None
+                and self.now_s() - self.joints_received_s <= self.p['state_timeout_s'])
+
     def on_enable(self, request: SetBool.Request, response: SetBool.Response) -> SetBool.Response:
-        response.success, response.message = self.supervisor.enable(self.now_s(), request.data)
+        response.success, response.message = self.supervisor.enable(
+            self.now_s(), request.data, self.state_ok())
         self.after_operator()
         return response
 
@@ -334,9 +367,7 @@ class ControllerNode(Node):
         return response
 
     def on_reset(self, _request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
-        state_ok = (self.joints_received_s is not None
-                    and self.now_s() - self.joints_received_s <= self.p['state_timeout_s'])
-        response.success, response.message = self.supervisor.reset(self.now_s(), state_ok)
+        response.success, response.message = self.supervisor.reset(self.now_s(), self.state_ok())
         self.after_operator()
         return response
 
@@ -364,6 +395,7 @@ class ControllerNode(Node):
             following = self.plan.move.position(now_s) - self.joints.position
         self.supervisor.tick(now_s, age, following)
         self.abort_if_stopped()
+        self.serve_pending(now_s)
         if self.supervisor.state is MotionState.MOVING and self.plan is not None:
             self.stream_correction(now_s)
         self.track(now_s)

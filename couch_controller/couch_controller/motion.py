@@ -289,8 +289,11 @@ class Supervisor:
         return self.state in ACTIVE
 
     # -- operator inputs
-    def enable(self, now_s: float, on: bool) -> tuple[bool, str]:
-        """The hold-to-run input (/couch/enable). Returns (success, message)."""
+    def enable(self, now_s: float, on: bool, state_ok: bool = True) -> tuple[bool, str]:
+        """The hold-to-run input (/couch/enable). Returns (success, message).
+
+        ``state_ok``: whether couch state is arriving; without it motion cannot be enabled.
+        """
         if not on:
             self.enable_held = False
             if self.state in ACTIVE:
@@ -304,6 +307,8 @@ class Supervisor:
             return False, f'fault: {self.reason}; reset first'
         if self.state is MotionState.STOPPED and self.enable_held:
             return False, 'stopped: release the enable and press it again, or reset'
+        if not state_ok and self.state not in ACTIVE:
+            return False, 'no couch state arriving: cannot enable'
         self.enabled_until_s = now_s + self.settings.enable_timeout_s
         self.enable_held = True
         if self.state in (MotionState.DISABLED, MotionState.STOPPED):

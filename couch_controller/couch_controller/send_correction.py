@@ -69,10 +69,11 @@ class CorrectionClient(Node):
         except ContractError:
             pass
 
-    def press(self, on: bool) -> None:
+    def press(self, on: bool):  # noqa: ANN201 - an rclpy Future or None
         if self.enable.service_is_ready():
-            self.enable.call_async(SetBool.Request(data=on))
             self._last_enable = time.monotonic()
+            return self.enable.call_async(SetBool.Request(data=on))
+        return None
 
     def spin_until(self, condition: object, timeout_s: float) -> bool:
         deadline = time.monotonic() + timeout_s
@@ -133,9 +134,19 @@ def main(argv: Sequence[str] | None = None) -> int:
                 print(f'couch_send_correction: no {names.SERVICE_ENABLE} service',
                       file=sys.stderr)
                 return EXIT_FAILED
+            # Press until the controller accepts (it refuses while it has no couch state).
+            deadline = time.monotonic() + 10.0
+            while True:
+                future = node.press(True)
+                node.spin_until(lambda: future is None or future.done(), 2.0)
+                if future is not None and future.done() and future.result().success:
+                    break
+                if time.monotonic() > deadline:
+                    reason = future.result().message if future and future.done() else 'no answer'
+                    print(f'couch_send_correction: motion not enabled: {reason}', file=sys.stderr)
+                    return EXIT_FAILED
+                node.spin_until(lambda: False, 0.2)
             node.holding = True
-            node.press(True)
-            node.spin_until(lambda: False, 0.3)  # let the enable land
         stamp_ns = node.get_clock().now().nanoseconds
         node.publisher.publish(transform_to_msg(StampedTransform.from_matrix(correction, stamp_ns)))
         found = node.spin_until(

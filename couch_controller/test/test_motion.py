@@ -161,3 +161,9 @@ def test_watchdogs_fault() -> None:
     assert s.state is MotionState.FAULT and 'following error of joint 2' in s.reason
     reasons = [t.reason for t in s.transitions]
     assert reasons[0] == 'enabled' and any('following error' in r for r in reasons)
+
+
+def test_no_enable_without_couch_state() -> None:
+    s = sup()
+    ok, message = s.enable(0.0, True, state_ok=False)
+    assert not ok and 'no couch state' in message and s.state is MotionState.DISABLED

@@ -81,3 +81,37 @@ def test_missing_file_and_unknown_format(tmp_path: Path) -> None:
         load_trace(tmp_path / 'none.txt', 'kim')
     with pytest.raises(TraceFormatError, match='unknown format'):
         load_trace(KIM, 'matlab')  # type: ignore[arg-type]
+
+
+def write_point_bag(path: Path, times_s, positions_m, topic: str = '/patient/tumor_position',
+                    msgtype: str = 'geometry_msgs/msg/PointStamped') -> None:
+    from rosbags.rosbag2 import StoragePlugin, Writer
+    from rosbags.typesys import Stores, get_typestore
+
+    store = get_typestore(Stores.ROS2_JAZZY)
+    Point = store.types['geometry_msgs/msg/Point']
+    PointStamped = store.types['geometry_msgs/msg/PointStamped']
+    Header = store.types['std_msgs/msg/Header']
+    Time = store.types['builtin_interfaces/msg/Time']
+    with Writer(path, version=9, storage_plugin=StoragePlugin.MCAP) as writer:
+        conn = writer.add_connection(topic, msgtype, typestore=store)
+        for t, p in zip(times_s, positions_m):
+            ns = int(round(t * 1e9)) + 1_700_000_000 * 10**9
+            msg = PointStamped(Header(Time(ns // 10**9, ns % 10**9), 'iec_fixed'), Point(*p))
+            writer.write(conn, ns, store.serialize_cdr(msg, msgtype))
+
+
+def test_trace_from_a_bag(tmp_path: Path) -> None:
+    from couch_sim.traces import load_trace_bag
+
+    t = np.arange(0.0, 2.0, 0.2)
+    pos = np.column_stack([t * 1e-3, 2 * t * 1e-3, -t * 1e-3])
+    write_point_bag(tmp_path / 'bag', t, pos)
+    trace = load_trace_bag(tmp_path / 'bag')
+    assert trace.t_s == pytest.approx(t)
+    assert trace.position_m == pytest.approx(pos)
+    write_point_bag(tmp_path / 'other', t, pos, topic='/elsewhere')
+    with pytest.raises(TraceFormatError, match='no topic /patient/tumor_position'):
+        load_trace_bag(tmp_path / 'other')
+    with pytest.raises(TraceFormatError, match='cannot open the bag'):
+        load_trace_bag(tmp_path / 'missing')
