@@ -25,6 +25,10 @@ setup(
             'couch_plant = couch_sim.plant_node:main',
             'couch_chirp = couch_sim.chirp_cli:main',
             'couch_fit_plant = couch_sim.fit_plant:main',
+            'couch_record = couch_sim.recorder_node:main',
+            'couch_replay = couch_sim.replay_node:main',
+            'couch_trace_to_bag = couch_sim.trace_to_bag:main',
+            'couch_bag_report = couch_sim.bag_report:main',
         ],
     },
 )

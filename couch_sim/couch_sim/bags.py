@@ -1,0 +1,336 @@
+"""rosbag2 bags with the ``rosbags`` library: a crash-tolerant split writer and a replay source.
+
+- :class:`SplitBagWriter` writes a rosbag2 bag (metadata version 9, Jazzy; MCAP by default,
+  SQLite3 on request) as a sequence of storage files ``<name>_<k>.mcap`` in one bag folder,
+  like rosbag2's ``max_bag_duration`` / ``max_bag_size`` splitting. rosbags' writers are not
+  crash-safe (the MCAP index and the SQLite3 commit happen at close), so each split is a
+  writer of its own in a scratch folder; when it closes, its storage file moves into the bag
+  and ``metadata.yaml`` is rewritten (atomically) to list every closed file. A SIGKILL loses
+  only the split being written: at most ``split_duration_s`` of messages.
+- :class:`BagSource` reads any rosbag2 bag for replay (raw CDR, connections, times), including
+  split bags and metadata versions 4–9, and fails with the topic and the reason for what it
+  cannot read (a type it does not know, a definition that does not parse), instead of
+  playing nothing. Old bags whose folder yields no messages because their metadata's QoS
+  does not match their storage (a rosbags quirk on metadata v4) are read file by file.
+
+Pure code (no rclpy).
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import tempfile
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+from rosbags.interfaces import Connection
+from rosbags.rosbag2 import Reader, StoragePlugin, Writer
+from rosbags.typesys import Stores, get_typestore
+from rosbags.typesys.msg import get_types_from_msg
+
+STORAGES = {'mcap': (StoragePlugin.MCAP, '.mcap'), 'sqlite3': (StoragePlugin.SQLITE3, '.db3')}
+
+
+class BagError(RuntimeError):
+    """A bag that cannot be written or read; the message names the bag, topic and reason."""
+
+
+def jazzy_typestore() -> Any:
+    return get_typestore(Stores.ROS2_JAZZY)
+
+
+@dataclass
+class _Topic:
+    name: str
+    msgtype: str
+    qos: Sequence[Any]
+    count: int = 0
+
+
+@dataclass
+class WriterStats:
+    messages: dict[str, int] = field(default_factory=dict)
+    bytes_written: int = 0
+    files: list[str] = field(default_factory=list)
+
+
+class SplitBagWriter:
+    """A rosbag2 bag written in closed splits; see the module docstring."""
+
+    def __init__(self, path: str | Path, storage: str = 'mcap', split_duration_s: float = 1.0,
+                 split_size_bytes: int = 0) -> None:
+        self.path = Path(path)
+        if storage not in STORAGES:
+            raise BagError(f'unknown storage {storage!r}; expected {", ".join(STORAGES)}')
+        if self.path.exists():
+            raise BagError(f'{self.path} exists; a bag is written into a new folder')
+        if not split_duration_s > 0.0:
+            raise BagError(f'split duration must be > 0 s, got {split_duration_s}')
+        self.storage = storage
+        self.plugin, self.suffix = STORAGES[storage]
+        self.split_ns = int(split_duration_s * 1e9)
+        self.split_size_bytes = split_size_bytes
+        self.typestore = jazzy_typestore()
+        self.path.mkdir(parents=True)
+        self._scratch = Path(tempfile.mkdtemp(prefix='.split-', dir=self.path))
+        self._topics: dict[str, _Topic] = {}
+        self._files: list[dict] = []
+        self._closed_counts: dict[str, int] = {}
+        self._topic_metadata: dict[str, dict] = {}
+        self._writer: Writer | None = None
+        self._connections: dict[str, Connection] = {}
+        self._split_start_ns: int | None = None
+        self._split_bytes = 0
+        self._split_messages = 0
+        self._index = 0
+        self.stats = WriterStats()
+        self._write_metadata()
+
+    # -- topics
+    def add_topic(self, name: str, msgtype: str, qos: Sequence[Any] = ()) -> None:
+        """Declare a topic (its type must be known to the Jazzy typestore)."""
+        if name in self._topics:
+            return
+        if msgtype not in self.typestore.fielddefs:
+            raise BagError(f'topic {name}: type {msgtype} is not a Jazzy message type known '
+                           'to rosbags')
+        self._topics[name] = _Topic(name, msgtype, tuple(qos))
+        self.stats.messages[name] = 0
+        if self._writer is not None:
+            self._add_connection(self._topics[name])
+
+    def _add_connection(self, topic: _Topic) -> None:
+        assert self._writer is not None
+        self._connections[topic.name] = self._writer.add_connection(
+            topic.name, topic.msgtype, typestore=self.typestore, offered_qos_profiles=topic.qos)
+
+    # -- writing
+    def _open_split(self, t_ns: int) -> None:
+        self._writer = Writer(self._scratch / f'split_{self._index}', version=9,
+                              storage_plugin=self.plugin)
+        self._writer.open()
+        self._connections = {}
+        for topic in self._topics.values():
+            self._add_connection(topic)
+        self._split_start_ns = t_ns
+        self._split_bytes = 0
+        self._split_messages = 0
+
+    def write(self, topic: str, t_ns: int, raw: bytes) -> None:
+        """Write one serialized (CDR) message received at ``t_ns``."""
+        if topic not in self._topics:
+            raise BagError(f'topic {topic} was not added')
+        if self._writer is not None and self._split_start_ns is not None and (
+                t_ns - self._split_start_ns >= self.split_ns
+                or (self.split_size_bytes and self._split_bytes >= self.split_size_bytes)):
+            self._close_split()
+        if self._writer is None:
+            self._open_split(t_ns)
+        assert self._writer is not None
+        self._writer.write(self._connections[topic], t_ns, raw)
+        self._topics[topic].count += 1
+        self.stats.messages[topic] += 1
+        self._split_bytes += len(raw)
+        self._split_messages += 1
+        self.stats.bytes_written += len(raw)
+
+    def _close_split(self) -> None:
+        writer, self._writer = self._writer, None
+        if writer is None:
+            return
+        writer.close()
+        folder = self._scratch / f'split_{self._index}'
+        meta = yaml.safe_load((folder / 'metadata.yaml').read_text())['rosbag2_bagfile_information']
+        name = f'{self.path.name}_{self._index}{self.suffix}'
+        src = folder / meta['relative_file_paths'][0]
+        os.replace(src, self.path / name)
+        shutil.rmtree(folder, ignore_errors=True)
+        entry = dict(meta['files'][0])
+        entry['path'] = name
+        self._files.append(entry)
+        for t in meta['topics_with_message_count']:
+            name = t['topic_metadata']['name']
+            self._closed_counts[name] = self._closed_counts.get(name, 0) + t['message_count']
+            self._topic_metadata.setdefault(name, t['topic_metadata'])
+        self._index += 1
+        self.stats.files.append(name)
+        self._write_metadata()
+
+    def _write_metadata(self) -> None:
+        files = self._files
+        start = min((f['starting_time']['nanoseconds_since_epoch'] for f in files), default=0)
+        end = max((f['starting_time']['nanoseconds_since_epoch'] + f['duration']['nanoseconds']
+                   for f in files), default=0)
+        topics = []  # the counts of the closed files only: what a reader will find
+        for t in self._topics.values():
+            meta = self._topic_metadata.get(t.name) or {
+                'name': t.name, 'type': t.msgtype, 'serialization_format': 'cdr',
+                'offered_qos_profiles': [], 'type_description_hash': ''}
+            topics.append({'topic_metadata': meta,
+                           'message_count': self._closed_counts.get(t.name, 0)})
+        info = {
+            'version': 9,
+            'storage_identifier': self.storage,
+            'duration': {'nanoseconds': max(end - start, 0)},
+            'starting_time': {'nanoseconds_since_epoch': start},
+            'message_count': sum(f['message_count'] for f in files),
+            'topics_with_message_count': topics,
+            'compression_format': '',
+            'compression_mode': '',
+            'relative_file_paths': [f['path'] for f in files],
+            'files': files,
+            'custom_data': None,
+            'ros_distro': 'jazzy',
+        }
+        tmp = self.path / '.metadata.yaml.tmp'
+        tmp.write_text(yaml.safe_dump({'rosbag2_bagfile_information': info}, sort_keys=False))
+        os.replace(tmp, self.path / 'metadata.yaml')
+
+    def flush(self) -> None:
+        """Close the current split now (its messages become readable)."""
+        self._close_split()
+
+    def maybe_split(self, now_ns: int) -> None:
+        """Close the split if it is older than the split duration (call it periodically,
+        so that a quiet topic does not keep a split open)."""
+        if self._writer is not None and self._split_start_ns is not None \
+                and now_ns - self._split_start_ns >= self.split_ns:
+            self.flush()
+
+    def close(self) -> None:
+        self.flush()
+        shutil.rmtree(self._scratch, ignore_errors=True)
+
+    def __enter__(self) -> SplitBagWriter:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+@dataclass(frozen=True)
+class BagTopic:
+    name: str
+    msgtype: str
+    count: int
+    msgdef: str
+    qos: str
+
+
+class BagSource:
+    """The messages of a rosbag2 bag, for replay; see the module docstring."""
+
+    def __init__(self, path: str | Path, topics: Sequence[str] = ()) -> None:
+        self.path = Path(path)
+        if not (self.path / 'metadata.yaml').is_file():
+            raise BagError(f'{self.path}: not a rosbag2 bag (no metadata.yaml)')
+        try:
+            info = yaml.safe_load((self.path / 'metadata.yaml').read_text())
+            info = info['rosbag2_bagfile_information']
+            self.version = int(info['version'])
+            files = [self.path / f for f in info['relative_file_paths']]
+            with Reader(self.path) as reader:
+                connections = list(reader.connections)
+                self.start_ns, self.end_ns = reader.start_time, reader.end_time
+                declared = reader.message_count
+        except Exception as err:  # noqa: BLE001 - rosbags raises several unrelated types
+            raise BagError(f'{self.path}: cannot open: {err}') from None
+        wanted = set(topics)
+        unknown = wanted - {c.topic for c in connections}
+        if unknown:
+            raise BagError(f'{self.path}: no topic {sorted(unknown)} in the bag (it has '
+                           f'{sorted({c.topic for c in connections})})')
+        self.connections = [c for c in connections if not wanted or c.topic in wanted]
+        self.typestore = jazzy_typestore()
+        self.topics: dict[str, BagTopic] = {}
+        for c in self.connections:
+            self._check_type(c)
+            self.topics[c.topic] = BagTopic(c.topic, c.msgtype, c.msgcount, c.msgdef.data,
+                                            str(c.ext.offered_qos_profiles))
+        self._files = files
+        self._declared = declared
+        self._per_file = False
+        if declared and self.connections and sum(c.msgcount for c in self.connections):
+            if next(self._iterate(False), None) is None:
+                self._per_file = True  # the v4 QoS quirk: read the storage files one by one
+                if next(self._iterate(True), None) is None:
+                    raise BagError(f'{self.path}: the metadata lists {declared} messages, but '
+                                   'none could be read')
+            # Old metadata may state a starting time after the first message: trust the data.
+            first = next(self.messages(), None)
+            if first is not None:
+                self.start_ns = min(self.start_ns, first[0])
+
+    def _check_type(self, c: Connection) -> None:
+        """The type must be known (Jazzy) or defined by a parseable definition in the bag."""
+        if '/msg/' not in c.msgtype and '/srv/' not in c.msgtype:
+            raise BagError(f'topic {c.topic}: type name {c.msgtype!r} is not of the form '
+                           'package/msg/Name (an old bag); cannot replay it')
+        if c.msgtype in self.typestore.fielddefs:
+            return
+        definition = c.msgdef.data
+        if not definition:
+            raise BagError(f'topic {c.topic}: type {c.msgtype} is unknown here and the bag '
+                           'carries no definition of it')
+        try:
+            types = get_types_from_msg(definition, c.msgtype)
+            self.typestore.register(types)
+        except Exception as err:  # noqa: BLE001 - the parser raises several types
+            first = (str(err).strip().splitlines() or [type(err).__name__])[0][:160]
+            raise BagError(f'topic {c.topic}: the definition of {c.msgtype} in the bag does '
+                           f'not parse ({first})') from None
+
+    def _iterate(self, per_file: bool) -> Iterator[tuple[int, str, str, bytes]]:
+        names = {c.topic for c in self.connections}
+        if not per_file:
+            with Reader(self.path) as reader:
+                conns = [c for c in reader.connections if c.topic in names]
+                for conn, t_ns, raw in reader.messages(connections=conns):
+                    yield t_ns, conn.topic, conn.msgtype, raw
+            return
+        # File by file, merged in time order (small bags: the old fixtures).
+        rows = []
+        for file in self._files:
+            with Reader(file) as reader:
+                conns = [c for c in reader.connections if c.topic in names]
+                rows += [(t, c.topic, c.msgtype, raw) for c, t, raw in reader.messages(connections=conns)]
+        rows.sort(key=lambda r: r[0])
+        yield from rows
+
+    def messages(self) -> Iterator[tuple[int, str, str, bytes]]:
+        """(receive time ns, topic, type, raw CDR) in time order."""
+        yield from self._iterate(self._per_file)
+
+    def header_first(self, msgtype: str) -> bool:
+        """Whether the type's first field is a std_msgs/Header (its stamp can be rewritten)."""
+        fields = self.typestore.fielddefs[msgtype][1]
+        if not fields:
+            return False
+        _, (kind, spec) = fields[0]
+        return spec == 'std_msgs/msg/Header' or (isinstance(spec, tuple) and
+                                                  spec[0] == 'std_msgs/msg/Header')
+
+
+def restamp_cdr(raw: bytes, stamp_ns: int) -> bytes:
+    """A CDR message whose first field is a std_msgs/Header, with the header's stamp replaced.
+
+    Hand-written rather than deserialize → change → serialize: the stamp is always the first
+    eight bytes after the four-byte encapsulation header (int32 sec, uint32 nanosec, in the
+    byte order the encapsulation names), and patching them keeps every other byte as it was.
+    """
+    if len(raw) < 12:
+        raise BagError(f'a {len(raw)}-byte message has no header stamp')
+    order = 'little' if raw[1] & 1 else 'big'
+    sec, nsec = divmod(int(stamp_ns), 1_000_000_000)
+    return raw[:4] + sec.to_bytes(4, order, signed=True) + nsec.to_bytes(4, order) + raw[12:]
+
+
+def read_stamp_ns(raw: bytes) -> int:
+    """The header stamp of such a message, ns."""
+    order = 'little' if raw[1] & 1 else 'big'
+    return int.from_bytes(raw[4:8], order, signed=True) * 1_000_000_000 + \
+        int.from_bytes(raw[8:12], order)

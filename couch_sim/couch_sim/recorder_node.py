@@ -1,0 +1,170 @@
+"""``couch_record``: record topics to a rosbag2 bag, crash-tolerant, without deserializing.
+
+    couch_record --ros-args -p output:=room_bag [-p storage:=mcap|sqlite3]
+                 [-p topics:="['/couch/joint_states', ...]"] [-p all_topics:=true]
+                 [-p split_duration_s:=0.9] [-p split_size_mb:=0.0]
+
+Subscribes with ``raw=True`` and writes the CDR bytes as received, stamped with the receive
+time, with each topic's type, message definition (from rosbags' Jazzy typestore) and the
+QoS its publishers offer in the metadata. Topics are looked up every
+``discovery_period_s``, so topics that appear later are recorded from then on. By default it
+records every topic of the suite's contract; ``all_topics`` records every topic of the graph
+whose type rosbags knows. The bag is written in closed splits of ``split_duration_s``
+(``couch_sim.bags.SplitBagWriter``), closed by a check every 0.1 s when no message comes:
+a SIGKILL loses at most the last second. Counts, lost
+messages (the middleware's message-lost events) and file sizes go to ``/diagnostics``
+every second.
+"""
+
+from __future__ import annotations
+
+import importlib
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+from diagnostic_msgs.msg import DiagnosticArray
+from rcl_interfaces.msg import ParameterDescriptor
+from rclpy.event_handler import SubscriptionEventCallbacks
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rosbags.interfaces import Qos, QosDurability, QosHistory, QosLiveliness, QosReliability, QosTime
+
+from couch_interfaces import contract, names, qos
+from couch_interfaces.conversions import Level, Status, status_to_msg
+from couch_interfaces.errors import ContractError
+from couch_interfaces.node_support import run_node
+from couch_sim.bags import BagError, SplitBagWriter
+
+#: Subscription queue depth: at 1 kHz this is a second of slack for the executor.
+DEPTH = 1000
+
+
+def message_class(msgtype: str) -> type:
+    """The rclpy message class of ``pkg/msg/Name``."""
+    package, kind, name = msgtype.split('/')
+    return getattr(importlib.import_module(f'{package}.{kind}'), name)
+
+
+def _qos_time(duration: object) -> QosTime:
+    ns = int(getattr(duration, 'nanoseconds', 0))
+    return QosTime(ns // 1_000_000_000, ns % 1_000_000_000)
+
+
+def offered_qos(profile: QoSProfile) -> Qos:
+    """A publisher's QoS profile as rosbags writes it into the metadata."""
+    return Qos(QosHistory(int(profile.history)), int(profile.depth),
+               QosReliability(int(profile.reliability)), QosDurability(int(profile.durability)),
+               _qos_time(profile.deadline), _qos_time(profile.lifespan),
+               QosLiveliness(int(profile.liveliness)), _qos_time(profile.liveliness_lease_duration),
+               bool(profile.avoid_ros_namespace_conventions))
+
+
+class RecorderNode(Node):
+    def __init__(self) -> None:
+        super().__init__('couch_recorder')
+        ro = lambda text: ParameterDescriptor(description=text, read_only=True)  # noqa: E731
+        output = self.declare_parameter('output', '', ro('bag folder to create')).value
+        storage = self.declare_parameter('storage', 'mcap', ro('mcap or sqlite3')).value
+        topics = list(self.declare_parameter('topics', [''], ro('topics (empty: the suite\'s)')).value)
+        self.all_topics = bool(self.declare_parameter('all_topics', False,
+                                                      ro('every topic of the graph')).value)
+        split_s = float(self.declare_parameter('split_duration_s', 0.9, ro('split, s')).value)
+        split_mb = float(self.declare_parameter('split_size_mb', 0.0, ro('split, MB (0: off)')).value)
+        period = float(self.declare_parameter('discovery_period_s', 0.5, ro('s')).value)
+        if not output:
+            output = time.strftime('couch_%Y%m%d_%H%M%S')
+        self.wanted = {t for t in topics if t} or set(contract.TOPICS)
+        try:
+            self.writer = SplitBagWriter(output, storage, split_s, int(split_mb * 1e6))
+        except BagError as err:
+            raise ContractError(str(err)) from err
+        self.output = Path(output)
+        self.lost: dict[str, int] = {}
+        self.subscriptions_by_topic: dict[str, object] = {}
+        self.write_errors = 0
+        self.diag_pub = self.create_publisher(DiagnosticArray, names.TOPIC_DIAGNOSTICS, qos.STATE)
+        self.create_timer(period, self.discover)
+        self.create_timer(0.1, lambda: self.writer.maybe_split(self.get_clock().now().nanoseconds))
+        self.create_timer(1.0, self.publish_diagnostics)
+        self.discover()
+        self.get_logger().info(f'recording to {self.output} ({storage}, splits of {split_s:g} s)')
+
+    def discover(self) -> None:
+        for topic, types in self.get_topic_names_and_types():
+            if topic in self.subscriptions_by_topic:
+                continue
+            if not self.all_topics and topic not in self.wanted:
+                continue
+            msgtype = types[0]
+            publishers = self.get_publishers_info_by_topic(topic)
+            if not publishers:
+                continue
+            offered = [p.qos_profile for p in publishers]
+            try:
+                cls = message_class(msgtype)
+                self.writer.add_topic(topic, msgtype, [offered_qos(p) for p in offered])
+            except (BagError, ImportError, AttributeError, ValueError) as err:
+                self.get_logger().warning(f'not recording {topic}: {err}', once=True)
+                continue
+            reliable = all(p.reliability == ReliabilityPolicy.RELIABLE for p in offered)
+            latched = all(p.durability == DurabilityPolicy.TRANSIENT_LOCAL for p in offered)
+            profile = QoSProfile(
+                history=HistoryPolicy.KEEP_LAST, depth=DEPTH,
+                reliability=ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT,
+                durability=DurabilityPolicy.TRANSIENT_LOCAL if latched else DurabilityPolicy.VOLATILE)
+            self.lost[topic] = 0
+            events = SubscriptionEventCallbacks(
+                message_lost=lambda info, t=topic: self._on_lost(t, info))
+            self.subscriptions_by_topic[topic] = self.create_subscription(
+                cls, topic, lambda raw, t=topic: self._on_message(t, raw), profile, raw=True,
+                event_callbacks=events)
+            self.get_logger().info(f'recording {topic} ({msgtype})')
+
+    def _on_lost(self, topic: str, info: object) -> None:
+        self.lost[topic] = int(getattr(info, 'total_count', self.lost[topic] + 1))
+
+    def _on_message(self, topic: str, raw: bytes) -> None:
+        try:
+            self.writer.write(topic, self.get_clock().now().nanoseconds, raw)
+        except Exception as err:  # noqa: BLE001 - a failed write is counted, recording goes on
+            self.write_errors += 1
+            self.get_logger().error(f'write failed on {topic}: {err}', throttle_duration_sec=5.0)
+
+    def file_bytes(self) -> int:
+        return sum(p.stat().st_size for p in self.output.iterdir() if p.is_file())
+
+    def publish_diagnostics(self) -> None:
+        stats = self.writer.stats
+        lost = sum(self.lost.values())
+        values = {'bag': str(self.output), 'files': str(len(stats.files)),
+                  'bytes_on_disk': str(self.file_bytes()), 'lost': str(lost),
+                  'write_errors': str(self.write_errors)}
+        for topic, count in stats.messages.items():
+            values[f'count{topic}'] = str(count)
+        for topic, count in self.lost.items():
+            if count:
+                values[f'lost{topic}'] = str(count)
+        level = Level.WARN if lost or self.write_errors else Level.OK
+        array = DiagnosticArray()
+        array.header.stamp = self.get_clock().now().to_msg()
+        array.status = [status_to_msg(Status(level, 'couch_recorder',
+                                             f'{sum(stats.messages.values())} messages, '
+                                             f'{lost} lost', 'bag', values))]
+        self.diag_pub.publish(array)
+
+    def destroy_node(self) -> None:
+        self.writer.close()
+        # The context may be shut down already (SIGINT): stderr, not the ROS log.
+        print(f'couch_record: bag closed: {self.output} '
+              f'({sum(self.writer.stats.messages.values())} messages)', file=sys.stderr, flush=True)
+        super().destroy_node()
+
+
+def main(args: Sequence[str] | None = None) -> int:
+    return run_node(RecorderNode, args)
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())

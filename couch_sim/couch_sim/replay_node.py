@@ -1,0 +1,190 @@
+"""``couch_replay``: play a rosbag2 bag's topics with their original timing, like ``ros2 bag play``.
+
+    couch_replay --ros-args -p bag:=BAG [-p rate:=1.0] [-p loop:=false] [-p start_offset_s:=0.0]
+                 [-p delay_s:=0.0] [-p topics:="['/patient/tumor_position']"] [-p clock:=false]
+                 [-p restamp:=false] [-p exit_when_done:=true]
+
+Reads the bag with ``couch_sim.bags.BagSource`` (split bags, metadata versions 4–9) and
+publishes each message's CDR bytes as recorded, from a dedicated thread that sleeps until
+0.5 ms before each message's time and then waits actively. ``rate`` scales time,
+``start_offset_s`` skips the bag's beginning, ``delay_s`` waits before playing, ``loop``
+starts over, ``topics`` selects, ``clock`` publishes the bag's time on ``/clock`` (every
+25 ms and with each message), and ``restamp`` shifts the header stamps of stamped messages by
+the same amount as their play time (so that a replayed trace looks live to a node that
+checks stamp ages). A bag or topic it cannot play (unknown type, unparseable definition, a
+type not installed here) stops it at start with the topic and the reason. Publish lateness
+p50/p99/max goes to ``/diagnostics`` and the log.
+"""
+
+from __future__ import annotations
+
+import importlib
+import threading
+import time
+from collections.abc import Sequence
+
+import numpy as np
+from diagnostic_msgs.msg import DiagnosticArray
+from rcl_interfaces.msg import ParameterDescriptor
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rosgraph_msgs.msg import Clock
+
+from couch_interfaces import names, qos
+from couch_interfaces.conversions import Level, Status, status_to_msg, time_from_ns
+from couch_interfaces.errors import ContractError
+from couch_interfaces.node_support import run_node
+from couch_sim.bags import BagError, BagSource, read_stamp_ns, restamp_cdr
+
+#: Sleep until this long before a message is due, then wait actively, s.
+SPIN_BEFORE_S = 0.0005
+CLOCK_PERIOD_S = 0.025
+
+
+def message_class(msgtype: str) -> type:
+    package, kind, name = msgtype.split('/')
+    return getattr(importlib.import_module(f'{package}.{kind}'), name)
+
+
+class ReplayNode(Node):
+    def __init__(self) -> None:
+        super().__init__('couch_replay')
+        ro = lambda text: ParameterDescriptor(description=text, read_only=True)  # noqa: E731
+        bag = self.declare_parameter('bag', '', ro('bag folder')).value
+        self.rate = float(self.declare_parameter('rate', 1.0, ro('time scale')).value)
+        self.loop = bool(self.declare_parameter('loop', False, ro('start over at the end')).value)
+        self.offset_s = float(self.declare_parameter('start_offset_s', 0.0, ro('skip, s')).value)
+        self.delay_s = float(self.declare_parameter('delay_s', 0.0, ro('wait first, s')).value)
+        topics = [t for t in self.declare_parameter('topics', [''], ro('topics (empty: all)')).value if t]
+        self.clock = bool(self.declare_parameter('clock', False, ro('publish /clock')).value)
+        self.restamp = bool(self.declare_parameter('restamp', False, ro('shift header stamps')).value)
+        self.exit_when_done = bool(self.declare_parameter('exit_when_done', True, ro('')).value)
+        if not bag:
+            raise ContractError('parameter bag is required')
+        if not self.rate > 0.0:
+            raise ContractError(f'rate must be > 0, got {self.rate}')
+        if self.offset_s < 0.0 or self.delay_s < 0.0:
+            raise ContractError('start_offset_s and delay_s must be >= 0')
+        try:
+            self.source = BagSource(bag, topics)
+            self.publishers_by_topic = {}
+            self.stamped = {}
+            for topic, info in self.source.topics.items():
+                try:
+                    cls = message_class(info.msgtype)
+                except (ImportError, AttributeError, ValueError):
+                    raise BagError(f'topic {topic}: type {info.msgtype} is not installed in this '
+                                   'ROS environment') from None
+                latched = 'transient_local' in info.qos.lower()
+                profile = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000,
+                                     reliability=ReliabilityPolicy.RELIABLE,
+                                     durability=DurabilityPolicy.TRANSIENT_LOCAL if latched
+                                     else DurabilityPolicy.VOLATILE)
+                self.publishers_by_topic[topic] = self.create_publisher(cls, topic, profile)
+                self.stamped[topic] = self.source.header_first(info.msgtype)
+        except BagError as err:
+            raise ContractError(str(err)) from err
+        if not self.publishers_by_topic:
+            raise ContractError(f'{bag}: no topic to play')
+        self.clock_pub = self.create_publisher(Clock, names.TOPIC_CLOCK, qos.STATE) \
+            if self.clock else None
+        self.diag_pub = self.create_publisher(DiagnosticArray, names.TOPIC_DIAGNOSTICS, qos.STATE)
+        self.lateness_s: list[float] = []
+        self.published = 0
+        self.loops = 0
+        self.done = False
+        self.running = True
+        self.create_timer(1.0, self.publish_diagnostics)
+        self.thread = threading.Thread(target=self.play, name='couch-replay', daemon=True)
+        self.thread.start()
+        self.get_logger().info(
+            f'playing {bag}: {len(self.publishers_by_topic)} topic(s), '
+            f'{sum(t.count for t in self.source.topics.values())} messages, rate {self.rate:g}')
+
+    def _wait_until(self, due: float, bag_ns_at: callable) -> None:  # type: ignore[valid-type]
+        while self.running:
+            remaining = due - time.monotonic()
+            if remaining <= 0.0:
+                return
+            if self.clock_pub is not None and remaining > CLOCK_PERIOD_S:
+                time.sleep(CLOCK_PERIOD_S)
+                self.clock_pub.publish(Clock(clock=time_from_ns(bag_ns_at(time.monotonic()))))
+                continue
+            if remaining > SPIN_BEFORE_S:
+                time.sleep(remaining - SPIN_BEFORE_S)
+
+    def play(self) -> None:
+        first_ns = self.source.start_ns + int(self.offset_s * 1e9)
+        started = time.monotonic() + self.delay_s
+        try:
+            while self.running:
+                base = started
+
+                def bag_ns_at(now: float, base: float = base) -> int:
+                    return first_ns + int((now - base) * self.rate * 1e9)
+
+                # Header stamps move by as much as the play start is after the bag's start.
+                shift_ns = time.time_ns() + int((base - time.monotonic()) * 1e9) - first_ns
+                for t_ns, topic, _msgtype, raw in self.source.messages():
+                    if not self.running:
+                        return
+                    if t_ns < first_ns:
+                        continue
+                    due = base + (t_ns - first_ns) * 1e-9 / self.rate
+                    self._wait_until(due, bag_ns_at)
+                    if self.restamp and self.stamped[topic]:
+                        raw = restamp_cdr(raw, read_stamp_ns(raw) + shift_ns)
+                    if self.clock_pub is not None:
+                        self.clock_pub.publish(Clock(clock=time_from_ns(t_ns)))
+                    self.publishers_by_topic[topic].publish(raw)
+                    self.lateness_s.append(time.monotonic() - due)
+                    self.published += 1
+                self.loops += 1
+                if not self.loop:
+                    break
+                started = time.monotonic()
+        except Exception as err:  # noqa: BLE001 - reported, and the process ends
+            self.get_logger().fatal(f'replay failed: {err}')
+        finally:
+            self.done = True
+            self.publish_diagnostics()
+            stats = self.lateness_stats()
+            self.get_logger().info(
+                f'replay done: {self.published} messages, {self.loops} pass(es), lateness p50 '
+                f'{stats["p50_ms"]:.3f} ms, p99 {stats["p99_ms"]:.3f} ms, max {stats["max_ms"]:.3f} ms')
+            if self.exit_when_done and not self.loop:
+                self.context.try_shutdown()
+
+    def lateness_stats(self) -> dict[str, float]:
+        if not self.lateness_s:
+            return {'p50_ms': 0.0, 'p99_ms': 0.0, 'max_ms': 0.0}
+        values = np.array(self.lateness_s) * 1e3
+        return {'p50_ms': float(np.percentile(values, 50)), 'p99_ms': float(np.percentile(values, 99)),
+                'max_ms': float(values.max())}
+
+    def publish_diagnostics(self) -> None:
+        stats = self.lateness_stats()
+        values = {'published': str(self.published), 'loops': str(self.loops),
+                  'done': str(self.done).lower(), **{k: f'{v:.4f}' for k, v in stats.items()}}
+        array = DiagnosticArray()
+        array.header.stamp = self.get_clock().now().to_msg()
+        array.status = [status_to_msg(Status(Level.OK, 'couch_replay',
+                                             f'{self.published} published', 'bag', values))]
+        try:
+            self.diag_pub.publish(array)
+        except Exception:  # noqa: BLE001 - the context may be shutting down
+            pass
+
+    def destroy_node(self) -> None:
+        self.running = False
+        if self.thread.is_alive() and threading.current_thread() is not self.thread:
+            self.thread.join(timeout=2.0)
+        super().destroy_node()
+
+
+def main(args: Sequence[str] | None = None) -> int:
+    return run_node(ReplayNode, args)
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())

@@ -1,0 +1,189 @@
+"""Split bag writer, bag source on rosbag2's own fixtures, trace import, report (no ROS)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from rosbags.highlevel import AnyReader
+
+from couch_sim.bag_report import main as report_main
+from couch_sim.bags import BagError, BagSource, SplitBagWriter, jazzy_typestore, read_stamp_ns, restamp_cdr
+from couch_sim.trace_to_bag import main as trace_to_bag
+
+SHARED = Path(__file__).resolve().parents[2].parent / 'shared' / 'data'
+FIXTURES = SHARED / 'rosbag2_fixtures'
+STORE = jazzy_typestore()
+STRING = 'std_msgs/msg/String'
+
+
+def string_cdr(text: str) -> bytes:
+    return bytes(STORE.serialize_cdr(STORE.types[STRING](text), STRING))
+
+
+def read_all(path: Path) -> list[tuple[str, int, object]]:
+    with AnyReader([path], default_typestore=STORE) as reader:
+        return [(c.topic, t, reader.deserialize(raw, c.msgtype)) for c, t, raw in reader.messages()]
+
+
+@pytest.mark.parametrize('storage', ['mcap', 'sqlite3'])
+def test_split_writer_round_trip(tmp_path: Path, storage: str) -> None:
+    bag = tmp_path / 'bag'
+    with SplitBagWriter(bag, storage, split_duration_s=1.0) as writer:
+        writer.add_topic('/a', STRING)
+        for k in range(25):
+            writer.write('/a', 10**18 + k * 200_000_000, string_cdr(f'm{k}'))
+            if k == 12:
+                writer.add_topic('/late', STRING)  # a topic that appears later
+                writer.write('/late', 10**18 + k * 200_000_000 + 1, string_cdr('late'))
+    suffix = '.mcap' if storage == 'mcap' else '.db3'
+    assert sorted(p.name for p in bag.iterdir()) == sorted(
+        ['metadata.yaml', *(f'bag_{i}{suffix}' for i in range(5))])
+    rows = read_all(bag)
+    assert [m.data for t, _, m in rows if t == '/a'] == [f'm{k}' for k in range(25)]
+    assert [m.data for t, _, m in rows if t == '/late'] == ['late']
+
+
+def test_unclosed_split_is_lost_but_the_rest_reads(tmp_path: Path) -> None:
+    bag = tmp_path / 'bag'
+    writer = SplitBagWriter(bag, split_duration_s=1.0)
+    writer.add_topic('/a', STRING)
+    for k in range(23):  # 4.4 s: four closed splits and an open one
+        writer.write('/a', 10**18 + k * 200_000_000, string_cdr(f'm{k}'))
+    rows = read_all(bag)  # as a SIGKILL would leave it
+    assert [m.data for _, _, m in rows] == [f'm{k}' for k in range(20)]
+    import mcap.reader
+    from mcap_ros2.decoder import DecoderFactory
+
+    count = 0
+    for f in sorted(bag.glob('*.mcap')):
+        with f.open('rb') as fh:
+            count += sum(1 for _ in mcap.reader.make_reader(
+                fh, decoder_factories=[DecoderFactory()]).iter_decoded_messages())
+    assert count == 20
+    writer.close()
+
+
+def test_writer_refusals(tmp_path: Path) -> None:
+    (tmp_path / 'exists').mkdir()
+    with pytest.raises(BagError, match='exists'):
+        SplitBagWriter(tmp_path / 'exists')
+    with pytest.raises(BagError, match='unknown storage'):
+        SplitBagWriter(tmp_path / 'b', storage='hdf5')
+    with SplitBagWriter(tmp_path / 'c') as writer:
+        with pytest.raises(BagError, match='not a Jazzy message type'):
+            writer.add_topic('/x', 'my_msgs/msg/Thing')
+        with pytest.raises(BagError, match='was not added'):
+            writer.write('/y', 1, b'')
+
+
+@pytest.mark.parametrize(('fixture', 'counts'), [
+    ('rosbag2_py__mcap_talker', {'/topic': 10, '/rosout': 10}),
+    ('rosbag2_py__sqlite3_talker', {'/topic': 10, '/rosout': 10}),
+    ('rosbag2_py__mcap_wbag', {'AAA': 804, 'HHH': 726}),
+    ('rosbag2_py__sqlite3_wbag', {'AAA': 804, 'HHH': 726}),
+    ('rosbag2_tests__mcap_cdr_test', {'/array_topic': 4, '/test_topic': 3}),
+    ('rosbag2_tests__sqlite3_cdr_test', {'/array_topic': 4, '/test_topic': 3}),
+    ('ros2bag__empty_bag', {}),
+])
+def test_source_reads_rosbag2_fixtures(fixture: str, counts: dict[str, int]) -> None:
+    source = BagSource(FIXTURES / fixture)
+    read: dict[str, int] = {}
+    times = []
+    for t_ns, topic, _, _ in source.messages():
+        read[topic] = read.get(topic, 0) + 1
+        times.append(t_ns)
+    for topic, n in counts.items():
+        assert read[topic] == n
+    assert times == sorted(times)
+
+
+@pytest.mark.parametrize(('fixture', 'match'), [
+    ('rosbag2_tests__mcap_bag_with_topics_and_service_events',
+     'topic /test_service1/_service_event: the definition .* does not parse'),
+    ('rosbag2_tests__sqlite3_bag_with_topics_and_service_events',
+     'topic /test_service1/_service_event: type .* is unknown here'),
+    ('rosbag2_transport__mcap_test_bag_for_seek', "topic topic1: type name 'test_msgs/BasicTypes'"),
+])
+def test_source_names_the_topic_it_cannot_read(fixture: str, match: str) -> None:
+    with pytest.raises(BagError, match=match):
+        BagSource(FIXTURES / fixture)
+
+
+def test_source_selects_topics_and_refuses_unknown_ones() -> None:
+    source = BagSource(FIXTURES / 'rosbag2_py__mcap_talker', ['/topic'])
+    assert {t for _, t, _, _ in source.messages()} == {'/topic'}
+    with pytest.raises(BagError, match="no topic \\['/nope'\\]"):
+        BagSource(FIXTURES / 'rosbag2_py__mcap_talker', ['/nope'])
+    with pytest.raises(BagError, match='not a rosbag2 bag'):
+        BagSource(FIXTURES)
+
+
+def test_restamp_rewrites_only_the_stamp() -> None:
+    t = STORE.types
+    msg = t['geometry_msgs/msg/PointStamped'](
+        t['std_msgs/msg/Header'](t['builtin_interfaces/msg/Time'](12, 345), 'iec_fixed'),
+        t['geometry_msgs/msg/Point'](1.0, 2.0, 3.0))
+    raw = bytes(STORE.serialize_cdr(msg, 'geometry_msgs/msg/PointStamped'))
+    assert read_stamp_ns(raw) == 12 * 10**9 + 345
+    out = STORE.deserialize_cdr(restamp_cdr(raw, 1_700_000_000_123_456_789),
+                                'geometry_msgs/msg/PointStamped')
+    assert (out.header.stamp.sec, out.header.stamp.nanosec) == (1_700_000_000, 123_456_789)
+    assert (out.header.frame_id, out.point.x, out.point.z) == ('iec_fixed', 1.0, 3.0)
+
+
+def test_trace_to_bag_and_its_refusals(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    kim = SHARED / 'traces' / 'kim' / 'LiverTraj_LargeSI70s_robot.txt'
+    assert trace_to_bag([str(kim), '--format', 'kim', str(tmp_path / 'bag'),
+                         '--start-time-ns', str(10**18)]) == 0
+    rows = read_all(tmp_path / 'bag')
+    assert len(rows) == 1012 and rows[0][0] == '/patient/tumor_position'
+    assert rows[1][2].header.stamp.sec == 10**9 and rows[1][2].header.stamp.nanosec == 200_000_000
+    assert rows[1][2].header.frame_id == 'iec_fixed'
+    assert rows[1][2].point.y == pytest.approx(-1.1229e-3)
+    bad = tmp_path / 'bad.txt'
+    bad.write_text('0 0 0 0 0 0 0\n0.2 1,5 2 3 0 0 0\n')
+    assert trace_to_bag([str(bad), '--format', 'kim', str(tmp_path / 'out')]) == 2
+    assert 'bad.txt:2: decimal comma' in capsys.readouterr().err
+    assert not (tmp_path / 'out').exists()  # nothing half-written
+    assert trace_to_bag([str(kim), '--format', 'kim', str(tmp_path / 'bag')]) == 2
+    assert 'exists' in capsys.readouterr().err
+
+
+def test_report_summarizes_tracking_and_setup(tmp_path: Path) -> None:
+    t = STORE.types
+    bag = tmp_path / 'bag'
+
+    def header(ns: int) -> object:
+        return t['std_msgs/msg/Header'](t['builtin_interfaces/msg/Time'](ns // 10**9, ns % 10**9),
+                                        'iec_fixed')
+
+    with SplitBagWriter(bag) as writer:
+        writer.add_topic('/patient/tumor_position', 'geometry_msgs/msg/PointStamped')
+        writer.add_topic('/couch/tracking_error', 'geometry_msgs/msg/Vector3Stamped')
+        writer.add_topic('/couch/correction_status', 'diagnostic_msgs/msg/DiagnosticStatus')
+        for k in range(50):
+            ns = 10**18 + k * 10**8
+            p = t['geometry_msgs/msg/PointStamped'](header(ns), t['geometry_msgs/msg/Point'](0.0, 0.004, 0.0))
+            e = t['geometry_msgs/msg/Vector3Stamped'](header(ns), t['geometry_msgs/msg/Vector3'](0.0, 0.001, 0.0))
+            writer.write('/patient/tumor_position', ns, bytes(STORE.serialize_cdr(p, 'geometry_msgs/msg/PointStamped')))
+            writer.write('/couch/tracking_error', ns, bytes(STORE.serialize_cdr(e, 'geometry_msgs/msg/Vector3Stamped')))
+        kv = t['diagnostic_msgs/msg/KeyValue']
+        status = t['diagnostic_msgs/msg/DiagnosticStatus'](
+            0, 'couch_controller/correction', 'settled', 'hexapod',
+            [kv('result', 'settled'), kv('residual_mm', '0.05'), kv('residual_deg', '0.003')])
+        writer.write('/couch/correction_status', 10**18 + 6 * 10**9,
+                     bytes(STORE.serialize_cdr(status, 'diagnostic_msgs/msg/DiagnosticStatus')))
+    assert report_main([str(bag), '--out', str(tmp_path / 'report')]) == 0
+    summary = json.loads((tmp_path / 'report' / 'summary.json').read_text())
+    assert summary['tracking']['e_rms_static_mm'] == pytest.approx(4.0)
+    assert summary['tracking']['e_rms_tracking_mm'] == pytest.approx(1.0)
+    assert summary['tracking']['reduction'] == pytest.approx(0.75)
+    assert summary['setup']['final_residual_mm'] == pytest.approx(0.05)
+    assert summary['topics']['/patient/tumor_position']['count'] == 50
+    assert summary['duration_s'] == pytest.approx(6.0)
+    assert {'tumour.png', 'tracking_error.png'} <= set(summary['plots'])
+    assert (tmp_path / 'report' / 'tumour.png').stat().st_size > 1000
+    assert report_main([str(tmp_path / 'nothing'), '--out', str(tmp_path / 'r2')]) == 2

@@ -1,0 +1,210 @@
+"""couch_record and couch_replay across processes: round trip, SIGKILL, rosbag2's own bags."""
+
+from __future__ import annotations
+
+import signal
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import pytest
+from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
+from geometry_msgs.msg import PointStamped, PoseStamped
+from rosbags.highlevel import AnyReader
+from sensor_msgs.msg import JointState
+from std_msgs.msg import String
+
+from couch_interfaces import names, qos
+from couch_interfaces.conversions import (
+    JointSample,
+    StampedTransform,
+    StampedVector,
+    joint_state_to_msg,
+    point_to_msg,
+    pose_to_msg,
+)
+from couch_interfaces.processes import NodeProcess
+from couch_kinematics.poses import pose_from_correction
+from couch_sim.bags import jazzy_typestore
+
+FIXTURES = Path(__file__).resolve().parents[1].parent / 'shared' / 'data' / 'rosbag2_fixtures'
+HEXAPOD = names.joint_names('hexapod')
+
+
+def read_back(bag: Path) -> dict[str, list]:
+    out: dict[str, list] = {}
+    with AnyReader([bag], default_typestore=jazzy_typestore()) as reader:
+        for conn, _, raw in reader.messages():
+            out.setdefault(conn.topic, []).append(reader.deserialize(raw, conn.msgtype))
+    return out
+
+
+def mcap_count(bag: Path) -> int:
+    import mcap.reader
+    from mcap_ros2.decoder import DecoderFactory
+
+    count = 0
+    for f in sorted(bag.glob('*.mcap')):
+        with f.open('rb') as fh:
+            count += sum(1 for _ in mcap.reader.make_reader(
+                fh, decoder_factories=[DecoderFactory()]).iter_decoded_messages())
+    return count
+
+
+def test_record_live_topics_and_read_every_message_back(
+        suite_process: Callable[..., NodeProcess], ros_node: object,
+        spin_until: Callable[..., bool], tmp_path: Path) -> None:
+    bag = tmp_path / 'room'
+    recorder = suite_process('couch_sim', 'couch_record', '--ros-args', '-p', f'output:={bag}',
+                             '-p', 'discovery_period_s:=0.2')
+    assert recorder.wait_for_line('recording to', timeout_s=30), recorder.output()
+    node = ros_node
+    # Publishers that appear after the recorder started.
+    joints = node.create_publisher(JointState, names.TOPIC_JOINT_STATES, qos.STATE)
+    pose = node.create_publisher(PoseStamped, names.TOPIC_TABLE_TOP_POSE, qos.STATE)
+    tumour = node.create_publisher(PointStamped, names.TOPIC_TUMOR_POSITION, qos.STATE)
+    status = node.create_publisher(DiagnosticStatus, names.TOPIC_CORRECTION_STATUS,
+                                   qos.LATCHED_STATUS)
+    assert spin_until(node, lambda: all(p.get_subscription_count() > 0
+                                        for p in (joints, pose, tumour, status)), 30), \
+        recorder.output()
+    sent_joints, sent_points = [], []
+    for k in range(200):
+        stamp = node.get_clock().now().nanoseconds
+        q = np.linspace(0.001, 0.006, 6) * (k + 1)
+        joints.publish(joint_state_to_msg(JointSample(HEXAPOD, q, q * 2, q * 3, stamp)))
+        sent_joints.append(q)
+        p = np.array([1e-4 * k, -2e-4 * k, 3e-4 * k])
+        tumour.publish(point_to_msg(StampedVector(p, stamp)))
+        sent_points.append(p)
+        if k % 20 == 0:
+            pose.publish(pose_to_msg(StampedTransform.from_matrix(
+                pose_from_correction([0.001 * k, 0, 0], [0, 0, 0.001 * k]), stamp)))
+        if k == 100:
+            status.publish(DiagnosticStatus(level=b'\x00', name='couch_controller/correction',
+                                            message='settled', hardware_id='hexapod',
+                                            values=[KeyValue(key='result', value='settled')]))
+        time.sleep(0.005)
+    spin_until(node, lambda: False, 1.0)
+    assert recorder.stop() == 0, recorder.output()
+    back = read_back(bag)
+    got_joints = back[names.TOPIC_JOINT_STATES]
+    assert len(got_joints) == 200
+    assert all(np.allclose(m.position, q) and np.allclose(m.effort, 3 * q)
+               and list(m.name) == list(HEXAPOD) for m, q in zip(got_joints, sent_joints))
+    got_points = back[names.TOPIC_TUMOR_POSITION]
+    assert np.allclose([[m.point.x, m.point.y, m.point.z] for m in got_points], sent_points)
+    assert got_points[0].header.frame_id == 'iec_fixed'
+    assert len(back[names.TOPIC_TABLE_TOP_POSE]) == 10
+    assert back[names.TOPIC_TABLE_TOP_POSE][3].pose.position.x == pytest.approx(0.06)
+    assert [m.message for m in back[names.TOPIC_CORRECTION_STATUS]] == ['settled']
+    # A second, independent reader agrees on the count.
+    assert mcap_count(bag) == sum(len(v) for v in back.values())
+    # The metadata has the types, the definitions and the publishers' QoS.
+    with AnyReader([bag], default_typestore=jazzy_typestore()) as reader:
+        conns = {c.topic: c for c in reader.connections}
+    assert conns[names.TOPIC_JOINT_STATES].msgtype == 'sensor_msgs/msg/JointState'
+    assert 'float64[] position' in conns[names.TOPIC_JOINT_STATES].msgdef.data
+    status_qos = conns[names.TOPIC_CORRECTION_STATUS].ext.offered_qos_profiles
+    assert status_qos and 'TRANSIENT_LOCAL' in str(status_qos[0].durability)
+
+
+def test_sigkill_loses_at_most_the_last_second(
+        suite_process: Callable[..., NodeProcess], ros_node: object,
+        spin_until: Callable[..., bool], tmp_path: Path) -> None:
+    bag = tmp_path / 'killed'
+    recorder = suite_process('couch_sim', 'couch_record', '--ros-args', '-p', f'output:={bag}',
+                             '-p', 'discovery_period_s:=0.2')
+    node = ros_node
+    joints = node.create_publisher(JointState, names.TOPIC_JOINT_STATES, qos.STATE)
+    assert spin_until(node, lambda: joints.get_subscription_count() > 0, 30), recorder.output()
+    sent_at: list[float] = []
+    start = time.monotonic()
+    k = 0
+    while time.monotonic() - start < 4.0:
+        q = np.full(6, 1e-5 * k)
+        joints.publish(joint_state_to_msg(JointSample(HEXAPOD, q, stamp_ns=node.get_clock().now().nanoseconds)))
+        sent_at.append(time.monotonic())
+        k += 1
+        time.sleep(0.004)
+    killed_at = time.monotonic()
+    import os
+    os.killpg(recorder.pid, signal.SIGKILL)
+    recorder.wait(timeout_s=10)
+    everything = read_back(bag)
+    back = everything[names.TOPIC_JOINT_STATES]
+    # What remains is a prefix of what was sent, and reaches to within a second of the kill.
+    assert [m.position[0] for m in back] == pytest.approx([1e-5 * i for i in range(len(back))])
+    before_last_second = sum(1 for t in sent_at if t < killed_at - 1.0)
+    assert len(back) >= before_last_second, (len(back), before_last_second, len(sent_at))
+    assert before_last_second > 500
+    assert mcap_count(bag) == sum(len(v) for v in everything.values())
+
+
+def play(suite_process: Callable[..., NodeProcess], bag: Path, *params: str) -> NodeProcess:
+    args = ['--ros-args', '-p', f'bag:={bag}']
+    for p in params:
+        args += ['-p', p]
+    return suite_process('couch_sim', 'couch_replay', *args)
+
+
+@pytest.mark.parametrize(('fixture', 'topics', 'count'), [
+    ('rosbag2_py__sqlite3_talker', ['/topic'], 10),
+    ('rosbag2_py__mcap_wbag', ['AAA', 'BBB', 'HHH'], 804 + 742 + 726),
+])
+def test_replays_rosbag2_bags(suite_process: Callable[..., NodeProcess], ros_node: object,
+                              spin_until: Callable[..., bool], fixture: str,
+                              topics: list[str], count: int) -> None:
+    node = ros_node
+    received: list[str] = []
+    from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+    deep = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000,
+                      reliability=ReliabilityPolicy.RELIABLE)
+    for t in topics:
+        node.create_subscription(String, t, lambda m: received.append(m.data), deep)
+    # Start once the subscriptions exist: the replay waits 1.5 s before playing.
+    player = play(suite_process, FIXTURES / fixture, 'delay_s:=1.5',
+                  f'topics:={str(topics)}')
+    assert spin_until(node, lambda: len(received) >= count, 30), (len(received), player.output())
+    assert player.wait(timeout_s=30) == 0, player.output()
+    assert len(received) == count
+    assert 'replay done' in player.output()
+
+
+@pytest.mark.parametrize(('fixture', 'match'), [
+    ('rosbag2_tests__mcap_cdr_test', 'topic /(array|test)_topic: type test_msgs/msg/\\w+ is not installed'),
+    ('rosbag2_tests__mcap_bag_with_topics_and_service_events', 'topic /test_service1/_service_event'),
+    ('rosbag2_transport__mcap_test_bag_for_seek', 'topic topic1'),
+])
+def test_replay_refuses_what_it_cannot_play(suite_process: Callable[..., NodeProcess],
+                                           fixture: str, match: str) -> None:
+    import re
+    player = play(suite_process, FIXTURES / fixture)
+    assert player.wait(timeout_s=30) == 2, player.output()
+    assert re.search(match, player.output()), player.output()
+
+
+def test_replay_restamps_a_trace_and_keeps_its_timing(
+        suite_process: Callable[..., NodeProcess], ros_node: object,
+        spin_until: Callable[..., bool], tmp_path: Path) -> None:
+    from couch_sim.trace_to_bag import main as trace_to_bag
+    trace = tmp_path / 'trace.csv'
+    trace.write_text('time_s,x_mm,y_mm,z_mm\n' + ''.join(
+        f'{0.05 * k:.2f},0,{5 * np.sin(0.3 * k):.4f},0\n' for k in range(60)))
+    assert trace_to_bag([str(trace), '--format', 'csv', str(tmp_path / 'bag'),
+                         '--start-time-ns', str(10**18)]) == 0
+    node = ros_node
+    arrivals: list[tuple[float, int]] = []
+    node.create_subscription(
+        PointStamped, names.TOPIC_TUMOR_POSITION,
+        lambda m: arrivals.append((time.time(), m.header.stamp.sec * 10**9 + m.header.stamp.nanosec)),
+        qos.STATE)
+    player = play(suite_process, tmp_path / 'bag', 'delay_s:=1.5', 'restamp:=true', 'rate:=2.0')
+    assert spin_until(node, lambda: len(arrivals) >= 60, 30), player.output()
+    assert player.wait(timeout_s=30) == 0
+    wall = np.array([a for a, _ in arrivals])
+    stamps = np.array([s for _, s in arrivals]) * 1e-9
+    assert np.abs(stamps - wall).max() < 2.0  # restamped to now, not 2001
+    gaps = np.diff(wall)
+    assert np.median(gaps) == pytest.approx(0.025, abs=0.003)  # 0.05 s at rate 2
