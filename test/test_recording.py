@@ -60,6 +60,12 @@ def test_record_live_topics_and_read_every_message_back(
                              '-p', 'discovery_period_s:=0.2')
     assert recorder.wait_for_line('recording to', timeout_s=30), recorder.output()
     node = ros_node
+    from diagnostic_msgs.msg import DiagnosticArray
+
+    from couch_interfaces.conversions import status_from_msg
+    reports: list = []
+    node.create_subscription(DiagnosticArray, names.TOPIC_DIAGNOSTICS, lambda m: reports.extend(
+        status_from_msg(x) for x in m.status if x.name == 'couch_recorder'), qos.STATE)
     # Publishers that appear after the recorder started.
     joints = node.create_publisher(JointState, names.TOPIC_JOINT_STATES, qos.STATE)
     pose = node.create_publisher(PoseStamped, names.TOPIC_TABLE_TOP_POSE, qos.STATE)
@@ -86,7 +92,10 @@ def test_record_live_topics_and_read_every_message_back(
                                             message='settled', hardware_id='hexapod',
                                             values=[KeyValue(key='result', value='settled')]))
         time.sleep(0.005)
-    spin_until(node, lambda: False, 1.0)
+    assert spin_until(node, lambda: any(
+        r.values.get(f'count{names.TOPIC_JOINT_STATES}') == '200' for r in reports), 10)
+    last = reports[-1].values
+    assert last['lost'] == '0' and int(last['bytes_on_disk']) > 10_000 and int(last['files']) >= 1
     assert recorder.stop() == 0, recorder.output()
     back = read_back(bag)
     got_joints = back[names.TOPIC_JOINT_STATES]
@@ -208,3 +217,30 @@ def test_replay_restamps_a_trace_and_keeps_its_timing(
     assert np.abs(stamps - wall).max() < 2.0  # restamped to now, not 2001
     gaps = np.diff(wall)
     assert np.median(gaps) == pytest.approx(0.025, abs=0.003)  # 0.05 s at rate 2
+
+
+def test_replay_loops_skips_and_publishes_the_clock(
+        suite_process: Callable[..., NodeProcess], ros_node: object,
+        spin_until: Callable[..., bool], tmp_path: Path) -> None:
+    from rosgraph_msgs.msg import Clock
+
+    from couch_sim.trace_to_bag import main as trace_to_bag
+    trace = tmp_path / 'trace.csv'
+    trace.write_text('time_s,x_m,y_m,z_m\n' + ''.join(f'{0.1 * k:.1f},{k},0,0\n' for k in range(10)))
+    assert trace_to_bag([str(trace), '--format', 'csv', str(tmp_path / 'bag'),
+                         '--start-time-ns', str(10**18)]) == 0
+    node = ros_node
+    xs: list[float] = []
+    clocks: list[int] = []
+    node.create_subscription(PointStamped, names.TOPIC_TUMOR_POSITION,
+                             lambda m: xs.append(m.point.x), qos.STATE)
+    node.create_subscription(Clock, names.TOPIC_CLOCK,
+                             lambda m: clocks.append(m.clock.sec * 10**9 + m.clock.nanosec),
+                             qos.STATE_BEST_EFFORT)
+    player = play(suite_process, tmp_path / 'bag', 'delay_s:=1.5', 'loop:=true',
+                  'start_offset_s:=0.45', 'clock:=true')
+    assert spin_until(node, lambda: len(xs) >= 12, 20), player.output()
+    # From 0.45 s on: samples 5..9, then again from the offset.
+    assert xs[:10] == [5.0, 6.0, 7.0, 8.0, 9.0, 5.0, 6.0, 7.0, 8.0, 9.0]
+    assert clocks and min(clocks) >= 10**18 + 450_000_000 and max(clocks) <= 10**18 + 900_000_000
+    assert player.stop() == 0

@@ -121,7 +121,7 @@ class ReplayNode(Node):
                 base = started
 
                 def bag_ns_at(now: float, base: float = base) -> int:
-                    return first_ns + int((now - base) * self.rate * 1e9)
+                    return first_ns + max(int((now - base) * self.rate * 1e9), 0)
 
                 # Header stamps move by as much as the play start is after the bag's start.
                 shift_ns = time.time_ns() + int((base - time.monotonic()) * 1e9) - first_ns

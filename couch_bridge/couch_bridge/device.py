@@ -1,0 +1,198 @@
+"""The device side of the protocol: what a couch controller does with the frames it gets.
+
+:class:`CouchDevice` is the protocol engine of ``couch_mock_device``, without I/O: bytes from
+the host go in (``receive``), its answers and status frames come out (``outgoing``), and it
+drives a ``couch_sim`` plant. It executes each command at most once (the last 64 sequence
+numbers are remembered; a repeat is acknowledged again, not executed), acts on ESTOP as soon
+as its frame checks, answers everything before HELLO with NACK 3, stops the couch when the
+host falls silent for ``host_timeout_s``, and sends STATUS at the configured rate and a
+HEARTBEAT every 100 ms.
+"""
+
+from __future__ import annotations
+
+import struct
+from collections import deque
+
+from scipy.spatial.transform import Rotation
+
+from couch_bridge.framing import Decoder, Frame, encode
+from couch_bridge.messages import (
+    COMMANDS,
+    FAULT_HEARTBEAT,
+    PROTOCOL_VERSION,
+    DeviceState,
+    HelloAck,
+    Nack,
+    PayloadError,
+    Status,
+    T,
+    ack,
+    joints_from,
+    nack,
+)
+from couch_sim.errors import CommandError
+from couch_sim.plant import Plant, PlantMode
+
+HEARTBEAT_PERIOD_S = 0.1
+REMEMBERED = 64
+
+
+class CouchDevice:
+    def __init__(self, plant: Plant, device_id: str = 'couch-mock-1', status_rate_hz: int = 100,
+                 host_timeout_s: float = 0.5) -> None:
+        self.plant = plant
+        self.device_id = device_id
+        self.status_rate_hz = status_rate_hz
+        self.host_timeout_s = host_timeout_s
+        self.decoder = Decoder()
+        self._out: deque[bytes] = deque()
+        self.greeted = False
+        self.state = DeviceState.DISABLED
+        self.faults = 0
+        self.executed: deque[int] = deque(maxlen=REMEMBERED)
+        self.executed_counts: dict[int, int] = {}  # per sequence number, for tests
+        self.last_host_s: float | None = None
+        self._next_status_s = 0.0
+        self._next_heartbeat_s = 0.0
+        self._own_seq = 0
+
+    # -- output
+    def _send(self, ftype: T, payload: bytes = b'', seq: int | None = None) -> None:
+        if seq is None:
+            self._own_seq = (self._own_seq + 1) & 0xFFFF
+            seq = self._own_seq
+        self._out.append(encode(Frame(int(ftype), seq, payload)))
+
+    def outgoing(self) -> bytes:
+        data = b''.join(self._out)
+        self._out.clear()
+        return data
+
+    # -- input
+    def receive(self, data: bytes, now_s: float) -> None:
+        frames = self.decoder.feed(data)
+        # E-stop first: anything queued behind it in this read waits.
+        frames.sort(key=lambda f: f.type != T.ESTOP)
+        for frame in frames:
+            self.last_host_s = now_s
+            self._handle(frame, now_s)
+
+    def _handle(self, frame: Frame, now_s: float) -> None:
+        try:
+            ftype = T(frame.type)
+        except ValueError:
+            self._send(T.NACK, nack(frame.seq, Nack.UNKNOWN_TYPE, f'type 0x{frame.type:02x}'), frame.seq)
+            return
+        if ftype not in COMMANDS:
+            self._send(T.NACK, nack(frame.seq, Nack.UNKNOWN_TYPE, f'{ftype.name} is not a command'),
+                       frame.seq)
+            return
+        if ftype is T.HELLO:
+            version = frame.payload[0] if frame.payload else 0
+            if version != PROTOCOL_VERSION:
+                self._send(T.NACK, nack(frame.seq, Nack.UNSUPPORTED_VERSION,
+                                        f'version {version}; this device speaks {PROTOCOL_VERSION}'),
+                           frame.seq)
+                return
+            self.greeted = True
+            identity = f'{self.plant.params.model};{self.device_id};couch_sim mock 1'
+            self._send(T.HELLO_ACK, HelloAck(PROTOCOL_VERSION, 6, self.status_rate_hz,
+                                             identity).pack(), frame.seq)
+            return
+        if not self.greeted:
+            self._send(T.NACK, nack(frame.seq, Nack.NOT_ALLOWED, 'no HELLO yet'), frame.seq)
+            return
+        if ftype is T.HEARTBEAT:
+            return  # its arrival is what counts (no answer: it is not a command to execute)
+        if frame.seq in self.executed:
+            self._send(T.ACK, ack(frame.seq), frame.seq)  # a retry: answered, not executed
+            return
+        try:
+            self._execute(ftype, frame.payload)
+        except _Refused as refusal:
+            self._send(T.NACK, nack(frame.seq, refusal.reason, str(refusal)), frame.seq)
+            return
+        self.executed.append(frame.seq)
+        self.executed_counts[frame.seq] = self.executed_counts.get(frame.seq, 0) + 1
+        self._send(T.ACK, ack(frame.seq), frame.seq)
+
+    def _execute(self, ftype: T, payload: bytes) -> None:
+        plant = self.plant
+        if ftype is T.ESTOP:
+            plant.estop()
+            self.state = DeviceState.ESTOPPED
+        elif ftype is T.STOP:
+            plant.stop()
+            if self.state is not DeviceState.ESTOPPED:
+                self.state = DeviceState.STOPPED
+        elif ftype is T.RESET:
+            plant.reset_mode()
+            self.faults = 0
+            self.state = DeviceState.DISABLED
+        elif ftype is T.ENABLE:
+            if len(payload) != 1:
+                raise _Refused(Nack.BAD_PAYLOAD, 'ENABLE takes one byte')
+            if payload[0]:
+                if self.state in (DeviceState.ESTOPPED, DeviceState.FAULT, DeviceState.STOPPED):
+                    raise _Refused(Nack.NOT_ALLOWED, f'{self.state.name.lower()}: reset first')
+                self.state = DeviceState.ENABLED
+            else:
+                plant.stop()
+                plant.reset_mode()
+                self.state = DeviceState.DISABLED
+        elif ftype is T.SETPOINT:
+            if self.state is not DeviceState.ENABLED:
+                raise _Refused(Nack.NOT_ALLOWED, f'device {self.state.name.lower()}, not enabled')
+            try:
+                q = joints_from(payload)
+            except PayloadError as err:
+                raise _Refused(Nack.BAD_PAYLOAD, str(err)) from None
+            if q.size != 6:
+                raise _Refused(Nack.BAD_PAYLOAD, f'{q.size} joints; this couch has 6')
+            try:
+                plant.set_joint_reference(q)
+            except CommandError as err:
+                raise _Refused(Nack.OUT_OF_LIMITS, str(err)) from None
+        elif ftype is T.STATUS_RATE:
+            if len(payload) != 2:
+                raise _Refused(Nack.BAD_PAYLOAD, 'STATUS_RATE takes a uint16')
+            (rate,) = struct.unpack('<H', payload)
+            if not 1 <= rate <= 1000:
+                raise _Refused(Nack.BAD_PAYLOAD, f'status rate {rate} outside 1..1000 Hz')
+            self.status_rate_hz = rate
+
+    # -- time
+    def tick(self, now_s: float) -> None:
+        """Watchdog, status and heartbeat; call after stepping the plant."""
+        if (self.greeted and self.last_host_s is not None
+                and now_s - self.last_host_s > self.host_timeout_s
+                and not self.faults & FAULT_HEARTBEAT):
+            self.faults |= FAULT_HEARTBEAT
+            if self.plant.mode is PlantMode.RUNNING:
+                self.plant.stop()
+            if self.state is not DeviceState.ESTOPPED:
+                self.state = DeviceState.FAULT
+        if not self.greeted:
+            return
+        if now_s >= self._next_status_s:
+            self._next_status_s = max(self._next_status_s + 1.0 / self.status_rate_hz, now_s - 0.05)
+            self._send(T.STATUS, self.status(now_s).pack())
+        if now_s >= self._next_heartbeat_s:
+            self._next_heartbeat_s = now_s + HEARTBEAT_PERIOD_S
+            self._send(T.DEVICE_HEARTBEAT)
+
+    def status(self, now_s: float) -> Status:
+        plant = self.plant
+        pose = plant.table_top_poses()[0] if plant.is_hexapod else \
+            plant.kinematics.forward(plant.joints[0])
+        return Status(int(now_s * 1e6), self.state, self.faults, plant.joints[0].copy(),
+                      plant.joint_velocities[0].copy(), pose[:3, 3].copy(),
+                      Rotation.from_matrix(pose[:3, :3]).as_rotvec())
+
+
+class _Refused(Exception):
+    def __init__(self, reason: Nack, text: str) -> None:
+        super().__init__(text)
+        self.reason = reason
+

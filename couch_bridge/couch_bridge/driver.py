@@ -1,0 +1,288 @@
+"""The host side of the protocol, on pyserial: :class:`CouchDriver`.
+
+The port is a setting: a device path (``/dev/ttyUSB0``), a pty path, or any pyserial URL
+(``serial.serial_for_url``), so the same code runs against real hardware and the mock
+device. One thread does all I/O. Commands are framed with a new sequence number, retried
+with the same number until acknowledged (the device executes each number at most once),
+and completed with ACK, NACK or a timeout. ESTOP jumps the queue and goes three times. A
+heartbeat goes every 100 ms. The link state is ``connecting`` (port opening, handshake),
+``connected``, ``degraded`` (retries or corrupted frames within the last second, or the
+status stream late) or ``lost`` (nothing valid for ``link_timeout_s``, or the port gone);
+after a loss the driver reopens the port and shakes hands again, by itself.
+"""
+
+from __future__ import annotations
+
+import enum
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import serial
+
+from couch_bridge.framing import Decoder, Frame, encode
+from couch_bridge.messages import (
+    PROTOCOL_VERSION,
+    HelloAck,
+    PayloadError,
+    Status,
+    T,
+    unpack_nack,
+)
+
+
+class LinkState(enum.Enum):
+    CONNECTING = 'connecting'
+    CONNECTED = 'connected'
+    DEGRADED = 'degraded'
+    LOST = 'lost'
+
+
+@dataclass
+class Command:
+    """A command in flight; ``wait()`` for its outcome."""
+
+    frame: Frame
+    tries: int = 0
+    sent_at: float = 0.0
+    created: float = field(default_factory=time.monotonic)
+    outcome: str | None = None  # 'ack', 'nack: ...', 'timeout', 'lost'
+    done: threading.Event = field(default_factory=threading.Event)
+    answered_at: float | None = None
+
+    def wait(self, timeout_s: float | None = None) -> str | None:
+        self.done.wait(timeout_s)
+        return self.outcome
+
+    @property
+    def ok(self) -> bool:
+        return self.outcome == 'ack'
+
+
+@dataclass
+class DriverStats:
+    sent: int = 0
+    retries: int = 0
+    acks: int = 0
+    nacks: int = 0
+    timeouts: int = 0
+    statuses: int = 0
+    reconnects: int = 0
+    bad_frames: int = 0
+
+
+class CouchDriver:
+    def __init__(self, port: str, baud: int = 115200, ack_timeout_s: float = 0.15,
+                 retries: int = 8, heartbeat_s: float = 0.1, link_timeout_s: float = 0.5,
+                 status_rate_hz: int | None = None,
+                 on_status: Callable[[Status], None] | None = None,
+                 on_state: Callable[[LinkState, str], None] | None = None) -> None:
+        self.port, self.baud = port, baud
+        self.ack_timeout_s, self.retries = ack_timeout_s, retries
+        self.heartbeat_s, self.link_timeout_s = heartbeat_s, link_timeout_s
+        self.status_rate_hz = status_rate_hz
+        self.on_status, self.on_state = on_status, on_state
+        self.state = LinkState.CONNECTING
+        self.reason = 'starting'
+        self.identity: HelloAck | None = None
+        self.latest: Status | None = None
+        self.stats = DriverStats()
+        self._seq = int(time.monotonic_ns() & 0xFFFF)
+        self._lock = threading.Lock()
+        self._queue: deque[Command] = deque()
+        self._inflight: dict[int, Command] = {}
+        self._serial: serial.SerialBase | None = None
+        self._decoder = Decoder()
+        self._running = False
+        self._thread: threading.Thread | None = None
+        self._last_rx = 0.0
+        self._last_hb = 0.0
+        self._trouble: deque[float] = deque()  # times of retries and bad frames
+        self._hello: Command | None = None
+
+    # -- public
+    def start(self) -> None:
+        self._running = True
+        self._thread = threading.Thread(target=self._loop, name='couch-driver', daemon=True)
+        self._thread.start()
+
+    def close(self) -> None:
+        self._running = False
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+        self._close_port('closed')
+
+    def command(self, ftype: T, payload: bytes = b'') -> Command:
+        """Queue a command (ESTOP goes first); returns at once."""
+        with self._lock:
+            self._seq = (self._seq + 1) & 0xFFFF
+            cmd = Command(Frame(int(ftype), self._seq, payload))
+            if ftype is T.ESTOP:
+                self._queue.appendleft(cmd)
+            else:
+                self._queue.append(cmd)
+        return cmd
+
+    def wait_connected(self, timeout_s: float) -> bool:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if self.state in (LinkState.CONNECTED, LinkState.DEGRADED):
+                return True
+            time.sleep(0.01)
+        return False
+
+    # -- internals
+    def _set_state(self, state: LinkState, reason: str) -> None:
+        if state is not self.state or reason != self.reason:
+            self.state, self.reason = state, reason
+            if self.on_state is not None:
+                self.on_state(state, reason)
+
+    def _open_port(self) -> bool:
+        try:
+            self._serial = serial.serial_for_url(self.port, baudrate=self.baud, timeout=0,
+                                                 write_timeout=1.0)
+        except (serial.SerialException, OSError, ValueError) as err:
+            self._set_state(LinkState.LOST, f'cannot open {self.port}: {err}')
+            return False
+        self._decoder = Decoder()
+        self._last_rx = time.monotonic()
+        self._set_state(LinkState.CONNECTING, f'{self.port} open, handshake')
+        self.identity = None
+        self._hello = self.command(T.HELLO, bytes([PROTOCOL_VERSION]) + b'couch_bridge')
+        return True
+
+    def _close_port(self, reason: str) -> None:
+        if self._serial is not None:
+            try:
+                self._serial.close()
+            except (serial.SerialException, OSError):
+                pass
+            self._serial = None
+        with self._lock:
+            for cmd in list(self._inflight.values()):
+                cmd.outcome = 'lost'
+                cmd.done.set()
+            self._inflight.clear()
+        if self._running:
+            self._set_state(LinkState.LOST, reason)
+
+    def _write(self, data: bytes) -> None:
+        assert self._serial is not None
+        self._serial.write(data)
+
+    def _loop(self) -> None:
+        while self._running:
+            if self._serial is None:
+                if not self._open_port():
+                    time.sleep(0.2)
+                    continue
+                self.stats.reconnects += 1 if self.stats.statuses else 0
+            try:
+                self._service()
+            except (serial.SerialException, OSError) as err:
+                self._close_port(f'port error: {err}')
+                time.sleep(0.1)
+
+    def _service(self) -> None:
+        ser = self._serial
+        assert ser is not None
+        now = time.monotonic()
+        # Send: queued commands (ESTOP first, three times), retries, heartbeat.
+        with self._lock:
+            queued = list(self._queue)
+            self._queue.clear()
+        for cmd in queued:
+            if cmd.frame.type != T.HELLO and self.identity is None:
+                with self._lock:  # no commands before the handshake: keep it for later
+                    self._queue.append(cmd)
+                continue
+            data = encode(cmd.frame)
+            self._write(data * 3 if cmd.frame.type == T.ESTOP else data)
+            cmd.tries, cmd.sent_at = 1, now
+            self.stats.sent += 1
+            self._inflight[cmd.frame.seq] = cmd
+        for seq, cmd in list(self._inflight.items()):
+            if now - cmd.sent_at >= self.ack_timeout_s:
+                if cmd.tries > self.retries:
+                    cmd.outcome = 'timeout'
+                    self.stats.timeouts += 1
+                    cmd.done.set()
+                    del self._inflight[seq]
+                    continue
+                self._write(encode(cmd.frame))
+                cmd.tries += 1
+                cmd.sent_at = now
+                self.stats.retries += 1
+                self._trouble.append(now)
+        if self.identity is not None and now - self._last_hb >= self.heartbeat_s:
+            self._write(encode(Frame(int(T.HEARTBEAT), 0)))
+            self._last_hb = now
+        # Receive.
+        waiting = ser.in_waiting
+        data = ser.read(waiting or 1)
+        if data:
+            bad_before = self._decoder.stats.bad_crc + self._decoder.stats.bad_header
+            for frame in self._decoder.feed(data):
+                self._last_rx = now
+                self._on_frame(frame, now)
+            bad = self._decoder.stats.bad_crc + self._decoder.stats.bad_header - bad_before
+            if bad:
+                self.stats.bad_frames += bad
+                self._trouble.extend([now] * bad)
+        else:
+            time.sleep(0.0005)
+        # Link state.
+        while self._trouble and now - self._trouble[0] > 1.0:
+            self._trouble.popleft()
+        silence = now - self._last_rx
+        if silence > self.link_timeout_s:
+            self._close_port(f'nothing valid from the device for {silence:.2f} s')
+            return
+        if self.identity is not None:
+            late = self.latest is None or silence > 3.0 / max(self.identity.status_rate_hz, 1)
+            if self._trouble or late:
+                what = 'retries or corrupted frames in the last second' if self._trouble \
+                    else 'status stream late'
+                self._set_state(LinkState.DEGRADED, what)
+            else:
+                self._set_state(LinkState.CONNECTED, f'{self.identity.identity} on {self.port}')
+
+    def _on_frame(self, frame: Frame, now: float) -> None:
+        try:
+            ftype = T(frame.type)
+        except ValueError:
+            return
+        if ftype is T.STATUS:
+            try:
+                self.latest = Status.unpack(frame.payload)
+            except PayloadError:
+                self.stats.bad_frames += 1
+                return
+            self.stats.statuses += 1
+            if self.on_status is not None:
+                self.on_status(self.latest)
+            return
+        if ftype in (T.ACK, T.NACK, T.HELLO_ACK):
+            cmd = self._inflight.pop(frame.seq, None)
+            if cmd is None:
+                return  # an answer to a retry already answered
+            if ftype is T.NACK:
+                try:
+                    _, reason, text = unpack_nack(frame.payload)
+                    cmd.outcome = f'nack: {reason.name.lower()}: {text}'
+                except (PayloadError, ValueError):
+                    cmd.outcome = 'nack'
+                self.stats.nacks += 1
+            else:
+                cmd.outcome = 'ack'
+                self.stats.acks += 1
+                if ftype is T.HELLO_ACK:
+                    try:
+                        self.identity = HelloAck.unpack(frame.payload)
+                    except PayloadError:
+                        cmd.outcome = 'nack: bad HELLO_ACK'
+            cmd.answered_at = now
+            cmd.done.set()

@@ -1,0 +1,220 @@
+"""``couch_mock_device``: a simulated couch controller behind a real pseudo-terminal.
+
+    couch_mock_device [--port-link PATH] [--model hexapod] [--baud 115200] [--status-rate-hz 100]
+                      [--ber 0] [--drop-rate 0] [--latency-s 0] [--silence-at-s T --silence-s D]
+                      [--disconnect-at-s T --disconnect-s D] [--seed 1]
+
+What it emulates: a couch controller on a serial line that speaks couch_bridge's protocol
+(``PROTOCOL.md``) — handshake, commands acknowledged exactly once, e-stop first, a status
+stream and heartbeats, a host-silence watchdog — and runs the ``couch_sim`` plant of the
+model (internal trajectory generator, PID, mechanics) in real time at 1 kHz, so that the
+feedback is physical. It opens a pseudo-terminal pair (``os.openpty``): the driver talks to
+the slave side through the kernel's tty layer, exactly as to a USB-serial adapter, and
+``--port-link`` makes a stable path to it. The line's speed is emulated: it writes at most
+``baud / 10`` bytes per second (a pty itself has no baud rate). Faults: bit errors at a given
+rate (``--ber``) and dropped bytes (``--drop-rate``) on both directions, added latency on
+what it sends, a silence (it stops sending and reading) and a disconnect (the pty closes and
+a new one appears at the same link path after ``--disconnect-s``).
+
+What it does not emulate: electrical effects, flow control (RTS/CTS, XON/XOFF), the
+host→device line rate (bytes from the host arrive as fast as the pty delivers them),
+drive faults or the timing jitter of a real controller's firmware.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import random
+import select
+import signal
+import sys
+import time
+import tty
+from collections import deque
+from collections.abc import Sequence
+from pathlib import Path
+
+from couch_bridge.device import CouchDevice
+from couch_sim.plant import Plant, PlantParameters
+
+
+class Faults:
+    """Byte-level fault injection, seeded."""
+
+    def __init__(self, ber: float, drop_rate: float, seed: int) -> None:
+        self.ber, self.drop_rate = ber, drop_rate
+        self.rng = random.Random(seed)
+        self.flipped = 0
+        self.dropped = 0
+
+    def apply(self, data: bytes) -> bytes:
+        if not data or (self.ber <= 0.0 and self.drop_rate <= 0.0):
+            return data
+        out = bytearray()
+        for byte in data:
+            if self.drop_rate and self.rng.random() < self.drop_rate:
+                self.dropped += 1
+                continue
+            if self.ber:
+                # Bits in error in this byte: P(at least one) = 1 - (1 - ber)^8.
+                if self.rng.random() < 8.0 * self.ber:
+                    byte ^= 1 << self.rng.randrange(8)
+                    self.flipped += 1
+            out.append(byte)
+        return bytes(out)
+
+
+class PtyLine:
+    """The device end of a pseudo-terminal pair, with a stable link path to the slave."""
+
+    def __init__(self, link: Path | None) -> None:
+        self.link = link
+        self.master = -1
+        self.open()
+
+    def open(self) -> None:
+        master, slave = os.openpty()
+        tty.setraw(slave)
+        self.slave_name = os.ttyname(slave)
+        os.close(slave)  # the host opens it by name; the master keeps the pair alive
+        os.set_blocking(master, False)
+        self.master = master
+        if self.link is not None:
+            tmp = self.link.with_name(self.link.name + '.new')
+            tmp.unlink(missing_ok=True)
+            tmp.symlink_to(self.slave_name)
+            os.replace(tmp, self.link)
+
+    def close(self) -> None:
+        if self.master >= 0:
+            os.close(self.master)
+            self.master = -1
+        if self.link is not None:
+            self.link.unlink(missing_ok=True)
+
+    @property
+    def path(self) -> str:
+        return str(self.link) if self.link is not None else self.slave_name
+
+
+def run(args: argparse.Namespace) -> int:
+    params = PlantParameters.load(args.params, args.model) if args.params else \
+        PlantParameters.load(None, args.model)
+    plant = Plant(params)
+    device = CouchDevice(plant, status_rate_hz=args.status_rate_hz,
+                         host_timeout_s=args.host_timeout_s)
+    line = PtyLine(Path(args.port_link) if args.port_link else None)
+    to_host = Faults(args.ber, args.drop_rate, args.seed)
+    from_host = Faults(args.ber, args.drop_rate, args.seed + 1)
+    print(f'couch_mock_device: {args.model} couch on {line.path} ({line.slave_name}), '
+          f'{args.baud} baud', flush=True)
+    stop = []
+    signal.signal(signal.SIGTERM, lambda *_: stop.append(1))
+    signal.signal(signal.SIGINT, lambda *_: stop.append(1))
+    start = time.monotonic()
+    step_s = params.step_s
+    bytes_per_s = args.baud / 10.0
+    budget = 0.0
+    last = start
+    pending: deque[tuple[float, bytes]] = deque()  # (due time, bytes) for latency
+    outbox = bytearray()
+    disconnected_until = None
+    reported = 0.0
+    while not stop:
+        now = time.monotonic()
+        t = now - start
+        # Faults of the line as a whole.
+        silent = args.silence_s > 0 and args.silence_at_s <= t < args.silence_at_s + args.silence_s
+        if (disconnected_until is None and args.disconnect_s > 0
+                and args.disconnect_at_s <= t < args.disconnect_at_s + args.disconnect_s):
+            line.close()
+            disconnected_until = args.disconnect_at_s + args.disconnect_s
+            print('couch_mock_device: disconnected', flush=True)
+        if disconnected_until is not None and t >= disconnected_until:
+            line.open()
+            disconnected_until = -1.0  # once
+            outbox.clear()
+            pending.clear()
+            print(f'couch_mock_device: back on {line.path}', flush=True)
+        # The plant, in real time.
+        while plant.time_s + step_s <= t:
+            plant.step()
+        connected = line.master >= 0
+        if connected and not silent:
+            ready, _, _ = select.select([line.master], [], [], 0.0005)
+            if ready:
+                try:
+                    data = os.read(line.master, 4096)
+                except OSError:
+                    data = b''  # nobody on the other end yet
+                if data:
+                    device.receive(from_host.apply(data), t)
+        else:
+            time.sleep(0.0005)
+        device.tick(t)
+        produced = device.outgoing()
+        if silent or not connected:
+            produced = b''
+        if produced:
+            pending.append((now + args.latency_s, to_host.apply(produced)))
+        while pending and pending[0][0] <= now:
+            outbox += pending.popleft()[1]
+        # The line's rate: at most baud/10 bytes per second.
+        budget = min(budget + (now - last) * bytes_per_s, 2048.0)
+        last = now
+        if outbox and connected and budget >= 1.0:
+            n = min(len(outbox), int(budget))
+            try:
+                written = os.write(line.master, bytes(outbox[:n]))
+            except (BlockingIOError, OSError):
+                written = 0
+            del outbox[:written]
+            budget -= written
+        if len(outbox) > 65536:
+            del outbox[:-65536]  # a host that does not read: the oldest bytes are lost
+        if t - reported >= 10.0:
+            reported = t
+            stats = device.decoder.stats
+            print(f'couch_mock_device: t={t:.0f} s, frames {stats.frames}, bad crc {stats.bad_crc}, '
+                  f'flipped {to_host.flipped + from_host.flipped}, dropped '
+                  f'{to_host.dropped + from_host.dropped}, executed {len(device.executed_counts)}, '
+                  f'state {device.state.name.lower()}', flush=True)
+    line.close()
+    twice = sum(1 for c in device.executed_counts.values() if c > 1)
+    print(f'couch_mock_device: stopped; {len(device.executed_counts)} commands executed, '
+          f'{twice} more than once, {device.decoder.stats.bad_crc} corrupted frames dropped',
+          flush=True)
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog='couch_mock_device', description=__doc__.split('\n')[0])
+    p.add_argument('--port-link', help='symlink to create to the pty slave (default: print it)')
+    p.add_argument('--model', default='hexapod', choices=('tilt_roll', 'hexapod', 'pps'))
+    p.add_argument('--params', help='plant parameter file (default: the packaged one)')
+    p.add_argument('--baud', type=int, default=115200)
+    p.add_argument('--status-rate-hz', type=int, default=100)
+    p.add_argument('--host-timeout-s', type=float, default=0.5)
+    p.add_argument('--ber', type=float, default=0.0, help='bit error rate, both directions')
+    p.add_argument('--drop-rate', type=float, default=0.0, help='fraction of bytes dropped')
+    p.add_argument('--latency-s', type=float, default=0.0, help='added to what the device sends')
+    p.add_argument('--silence-at-s', type=float, default=0.0)
+    p.add_argument('--silence-s', type=float, default=0.0)
+    p.add_argument('--disconnect-at-s', type=float, default=0.0)
+    p.add_argument('--disconnect-s', type=float, default=0.0)
+    p.add_argument('--seed', type=int, default=1)
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    for name in ('ber', 'drop_rate', 'latency_s', 'silence_s', 'disconnect_s'):
+        if getattr(args, name) < 0:
+            print(f'couch_mock_device: --{name.replace("_", "-")} must be >= 0', file=sys.stderr)
+            return 2
+    return run(args)
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())
