@@ -205,9 +205,11 @@ def test_enable_timeout_stop_estop_and_reset(room: Callable[..., Probe]) -> None
     stamp = probe.request(big)
     assert 'motion not allowed' in probe.result(stamp, ('rejected',)).message
     # Enabled, then released by not refreshing it: soft stop, aborted, the couch holds.
-    assert probe.press(True).success
+    probe.holding = True
+    assert probe.spin(lambda: probe.motion_state() == 'idle', 10)
     stamp = probe.request(big)
     probe.result(stamp, ('accepted',))
+    probe.holding = False
     aborted = probe.result(stamp, ('aborted',), 5)
     assert 'enable not refreshed' in aborted.message
     probe.spin(lambda: False, 1.5)  # decelerating at the limit

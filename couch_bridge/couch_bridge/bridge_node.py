@@ -4,14 +4,14 @@
                  [-p status_rate_hz:=100]
 
 Speaks exactly what the plant node speaks, so that the controller cannot tell them apart:
-takes ``/couch/setpoint`` and ``/couch/reference_pose`` (the latter through the model's
-inverse kinematics) and sends SETPOINT commands; publishes ``/couch/joint_states`` and
+takes ``/couch/setpoint`` and ``/couch/reference_pose`` and sends SETPOINT and POSE commands
+(the device converts poses itself, as the couch's internal controller does); publishes ``/couch/joint_states`` and
 ``/couch/table_top_pose`` from the device's status stream; serves ``/couch/drive/stop``,
 ``/couch/drive/estop`` and ``/couch/drive/reset`` (reset also re-enables the drives). Input is
 validated by couch_interfaces first; a refusal (here or a NACK from the device) is logged
 and reported on ``/diagnostics``, and the couch holds. The link state (connecting,
 connected, degraded, lost) goes to ``/diagnostics`` at every change and every second; on a
-degraded or lost link it sends STOP when it still can, reports a fault, keeps running and
+lost link it sends STOP when it still can, reports a fault, keeps running and
 shakes hands again when the device returns.
 """
 
@@ -29,7 +29,7 @@ from sensor_msgs.msg import JointState
 from std_srvs.srv import Trigger
 
 from couch_bridge.driver import CouchDriver, LinkState
-from couch_bridge.messages import DeviceState, Status, T, joints_payload
+from couch_bridge.messages import DeviceState, Status, T, joints_payload, pose_payload
 from couch_interfaces import names, qos
 from couch_interfaces.conversions import (
     JointSample,
@@ -44,8 +44,6 @@ from couch_interfaces.conversions import (
 )
 from couch_interfaces.errors import ContractError
 from couch_interfaces.node_support import run_node
-from couch_kinematics.errors import KinematicsError
-from couch_kinematics.models import load_model
 
 
 class BridgeNode(Node):
@@ -60,7 +58,6 @@ class BridgeNode(Node):
         if not port:
             raise ContractError('parameter port is required')
         self.joint_names = names.joint_names(self.model)
-        self.kinematics = load_model(self.model)
         self.refused = 0
         self.last_refusal = ''
         self.enabled = False
@@ -102,32 +99,34 @@ class BridgeNode(Node):
         self.get_logger().warning(f'{self.last_refusal}; the couch holds')
         self.publish_diagnostics()
 
-    def send_setpoint(self, q: np.ndarray, what: str) -> None:
+    def send(self, ftype: T, payload: bytes, what: str) -> None:
         if self.driver.state not in (LinkState.CONNECTED, LinkState.DEGRADED):
             self.refuse(what, f'link {self.driver.state.value}')
             return
-        self.pending.append((what, self.driver.command(T.SETPOINT, joints_payload(q))))
+        self.pending.append((what, self.driver.command(ftype, payload)))
 
     def on_setpoint(self, msg: JointState) -> None:
         try:
             sample = joint_state_from_msg(msg, expected_names=self.joint_names,
                                           now_ns=self.get_clock().now().nanoseconds,
                                           max_age_s=self.max_age_s)
-            self.kinematics.check_joints(sample.position)
-        except (ContractError, KinematicsError) as err:
+        except ContractError as err:
             self.refuse('setpoint', err)
             return
-        self.send_setpoint(sample.position, 'setpoint')
+        # Joint limits are the device's to check: it refuses with NACK 4, reported here.
+        self.send(T.SETPOINT, joints_payload(sample.position), 'setpoint')
 
     def on_pose(self, msg: PoseStamped) -> None:
         try:
             pose = pose_from_msg(msg, now_ns=self.get_clock().now().nanoseconds,
                                  max_age_s=self.max_age_s)
-            q = self.kinematics.inverse(pose.matrix)
-        except (ContractError, KinematicsError) as err:
+        except ContractError as err:
             self.refuse('pose reference', err)
             return
-        self.send_setpoint(q, 'pose reference')
+        # The couch converts pose references itself (its internal controller's reference
+        # conversion, Jöhl et al. Fig. 4): the device answers NACK 4 for an unreachable pose.
+        self.send(T.POSE, pose_payload(pose.translation_m, pose.rotation.as_rotvec()),
+                  'pose reference')
 
     def _call(self, ftype: T, response: Trigger.Response, *then: T) -> Trigger.Response:
         cmd = self.driver.command(ftype)
@@ -158,14 +157,15 @@ class BridgeNode(Node):
             state, reason = self.changes.pop(0)
             level = {LinkState.CONNECTED: Level.OK, LinkState.CONNECTING: Level.WARN,
                      LinkState.DEGRADED: Level.WARN, LinkState.LOST: Level.ERROR}[state]
-            log = self.get_logger().error if level is Level.ERROR else self.get_logger().info
-            log(f'link {state.value}: {reason}')
+            if level is Level.ERROR:
+                self.get_logger().error(f'link {state.value}: {reason}')
+            else:
+                self.get_logger().info(f'link {state.value}: {reason}')
             if state is LinkState.CONNECTED and not self.enabled:
                 self.enabled = True
                 self.driver.command(T.ENABLE, b'\x01')
-            if state in (LinkState.DEGRADED, LinkState.LOST):
-                self.driver.command(T.STOP)  # goes if the port still takes bytes
             if state is LinkState.LOST:
+                self.driver.command(T.STOP)  # goes if the port still takes bytes
                 self.enabled = False
             self.publish_diagnostics(level)
         still = []

@@ -14,6 +14,7 @@ from __future__ import annotations
 import struct
 from collections import deque
 
+import numpy as np
 from scipy.spatial.transform import Rotation
 
 from couch_bridge.framing import Decoder, Frame, encode
@@ -30,11 +31,13 @@ from couch_bridge.messages import (
     ack,
     joints_from,
     nack,
+    pose_from,
 )
 from couch_sim.errors import CommandError
 from couch_sim.plant import Plant, PlantMode
 
 HEARTBEAT_PERIOD_S = 0.1
+_URGENT = {int(T.ACK), int(T.NACK), int(T.HELLO_ACK)}  # the type byte of an encoded frame
 REMEMBERED = 64
 
 
@@ -56,6 +59,7 @@ class CouchDevice:
         self._next_status_s = 0.0
         self._next_heartbeat_s = 0.0
         self._own_seq = 0
+        self.on_execute = None  # callable(seq, type, payload), for logs and tests
 
     # -- output
     def _send(self, ftype: T, payload: bytes = b'', seq: int | None = None) -> None:
@@ -68,6 +72,14 @@ class CouchDevice:
         data = b''.join(self._out)
         self._out.clear()
         return data
+
+    def outgoing_frames(self) -> list[tuple[bool, bytes]]:
+        """The queued frames as (urgent, bytes): answers to commands are urgent, the status
+        stream and heartbeats are not, so that a line kept busy by status frames still
+        answers at once."""
+        frames = [(f[3] in _URGENT, f) for f in self._out]
+        self._out.clear()
+        return frames
 
     # -- input
     def receive(self, data: bytes, now_s: float) -> None:
@@ -115,6 +127,8 @@ class CouchDevice:
             return
         self.executed.append(frame.seq)
         self.executed_counts[frame.seq] = self.executed_counts.get(frame.seq, 0) + 1
+        if self.on_execute is not None:
+            self.on_execute(frame.seq, ftype, frame.payload)
         self._send(T.ACK, ack(frame.seq), frame.seq)
 
     def _execute(self, ftype: T, payload: bytes) -> None:
@@ -152,6 +166,20 @@ class CouchDevice:
                 raise _Refused(Nack.BAD_PAYLOAD, f'{q.size} joints; this couch has 6')
             try:
                 plant.set_joint_reference(q)
+            except CommandError as err:
+                raise _Refused(Nack.OUT_OF_LIMITS, str(err)) from None
+        elif ftype is T.POSE:
+            if self.state is not DeviceState.ENABLED:
+                raise _Refused(Nack.NOT_ALLOWED, f'device {self.state.name.lower()}, not enabled')
+            try:
+                translation, rotvec = pose_from(payload)
+            except PayloadError as err:
+                raise _Refused(Nack.BAD_PAYLOAD, str(err)) from None
+            pose = np.eye(4)
+            pose[:3, :3] = Rotation.from_rotvec(rotvec).as_matrix()
+            pose[:3, 3] = translation
+            try:
+                plant.set_pose_reference(pose)  # the couch's own reference conversion (IK)
             except CommandError as err:
                 raise _Refused(Nack.OUT_OF_LIMITS, str(err)) from None
         elif ftype is T.STATUS_RATE:

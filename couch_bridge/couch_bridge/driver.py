@@ -242,7 +242,7 @@ class CouchDriver:
             self._close_port(f'nothing valid from the device for {silence:.2f} s')
             return
         if self.identity is not None:
-            late = self.latest is None or silence > 3.0 / max(self.identity.status_rate_hz, 1)
+            late = self.latest is None or silence > max(10.0 / max(self.identity.status_rate_hz, 1), 0.1)
             if self._trouble or late:
                 what = 'retries or corrupted frames in the last second' if self._trouble \
                     else 'status stream late'

@@ -27,6 +27,7 @@ class T(enum.IntEnum):
     RESET = 0x06
     HEARTBEAT = 0x07
     STATUS_RATE = 0x08
+    POSE = 0x09
     HELLO_ACK = 0x81
     ACK = 0x90
     NACK = 0x91
@@ -34,7 +35,8 @@ class T(enum.IntEnum):
     DEVICE_HEARTBEAT = 0xA1
 
 
-COMMANDS = {T.HELLO, T.SETPOINT, T.ENABLE, T.STOP, T.ESTOP, T.RESET, T.HEARTBEAT, T.STATUS_RATE}
+COMMANDS = {T.HELLO, T.SETPOINT, T.ENABLE, T.STOP, T.ESTOP, T.RESET, T.HEARTBEAT, T.STATUS_RATE,
+            T.POSE}
 
 
 class DeviceState(enum.IntEnum):
@@ -69,6 +71,17 @@ def to_micro(values: np.ndarray) -> list[int]:
 def joints_payload(positions: np.ndarray) -> bytes:
     q = to_micro(positions)
     return struct.pack(f'<B{len(q)}i', len(q), *q)
+
+
+def pose_payload(translation_m: np.ndarray, rotvec_rad: np.ndarray) -> bytes:
+    return struct.pack('<6i', *to_micro(translation_m), *to_micro(rotvec_rad))
+
+
+def pose_from(payload: bytes) -> tuple[np.ndarray, np.ndarray]:
+    if len(payload) != 24:
+        raise PayloadError(f'POSE needs 24 bytes, got {len(payload)}')
+    values = np.array(struct.unpack('<6i', payload), dtype=float) / MICRO
+    return values[:3], values[3:]
 
 
 def joints_from(payload: bytes) -> np.ndarray:

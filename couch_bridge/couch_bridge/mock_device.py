@@ -2,7 +2,7 @@
 
     couch_mock_device [--port-link PATH] [--model hexapod] [--baud 115200] [--status-rate-hz 100]
                       [--ber 0] [--drop-rate 0] [--latency-s 0] [--silence-at-s T --silence-s D]
-                      [--disconnect-at-s T --disconnect-s D] [--seed 1]
+                      [--disconnect-at-s T --disconnect-s D] [--seed 1] [--log-commands FILE]
 
 What it emulates: a couch controller on a serial line that speaks couch_bridge's protocol
 (``PROTOCOL.md``) — handshake, commands acknowledged exactly once, e-stop first, a status
@@ -105,6 +105,10 @@ def run(args: argparse.Namespace) -> int:
     device = CouchDevice(plant, status_rate_hz=args.status_rate_hz,
                          host_timeout_s=args.host_timeout_s)
     line = PtyLine(Path(args.port_link) if args.port_link else None)
+    log = open(args.log_commands, 'w', encoding='utf-8') if args.log_commands else None  # noqa: SIM115
+    if log is not None:
+        device.on_execute = lambda seq, ftype, payload: log.write(
+            f'{seq} {ftype.name} {payload.hex()}\n')
     to_host = Faults(args.ber, args.drop_rate, args.seed)
     from_host = Faults(args.ber, args.drop_rate, args.seed + 1)
     print(f'couch_mock_device: {args.model} couch on {line.path} ({line.slave_name}), '
@@ -117,25 +121,30 @@ def run(args: argparse.Namespace) -> int:
     bytes_per_s = args.baud / 10.0
     budget = 0.0
     last = start
-    pending: deque[tuple[float, bytes]] = deque()  # (due time, bytes) for latency
-    outbox = bytearray()
-    disconnected_until = None
+    pending: deque[tuple[float, bool, bytes]] = deque()  # (due time, urgent, frame) for latency
+    urgent: deque[bytes] = deque()  # answers go before the status stream, frame by frame
+    bulk: deque[bytes] = deque()
+    outbox = bytearray()  # the frame being written
+    disconnected_until: float | None = None
+    reconnected = False
     reported = 0.0
     while not stop:
         now = time.monotonic()
         t = now - start
         # Faults of the line as a whole.
         silent = args.silence_s > 0 and args.silence_at_s <= t < args.silence_at_s + args.silence_s
-        if (disconnected_until is None and args.disconnect_s > 0
+        if (disconnected_until is None and not reconnected and args.disconnect_s > 0
                 and args.disconnect_at_s <= t < args.disconnect_at_s + args.disconnect_s):
             line.close()
             disconnected_until = args.disconnect_at_s + args.disconnect_s
             print('couch_mock_device: disconnected', flush=True)
         if disconnected_until is not None and t >= disconnected_until:
             line.open()
-            disconnected_until = -1.0  # once
+            disconnected_until, reconnected = None, True  # once
             outbox.clear()
             pending.clear()
+            urgent.clear()
+            bulk.clear()
             print(f'couch_mock_device: back on {line.path}', flush=True)
         # The plant, in real time.
         while plant.time_s + step_s <= t:
@@ -153,13 +162,15 @@ def run(args: argparse.Namespace) -> int:
         else:
             time.sleep(0.0005)
         device.tick(t)
-        produced = device.outgoing()
-        if silent or not connected:
-            produced = b''
-        if produced:
-            pending.append((now + args.latency_s, to_host.apply(produced)))
+        produced = device.outgoing_frames()
+        if not (silent or not connected):
+            for is_urgent, frame in produced:
+                pending.append((now + args.latency_s, is_urgent, to_host.apply(frame)))
         while pending and pending[0][0] <= now:
-            outbox += pending.popleft()[1]
+            _, is_urgent, frame = pending.popleft()
+            (urgent if is_urgent else bulk).append(frame)
+        if not outbox and (urgent or bulk):
+            outbox += (urgent or bulk).popleft()
         # The line's rate: at most baud/10 bytes per second.
         budget = min(budget + (now - last) * bytes_per_s, 2048.0)
         last = now
@@ -171,8 +182,8 @@ def run(args: argparse.Namespace) -> int:
                 written = 0
             del outbox[:written]
             budget -= written
-        if len(outbox) > 65536:
-            del outbox[:-65536]  # a host that does not read: the oldest bytes are lost
+        while len(bulk) > 2000:
+            bulk.popleft()  # a host that does not read: the oldest status frames are lost
         if t - reported >= 10.0:
             reported = t
             stats = device.decoder.stats
@@ -181,6 +192,8 @@ def run(args: argparse.Namespace) -> int:
                   f'{to_host.dropped + from_host.dropped}, executed {len(device.executed_counts)}, '
                   f'state {device.state.name.lower()}', flush=True)
     line.close()
+    if log is not None:
+        log.close()
     twice = sum(1 for c in device.executed_counts.values() if c > 1)
     print(f'couch_mock_device: stopped; {len(device.executed_counts)} commands executed, '
           f'{twice} more than once, {device.decoder.stats.bad_crc} corrupted frames dropped',
@@ -204,6 +217,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument('--disconnect-at-s', type=float, default=0.0)
     p.add_argument('--disconnect-s', type=float, default=0.0)
     p.add_argument('--seed', type=int, default=1)
+    p.add_argument('--log-commands', help='write every executed command (seq type payload) here')
     return p
 
 

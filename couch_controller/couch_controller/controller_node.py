@@ -76,6 +76,8 @@ STATUS_CORRECTION = 'couch_controller/correction'
 STATUS_MOTION = 'couch_controller/motion'
 #: How long a correction waits for the drive to answer a reset, s.
 DRIVE_TIMEOUT_S = 2.0
+#: How often the goal of a correction is published again, s.
+GOAL_REPEAT_S = 0.25
 
 
 class ControllerNode(Node):
@@ -111,6 +113,7 @@ class ControllerNode(Node):
                                            estimate_lag=p['estimate_lag'] and p['predictor'] != 'none',
                                            stale_after_s=p['tracking_timeout_s'])
         self.plan: CorrectionPlan | None = None
+        self.goal_sent_s: float | None = None
         self.settled_since_s: float | None = None
         self.last_target: np.ndarray | None = None
         self.joints: JointSample | None = None
@@ -306,6 +309,7 @@ class ControllerNode(Node):
             self.reject(str(err), stamp_ns)
             return
         self.plan, self.settled_since_s = plan, None
+        self.goal_sent_s = None
         self.request_stamp_ns = stamp_ns
         self.accepted += 1
         values = {'result': 'accepted', 'request_stamp_ns': str(stamp_ns)}
@@ -411,9 +415,13 @@ class ControllerNode(Node):
         # generator moves time-optimally within the same limits (the plan is what the
         # following-error watchdog compares with). Through a buffer the controller streams
         # its slower profile, which the couch then follows exactly.
-        q = plan.move.position(now_s) if plan.in_buffer else plan.move.goal
-        self.setpoint_pub.publish(joint_state_to_msg(JointSample(self.joint_names, q,
-                                                                 stamp_ns=self.now_ns())))
+        # The goal is repeated every GOAL_REPEAT_S only (a lost message is made good, and a
+        # serial line is not filled with copies); a streamed profile goes every tick.
+        if plan.in_buffer or self.goal_sent_s is None or now_s - self.goal_sent_s >= GOAL_REPEAT_S:
+            q = plan.move.position(now_s) if plan.in_buffer else plan.move.goal
+            self.setpoint_pub.publish(joint_state_to_msg(JointSample(self.joint_names, q,
+                                                                     stamp_ns=self.now_ns())))
+            self.goal_sent_s = now_s
         if not plan.move.done(now_s):
             return
         try:
