@@ -397,7 +397,7 @@ def _hexapod_step(references: np.ndarray, feedforward: np.ndarray, joints: np.nd
     """One step of n hexapods: trajectory generator, PID + feedforward, mechanics.
 
     The feedforward is the static load (``feedforward``) plus kv·v and ka·a of the
-    trajectory generator's output (both gains zero for the Protura, as in the paper).
+    trajectory generator's output (the packaged Protura fit uses kv on the side legs only).
 
     ``ext`` = [mass, cg distance, inertia, stiffness, residual stiffness, damping, play];
     ``scratch`` (n, 4, 6) is working memory, one slice per couch so that couches can be
