@@ -18,7 +18,6 @@ p50/p99/max goes to ``/diagnostics`` and the log.
 
 from __future__ import annotations
 
-import importlib
 import threading
 import time
 from collections.abc import Sequence
@@ -35,15 +34,11 @@ from couch_interfaces.conversions import Level, Status, status_to_msg, time_from
 from couch_interfaces.errors import ContractError
 from couch_interfaces.node_support import run_node
 from couch_sim.bags import BagError, BagSource, read_stamp_ns, restamp_cdr
+from couch_sim.recorder_node import message_class
 
 #: Sleep until this long before a message is due, then wait actively, s.
 SPIN_BEFORE_S = 0.0005
 CLOCK_PERIOD_S = 0.025
-
-
-def message_class(msgtype: str) -> type:
-    package, kind, name = msgtype.split('/')
-    return getattr(importlib.import_module(f'{package}.{kind}'), name)
 
 
 class ReplayNode(Node):
