@@ -110,9 +110,11 @@ class SplitBagWriter:
 
     # -- writing
     def _open_split(self, t_ns: int) -> None:
-        self._writer = Writer(self._scratch / f'split_{self._index}', version=9,
-                              storage_plugin=self.plugin)
-        self._writer.open()
+        folder = self._scratch / f'split_{self._index}'
+        shutil.rmtree(folder, ignore_errors=True)  # what an interrupted opening left
+        writer = Writer(folder, version=9, storage_plugin=self.plugin)
+        writer.open()
+        self._writer = writer  # only once it is open: an interrupt in open() leaves none
         self._connections = {}
         for topic in self._topics.values():
             self._add_connection(topic)
@@ -142,8 +144,13 @@ class SplitBagWriter:
         writer, self._writer = self._writer, None
         if writer is None:
             return
-        writer.close()
         folder = self._scratch / f'split_{self._index}'
+        try:
+            writer.close()
+        except Exception:  # noqa: BLE001 - interrupted mid-write: this split is lost, not the bag
+            shutil.rmtree(folder, ignore_errors=True)
+            self._index += 1
+            return
         meta = yaml.safe_load((folder / 'metadata.yaml').read_text())['rosbag2_bagfile_information']
         name = f'{self.path.name}_{self._index}{self.suffix}'
         src = folder / meta['relative_file_paths'][0]
