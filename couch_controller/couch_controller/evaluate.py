@@ -28,7 +28,7 @@ import numpy as np
 from couch_controller.prediction import HoldPredictor, make_predictor
 from couch_controller.tracking import DEFAULT_DIRECTIONS, TrackingController
 from couch_sim.plant import CommandError, Plant, PlantParameters, default_parameters
-from couch_sim.traces import Trace
+from couch_sim.traces import Trace, rms_3d_mm
 
 #: How often the tracking controller commands a new reference in the evaluation, s.
 CONTROL_PERIOD_S = 0.01
@@ -78,11 +78,6 @@ class TrackingResult:
             'duration_s': float(self.t_s[-1] - self.t_s[0]),
             'real_time_factor': self.real_time_factor,
         }
-
-
-def rms_3d_mm(vectors_m: np.ndarray) -> float:
-    """RMS of the 3D length of (n, 3) vectors, mm."""
-    return float(np.sqrt((np.asarray(vectors_m) ** 2).sum(axis=1).mean()) * 1e3)
 
 
 def evaluate(trace: Trace, params: PlantParameters | None = None, latency_s: float = 0.0,

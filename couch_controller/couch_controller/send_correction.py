@@ -23,7 +23,7 @@ import argparse
 import math
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 import rclpy
@@ -40,7 +40,7 @@ from couch_interfaces.conversions import (
     transform_to_msg,
 )
 from couch_interfaces.errors import ContractError
-from couch_interfaces.node_support import init_ros, log_environment
+from couch_interfaces.node_support import init_ros, log_environment, spin_until
 from couch_kinematics.poses import pose_from_correction
 
 EXIT_OK = 0
@@ -75,16 +75,13 @@ class CorrectionClient(Node):
             return self.enable.call_async(SetBool.Request(data=on))
         return None
 
-    def spin_until(self, condition: object, timeout_s: float) -> bool:
-        deadline = time.monotonic() + timeout_s
-        while not condition():  # type: ignore[operator]
-            remaining = deadline - time.monotonic()
-            if remaining <= 0.0:
-                return False
-            if self.holding and time.monotonic() - self._last_enable >= ENABLE_PERIOD_S:
-                self.press(True)
-            rclpy.spin_once(self, timeout_sec=min(0.02, remaining))
-        return True
+    def _refresh_enable(self) -> None:
+        if self.holding and time.monotonic() - self._last_enable >= ENABLE_PERIOD_S:
+            self.press(True)
+
+    def spin_until(self, condition: Callable[[], bool], timeout_s: float) -> bool:
+        """Spin (refreshing a held enable) until ``condition()`` or ``timeout_s``."""
+        return spin_until(self, condition, timeout_s, 0.02, self._refresh_enable)
 
     def status_for(self, stamp_ns: int, results: Sequence[str]):  # noqa: ANN201
         for status in self.statuses:

@@ -16,7 +16,7 @@ import argparse
 import math
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 import rclpy
@@ -26,7 +26,7 @@ from sensor_msgs.msg import JointState
 from couch_interfaces import names, qos
 from couch_interfaces.conversions import JointSample, joint_state_from_msg, joint_state_to_msg
 from couch_interfaces.errors import ContractError
-from couch_interfaces.node_support import init_ros, log_environment
+from couch_interfaces.node_support import init_ros, log_environment, spin_until
 
 EXIT_OK = 0
 EXIT_TIMEOUT = 1
@@ -110,15 +110,9 @@ class SetpointClient(Node):
         except ContractError as err:
             self.get_logger().warning(f'ignoring joint state: {err}')
 
-    def spin_until(self, condition: object, timeout_s: float) -> bool:
+    def spin_until(self, condition: Callable[[], bool], timeout_s: float) -> bool:
         """Spin until ``condition()`` is true or ``timeout_s`` passes."""
-        deadline = time.monotonic() + timeout_s
-        while not condition():  # type: ignore[operator]
-            remaining = deadline - time.monotonic()
-            if remaining <= 0.0:
-                return False
-            rclpy.spin_once(self, timeout_sec=min(0.05, remaining))
-        return True
+        return spin_until(self, condition, timeout_s)
 
 
 def _tolerances(joint_names: Sequence[str], model: names.CouchModel, tol_m: float, tol_rad: float) -> np.ndarray:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import time
 from collections.abc import Callable, Sequence
 
 import rclpy
@@ -25,6 +26,21 @@ def log_environment(node: Node) -> None:
         f'discovery range {os.environ[DISCOVERY_RANGE_VAR]}, '
         f'domain id {node.context.get_domain_id()}'
     )
+
+
+def spin_until(node: Node, condition: Callable[[], bool], timeout_s: float,
+               period_s: float = 0.05, each: Callable[[], None] | None = None) -> bool:
+    """Spin ``node`` until ``condition()`` holds (True) or ``timeout_s`` passes (False),
+    calling ``each()`` (if given) before every spin."""
+    deadline = time.monotonic() + timeout_s
+    while not condition():
+        remaining = deadline - time.monotonic()
+        if remaining <= 0.0:
+            return False
+        if each is not None:
+            each()
+        rclpy.spin_once(node, timeout_sec=min(period_s, remaining))
+    return True
 
 
 def run_node(factory: Callable[[], Node], args: Sequence[str] | None = None) -> int:

@@ -27,6 +27,7 @@ from scipy.spatial.transform import Rotation
 
 from couch_interfaces import names
 from couch_sim.bags import BagError, jazzy_typestore
+from couch_sim.traces import rms_3d_mm
 
 WANTED = {names.TOPIC_TUMOR_POSITION, names.TOPIC_TRACKING_ERROR, names.TOPIC_TABLE_TOP_POSE,
           names.TOPIC_JOINT_STATES, names.TOPIC_SETPOINT, names.TOPIC_CORRECTION_STATUS,
@@ -68,10 +69,6 @@ def _xyz(msgs: list, attr: str) -> tuple[np.ndarray, np.ndarray]:
     return t, v.reshape(-1, 3)
 
 
-def rms_mm(v: np.ndarray) -> float:
-    return float(np.sqrt((v**2).sum(axis=1).mean()) * 1e3) if len(v) else float('nan')
-
-
 def summarize(path: Path) -> tuple[dict, dict[str, list], float]:
     table, data, start, end = read_bag(path)
     summary: dict[str, Any] = {'bag': str(path), 'duration_s': end - start, 'start_s': start,
@@ -79,7 +76,7 @@ def summarize(path: Path) -> tuple[dict, dict[str, list], float]:
     if data.get(names.TOPIC_TUMOR_POSITION) and data.get(names.TOPIC_TRACKING_ERROR):
         _, tumour = _xyz(data[names.TOPIC_TUMOR_POSITION], 'point')
         _, error = _xyz(data[names.TOPIC_TRACKING_ERROR], 'vector')
-        static, tracked = rms_mm(tumour), rms_mm(error)
+        static, tracked = rms_3d_mm(tumour), rms_3d_mm(error)
         summary['tracking'] = {'e_rms_static_mm': static, 'e_rms_tracking_mm': tracked,
                                'reduction': 1.0 - tracked / static if static > 0 else 0.0,
                                'samples': len(error)}

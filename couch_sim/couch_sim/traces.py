@@ -93,6 +93,12 @@ class Trace:
         return Trace(self.name, self.t_s[keep], self.position_m[keep])
 
 
+def rms_3d_mm(vectors_m: np.ndarray) -> float:
+    """RMS of the 3D length of (n, 3) vectors in m, as mm (NaN for none): e_RMS."""
+    v = np.asarray(vectors_m, dtype=float).reshape(-1, 3)
+    return float(np.sqrt((v**2).sum(axis=1).mean()) * 1e3) if len(v) else float('nan')
+
+
 def _number(token: str, path: Path, line: int, column: str) -> float:
     if _DECIMAL_COMMA.match(token):
         raise TraceFormatError(path, line, f'decimal comma in {column} ({token!r}); this '
