@@ -138,6 +138,9 @@ class RidgeSettings:
     max_horizon_s: float = 0.8  # farthest horizon trained; beyond it the forecast holds
     horizon_step_s: float = 0.05  # spacing of the trained horizons
     ridge: float = 1e-2  # regularization, relative to the features' mean square
+    # Until trained, a straight-line fit extrapolated by at most this much: breathing turns
+    # round within a fraction of a second, and a longer extrapolation overshoots each turn.
+    fallback_horizon_s: float = 0.2
 
 
 class RidgePredictor:
@@ -146,7 +149,7 @@ class RidgePredictor:
     def __init__(self, settings: RidgeSettings = RidgeSettings()):
         self.settings = s = settings
         self._history = _History(s.train_s + s.taps * s.grid_s + s.max_horizon_s + 1.0)
-        self._fallback = VelocityPredictor(max_horizon_s=s.max_horizon_s)
+        self._fallback = VelocityPredictor(max_horizon_s=s.fallback_horizon_s)
         self.horizons_s = np.arange(0.0, s.max_horizon_s + 1e-9, s.horizon_step_s)
         self._weights: np.ndarray | None = None  # (taps, horizons)
         self._fitted_at = -math.inf
@@ -251,14 +254,19 @@ class PatternSettings(RidgeSettings):
     min_train_s: float = 6.0
     neighbours: int = 30
     local_ridge: float = 1.0  # regularization of the local slopes, relative
+    # Spacing of the past windows in the library. Finer than the grid: a window starting
+    # between two samples is a different interpolation of them, and with 5 Hz imaging the
+    # denser library finds closer neighbours (measured on the liver traces: 0.1 s → 0.025 s
+    # raised the median reduction at 0.2 s latency by about 0.5 points).
+    anchor_step_s: float = 0.025
 
 
 class PatternPredictor(RidgePredictor):
     """Nearest-neighbour regression (pattern matching) on the same resampled history.
 
     The recent history, as displacements relative to the newest sample (3 axes × taps),
-    is compared with every past window of the last ``train_s`` (anchors every half grid
-    step); the forecast is what followed the ``neighbours`` most similar windows, from an
+    is compared with every past window of the last ``train_s`` (anchors every
+    ``anchor_step_s``); the forecast is what followed the ``neighbours`` most similar windows, from an
     inverse-distance-weighted local linear fit around the query. Breathing repeats its own
     shape from cycle to cycle, which one global linear filter of a few taps only
     approximates.
@@ -270,7 +278,7 @@ class PatternPredictor(RidgePredictor):
         self._futures: np.ndarray | None = None
 
     def _fit(self) -> None:
-        data = self._training_set(0.5 * self.settings.grid_s)
+        data = self._training_set(self.settings.anchor_step_s)  # type: ignore[attr-defined]
         if data is None:
             return
         feats, targets = data

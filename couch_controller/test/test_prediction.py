@@ -103,3 +103,17 @@ def test_ridge_refits_periodically() -> None:
     for ti, xi in zip(t, breathing(t)):
         q.update(float(ti), xi)
     assert q.trained
+
+
+@pytest.mark.parametrize('kind', ['ridge', 'pattern'])
+def test_before_training_the_straight_line_is_extrapolated_by_at_most_the_fallback_horizon(
+        kind: str) -> None:
+    p = make_predictor(kind)
+    for k in range(10):  # 1 s of a ramp: far less history than training needs
+        p.update(0.1 * k, np.array([1.0, 2.0, 3.0]) * 0.1 * k)
+    assert not p.trained
+    capped = p.settings.fallback_horizon_s
+    assert capped == pytest.approx(0.2)
+    expected = np.array([1.0, 2.0, 3.0]) * (0.9 + capped)
+    assert p.predict(0.9 + 0.1) == pytest.approx(np.array([1.0, 2.0, 3.0]) * 1.0)
+    assert p.predict(0.9 + 0.6) == pytest.approx(expected)

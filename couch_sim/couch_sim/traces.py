@@ -57,6 +57,9 @@ class TraceFormatError(ValueError):
         where = f'{self.path}:{line}' if line is not None else self.path
         super().__init__(f'{where}: {reason}')
 
+    def __reduce__(self):  # picklable across a multiprocessing pool (the benchmarks use one)
+        return type(self), (self.path, self.line, self.reason)
+
 
 @dataclass(frozen=True)
 class Trace:

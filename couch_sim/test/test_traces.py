@@ -115,3 +115,11 @@ def test_trace_from_a_bag(tmp_path: Path) -> None:
         load_trace_bag(tmp_path / 'other')
     with pytest.raises(TraceFormatError, match='cannot open the bag'):
         load_trace_bag(tmp_path / 'missing')
+
+
+def test_format_error_survives_pickling() -> None:
+    # The benchmarks read traces in a multiprocessing pool, which pickles the error back.
+    import pickle
+    err = pickle.loads(pickle.dumps(TraceFormatError('trace.txt', 3, 'expected 7 columns')))
+    assert (err.path, err.line, err.reason) == ('trace.txt', 3, 'expected 7 columns')
+    assert str(err) == 'trace.txt:3: expected 7 columns'
