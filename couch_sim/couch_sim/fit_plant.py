@@ -27,14 +27,16 @@ free platform mass runs off to a few kg).
 
 Reproducible: the experiments are deterministic and the fit starts from the given (default:
 the packaged) parameters. The packaged values (``params/hexapod_fit_result.yaml`` holds
-their figures) came from successive runs: from hand-set values (delay 0.09 s, kp 1.2e5,
-ki 1e5, kd 1.2e4, viscous 300 N·s/m, Coulomb 15 N) to a point that met everything but the
-longitudinal and combined accelerations; 80 evaluations with the band penalties from there
-(longitudinal and combined accelerations met, vertical magnitude at 0.3 Hz -1.16 dB); then
-the side-leg velocity feedforward, added as a parameter and set by a scan (0, 450, 500, 600
-N·s/m on the full chirps; 500 meets every band), packaged as it is. The fit's weighted cost
-is not the acceptance test: a run from the packaged values may trade inside the bands (its
-penalties start at 70 % of them); check any new result with ``couch_chirp``.
+their short-experiment figures) came from successive runs: from hand-set values (delay
+0.09 s, kp 1.2e5, ki 1e5, kd 1.2e4, viscous 300 N·s/m, Coulomb 15 N) to a point that met
+everything but the longitudinal and combined accelerations; 80 evaluations with the band
+penalties from there. When the internal controller's gravity compensation moved from the
+trajectory generator's pose to the measured pose (see couch_sim.kernels.hexapod_refresh),
+the phases came together, and a scan of kp, the side legs' velocity feedforward and the
+delay on the short experiments, checked on the full chirps, gave the packaged kp 44 000 N/m,
+no feedforward and 5 ms. The fit's weighted cost is not the acceptance test: a run from the
+packaged values may trade inside the bands (its penalties start at 70 % of them); check any
+new result with ``couch_chirp``.
 """
 
 from __future__ import annotations

@@ -244,18 +244,17 @@ def hexapod_refresh(joints: np.ndarray, rotation: np.ndarray, translation: np.nd
                     lengths_sq: np.ndarray, sigma: np.ndarray, mass: float, cg: np.ndarray,
                     inertia: np.ndarray, slider_mass: float, gravity: float,
                     hinge_local: np.ndarray, twist: np.ndarray, elapsed_s: float,
-                    tolerance: float, max_iterations: int, trajectory: np.ndarray,
-                    feedforward: np.ndarray, ff_rotation: np.ndarray,
-                    ff_translation: np.ndarray) -> float:
+                    tolerance: float, max_iterations: int, feedforward: np.ndarray) -> float:
     """Pose by Newton, then J, (M_p + ms·JᵀJ)⁻¹, W_g and the hinge, for all plants.
 
     Newton starts from the last pose moved on by the platform twist (n, 6) over
     ``elapsed_s``, which is within a micrometre of the answer, so one iteration usually
     reaches ``tolerance``.
 
-    It also computes the feedforward of the static load at the trajectory generator's
-    output ``trajectory`` (n, 6): the slider forces that hold the couch at rest there,
-    Jᵀ·F = -W_g at that pose (reached by Newton from the measured pose).
+    It also computes the internal controller's gravity compensation at that pose: the
+    slider forces ``feedforward`` (n, 6) that hold the couch at rest there, Jᵀ·F = -W_g
+    (PD plus gravity compensation at the measured configuration, the classic scheme that is
+    stable for any positive gains).
 
     Returns:
         The largest |u(x) - joints| left, m (inf if a leg has no solution).
@@ -333,30 +332,15 @@ def hexapod_refresh(joints: np.ndarray, rotation: np.ndarray, translation: np.nd
         gravity_wrench[p, 3] = c[1] * weight_z
         gravity_wrench[p, 4] = -c[0] * weight_z
         gravity_wrench[p, 5] = 0.0
-        # Feedforward at the trajectory generator's output, whose pose is tracked from the
-        # last refresh (it moved < 0.1 mm); forces need it only to 1e-9 m.
-        fr = ff_rotation[p]
-        ft = ff_translation[p]
-        for _ in range(max_iterations):
-            smallest = _legs(fr, ft, platform, base, slides, lengths_sq, sigma, u, jac)
-            off = 0.0
-            for i in range(6):
-                u[i] -= trajectory[p, i]
-                off = max(off, abs(u[i]))
-            if off < 1e-9 or smallest < 0.0:
-                break
-            _solve6(jac, u, step, work)
-            ft[0] -= step[0]
-            ft[1] -= step[1]
-            ft[2] -= step[2]
-            _rotate(fr, -step[3], -step[4], -step[5])
-        c0 = fr[0, 0] * cg[0] + fr[0, 1] * cg[1] + fr[0, 2] * cg[2]
-        c1 = fr[1, 0] * cg[0] + fr[1, 1] * cg[1] + fr[1, 2] * cg[2]
-        wrench[0], wrench[1], wrench[2] = 0.0, 0.0, -weight_z
-        wrench[3], wrench[4], wrench[5] = -c1 * weight_z, c0 * weight_z, 0.0
+        # Gravity compensation at the measured pose: the slider forces that hold the couch
+        # at rest where it is, Jᵀ·F = -W_g. (At the trajectory generator's pose instead, the
+        # loop would lose the geometric stiffness of the leg forces, ∂F/∂u, which here
+        # reaches -47 kN/m, as much as kp, for combined rotations of 2°.)
+        j = jacobian[p]
         for a in range(6):
+            wrench[a] = -gravity_wrench[p, a]
             for b in range(6):
-                jac_t[a, b] = jac[b, a]
+                jac_t[a, b] = j[b, a]
         _solve6(jac_t, wrench, feedforward[p], work)
     return worst
 

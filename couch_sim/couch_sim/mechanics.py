@@ -124,9 +124,7 @@ class HexapodState:
         self.gravity_wrench = np.zeros((n, 6))
         self.hinge = np.zeros((n, 3))
         self.twist = np.zeros((n, 6))  # platform velocity (ṫ, ω), integrated by the step
-        self.feedforward = np.zeros((n, 6))  # static load at the trajectory output
-        self.feedforward_rotation = np.tile(np.eye(3), (n, 1, 1))  # its pose
-        self.feedforward_translation = np.zeros((n, 3))
+        self.feedforward = np.zeros((n, 6))  # gravity compensation at the measured pose
         k = kinematics
         self._legs = (np.ascontiguousarray(k.platform_joints_m), np.ascontiguousarray(k.base_joints_m),
                       np.ascontiguousarray(k.slide_directions), k.leg_lengths_m**2,
@@ -138,15 +136,12 @@ class HexapodState:
         self.rotation[...] = np.eye(3)
         self.translation[...] = 0.0
         self.twist[...] = 0.0
-        self.feedforward_rotation[...] = np.eye(3)
-        self.feedforward_translation[...] = 0.0
 
-    def refresh(self, joints: np.ndarray, trajectory: np.ndarray, elapsed_s: float = 0.0) -> None:
+    def refresh(self, joints: np.ndarray, elapsed_s: float = 0.0) -> None:
         """Update everything from the joints, by Newton from the predicted pose.
 
         Args:
             joints: the measured joints (n, 6).
-            trajectory: the trajectory generator's output (n, 6), for the feedforward.
             elapsed_s: time since the last refresh, to predict the pose from the twist.
 
         Raises:
@@ -159,8 +154,7 @@ class HexapodState:
             self.gravity_wrench, self.hinge, *self._legs, body.mass_kg, body.cg_m,
             body.inertia_kg_m2, self.slider_mass_kg, self.gravity_m_s2,
             self.extension.joint_m, self.twist, elapsed_s, REFRESH_TOLERANCE_M,
-            REFRESH_MAX_ITERATIONS, trajectory, self.feedforward, self.feedforward_rotation,
-            self.feedforward_translation)
+            REFRESH_MAX_ITERATIONS, self.feedforward)
         if not worst <= REFRESH_TOLERANCE_M:
             msg = f'forward kinematics of the measured joints diverged (residual {worst:.3g} m)'
             raise PlantFault(msg)

@@ -2,8 +2,9 @@
 
 Signal flow (Jöhl et al., Fig. 2 and 4): table-top pose reference (or joint setpoint) →
 command transport delay → reference conversion (inverse kinematics) → trajectory
-generator (per-joint speed and acceleration limits) → PID per joint + feedforward of the
-static load at the reference → mechanics → measured joints, table-top pose, extension
+generator (per-joint speed and acceleration limits) → PID per joint + feedforward (the
+hexapod: gravity compensation at the measured pose; the serial couches: their static load)
+→ mechanics → measured joints, table-top pose, extension
 angle φ. n independent couches are stepped at once (arrays of shape (n, 6)), so one
 implementation serves the real-time node (n = 1) and vectorized batches.
 
@@ -242,7 +243,7 @@ class Plant:
         self._trajectory_last[...] = q
         if self.is_hexapod:
             self.hexapod.home()
-            self.hexapod.refresh(self.joints, self.trajectory_position)
+            self.hexapod.refresh(self.joints)
             self._countdown = self.params.refresh_steps
         self.steps = 0
         self.mode = PlantMode.RUNNING
@@ -390,9 +391,7 @@ class Plant:
         if self.mode is PlantMode.ESTOPPED:
             self.force[...] = 0.0  # brakes hold the couch
         elif self.is_hexapod:
-            # Feedforward of the static load at the trajectory generator's output, kept
-            # current by the refresh (a step in it when a new reference arrives would jolt
-            # the couch against the direction of motion).
+            # Gravity compensation at the measured pose, kept current by the refresh.
             hx, fr = self.hexapod, self.friction
             step = hexapod_step_parallel if self.n >= PARALLEL_FROM else hexapod_step
             step(
@@ -407,7 +406,7 @@ class Plant:
                 p.synchronize, self._scratch)
             self._countdown -= 1
             if self._countdown <= 0:
-                hx.refresh(self.joints, self.trajectory_position, p.refresh_steps * p.step_s)
+                hx.refresh(self.joints, p.refresh_steps * p.step_s)
                 self._countdown = p.refresh_steps
         else:
             fr = self.friction

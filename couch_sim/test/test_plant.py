@@ -57,6 +57,22 @@ def test_vertical_step_settles_without_overshoot() -> None:
     assert settled < 2.5
 
 
+@pytest.mark.parametrize('degrees', [2.0, 3.0])
+def test_rotations_about_all_three_axes_settle(degrees: float) -> None:
+    # Gravity compensation at the measured pose: compensated at the trajectory generator's
+    # pose instead, the legs' geometric stiffness cancelled kp here and the couch crept (2°)
+    # or ran away (3°).
+    target = pose_from_correction([0.005, 0.005, -0.005], np.radians([degrees, degrees, -degrees]))
+    plant = Plant(PARAMS)
+    plant.set_pose_reference(target)
+    plant.run(6000)
+    pose = plant.platform_poses()[0]
+    assert np.linalg.norm(pose[:3, 3] - target[:3, 3]) < 5e-5  # within 0.05 mm
+    angle = np.arccos(np.clip((np.trace(pose[:3, :3].T @ target[:3, :3]) - 1) / 2, -1, 1))
+    assert math.degrees(angle) < 0.01  # the controller's settling tolerance
+    assert np.abs(plant.joint_velocities).max() < 1e-4  # at rest
+
+
 def test_a_vertical_step_tilts_the_extension() -> None:
     plant = Plant(PARAMS)
     plant.set_pose_reference(pose_from_correction([0.0, 0.0, 0.02], [0.0, 0.0, 0.0]))

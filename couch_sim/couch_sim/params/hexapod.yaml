@@ -4,8 +4,7 @@
 # plausible value the paper does not give and the fit does not depend on much.
 model: hexapod
 step_s: 0.001                      # fixed step of the plant
-command_delay_s: 0.0               # fit: transport delay from command to controller (the fit
-                                   # found it below one step: the lag is the loop's own)
+command_delay_s: 0.005             # fit (scan): transport delay from command to controller
 refresh_steps: 4                   # kinematics and mass matrix refreshed every 4 ms
 
 trajectory:
@@ -14,13 +13,13 @@ trajectory:
   synchronize: true                # joints of one couch keep their proportions when limited
 
 pid:
-  kp: 47478.4                      # fit: N/m
+  kp: 44000.0                      # fit (scan): N/m
   ki: 427.0                        # fit: N/(m s)
   kd: 6473.7                       # fit: N s/m
   derivative_filter_s: 0.01        # assumed
   force_limit_n: 3000.0            # assumed: motor force limit per base-leg joint
-  kv: [0.0, 500.0, 500.0, 0.0, 500.0, 500.0]  # fit: N s/m, velocity feedforward of the
-                                   # trajectory generator's speed, side legs 2, 3, 5, 6
+  kv: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]  # N s/m, velocity feedforward of the trajectory
+                                   # generator's speed: none, as in the paper
 
 mechanics:
   platform_mass_kg: 120.0          # assumed: platform and extension, no patient (as measured)
