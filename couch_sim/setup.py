@@ -6,10 +6,12 @@ setup(
     name=package_name,
     version='0.1.0',
     packages=find_packages(exclude=['test']),
-    package_data={package_name: ['params/*.yaml']},
+    package_data={package_name: ['params/*.yaml', 'config/*.yaml', 'traces/*', 'launch/*.py']},
     data_files=[
         ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
         ('share/' + package_name, ['package.xml']),
+        ('share/' + package_name + '/launch', ['couch_sim/launch/room.launch.py']),
+        ('share/' + package_name + '/config', ['couch_sim/config/room.yaml']),
     ],
     install_requires=['setuptools'],
     zip_safe=True,
@@ -29,6 +31,8 @@ setup(
             'couch_replay = couch_sim.replay_node:main',
             'couch_trace_to_bag = couch_sim.trace_to_bag:main',
             'couch_bag_report = couch_sim.bag_report:main',
+            'couch_imaging = couch_sim.imaging_node:main',
+            'couch_room = couch_sim.room:main',
         ],
     },
 )

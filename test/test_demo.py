@@ -15,7 +15,8 @@ from couch_interfaces.environment import suite_environment
 def test_demo_moves_the_couch_and_exits_zero(model: str, plant: str) -> None:
     demo = Path(sys.executable).parent / 'couch_demo'
     result = subprocess.run(
-        [str(demo), '--model', model, '--plant', plant], env=suite_environment(),
+        [str(demo), '--scenario', 'setpoint', '--model', model, '--plant', plant],
+        env=suite_environment(),
         capture_output=True, text=True, timeout=120, check=False,
     )
     output = result.stdout + result.stderr

@@ -1,9 +1,12 @@
-"""``couch_demo``: the smallest treatment-room run, two processes of the suite talking.
+"""``couch_demo``: the simulated treatment room (the README's main command).
 
-Starts the simulated couch (``couch_plant``, the 1 kHz plant with its internal controller;
-``--plant ideal`` for ``couch_ideal_plant``), sends it a setpoint for every joint with
-``couch_send_setpoint --wait``, and stops it. Exit status is the client's (0 when the couch
-reached the setpoint).
+``couch_demo`` (``--scenario room``, the default) runs the scenario of
+``couch_sim.room_demo``: the room with the Protura-type hexapod behind the serial bridge
+(``--hardware plant`` for the plant node), setup correction with image verification, a real
+liver trace tracked for ``--trace-s`` seconds, everything recorded, then the bag report and
+the result. ``--scenario setpoint`` is the smallest run: the simulated couch
+(``couch_plant``; ``--plant ideal`` for ``couch_ideal_plant``) and one setpoint for every
+joint with ``couch_send_setpoint --wait``. Exit status 0 on success.
 """
 
 from __future__ import annotations
@@ -32,11 +35,25 @@ def demo_arguments(model: names.CouchModel) -> list[str]:
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the demo."""
     parser = argparse.ArgumentParser(prog='couch_demo', description=__doc__.split('\n')[0])
+    parser.add_argument('--scenario', default='room', choices=['room', 'setpoint'])
     parser.add_argument('--model', default='hexapod', choices=[m.value for m in names.CouchModel])
-    parser.add_argument('--plant', default='simulated', choices=['simulated', 'ideal'])
+    parser.add_argument('--hardware', default='bridge', choices=['bridge', 'plant'])
+    parser.add_argument('--trace-s', type=float, default=60.0, help='seconds of trace tracked')
+    parser.add_argument('--out', help='output folder (default: couch_demo_output/<time>)')
+    parser.add_argument('--verbose', action='store_true', help="show every node's log")
+    parser.add_argument('--plant', default='simulated', choices=['simulated', 'ideal'],
+                        help='setpoint scenario: which plant')
     parser.add_argument('--timeout-s', type=float, default=30.0)
     args = parser.parse_args(argv)
     model = names.CouchModel.parse(args.model)
+    if args.scenario == 'room':
+        import time
+        from pathlib import Path
+
+        from couch_sim.room_demo import run_room_demo
+        out = Path(args.out) if args.out else \
+            Path('couch_demo_output') / time.strftime('%Y%m%d_%H%M%S')
+        return run_room_demo(model.value, args.hardware, out, args.trace_s, 90.0, args.verbose)
 
     executable = 'couch_plant' if args.plant == 'simulated' else 'couch_ideal_plant'
     plant = NodeProcess(

@@ -179,6 +179,11 @@ class PlantNode(Node):
         except PlantError as err:
             self.get_logger().fatal(f'plant fault, stepping stopped: {err}')
             self.last_refusal = f'plant fault: {err}'
+        except Exception:
+            # A SIGINT shuts the context down before destroy_node() has stopped this thread;
+            # a publish then fails, and the node is going anyway.
+            if self.context.ok():
+                raise
 
     def publish_state(self) -> None:
         """Joint states, table-top pose (and /clock) at the current step."""

@@ -3,6 +3,7 @@
     couch_replay --ros-args -p bag:=BAG [-p rate:=1.0] [-p loop:=false] [-p start_offset_s:=0.0]
                  [-p delay_s:=0.0] [-p topics:="['/patient/tumor_position']"] [-p clock:=false]
                  [-p restamp:=false] [-p exit_when_done:=true] [-p wait_for_subscribers_s:=0.0]
+                 [-p min_subscribers:=1]
 
 Reads the bag with ``couch_sim.bags.BagSource`` (split bags, metadata versions 4–9) and
 publishes each message's CDR bytes as recorded, from a dedicated thread that sleeps until
@@ -56,7 +57,9 @@ class ReplayNode(Node):
         self.exit_when_done = bool(self.declare_parameter('exit_when_done', True, ro('')).value)
         self.wait_for_subscribers_s = float(self.declare_parameter(
             'wait_for_subscribers_s', 0.0,
-            ro('before playing, wait up to this long for every topic to have a subscriber')).value)
+            ro('before playing, wait up to this long for every topic to have min_subscribers')).value)
+        self.min_subscribers = int(self.declare_parameter(
+            'min_subscribers', 1, ro('subscribers per topic to wait for (a recorder is one)')).value)
         if not bag:
             raise ContractError('parameter bag is required')
         if not self.rate > 0.0:
@@ -114,7 +117,8 @@ class ReplayNode(Node):
     def play(self) -> None:
         deadline = time.monotonic() + self.wait_for_subscribers_s
         while time.monotonic() < deadline and self.running and not all(
-                p.get_subscription_count() > 0 for p in self.publishers_by_topic.values()):
+                p.get_subscription_count() >= self.min_subscribers
+                for p in self.publishers_by_topic.values()):
             time.sleep(0.05)
         first_ns = self.source.start_ns + int(self.offset_s * 1e9)
         started = time.monotonic() + self.delay_s

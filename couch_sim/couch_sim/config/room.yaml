@@ -1,0 +1,36 @@
+# The treatment room's parameters, in the ROS 2 parameter-file format: one section per node
+# name. couch_room passes this file to every node (--ros-args --params-file); the model and
+# the ports are set on the command line by couch_room itself.
+couch_plant:
+  ros__parameters:
+    publish_rate_hz: 250.0
+couch_bridge:
+  ros__parameters:
+    baud: 921600             # the mock device runs at the same rate
+couch_controller:
+  ros__parameters:
+    control_rate_hz: 100.0
+    enable_timeout_s: 0.5
+    # Seven processes share two cores here: a starting process can hold the others off for
+    # a few hundred ms, which the default 0.25 s state watchdog takes for a lost couch.
+    state_timeout_s: 0.5
+    directions: [lateral, longitudinal, vertical]
+    predictor: pattern
+    lag_s: 0.2
+couch_imaging:
+  ros__parameters:
+    random_error_mm: 5.0     # a realistic setup error: up to 5 mm
+    random_error_deg: 2.0    # and 2 degrees about each axis
+    seed: 11
+    noise_mm: 0.1            # imaging uncertainty of the seeds
+    noise_deg: 0.5
+    tolerance_mm: 0.5
+    tolerance_deg: 1.0
+    max_attempts: 3
+couch_recorder:
+  ros__parameters:
+    storage: mcap
+    split_duration_s: 0.9
+couch_replay:
+  ros__parameters:
+    rate: 1.0

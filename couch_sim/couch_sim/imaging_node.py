@@ -1,0 +1,205 @@
+"""``couch_imaging``: a simulated image-guidance system that finds and verifies the setup error.
+
+As in the seeds' workflow (Litzenberg et al.: marker positions from orthogonal radiographs
+compared with the planned reference), the patient lies on the table top displaced from the
+plan by a setup error E (``setup_error_mm`` / ``setup_error_deg``, or drawn at random within
+``random_error_mm`` / ``random_error_deg`` with ``seed``). The patient's pose in the room is
+T · E, T the measured table-top pose. "Imaging" measures it with the seeds' uncertainty
+(±``noise_mm`` 0.1 mm and ±``noise_deg`` 0.5° per axis as two standard deviations of a
+normal distribution, seeded) and asks
+for the correction C = (T · E · noise)⁻¹ on ``/couch/correction_request``. Once the
+controller reports the correction settled (``/couch/correction_status``) and the couch has
+rested ``settle_s``, it images again (verification) and publishes the residual on
+``/diagnostics`` (``couch_imaging``: ``residual_mm``, ``residual_deg``, ``attempt``, the
+true residual too, which only a simulation knows). It corrects again while the measured
+residual exceeds ``tolerance_mm`` / ``tolerance_deg``, up to ``max_attempts``, as clinics do.
+It images only while the controller reports motion enabled and idle (its statuses on
+``/couch/correction_status``). Its states: waiting, correcting, verifying, verified, failed.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from geometry_msgs.msg import PoseStamped, TransformStamped
+from rcl_interfaces.msg import ParameterDescriptor
+from rclpy.node import Node
+
+from couch_interfaces import names, qos
+from couch_interfaces.conversions import (
+    Level,
+    StampedTransform,
+    Status,
+    pose_from_msg,
+    status_from_msg,
+    status_to_msg,
+    transform_to_msg,
+)
+from couch_interfaces.errors import ContractError
+from couch_interfaces.node_support import run_node
+from couch_kinematics.poses import pose_from_correction, pose_residual
+
+
+def perturbation(translation_m: Sequence[float], angles_rad: Sequence[float]) -> np.ndarray:
+    """A rigid displacement: translation, then rotations about z, x, y (as corrections)."""
+    return pose_from_correction(np.asarray(translation_m, float), np.asarray(angles_rad, float))
+
+
+class ImagingNode(Node):
+    def __init__(self) -> None:
+        super().__init__('couch_imaging')
+        ro = lambda text: ParameterDescriptor(description=text, read_only=True)  # noqa: E731
+        p = {k: self.declare_parameter(k, v, ro(d)).value for k, v, d in (
+            ('setup_error_mm', [0.0, 0.0, 0.0], 'x y z; all zero with random_error: random'),
+            ('setup_error_deg', [0.0, 0.0, 0.0], 'rotation (vertical axis), pitch, roll'),
+            ('random_error_mm', 5.0, 'bound of a random setup error per axis, mm (0: off)'),
+            ('random_error_deg', 2.0, 'bound of a random setup error per axis, deg'),
+            ('seed', 7, 'random seed of the setup error and of the imaging noise'),
+            ('noise_mm', 0.1, 'imaging uncertainty, ± mm (2 sd per axis)'),
+            ('noise_deg', 0.5, 'imaging uncertainty, ± deg (2 sd per axis)'),
+            ('tolerance_mm', 0.5, 'accept the setup when the measured residual is within, mm'),
+            ('tolerance_deg', 1.0, 'and within, deg'),
+            ('max_attempts', 3, 'corrections at most'),
+            ('settle_s', 0.5, 'rest after a settled correction before verifying, s'),
+            ('start_delay_s', 1.0, 'wait this long with couch state before the first image, s'),
+            ('min_subscribers', 1, 'first image once the request topic has this many '
+                                   'subscribers (the controller; a recorder is another)'),
+        )}
+        self.rng = np.random.default_rng(int(p['seed']))
+        error_mm = np.asarray(p['setup_error_mm'], float)
+        error_deg = np.asarray(p['setup_error_deg'], float)
+        if error_mm.shape != (3,) or error_deg.shape != (3,):
+            raise ContractError('setup_error_mm and setup_error_deg need three values each')
+        if not np.any(error_mm) and not np.any(error_deg) and p['random_error_mm'] > 0:
+            error_mm = self.rng.uniform(-1, 1, 3) * float(p['random_error_mm'])
+            error_deg = self.rng.uniform(-1, 1, 3) * float(p['random_error_deg'])
+        self.error = perturbation(error_mm * 1e-3, np.radians(error_deg))
+        self.error_mm, self.error_deg = error_mm, error_deg
+        self.p = p
+        self.pose: np.ndarray | None = None
+        self.first_pose_s: float | None = None
+        self.state = 'waiting'
+        self.motion_state = 'disabled'
+        self.attempt = 0
+        self.request_stamp: int | None = None
+        self.settled_at: float | None = None
+        self.last = {}
+        self.request_pub = self.create_publisher(TransformStamped, names.TOPIC_CORRECTION_REQUEST,
+                                                 qos.COMMAND)
+        self.diag_pub = self.create_publisher(DiagnosticArray, names.TOPIC_DIAGNOSTICS, qos.STATE)
+        self.create_subscription(PoseStamped, names.TOPIC_TABLE_TOP_POSE, self.on_pose, qos.STATE)
+        self.create_subscription(DiagnosticStatus, names.TOPIC_CORRECTION_STATUS, self.on_status,
+                                 qos.LATCHED_STATUS)
+        self.create_timer(0.05, self.on_tick)
+        self.create_timer(1.0, self.report)
+        self.get_logger().info(
+            'setup error ' + ', '.join(f'{v:.2f}' for v in error_mm) + ' mm, '
+            + ', '.join(f'{v:.2f}' for v in error_deg) + ' deg')
+
+    def now_s(self) -> float:
+        return self.get_clock().now().nanoseconds * 1e-9
+
+    def on_pose(self, msg: PoseStamped) -> None:
+        try:
+            self.pose = pose_from_msg(msg, now_ns=None).matrix
+        except ContractError:
+            return
+        if self.first_pose_s is None:
+            self.first_pose_s = self.now_s()
+
+    def on_status(self, msg: DiagnosticStatus) -> None:
+        try:
+            status = status_from_msg(msg)
+        except ContractError:
+            return
+        if status.name == 'couch_controller/motion' and 'to' in status.values:
+            self.motion_state = status.values['to']
+            return
+        if self.request_stamp is None or status.values.get('request_stamp_ns') != str(self.request_stamp):
+            return
+        result = status.values.get('result')
+        if result == 'rejected' and 'motion not allowed' in status.message and \
+                self.state == 'correcting':
+            # Not the correction's fault: wait until motion is enabled, and ask again.
+            self.attempt -= 1
+            self.state = 'waiting'
+            return
+        if result == 'settled' and self.state == 'correcting':
+            self.state, self.settled_at = 'verifying', self.now_s()
+        elif result in ('rejected', 'aborted', 'not_settled') and self.state == 'correcting':
+            self.get_logger().warning(f'correction {result}: {status.message}; imaging again')
+            self.state, self.settled_at = 'verifying', self.now_s()
+
+    def image(self) -> tuple[np.ndarray, np.ndarray]:
+        """(measured patient pose, true patient pose) in the room."""
+        assert self.pose is not None
+        true = self.pose @ self.error
+        noise = perturbation(self.rng.normal(0.0, 0.5 * self.p['noise_mm'] * 1e-3, 3),
+                             np.radians(self.rng.normal(0.0, 0.5 * self.p['noise_deg'], 3)))
+        return true @ noise, true
+
+    def request(self, measured: np.ndarray) -> None:
+        correction = np.linalg.inv(measured)
+        self.request_stamp = self.get_clock().now().nanoseconds
+        self.request_pub.publish(transform_to_msg(StampedTransform.from_matrix(correction,
+                                                                               self.request_stamp)))
+        self.attempt += 1
+        self.state = 'correcting'
+        self.get_logger().info(f'correction {self.attempt} requested')
+
+    def on_tick(self) -> None:
+        now = self.now_s()
+        if self.state == 'waiting':
+            if (self.first_pose_s is not None and now - self.first_pose_s >= self.p['start_delay_s']
+                    and self.request_pub.get_subscription_count() >= self.p['min_subscribers']
+                    and self.motion_state == 'idle'):
+                measured, true = self.image()
+                self.record(measured, true)
+                self.request(measured)
+        elif self.state == 'verifying' and self.settled_at is not None \
+                and now - self.settled_at >= self.p['settle_s']:
+            measured, true = self.image()
+            self.record(measured, true)
+            within = (self.last['residual_mm'] <= self.p['tolerance_mm']
+                      and self.last['residual_deg'] <= self.p['tolerance_deg'])
+            if within:
+                self.state = 'verified'
+            elif self.attempt >= self.p['max_attempts']:
+                self.state = 'failed'
+            else:
+                self.request(measured)
+                return
+            self.get_logger().info(f'setup {self.state}: residual {self.last["residual_mm"]:.3f} mm, '
+                                   f'{self.last["residual_deg"]:.3f} deg after {self.attempt} '
+                                   f'correction(s) (true {self.last["true_residual_mm"]:.3f} mm, '
+                                   f'{self.last["true_residual_deg"]:.3f} deg)')
+            self.report()
+
+    def record(self, measured: np.ndarray, true: np.ndarray) -> None:
+        m_t, m_r = pose_residual(np.eye(4), measured)
+        t_t, t_r = pose_residual(np.eye(4), true)
+        self.last = {'residual_mm': m_t * 1e3, 'residual_deg': math.degrees(m_r),
+                     'true_residual_mm': t_t * 1e3, 'true_residual_deg': math.degrees(t_r)}
+
+    def report(self) -> None:
+        values = {'state': self.state, 'attempt': str(self.attempt),
+                  'setup_error_mm': ' '.join(f'{v:.3f}' for v in self.error_mm),
+                  'setup_error_deg': ' '.join(f'{v:.3f}' for v in self.error_deg),
+                  **{k: f'{v:.4f}' for k, v in self.last.items()}}
+        level = Level.ERROR if self.state == 'failed' else Level.OK
+        array = DiagnosticArray()
+        array.header.stamp = self.get_clock().now().to_msg()
+        array.status = [status_to_msg(Status(level, 'couch_imaging', f'setup {self.state}',
+                                             'imaging', values))]
+        self.diag_pub.publish(array)
+
+
+def main(args: Sequence[str] | None = None) -> int:
+    return run_node(ImagingNode, args)
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())

@@ -1,0 +1,196 @@
+"""``couch_room``: start the treatment room, one process per node, and supervise it.
+
+    couch_room [--params room.yaml] [--model hexapod] [--hardware plant|bridge]
+               [--record BAG] [--replay BAG] [--no-imaging] [--no-controller] [--for-s S]
+
+There is no ``ros2 launch`` in the PyPI wheels: this starts each node of the suite as its
+own process with ``--ros-args --params-file FILE`` (a ROS 2 parameter file: one section per
+node name, ``ros__parameters`` under it) plus the chosen model, and supervises them: every
+line of their output prefixed with the node's name, a clear message and an orderly shutdown
+of everything when a node dies, SIGINT and SIGTERM handled, no orphans (each child leads its
+own process group and is stopped with SIGINT, SIGTERM, SIGKILL). ``--hardware plant`` runs
+``couch_plant``; ``--hardware bridge`` runs ``couch_mock_device`` behind a pty and
+``couch_bridge``. ``couch_sim/launch/room.launch.py`` mirrors it for a full Jazzy install.
+The packaged parameter file is ``couch_sim/config/room.yaml``.
+
+Exit status: 0 after a requested shutdown (or ``--for-s``), 1 when a node died.
+"""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+import tempfile
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+from couch_interfaces.processes import NodeProcess, find_executable
+
+PACKAGE_DIR = Path(__file__).resolve().parent
+DEFAULT_PARAMS = PACKAGE_DIR / 'config' / 'room.yaml'
+
+
+@dataclass(frozen=True)
+class NodeSpec:
+    name: str
+    package: str
+    executable: str
+    args: tuple[str, ...] = ()
+    ros: bool = True  # takes --ros-args
+    essential: bool = True  # the room stops when it dies
+    expected_exit: bool = False  # may end by itself (a replay)
+
+
+def bridge_baud(params: Path) -> int:
+    """The bridge's line rate in the parameter file (the mock device runs at the same)."""
+    import yaml
+
+    data = yaml.safe_load(params.read_text()) or {}
+    return int(data.get('couch_bridge', {}).get('ros__parameters', {}).get('baud', 115200))
+
+
+def room_nodes(model: str, hardware: str, params: Path, work: Path, record: str | None,
+               replay: str | None, imaging: bool, controller: bool) -> list[NodeSpec]:
+    """What the room runs, in start order."""
+    nodes: list[NodeSpec] = []
+    if record:
+        nodes.append(NodeSpec('couch_record', 'couch_sim', 'couch_record',
+                              ('-p', f'output:={record}')))
+    if hardware == 'plant':
+        nodes.append(NodeSpec('couch_plant', 'couch_sim', 'couch_plant', ('-p', f'model:={model}')))
+    else:
+        link = work / 'couch_tty'
+        nodes.append(NodeSpec('couch_mock_device', 'couch_bridge', 'couch_mock_device',
+                              ('--port-link', str(link), '--model', model,
+                               '--baud', str(bridge_baud(params))), ros=False))
+        nodes.append(NodeSpec('couch_bridge', 'couch_bridge', 'couch_bridge',
+                              ('-p', f'port:={link}', '-p', f'model:={model}')))
+    if controller:
+        nodes.append(NodeSpec('couch_controller', 'couch_controller', 'couch_controller',
+                              ('-p', f'model:={model}')))
+    if imaging:
+        # With a recorder, the first image waits until it too subscribes to the requests.
+        wait = ('-p', f'min_subscribers:={2 if record else 1}')
+        nodes.append(NodeSpec('couch_imaging', 'couch_sim', 'couch_imaging', wait))
+    if replay:
+        nodes.append(NodeSpec('couch_replay', 'couch_sim', 'couch_replay',
+                              ('-p', f'bag:={replay}', '-p', 'restamp:=true'), essential=False,
+                              expected_exit=True))
+    return nodes
+
+
+def command(spec: NodeSpec, params: Path) -> list[str]:
+    argv = [find_executable(spec.package, spec.executable)]
+    if spec.ros:
+        return [*argv, '--ros-args', '--params-file', str(params), *spec.args]
+    return [*argv, *spec.args]
+
+
+class Room:
+    """The started processes; ``watch()`` until one dies or a stop is asked."""
+
+    def __init__(self, specs: Sequence[NodeSpec], params: Path, echo: bool = True,
+                 grace_s: float = 2.0) -> None:
+        self.specs = list(specs)
+        self.params = params
+        self.processes: dict[str, NodeProcess] = {}
+        self.stopping = False
+        self.died: tuple[str, int] | None = None
+        self.echo = echo
+        self.grace_s = grace_s  # after a node died, the others run on this long (the
+        # recorder records how the rest of the room reacted), then all stop
+
+    def start(self) -> None:
+        for spec in self.specs:
+            self.processes[spec.name] = NodeProcess(spec.name, command(spec, self.params),
+                                                    echo=sys.stdout if self.echo else None)
+            print(f'couch_room: started {spec.name} (pid {self.processes[spec.name].pid})',
+                  flush=True)
+            if spec.name == 'couch_mock_device':
+                # The bridge opens the pty the device makes: wait until it exists.
+                if not self.processes[spec.name].wait_for_line('couch on', 20):
+                    raise RuntimeError('couch_mock_device did not start:\n'
+                                       + self.processes[spec.name].output())
+
+    def dead(self) -> tuple[str, int] | None:
+        """The first node that ended unexpectedly, with its exit code."""
+        for spec in self.specs:
+            process = self.processes.get(spec.name)
+            if process is None or process.returncode is None:
+                continue
+            if spec.expected_exit and process.returncode == 0:
+                continue
+            if spec.essential or process.returncode != 0:
+                return spec.name, process.returncode
+        return None
+
+    def stop(self) -> None:
+        self.stopping = True
+        for spec in reversed(self.specs):
+            process = self.processes.get(spec.name)
+            if process is not None:
+                process.stop()
+
+    def watch(self, until_s: float | None = None, poll_s: float = 0.1,
+              done: callable = lambda: False) -> int:  # type: ignore[valid-type]
+        deadline = None if until_s is None else time.monotonic() + until_s
+        while not self.stopping:
+            died = self.dead()
+            if died is not None:
+                name, code = died
+                how = f'killed by signal {-code}' if code < 0 else f'exited with code {code}'
+                print(f'couch_room: {name} {how}; shutting the room down in '
+                      f'{self.grace_s:.1f} s', file=sys.stderr, flush=True)
+                self.died = died
+                end = time.monotonic() + self.grace_s
+                while not self.stopping and time.monotonic() < end:
+                    time.sleep(poll_s)
+                self.stop()
+                return 1
+            if done() or (deadline is not None and time.monotonic() >= deadline):
+                break
+            time.sleep(poll_s)
+        return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog='couch_room', description=__doc__.split('\n')[0])
+    parser.add_argument('--params', type=Path, default=DEFAULT_PARAMS,
+                        help='ROS 2 parameter file for every node (default: the packaged one)')
+    parser.add_argument('--model', default='hexapod', choices=('tilt_roll', 'hexapod', 'pps'))
+    parser.add_argument('--hardware', default='plant', choices=('plant', 'bridge'))
+    parser.add_argument('--record', help='record every topic of the suite to this new bag')
+    parser.add_argument('--replay', help='play this bag (for example a trace) into the room')
+    parser.add_argument('--no-imaging', action='store_true')
+    parser.add_argument('--no-controller', action='store_true')
+    parser.add_argument('--for-s', type=float, help='stop after this long')
+    parser.add_argument('--grace-s', type=float, default=2.0,
+                        help='when a node dies, let the others run this long before stopping')
+    args = parser.parse_args(argv)
+    if not args.params.is_file():
+        print(f'couch_room: no parameter file {args.params}', file=sys.stderr)
+        return 2
+    work = Path(tempfile.mkdtemp(prefix='couch-room-'))
+    specs = room_nodes(args.model, args.hardware, args.params, work, args.record, args.replay,
+                       not args.no_imaging, not args.no_controller)
+    room = Room(specs, args.params, grace_s=args.grace_s)
+    stop = lambda *_: setattr(room, 'stopping', True)  # noqa: E731
+    signal.signal(signal.SIGINT, stop)
+    signal.signal(signal.SIGTERM, stop)
+    code = 0
+    try:
+        room.start()
+        print('couch_room: running ' + ', '.join(s.name for s in specs), flush=True)
+        code = room.watch(args.for_s)
+    finally:
+        room.stop()
+        what = f'{room.died[0]} died' if room.died else 'clean shutdown'
+        print(f'couch_room: stopped ({what}); every process ended', flush=True)
+    return code
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())

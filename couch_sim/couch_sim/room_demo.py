@@ -1,0 +1,190 @@
+"""The treatment-room scenario of ``couch_demo`` (the README's main command).
+
+1. ``couch_room`` starts the room: the Protura-type hexapod behind the serial bridge and the
+   mock device (or the plant node with ``--hardware plant``), the controller, the imaging
+   node and the recorder (MCAP, every topic of the suite).
+2. This process is the operator: it holds the hold-to-run enable, and shows progress.
+3. The imaging node finds the patient's setup error, asks for the correction, verifies it
+   and corrects again while it is outside tolerance.
+4. Once verified, a real liver trace (shipped in ``couch_sim/traces``) is replayed as the
+   tumour position with tracking on, for ``--trace-s`` seconds (60 by default).
+5. The room shuts down, ``couch_bag_report`` summarizes the bag, and the result is printed:
+   setup residual, tracking e_RMS with and without tracking and the reduction, and where the
+   bag and the plots are.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from couch_interfaces import names, qos
+from couch_interfaces.processes import NodeProcess, find_executable
+from couch_sim.room import DEFAULT_PARAMS, NodeSpec, Room, room_nodes
+
+TRACE = Path(__file__).resolve().parent / 'traces' / 'LiverTraj_RegularBreathing70s_robot.txt'
+
+
+def say(text: str) -> None:
+    print(f'couch_demo: {text}', flush=True)
+
+
+def run_room_demo(model: str, hardware: str, out_dir: Path, trace_s: float,
+                  setup_timeout_s: float, echo: bool) -> int:
+    import rclpy
+    from diagnostic_msgs.msg import DiagnosticArray
+    from std_srvs.srv import SetBool
+
+    from couch_interfaces.conversions import status_from_msg
+    from couch_interfaces.node_support import init_ros
+    from couch_sim.trace_to_bag import write_trace_bag
+    from couch_sim.traces import load_trace
+
+    started = time.monotonic()
+    bag = out_dir / 'bag'
+    if bag.exists():
+        say(f'{bag} exists: give a new --out folder')
+        return 2
+    out_dir.mkdir(parents=True, exist_ok=True)
+    trace_bag = Path(tempfile.mkdtemp(prefix='couch-demo-')) / 'trace'
+    trace = load_trace(TRACE, 'kim').head(trace_s)
+    write_trace_bag(trace, trace_bag, time.time_ns())
+    work = Path(tempfile.mkdtemp(prefix='couch-room-'))
+    specs = room_nodes(model, hardware, DEFAULT_PARAMS, work, str(bag), None, True, True)
+    room = Room(specs, DEFAULT_PARAMS, echo=echo)
+    init_ros()
+    node = rclpy.create_node('couch_demo_operator')
+    imaging: dict[str, str] = {}
+    controller: dict[str, str] = {}
+
+    def on_diag(msg: DiagnosticArray) -> None:
+        for raw in msg.status:
+            s = status_from_msg(raw)
+            if s.name == 'couch_imaging':
+                imaging.update(s.values)
+            elif s.name == 'couch_controller/motion':
+                controller.update(s.values)
+
+    node.create_subscription(DiagnosticArray, names.TOPIC_DIAGNOSTICS, on_diag, qos.STATE)
+    enable = node.create_client(SetBool, names.SERVICE_ENABLE)
+    last_press = [0.0]
+
+    def spin(seconds: float, until=lambda: False) -> bool:  # noqa: ANN001
+        deadline = time.monotonic() + seconds
+        while time.monotonic() < deadline:
+            if room.dead() is not None:
+                return False
+            if enable.service_is_ready() and time.monotonic() - last_press[0] > 0.15:
+                enable.call_async(SetBool.Request(data=True))
+                last_press[0] = time.monotonic()
+            rclpy.spin_once(node, timeout_sec=0.02)
+            if until():
+                return True
+        return until()
+
+    code = 1
+    faults: list[str] = []
+    try:
+        say(f'starting the room ({model}, {"serial bridge + mock device" if hardware == "bridge" else "plant node"})')
+        room.start()
+        say('room up; holding the enable; imaging the patient')
+        attempt_seen = '0'
+
+        def setup_done() -> bool:
+            nonlocal attempt_seen
+            if imaging.get('attempt', '0') != attempt_seen:
+                attempt_seen = imaging.get('attempt', '0')
+                if 'setup_error_mm' in imaging and attempt_seen == '1':
+                    say(f'setup error found: {imaging["setup_error_mm"]} mm, '
+                        f'{imaging["setup_error_deg"]} deg; correcting')
+                elif attempt_seen != '1':
+                    say(f'verification outside tolerance ({imaging.get("residual_mm")} mm, '
+                        f'{imaging.get("residual_deg")} deg): correction {attempt_seen}')
+            return imaging.get('state') in ('verified', 'failed')
+
+        if not spin(setup_timeout_s, setup_done):
+            died = room.dead()
+            say(f'setup did not finish: {f"{died[0]} died" if died else "timeout"}')
+            for name, process in room.processes.items():
+                print(f'--- {name}\n' + '\n'.join(list(process.lines)[-15:]), file=sys.stderr)
+            return 1
+        if imaging['state'] != 'verified':
+            say(f'setup failed after {imaging["attempt"]} corrections')
+            return 1
+        say(f'setup verified after {imaging["attempt"]} correction(s): residual '
+            f'{float(imaging["residual_mm"]):.3f} mm, {float(imaging["residual_deg"]):.3f} deg')
+        say(f'replaying {TRACE.name} ({trace.duration_s:.0f} s) with tracking on')
+        replay = NodeSpec('couch_replay', 'couch_sim', 'couch_replay',
+                          ('-p', f'bag:={trace_bag}', '-p', 'restamp:=true',
+                           # the controller and the recorder: none of the trace is lost
+                           '-p', 'min_subscribers:=2', '-p', 'wait_for_subscribers_s:=15.0'),
+                          essential=False, expected_exit=True)
+        room.specs.append(replay)
+        room.processes['couch_replay'] = NodeProcess(
+            replay.name, [find_executable('couch_sim', 'couch_replay'), '--ros-args',
+                          '--params-file', str(DEFAULT_PARAMS), *replay.args],
+            echo=sys.stdout if echo else None)
+        t0 = time.monotonic()
+        next_note = 10.0
+        while room.processes['couch_replay'].returncode is None:
+            spin(0.5)
+            died = room.dead()
+            if died is not None:
+                say(f'{died[0]} ended with code {died[1]} during tracking:\n'
+                    + '\n'.join(list(room.processes[died[0]].lines)[-15:]))
+                return 1
+            if time.monotonic() - t0 >= next_note:
+                state = controller.get('state', '?')
+                if state in ('fault', 'estop') and not faults:
+                    faults.append(controller.get('reason', state))
+                why = f' ({controller.get("reason")})' if state in ('fault', 'estop', 'stopped') else ''
+                say(f'tracking: {next_note:.0f} s of {trace.duration_s:.0f} s, couch '
+                    f'{state}{why}, lag estimate {controller.get("tracking_lag_s", "?")} s')
+                next_note += 10.0
+        spin(1.0)
+        if controller.get('state') in ('fault', 'estop') and not faults:
+            faults.append(controller.get('reason', controller['state']))
+        say('trace done; shutting the room down')
+        code = 0
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+        room.stop()
+    report_dir = out_dir / 'report'
+    report = NodeProcess('couch_bag_report', [find_executable('couch_sim', 'couch_bag_report'),
+                                              str(bag), '--out', str(report_dir)], echo=None)
+    if report.wait(timeout_s=120) != 0:
+        say('the bag report failed:\n' + report.output())
+        return 1
+    summary = json.loads((report_dir / 'summary.json').read_text())
+    tracking = summary.get('tracking', {})
+    results = {
+        'setup_residual_mm': float(imaging['residual_mm']),
+        'setup_residual_deg': float(imaging['residual_deg']),
+        'setup_true_residual_mm': float(imaging['true_residual_mm']),
+        'setup_true_residual_deg': float(imaging['true_residual_deg']),
+        'corrections': int(imaging['attempt']),
+        'e_rms_static_mm': tracking.get('e_rms_static_mm', float('nan')),
+        'e_rms_tracking_mm': tracking.get('e_rms_tracking_mm', float('nan')),
+        'reduction': tracking.get('reduction', float('nan')),
+        'bag': str(bag), 'plots': [str(report_dir / p) for p in summary.get('plots', [])],
+        'wall_s': time.monotonic() - started,
+    }
+    (out_dir / 'result.json').write_text(json.dumps(results, indent=2))
+    print('', flush=True)
+    say('result')
+    print(f'  setup residual (verification image): {results["setup_residual_mm"]:.3f} mm, '
+          f'{results["setup_residual_deg"]:.3f} deg after {results["corrections"]} correction(s) '
+          f'(true: {results["setup_true_residual_mm"]:.3f} mm, {results["setup_true_residual_deg"]:.3f} deg)')
+    print(f'  tracking e_RMS: {results["e_rms_static_mm"]:.2f} mm without tracking, '
+          f'{results["e_rms_tracking_mm"]:.2f} mm with it: reduction {100 * results["reduction"]:.1f} %')
+    print(f'  bag: {bag}')
+    print(f'  report and plots: {report_dir}')
+    print(f'  ({results["wall_s"]:.0f} s)', flush=True)
+    if faults:
+        say(f'the couch faulted during tracking: {faults[0]}')
+        return 1
+    return code

@@ -1,0 +1,181 @@
+"""The treatment room end to end: the demo scenario (bridge and plant) and a device failure.
+
+Each test runs the suite as a user does, through ``couch_demo`` or ``couch_room``, and then
+checks what they left: the result, the bag (every expected topic, plausible counts) and
+that no process of the room is still running.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import pytest
+from rosbags.highlevel import AnyReader
+
+from couch_interfaces.environment import suite_environment
+from couch_interfaces.processes import NodeProcess
+from couch_sim.trace_to_bag import write_trace_bag
+from couch_sim.traces import load_trace
+
+SHIPPED_TRACE = (Path(__file__).resolve().parents[1] / 'couch_sim' / 'couch_sim' / 'traces'
+                 / 'LiverTraj_RegularBreathing70s_robot.txt')
+TRACE_S = 25.0
+
+
+def room_processes() -> list[tuple[int, str]]:
+    """Processes of this test worker's ROS environment other than the test itself.
+
+    The room's nodes are grandchildren of the test (the demo or the launcher starts them),
+    so the leaked-child check of conftest would not see one that was left behind: they are
+    found by this worker's unique ROS_LOG_DIR in their environment.
+    """
+    mark = f'ROS_LOG_DIR={os.environ["ROS_LOG_DIR"]}'.encode()
+    found = []
+    for entry in Path('/proc').iterdir():
+        if not entry.name.isdigit() or int(entry.name) == os.getpid():
+            continue
+        try:
+            if mark not in (entry / 'environ').read_bytes().split(b'\0'):
+                continue
+            state = (entry / 'stat').read_text().rsplit(')', 1)[1].split()[0]
+            cmdline = (entry / 'cmdline').read_bytes().replace(b'\0', b' ').decode()
+        except OSError:
+            continue
+        if state != 'Z':
+            found.append((int(entry.name), cmdline))
+    return found
+
+
+def bag_counts(bag: Path) -> tuple[dict[str, int], dict[str, list[int]]]:
+    """Messages per topic, and the log times (ns) of every message per topic."""
+    counts: dict[str, int] = {}
+    times: dict[str, list[int]] = {}
+    with AnyReader([bag]) as reader:
+        for connection, stamp, _ in reader.messages():
+            counts[connection.topic] = counts.get(connection.topic, 0) + 1
+            times.setdefault(connection.topic, []).append(stamp)
+    return counts, times
+
+
+@pytest.mark.parametrize('hardware', ['bridge', 'plant'])
+def test_room_scenario_corrects_tracks_records_and_reports(tmp_path: Path, hardware: str) -> None:
+    out = tmp_path / 'demo'
+    demo = Path(sys.executable).parent / 'couch_demo'
+    result = subprocess.run(
+        [str(demo), '--scenario', 'room', '--hardware', hardware, '--trace-s', str(TRACE_S),
+         '--out', str(out)],
+        env=suite_environment(), capture_output=True, text=True, timeout=300, check=False)
+    output = result.stdout + result.stderr
+    assert result.returncode == 0, output
+    assert not room_processes(), room_processes()
+    summary = json.loads((out / 'result.json').read_text())
+    # The verification image is within the imaging node's tolerance, and so is the truth.
+    assert summary['setup_residual_mm'] <= 0.5 and summary['setup_residual_deg'] <= 1.0, output
+    # The truth is off by the imaging noise of the image the correction came from (0.25° sd
+    # per axis): within the tolerance too.
+    assert summary['setup_true_residual_mm'] <= 0.5, output
+    assert summary['setup_true_residual_deg'] <= 1.0, output
+    assert 1 <= summary['corrections'] <= 3
+    # Tracking in three directions with the pattern predictor; its library fills in the
+    # first seconds, so a short trace reduces less than a long one does.
+    assert summary['e_rms_static_mm'] > 2.0
+    assert summary['reduction'] >= 0.5, output
+    for line in ('setup residual', 'tracking e_RMS', 'bag:', 'report and plots:'):
+        assert line in output
+    for plot in summary['plots']:
+        assert Path(plot).is_file()
+    counts, _ = bag_counts(Path(summary['bag']))
+    duration_s = TRACE_S
+    expected = {  # topic: fewest messages that are plausible for the scenario
+        '/couch/joint_states': 100 * duration_s,  # 250 Hz (plant) or the device's status
+        '/couch/table_top_pose': 100 * duration_s,
+        '/couch/reference_pose': 50 * duration_s,  # the controller's tracking references
+        '/patient/tumor_position': 4.5 * duration_s,  # 5 Hz trace
+        '/couch/tracking_error': 4.5 * duration_s,
+        '/couch/correction_request': 1,
+        '/couch/correction_status': 2,  # accepted, settled
+        '/couch/setpoint': 1,
+        '/diagnostics': duration_s,
+    }
+    for topic, least in expected.items():
+        assert counts.get(topic, 0) >= least, (topic, counts)
+    assert counts['/couch/correction_request'] == summary['corrections']
+    assert counts['/patient/tumor_position'] <= 5.5 * duration_s
+
+
+def test_losing_the_device_mid_tracking_stops_the_couch_and_the_room(
+        tmp_path: Path, suite_process: Callable[..., NodeProcess],
+        ros_node: object, spin_until: Callable[..., bool]) -> None:
+    from diagnostic_msgs.msg import DiagnosticArray
+    from geometry_msgs.msg import Vector3Stamped
+    from std_srvs.srv import SetBool
+
+    from couch_interfaces import names, qos
+    from couch_interfaces.conversions import status_from_msg
+
+    trace_bag = tmp_path / 'trace'
+    write_trace_bag(load_trace(SHIPPED_TRACE, 'kim'), trace_bag, time.time_ns())
+    bag = tmp_path / 'room'
+    room = suite_process('couch_sim', 'couch_room', '--hardware', 'bridge', '--no-imaging',
+                         '--record', str(bag), '--replay', str(trace_bag), '--grace-s', '3')
+    node = ros_node
+    errors: list[float] = []
+    states: list[tuple[str, dict[str, str]]] = []
+    node.create_subscription(Vector3Stamped, names.TOPIC_TRACKING_ERROR,
+                             lambda m: errors.append(time.monotonic()), qos.STATE)
+
+    def on_diag(msg: DiagnosticArray) -> None:
+        for raw in msg.status:
+            s = status_from_msg(raw)
+            states.append((s.name, dict(s.values, _level=str(int(s.level)), _message=s.message)))
+
+    node.create_subscription(DiagnosticArray, names.TOPIC_DIAGNOSTICS, on_diag, qos.STATE)
+    enable = node.create_client(SetBool, names.SERVICE_ENABLE)
+    last = [0.0]
+
+    def hold_enable() -> None:
+        if enable.service_is_ready() and time.monotonic() - last[0] > 0.15:
+            enable.call_async(SetBool.Request(data=True))
+            last[0] = time.monotonic()
+
+    # Tracking runs: tracking errors arrive for a few seconds.
+    assert spin_until(node, lambda: (hold_enable(), len(errors) >= 25)[1], 90), room.output()
+    device_pid = None
+    for line in room.output().splitlines():
+        if 'started couch_mock_device (pid' in line:
+            device_pid = int(line.rsplit('pid', 1)[1].strip(' )'))
+    assert device_pid, room.output()
+    killed_at = time.time_ns()
+    os.kill(device_pid, signal.SIGKILL)
+    # The bridge reports the loss and the controller stops the motion.
+    lost = lambda: any(n == 'couch_bridge' and v.get('link') == 'lost' for n, v in states)  # noqa: E731
+    assert spin_until(node, lambda: (hold_enable(), lost())[1], 10), room.output()
+    assert room.wait(timeout_s=30) == 1, room.output()
+    text = room.output()
+    assert 'couch_mock_device killed by signal 9; shutting the room down' in text, text
+    assert 'stopped (couch_mock_device died); every process ended' in text, text
+    assert not room_processes(), room_processes()
+    # The recorder kept recording after the device was gone, and the bag holds the loss and
+    # the controller's reaction.
+    counts, times = bag_counts(bag)
+    assert max(times['/diagnostics']) > killed_at + 1_000_000_000, 'recording stopped at the kill'
+    assert max(times['/couch/joint_states']) < killed_at + 200_000_000, 'joint states after the kill'
+    with AnyReader([bag]) as reader:
+        connections = [c for c in reader.connections if c.topic == names.TOPIC_DIAGNOSTICS]
+        after = []
+        for connection, stamp, raw in reader.messages(connections=connections):
+            if stamp > killed_at:
+                msg = reader.deserialize(raw, connection.msgtype)
+                after += [(s.name, s.message, {kv.key: kv.value for kv in s.values})
+                          for s in msg.status]
+    assert any(name == 'couch_bridge' and values.get('link') == 'lost'
+               for name, _, values in after), after
+    motion = [values for name, _, values in after if name == 'couch_controller/motion']
+    assert motion and motion[-1].get('state') in ('fault', 'stopped', 'disabled'), motion
