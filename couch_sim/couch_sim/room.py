@@ -76,10 +76,17 @@ def room_nodes(model: str, hardware: str, params: Path, work: Path, record: str 
         wait = ('-p', f'min_subscribers:={2 if record else 1}')
         nodes.append(NodeSpec('couch_imaging', 'couch_sim', 'couch_imaging', wait))
     if replay:
-        nodes.append(NodeSpec('couch_replay', 'couch_sim', 'couch_replay',
-                              ('-p', f'bag:={replay}', '-p', 'restamp:=true'), essential=False,
-                              expected_exit=True))
+        nodes.append(replay_spec(replay, record is not None))
     return nodes
+
+
+def replay_spec(bag: str, recording: bool) -> NodeSpec:
+    """A restamped replay of ``bag`` that ends by itself; with a recorder it waits until
+    the recorder subscribes too, so that none of the bag is lost from the recording."""
+    wait = ('-p', 'min_subscribers:=2', '-p', 'wait_for_subscribers_s:=15.0') if recording else ()
+    return NodeSpec('couch_replay', 'couch_sim', 'couch_replay',
+                    ('-p', f'bag:={bag}', '-p', 'restamp:=true', *wait), essential=False,
+                    expected_exit=True)
 
 
 def command(spec: NodeSpec, params: Path) -> list[str]:
@@ -104,16 +111,22 @@ class Room:
         # recorder records how the rest of the room reacted), then all stop
 
     def start(self) -> None:
-        for spec in self.specs:
-            self.processes[spec.name] = NodeProcess(spec.name, command(spec, self.params),
-                                                    echo=sys.stdout if self.echo else None)
-            print(f'couch_room: started {spec.name} (pid {self.processes[spec.name].pid})',
-                  flush=True)
+        for spec in list(self.specs):
+            self.add(spec)
             if spec.name == 'couch_mock_device':
                 # The bridge opens the pty the device makes: wait until it exists.
                 if not self.processes[spec.name].wait_for_line('couch on', 20):
                     raise RuntimeError('couch_mock_device did not start:\n'
                                        + self.processes[spec.name].output())
+
+    def add(self, spec: NodeSpec) -> None:
+        """Start one more node of the room (``start()`` starts those given)."""
+        if spec not in self.specs:
+            self.specs.append(spec)
+        self.processes[spec.name] = NodeProcess(spec.name, command(spec, self.params),
+                                                echo=sys.stdout if self.echo else None)
+        print(f'couch_room: started {spec.name} (pid {self.processes[spec.name].pid})',
+              flush=True)
 
     def dead(self) -> tuple[str, int] | None:
         """The first node that ended unexpectedly, with its exit code."""

@@ -23,7 +23,7 @@ from pathlib import Path
 
 from couch_interfaces import names, qos
 from couch_interfaces.processes import NodeProcess, find_executable
-from couch_sim.room import DEFAULT_PARAMS, NodeSpec, Room, room_nodes
+from couch_sim.room import DEFAULT_PARAMS, Room, replay_spec, room_nodes
 
 TRACE = Path(__file__).resolve().parent / 'traces' / 'LiverTraj_RegularBreathing70s_robot.txt'
 
@@ -117,16 +117,7 @@ def run_room_demo(model: str, hardware: str, out_dir: Path, trace_s: float,
         say(f'setup verified after {imaging["attempt"]} correction(s): residual '
             f'{float(imaging["residual_mm"]):.3f} mm, {float(imaging["residual_deg"]):.3f} deg')
         say(f'replaying {TRACE.name} ({trace.duration_s:.0f} s) with tracking on')
-        replay = NodeSpec('couch_replay', 'couch_sim', 'couch_replay',
-                          ('-p', f'bag:={trace_bag}', '-p', 'restamp:=true',
-                           # the controller and the recorder: none of the trace is lost
-                           '-p', 'min_subscribers:=2', '-p', 'wait_for_subscribers_s:=15.0'),
-                          essential=False, expected_exit=True)
-        room.specs.append(replay)
-        room.processes['couch_replay'] = NodeProcess(
-            replay.name, [find_executable('couch_sim', 'couch_replay'), '--ros-args',
-                          '--params-file', str(DEFAULT_PARAMS), *replay.args],
-            echo=sys.stdout if echo else None)
+        room.add(replay_spec(str(trace_bag), recording=True))
         t0 = time.monotonic()
         next_note = 10.0
         while room.processes['couch_replay'].returncode is None:
