@@ -47,7 +47,7 @@ from couch_controller.motion import (
     ZoneGuard,
 )
 from couch_controller.prediction import HoldPredictor, make_predictor
-from couch_controller.tracking import TrackingController
+from couch_controller.tracking import LEAD_FRACTION, TrackingController
 from couch_interfaces import names, qos
 from couch_interfaces.conversions import (
     JointSample,
@@ -111,7 +111,8 @@ class ControllerNode(Node):
                      else make_predictor(p['predictor']))
         self.tracking = TrackingController(predictor, p['directions'], lag_s=p['lag_s'],
                                            estimate_lag=p['estimate_lag'] and p['predictor'] != 'none',
-                                           stale_after_s=p['tracking_timeout_s'])
+                                           stale_after_s=p['tracking_timeout_s'],
+                                           lead_fraction=p['lead_fraction'])
         self.plan: CorrectionPlan | None = None
         self.goal_sent_s: float | None = None
         self.settled_since_s: float | None = None
@@ -184,6 +185,7 @@ class ControllerNode(Node):
             'directions': (['longitudinal', 'vertical'], 'tracked directions'),
             'predictor': ('pattern', 'none, velocity, ridge or pattern'),
             'lag_s': (0.2, 'system latency the forecast covers (initial, s)'),
+            'lead_fraction': (LEAD_FRACTION, 'forecast this fraction of the lag ahead'),
             'estimate_lag': (True, 're-estimate the latency from the couch response'),
         }
         out = {}

@@ -4,9 +4,9 @@ The tracking controller receives tumour displacements (from their planned positi
 ``iec_fixed``, stamped with the time they were true) and, at its own control rate, returns
 the table-top pose reference: the baseline pose (where the setup correction left the
 couch) shifted by minus the tumour displacement in the tracked directions, forecast by a
-predictor to the time at which the couch will have got there (now plus the couch's response
-lag). The lag is a parameter and is re-estimated online from the measured couch pose
-against the reference (:class:`LagEstimator`). The tracking error is the tumour position
+predictor to about the time at which the couch will have got there (now plus
+``lead_fraction`` of the couch's response lag). The lag is a parameter and is re-estimated
+online from the measured couch pose against the reference (:class:`LagEstimator`). The tracking error is the tumour position
 relative to the beam: its displacement plus the couch's displacement from the baseline.
 
 Pure numpy, no ROS; times are arguments.
@@ -24,6 +24,11 @@ from couch_controller.prediction import Predictor
 
 #: Direction names and their iec_fixed axes.
 AXES = {'lateral': 0, 'longitudinal': 1, 'vertical': 2}
+#: How far ahead of the couch's lag the forecast is asked for. A forecast errs more the
+#: farther it looks; leading by somewhat less than the lag trades a little lag for less
+#: forecast error (on the liver traces at 0.2 s latency: 0.85 → +0.3 points of median
+#: reduction against 1.0; 0.7 and 1.15 were worse).
+LEAD_FRACTION = 0.85
 #: The paper's tracked directions (Jöhl et al. tracked longitudinal and vertical motion).
 DEFAULT_DIRECTIONS = ('longitudinal', 'vertical')
 
@@ -107,7 +112,10 @@ class TrackingController:
 
     def __init__(self, predictor: Predictor, directions: Sequence[str] = DEFAULT_DIRECTIONS,
                  lag_s: float = 0.2, estimate_lag: bool = True, baseline: np.ndarray | None = None,
-                 stale_after_s: float = 1.0):
+                 stale_after_s: float = 1.0, lead_fraction: float = LEAD_FRACTION):
+        if not (math.isfinite(lead_fraction) and 0.0 <= lead_fraction <= 1.5):
+            raise ValueError(f'lead fraction {lead_fraction!r} outside [0, 1.5]')
+        self.lead_fraction = float(lead_fraction)
         self.predictor = predictor
         self.axes = direction_axes(directions)
         self.directions = tuple(directions)
@@ -139,7 +147,7 @@ class TrackingController:
 
     def offset_m(self, now_s: float) -> np.ndarray:
         """The table-top translation from the baseline to command at ``now_s`` (3,)."""
-        forecast = self.predictor.predict(now_s + self.lag_s)
+        forecast = self.predictor.predict(now_s + self.lead_fraction * self.lag_s)
         offset = np.zeros(3)
         for axis in self.axes:
             offset[axis] = -forecast[axis]

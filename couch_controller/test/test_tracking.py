@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import numpy as np
@@ -91,3 +92,29 @@ def test_prediction_recovers_what_latency_loses_on_a_liver_trace() -> None:
     summary = predicted.summary()
     assert set(summary) >= {'e_rms_static_mm', 'e_rms_tracking_mm', 'reduction', 'latency_s',
                             'predict'}
+
+
+class _Clock:
+    """A predictor whose forecast is the time asked for, on every axis (to read the lead)."""
+
+    last_time_s = 0.0
+
+    def update(self, t_s: float, position_m: np.ndarray) -> None:
+        self.last_time_s = t_s
+
+    def predict(self, t_s: float) -> np.ndarray:
+        return np.full(3, t_s)
+
+
+@pytest.mark.parametrize('fraction', [0.0, 0.85, 1.0])
+def test_forecast_is_asked_for_the_lead_fraction_of_the_lag_ahead(fraction: float) -> None:
+    ctl = TrackingController(_Clock(), ('vertical',), lag_s=0.2, estimate_lag=False,
+                             lead_fraction=fraction)
+    assert ctl.offset_m(10.0)[2] == pytest.approx(-(10.0 + fraction * 0.2))
+    assert ctl.offset_m(10.0)[0] == 0.0  # lateral not tracked
+
+
+@pytest.mark.parametrize('fraction', [-0.1, 2.0, math.nan])
+def test_a_lead_fraction_out_of_range_is_refused(fraction: float) -> None:
+    with pytest.raises(ValueError, match='lead fraction'):
+        TrackingController(_Clock(), lead_fraction=fraction)
