@@ -19,6 +19,7 @@ Exit status: 0 after a requested shutdown (or ``--for-s``), 1 when a node died.
 from __future__ import annotations
 
 import argparse
+import shutil
 import signal
 import sys
 import tempfile
@@ -200,6 +201,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         code = room.watch(args.for_s)
     finally:
         room.stop()
+        shutil.rmtree(work, ignore_errors=True)  # the pty's link
         what = f'{room.died[0]} died' if room.died else 'clean shutdown'
         print(f'couch_room: stopped ({what}); every process ended', flush=True)
     return code

@@ -16,6 +16,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 import sys
 import tempfile
 import time
@@ -39,7 +40,7 @@ def run_room_demo(model: str, hardware: str, out_dir: Path, trace_s: float,
     from std_srvs.srv import SetBool
 
     from couch_interfaces.conversions import status_from_msg
-    from couch_interfaces.node_support import init_ros
+    from couch_interfaces.node_support import init_ros, spin_until
     from couch_sim.trace_to_bag import write_trace_bag
     from couch_sim.traces import load_trace
 
@@ -72,18 +73,17 @@ def run_room_demo(model: str, hardware: str, out_dir: Path, trace_s: float,
     enable = node.create_client(SetBool, names.SERVICE_ENABLE)
     last_press = [0.0]
 
+    def hold_enable() -> None:
+        if enable.service_is_ready() and time.monotonic() - last_press[0] > 0.15:
+            enable.call_async(SetBool.Request(data=True))
+            last_press[0] = time.monotonic()
+
     def spin(seconds: float, until=lambda: False) -> bool:  # noqa: ANN001
-        deadline = time.monotonic() + seconds
-        while time.monotonic() < deadline:
-            if room.dead() is not None:
-                return False
-            if enable.service_is_ready() and time.monotonic() - last_press[0] > 0.15:
-                enable.call_async(SetBool.Request(data=True))
-                last_press[0] = time.monotonic()
-            rclpy.spin_once(node, timeout_sec=0.02)
-            if until():
-                return True
-        return until()
+        """Spin holding the enable; True once ``until()`` holds, False on timeout or when a
+        node of the room died."""
+        spin_until(node, lambda: room.dead() is not None or until(), seconds, period_s=0.02,
+                   each=hold_enable)
+        return room.dead() is None and until()
 
     code = 1
     faults: list[str] = []
@@ -144,6 +144,8 @@ def run_room_demo(model: str, hardware: str, out_dir: Path, trace_s: float,
         node.destroy_node()
         rclpy.try_shutdown()
         room.stop()
+        for scratch in (trace_bag.parent, work):  # the trace bag and the pty's folder
+            shutil.rmtree(scratch, ignore_errors=True)
     report_dir = out_dir / 'report'
     report = NodeProcess('couch_bag_report', [find_executable('couch_sim', 'couch_bag_report'),
                                               str(bag), '--out', str(report_dir)], echo=None)
