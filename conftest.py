@@ -52,17 +52,8 @@ def _claim_domain_id() -> int:
     raise RuntimeError(msg)
 
 
-#: Real data the tests read (traces, rosbag2 fixtures): ``../shared/data`` beside the checkout,
-#: as in CI. It is not part of a user's clone.
-SHARED_DATA = Path(__file__).resolve().parent.parent / 'shared' / 'data'
-
-
 def pytest_configure(config: pytest.Config) -> None:
     """Set the isolated ROS environment before any test imports rclpy."""
-    if not SHARED_DATA.is_dir():
-        raise pytest.UsageError(
-            f'the tests read real traces and bags from {SHARED_DATA}, which is missing: '
-            'put the shared folder (../shared) beside the checkout, as CI does')
     os.environ['ROS_DOMAIN_ID'] = str(_claim_domain_id())
     log_dir = tempfile.mkdtemp(prefix='couch-test-ros-log-')
     os.environ['ROS_LOG_DIR'] = log_dir

@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
-TRACE = ROOT.parent / 'shared' / 'data' / 'traces' / 'kim' / 'LiverTraj_RegularBreathing70s_robot.txt'
+TRACE = ROOT / 'data' / 'traces' / 'kim' / 'LiverTraj_RegularBreathing70s_robot.txt'
 
 
 def _env() -> dict[str, str]:

@@ -2,7 +2,7 @@
 """Tracking benchmark: e_RMS reduction over the KIM liver traces, offline (couch_track's loop).
 
 For each setting (predictor or none, tracked directions, imaging latency, imaging rate) and
-each liver trace of ``../shared/data/traces/kim/`` it runs the evaluator of couch_controller
+each liver trace of ``data/traces/kim/`` it runs the evaluator of couch_controller
 (trace → tracking controller → simulated Protura-type hexapod) and prints one JSON object:
 per setting the per-trace e_RMS static and tracked (mm), the reductions, their median and
 the target where the issue sets one.
@@ -25,7 +25,7 @@ from couch_controller.evaluate import evaluate
 from couch_sim.traces import load_trace
 
 ROOT = Path(__file__).resolve().parent.parent
-DEFAULT_TRACES = ROOT.parent / 'shared' / 'data' / 'traces' / 'kim'
+DEFAULT_TRACES = ROOT / 'data' / 'traces' / 'kim'
 ALL = ('lateral', 'longitudinal', 'vertical')
 PAPER = ('longitudinal', 'vertical')
 

@@ -34,7 +34,7 @@ from couch_interfaces.processes import NodeProcess
 from couch_kinematics.poses import pose_from_correction
 from couch_sim.traces import load_trace
 
-KIM = Path(__file__).resolve().parents[1].parent / 'shared' / 'data' / 'traces' / 'kim'
+KIM = Path(__file__).resolve().parents[1] / 'data' / 'traces' / 'kim'
 SETTLED = re.compile(r'settled: residual ([\d.]+) mm, ([\d.]+)° after ([\d.]+) s \(predicted ([\d.]+) s\)')
 
 

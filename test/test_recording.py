@@ -28,7 +28,7 @@ from couch_interfaces.processes import NodeProcess
 from couch_kinematics.poses import pose_from_correction
 from couch_sim.bags import jazzy_typestore
 
-FIXTURES = Path(__file__).resolve().parents[1].parent / 'shared' / 'data' / 'rosbag2_fixtures'
+FIXTURES = Path(__file__).resolve().parents[1] / 'data' / 'rosbag2_fixtures'
 HEXAPOD = names.joint_names('hexapod')
 
 

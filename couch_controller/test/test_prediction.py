@@ -17,7 +17,7 @@ from couch_controller.prediction import (
 )
 from couch_sim.traces import load_trace
 
-KIM = Path(__file__).resolve().parents[2].parent / 'shared' / 'data' / 'traces' / 'kim'
+KIM = Path(__file__).resolve().parents[2] / 'data' / 'traces' / 'kim'
 
 
 def breathing(t: np.ndarray) -> np.ndarray:

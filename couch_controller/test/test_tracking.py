@@ -13,7 +13,7 @@ from couch_controller.prediction import HoldPredictor
 from couch_controller.tracking import LagEstimator, TrackingController, direction_axes
 from couch_sim.traces import Trace, load_trace
 
-KIM = Path(__file__).resolve().parents[2].parent / 'shared' / 'data' / 'traces' / 'kim'
+KIM = Path(__file__).resolve().parents[2] / 'data' / 'traces' / 'kim'
 
 
 def test_directions() -> None:

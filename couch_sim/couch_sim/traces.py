@@ -1,4 +1,4 @@
-"""Respiratory tumour-motion traces: reading the formats of ``../shared/data/traces``.
+"""Respiratory tumour-motion traces: reading the formats of the shipped traces (``data/traces`` in the checkout).
 
 A :class:`Trace` is a tumour displacement from its planned position over time, in metres in
 ``iec_fixed`` axes (x lateral, y longitudinal toward the gantry, z vertical up), with

@@ -13,8 +13,8 @@ from couch_sim.bag_report import main as report_main
 from couch_sim.bags import BagError, BagSource, SplitBagWriter, jazzy_typestore, read_stamp_ns, restamp_cdr
 from couch_sim.trace_to_bag import main as trace_to_bag
 
-SHARED = Path(__file__).resolve().parents[2].parent / 'shared' / 'data'
-FIXTURES = SHARED / 'rosbag2_fixtures'
+DATA = Path(__file__).resolve().parents[2] / 'data'
+FIXTURES = DATA / 'rosbag2_fixtures'
 STORE = jazzy_typestore()
 STRING = 'std_msgs/msg/String'
 
@@ -135,7 +135,7 @@ def test_restamp_rewrites_only_the_stamp() -> None:
 
 
 def test_trace_to_bag_and_its_refusals(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
-    kim = SHARED / 'traces' / 'kim' / 'LiverTraj_LargeSI70s_robot.txt'
+    kim = DATA / 'traces' / 'kim' / 'LiverTraj_LargeSI70s_robot.txt'
     assert trace_to_bag([str(kim), '--format', 'kim', str(tmp_path / 'bag'),
                          '--start-time-ns', str(10**18)]) == 0
     rows = read_all(tmp_path / 'bag')

@@ -9,7 +9,7 @@ import pytest
 
 from couch_sim.traces import TraceFormatError, load_trace
 
-DATA = Path(__file__).resolve().parents[2].parent / 'shared' / 'data' / 'traces'
+DATA = Path(__file__).resolve().parents[2] / 'data' / 'traces'
 KIM = DATA / 'kim' / 'LiverTraj_RegularBreathing70s_robot.txt'
 EXT = DATA / 'extmarker' / '201205101519-LAC-1-T-222-6.csv'
 
