@@ -11,7 +11,6 @@
 
 from __future__ import annotations
 
-import fcntl
 import os
 import tempfile
 from collections.abc import Callable, Iterator
@@ -26,35 +25,19 @@ import couch_bridge  # noqa: F401
 import couch_controller  # noqa: F401
 import couch_kinematics  # noqa: F401
 import couch_sim  # noqa: F401
+from couch_interfaces.domains import DomainClaim, claim_domain_id
 from couch_interfaces.environment import suite_environment
 from couch_interfaces.processes import NodeProcess, find_executable
 
-_DOMAIN_LOCK_DIR = Path(tempfile.gettempdir()) / 'couch-ros-domain-locks'
-_held_lock: int | None = None
-
-
-def _claim_domain_id() -> int:
-    """Lock and return a ROS domain id in 1–100 that no other test process holds."""
-    global _held_lock
-    _DOMAIN_LOCK_DIR.mkdir(exist_ok=True)
-    start = os.getpid() % 100
-    for offset in range(100):
-        domain_id = (start + offset) % 100 + 1
-        fd = os.open(_DOMAIN_LOCK_DIR / f'{domain_id}.lock', os.O_CREAT | os.O_RDWR, 0o644)
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            os.close(fd)
-            continue
-        _held_lock = fd  # held until this process exits
-        return domain_id
-    msg = 'all ROS domain ids 1-100 are held by other test processes'
-    raise RuntimeError(msg)
+#: This process's claim on its ROS domain id, held until the process exits.
+_claim: DomainClaim | None = None
 
 
 def pytest_configure(config: pytest.Config) -> None:
     """Set the isolated ROS environment before any test imports rclpy."""
-    os.environ['ROS_DOMAIN_ID'] = str(_claim_domain_id())
+    global _claim
+    _claim = claim_domain_id()
+    os.environ['ROS_DOMAIN_ID'] = str(_claim.domain_id)
     log_dir = tempfile.mkdtemp(prefix='couch-test-ros-log-')
     os.environ['ROS_LOG_DIR'] = log_dir
     os.environ.update(suite_environment())

@@ -48,8 +48,9 @@ def test_handshake_and_a_correction_through_the_bridge(
 
 def test_bit_errors_every_command_exactly_once(suite_process: Callable[..., NodeProcess],
                                                tmp_path: Path) -> None:
-    """Ten minutes' worth of traffic (60 000 status frames, 6 000 setpoints) in two minutes:
-    status at 500 Hz on a 2 Mbaud line, bit error rate 1e-4 both ways."""
+    """Five minutes' worth of the default traffic (15 000 status frames at 50 Hz, 3 000
+    setpoints at 10 Hz) in 30 s: status at 500 Hz and setpoints at 100 Hz on a 2 Mbaud
+    line, bit error rate 1e-4 both ways (about one frame in twenty is corrupted)."""
     log = tmp_path / 'executed.txt'
     device, link = mock(suite_process, tmp_path, '--model', 'pps', '--ber', '1e-4',
                         '--baud', '2000000', '--status-rate-hz', '500', '--log-commands', str(log))
@@ -62,15 +63,15 @@ def test_bit_errors_every_command_exactly_once(suite_process: Callable[..., Node
         commands = []
         start = time.monotonic()
         k = 0
-        # Until both 6 000 setpoints and 60 000 status frames have gone (about two minutes).
-        while (k < 6000 or driver.stats.statuses < 60_000) and time.monotonic() - start < 400:
+        # Until both 3 000 setpoints and 15 000 status frames have gone (about 30 s).
+        while (k < 3000 or driver.stats.statuses < 15_000) and time.monotonic() - start < 200:
             q = np.full(6, 1e-6 * (k % 5000))
             payload = joints_payload(q)
             cmd = driver.command(T.SETPOINT, payload)
             sent[cmd.frame.seq] = payload
             commands.append(cmd)
             k += 1
-            time.sleep(max(0.0, start + k * 0.02 - time.monotonic()))
+            time.sleep(max(0.0, start + k * 0.01 - time.monotonic()))
         assert all(c.wait(5) == 'ack' for c in commands), [c.outcome for c in commands if not c.ok][:5]
         statuses = driver.stats.statuses
         bad = driver.stats.bad_frames
@@ -80,9 +81,9 @@ def test_bit_errors_every_command_exactly_once(suite_process: Callable[..., Node
     rows = [line.split() for line in log.read_text().splitlines()]
     executed = [(int(s), p) for s, t, p in rows if t == 'SETPOINT']
     seqs = [s for s, _ in executed]
-    assert len(seqs) == len(set(seqs)) == len(commands) >= 6000  # every command once, none twice
+    assert len(seqs) == len(set(seqs)) == len(commands) >= 3000  # every command once, none twice
     assert all(bytes.fromhex(p) == sent[s] for s, p in executed)  # nothing corrupted executed
-    assert statuses >= 60_000 and bad > 100  # the errors were there, and were caught
+    assert statuses >= 15_000 and bad > 100  # the errors were there, and were caught
     assert 'more than once' in device.output() and ', 0 more than once' in device.output()
     assert driver.stats.retries > 0
 

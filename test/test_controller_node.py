@@ -35,6 +35,8 @@ from couch_kinematics.poses import pose_from_correction
 from couch_sim.traces import load_trace
 
 KIM = Path(__file__).resolve().parents[1] / 'data' / 'traces' / 'kim'
+#: Allowance for the delivery of the goal to the plant on a busy machine, s.
+DELIVERY_MARGIN_S = 0.3
 SETTLED = re.compile(r'settled: residual ([\d.]+) mm, ([\d.]+)° after ([\d.]+) s \(predicted ([\d.]+) s\)')
 
 
@@ -57,7 +59,10 @@ def test_correction_lands_within_tolerance(suite_process: Callable[..., NodeProc
         # Drives with velocity and acceleration feedforward follow the time-optimal
         # trajectory closely. The Protura-type hexapod does not: its identified position
         # loops lag (the paper's phase lag) and settle a few seconds later.
-        assert took_s <= time_factor * predicted_s, client.output()
+        # The move time is timed on the couch's joint stamps from the moment the controller
+        # sent the goal: the goal's delivery to the plant process is in it, and a loaded
+        # machine can hold a message up for a few hundred milliseconds.
+        assert took_s <= time_factor * predicted_s + DELIVERY_MARGIN_S, client.output()
 
 
 class Probe:
@@ -162,6 +167,14 @@ def still(probe: Probe, seconds: float) -> float:
     return float(np.abs(window - window[0]).max())
 
 
+def brakes_on(probe: Probe, timeout_s: float) -> bool:
+    """True once ten joint states in a row are identical: the brakes hold the couch."""
+    def frozen() -> bool:
+        tail = probe.joints[-10:]
+        return len(tail) == 10 and all(np.array_equal(tail[0], q) for q in tail)
+    return probe.spin(frozen, timeout_s)
+
+
 def test_bad_requests_are_rejected_and_the_couch_holds(room: Callable[..., Probe],
                                                       tmp_path: Path) -> None:
     zones = tmp_path / 'zones.yaml'
@@ -240,7 +253,10 @@ def test_enable_timeout_stop_estop_and_reset(room: Callable[..., Probe]) -> None
     stamp = probe.request(big)
     assert 'estop' in probe.result(stamp, ('rejected',)).message
     assert not probe.press(True).success
-    assert still(probe, 0.5) < 1e-9
+    # The brakes hold every joint exactly once the plant has the e-stop (states already in
+    # flight from before it may still show the servo's last nanometres).
+    assert brakes_on(probe, 5.0)
+    assert still(probe, 0.5) == 0.0
     assert probe.call('reset').success
     assert probe.spin(lambda: probe.motion_state() == 'idle', 5)  # held enable re-arms it
     stamp = probe.request(pose_from_correction([0.0, 0.0, 0.003], [0, 0, 0]))

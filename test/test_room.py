@@ -166,16 +166,27 @@ def test_losing_the_device_mid_tracking_stops_the_couch_and_the_room(
     # the controller's reaction.
     counts, times = bag_counts(bag)
     assert max(times['/diagnostics']) > killed_at + 1_000_000_000, 'recording stopped at the kill'
-    assert max(times['/couch/joint_states']) < killed_at + 200_000_000, 'joint states after the kill'
     with AnyReader([bag]) as reader:
         connections = [c for c in reader.connections if c.topic == names.TOPIC_DIAGNOSTICS]
         after = []
+        lost_at = []  # header stamps of the bridge's reports of the lost link
         for connection, stamp, raw in reader.messages(connections=connections):
             if stamp > killed_at:
                 msg = reader.deserialize(raw, connection.msgtype)
                 after += [(s.name, s.message, {kv.key: kv.value for kv in s.values})
                           for s in msg.status]
-    assert any(name == 'couch_bridge' and values.get('link') == 'lost'
-               for name, _, values in after), after
+                if any(s.name == 'couch_bridge' and {kv.key: kv.value for kv in s.values}
+                       .get('link') == 'lost' for s in msg.status):
+                    lost_at.append(msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec)
+        connections = [c for c in reader.connections if c.topic == names.TOPIC_JOINT_STATES]
+        joint_stamps = []
+        for connection, _, raw in reader.messages(connections=connections):
+            header = reader.deserialize(raw, connection.msgtype).header
+            joint_stamps.append(header.stamp.sec * 10**9 + header.stamp.nanosec)
+    assert lost_at, after
+    # Nothing measured is invented once the device is gone: the bridge's last joint state
+    # came before it declared the link lost (on wall time, the device's last status frames
+    # can still be in the line's buffers when the kill lands).
+    assert max(joint_stamps) <= min(lost_at), 'joint states after the link was lost'
     motion = [values for name, _, values in after if name == 'couch_controller/motion']
     assert motion and motion[-1].get('state') in ('fault', 'stopped', 'disabled'), motion

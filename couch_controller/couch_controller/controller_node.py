@@ -210,6 +210,17 @@ class ControllerNode(Node):
     def now_ns(self) -> int:
         return self.get_clock().now().nanoseconds
 
+    def measured_at_s(self, now_s: float) -> float:
+        """When the latest joint state was measured (its stamp), s.
+
+        The stamp is the couch's own; it is kept within the last ``state_timeout_s`` before
+        ``now_s``, so a wrong or hostile stamp can neither postpone nor advance the checks
+        by more than the state timeout allows anyway.
+        """
+        assert self.joints is not None
+        stamp_s = self.joints.stamp_ns * 1e-9
+        return min(now_s, max(stamp_s, now_s - self.p['state_timeout_s']))
+
     def status(self, level: Level, message: str, values: dict | None = None,
                name: str = STATUS_CORRECTION) -> None:
         values = dict(values or {})
@@ -398,7 +409,11 @@ class ControllerNode(Node):
         age = None if self.joints_received_s is None else now_s - self.joints_received_s
         following = None
         if self.plan is not None and self.joints is not None:
-            following = self.plan.move.position(now_s) - self.joints.position
+            # Compared at the time the couch measured its joints, not when they arrived: on a
+            # busy machine the state can be a tick or more in flight, and the plan has moved
+            # on meanwhile (a false following error of speed × delay).
+            following = (self.plan.move.position(self.measured_at_s(now_s))
+                         - self.joints.position)
         self.supervisor.tick(now_s, age, following)
         self.abort_if_stopped()
         self.serve_pending(now_s)
@@ -433,9 +448,12 @@ class ControllerNode(Node):
         translation, rotation = pose_residual(plan.target_pose, pose)
         within = translation <= self.p['tolerance_m'] and rotation <= self.p['tolerance_rad']
         if within:
+            # Settling is timed on the couch's measurements, so the reported move time is
+            # the couch's, not this node's tick and the state's transport on top of it.
+            measured_s = self.measured_at_s(now_s)
             if self.settled_since_s is None:
-                self.settled_since_s = now_s
-            if now_s - self.settled_since_s >= self.p['settle_hold_s']:
+                self.settled_since_s = measured_s
+            if measured_s - self.settled_since_s >= self.p['settle_hold_s']:
                 self.finish(now_s, 'settled', Level.OK, translation, rotation)
             return
         self.settled_since_s = None

@@ -10,6 +10,7 @@ import rclpy
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 
+from couch_interfaces.domains import DomainClaim, claim_domain_id
 from couch_interfaces.errors import ContractError
 from couch_interfaces.environment import DISCOVERY_RANGE_VAR, apply_suite_defaults
 
@@ -69,3 +70,48 @@ def run_node(factory: Callable[[], Node], args: Sequence[str] | None = None) -> 
             node.destroy_node()
         rclpy.try_shutdown()
     return 0
+
+
+def domain_is_quiet(domain_id: int, listen_s: float = 0.5) -> bool:
+    """True when no other ROS node answers on ``domain_id`` within ``listen_s``.
+
+    A short-lived participant of its own (own context) listens to discovery; with the
+    LOCALHOST range, other participants on this machine announce themselves within about
+    40 ms.
+    """
+    apply_suite_defaults()
+    context = rclpy.Context()
+    rclpy.init(context=context, domain_id=domain_id)
+    try:
+        node = rclpy.create_node('couch_domain_probe', context=context,
+                                 enable_rosout=False, start_parameter_services=False)
+        try:
+            deadline = time.monotonic() + listen_s
+            while time.monotonic() < deadline:
+                others = [n for n, _ in node.get_node_names_and_namespaces()
+                          if n != 'couch_domain_probe']
+                if others:
+                    return False
+                time.sleep(0.02)
+            return True
+        finally:
+            node.destroy_node()
+    finally:
+        context.try_shutdown()
+
+
+def isolate_domain(say: Callable[[str], None]) -> DomainClaim | None:
+    """Give this process (and its children) a ROS domain of its own, unless the user chose.
+
+    With ``ROS_DOMAIN_ID`` set, it is kept (``None`` is returned). Otherwise a domain id that
+    no other run of the suite holds and on which no other node answers is claimed, put into
+    the environment and announced through ``say``.
+    """
+    chosen = os.environ.get('ROS_DOMAIN_ID', '').strip()
+    if chosen:
+        say(f'ROS domain id {chosen} (from ROS_DOMAIN_ID)')
+        return None
+    claim = claim_domain_id(accept=domain_is_quiet)
+    os.environ['ROS_DOMAIN_ID'] = str(claim.domain_id)
+    say(f'ROS domain id {claim.domain_id} (a free one; set ROS_DOMAIN_ID to choose)')
+    return claim

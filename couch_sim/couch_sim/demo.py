@@ -23,6 +23,11 @@ _DEMO_MOVE = {names.JointKind.PRISMATIC: ('--joint-mm', 5.0),
               names.JointKind.REVOLUTE: ('--joint-deg', 1.0)}
 
 
+#: Where the demo writes its bag, report and result unless ``--out`` says otherwise (relative
+#: to the working directory; git-ignored in the checkout).
+DEFAULT_OUT = 'out/demo'
+
+
 def demo_arguments(model: names.CouchModel) -> list[str]:
     """The ``couch_send_setpoint`` arguments that move every joint of ``model``."""
     argv = ['--model', model.value]
@@ -39,20 +44,30 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument('--model', default='hexapod', choices=[m.value for m in names.CouchModel])
     parser.add_argument('--hardware', default='bridge', choices=['bridge', 'plant'])
     parser.add_argument('--trace-s', type=float, default=60.0, help='seconds of trace tracked')
-    parser.add_argument('--out', help='output folder (default: couch_demo_output/<time>)')
+    parser.add_argument('--out', help=f'output folder (default: {DEFAULT_OUT}/<time>)')
     parser.add_argument('--verbose', action='store_true', help="show every node's log")
     parser.add_argument('--plant', default='simulated', choices=['simulated', 'ideal'],
                         help='setpoint scenario: which plant')
     parser.add_argument('--timeout-s', type=float, default=30.0)
     args = parser.parse_args(argv)
     model = names.CouchModel.parse(args.model)
+    from couch_interfaces.node_support import isolate_domain
+    claim = isolate_domain(lambda text: print(f'couch_demo: {text}', flush=True))
+    try:
+        return _run(args, model)
+    finally:
+        if claim is not None:
+            claim.release()
+
+
+def _run(args: argparse.Namespace, model: names.CouchModel) -> int:
     if args.scenario == 'room':
         import time
         from pathlib import Path
 
         from couch_sim.room_demo import run_room_demo
         out = Path(args.out) if args.out else \
-            Path('couch_demo_output') / time.strftime('%Y%m%d_%H%M%S')
+            Path(DEFAULT_OUT) / time.strftime('%Y%m%d_%H%M%S')
         return run_room_demo(model.value, args.hardware, out, args.trace_s, 90.0, args.verbose)
 
     executable = 'couch_plant' if args.plant == 'simulated' else 'couch_ideal_plant'
