@@ -101,6 +101,9 @@ class PtyLine:
 def run(args: argparse.Namespace) -> int:
     params = PlantParameters.load(args.params, args.model) if args.params else \
         PlantParameters.load(None, args.model)
+    # Load the compiled step before the line opens: the first call takes long enough on a
+    # busy machine for a host's handshake to time out.
+    Plant(params).step()
     plant = Plant(params)
     device = CouchDevice(plant, status_rate_hz=args.status_rate_hz,
                          host_timeout_s=args.host_timeout_s)
@@ -149,6 +152,11 @@ def run(args: argparse.Namespace) -> int:
         # The plant, in real time.
         while plant.time_s + step_s <= t:
             plant.step()
+        # Catching up can take a while on a busy machine: what is read next, and the
+        # host-silence watchdog, go by the time after it (with the time from before, host
+        # frames read now would count as that much older, and the watchdog would trip).
+        now = time.monotonic()
+        t = now - start
         connected = line.master >= 0
         if connected and not silent:
             ready, _, _ = select.select([line.master], [], [], 0.0005)
