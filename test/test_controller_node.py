@@ -8,7 +8,9 @@ tracking a replayed trace reduces e_RMS as the offline evaluator predicts.
 
 from __future__ import annotations
 
+import os
 import re
+import signal
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -76,6 +78,7 @@ class Probe:
         self.errors: list[tuple[int, np.ndarray]] = []
         self.holding = False
         self._last_press = -1e9
+        self.processes: dict[str, NodeProcess] = {}
         node.create_subscription(JointState, names.TOPIC_JOINT_STATES, self._on_joints, qos.STATE)
         node.create_subscription(DiagnosticStatus, names.TOPIC_CORRECTION_STATUS,
                                  lambda m: self.statuses.append(status_from_msg(m)),
@@ -148,12 +151,13 @@ class Probe:
 def room(suite_process: Callable[..., NodeProcess], ros_node: object,
          spin_until: Callable[..., bool]) -> Callable[..., Probe]:
     def start(model: str = 'hexapod', *params: str) -> Probe:
-        suite_process('couch_sim', 'couch_plant', '--ros-args', '-p', f'model:={model}')
+        plant = suite_process('couch_sim', 'couch_plant', '--ros-args', '-p', f'model:={model}')
         args = ['--ros-args', '-p', f'model:={model}']
         for p in params:
             args += ['-p', p]
-        suite_process('couch_controller', 'couch_controller', *args)
+        controller = suite_process('couch_controller', 'couch_controller', *args)
         probe = Probe(ros_node, spin_until, model)
+        probe.processes = {'plant': plant, 'controller': controller}
         probe.wait_ready()
         return probe
     return start
@@ -263,6 +267,33 @@ def test_enable_timeout_stop_estop_and_reset(room: Callable[..., Probe]) -> None
     assert probe.result(stamp, ('settled',), 30).values['result'] == 'settled'
 
 
+def freeze(process: NodeProcess, probe: Probe, seconds: float) -> None:
+    """Hold ``process`` up (SIGSTOP) for ``seconds`` while the probe goes on, then resume it."""
+    os.killpg(process.pid, signal.SIGSTOP)
+    try:
+        probe.spin(lambda: False, seconds)
+    finally:
+        os.killpg(process.pid, signal.SIGCONT)
+
+
+def test_a_held_up_controller_holds_its_state_and_a_silent_couch_faults(
+        room: Callable[..., Probe]) -> None:
+    """A controller that the machine held up for longer than its watchdogs' timeouts does
+    not blame the couch for the states and enables waiting in its queue; a couch that falls
+    silent for as long is a fault."""
+    probe = room('pps')
+    probe.holding = True
+    assert probe.spin(lambda: probe.motion_state() == 'idle', 10)
+    freeze(probe.processes['controller'], probe, 0.8)  # > enable (0.5 s) and state (0.25 s)
+    probe.spin(lambda: False, 1.0)
+    motion = [s.message for s in probe.statuses if s.name == 'couch_controller/motion']
+    assert probe.motion_state() == 'idle', motion
+    freeze(probe.processes['plant'], probe, 0.8)
+    assert probe.spin(lambda: probe.motion_state() == 'fault', 5)
+    motion = [s.message for s in probe.statuses if s.name == 'couch_controller/motion']
+    assert 'couch state not arriving' in motion[-1], motion
+
+
 def test_tracking_a_replayed_trace_matches_the_offline_evaluator(room: Callable[..., Probe]) -> None:
     trace = load_trace(KIM / 'LiverTraj_LargeSI70s_robot.txt', 'kim').head(45.0)
     probe = room('hexapod', 'predictor:=pattern')
@@ -284,7 +315,9 @@ def test_tracking_a_replayed_trace_matches_the_offline_evaluator(room: Callable[
         return k >= trace.t_s.size
 
     assert probe.spin(publish_due, trace.duration_s + 10)
-    assert probe.motion_state() == 'tracking'
+    assert probe.motion_state() == 'tracking', [
+        (s.message, s.values.get('to')) for s in probe.statuses
+        if s.name == 'couch_controller/motion']
     probe.spin(lambda: False, 0.3)  # the last tracking errors
     errors = {stamp: e for stamp, e in probe.errors if stamp in sent}
     assert len(errors) > 0.95 * len(sent)

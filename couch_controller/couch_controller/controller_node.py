@@ -119,6 +119,7 @@ class ControllerNode(Node):
         self.last_target: np.ndarray | None = None
         self.joints: JointSample | None = None
         self.joints_received_s: float | None = None
+        self.last_tick_s: float | None = None
         self.pose: np.ndarray | None = None
         self.last_reference: np.ndarray | None = None
         self.drive_ready = True
@@ -406,7 +407,17 @@ class ControllerNode(Node):
 
     def on_tick(self) -> None:
         now_s = self.now_s()
-        age = None if self.joints_received_s is None else now_s - self.joints_received_s
+        previous_s, self.last_tick_s = self.last_tick_s, now_s
+        judged_at_s = now_s
+        if previous_s is not None and now_s - previous_s > self.p['state_timeout_s'] / 2:
+            # This node was held up (a busy machine): the states and enables that arrived
+            # meanwhile wait behind this tick in the executor, so the watchdogs judge the
+            # world as it was at the last punctual tick; the next tick, right after those
+            # callbacks, judges the present. A couch that went silent is caught one tick
+            # later, never missed.
+            judged_at_s = previous_s
+        age = None if self.joints_received_s is None else \
+            max(0.0, judged_at_s - self.joints_received_s)
         following = None
         if self.plan is not None and self.joints is not None:
             # Compared at the time the couch measured its joints, not when they arrived: on a
@@ -414,7 +425,7 @@ class ControllerNode(Node):
             # on meanwhile (a false following error of speed × delay).
             following = (self.plan.move.position(self.measured_at_s(now_s))
                          - self.joints.position)
-        self.supervisor.tick(now_s, age, following)
+        self.supervisor.tick(judged_at_s, age, following)
         self.abort_if_stopped()
         self.serve_pending(now_s)
         if self.supervisor.state is MotionState.MOVING and self.plan is not None:
