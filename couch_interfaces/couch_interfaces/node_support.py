@@ -43,6 +43,26 @@ def spin_until(node: Node, condition: Callable[[], bool], timeout_s: float,
     return True
 
 
+def publish_unless_shut_down(node: Node, publisher: object, msg: object) -> bool:
+    """Publish ``msg`` from ``node``'s own thread; False once the context has shut down.
+
+    rclpy's handler of SIGINT and SIGTERM shuts the context down from under any thread of
+    the node (a replay, a serial driver's status callback) before ``destroy_node()`` can stop
+    it, and ``publish`` then raises ``publisher's context is invalid``. That is the ordinary
+    end of the node, not a failure: the caller stops publishing. Any other failure, or one
+    while the context is still up, propagates.
+    """
+    if not node.context.ok():
+        return False
+    try:
+        publisher.publish(msg)  # type: ignore[attr-defined]
+    except RuntimeError:  # rclpy's RCLError
+        if node.context.ok():
+            raise
+        return False
+    return True
+
+
 def run_node(factory: Callable[[], Node], args: Sequence[str] | None = None) -> int:
     """Create the node from ``factory`` and spin it until SIGINT, SIGTERM or shutdown.
 

@@ -19,6 +19,7 @@ p50/p99/max goes to ``/diagnostics`` and the log.
 
 from __future__ import annotations
 
+import sys
 import threading
 import time
 from collections.abc import Sequence
@@ -26,6 +27,7 @@ from collections.abc import Sequence
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
 from rcl_interfaces.msg import ParameterDescriptor
+from rclpy.duration import Duration
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock
@@ -33,13 +35,19 @@ from rosgraph_msgs.msg import Clock
 from couch_interfaces import names, qos
 from couch_interfaces.conversions import Level, Status, status_to_msg, time_from_ns
 from couch_interfaces.errors import ContractError
-from couch_interfaces.node_support import run_node
+from couch_interfaces.node_support import publish_unless_shut_down, run_node
 from couch_sim.bags import BagError, BagSource, read_stamp_ns, restamp_cdr
 from couch_sim.recorder_node import message_class
 
 #: Sleep until this long before a message is due, then wait actively, s.
 SPIN_BEFORE_S = 0.0005
 CLOCK_PERIOD_S = 0.025
+#: At the end, wait at most this long for reliable subscribers to acknowledge every message.
+ACK_TIMEOUT_S = 5.0
+
+
+class _ShutDown(Exception):
+    """The context shut down (SIGINT, SIGTERM) while playing: an ordinary end."""
 
 
 class ReplayNode(Node):
@@ -95,12 +103,22 @@ class ReplayNode(Node):
         self.loops = 0
         self.done = False
         self.running = True
+        self.stopped_by_shutdown = False
+        # A stop signal shuts the context down before destroy_node() runs: stop at once.
+        self.context.on_shutdown(self._on_context_shutdown)
         self.create_timer(1.0, self.publish_diagnostics)
         self.thread = threading.Thread(target=self.play, name='couch-replay', daemon=True)
         self.thread.start()
         self.get_logger().info(
             f'playing {bag}: {len(self.publishers_by_topic)} topic(s), '
             f'{sum(t.count for t in self.source.topics.values())} messages, rate {self.rate:g}')
+
+    def _on_context_shutdown(self) -> None:
+        self.running = False
+
+    def _publish(self, publisher: object, msg: object) -> None:
+        if not publish_unless_shut_down(self, publisher, msg):
+            raise _ShutDown
 
     def _wait_until(self, due: float, bag_ns_at: callable) -> None:  # type: ignore[valid-type]
         while self.running:
@@ -109,7 +127,8 @@ class ReplayNode(Node):
                 return
             if self.clock_pub is not None and remaining > CLOCK_PERIOD_S:
                 time.sleep(CLOCK_PERIOD_S)
-                self.clock_pub.publish(Clock(clock=time_from_ns(bag_ns_at(time.monotonic()))))
+                self._publish(self.clock_pub,
+                              Clock(clock=time_from_ns(bag_ns_at(time.monotonic()))))
                 continue
             if remaining > SPIN_BEFORE_S:
                 time.sleep(remaining - SPIN_BEFORE_S)
@@ -141,25 +160,47 @@ class ReplayNode(Node):
                     if self.restamp and self.stamped[topic]:
                         raw = restamp_cdr(raw, read_stamp_ns(raw) + shift_ns)
                     if self.clock_pub is not None:
-                        self.clock_pub.publish(Clock(clock=time_from_ns(t_ns)))
-                    self.publishers_by_topic[topic].publish(raw)
+                        self._publish(self.clock_pub, Clock(clock=time_from_ns(t_ns)))
+                    self._publish(self.publishers_by_topic[topic], raw)
                     self.lateness_s.append(time.monotonic() - due)
                     self.published += 1
                 self.loops += 1
                 if not self.loop:
                     break
                 started = time.monotonic()
+            self._wait_for_acks()
+        except _ShutDown:
+            self.stopped_by_shutdown = True
         except Exception as err:  # noqa: BLE001 - reported, and the process ends
-            self.get_logger().fatal(f'replay failed: {err}')
+            if self.context.ok():
+                self.get_logger().fatal(f'replay failed: {err}')
+            else:  # the context went down between a check and a publish: a stop
+                self.stopped_by_shutdown = True
         finally:
             self.done = True
             self.publish_diagnostics()
             stats = self.lateness_stats()
-            self.get_logger().info(
-                f'replay done: {self.published} messages, {self.loops} pass(es), lateness p50 '
+            self._say(
+                f'replay {"stopped" if self.stopped_by_shutdown or not self.context.ok() else "done"}: '
+                f'{self.published} messages, {self.loops} pass(es), lateness p50 '
                 f'{stats["p50_ms"]:.3f} ms, p99 {stats["p99_ms"]:.3f} ms, max {stats["max_ms"]:.3f} ms')
             if self.exit_when_done and not self.loop:
                 self.context.try_shutdown()
+
+    def _wait_for_acks(self) -> None:
+        """Before the process ends: let reliable subscribers acknowledge the last messages."""
+        for topic, publisher in self.publishers_by_topic.items():
+            if self.running and not publisher.wait_for_all_acked(Duration(seconds=ACK_TIMEOUT_S)):
+                self.get_logger().warning(
+                    f'{topic}: not every subscriber acknowledged the last messages within '
+                    f'{ACK_TIMEOUT_S:g} s')
+
+    def _say(self, text: str) -> None:
+        """Log ``text``; after a stop signal (no context, so no /rosout) on stderr."""
+        if self.context.ok():
+            self.get_logger().info(text)
+        else:
+            print(f'couch_replay: {text}', file=sys.stderr, flush=True)
 
     def lateness_stats(self) -> dict[str, float]:
         if not self.lateness_s:
@@ -176,10 +217,7 @@ class ReplayNode(Node):
         array.header.stamp = self.get_clock().now().to_msg()
         array.status = [status_to_msg(Status(Level.OK, 'couch_replay',
                                              f'{self.published} published', 'bag', values))]
-        try:
-            self.diag_pub.publish(array)
-        except Exception:  # noqa: BLE001 - the context may be shutting down
-            pass
+        publish_unless_shut_down(self, self.diag_pub, array)
 
     def destroy_node(self) -> None:
         self.running = False
