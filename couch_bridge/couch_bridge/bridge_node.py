@@ -43,7 +43,7 @@ from couch_interfaces.conversions import (
     status_to_msg,
 )
 from couch_interfaces.errors import ContractError
-from couch_interfaces.node_support import run_node
+from couch_interfaces.node_support import publish_unless_shut_down, run_node
 
 
 class BridgeNode(Node):
@@ -81,16 +81,19 @@ class BridgeNode(Node):
 
     # -- device → ROS
     def on_status(self, status: Status) -> None:
-        """From the driver's thread: publish the couch's state (rclpy publishers are thread-safe)."""
+        """From the driver's thread: publish the couch's state (rclpy publishers are
+        thread-safe); nothing once a stop signal has shut the context down."""
         stamp = self.get_clock().now().nanoseconds
         if status.positions.size != len(self.joint_names):
             return
-        self.state_pub.publish(joint_state_to_msg(JointSample(
-            self.joint_names, status.positions, status.velocities, None, stamp)))
+        if not publish_unless_shut_down(self, self.state_pub, joint_state_to_msg(JointSample(
+                self.joint_names, status.positions, status.velocities, None, stamp))):
+            return
         pose = np.eye(4)
         pose[:3, :3] = Rotation.from_rotvec(status.rotvec_rad).as_matrix()
         pose[:3, 3] = status.translation_m
-        self.pose_pub.publish(pose_to_msg(StampedTransform.from_matrix(pose, stamp)))
+        publish_unless_shut_down(self, self.pose_pub,
+                                 pose_to_msg(StampedTransform.from_matrix(pose, stamp)))
 
     # -- ROS → device
     def refuse(self, what: str, err: object) -> None:
