@@ -84,6 +84,12 @@ def run_node(factory: Callable[[], Node], args: Sequence[str] | None = None) -> 
         executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except RuntimeError:
+        # A stop signal can shut the context down between the executor's check and its
+        # next wait set ("failed to initialize wait set: the given context is not valid"):
+        # an ordinary stop too. Anything else is a failure.
+        if rclpy.ok():
+            raise
     finally:
         if node is not None:
             node.destroy_node()
