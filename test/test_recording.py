@@ -249,3 +249,28 @@ def test_replay_loops_skips_and_publishes_the_clock(
     assert xs[:10] == [5.0, 6.0, 7.0, 8.0, 9.0, 5.0, 6.0, 7.0, 8.0, 9.0]
     assert clocks and min(clocks) >= 10**18 + 450_000_000 and max(clocks) <= 10**18 + 900_000_000
     assert player.stop() == 0
+
+
+def test_recorder_gets_every_message_a_replay_plays(
+        suite_process: Callable[..., NodeProcess], tmp_path: Path) -> None:
+    """couch_record, then couch_replay with its defaults: all N of N messages in the bag.
+
+    The recorder subscribes only once it has discovered the replay's publisher, so a replay
+    that played at once lost its first message(s); by default it now waits for a subscriber.
+    """
+    from couch_sim.trace_to_bag import main as trace_to_bag
+    n = 40
+    trace = tmp_path / 'trace.csv'
+    trace.write_text('time_s,x_mm,y_mm,z_mm\n' + ''.join(
+        f'{0.05 * k:.2f},{k},0,0\n' for k in range(n)))
+    assert trace_to_bag([str(trace), '--format', 'csv', str(tmp_path / 'trace'),
+                         '--start-time-ns', str(10**18)]) == 0
+    bag = tmp_path / 'recorded'
+    recorder = suite_process('couch_sim', 'couch_record', '--ros-args', '-p', f'output:={bag}')
+    assert recorder.wait_for_line('recording to', timeout_s=60), recorder.output()
+    player = play(suite_process, tmp_path / 'trace')
+    assert player.wait(timeout_s=60) == 0, player.output()
+    assert f'replay done: {n} messages' in player.output(), player.output()
+    assert recorder.stop() == 0, recorder.output()
+    got = read_back(bag)[names.TOPIC_TUMOR_POSITION]
+    assert [round(m.point.x * 1e3) for m in got] == list(range(n)), recorder.output()

@@ -2,7 +2,7 @@
 
     couch_replay --ros-args -p bag:=BAG [-p rate:=1.0] [-p loop:=false] [-p start_offset_s:=0.0]
                  [-p delay_s:=0.0] [-p topics:="['/patient/tumor_position']"] [-p clock:=false]
-                 [-p restamp:=false] [-p exit_when_done:=true] [-p wait_for_subscribers_s:=0.0]
+                 [-p restamp:=false] [-p exit_when_done:=true] [-p wait_for_subscribers_s:=5.0]
                  [-p min_subscribers:=1]
 
 Reads the bag with ``couch_sim.bags.BagSource`` (split bags, metadata versions 4–9) and
@@ -12,7 +12,10 @@ publishes each message's CDR bytes as recorded, from a dedicated thread that sle
 starts over, ``topics`` selects, ``clock`` publishes the bag's time on ``/clock`` (every
 25 ms and with each message), and ``restamp`` shifts the header stamps of stamped messages by
 the same amount as their play time (so that a replayed trace looks live to a node that
-checks stamp ages). A bag or topic it cannot play (unknown type, unparseable definition, a
+checks stamp ages). Before playing it waits, up to ``wait_for_subscribers_s``, until
+every topic has ``min_subscribers`` matched subscriptions: a recorder subscribes only once it
+has discovered the replay's publisher, and what was published before that is lost to it (as
+is everything a volatile topic carried before a subscriber matched). A bag or topic it cannot play (unknown type, unparseable definition, a
 type not installed here) stops it at start with the topic and the reason. Publish lateness
 p50/p99/max goes to ``/diagnostics`` and the log.
 """
@@ -64,7 +67,7 @@ class ReplayNode(Node):
         self.restamp = bool(self.declare_parameter('restamp', False, ro('shift header stamps')).value)
         self.exit_when_done = bool(self.declare_parameter('exit_when_done', True, ro('')).value)
         self.wait_for_subscribers_s = float(self.declare_parameter(
-            'wait_for_subscribers_s', 0.0,
+            'wait_for_subscribers_s', 5.0,
             ro('before playing, wait up to this long for every topic to have min_subscribers')).value)
         self.min_subscribers = int(self.declare_parameter(
             'min_subscribers', 1, ro('subscribers per topic to wait for (a recorder is one)')).value)
@@ -133,15 +136,27 @@ class ReplayNode(Node):
             if remaining > SPIN_BEFORE_S:
                 time.sleep(remaining - SPIN_BEFORE_S)
 
-    def play(self) -> None:
+    def _wait_for_subscribers(self) -> None:
+        """Return once every topic has ``min_subscribers``, or after ``wait_for_subscribers_s``."""
         deadline = time.monotonic() + self.wait_for_subscribers_s
-        while time.monotonic() < deadline and self.running and not all(
-                p.get_subscription_count() >= self.min_subscribers
-                for p in self.publishers_by_topic.values()):
-            time.sleep(0.05)
-        first_ns = self.source.start_ns + int(self.offset_s * 1e9)
-        started = time.monotonic() + self.delay_s
+        while self.running:
+            short = [t for t, p in self.publishers_by_topic.items()
+                     if p.get_subscription_count() < self.min_subscribers]
+            if not short:
+                return
+            if time.monotonic() >= deadline:
+                if self.wait_for_subscribers_s > 0.0:
+                    self.get_logger().warning(
+                        f'fewer than {self.min_subscribers} subscriber(s) after '
+                        f'{self.wait_for_subscribers_s:g} s on {", ".join(short)}: playing anyway')
+                return
+            time.sleep(0.01)
+
+    def play(self) -> None:
         try:
+            self._wait_for_subscribers()
+            first_ns = self.source.start_ns + int(self.offset_s * 1e9)
+            started = time.monotonic() + self.delay_s
             while self.running:
                 base = started
 
