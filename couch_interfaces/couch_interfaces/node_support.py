@@ -43,6 +43,21 @@ def spin_until(node: Node, condition: Callable[[], bool], timeout_s: float,
     return True
 
 
+#: How long after a RuntimeError in the executor rclpy may take to shut the context down for
+#: the stop signal that caused it, s.
+STOP_SIGNAL_GRACE_S = 1.0
+
+
+def _shut_down_within(timeout_s: float) -> bool:
+    """True once the default context is shut down; False if it is still up after ``timeout_s``."""
+    deadline = time.monotonic() + timeout_s
+    while rclpy.ok():
+        if time.monotonic() >= deadline:
+            return False
+        time.sleep(0.01)
+    return True
+
+
 def publish_unless_shut_down(node: Node, publisher: object, msg: object) -> bool:
     """Publish ``msg`` from ``node``'s own thread; False once the context has shut down.
 
@@ -85,10 +100,13 @@ def run_node(factory: Callable[[], Node], args: Sequence[str] | None = None) -> 
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except RuntimeError:
-        # A stop signal can shut the context down between the executor's check and its
-        # next wait set ("failed to initialize wait set: the given context is not valid"):
-        # an ordinary stop too. Anything else is a failure.
-        if rclpy.ok():
+        # A stop signal can land inside rclpy's C++ code: between the executor's context
+        # check and its next wait set ("failed to initialize wait set: the given context is
+        # not valid"), or while pybind11 converts an argument (the KeyboardInterrupt then
+        # surfaces as "Unable to convert call argument"). rclpy shuts the context down for
+        # the signal, from its own thread and possibly a moment later: then it was an
+        # ordinary stop. Otherwise it is a failure.
+        if not _shut_down_within(STOP_SIGNAL_GRACE_S):
             raise
     finally:
         if node is not None:
