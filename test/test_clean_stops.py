@@ -1,0 +1,93 @@
+"""Every node of the suite stops cleanly on SIGINT and on SIGTERM: exit 0, no traceback.
+
+All nodes run at once (one room's worth of processes, so the test stays short), each is
+waited for until it is up, then each gets the signal. A stop is ordinary: no ``FATAL``, no
+``Traceback``, no exception (``...Error``) anywhere in a node's output, and nothing logged
+as an error or a failure after the signal (such as rosout's "Failed to publish log message"
+once the context is gone).
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import signal
+from collections.abc import Callable
+from pathlib import Path
+
+import pytest
+
+from couch_interfaces.processes import NodeProcess
+
+#: Anywhere in the output: a crash, not a stop.
+NEVER = re.compile(r'FATAL|Traceback|Error')
+#: After the stop signal: an error report or a failure caused by stopping.
+NOT_ON_STOP = re.compile(r'\[ERROR\]|Failed|failed')
+UP_S = 120.0  # generous: nine interpreters import numpy, scipy and numba on two busy cores
+STOP_S = 30.0
+
+#: A ROS node is up once run_node has logged its environment.
+UP = 'discovery range'
+
+
+def _trace_bag(tmp_path: Path) -> Path:
+    """A 60 s trace, longer than the test: the replay is mid-play when it is stopped."""
+    from couch_sim.trace_to_bag import main as trace_to_bag
+
+    trace = tmp_path / 'trace.csv'
+    trace.write_text('time_s,x_mm,y_mm,z_mm\n'
+                     + ''.join(f'{0.1 * k:.1f},{k % 7},0,0\n' for k in range(600)))
+    assert trace_to_bag([str(trace), '--format', 'csv', str(tmp_path / 'trace')]) == 0
+    return tmp_path / 'trace'
+
+
+@pytest.mark.parametrize('sig', [signal.SIGINT, signal.SIGTERM], ids=['SIGINT', 'SIGTERM'])
+def test_every_node_stops_cleanly(sig: signal.Signals, suite_process: Callable[..., NodeProcess],
+                                  tmp_path: Path) -> None:
+    link = tmp_path / 'couch_tty'
+    device = suite_process('couch_bridge', 'couch_mock_device', '--port-link', str(link))
+    assert device.wait_for_line('couch on', timeout_s=UP_S), device.output()
+    trace = _trace_bag(tmp_path)
+    # name: (process, the line that says it is up)
+    nodes = {
+        'couch_bridge': (suite_process('couch_bridge', 'couch_bridge', '--ros-args',
+                                       '-p', f'port:={link}'), 'link connected'),
+        'couch_controller': (suite_process('couch_controller', 'couch_controller'), UP),
+        'couch_plant': (suite_process('couch_sim', 'couch_plant'), UP),
+        'couch_ideal_plant': (suite_process('couch_sim', 'couch_ideal_plant', '--ros-args',
+                                            '-p', 'model:=hexapod'), UP),
+        'couch_imaging': (suite_process('couch_sim', 'couch_imaging'), UP),
+        'couch_record': (suite_process('couch_sim', 'couch_record', '--ros-args',
+                                       '-p', f'output:={tmp_path / "bag"}'), UP),
+        # Up once it plays (it waits for the recorder's subscription first).
+        'couch_replay': (suite_process('couch_sim', 'couch_replay', '--ros-args',
+                                       '-p', f'bag:={trace}', '-p', 'wait_for_subscribers_s:=60.0'),
+                         UP),
+        # The launcher, with one node of its own (up once that is): it passes the signal on.
+        'couch_room': (suite_process('couch_sim', 'couch_room', '--no-imaging',
+                                     '--no-controller'), UP),
+    }
+    for name, (process, line) in nodes.items():
+        assert process.wait_for_line(line, timeout_s=UP_S), f'{name} not up:\n{process.output()}'
+    assert nodes['couch_record'][0].wait_for_line('recording /patient/tumor_position',
+                                                  timeout_s=UP_S), nodes['couch_record'][0].output()
+    # The device goes last, so that the bridge does not see its link lost while it stops.
+    stopping = [*nodes.items(), ('couch_mock_device', (device, ''))]
+    signalled_at = {}
+    for name, (process, _) in stopping[:-1]:
+        signalled_at[name] = len(process.lines)
+        os.killpg(process.pid, sig)
+    codes = {name: process.wait(timeout_s=STOP_S) for name, (process, _) in stopping[:-1]}
+    signalled_at['couch_mock_device'] = len(device.lines)
+    os.killpg(device.pid, sig)
+    codes['couch_mock_device'] = device.wait(timeout_s=STOP_S)
+
+    problems = {}
+    for name, (process, _) in stopping:
+        lines = list(process.lines)
+        bad = [x for x in lines if NEVER.search(x)]
+        bad += [x for x in lines[signalled_at[name]:] if NOT_ON_STOP.search(x)]
+        if codes[name] != 0 or bad:
+            problems[name] = (codes[name], bad, process.output())
+    assert not problems, '\n'.join(
+        f'--- {name}: exit {code}, {bad}\n{output}' for name, (code, bad, output) in problems.items())
