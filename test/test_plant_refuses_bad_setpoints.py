@@ -82,3 +82,53 @@ def test_bad_setpoint_is_refused_and_joints_hold(
     for position in states[count - 1:]:
         np.testing.assert_array_equal(position, GOOD)
     assert plant.wait_for_line('setpoint refused, joints hold', timeout_s=5)
+
+
+#: Per model: one joint beyond its limit (the reported case for the PPS: rotation 200°).
+OUT_OF_LIMIT = {
+    'pps': ('rotation', math.radians(200.0), 'rad'),
+    'hexapod': ('base_leg_4', 0.30, 'm'),
+    'tilt_roll': ('actuator_1', -0.08, 'm'),
+}
+
+
+@pytest.mark.parametrize('model', sorted(OUT_OF_LIMIT))
+def test_setpoint_outside_the_joint_limits_is_refused_and_joints_hold(
+    model: str,
+    suite_process: Callable[..., NodeProcess],
+    ros_node: object,
+    spin_until: Callable[..., bool],
+) -> None:
+    joints = names.joint_names(model)
+    good = np.full(len(joints), 0.001)
+    plant = suite_process('couch_sim', 'couch_ideal_plant', '--ros-args', '-p', f'model:={model}')
+    node = ros_node
+    states: list[np.ndarray] = []
+    reports: list[str] = []
+    node.create_subscription(
+        JointState, names.TOPIC_JOINT_STATES,
+        lambda m: states.append(joint_state_from_msg(m, expected_names=joints, now_ns=None).position),
+        qos.STATE)
+    node.create_subscription(DiagnosticArray, names.TOPIC_DIAGNOSTICS, lambda m: reports.extend(
+        status_from_msg(s).message for s in m.status), qos.STATE)
+    pub = node.create_publisher(JointState, names.TOPIC_SETPOINT, qos.COMMAND)
+    assert spin_until(node, lambda: states and pub.get_subscription_count() > 0, 60), plant.output()
+
+    pub.publish(joint_state_to_msg(JointSample(
+        names=joints, position=good, stamp_ns=node.get_clock().now().nanoseconds)))
+    assert spin_until(node, lambda: np.array_equal(states[-1], good), 10), plant.output()
+
+    joint, value, unit = OUT_OF_LIMIT[model]
+    bad = good.copy()
+    bad[joints.index(joint)] = value
+    # Every other joint moves too in this setpoint: it is refused whole, none of it applied.
+    bad[[k for k in range(len(joints)) if joints[k] != joint]] = 0.002
+    pub.publish(joint_state_to_msg(JointSample(
+        names=joints, position=bad, stamp_ns=node.get_clock().now().nanoseconds)))
+    reason = f'{joint} = {value:.9g} {unit} is outside its limit'
+    assert spin_until(node, lambda: any(reason in r for r in reports), 10), (reports, plant.output())
+    count = len(states)
+    assert spin_until(node, lambda: len(states) > count + 20, 10)
+    for position in states[count - 1:]:
+        np.testing.assert_array_equal(position, good)
+    assert plant.wait_for_line('setpoint refused, joints hold', timeout_s=5)

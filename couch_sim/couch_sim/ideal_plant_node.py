@@ -2,8 +2,10 @@
 
 Like ros2_control's mock hardware, it mirrors commands to states, with no dynamics, so
 that a controller can be tested without the full plant. A setpoint that breaks the
-contract (unknown or missing joint, NaN, mismatched lengths, zero or stale stamp) is
-refused with the reason logged and published on ``/diagnostics``; the joints hold.
+contract (unknown or missing joint, NaN, mismatched lengths, zero or stale stamp) or puts
+any joint outside the model's joint limits (``couch_kinematics``, as ros2_control's joint
+limits would) is refused whole, with the reason (joint, value, limit, unit) logged and
+published on ``/diagnostics``; the joints hold.
 """
 
 from __future__ import annotations
@@ -29,6 +31,8 @@ from couch_interfaces.conversions import (
 )
 from couch_interfaces.errors import ContractError
 from couch_interfaces.node_support import run_node
+from couch_kinematics.errors import KinematicsError
+from couch_kinematics.models import load_model
 
 
 class IdealPlantNode(Node):
@@ -56,6 +60,7 @@ class IdealPlantNode(Node):
         self.add_on_set_parameters_callback(self._on_set_parameters)
 
         self.joint_names = names.joint_names(self.model)
+        self.kinematics = load_model(self.model.value)
         self.position = np.zeros(len(self.joint_names))
         self.accepted = 0
         self.rejected = 0
@@ -106,7 +111,9 @@ class IdealPlantNode(Node):
                 now_ns=self.get_clock().now().nanoseconds,
                 max_age_s=self.max_setpoint_age_s,
             )
-        except ContractError as err:
+            # The model's joint limits: refused whole, never clipped.
+            self.kinematics.check_joints(sample.position)
+        except (ContractError, KinematicsError) as err:
             self.rejected += 1
             self.last_rejection = str(err)
             self.get_logger().warning(f'setpoint refused, joints hold: {err}')
