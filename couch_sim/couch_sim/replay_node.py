@@ -2,7 +2,7 @@
 
     couch_replay --ros-args -p bag:=BAG [-p rate:=1.0] [-p loop:=false] [-p start_offset_s:=0.0]
                  [-p delay_s:=0.0] [-p topics:="['/patient/tumor_position']"] [-p clock:=false]
-                 [-p restamp:=false] [-p exit_when_done:=true] [-p wait_for_subscribers_s:=0.0]
+                 [-p restamp:=false] [-p exit_when_done:=true] [-p wait_for_subscribers_s:=5.0]
                  [-p min_subscribers:=1]
 
 Reads the bag with ``couch_sim.bags.BagSource`` (split bags, metadata versions 4–9) and
@@ -12,13 +12,17 @@ publishes each message's CDR bytes as recorded, from a dedicated thread that sle
 starts over, ``topics`` selects, ``clock`` publishes the bag's time on ``/clock`` (every
 25 ms and with each message), and ``restamp`` shifts the header stamps of stamped messages by
 the same amount as their play time (so that a replayed trace looks live to a node that
-checks stamp ages). A bag or topic it cannot play (unknown type, unparseable definition, a
+checks stamp ages). Before playing it waits, up to ``wait_for_subscribers_s``, until
+every topic has ``min_subscribers`` matched subscriptions: a recorder subscribes only once it
+has discovered the replay's publisher, and what was published before that is lost to it (as
+is everything a volatile topic carried before a subscriber matched). A bag or topic it cannot play (unknown type, unparseable definition, a
 type not installed here) stops it at start with the topic and the reason. Publish lateness
 p50/p99/max goes to ``/diagnostics`` and the log.
 """
 
 from __future__ import annotations
 
+import sys
 import threading
 import time
 from collections.abc import Sequence
@@ -26,6 +30,7 @@ from collections.abc import Sequence
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
 from rcl_interfaces.msg import ParameterDescriptor
+from rclpy.duration import Duration
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock
@@ -33,13 +38,19 @@ from rosgraph_msgs.msg import Clock
 from couch_interfaces import names, qos
 from couch_interfaces.conversions import Level, Status, status_to_msg, time_from_ns
 from couch_interfaces.errors import ContractError
-from couch_interfaces.node_support import run_node
+from couch_interfaces.node_support import publish_unless_shut_down, run_node
 from couch_sim.bags import BagError, BagSource, read_stamp_ns, restamp_cdr
 from couch_sim.recorder_node import message_class
 
 #: Sleep until this long before a message is due, then wait actively, s.
 SPIN_BEFORE_S = 0.0005
 CLOCK_PERIOD_S = 0.025
+#: At the end, wait at most this long for reliable subscribers to acknowledge every message.
+ACK_TIMEOUT_S = 5.0
+
+
+class _ShutDown(Exception):
+    """The context shut down (SIGINT, SIGTERM) while playing: an ordinary end."""
 
 
 class ReplayNode(Node):
@@ -56,7 +67,7 @@ class ReplayNode(Node):
         self.restamp = bool(self.declare_parameter('restamp', False, ro('shift header stamps')).value)
         self.exit_when_done = bool(self.declare_parameter('exit_when_done', True, ro('')).value)
         self.wait_for_subscribers_s = float(self.declare_parameter(
-            'wait_for_subscribers_s', 0.0,
+            'wait_for_subscribers_s', 5.0,
             ro('before playing, wait up to this long for every topic to have min_subscribers')).value)
         self.min_subscribers = int(self.declare_parameter(
             'min_subscribers', 1, ro('subscribers per topic to wait for (a recorder is one)')).value)
@@ -95,12 +106,22 @@ class ReplayNode(Node):
         self.loops = 0
         self.done = False
         self.running = True
+        self.stopped_by_shutdown = False
+        # A stop signal shuts the context down before destroy_node() runs: stop at once.
+        self.context.on_shutdown(self._on_context_shutdown)
         self.create_timer(1.0, self.publish_diagnostics)
         self.thread = threading.Thread(target=self.play, name='couch-replay', daemon=True)
         self.thread.start()
         self.get_logger().info(
             f'playing {bag}: {len(self.publishers_by_topic)} topic(s), '
             f'{sum(t.count for t in self.source.topics.values())} messages, rate {self.rate:g}')
+
+    def _on_context_shutdown(self) -> None:
+        self.running = False
+
+    def _publish(self, publisher: object, msg: object) -> None:
+        if not publish_unless_shut_down(self, publisher, msg):
+            raise _ShutDown
 
     def _wait_until(self, due: float, bag_ns_at: callable) -> None:  # type: ignore[valid-type]
         while self.running:
@@ -109,20 +130,33 @@ class ReplayNode(Node):
                 return
             if self.clock_pub is not None and remaining > CLOCK_PERIOD_S:
                 time.sleep(CLOCK_PERIOD_S)
-                self.clock_pub.publish(Clock(clock=time_from_ns(bag_ns_at(time.monotonic()))))
+                self._publish(self.clock_pub,
+                              Clock(clock=time_from_ns(bag_ns_at(time.monotonic()))))
                 continue
             if remaining > SPIN_BEFORE_S:
                 time.sleep(remaining - SPIN_BEFORE_S)
 
-    def play(self) -> None:
+    def _wait_for_subscribers(self) -> None:
+        """Return once every topic has ``min_subscribers``, or after ``wait_for_subscribers_s``."""
         deadline = time.monotonic() + self.wait_for_subscribers_s
-        while time.monotonic() < deadline and self.running and not all(
-                p.get_subscription_count() >= self.min_subscribers
-                for p in self.publishers_by_topic.values()):
-            time.sleep(0.05)
-        first_ns = self.source.start_ns + int(self.offset_s * 1e9)
-        started = time.monotonic() + self.delay_s
+        while self.running:
+            short = [t for t, p in self.publishers_by_topic.items()
+                     if p.get_subscription_count() < self.min_subscribers]
+            if not short:
+                return
+            if time.monotonic() >= deadline:
+                if self.wait_for_subscribers_s > 0.0:
+                    self.get_logger().warning(
+                        f'fewer than {self.min_subscribers} subscriber(s) after '
+                        f'{self.wait_for_subscribers_s:g} s on {", ".join(short)}: playing anyway')
+                return
+            time.sleep(0.01)
+
+    def play(self) -> None:
         try:
+            self._wait_for_subscribers()
+            first_ns = self.source.start_ns + int(self.offset_s * 1e9)
+            started = time.monotonic() + self.delay_s
             while self.running:
                 base = started
 
@@ -141,25 +175,47 @@ class ReplayNode(Node):
                     if self.restamp and self.stamped[topic]:
                         raw = restamp_cdr(raw, read_stamp_ns(raw) + shift_ns)
                     if self.clock_pub is not None:
-                        self.clock_pub.publish(Clock(clock=time_from_ns(t_ns)))
-                    self.publishers_by_topic[topic].publish(raw)
+                        self._publish(self.clock_pub, Clock(clock=time_from_ns(t_ns)))
+                    self._publish(self.publishers_by_topic[topic], raw)
                     self.lateness_s.append(time.monotonic() - due)
                     self.published += 1
                 self.loops += 1
                 if not self.loop:
                     break
                 started = time.monotonic()
+            self._wait_for_acks()
+        except _ShutDown:
+            self.stopped_by_shutdown = True
         except Exception as err:  # noqa: BLE001 - reported, and the process ends
-            self.get_logger().fatal(f'replay failed: {err}')
+            if self.context.ok():
+                self.get_logger().fatal(f'replay failed: {err}')
+            else:  # the context went down between a check and a publish: a stop
+                self.stopped_by_shutdown = True
         finally:
             self.done = True
             self.publish_diagnostics()
             stats = self.lateness_stats()
-            self.get_logger().info(
-                f'replay done: {self.published} messages, {self.loops} pass(es), lateness p50 '
+            self._say(
+                f'replay {"stopped" if self.stopped_by_shutdown or not self.context.ok() else "done"}: '
+                f'{self.published} messages, {self.loops} pass(es), lateness p50 '
                 f'{stats["p50_ms"]:.3f} ms, p99 {stats["p99_ms"]:.3f} ms, max {stats["max_ms"]:.3f} ms')
             if self.exit_when_done and not self.loop:
                 self.context.try_shutdown()
+
+    def _wait_for_acks(self) -> None:
+        """Before the process ends: let reliable subscribers acknowledge the last messages."""
+        for topic, publisher in self.publishers_by_topic.items():
+            if self.running and not publisher.wait_for_all_acked(Duration(seconds=ACK_TIMEOUT_S)):
+                self.get_logger().warning(
+                    f'{topic}: not every subscriber acknowledged the last messages within '
+                    f'{ACK_TIMEOUT_S:g} s')
+
+    def _say(self, text: str) -> None:
+        """Log ``text``; after a stop signal (no context, so no /rosout) on stderr."""
+        if self.context.ok():
+            self.get_logger().info(text)
+        else:
+            print(f'couch_replay: {text}', file=sys.stderr, flush=True)
 
     def lateness_stats(self) -> dict[str, float]:
         if not self.lateness_s:
@@ -176,10 +232,7 @@ class ReplayNode(Node):
         array.header.stamp = self.get_clock().now().to_msg()
         array.status = [status_to_msg(Status(Level.OK, 'couch_replay',
                                              f'{self.published} published', 'bag', values))]
-        try:
-            self.diag_pub.publish(array)
-        except Exception:  # noqa: BLE001 - the context may be shutting down
-            pass
+        publish_unless_shut_down(self, self.diag_pub, array)
 
     def destroy_node(self) -> None:
         self.running = False
