@@ -43,3 +43,15 @@ class UnknownModelError(ContractError):
 
 class NonRigidError(ContractError):
     """A matrix that is not a proper rigid transform (orthonormal rotation, det +1)."""
+
+
+class ParameterError(ContractError):
+    """A node parameter given on the command line or in a parameter file is unusable."""
+
+
+class MissingParameterError(ParameterError):
+    """A required node parameter was not given."""
+
+
+class ParameterTypeError(ParameterError):
+    """A node parameter was given with another type than the one it is declared with."""

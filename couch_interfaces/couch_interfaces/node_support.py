@@ -1,17 +1,27 @@
-"""The ``main`` of every node: environment defaults, init, spin, clean shutdown."""
+"""The ``main`` of every node: help, environment defaults, init, parameters, spin, shutdown."""
 
 from __future__ import annotations
 
+import ast
 import os
+import sys
 import time
 from collections.abc import Callable, Sequence
 
 import rclpy
+from rcl_interfaces.msg import ParameterDescriptor
+from rclpy.exceptions import InvalidParameterTypeException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
 
-from couch_interfaces.errors import ContractError
+from couch_interfaces.errors import ContractError, MissingParameterError, ParameterError, \
+    ParameterTypeError
 from couch_interfaces.environment import DISCOVERY_RANGE_VAR, apply_suite_defaults
+from couch_interfaces.params import NodeHelp, ParameterSpec, format_help, wants_help
+
+#: Exit status for a command line the node cannot use (as argparse's).
+EXIT_USAGE = 2
 
 
 def init_ros(args: Sequence[str] | None = None) -> None:
@@ -43,18 +53,93 @@ def spin_until(node: Node, condition: Callable[[], bool], timeout_s: float,
     return True
 
 
-def run_node(factory: Callable[[], Node], args: Sequence[str] | None = None) -> int:
+def _type_phrase(spec: ParameterSpec) -> str:
+    article = 'an' if spec.type_name[0] in 'aeiou' else 'a'
+    return f'{article} {spec.type_name}' + (f' ({spec.unit})' if spec.unit else '')
+
+
+def declare_parameters(node: Node, specs: Sequence[ParameterSpec]) -> dict[str, object]:
+    """Declare ``specs`` on ``node`` (with descriptors) and return their values by name.
+
+    Raises:
+        ParameterTypeError: a parameter was given with another type than its default's.
+        MissingParameterError: a required parameter was not given.
+    """
+    values: dict[str, object] = {}
+    for spec in specs:
+        descriptor = ParameterDescriptor(description=spec.describe(), read_only=spec.read_only,
+                                         additional_constraints=spec.allowed)
+        try:
+            value = node.declare_parameter(spec.name, spec.ros_default, descriptor).value
+        except InvalidParameterTypeException as err:
+            # rclpy keeps the given value only in its overrides; fall back to its message.
+            given = getattr(node, '_parameter_overrides', {}).get(spec.name)
+            got = (f'got {given.type_.name.lower()} {given.value!r}' if given is not None
+                   else str(err))
+            given_value = getattr(given, 'value', None)
+            hint = ''
+            if spec.type_name == 'float' and type(given_value) is int:
+                hint = f' (write {given_value}.0)'
+            msg = f'parameter {spec.name} must be {_type_phrase(spec)}, {got}{hint}'
+            raise ParameterTypeError(msg) from err
+        if spec.required and value == spec.ros_default:
+            example = spec.example or 'VALUE'
+            msg = (f'parameter {spec.name} is required ({spec.describe()}): give it as '
+                   f'--ros-args -p {spec.name}:={example}')
+            raise MissingParameterError(msg)
+        values[spec.name] = value
+    return values
+
+
+def _usage_error(executable: str, text: str) -> int:
+    print(f'{executable}: {text}; see {executable} --help', file=sys.stderr,
+          flush=True)
+    return EXIT_USAGE
+
+
+def _ros_args_problem(err: Exception) -> str:
+    """One line from rcl's argument errors (without rcl's source locations)."""
+    if isinstance(err, _rclpy.UnknownROSArgsError):
+        # rclpy's message is the list's repr: ['--bogus', '-q']
+        try:
+            unknown = ' '.join(ast.literal_eval(str(err)))
+        except (ValueError, SyntaxError, TypeError):
+            unknown = str(err)
+        return f'unknown ROS argument(s) after --ros-args: {unknown}'
+    text = str(err).removeprefix('failed to initialize rcl: ').split('. Error:')[0]
+    return f'bad ROS arguments: {text}'
+
+
+def run_node(factory: Callable[[], Node], args: Sequence[str] | None = None,
+             node_help: NodeHelp | None = None) -> int:
     """Create the node from ``factory`` and spin it until SIGINT, SIGTERM or shutdown.
 
+    With ``node_help``, ``-h`` / ``--help`` anywhere on the command line (also after
+    ``--ros-args``) prints the help and returns 0 before ``rclpy.init``.
+
     Returns:
-        The process exit code: 0 after a requested shutdown, 2 when the node refused its
-        parameters.
+        The process exit code: 0 after a requested shutdown or the help, 2 for ROS
+        arguments rcl refuses, a parameter of the wrong type or missing, or parameters
+        the node refused.
     """
-    init_ros(args)
+    executable = node_help.executable if node_help else os.path.basename(sys.argv[0])
+    if node_help is not None and wants_help(sys.argv[1:] if args is None else args):
+        print(format_help(node_help), end='', flush=True)
+        return 0
+    try:
+        init_ros(args)
+    except _rclpy.UnknownROSArgsError as err:
+        return _usage_error(executable, _ros_args_problem(err))
+    except _rclpy.RCLError as err:
+        if "Couldn't parse" not in str(err):
+            raise
+        return _usage_error(executable, _ros_args_problem(err))
     node = None
     try:
         try:
             node = factory()
+        except ParameterError as err:
+            return _usage_error(executable, str(err))
         except ContractError as err:
             rclpy.logging.get_logger('couch').fatal(f'cannot start: {err}')
             return 2
