@@ -25,7 +25,6 @@ from collections.abc import Sequence
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped
-from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
@@ -45,7 +44,8 @@ from couch_interfaces.conversions import (
     time_from_ns,
 )
 from couch_interfaces.errors import ContractError
-from couch_interfaces.node_support import run_node
+from couch_interfaces.node_support import declare_parameters, run_node
+from couch_interfaces.params import NodeHelp, ParameterSpec
 
 from couch_sim.errors import PlantError
 from couch_sim.plant import Plant, PlantMode, PlantParameters
@@ -94,29 +94,38 @@ class Pacer:
         return {'p50': float(p50), 'p99': float(p99), 'p999': float(p999), 'max': float(values.max())}
 
 
+PARAMETERS = (
+    ParameterSpec('model', 'hexapod', 'couch model', allowed='tilt_roll, hexapod or pps'),
+    ParameterSpec('params_file', '', 'plant parameter YAML (empty: the packaged one of the '
+                  'model)'),
+    ParameterSpec('publish_rate_hz', 250.0, 'joint state and table-top pose publishing rate',
+                  unit='Hz', allowed='0 < rate <= 1000'),
+    ParameterSpec('publish_clock', False, 'publish the simulated time on /clock'),
+    ParameterSpec('max_command_age_s', 0.5, 'oldest accepted setpoint or pose reference stamp',
+                  unit='s', read_only=False),
+)
+
+HELP = NodeHelp(
+    'couch_plant',
+    'The simulated couch (couch_sim.plant: drives, PID, mechanics) stepped in real time at '
+    '1 kHz behind the suite\'s topics: takes /couch/setpoint and /couch/reference_pose, '
+    'publishes /couch/joint_states and /couch/table_top_pose, serves /couch/drive/stop, '
+    '/couch/drive/estop and /couch/drive/reset, and reports step rate, lateness and refusals '
+    'on /diagnostics.',
+    PARAMETERS,
+    'couch_plant --ros-args -p model:=pps -p publish_rate_hz:=500.0',
+)
+
+
 class PlantNode(Node):
     """Runs the plant in real time and speaks the suite's topics and services."""
 
     def __init__(self) -> None:
         super().__init__('couch_plant')
-        model = self.declare_parameter(
-            'model', 'hexapod',
-            ParameterDescriptor(description='tilt_roll, hexapod or pps', read_only=True)).value
-        params_file = self.declare_parameter(
-            'params_file', '',
-            ParameterDescriptor(description='plant parameter YAML (empty: packaged)',
-                                read_only=True)).value
-        rate = float(self.declare_parameter(
-            'publish_rate_hz', 250.0,
-            ParameterDescriptor(description='state publishing rate, Hz (<= 1000)',
-                                read_only=True)).value)
-        self.publish_clock = bool(self.declare_parameter(
-            'publish_clock', False,
-            ParameterDescriptor(description='publish simulated time on /clock',
-                                read_only=True)).value)
-        self.max_age_s = float(self.declare_parameter(
-            'max_command_age_s', 0.5,
-            ParameterDescriptor(description='oldest accepted command stamp, s')).value)
+        p = declare_parameters(self, PARAMETERS)
+        model, params_file, rate = p['model'], p['params_file'], float(p['publish_rate_hz'])
+        self.publish_clock = bool(p['publish_clock'])
+        self.max_age_s = float(p['max_command_age_s'])
         try:
             params = PlantParameters.load(params_file or None, names.CouchModel.parse(model).value)
         except PlantError as err:
@@ -320,7 +329,7 @@ class PlantNode(Node):
 
 def main(args: Sequence[str] | None = None) -> int:
     """Run the plant node."""
-    return run_node(PlantNode, args)
+    return run_node(PlantNode, args, HELP)
 
 
 if __name__ == '__main__':
