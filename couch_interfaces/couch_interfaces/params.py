@@ -22,6 +22,7 @@ ParameterValue = bool | int | float | str | tuple[bool, ...] | tuple[int, ...] |
 HELP_FLAGS = ('-h', '--help')
 
 _WIDTH = 92
+_YAML_WORDS = ('true', 'false', 'yes', 'no', 'on', 'off', 'null', '~')
 
 
 @dataclass(frozen=True)
@@ -98,8 +99,20 @@ def format_value(value: ParameterValue) -> str:
             text += '.0'
         return text
     if isinstance(value, str):
-        return value if value else "''"
+        # Quoted where ROS would read it as something else than a string.
+        return value if value and not _looks_typed(value) else repr(value)
     return str(value)
+
+
+def _looks_typed(text: str) -> bool:
+    """Whether rcl's YAML reading of ``text`` would not give a string."""
+    if text[0] in '[{\'"' or text.lower() in _YAML_WORDS:
+        return True
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
 
 
 @dataclass(frozen=True)
