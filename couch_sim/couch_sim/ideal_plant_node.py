@@ -12,7 +12,7 @@ from collections.abc import Sequence
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
-from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
+from rcl_interfaces.msg import SetParametersResult
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
@@ -28,7 +28,28 @@ from couch_interfaces.conversions import (
     time_from_ns,
 )
 from couch_interfaces.errors import ContractError
-from couch_interfaces.node_support import run_node
+from couch_interfaces.node_support import declare_parameters, run_node
+from couch_interfaces.params import NodeHelp, ParameterSpec
+
+
+PARAMETERS = (
+    ParameterSpec('model', names.CouchModel.HEXAPOD.value, 'couch model',
+                  allowed='tilt_roll, hexapod or pps'),
+    ParameterSpec('publish_rate_hz', 100.0, 'joint state publishing rate', unit='Hz',
+                  allowed='0 < rate <= 1000', read_only=False),
+    ParameterSpec('max_setpoint_age_s', 0.5, 'oldest accepted setpoint stamp', unit='s',
+                  allowed='> 0', read_only=False),
+)
+
+HELP = NodeHelp(
+    'couch_ideal_plant',
+    'An ideal couch, like ros2_control\'s mock hardware: /couch/joint_states mirror the last '
+    'valid /couch/setpoint, with no dynamics. A setpoint that breaks the contract (unknown or '
+    'missing joint, NaN, mismatched lengths, zero or stale stamp) is refused with the reason '
+    'in the log and on /diagnostics, and the joints hold.',
+    PARAMETERS,
+    'couch_ideal_plant --ros-args -p model:=pps -p publish_rate_hz:=50.0',
+)
 
 
 class IdealPlantNode(Node):
@@ -36,22 +57,10 @@ class IdealPlantNode(Node):
 
     def __init__(self) -> None:
         super().__init__('couch_ideal_plant')
-        model = self.declare_parameter(
-            'model',
-            names.CouchModel.HEXAPOD.value,
-            ParameterDescriptor(
-                description='couch model: tilt_roll, hexapod or pps', read_only=True
-            ),
-        ).value
-        self.model = names.CouchModel.parse(model)
-        self.publish_rate_hz = self.declare_parameter(
-            'publish_rate_hz', 100.0, ParameterDescriptor(description='joint state rate, Hz')
-        ).value
-        self.max_setpoint_age_s = self.declare_parameter(
-            'max_setpoint_age_s',
-            0.5,
-            ParameterDescriptor(description='oldest accepted setpoint stamp, s'),
-        ).value
+        p = declare_parameters(self, PARAMETERS)
+        self.model = names.CouchModel.parse(p['model'])
+        self.publish_rate_hz = p['publish_rate_hz']
+        self.max_setpoint_age_s = p['max_setpoint_age_s']
         self._check_rate(self.publish_rate_hz)
         self.add_on_set_parameters_callback(self._on_set_parameters)
 
@@ -141,7 +150,7 @@ class IdealPlantNode(Node):
 
 def main(args: Sequence[str] | None = None) -> int:
     """Run the ideal plant node."""
-    return run_node(IdealPlantNode, args)
+    return run_node(IdealPlantNode, args, HELP)
 
 
 if __name__ == '__main__':

@@ -25,7 +25,6 @@ from collections.abc import Sequence
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import PoseStamped, TransformStamped
-from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.node import Node
 
 from couch_interfaces import names, qos
@@ -39,7 +38,8 @@ from couch_interfaces.conversions import (
     transform_to_msg,
 )
 from couch_interfaces.errors import ContractError
-from couch_interfaces.node_support import run_node
+from couch_interfaces.node_support import declare_parameters, run_node
+from couch_interfaces.params import NodeHelp, ParameterSpec
 from couch_kinematics.poses import pose_from_correction, pose_residual
 
 
@@ -48,26 +48,47 @@ def perturbation(translation_m: Sequence[float], angles_rad: Sequence[float]) ->
     return pose_from_correction(np.asarray(translation_m, float), np.asarray(angles_rad, float))
 
 
+PARAMETERS = (
+    ParameterSpec('setup_error_mm', (0.0, 0.0, 0.0), 'setup error translation x y z (all zero '
+                  'with setup_error_deg and random_error_mm > 0: drawn at random)', unit='mm'),
+    ParameterSpec('setup_error_deg', (0.0, 0.0, 0.0), 'setup error rotation (vertical axis), '
+                  'pitch, roll', unit='deg'),
+    ParameterSpec('random_error_mm', 5.0, 'bound of a random setup error per axis (0: off)',
+                  unit='mm'),
+    ParameterSpec('random_error_deg', 2.0, 'bound of a random setup error per axis',
+                  unit='deg'),
+    ParameterSpec('seed', 7, 'random seed of the setup error and of the imaging noise'),
+    ParameterSpec('noise_mm', 0.1, 'imaging uncertainty, ± (2 sd per axis)', unit='mm'),
+    ParameterSpec('noise_deg', 0.5, 'imaging uncertainty, ± (2 sd per axis)', unit='deg'),
+    ParameterSpec('tolerance_mm', 0.5, 'accept the setup when the measured residual is within',
+                  unit='mm'),
+    ParameterSpec('tolerance_deg', 1.0, 'and within', unit='deg'),
+    ParameterSpec('max_attempts', 3, 'corrections at most'),
+    ParameterSpec('settle_s', 0.5, 'rest after a settled correction before verifying',
+                  unit='s'),
+    ParameterSpec('start_delay_s', 1.0, 'wait this long with couch state before the first '
+                  'image', unit='s'),
+    ParameterSpec('min_subscribers', 1, 'first image once the request topic has this many '
+                  'subscribers (the controller; a recorder is another)'),
+)
+
+HELP = NodeHelp(
+    'couch_imaging',
+    'A simulated image-guidance system: the patient lies on the table top displaced from the '
+    'plan by a setup error (given, or drawn at random with seed); "imaging" measures it with '
+    'the seeds\' uncertainty and asks for the correction on /couch/correction_request. Once '
+    'the controller reports it settled, it images again (verification), publishes the '
+    'residual on /diagnostics and corrects again while outside tolerance, up to '
+    'max_attempts. It images only while the controller reports motion enabled and idle.',
+    PARAMETERS,
+    'couch_imaging --ros-args -p setup_error_mm:="[2.0, -1.0, 0.5]" -p random_error_mm:=0.0',
+)
+
+
 class ImagingNode(Node):
     def __init__(self) -> None:
         super().__init__('couch_imaging')
-        ro = lambda text: ParameterDescriptor(description=text, read_only=True)  # noqa: E731
-        p = {k: self.declare_parameter(k, v, ro(d)).value for k, v, d in (
-            ('setup_error_mm', [0.0, 0.0, 0.0], 'x y z; all zero with random_error: random'),
-            ('setup_error_deg', [0.0, 0.0, 0.0], 'rotation (vertical axis), pitch, roll'),
-            ('random_error_mm', 5.0, 'bound of a random setup error per axis, mm (0: off)'),
-            ('random_error_deg', 2.0, 'bound of a random setup error per axis, deg'),
-            ('seed', 7, 'random seed of the setup error and of the imaging noise'),
-            ('noise_mm', 0.1, 'imaging uncertainty, ± mm (2 sd per axis)'),
-            ('noise_deg', 0.5, 'imaging uncertainty, ± deg (2 sd per axis)'),
-            ('tolerance_mm', 0.5, 'accept the setup when the measured residual is within, mm'),
-            ('tolerance_deg', 1.0, 'and within, deg'),
-            ('max_attempts', 3, 'corrections at most'),
-            ('settle_s', 0.5, 'rest after a settled correction before verifying, s'),
-            ('start_delay_s', 1.0, 'wait this long with couch state before the first image, s'),
-            ('min_subscribers', 1, 'first image once the request topic has this many '
-                                   'subscribers (the controller; a recorder is another)'),
-        )}
+        p = declare_parameters(self, PARAMETERS)
         self.rng = np.random.default_rng(int(p['seed']))
         error_mm = np.asarray(p['setup_error_mm'], float)
         error_deg = np.asarray(p['setup_error_deg'], float)
@@ -198,7 +219,7 @@ class ImagingNode(Node):
 
 
 def main(args: Sequence[str] | None = None) -> int:
-    return run_node(ImagingNode, args)
+    return run_node(ImagingNode, args, HELP)
 
 
 if __name__ == '__main__':
