@@ -22,7 +22,6 @@ from collections.abc import Sequence
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped
-from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.node import Node
 from scipy.spatial.transform import Rotation
 from sensor_msgs.msg import JointState
@@ -43,20 +42,43 @@ from couch_interfaces.conversions import (
     status_to_msg,
 )
 from couch_interfaces.errors import ContractError
-from couch_interfaces.node_support import run_node
+from couch_interfaces.node_support import declare_parameters, run_node
+from couch_interfaces.params import NodeHelp, ParameterSpec
+
+
+PARAMETERS = (
+    ParameterSpec('port', '', 'serial port path or pyserial URL of the couch controller',
+                  required=True, example='/dev/ttyUSB0'),
+    ParameterSpec('baud', 115200, 'line rate', unit='baud'),
+    ParameterSpec('model', 'hexapod', 'couch model (the joint names of the topics)',
+                  allowed='tilt_roll, hexapod or pps'),
+    ParameterSpec('status_rate_hz', 0, 'status stream rate asked of the device (0: the '
+                  'device default)', unit='Hz'),
+    ParameterSpec('max_command_age_s', 0.5, 'oldest accepted setpoint or pose reference stamp',
+                  unit='s'),
+)
+
+HELP = NodeHelp(
+    'couch_bridge',
+    'The suite\'s topics on one side, a couch controller on a serial line on the other '
+    '(PROTOCOL.md): takes /couch/setpoint and /couch/reference_pose and sends SETPOINT and '
+    'POSE commands, publishes /couch/joint_states and /couch/table_top_pose from the '
+    'device\'s status stream, and serves /couch/drive/stop, /couch/drive/estop and '
+    '/couch/drive/reset, exactly as the plant node does. Refusals and the link state '
+    '(connecting, connected, degraded, lost) go to /diagnostics; on a lost link it sends STOP '
+    'when it can and shakes hands again when the device returns.',
+    PARAMETERS,
+    'couch_bridge --ros-args -p port:=/dev/ttyUSB0 -p baud:=921600 -p model:=hexapod',
+)
 
 
 class BridgeNode(Node):
     def __init__(self) -> None:
         super().__init__('couch_bridge')
-        ro = lambda text: ParameterDescriptor(description=text, read_only=True)  # noqa: E731
-        port = self.declare_parameter('port', '', ro('serial port path or pyserial URL')).value
-        baud = int(self.declare_parameter('baud', 115200, ro('line rate')).value)
-        self.model = self.declare_parameter('model', 'hexapod', ro('couch model')).value
-        rate = int(self.declare_parameter('status_rate_hz', 0, ro('0: the device default')).value)
-        self.max_age_s = float(self.declare_parameter('max_command_age_s', 0.5, ro('s')).value)
-        if not port:
-            raise ContractError('parameter port is required')
+        p = declare_parameters(self, PARAMETERS)
+        port, baud, rate = p['port'], int(p['baud']), int(p['status_rate_hz'])
+        self.model = p['model']
+        self.max_age_s = float(p['max_command_age_s'])
         self.joint_names = names.joint_names(self.model)
         self.refused = 0
         self.last_refusal = ''
@@ -204,7 +226,7 @@ class BridgeNode(Node):
 
 
 def main(args: Sequence[str] | None = None) -> int:
-    return run_node(BridgeNode, args)
+    return run_node(BridgeNode, args, HELP)
 
 
 if __name__ == '__main__':

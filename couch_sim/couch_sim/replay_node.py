@@ -25,7 +25,6 @@ from collections.abc import Sequence
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
-from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock
@@ -33,7 +32,8 @@ from rosgraph_msgs.msg import Clock
 from couch_interfaces import names, qos
 from couch_interfaces.conversions import Level, Status, status_to_msg, time_from_ns
 from couch_interfaces.errors import ContractError
-from couch_interfaces.node_support import run_node
+from couch_interfaces.node_support import declare_parameters, run_node
+from couch_interfaces.params import NodeHelp, ParameterSpec
 from couch_sim.bags import BagError, BagSource, read_stamp_ns, restamp_cdr
 from couch_sim.recorder_node import message_class
 
@@ -42,26 +42,54 @@ SPIN_BEFORE_S = 0.0005
 CLOCK_PERIOD_S = 0.025
 
 
+PARAMETERS = (
+    ParameterSpec('bag', '', 'rosbag2 bag folder to play', required=True,
+                  example='room_bag'),
+    ParameterSpec('rate', 1.0, 'time scale (2.0: twice as fast)', allowed='> 0'),
+    ParameterSpec('loop', False, 'start over at the end'),
+    ParameterSpec('start_offset_s', 0.0, 'skip this much of the bag\'s beginning', unit='s',
+                  allowed='>= 0'),
+    ParameterSpec('delay_s', 0.0, 'wait this long before playing', unit='s', allowed='>= 0'),
+    ParameterSpec('topics', ('',), 'topics to play (empty: all)'),
+    ParameterSpec('clock', False, 'publish the bag\'s time on /clock'),
+    ParameterSpec('restamp', False, 'shift header stamps by as much as the play time, so that '
+                  'replayed messages look live'),
+    ParameterSpec('exit_when_done', True, 'end the process after the last message (unless '
+                  'loop)'),
+    ParameterSpec('wait_for_subscribers_s', 0.0, 'before playing, wait up to this long for '
+                  'every topic to have min_subscribers', unit='s'),
+    ParameterSpec('min_subscribers', 1, 'subscribers per topic to wait for (a recorder is '
+                  'one)'),
+)
+
+HELP = NodeHelp(
+    'couch_replay',
+    'Plays a rosbag2 bag\'s topics with their original timing, like ros2 bag play: each '
+    'message\'s CDR bytes as recorded, from a thread that sleeps until just before each '
+    'message is due. Split bags and metadata versions 4-9 are read; a topic whose type is not '
+    'installed stops it at start with the reason. Publish lateness p50/p99/max goes to '
+    '/diagnostics and the log.',
+    PARAMETERS,
+    "couch_replay --ros-args -p bag:=room_bag -p rate:=2.0 "
+    "-p topics:=\"['/patient/tumor_position']\"",
+)
+
+
 class ReplayNode(Node):
     def __init__(self) -> None:
         super().__init__('couch_replay')
-        ro = lambda text: ParameterDescriptor(description=text, read_only=True)  # noqa: E731
-        bag = self.declare_parameter('bag', '', ro('bag folder')).value
-        self.rate = float(self.declare_parameter('rate', 1.0, ro('time scale')).value)
-        self.loop = bool(self.declare_parameter('loop', False, ro('start over at the end')).value)
-        self.offset_s = float(self.declare_parameter('start_offset_s', 0.0, ro('skip, s')).value)
-        self.delay_s = float(self.declare_parameter('delay_s', 0.0, ro('wait first, s')).value)
-        topics = [t for t in self.declare_parameter('topics', [''], ro('topics (empty: all)')).value if t]
-        self.clock = bool(self.declare_parameter('clock', False, ro('publish /clock')).value)
-        self.restamp = bool(self.declare_parameter('restamp', False, ro('shift header stamps')).value)
-        self.exit_when_done = bool(self.declare_parameter('exit_when_done', True, ro('')).value)
-        self.wait_for_subscribers_s = float(self.declare_parameter(
-            'wait_for_subscribers_s', 0.0,
-            ro('before playing, wait up to this long for every topic to have min_subscribers')).value)
-        self.min_subscribers = int(self.declare_parameter(
-            'min_subscribers', 1, ro('subscribers per topic to wait for (a recorder is one)')).value)
-        if not bag:
-            raise ContractError('parameter bag is required')
+        p = declare_parameters(self, PARAMETERS)
+        bag = p['bag']
+        self.rate = float(p['rate'])
+        self.loop = bool(p['loop'])
+        self.offset_s = float(p['start_offset_s'])
+        self.delay_s = float(p['delay_s'])
+        topics = [t for t in p['topics'] if t]
+        self.clock = bool(p['clock'])
+        self.restamp = bool(p['restamp'])
+        self.exit_when_done = bool(p['exit_when_done'])
+        self.wait_for_subscribers_s = float(p['wait_for_subscribers_s'])
+        self.min_subscribers = int(p['min_subscribers'])
         if not self.rate > 0.0:
             raise ContractError(f'rate must be > 0, got {self.rate}')
         if self.offset_s < 0.0 or self.delay_s < 0.0:
@@ -189,7 +217,7 @@ class ReplayNode(Node):
 
 
 def main(args: Sequence[str] | None = None) -> int:
-    return run_node(ReplayNode, args)
+    return run_node(ReplayNode, args, HELP)
 
 
 if __name__ == '__main__':
