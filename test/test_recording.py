@@ -65,7 +65,7 @@ def test_record_live_topics_and_read_every_message_back(
     from couch_interfaces.conversions import status_from_msg
     reports: list = []
     node.create_subscription(DiagnosticArray, names.TOPIC_DIAGNOSTICS, lambda m: reports.extend(
-        status_from_msg(x) for x in m.status if x.name == 'couch_recorder'), qos.STATE)
+        status_from_msg(x) for x in m.status if x.name == 'couch_record'), qos.STATE)
     # Publishers that appear after the recorder started.
     joints = node.create_publisher(JointState, names.TOPIC_JOINT_STATES, qos.STATE)
     pose = node.create_publisher(PoseStamped, names.TOPIC_TABLE_TOP_POSE, qos.STATE)

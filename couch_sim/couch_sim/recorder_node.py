@@ -25,7 +25,6 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from diagnostic_msgs.msg import DiagnosticArray
-from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -34,7 +33,8 @@ from rosbags.interfaces import Qos, QosDurability, QosHistory, QosLiveliness, Qo
 from couch_interfaces import contract, names, qos
 from couch_interfaces.conversions import Level, Status, status_to_msg
 from couch_interfaces.errors import ContractError
-from couch_interfaces.node_support import run_node
+from couch_interfaces.node_support import declare_parameters, run_node
+from couch_interfaces.params import NodeHelp, ParameterSpec
 from couch_sim.bags import BagError, SplitBagWriter
 
 #: Subscription queue depth: at 1 kHz this is a second of slack for the executor.
@@ -61,18 +61,41 @@ def offered_qos(profile: QoSProfile) -> Qos:
                bool(profile.avoid_ros_namespace_conventions))
 
 
+PARAMETERS = (
+    ParameterSpec('output', '', 'bag folder to create (empty: couch_YYYYmmdd_HHMMSS in the '
+                  'working directory)'),
+    ParameterSpec('storage', 'mcap', 'storage plugin of the bag', allowed='mcap or sqlite3'),
+    ParameterSpec('topics', ('',), 'topics to record (empty: every topic of the suite\'s '
+                  'contract)'),
+    ParameterSpec('all_topics', False, 'record every topic of the graph whose type rosbags '
+                  'knows'),
+    ParameterSpec('split_duration_s', 0.9, 'close a split of the bag this often', unit='s'),
+    ParameterSpec('split_size_mb', 0.0, 'close a split at this size (0: off)', unit='MB'),
+    ParameterSpec('discovery_period_s', 0.5, 'look for new topics this often', unit='s'),
+)
+
+HELP = NodeHelp(
+    'couch_record',
+    'Records topics to a rosbag2 bag without deserializing: the CDR bytes as received, '
+    'stamped with the receive time, with each topic\'s type, message definition and offered '
+    'QoS in the metadata. Topics that appear later are recorded from then on. The bag is '
+    'written in closed splits, so a SIGKILL loses at most the last second; counts, lost '
+    'messages and file sizes go to /diagnostics every second.',
+    PARAMETERS,
+    'couch_record --ros-args -p output:=room_bag -p storage:=sqlite3',
+)
+
+
 class RecorderNode(Node):
     def __init__(self) -> None:
-        super().__init__('couch_recorder')
-        ro = lambda text: ParameterDescriptor(description=text, read_only=True)  # noqa: E731
-        output = self.declare_parameter('output', '', ro('bag folder to create')).value
-        storage = self.declare_parameter('storage', 'mcap', ro('mcap or sqlite3')).value
-        topics = list(self.declare_parameter('topics', [''], ro('topics (empty: the suite\'s)')).value)
-        self.all_topics = bool(self.declare_parameter('all_topics', False,
-                                                      ro('every topic of the graph')).value)
-        split_s = float(self.declare_parameter('split_duration_s', 0.9, ro('split, s')).value)
-        split_mb = float(self.declare_parameter('split_size_mb', 0.0, ro('split, MB (0: off)')).value)
-        period = float(self.declare_parameter('discovery_period_s', 0.5, ro('s')).value)
+        super().__init__('couch_record')
+        p = declare_parameters(self, PARAMETERS)
+        output, storage = p['output'], p['storage']
+        topics = list(p['topics'])
+        self.all_topics = bool(p['all_topics'])
+        split_s = float(p['split_duration_s'])
+        split_mb = float(p['split_size_mb'])
+        period = float(p['discovery_period_s'])
         if not output:
             output = time.strftime('couch_%Y%m%d_%H%M%S')
         self.wanted = {t for t in topics if t} or set(contract.TOPICS)
@@ -149,7 +172,7 @@ class RecorderNode(Node):
         level = Level.WARN if lost or self.write_errors else Level.OK
         array = DiagnosticArray()
         array.header.stamp = self.get_clock().now().to_msg()
-        array.status = [status_to_msg(Status(level, 'couch_recorder',
+        array.status = [status_to_msg(Status(level, 'couch_record',
                                              f'{sum(stats.messages.values())} messages, '
                                              f'{lost} lost', 'bag', values))]
         self.diag_pub.publish(array)
@@ -163,7 +186,7 @@ class RecorderNode(Node):
 
 
 def main(args: Sequence[str] | None = None) -> int:
-    return run_node(RecorderNode, args)
+    return run_node(RecorderNode, args, HELP)
 
 
 if __name__ == '__main__':

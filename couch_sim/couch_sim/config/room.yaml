@@ -27,7 +27,7 @@ couch_imaging:
     tolerance_mm: 0.5
     tolerance_deg: 1.0
     max_attempts: 3
-couch_recorder:
+couch_record:
   ros__parameters:
     storage: mcap
     split_duration_s: 0.9

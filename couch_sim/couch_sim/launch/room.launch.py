@@ -25,7 +25,7 @@ def generate_launch_description() -> LaunchDescription:
         DeclareLaunchArgument('hardware', default_value='plant'),
         DeclareLaunchArgument('port', default_value='/tmp/couch_tty'),
         DeclareLaunchArgument('record', default_value=''),
-        Node(package='couch_sim', executable='couch_record', name='couch_recorder',
+        Node(package='couch_sim', executable='couch_record', name='couch_record',
              parameters=[params, {'output': record}],
              condition=IfCondition(PythonExpression(["'", record, "' != ''"]))),
         Node(package='couch_sim', executable='couch_plant', name='couch_plant',
