@@ -32,7 +32,6 @@ import numpy as np
 import yaml
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import PointStamped, PoseStamped, TransformStamped, Vector3Stamped
-from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from std_srvs.srv import SetBool, Trigger
@@ -46,7 +45,7 @@ from couch_controller.motion import (
     SupervisorSettings,
     ZoneGuard,
 )
-from couch_controller.prediction import HoldPredictor, make_predictor
+from couch_controller.prediction import PREDICTORS, make_predictor, predictor_name
 from couch_controller.tracking import LEAD_FRACTION, TrackingController
 from couch_interfaces import names, qos
 from couch_interfaces.conversions import (
@@ -65,7 +64,8 @@ from couch_interfaces.conversions import (
     vector3_to_msg,
 )
 from couch_interfaces.errors import ContractError
-from couch_interfaces.node_support import run_node
+from couch_interfaces.node_support import declare_parameters, run_node
+from couch_interfaces.params import NodeHelp, ParameterSpec
 from couch_kinematics.errors import KinematicsError
 from couch_kinematics.models import load_model
 from couch_kinematics.poses import pose_residual
@@ -78,6 +78,68 @@ STATUS_MOTION = 'couch_controller/motion'
 DRIVE_TIMEOUT_S = 2.0
 #: How often the goal of a correction is published again, s.
 GOAL_REPEAT_S = 0.25
+
+
+PARAMETERS = (
+    ParameterSpec('model', 'hexapod', 'couch model', allowed='tilt_roll, hexapod or pps'),
+    ParameterSpec('geometry_file', '', 'couch geometry YAML (empty: the packaged one)'),
+    ParameterSpec('plant_params_file', '', 'file with the joint speed/acceleration limits '
+                  '(empty: couch_sim\'s packaged parameters of the model)'),
+    ParameterSpec('control_rate_hz', 100.0, 'setpoint streaming and tracking rate', unit='Hz',
+                  allowed='> 0'),
+    ParameterSpec('enable_timeout_s', 0.5, 'hold-to-run: the enable must be refreshed this '
+                  'often', unit='s', allowed='> 0'),
+    ParameterSpec('state_timeout_s', 0.25, 'couch state older than this faults', unit='s',
+                  allowed='> 0'),
+    ParameterSpec('max_request_age_s', 0.5, 'oldest accepted correction request stamp',
+                  unit='s', allowed='> 0'),
+    ParameterSpec('tracking_timeout_s', 0.5, 'tumour positions older than this hold the couch',
+                  unit='s', allowed='> 0'),
+    ParameterSpec('following_error_m', 0.01, 'largest commanded − measured joint position',
+                  unit='m', allowed='> 0'),
+    ParameterSpec('following_error_rad', 0.05, 'same for revolute joints', unit='rad',
+                  allowed='> 0'),
+    ParameterSpec('tolerance_m', 1e-4, 'settled: table-top residual translation within',
+                  unit='m', allowed='> 0'),
+    ParameterSpec('tolerance_rad', math.radians(0.01), 'settled: residual rotation within',
+                  unit='rad', allowed='> 0'),
+    ParameterSpec('settle_hold_s', 0.1, 'settled: within tolerance for this long', unit='s',
+                  allowed='> 0'),
+    ParameterSpec('settle_timeout_s', 5.0, 'not settled this long after the predicted end: '
+                  'reported', unit='s', allowed='> 0'),
+    ParameterSpec('max_translation_m', 0.1, 'largest accepted correction translation',
+                  unit='m', allowed='> 0'),
+    ParameterSpec('max_rotation_deg', 10.0, 'largest accepted correction rotation', unit='deg',
+                  allowed='> 0'),
+    ParameterSpec('keep_out_zones', '[]', 'YAML list of {name, low_m: [x,y,z], high_m: '
+                  '[x,y,z], buffer_m} boxes in iec_fixed'),
+    ParameterSpec('keep_out_zones_file', '', 'YAML file with such a list (added to '
+                  'keep_out_zones)'),
+    ParameterSpec('buffer_speed_scale', 0.25, 'speed fraction for a move through a buffer '
+                  'zone', allowed='> 0'),
+    ParameterSpec('tracking_enabled', True, 'track when tumour positions arrive'),
+    ParameterSpec('directions', ('longitudinal', 'vertical'), 'tracked directions',
+                  allowed='lateral, longitudinal, vertical'),
+    ParameterSpec('predictor', 'pattern', 'forecast of the tumour position',
+                  allowed=', '.join(PREDICTORS)),
+    ParameterSpec('lag_s', 0.2, 'system latency the forecast covers (initial)', unit='s'),
+    ParameterSpec('lead_fraction', LEAD_FRACTION, 'forecast this fraction of the lag ahead'),
+    ParameterSpec('estimate_lag', True, 're-estimate the latency from the couch response'),
+)
+
+HELP = NodeHelp(
+    'couch_controller',
+    'Setup correction, tumour tracking and safe motion in one node, with one motion state '
+    'machine. A /couch/correction_request (TransformStamped, iec_fixed -> table_top) is '
+    'validated (frame, stamp age, magnitude, joint limits, keep-out zones), planned as a '
+    'synchronized joint move, streamed on /couch/setpoint and reported on '
+    '/couch/correction_status; /patient/tumor_position drives /couch/reference_pose with a '
+    'forecast of the tumour motion. Motion needs the hold-to-run /couch/enable; /couch/stop, '
+    '/couch/estop and /couch/reset are passed on to the drive.',
+    PARAMETERS,
+    'couch_controller --ros-args -p model:=pps -p predictor:=ridge '
+    '-p directions:="[lateral, longitudinal, vertical]"',
+)
 
 
 class ControllerNode(Node):
@@ -107,9 +169,12 @@ class ControllerNode(Node):
         self.supervisor = Supervisor(SupervisorSettings(
             p['enable_timeout_s'], p['state_timeout_s'], tuple(following)))
         self.p = p
-        predictor = (HoldPredictor() if p['predictor'] == 'none'
-                     else make_predictor(p['predictor']))
-        self.tracking = TrackingController(predictor, p['directions'], lag_s=p['lag_s'],
+        try:
+            p['predictor'] = predictor_name(p['predictor'])
+        except ValueError as err:
+            raise ContractError(f'couch_controller parameters: {err}') from err
+        self.tracking = TrackingController(make_predictor(p['predictor']), p['directions'],
+                                           lag_s=p['lag_s'],
                                            estimate_lag=p['estimate_lag'] and p['predictor'] != 'none',
                                            stale_after_s=p['tracking_timeout_s'],
                                            lead_fraction=p['lead_fraction'])
@@ -159,39 +224,7 @@ class ControllerNode(Node):
     # ------------------------------------------------------------ parameters
 
     def _declare_parameters(self) -> dict:
-        spec = {
-            'model': ('hexapod', 'tilt_roll, hexapod or pps'),
-            'geometry_file': ('', 'couch geometry YAML (empty: packaged)'),
-            'plant_params_file': ('', 'file with the joint speed/acceleration limits (empty: '
-                                  'couch_sim\'s packaged parameters of the model)'),
-            'control_rate_hz': (100.0, 'setpoint streaming and tracking rate, Hz'),
-            'enable_timeout_s': (0.5, 'hold-to-run: the enable must be refreshed this often, s'),
-            'state_timeout_s': (0.25, 'couch state older than this faults, s'),
-            'max_request_age_s': (0.5, 'oldest accepted correction request stamp, s'),
-            'tracking_timeout_s': (0.5, 'tumour positions older than this hold the couch, s'),
-            'following_error_m': (0.01, 'largest commanded − measured joint position, m'),
-            'following_error_rad': (0.05, 'same for revolute joints, rad'),
-            'tolerance_m': (1e-4, 'settled: table-top residual translation within, m'),
-            'tolerance_rad': (math.radians(0.01), 'settled: residual rotation within, rad'),
-            'settle_hold_s': (0.1, 'settled: within tolerance for this long, s'),
-            'settle_timeout_s': (5.0, 'not settled this long after the predicted end: reported'),
-            'max_translation_m': (0.1, 'largest accepted correction translation, m'),
-            'max_rotation_deg': (10.0, 'largest accepted correction rotation, deg'),
-            'keep_out_zones': ('[]', 'YAML list of {name, low_m: [x,y,z], high_m: [x,y,z], '
-                               'buffer_m} boxes in iec_fixed'),
-            'keep_out_zones_file': ('', 'YAML file with such a list (added to keep_out_zones)'),
-            'buffer_speed_scale': (0.25, 'speed fraction for a move through a buffer zone'),
-            'tracking_enabled': (True, 'track when tumour positions arrive'),
-            'directions': (['longitudinal', 'vertical'], 'tracked directions'),
-            'predictor': ('pattern', 'none, velocity, ridge or pattern'),
-            'lag_s': (0.2, 'system latency the forecast covers (initial, s)'),
-            'lead_fraction': (LEAD_FRACTION, 'forecast this fraction of the lag ahead'),
-            'estimate_lag': (True, 're-estimate the latency from the couch response'),
-        }
-        out = {}
-        for key, (default, text) in spec.items():
-            out[key] = self.declare_parameter(
-                key, default, ParameterDescriptor(description=text, read_only=True)).value
+        out = declare_parameters(self, PARAMETERS)
         for key in ('control_rate_hz', 'enable_timeout_s', 'state_timeout_s', 'max_request_age_s',
                     'tracking_timeout_s', 'following_error_m', 'following_error_rad',
                     'tolerance_m', 'tolerance_rad', 'settle_timeout_s', 'max_translation_m',
@@ -509,7 +542,7 @@ class ControllerNode(Node):
 
 
 def main(args: Sequence[str] | None = None) -> int:
-    return run_node(ControllerNode, args)
+    return run_node(ControllerNode, args, HELP)
 
 
 if __name__ == '__main__':

@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from couch_controller.prediction import HoldPredictor, make_predictor
+from couch_controller.prediction import HoldPredictor, make_predictor, predictor_name
 from couch_controller.tracking import DEFAULT_DIRECTIONS, TrackingController
 from couch_sim.plant import CommandError, Plant, PlantParameters, default_parameters
 from couch_sim.traces import Trace, rms_3d_mm
@@ -133,7 +133,8 @@ def evaluate(trace: Trace, params: PlantParameters | None = None, latency_s: flo
     error = trace.position_m + couch_at
     return TrackingResult(
         trace=trace.name, latency_s=latency_s, predict=predict,
-        predictor=predictor if predict else 'hold', directions=tuple(directions),
+        predictor=predictor_name(predictor) if predict else 'none',
+        directions=tuple(directions),
         e_rms_static_mm=rms_3d_mm(trace.position_m), e_rms_tracking_mm=rms_3d_mm(error),
         lag_estimate_s=controller.lag_s, real_time_factor=end_s / max(wall, 1e-9),
         imaging_rate_hz=imaging_rate_hz,

@@ -4,7 +4,7 @@ A tracking couch always acts late: the imaging system reports a position some ti
 was true, and the couch answers its reference with its own lag. A predictor takes the
 measurement history and returns where the tumour will be at a later time.
 
-- :class:`HoldPredictor`: no prediction, the last measured position.
+- :class:`HoldPredictor` (``none``): no prediction, the last measured position.
 - :class:`VelocityPredictor`: a local straight-line fit over the last ``window_s``,
   extrapolated (the simplest model-based alternative).
 - :class:`RidgePredictor`: linear (ridge) regression on recent samples, the family that did
@@ -307,13 +307,20 @@ class PatternPredictor(RidgePredictor):
         return coef[0].reshape(3, -1)
 
 
-PREDICTORS = {'hold': HoldPredictor, 'velocity': VelocityPredictor, 'ridge': RidgePredictor,
+PREDICTORS = {'none': HoldPredictor, 'velocity': VelocityPredictor, 'ridge': RidgePredictor,
               'pattern': PatternPredictor}
+#: Former names, still accepted.
+PREDICTOR_ALIASES = {'hold': 'none'}
+
+
+def predictor_name(kind: str) -> str:
+    """The name in ``PREDICTORS`` of ``kind`` (a name or an alias); ValueError if unknown."""
+    kind = PREDICTOR_ALIASES.get(kind, kind)
+    if kind not in PREDICTORS:
+        raise ValueError(f'unknown predictor {kind!r}; known: {", ".join(PREDICTORS)}')
+    return kind
 
 
 def make_predictor(kind: str) -> Predictor:
-    """A fresh predictor by name: ``hold``, ``velocity``, ``ridge`` or ``pattern``."""
-    try:
-        return PREDICTORS[kind]()
-    except KeyError:
-        raise ValueError(f'unknown predictor {kind!r}; known: {", ".join(PREDICTORS)}') from None
+    """A fresh predictor by name: ``none``, ``velocity``, ``ridge`` or ``pattern``."""
+    return PREDICTORS[predictor_name(kind)]()

@@ -1,7 +1,7 @@
 """``couch_track``: evaluate tumour tracking on a respiratory trace, offline, without ROS.
 
     couch_track --trace FILE [--format kim|extmarker|csv|bag] [--latency-s L] [--no-predict]
-                [--predictor ridge|pattern|velocity] [--directions D [D ...]]
+                [--predictor none|velocity|ridge|pattern] [--directions D [D ...]]
                 [--imaging-rate-hz R] [--duration-s S] --json OUT.json [--plot OUT.png]
 
 Closes the loop between the trace (delivered ``--latency-s`` after each sample was true),
@@ -19,7 +19,7 @@ import sys
 from collections.abc import Sequence
 
 from couch_controller.evaluate import TrackingResult, evaluate
-from couch_controller.prediction import PREDICTORS
+from couch_controller.prediction import PREDICTOR_ALIASES, PREDICTORS
 from couch_controller.tracking import AXES, DEFAULT_DIRECTIONS, direction_axes
 from couch_sim.plant import PlantParameters, default_parameters
 from couch_sim.traces import FORMATS, TraceFormatError, load_trace, load_trace_bag
@@ -61,7 +61,10 @@ def main(argv: Sequence[str] | None = None) -> int:
                         help='imaging latency: each sample arrives this long after it was true')
     parser.add_argument('--no-predict', action='store_true',
                         help='command the newest measured position (no forecast)')
-    parser.add_argument('--predictor', choices=sorted(PREDICTORS), default=DEFAULT_PREDICTOR)
+    parser.add_argument('--predictor', choices=[*PREDICTORS, *PREDICTOR_ALIASES],
+                        default=DEFAULT_PREDICTOR,
+                        help='forecast of the tumour position (none: the newest measured '
+                        'position; hold is an alias of none; default: %(default)s)')
     parser.add_argument('--directions', nargs='+', default=list(DEFAULT_DIRECTIONS),
                         choices=list(AXES), help='tracked directions (default: the paper\'s)')
     parser.add_argument('--imaging-rate-hz', type=float,

@@ -14,6 +14,7 @@ from couch_controller.prediction import (
     RidgePredictor,
     VelocityPredictor,
     make_predictor,
+    predictor_name,
 )
 from couch_sim.traces import load_trace
 
@@ -54,19 +55,19 @@ def test_velocity_predictor_is_exact_on_a_ramp() -> None:
 
 
 def test_hold_and_zero_before_any_sample() -> None:
-    for kind in ('hold', 'velocity', 'ridge', 'pattern'):
+    for kind in ('none', 'velocity', 'ridge', 'pattern'):
         p = make_predictor(kind)
         assert p.last_time_s is None
         assert p.predict(1.0) == pytest.approx([0.0, 0.0, 0.0])
 
 
-@pytest.mark.parametrize('kind', ['hold', 'velocity', 'ridge', 'pattern'])
+@pytest.mark.parametrize('kind', ['none', 'velocity', 'ridge', 'pattern'])
 def test_bad_measurements_are_refused_and_change_nothing(kind: str) -> None:
     p = make_predictor(kind)
     p.update(1.0, np.array([0.001, 0.002, 0.003]))
     with pytest.raises(ValueError, match='non-finite'):
         p.update(1.1, np.array([np.nan, 0.0, 0.0]))
-    if kind != 'hold':
+    if kind != 'none':
         with pytest.raises(ValueError, match='not after the last one'):
             p.update(0.5, np.array([0.0, 0.0, 0.0]))
     assert p.predict(1.0) == pytest.approx([0.001, 0.002, 0.003])
@@ -74,15 +75,21 @@ def test_bad_measurements_are_refused_and_change_nothing(kind: str) -> None:
 
 
 def test_unknown_predictor() -> None:
-    with pytest.raises(ValueError, match='unknown predictor'):
+    with pytest.raises(ValueError, match="unknown predictor 'kalman'; known: none, velocity"):
         make_predictor('kalman')
 
 
-def test_on_a_real_liver_trace_pattern_beats_ridge_beats_hold() -> None:
+def test_hold_is_an_alias_of_none() -> None:
+    assert predictor_name('hold') == 'none'
+    assert isinstance(make_predictor('hold'), HoldPredictor)
+    assert isinstance(make_predictor('none'), HoldPredictor)
+
+
+def test_on_a_real_liver_trace_pattern_beats_ridge_beats_none() -> None:
     trace = load_trace(KIM / 'LiverTraj_RegularBreathing70s_robot.txt', 'kim').head(120.0)
     horizon = 0.35
     scores = {}
-    for kind in ('hold', 'ridge', 'pattern'):
+    for kind in ('none', 'ridge', 'pattern'):
         p = make_predictor(kind)
         errors = []
         for t, x in zip(trace.t_s, trace.position_m):
@@ -90,7 +97,7 @@ def test_on_a_real_liver_trace_pattern_beats_ridge_beats_hold() -> None:
             if 30.0 < t < trace.t_s[-1] - horizon:
                 errors.append(p.predict(t + horizon) - trace.position_at(t + horizon))
         scores[kind] = float(np.sqrt((np.array(errors) ** 2).sum(axis=1).mean()))
-    assert scores['pattern'] < scores['ridge'] < 0.8 * scores['hold']
+    assert scores['pattern'] < scores['ridge'] < 0.8 * scores['none']
 
 
 def test_ridge_refits_periodically() -> None:
