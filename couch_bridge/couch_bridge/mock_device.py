@@ -29,6 +29,7 @@ import random
 import select
 import signal
 import sys
+import textwrap
 import time
 import tty
 from collections import deque
@@ -37,6 +38,17 @@ from pathlib import Path
 
 from couch_bridge.device import CouchDevice
 from couch_sim.plant import Plant, PlantParameters
+
+#: What --help says it does, and its example command line.
+_SUMMARY = (
+    "A simulated couch controller behind a real pseudo-terminal: it speaks couch_bridge's "
+    'serial protocol (PROTOCOL.md: handshake, commands acknowledged once, e-stop first, '
+    'status stream, heartbeats, host-silence watchdog) and runs the couch_sim plant of the '
+    'model in real time at 1 kHz. --port-link makes a stable path to the pty; the line '
+    'speed and faults (bit errors, dropped bytes, latency, silence, disconnect) are '
+    'emulated; electrical effects, flow control and firmware timing jitter are not.'
+)
+_EXAMPLE = 'couch_mock_device --port-link /tmp/couch_tty --model hexapod --baud 921600'
 
 
 class Faults:
@@ -202,7 +214,9 @@ def run(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog='couch_mock_device', description=__doc__.split('\n')[0])
+    p = argparse.ArgumentParser(
+        prog='couch_mock_device', description=textwrap.fill(_SUMMARY, 88),
+        epilog=f'example:\n  {_EXAMPLE}', formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument('--port-link', help='symlink to create to the pty slave (default: print it)')
     p.add_argument('--model', default='hexapod', choices=('tilt_roll', 'hexapod', 'pps'))
     p.add_argument('--params', help='plant parameter file (default: the packaged one)')

@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import math
 import sys
+import textwrap
 import time
 from collections.abc import Callable, Sequence
 
@@ -42,6 +43,17 @@ from couch_interfaces.conversions import (
 from couch_interfaces.errors import ContractError
 from couch_interfaces.node_support import init_ros, log_environment, spin_until
 from couch_kinematics.poses import pose_from_correction
+
+#: What --help says it does, and its example command line.
+_SUMMARY = (
+    'Publishes one setup correction on /couch/correction_request (the motion to apply to '
+    'the table top in iec_fixed: translation, then ROT about the vertical, PITCH about the '
+    "lateral and ROLL about the longitudinal axis), prints the controller's answer "
+    '(accepted with the predicted move time, or rejected with the reason) and, with --wait,'
+    ' the settled residual. --hold-enable keeps /couch/enable pressed while it runs. Exit '
+    'status 0 on success, 1 on rejection, abort or timeout, 2 for invalid arguments.'
+)
+_EXAMPLE = 'couch_send_correction --translation-mm 3 -2 4 --rotation-deg 1 0.5 -0.8 --wait --hold-enable'
 
 EXIT_OK = 0
 EXIT_FAILED = 1
@@ -93,8 +105,9 @@ class CorrectionClient(Node):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog='couch_send_correction',
-                                     description=__doc__.split('\n')[0])
+    parser = argparse.ArgumentParser(
+        prog='couch_send_correction', description=textwrap.fill(_SUMMARY, 88),
+        epilog=f'example:\n  {_EXAMPLE}', formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument('--translation-mm', type=float, nargs=3, required=True,
                         metavar=('X', 'Y', 'Z'))
     parser.add_argument('--rotation-deg', type=float, nargs=3, default=[0.0, 0.0, 0.0],

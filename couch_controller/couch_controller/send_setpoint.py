@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import math
 import sys
+import textwrap
 import time
 from collections.abc import Callable, Sequence
 
@@ -27,6 +28,17 @@ from couch_interfaces import names, qos
 from couch_interfaces.conversions import JointSample, joint_state_from_msg, joint_state_to_msg
 from couch_interfaces.errors import ContractError
 from couch_interfaces.node_support import init_ros, log_environment, spin_until
+
+#: What --help says it does, and its example command line.
+_SUMMARY = (
+    'Reads the current joint states, replaces the joints named on the command line, '
+    'publishes the full setpoint on /couch/setpoint and, with --wait, waits until every '
+    'joint is within tolerance, printing the residuals. Positions in mm or degrees '
+    '(--joint-mm, --joint-deg) or in SI (--joint, m or rad). Exit status 0 on success, 1 '
+    'when the couch does not answer or settle in time, 2 for invalid input (nothing is '
+    'published then).'
+)
+_EXAMPLE = 'couch_send_setpoint --model pps --joint-mm vertical=-12.5 --joint-deg rotation=2 --wait'
 
 EXIT_OK = 0
 EXIT_TIMEOUT = 1
@@ -124,7 +136,9 @@ def _tolerances(joint_names: Sequence[str], model: names.CouchModel, tol_m: floa
 
 def build_parser() -> argparse.ArgumentParser:
     """The command-line interface."""
-    parser = argparse.ArgumentParser(prog='couch_send_setpoint', description=__doc__.split('\n')[0])
+    parser = argparse.ArgumentParser(
+        prog='couch_send_setpoint', description=textwrap.fill(_SUMMARY, 88),
+        epilog=f'example:\n  {_EXAMPLE}', formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument('--model', default='hexapod', choices=[m.value for m in names.CouchModel])
     parser.add_argument('--joint', action='append', default=[], metavar='NAME=VALUE',
                         help='position in SI (m or rad)')

@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import textwrap
 from collections.abc import Sequence
 
 from couch_controller.evaluate import TrackingResult, evaluate
@@ -23,6 +24,16 @@ from couch_controller.prediction import PREDICTOR_ALIASES, PREDICTORS
 from couch_controller.tracking import AXES, DEFAULT_DIRECTIONS, direction_axes
 from couch_sim.plant import PlantParameters, default_parameters
 from couch_sim.traces import FORMATS, TraceFormatError, load_trace, load_trace_bag
+
+#: What --help says it does, and its example command line.
+_SUMMARY = (
+    'Evaluates tumour tracking on a respiratory trace offline, without ROS: the trace '
+    '(delivered --latency-s after each sample was true), the tracking controller with its '
+    'predictor and the simulated Protura-type hexapod, faster than real time. Writes the '
+    'e_RMS without and with tracking and the reduction as JSON (and a plot). Exit status 0,'
+    ' or 2 for an unreadable trace or invalid options.'
+)
+_EXAMPLE = 'couch_track --trace data/traces/kim/LiverTraj_LargeSI70s_robot.txt --latency-s 0.2 --directions lateral longitudinal vertical --json out.json --plot out.png'
 
 #: The predictor couch_track uses unless told (the best of the comparison in the README).
 DEFAULT_PREDICTOR = 'pattern'
@@ -54,7 +65,9 @@ def plot(result: TrackingResult, path: str) -> None:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog='couch_track', description=__doc__.split('\n')[0])
+    parser = argparse.ArgumentParser(
+        prog='couch_track', description=textwrap.fill(_SUMMARY, 88),
+        epilog=f'example:\n  {_EXAMPLE}', formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument('--trace', required=True, help='trace file or bag directory')
     parser.add_argument('--format', choices=(*FORMATS, 'bag'), default='kim')
     parser.add_argument('--latency-s', type=float, default=0.0,

@@ -15,6 +15,7 @@ import argparse
 import json
 import math
 import sys
+import textwrap
 from collections.abc import Sequence
 
 import numpy as np
@@ -23,12 +24,25 @@ from couch_kinematics.errors import KinematicsError
 from couch_kinematics.models import MODELS, load_model
 from couch_kinematics.poses import pose_from_correction, pose_residual
 
+#: What --help says it does, and its example command line.
+_SUMMARY = (
+    'Joint setpoints of a couch model for a 6-DOF setup correction, with a forward check, '
+    'without ROS. The correction is a rigid transform in iec_fixed applied to the table top'
+    ' from its zero position, the rotation given as isocentric rotation, pitch and roll '
+    "(intrinsic Z, X', Y'') in degrees. Prints the joint setpoints (SI) and the residual of"
+    ' forward kinematics against the requested pose; exit status 2 and one line on stderr '
+    'for an invalid or out-of-range correction.'
+)
+_EXAMPLE = 'couch_correct --model hexapod --translation-mm 2 -1 0.5 --rotation-deg 1 0.5 -0.3 --json'
+
 EXIT_INVALID = 2
 
 
 def build_parser() -> argparse.ArgumentParser:
     """The command-line interface."""
-    parser = argparse.ArgumentParser(prog='couch_correct', description=__doc__.split('\n')[0])
+    parser = argparse.ArgumentParser(
+        prog='couch_correct', description=textwrap.fill(_SUMMARY, 88),
+        epilog=f'example:\n  {_EXAMPLE}', formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument('--model', required=True, choices=list(MODELS))
     parser.add_argument('--translation-mm', type=float, nargs=3, required=True,
                         metavar=('X', 'Y', 'Z'))

@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import textwrap
 from collections import defaultdict
 from collections.abc import Sequence
 from pathlib import Path
@@ -28,6 +29,16 @@ from scipy.spatial.transform import Rotation
 from couch_interfaces import names
 from couch_sim.bags import BagError, jazzy_typestore
 from couch_sim.traces import rms_3d_mm
+
+#: What --help says it does, and its example command line.
+_SUMMARY = (
+    'Summarizes a bag of the suite: writes DIR/summary.json (topics with type, count and '
+    'rate, duration, tracking e_RMS and setup residuals when their topics are there) and '
+    'PNG plots of the tumour position, the table-top pose, the tracking error and the '
+    'joints against their setpoints. Exit status 0, or 2 for a bag it cannot read (with the'
+    ' reason).'
+)
+_EXAMPLE = 'couch_bag_report couch_demo_output/20261213_231950/bag --out report'
 
 WANTED = {names.TOPIC_TUMOR_POSITION, names.TOPIC_TRACKING_ERROR, names.TOPIC_TABLE_TOP_POSE,
           names.TOPIC_JOINT_STATES, names.TOPIC_SETPOINT, names.TOPIC_CORRECTION_STATUS,
@@ -166,7 +177,9 @@ def plot_all(data: dict[str, list], start: float, out: Path) -> list[str]:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog='couch_bag_report', description=__doc__.split('\n')[0])
+    parser = argparse.ArgumentParser(
+        prog='couch_bag_report', description=textwrap.fill(_SUMMARY, 88),
+        epilog=f'example:\n  {_EXAMPLE}', formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument('bag', type=Path)
     parser.add_argument('--out', type=Path, required=True)
     args = parser.parse_args(argv)

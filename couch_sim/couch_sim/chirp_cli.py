@@ -10,24 +10,41 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import textwrap
 from collections.abc import Sequence
 
 from couch_sim.chirp import DIRECTIONS, Chirp, analyse, plot, run_chirp
 from couch_sim.errors import PlantError
 from couch_sim.plant import PlantParameters
 
+#: What --help says it does, and its example command line.
+_SUMMARY = (
+    "Runs the identification chirp of Jöhl et al. on the simulated couch (couch_sim's "
+    'plant, no ROS) in the given direction and writes the analysis (response phase and '
+    'magnitude, base-leg speed and acceleration maxima) as JSON, and a plot. Exit status 0,'
+    ' or 2 for invalid arguments or parameters.'
+)
+_EXAMPLE = 'couch_chirp --direction vertical --duration-s 60 --json chirp.json --plot chirp.png'
+
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the chirp; 0 on success, 2 for invalid arguments or parameters."""
-    parser = argparse.ArgumentParser(prog='couch_chirp', description=__doc__.split('\n')[0])
-    parser.add_argument('--direction', required=True, choices=DIRECTIONS)
-    parser.add_argument('--amplitude-mm', type=float, default=10.0)
-    parser.add_argument('--f0-hz', type=float, default=0.01)
-    parser.add_argument('--f1-hz', type=float, default=1.0)
-    parser.add_argument('--duration-s', type=float, default=200.0)
+    parser = argparse.ArgumentParser(
+        prog='couch_chirp', description=textwrap.fill(_SUMMARY, 88),
+        epilog=f'example:\n  {_EXAMPLE}', formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument('--direction', required=True, choices=DIRECTIONS,
+                        help='direction(s) of the table-top motion')
+    parser.add_argument('--amplitude-mm', type=float, default=10.0,
+                        help='chirp amplitude, 0-50 mm (default: %(default)s)')
+    parser.add_argument('--f0-hz', type=float, default=0.01,
+                        help='start frequency, Hz (default: %(default)s)')
+    parser.add_argument('--f1-hz', type=float, default=1.0,
+                        help='end frequency, <= 5 Hz (default: %(default)s)')
+    parser.add_argument('--duration-s', type=float, default=200.0,
+                        help='chirp duration, 1-3600 s (default: %(default)s)')
     parser.add_argument('--params', help='plant parameter YAML (default: the packaged hexapod)')
-    parser.add_argument('--json', required=True, metavar='OUT.json')
-    parser.add_argument('--plot', metavar='OUT.png')
+    parser.add_argument('--json', required=True, metavar='OUT.json', help='analysis output')
+    parser.add_argument('--plot', metavar='OUT.png', help='plot output')
     args = parser.parse_args(argv)
     if not (0.0 < args.amplitude_mm <= 50.0 and 0.0 < args.f0_hz < args.f1_hz <= 5.0
             and 1.0 <= args.duration_s <= 3600.0):

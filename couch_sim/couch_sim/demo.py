@@ -13,10 +13,22 @@ from __future__ import annotations
 
 import argparse
 import sys
+import textwrap
 from collections.abc import Sequence
 
 from couch_interfaces import names
 from couch_interfaces.processes import NodeProcess, find_executable
+
+#: What --help says it does, and its example command line.
+_SUMMARY = (
+    'The simulated treatment room. --scenario room (the default): the Protura-type hexapod '
+    'behind the serial bridge (--hardware plant for the plant node), setup correction with '
+    'image verification, a real liver trace tracked for --trace-s seconds, everything '
+    'recorded, then the bag report and the result. --scenario setpoint: the simulated couch'
+    ' (--plant ideal for couch_ideal_plant) and one setpoint for every joint. Exit status 0'
+    ' on success.'
+)
+_EXAMPLE = 'couch_demo --scenario setpoint --model pps --plant ideal'
 
 #: One setpoint per model: a few mm on each prismatic joint, a degree on each revolute one.
 _DEMO_MOVE = {names.JointKind.PRISMATIC: ('--joint-mm', 5.0),
@@ -34,7 +46,9 @@ def demo_arguments(model: names.CouchModel) -> list[str]:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the demo."""
-    parser = argparse.ArgumentParser(prog='couch_demo', description=__doc__.split('\n')[0])
+    parser = argparse.ArgumentParser(
+        prog='couch_demo', description=textwrap.fill(_SUMMARY, 88),
+        epilog=f'example:\n  {_EXAMPLE}', formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument('--scenario', default='room', choices=['room', 'setpoint'])
     parser.add_argument('--model', default='hexapod', choices=[m.value for m in names.CouchModel])
     parser.add_argument('--hardware', default='bridge', choices=['bridge', 'plant'])
@@ -43,7 +57,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument('--verbose', action='store_true', help="show every node's log")
     parser.add_argument('--plant', default='simulated', choices=['simulated', 'ideal'],
                         help='setpoint scenario: which plant')
-    parser.add_argument('--timeout-s', type=float, default=30.0)
+    parser.add_argument('--timeout-s', type=float, default=30.0,
+                        help='setpoint scenario: how long to wait for the couch, s')
     args = parser.parse_args(argv)
     model = names.CouchModel.parse(args.model)
     if args.scenario == 'room':

@@ -47,6 +47,7 @@ import math
 import multiprocessing
 import os
 import sys
+import textwrap
 from collections.abc import Sequence
 from typing import Any
 
@@ -58,6 +59,16 @@ from couch_sim.chirp import DIRECTIONS, Chirp, ChirpRun, bode, local_derivatives
 from couch_kinematics.poses import pose_from_correction
 
 from couch_sim.plant import Plant, PlantParameters, default_parameters
+
+#: What --help says it does, and its example command line.
+_SUMMARY = (
+    'Identifies the plant parameters Jöhl et al. do not publish (command delay, PID gains, '
+    'friction, feedforward) by least squares against what they do publish (chirp phases at '
+    "0.10 Hz, Table 1's base-leg speed and acceleration maxima, magnitudes at 0.30 Hz, no "
+    'step overshoot), on short deterministic experiments, and writes the fitted parameters '
+    'as YAML. Check a result with couch_chirp.'
+)
+_EXAMPLE = 'couch_fit_plant --out fitted.yaml --max-evaluations 80'
 
 #: The paper's figures: Bode phase at 0.10 Hz (deg), Table 1 base-leg maxima (mm/s, mm/s²).
 PAPER_PHASE_DEG = {'longitudinal': -4.31, 'vertical': -6.65, 'both': -7.05}
@@ -218,10 +229,13 @@ def fit(start: PlantParameters, max_evaluations: int, log: Any = sys.stderr,
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the fit and write the fitted values as YAML."""
-    parser = argparse.ArgumentParser(prog='couch_fit_plant', description=__doc__.split('\n')[0])
+    parser = argparse.ArgumentParser(
+        prog='couch_fit_plant', description=textwrap.fill(_SUMMARY, 88),
+        epilog=f'example:\n  {_EXAMPLE}', formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument('--params', help='starting parameter file (default: the packaged hexapod)')
     parser.add_argument('--out', required=True, help='YAML file for the fitted values')
-    parser.add_argument('--max-evaluations', type=int, default=60)
+    parser.add_argument('--max-evaluations', type=int, default=60,
+                        help='cost evaluations at most (default: %(default)s)')
     args = parser.parse_args(argv)
     start = PlantParameters.load(args.params) if args.params else default_parameters('hexapod')
     with multiprocessing.Pool(min(2, os.cpu_count() or 1)) as pool:

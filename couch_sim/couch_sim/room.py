@@ -23,12 +23,24 @@ import shutil
 import signal
 import sys
 import tempfile
+import textwrap
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
 from couch_interfaces.processes import NodeProcess, find_executable
+
+#: What --help says it does, and its example command line.
+_SUMMARY = (
+    'Starts the treatment room, one process per node, and supervises it (there is no ros2 '
+    'launch in the PyPI wheels): each node gets --ros-args --params-file FILE plus the '
+    'chosen model, its output is prefixed with its name, and when a node dies, or on SIGINT'
+    ' or SIGTERM, everything shuts down in order. --hardware plant runs couch_plant, '
+    '--hardware bridge couch_mock_device behind a pty and couch_bridge. Exit status 0 after'
+    ' a requested shutdown (or --for-s), 1 when a node died.'
+)
+_EXAMPLE = 'couch_room --hardware bridge --record room_bag --for-s 60'
 
 PACKAGE_DIR = Path(__file__).resolve().parent
 DEFAULT_PARAMS = PACKAGE_DIR / 'config' / 'room.yaml'
@@ -171,7 +183,9 @@ class Room:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog='couch_room', description=__doc__.split('\n')[0])
+    parser = argparse.ArgumentParser(
+        prog='couch_room', description=textwrap.fill(_SUMMARY, 88),
+        epilog=f'example:\n  {_EXAMPLE}', formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument('--params', type=Path, default=DEFAULT_PARAMS,
                         help='ROS 2 parameter file for every node (default: the packaged one)')
     parser.add_argument('--model', default='hexapod', choices=('tilt_roll', 'hexapod', 'pps'))

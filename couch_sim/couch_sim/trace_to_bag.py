@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import shutil
 import sys
+import textwrap
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -23,6 +24,16 @@ from pathlib import Path
 from couch_interfaces.names import FRAME_ROOM, TOPIC_TUMOR_POSITION
 from couch_sim.bags import BagError, SplitBagWriter, jazzy_typestore
 from couch_sim.traces import DEFAULT_AXES_MAP, FORMATS, Trace, TraceFormatError, load_trace
+
+#: What --help says it does, and its example command line.
+_SUMMARY = (
+    'Converts a respiratory trace file into a bag of /patient/tumor_position: each sample a'
+    ' geometry_msgs/PointStamped in iec_fixed (metres, displacement from the planned '
+    'position), stamped at --start-time-ns (default: now) plus its trace time. A malformed '
+    'file is refused with the line and the reason before anything is written. Exit status '
+    '0, or 2 with the reason.'
+)
+_EXAMPLE = 'couch_trace_to_bag data/traces/kim/LiverTraj_LargeSI70s_robot.txt --format kim trace_bag'
 
 POINT = 'geometry_msgs/msg/PointStamped'
 
@@ -50,13 +61,17 @@ def write_trace_bag(trace: Trace, out: str | Path, start_ns: int, storage: str =
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog='couch_trace_to_bag', description=__doc__.split('\n')[0])
-    parser.add_argument('input')
-    parser.add_argument('--format', required=True, choices=FORMATS)
-    parser.add_argument('out_bag')
-    parser.add_argument('--axes-map', nargs=3, default=list(DEFAULT_AXES_MAP), metavar=('X', 'Y', 'Z'))
+    parser = argparse.ArgumentParser(
+        prog='couch_trace_to_bag', description=textwrap.fill(_SUMMARY, 88),
+        epilog=f'example:\n  {_EXAMPLE}', formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument('input', help='trace file')
+    parser.add_argument('--format', required=True, choices=FORMATS, help='trace file format')
+    parser.add_argument('out_bag', help='bag folder to create')
+    parser.add_argument('--axes-map', nargs=3, default=list(DEFAULT_AXES_MAP), metavar=('X', 'Y', 'Z'),
+                        help='source column feeding iec x, y, z (-z negates)')
     parser.add_argument('--storage', choices=('mcap', 'sqlite3'), default='mcap')
-    parser.add_argument('--start-time-ns', type=int, default=None)
+    parser.add_argument('--start-time-ns', type=int, default=None,
+                        help='stamp of the first sample, ns (default: now)')
     args = parser.parse_args(argv)
     try:
         trace = load_trace(args.input, args.format, args.axes_map)
