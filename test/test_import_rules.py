@@ -28,6 +28,7 @@ PURE_MODULES = [
     'couch_interfaces/couch_interfaces/environment.py',
     'couch_interfaces/couch_interfaces/processes.py',
     'couch_interfaces/couch_interfaces/conversions.py',
+    'couch_interfaces/couch_interfaces/params.py',
 ]
 
 
