@@ -15,8 +15,12 @@ from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
 
-from couch_interfaces.errors import ContractError, MissingParameterError, ParameterError, \
-    ParameterTypeError
+from couch_interfaces.errors import (
+    ContractError,
+    MissingParameterError,
+    ParameterError,
+    ParameterTypeError,
+)
 from couch_interfaces.environment import DISCOVERY_RANGE_VAR, apply_suite_defaults
 from couch_interfaces.params import NodeHelp, ParameterSpec, format_help, wants_help
 
@@ -92,8 +96,7 @@ def declare_parameters(node: Node, specs: Sequence[ParameterSpec]) -> dict[str, 
 
 
 def _usage_error(executable: str, text: str) -> int:
-    print(f'{executable}: {text}; see {executable} --help', file=sys.stderr,
-          flush=True)
+    print(f'{executable}: {text}; see {executable} --help', file=sys.stderr, flush=True)
     return EXIT_USAGE
 
 
