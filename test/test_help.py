@@ -171,3 +171,21 @@ def test_nodes_declare_parameters_only_from_their_spec(package: str, executable:
     assert 'declare_parameter(' not in source
     assert 'declare_parameters(self, PARAMETERS)' in source
     assert f"super().__init__('{executable}')" in source, 'the node is named as its executable'
+
+
+@pytest.mark.parametrize(('package', 'executable', 'entry_point'), NODES,
+                         ids=[name for _, name, _ in NODES])
+def test_node_help_never_initializes_ros(package: str, executable: str, entry_point: str,
+                                         monkeypatch: pytest.MonkeyPatch,
+                                         capsys: pytest.CaptureFixture[str]) -> None:
+    import couch_interfaces.node_support as node_support
+
+    def refuse(*_args: object) -> None:
+        raise AssertionError('rclpy.init called for --help')
+
+    monkeypatch.setattr(node_support, 'init_ros', refuse)
+    module_name, function = entry_point.split(':')
+    main = getattr(importlib.import_module(module_name), function)
+    for argv in (['--help'], ['-h'], ['--ros-args', '-p', 'model:=pps', '--help']):
+        assert main(argv) == 0
+        assert capsys.readouterr().out.startswith(f'usage: {executable} ')
