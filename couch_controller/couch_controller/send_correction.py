@@ -53,7 +53,8 @@ _SUMMARY = (
     ' the settled residual. --hold-enable keeps /couch/enable pressed while it runs. Exit '
     'status 0 on success, 1 on rejection, abort or timeout, 2 for invalid arguments.'
 )
-_EXAMPLE = 'couch_send_correction --translation-mm 3 -2 4 --rotation-deg 1 0.5 -0.8 --wait --hold-enable'
+_EXAMPLE = ('couch_send_correction --translation-mm 3 -2 4 --rotation-deg 1 0.5 -0.8 --wait'
+            ' --hold-enable')
 
 EXIT_OK = 0
 EXIT_FAILED = 1

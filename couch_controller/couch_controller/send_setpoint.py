@@ -38,7 +38,8 @@ _SUMMARY = (
     'when the couch does not answer or settle in time, 2 for invalid input (nothing is '
     'published then).'
 )
-_EXAMPLE = 'couch_send_setpoint --model pps --joint-mm vertical=-12.5 --joint-deg rotation=2 --wait'
+_EXAMPLE = ('couch_send_setpoint --model pps --joint-mm vertical=-12.5 --joint-deg rotation=2'
+            ' --wait')
 
 EXIT_OK = 0
 EXIT_TIMEOUT = 1

@@ -33,7 +33,9 @@ _SUMMARY = (
     'e_RMS without and with tracking and the reduction as JSON (and a plot). Exit status 0,'
     ' or 2 for an unreadable trace or invalid options.'
 )
-_EXAMPLE = 'couch_track --trace data/traces/kim/LiverTraj_LargeSI70s_robot.txt --latency-s 0.2 --directions lateral longitudinal vertical --json out.json --plot out.png'
+_EXAMPLE = ('couch_track --trace data/traces/kim/LiverTraj_LargeSI70s_robot.txt'
+            ' --latency-s 0.2 --directions lateral longitudinal vertical --json out.json'
+            ' --plot out.png')
 
 #: The predictor couch_track uses unless told (the best of the comparison in the README).
 DEFAULT_PREDICTOR = 'pattern'

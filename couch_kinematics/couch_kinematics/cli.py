@@ -33,7 +33,8 @@ _SUMMARY = (
     ' forward kinematics against the requested pose; exit status 2 and one line on stderr '
     'for an invalid or out-of-range correction.'
 )
-_EXAMPLE = 'couch_correct --model hexapod --translation-mm 2 -1 0.5 --rotation-deg 1 0.5 -0.3 --json'
+_EXAMPLE = ('couch_correct --model hexapod --translation-mm 2 -1 0.5'
+            ' --rotation-deg 1 0.5 -0.3 --json')
 
 EXIT_INVALID = 2
 

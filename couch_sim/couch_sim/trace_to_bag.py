@@ -33,7 +33,8 @@ _SUMMARY = (
     'file is refused with the line and the reason before anything is written. Exit status '
     '0, or 2 with the reason.'
 )
-_EXAMPLE = 'couch_trace_to_bag data/traces/kim/LiverTraj_LargeSI70s_robot.txt --format kim trace_bag'
+_EXAMPLE = ('couch_trace_to_bag data/traces/kim/LiverTraj_LargeSI70s_robot.txt'
+            ' --format kim trace_bag')
 
 POINT = 'geometry_msgs/msg/PointStamped'
 
@@ -67,7 +68,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument('input', help='trace file')
     parser.add_argument('--format', required=True, choices=FORMATS, help='trace file format')
     parser.add_argument('out_bag', help='bag folder to create')
-    parser.add_argument('--axes-map', nargs=3, default=list(DEFAULT_AXES_MAP), metavar=('X', 'Y', 'Z'),
+    parser.add_argument('--axes-map', nargs=3, default=list(DEFAULT_AXES_MAP),
+                        metavar=('X', 'Y', 'Z'),
                         help='source column feeding iec x, y, z (-z negates)')
     parser.add_argument('--storage', choices=('mcap', 'sqlite3'), default='mcap')
     parser.add_argument('--start-time-ns', type=int, default=None,
