@@ -1,7 +1,7 @@
 """``couch_track``: evaluate tumour tracking on a respiratory trace, offline, without ROS.
 
     couch_track --trace FILE [--format kim|extmarker|csv|bag] [--latency-s L] [--no-predict]
-                [--predictor ridge|pattern|velocity] [--directions D [D ...]]
+                [--predictor none|velocity|ridge|pattern] [--directions D [D ...]]
                 [--imaging-rate-hz R] [--duration-s S] --json OUT.json [--plot OUT.png]
 
 Closes the loop between the trace (delivered ``--latency-s`` after each sample was true),
@@ -16,13 +16,26 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import textwrap
 from collections.abc import Sequence
 
 from couch_controller.evaluate import TrackingResult, evaluate
-from couch_controller.prediction import PREDICTORS
+from couch_controller.prediction import PREDICTOR_ALIASES, PREDICTORS
 from couch_controller.tracking import AXES, DEFAULT_DIRECTIONS, direction_axes
 from couch_sim.plant import PlantParameters, default_parameters
 from couch_sim.traces import FORMATS, TraceFormatError, load_trace, load_trace_bag
+
+#: What --help says it does, and its example command line.
+_SUMMARY = (
+    'Evaluates tumour tracking on a respiratory trace offline, without ROS: the trace '
+    '(delivered --latency-s after each sample was true), the tracking controller with its '
+    'predictor and the simulated Protura-type hexapod, faster than real time. Writes the '
+    'e_RMS without and with tracking and the reduction as JSON (and a plot). Exit status 0,'
+    ' or 2 for an unreadable trace or invalid options.'
+)
+_EXAMPLE = ('couch_track --trace data/traces/kim/LiverTraj_LargeSI70s_robot.txt'
+            ' --latency-s 0.2 --directions lateral longitudinal vertical --json out.json'
+            ' --plot out.png')
 
 #: The predictor couch_track uses unless told (the best of the comparison in the README).
 DEFAULT_PREDICTOR = 'pattern'
@@ -54,14 +67,19 @@ def plot(result: TrackingResult, path: str) -> None:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog='couch_track', description=__doc__.split('\n')[0])
+    parser = argparse.ArgumentParser(
+        prog='couch_track', description=textwrap.fill(_SUMMARY, 88),
+        epilog=f'example:\n  {_EXAMPLE}', formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument('--trace', required=True, help='trace file or bag directory')
     parser.add_argument('--format', choices=(*FORMATS, 'bag'), default='kim')
     parser.add_argument('--latency-s', type=float, default=0.0,
                         help='imaging latency: each sample arrives this long after it was true')
     parser.add_argument('--no-predict', action='store_true',
                         help='command the newest measured position (no forecast)')
-    parser.add_argument('--predictor', choices=sorted(PREDICTORS), default=DEFAULT_PREDICTOR)
+    parser.add_argument('--predictor', choices=[*PREDICTORS, *PREDICTOR_ALIASES],
+                        default=DEFAULT_PREDICTOR,
+                        help='forecast of the tumour position (none: the newest measured '
+                        'position; hold is an alias of none; default: %(default)s)')
     parser.add_argument('--directions', nargs='+', default=list(DEFAULT_DIRECTIONS),
                         choices=list(AXES), help='tracked directions (default: the paper\'s)')
     parser.add_argument('--imaging-rate-hz', type=float,
