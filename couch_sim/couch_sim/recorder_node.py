@@ -62,8 +62,8 @@ def offered_qos(profile: QoSProfile) -> Qos:
 
 
 PARAMETERS = (
-    ParameterSpec('output', '', 'bag folder to create (empty: couch_YYYYmmdd_HHMMSS in the '
-                  'working directory)'),
+    ParameterSpec('output', '', 'bag folder to create (empty: out/bags/couch_YYYYmmdd_HHMMSS '
+                  'below the working directory)'),
     ParameterSpec('storage', 'mcap', 'storage plugin of the bag', allowed='mcap or sqlite3'),
     ParameterSpec('topics', ('',), 'topics to record (empty: every topic of the suite\'s '
                   'contract)'),
@@ -97,7 +97,9 @@ class RecorderNode(Node):
         split_mb = float(p['split_size_mb'])
         period = float(p['discovery_period_s'])
         if not output:
-            output = time.strftime('couch_%Y%m%d_%H%M%S')
+            default = Path('out') / 'bags' / time.strftime('couch_%Y%m%d_%H%M%S')
+            default.parent.mkdir(parents=True, exist_ok=True)
+            output = str(default)
         self.wanted = {t for t in topics if t} or set(contract.TOPICS)
         try:
             self.writer = SplitBagWriter(output, storage, split_s, int(split_mb * 1e6))
