@@ -110,6 +110,10 @@ class PtyLine:
         return str(self.link) if self.link is not None else self.slave_name
 
 
+#: Status and heartbeat frames that may wait for the line; older ones are dropped.
+MAX_WAITING_FRAMES = 8
+
+
 def run(args: argparse.Namespace) -> int:
     params = PlantParameters.load(args.params, args.model) if args.params else \
         PlantParameters.load(None, args.model)
@@ -189,11 +193,14 @@ def run(args: argparse.Namespace) -> int:
         while pending and pending[0][0] <= now:
             _, is_urgent, frame = pending.popleft()
             (urgent if is_urgent else bulk).append(frame)
-        if not outbox and (urgent or bulk):
-            outbox += (urgent or bulk).popleft()
-        # The line's rate: at most baud/10 bytes per second.
+        # As a UART with a transmit FIFO: every whole frame the line's rate allows goes out
+        # in this pass, answers first (one frame per pass fell behind the status stream
+        # whenever a pass took longer than the stream's period, as on a busy machine).
         budget = min(budget + (now - last) * bytes_per_s, 2048.0)
         last = now
+        while (urgent or bulk) and len(outbox) < budget:
+            outbox += (urgent or bulk).popleft()
+        # The line's rate: at most baud/10 bytes per second.
         if outbox and connected and budget >= 1.0:
             n = min(len(outbox), int(budget))
             try:
@@ -202,8 +209,10 @@ def run(args: argparse.Namespace) -> int:
                 written = 0
             del outbox[:written]
             budget -= written
-        while len(bulk) > 2000:
-            bulk.popleft()  # a host that does not read: the oldest status frames are lost
+        while len(bulk) > MAX_WAITING_FRAMES:
+            # A line slower than the stream, or a host that does not read: the oldest status
+            # frames are dropped, as a device streams its present state, never a backlog.
+            bulk.popleft()
         if t - reported >= 10.0:
             reported = t
             stats = device.decoder.stats
