@@ -14,6 +14,7 @@ removes the partial bag. Exit status 0, or 2 with the reason.
 from __future__ import annotations
 
 import argparse
+import math
 import shutil
 import sys
 import textwrap
@@ -74,9 +75,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument('--storage', choices=('mcap', 'sqlite3'), default='mcap')
     parser.add_argument('--start-time-ns', type=int, default=None,
                         help='stamp of the first sample, ns (default: now)')
+    parser.add_argument('--duration-s', type=float, default=None,
+                        help='keep only the first DURATION_S seconds of the trace (> 0)')
     args = parser.parse_args(argv)
+    if args.duration_s is not None and not (math.isfinite(args.duration_s)
+                                            and args.duration_s > 0.0):
+        parser.error(f'--duration-s must be a finite number > 0, got {args.duration_s}')
     try:
         trace = load_trace(args.input, args.format, args.axes_map)
+        if args.duration_s is not None:
+            trace = trace.head(args.duration_s)
         if Path(args.out_bag).exists():
             raise BagError(f'{args.out_bag} exists; choose a new folder')
         start = time.time_ns() if args.start_time_ns is None else args.start_time_ns

@@ -150,6 +150,17 @@ def test_trace_to_bag_and_its_refusals(tmp_path: Path, capsys: pytest.CaptureFix
     assert not (tmp_path / 'out').exists()  # nothing half-written
     assert trace_to_bag([str(kim), '--format', 'kim', str(tmp_path / 'bag')]) == 2
     assert 'exists' in capsys.readouterr().err
+    # --duration-s keeps the head of the trace: samples at 0, 0.2, ..., 10 s.
+    assert trace_to_bag([str(kim), '--format', 'kim', str(tmp_path / 'head'),
+                         '--duration-s', '10']) == 0
+    assert len(read_all(tmp_path / 'head')) == 51
+    for bad_duration in ('0', '-1', 'nan', 'inf'):
+        with pytest.raises(SystemExit) as exit_info:
+            trace_to_bag([str(kim), '--format', 'kim', str(tmp_path / 'never'),
+                          '--duration-s', bad_duration])
+        assert exit_info.value.code == 2
+        assert '--duration-s must be a finite number > 0' in capsys.readouterr().err
+    assert not (tmp_path / 'never').exists()
 
 
 def test_report_summarizes_tracking_and_setup(tmp_path: Path) -> None:
