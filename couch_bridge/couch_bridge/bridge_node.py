@@ -34,17 +34,16 @@ from couch_interfaces.conversions import (
     JointSample,
     Level,
     StampedTransform,
-    Status as DiagStatus,
     joint_state_from_msg,
     joint_state_to_msg,
     pose_from_msg,
     pose_to_msg,
     status_to_msg,
 )
+from couch_interfaces.conversions import Status as DiagStatus
 from couch_interfaces.errors import ContractError
 from couch_interfaces.node_support import declare_parameters, publish_unless_shut_down, run_node
 from couch_interfaces.params import NodeHelp, ParameterSpec
-
 
 PARAMETERS = (
     ParameterSpec('port', '', 'serial port path or pyserial URL of the couch controller',

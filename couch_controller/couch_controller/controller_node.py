@@ -51,9 +51,9 @@ from couch_interfaces import names, qos
 from couch_interfaces.conversions import (
     JointSample,
     Level,
-    Status,
     StampedTransform,
     StampedVector,
+    Status,
     joint_state_from_msg,
     joint_state_to_msg,
     point_from_msg,

@@ -15,8 +15,8 @@ from couch_interfaces.errors import (
     ArrayLengthError,
     FrameIdError,
     JointNameError,
-    NonRigidError,
     NonFiniteError,
+    NonRigidError,
     QuaternionNormError,
     StampError,
 )

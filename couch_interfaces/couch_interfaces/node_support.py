@@ -16,13 +16,13 @@ from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
 
 from couch_interfaces.domains import DomainClaim, claim_domain_id
+from couch_interfaces.environment import DISCOVERY_RANGE_VAR, apply_suite_defaults
 from couch_interfaces.errors import (
     ContractError,
     MissingParameterError,
     ParameterError,
     ParameterTypeError,
 )
-from couch_interfaces.environment import DISCOVERY_RANGE_VAR, apply_suite_defaults
 from couch_interfaces.params import NodeHelp, ParameterSpec, format_help, wants_help
 
 #: Exit status for a command line the node cannot use (as argparse's).

@@ -12,7 +12,6 @@ import numpy.typing as npt
 
 from couch_kinematics.errors import InvalidPoseError, JointLimitError
 
-
 #: Slack of limit checks for floating-point rounding, in the limit's unit (m or rad).
 LIMIT_ROUNDING = 1e-12
 

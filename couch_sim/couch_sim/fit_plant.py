@@ -55,9 +55,8 @@ import numpy as np
 import yaml
 from scipy.optimize import least_squares
 
-from couch_sim.chirp import DIRECTIONS, Chirp, ChirpRun, bode, local_derivatives, run_chirp
 from couch_kinematics.poses import pose_from_correction
-
+from couch_sim.chirp import DIRECTIONS, Chirp, ChirpRun, bode, local_derivatives, run_chirp
 from couch_sim.plant import Plant, PlantParameters, default_parameters
 
 #: What --help says it does, and its example command line.

@@ -35,7 +35,6 @@ from couch_interfaces.params import NodeHelp, ParameterSpec
 from couch_kinematics.errors import KinematicsError
 from couch_kinematics.models import load_model
 
-
 PARAMETERS = (
     ParameterSpec('model', names.CouchModel.HEXAPOD.value, 'couch model',
                   allowed='tilt_roll, hexapod or pps'),

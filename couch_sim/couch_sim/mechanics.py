@@ -35,7 +35,6 @@ from typing import Any
 import numpy as np
 
 from couch_kinematics.hexapod import Hexapod
-
 from couch_sim.errors import PlantFault
 from couch_sim.kernels import hexapod_refresh
 

@@ -34,12 +34,10 @@ from couch_kinematics.base import CouchKinematics
 from couch_kinematics.errors import KinematicsError
 from couch_kinematics.hexapod import Hexapod
 from couch_kinematics.models import load_model
-
 from couch_sim.errors import CommandError, ParameterError
 from couch_sim.kernels import hexapod_step, hexapod_step_parallel, serial_step
 from couch_sim.mechanics import Extension, Friction, HexapodState, RigidBody
 from couch_sim.pid import filter_coefficient
-
 
 #: From this many couches on, the hexapod step runs on all cores.
 PARALLEL_FROM = 16

@@ -34,8 +34,8 @@ from couch_interfaces import names, qos
 from couch_interfaces.conversions import (
     JointSample,
     Level,
-    Status,
     StampedTransform,
+    Status,
     joint_state_from_msg,
     joint_state_to_msg,
     pose_from_msg,
@@ -46,7 +46,6 @@ from couch_interfaces.conversions import (
 from couch_interfaces.errors import ContractError
 from couch_interfaces.node_support import declare_parameters, run_node
 from couch_interfaces.params import NodeHelp, ParameterSpec
-
 from couch_sim.errors import PlantError
 from couch_sim.plant import Plant, PlantMode, PlantParameters
 
