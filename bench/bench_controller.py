@@ -97,9 +97,9 @@ def main() -> int:
             before = len(setpoints)
             sent = time.monotonic()
             pub.publish(msg)
-            if spin(lambda: len(setpoints) > before, 5.0):
+            if spin(lambda before=before: len(setpoints) > before, 5.0):
                 latencies.append(setpoints[before] - sent)
-            spin(lambda: result(stamp) is not None, 20.0)
+            spin(lambda stamp=stamp: result(stamp) is not None, 20.0)
             outcomes.append(result(stamp))
     finally:
         node.destroy_node()

@@ -168,7 +168,7 @@ class Hexapod(CouchKinematics):
         return np.array(u)
 
     def _solution_error(self, u: list[float], disc: list[float]) -> KinematicsError | None:
-        for index, (value, d, min_d) in enumerate(zip(u, disc, self._min_disc)):
+        for index, (_value, d, min_d) in enumerate(zip(u, disc, self._min_disc)):
             if d < min_d:
                 if d < 0.0:
                     msg = f'pose out of reach: leg {JOINT_NAMES[index]} has no real solution'
