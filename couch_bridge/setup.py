@@ -14,7 +14,10 @@ setup(
     zip_safe=True,
     maintainer='couch developers',
     maintainer_email='couch@example.org',
-    description='Serial protocol, driver, mock couch device behind a pseudo-terminal, and bridge node for radiotherapy couch hardware.',
+    description=(
+        'Serial protocol, driver, mock couch device behind a pseudo-terminal, and bridge node '
+        'for radiotherapy couch hardware.'
+    ),
     license='Apache-2.0',
     tests_require=['pytest'],
     entry_points={

@@ -14,7 +14,10 @@ setup(
     zip_safe=True,
     maintainer='couch developers',
     maintainer_email='couch@example.org',
-    description='Contract of the couch suite: topic, service and frame names, QoS profiles, joint names per couch model, and validated conversions to standard messages.',
+    description=(
+        'Contract of the couch suite: topic, service and frame names, QoS profiles, joint names '
+        'per couch model, and validated conversions to standard messages.'
+    ),
     license='Apache-2.0',
     tests_require=['pytest'],
     entry_points={

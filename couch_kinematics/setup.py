@@ -18,7 +18,10 @@ setup(
     zip_safe=True,
     maintainer='couch developers',
     maintainer_email='couch@example.org',
-    description='Kinematics of three radiotherapy couch designs (tilt-and-roll table, Protura-type hexapod, serial PPS), with limits, error model and calibration. Pure numpy/scipy.',
+    description=(
+        'Kinematics of three radiotherapy couch designs (tilt-and-roll table, Protura-type '
+        'hexapod, serial PPS), with limits, error model and calibration. Pure numpy/scipy.'
+    ),
     license='Apache-2.0',
     tests_require=['pytest'],
     entry_points={

@@ -17,7 +17,10 @@ setup(
     zip_safe=True,
     maintainer='couch developers',
     maintainer_email='couch@example.org',
-    description='Simulated couch plant with its internal controller at 1 kHz, respiratory-trace replay, recording and the treatment-room demo.',
+    description=(
+        'Simulated couch plant with its internal controller at 1 kHz, respiratory-trace replay, '
+        'recording and the treatment-room demo.'
+    ),
     license='Apache-2.0',
     tests_require=['pytest'],
     entry_points={

@@ -6,8 +6,9 @@ the table-top pose reference: the baseline pose (where the setup correction left
 couch) shifted by minus the tumour displacement in the tracked directions, forecast by a
 predictor to about the time at which the couch will have got there (now plus
 ``lead_fraction`` of the couch's response lag). The lag is a parameter and is re-estimated
-online from the measured couch pose against the reference (:class:`LagEstimator`). The tracking error is the tumour position
-relative to the beam: its displacement plus the couch's displacement from the baseline.
+online from the measured couch pose against the reference (:class:`LagEstimator`). The
+tracking error is the tumour position relative to the beam: its displacement plus the
+couch's displacement from the baseline.
 
 Pure numpy, no ROS; times are arguments.
 """

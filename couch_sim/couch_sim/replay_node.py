@@ -15,9 +15,10 @@ the same amount as their play time (so that a replayed trace looks live to a nod
 checks stamp ages). Before playing it waits, up to ``wait_for_subscribers_s``, until
 every topic has ``min_subscribers`` matched subscriptions: a recorder subscribes only once it
 has discovered the replay's publisher, and what was published before that is lost to it (as
-is everything a volatile topic carried before a subscriber matched). A bag or topic it cannot play (unknown type, unparseable definition, a
-type not installed here) stops it at start with the topic and the reason. Publish lateness
-p50/p99/max goes to ``/diagnostics`` and the log.
+is everything a volatile topic carried before a subscriber matched). A bag or topic it
+cannot play (unknown type, unparseable definition, a type not installed here) stops it at
+start with the topic and the reason. Publish lateness p50/p99/max goes to ``/diagnostics``
+and the log.
 """
 
 from __future__ import annotations
