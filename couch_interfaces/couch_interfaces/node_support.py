@@ -7,6 +7,7 @@ import os
 import sys
 import time
 from collections.abc import Callable, Sequence
+from typing import Any
 
 import rclpy
 from rcl_interfaces.msg import ParameterDescriptor
@@ -98,14 +99,17 @@ def _type_phrase(spec: ParameterSpec) -> str:
     return f'{article} {spec.type_name}' + (f' ({spec.unit})' if spec.unit else '')
 
 
-def declare_parameters(node: Node, specs: Sequence[ParameterSpec]) -> dict[str, object]:
+def declare_parameters(node: Node, specs: Sequence[ParameterSpec]) -> dict[str, Any]:
     """Declare ``specs`` on ``node`` (with descriptors) and return their values by name.
+
+    Each value has its spec's default's type (rclpy refuses any other), which a static type
+    cannot say per name: hence ``Any``.
 
     Raises:
         ParameterTypeError: a parameter was given with another type than its default's.
         MissingParameterError: a required parameter was not given.
     """
-    values: dict[str, object] = {}
+    values: dict[str, Any] = {}
     for spec in specs:
         descriptor = ParameterDescriptor(description=spec.describe(), read_only=spec.read_only,
                                          additional_constraints=spec.allowed)
