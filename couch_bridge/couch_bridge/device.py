@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import struct
 from collections import deque
+from collections.abc import Callable
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -59,7 +60,8 @@ class CouchDevice:
         self._next_status_s = 0.0
         self._next_heartbeat_s = 0.0
         self._own_seq = 0
-        self.on_execute = None  # callable(seq, type, payload), for logs and tests
+        # Called with (seq, type, payload) of each executed command, for logs and tests.
+        self.on_execute: Callable[[int, T, bytes], object] | None = None
 
     # -- output
     def _send(self, ftype: T, payload: bytes = b'', seq: int | None = None) -> None:

@@ -221,7 +221,8 @@ class CouchDriver:
             self._write(encode(Frame(int(T.HEARTBEAT), 0)))
             self._last_hb = now
         # Receive.
-        waiting = ser.in_waiting
+        # serial_for_url's stub returns SerialBase, which lacks in_waiting; every port class has it.
+        waiting = ser.in_waiting  # type: ignore[attr-defined]
         data = ser.read(waiting or 1)
         if data:
             bad_before = self._decoder.stats.bad_crc + self._decoder.stats.bad_header

@@ -508,7 +508,11 @@ class ControllerNode(Node):
                rotation_rad: float) -> None:
         plan = self.plan
         assert plan is not None
-        took = (self.settled_since_s if result == 'settled' else now_s) - plan.move.t0_s
+        end_s = now_s
+        if result == 'settled':
+            assert self.settled_since_s is not None  # finish('settled') comes after settling
+            end_s = self.settled_since_s
+        took = end_s - plan.move.t0_s
         values = {'result': result, 'request_stamp_ns': str(self.request_stamp_ns),
                   'residual_mm': f'{translation_m * 1e3:.4f}',
                   'residual_deg': f'{math.degrees(rotation_rad):.5f}',

@@ -149,7 +149,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             deadline = time.monotonic() + 10.0
             while True:
                 future = node.press(True)
-                node.spin_until(lambda future=future: future is None or future.done(), 2.0)
+                if future is not None:
+                    node.spin_until(future.done, 2.0)
                 if future is not None and future.done() and future.result().success:
                     break
                 if time.monotonic() > deadline:

@@ -461,7 +461,7 @@ def _value_text(value: Value) -> str:
 def _level(value: object) -> Level:
     raw = value[0] if isinstance(value, (bytes, bytearray)) and len(value) == 1 else value
     try:
-        return Level(raw)
+        return Level(raw)  # type: ignore[arg-type]  # any value: ValueError if not a level
     except ValueError as err:
         msg = f'diagnostic level {value!r}; expected one of {[int(x) for x in Level]}'
         raise DiagnosticLevelError(msg) from err

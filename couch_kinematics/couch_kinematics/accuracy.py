@@ -32,7 +32,7 @@ import itertools
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import numpy.typing as npt
@@ -88,7 +88,8 @@ class ErrorSource:
     def value(self, joints: np.ndarray) -> np.ndarray:
         """The generalized error this source adds, for joints of shape (..., 6)."""
         q = np.asarray(joints)[..., self.frame - 1]
-        return sum(c * q**k for k, c in enumerate(self.coefficients))
+        # Never sum()'s start 0: the coefficients are not empty (checked above).
+        return cast(np.ndarray, sum(c * q**k for k, c in enumerate(self.coefficients)))
 
 
 def error_matrices(errors: npt.ArrayLike) -> np.ndarray:

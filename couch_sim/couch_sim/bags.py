@@ -24,10 +24,10 @@ import tempfile
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import yaml
-from rosbags.interfaces import Connection
+from rosbags.interfaces import Connection, ConnectionExtRosbag2
 from rosbags.rosbag2 import Reader, StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
 from rosbags.typesys.msg import get_types_from_msg
@@ -256,6 +256,7 @@ class BagSource:
         self.topics: dict[str, BagTopic] = {}
         for c in self.connections:
             self._check_type(c)
+            assert isinstance(c.ext, ConnectionExtRosbag2)  # a rosbag2 Reader's connections
             self.topics[c.topic] = BagTopic(c.topic, c.msgtype, c.msgcount, c.msgdef.data,
                                             str(c.ext.offered_qos_profiles))
         self._files = files
@@ -331,13 +332,13 @@ def restamp_cdr(raw: bytes, stamp_ns: int) -> bytes:
     """
     if len(raw) < 12:
         raise BagError(f'a {len(raw)}-byte message has no header stamp')
-    order = 'little' if raw[1] & 1 else 'big'
+    order: Literal['little', 'big'] = 'little' if raw[1] & 1 else 'big'
     sec, nsec = divmod(int(stamp_ns), 1_000_000_000)
     return raw[:4] + sec.to_bytes(4, order, signed=True) + nsec.to_bytes(4, order) + raw[12:]
 
 
 def read_stamp_ns(raw: bytes) -> int:
     """The header stamp of such a message, ns."""
-    order = 'little' if raw[1] & 1 else 'big'
+    order: Literal['little', 'big'] = 'little' if raw[1] & 1 else 'big'
     return int.from_bytes(raw[4:8], order, signed=True) * 1_000_000_000 + \
         int.from_bytes(raw[8:12], order)

@@ -156,7 +156,7 @@ def quick_metrics(params: PlantParameters, pool: Any = None) -> dict[str, dict[s
         results = [direction_metrics(params, d) for d in DIRECTIONS]
     else:
         results = pool.starmap(direction_metrics, [(params, d) for d in DIRECTIONS])
-    metrics = dict(zip(DIRECTIONS, results))
+    metrics: dict[str, dict[str, float]] = dict(zip(DIRECTIONS, results))
     metrics['step'] = {'overshoot_mm': step_overshoot_m(params) * 1e3}
     return metrics
 

@@ -147,7 +147,7 @@ class IdealPlantNode(Node):
             name=f'{self.get_name()}: setpoints',
             message=self.last_rejection or 'no setpoint refused',
             hardware_id=f'ideal_{self.model.value}',
-            values={'accepted': self.accepted, 'rejected': self.rejected},
+            values={'accepted': str(self.accepted), 'rejected': str(self.rejected)},
         )
         array = DiagnosticArray()
         array.header.stamp = time_from_ns(self.get_clock().now().nanoseconds)

@@ -23,6 +23,7 @@ import math
 from collections.abc import Sequence
 
 import numpy as np
+import numpy.typing as npt
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import PoseStamped, TransformStamped
 from rclpy.node import Node
@@ -43,7 +44,7 @@ from couch_interfaces.params import NodeHelp, ParameterSpec
 from couch_kinematics.poses import pose_from_correction, pose_residual
 
 
-def perturbation(translation_m: Sequence[float], angles_rad: Sequence[float]) -> np.ndarray:
+def perturbation(translation_m: npt.ArrayLike, angles_rad: npt.ArrayLike) -> np.ndarray:
     """A rigid displacement: translation, then rotations about z, x, y (as corrections)."""
     return pose_from_correction(np.asarray(translation_m, float), np.asarray(angles_rad, float))
 
@@ -107,7 +108,7 @@ class ImagingNode(Node):
         self.attempt = 0
         self.request_stamp: int | None = None
         self.settled_at: float | None = None
-        self.last = {}
+        self.last: dict[str, float] = {}
         self.request_pub = self.create_publisher(TransformStamped, names.TOPIC_CORRECTION_REQUEST,
                                                  qos.COMMAND)
         self.diag_pub = self.create_publisher(DiagnosticArray, names.TOPIC_DIAGNOSTICS, qos.STATE)

@@ -18,6 +18,7 @@ every second.
 
 from __future__ import annotations
 
+import functools
 import importlib
 import sys
 import time
@@ -141,9 +142,9 @@ class RecorderNode(Node):
                 durability=DurabilityPolicy.TRANSIENT_LOCAL if latched else DurabilityPolicy.VOLATILE)
             self.lost[topic] = 0
             events = SubscriptionEventCallbacks(
-                message_lost=lambda info, t=topic: self._on_lost(t, info))
+                message_lost=functools.partial(self._on_lost, topic))
             self.subscriptions_by_topic[topic] = self.create_subscription(
-                cls, topic, lambda raw, t=topic: self._on_message(t, raw), profile, raw=True,
+                cls, topic, functools.partial(self._on_message, topic), profile, raw=True,
                 event_callbacks=events)
             self.get_logger().info(f'recording {topic} ({msgtype})')
 

@@ -26,7 +26,7 @@ from __future__ import annotations
 import sys
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
@@ -152,7 +152,7 @@ class ReplayNode(Node):
         if not publish_unless_shut_down(self, publisher, msg):
             raise _ShutDown
 
-    def _wait_until(self, due: float, bag_ns_at: callable) -> None:  # type: ignore[valid-type]
+    def _wait_until(self, due: float, bag_ns_at: Callable[[float], int]) -> None:
         while self.running:
             remaining = due - time.monotonic()
             if remaining <= 0.0:

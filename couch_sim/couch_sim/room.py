@@ -25,7 +25,7 @@ import sys
 import tempfile
 import textwrap
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -161,7 +161,7 @@ class Room:
                 process.stop()
 
     def watch(self, until_s: float | None = None, poll_s: float = 0.1,
-              done: callable = lambda: False) -> int:  # type: ignore[valid-type]
+              done: Callable[[], bool] = lambda: False) -> int:
         deadline = None if until_s is None else time.monotonic() + until_s
         while not self.stopping:
             died = self.dead()

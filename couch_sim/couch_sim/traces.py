@@ -30,7 +30,7 @@ import re
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 
@@ -279,7 +279,8 @@ def load_trace_bag(path: str | Path, topic: str = '/patient/tumor_position') -> 
             raise TraceFormatError(path, None, f'{topic} is {wrong[0]}, not PointStamped')
         times, values = [], []
         for conn, _, raw in reader.messages(connections=connections):
-            msg = reader.deserialize(raw, conn.msgtype)
+            # A PointStamped (checked above) of a class rosbags builds at run time.
+            msg: Any = reader.deserialize(raw, conn.msgtype)
             times.append(msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9)
             values.append([msg.point.x, msg.point.y, msg.point.z])
     finally:
