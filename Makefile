@@ -13,7 +13,7 @@ export ROS_LOG_DIR ?= $(CURDIR)/.ros/log
 # ament_index_python looks packages up here; pip puts data_files under the venv.
 export AMENT_PREFIX_PATH ?= $(CURDIR)/$(VENV)
 
-.PHONY: setup demo test freeze clean
+.PHONY: setup demo test lint freeze clean
 
 setup: $(STAMP)
 
@@ -39,6 +39,12 @@ demo: setup
 test: setup
 	$(VENV)/bin/python -m pytest $(PYTEST_ARGS)
 
+# Lint (ruff.toml; it names the extensionless bench scripts) and type checks (mypy.ini
+# lists the packages' sources). Neither rewrites a file: `ruff check --fix` is by hand.
+lint: setup
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/mypy --config-file mypy.ini
+
 # Rewrites the pins from what the venv holds now (after a deliberate upgrade).
 freeze: setup
 	{ echo "# The one place where versions are pinned (pip install -c constraints.txt)."; \
@@ -47,4 +53,4 @@ freeze: setup
 	} > constraints.txt
 
 clean:
-	rm -rf $(VENV) .ros build install log .pytest_cache
+	rm -rf $(VENV) .ros build install log .pytest_cache .ruff_cache .mypy_cache
