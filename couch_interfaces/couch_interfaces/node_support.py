@@ -7,6 +7,7 @@ import os
 import sys
 import time
 from collections.abc import Callable, Sequence
+from typing import Any
 
 import rclpy
 from rcl_interfaces.msg import ParameterDescriptor
@@ -16,13 +17,13 @@ from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
 
 from couch_interfaces.domains import DomainClaim, claim_domain_id
+from couch_interfaces.environment import DISCOVERY_RANGE_VAR, apply_suite_defaults
 from couch_interfaces.errors import (
     ContractError,
     MissingParameterError,
     ParameterError,
     ParameterTypeError,
 )
-from couch_interfaces.environment import DISCOVERY_RANGE_VAR, apply_suite_defaults
 from couch_interfaces.params import NodeHelp, ParameterSpec, format_help, wants_help
 
 #: Exit status for a command line the node cannot use (as argparse's).
@@ -98,14 +99,17 @@ def _type_phrase(spec: ParameterSpec) -> str:
     return f'{article} {spec.type_name}' + (f' ({spec.unit})' if spec.unit else '')
 
 
-def declare_parameters(node: Node, specs: Sequence[ParameterSpec]) -> dict[str, object]:
+def declare_parameters(node: Node, specs: Sequence[ParameterSpec]) -> dict[str, Any]:
     """Declare ``specs`` on ``node`` (with descriptors) and return their values by name.
+
+    Each value has its spec's default's type (rclpy refuses any other), which a static type
+    cannot say per name: hence ``Any``.
 
     Raises:
         ParameterTypeError: a parameter was given with another type than its default's.
         MissingParameterError: a required parameter was not given.
     """
-    values: dict[str, object] = {}
+    values: dict[str, Any] = {}
     for spec in specs:
         descriptor = ParameterDescriptor(description=spec.describe(), read_only=spec.read_only,
                                          additional_constraints=spec.allowed)

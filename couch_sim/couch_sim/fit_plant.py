@@ -55,9 +55,8 @@ import numpy as np
 import yaml
 from scipy.optimize import least_squares
 
-from couch_sim.chirp import DIRECTIONS, Chirp, ChirpRun, bode, local_derivatives, run_chirp
 from couch_kinematics.poses import pose_from_correction
-
+from couch_sim.chirp import DIRECTIONS, Chirp, ChirpRun, bode, local_derivatives, run_chirp
 from couch_sim.plant import Plant, PlantParameters, default_parameters
 
 #: What --help says it does, and its example command line.
@@ -157,7 +156,7 @@ def quick_metrics(params: PlantParameters, pool: Any = None) -> dict[str, dict[s
         results = [direction_metrics(params, d) for d in DIRECTIONS]
     else:
         results = pool.starmap(direction_metrics, [(params, d) for d in DIRECTIONS])
-    metrics = dict(zip(DIRECTIONS, results))
+    metrics: dict[str, dict[str, float]] = dict(zip(DIRECTIONS, results))
     metrics['step'] = {'overshoot_mm': step_overshoot_m(params) * 1e3}
     return metrics
 

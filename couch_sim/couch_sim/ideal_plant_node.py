@@ -35,7 +35,6 @@ from couch_interfaces.params import NodeHelp, ParameterSpec
 from couch_kinematics.errors import KinematicsError
 from couch_kinematics.models import load_model
 
-
 PARAMETERS = (
     ParameterSpec('model', names.CouchModel.HEXAPOD.value, 'couch model',
                   allowed='tilt_roll, hexapod or pps'),
@@ -148,7 +147,7 @@ class IdealPlantNode(Node):
             name=f'{self.get_name()}: setpoints',
             message=self.last_rejection or 'no setpoint refused',
             hardware_id=f'ideal_{self.model.value}',
-            values={'accepted': self.accepted, 'rejected': self.rejected},
+            values={'accepted': str(self.accepted), 'rejected': str(self.rejected)},
         )
         array = DiagnosticArray()
         array.header.stamp = time_from_ns(self.get_clock().now().nanoseconds)

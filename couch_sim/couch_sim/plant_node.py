@@ -34,8 +34,8 @@ from couch_interfaces import names, qos
 from couch_interfaces.conversions import (
     JointSample,
     Level,
-    Status,
     StampedTransform,
+    Status,
     joint_state_from_msg,
     joint_state_to_msg,
     pose_from_msg,
@@ -46,7 +46,6 @@ from couch_interfaces.conversions import (
 from couch_interfaces.errors import ContractError
 from couch_interfaces.node_support import declare_parameters, run_node
 from couch_interfaces.params import NodeHelp, ParameterSpec
-
 from couch_sim.errors import PlantError
 from couch_sim.plant import Plant, PlantMode, PlantParameters
 
@@ -301,17 +300,17 @@ class PlantNode(Node):
             hardware_id=f'simulated_{self.model}',
             values={
                 'mode': mode.value,
-                'steps': pacer.steps,
-                'sim_time_s': self.plant.time_s,
-                'step_rate_hz': pacer.steps / elapsed_s,
-                'late_steps': pacer.late_steps,
-                'lateness_p50_us': lateness['p50'],
-                'lateness_p99_us': lateness['p99'],
-                'lateness_p999_us': lateness['p999'],
-                'lateness_max_us': lateness['max'],
-                'accepted_commands': self.accepted,
-                'refused_commands': self.refused,
-                'extension_angle_rad': float(self.plant.extension_angle_rad[0]),
+                'steps': str(pacer.steps),
+                'sim_time_s': str(self.plant.time_s),
+                'step_rate_hz': str(pacer.steps / elapsed_s),
+                'late_steps': str(pacer.late_steps),
+                'lateness_p50_us': str(lateness['p50']),
+                'lateness_p99_us': str(lateness['p99']),
+                'lateness_p999_us': str(lateness['p999']),
+                'lateness_max_us': str(lateness['max']),
+                'accepted_commands': str(self.accepted),
+                'refused_commands': str(self.refused),
+                'extension_angle_rad': str(float(self.plant.extension_angle_rad[0])),
             },
         )
         array = DiagnosticArray()
