@@ -43,6 +43,12 @@ def pytest_configure(config: pytest.Config) -> None:
     os.environ.update(suite_environment())
 
 
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """Long tests first (stable otherwise): the workers then finish at about the same time,
+    instead of one running a long test alone at the end."""
+    items.sort(key=lambda item: item.get_closest_marker('long') is None)
+
+
 def _live_children() -> set[int]:
     """Pids of this process's children that are still running (not zombies)."""
     me = os.getpid()

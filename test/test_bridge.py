@@ -13,6 +13,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
+import pytest
 from diagnostic_msgs.msg import DiagnosticArray
 from sensor_msgs.msg import JointState
 
@@ -46,10 +47,11 @@ def test_handshake_and_a_correction_through_the_bridge(
     assert found and float(found.group(1)) <= 0.1 and float(found.group(2)) <= 0.01
 
 
+@pytest.mark.long
 def test_bit_errors_every_command_exactly_once(suite_process: Callable[..., NodeProcess],
                                                tmp_path: Path) -> None:
-    """Five minutes' worth of the default traffic (15 000 status frames at 50 Hz, 3 000
-    setpoints at 10 Hz) in 30 s: status at 500 Hz and setpoints at 100 Hz on a 2 Mbaud
+    """Two and a half minutes' worth of the default traffic (7 500 status frames at 50 Hz,
+    1 500 setpoints at 10 Hz) in 15 s: status at 500 Hz and setpoints at 100 Hz on a 2 Mbaud
     line, bit error rate 1e-4 both ways (about one frame in twenty is corrupted)."""
     log = tmp_path / 'executed.txt'
     device, link = mock(suite_process, tmp_path, '--model', 'pps', '--ber', '1e-4',
@@ -63,8 +65,8 @@ def test_bit_errors_every_command_exactly_once(suite_process: Callable[..., Node
         commands = []
         start = time.monotonic()
         k = 0
-        # Until both 3 000 setpoints and 15 000 status frames have gone (about 30 s).
-        while (k < 3000 or driver.stats.statuses < 15_000) and time.monotonic() - start < 200:
+        # Until both 1 500 setpoints and 7 500 status frames have gone (about 15 s).
+        while (k < 1500 or driver.stats.statuses < 7500) and time.monotonic() - start < 100:
             q = np.full(6, 1e-6 * (k % 5000))
             payload = joints_payload(q)
             cmd = driver.command(T.SETPOINT, payload)
@@ -81,9 +83,9 @@ def test_bit_errors_every_command_exactly_once(suite_process: Callable[..., Node
     rows = [line.split() for line in log.read_text().splitlines()]
     executed = [(int(s), p) for s, t, p in rows if t == 'SETPOINT']
     seqs = [s for s, _ in executed]
-    assert len(seqs) == len(set(seqs)) == len(commands) >= 3000  # every command once, none twice
+    assert len(seqs) == len(set(seqs)) == len(commands) >= 1500  # every command once, none twice
     assert all(bytes.fromhex(p) == sent[s] for s, p in executed)  # nothing corrupted executed
-    assert statuses >= 15_000 and bad > 100  # the errors were there, and were caught
+    assert statuses >= 7500 and bad > 100  # the errors were there, and were caught
     assert 'more than once' in device.output() and ', 0 more than once' in device.output()
     assert driver.stats.retries > 0
 

@@ -47,13 +47,13 @@ def _bad_setpoints(now_ns: int) -> dict[str, tuple[JointState, str]]:
     }
 
 
-@pytest.mark.parametrize('case', ['nan', 'unknown joint', 'short array', 'stale stamp', 'zero stamp'])
-def test_bad_setpoint_is_refused_and_joints_hold(
-    case: str,
+def test_bad_setpoints_are_refused_and_joints_hold(
     suite_process: Callable[..., NodeProcess],
     ros_node: object,
     spin_until: Callable[..., bool],
 ) -> None:
+    """One plant, every kind of bad setpoint in turn: each refused with its reason, and the
+    joints hold where the last good setpoint put them."""
     plant = suite_process('couch_sim', 'couch_ideal_plant')
     node = ros_node
     states: list[np.ndarray] = []
@@ -74,14 +74,15 @@ def test_bad_setpoint_is_refused_and_joints_hold(
     pub.publish(joint_state_to_msg(JointSample(names=HEXAPOD, position=GOOD, stamp_ns=now_ns)))
     assert spin_until(node, lambda: np.array_equal(states[-1], GOOD), 10)
 
-    bad, reason = _bad_setpoints(node.get_clock().now().nanoseconds)[case]
-    pub.publish(bad)
-    assert spin_until(node, lambda: any(reason in r for r in reports), 10), (reports, plant.output())
-    count = len(states)
-    assert spin_until(node, lambda: len(states) > count + 20, 10)
-    for position in states[count - 1:]:
-        np.testing.assert_array_equal(position, GOOD)
-    assert plant.wait_for_line('setpoint refused, joints hold', timeout_s=5)
+    for case, (bad, reason) in _bad_setpoints(node.get_clock().now().nanoseconds).items():
+        pub.publish(bad)
+        assert spin_until(node, lambda r=reason: any(r in x for x in reports), 10), \
+            (case, reports, plant.output())
+        count = len(states)
+        assert spin_until(node, lambda c=count: len(states) > c + 20, 10), case
+        for position in states[count - 1:]:
+            np.testing.assert_array_equal(position, GOOD, err_msg=case)
+    assert plant.output().count('setpoint refused, joints hold') >= 5, plant.output()
 
 
 #: Per model: one joint beyond its limit (the reported case for the PPS: rotation 200°).

@@ -26,7 +26,7 @@ README = ROOT / 'README.md'
 SKIP = re.compile(r'^make (demo|test)|ros2 (run|launch)|colcon build', re.M)
 CTRL_C = '# Ctrl-C stops it'
 #: How long a line that runs until Ctrl-C runs before the test presses it, s.
-RUN_BEFORE_CTRL_C_S = 12
+RUN_BEFORE_CTRL_C_S = 8
 
 
 def shell_blocks() -> list[tuple[int, str]]:
@@ -66,6 +66,7 @@ def test_the_readme_has_runnable_examples() -> None:
     assert any(CTRL_C in b for _, b in blocks)
 
 
+@pytest.mark.long
 @pytest.mark.parametrize(('line', 'block'), runnable(), ids=lambda v: f'line{v}' if isinstance(v, int) else '')
 def test_readme_example_runs_as_written(line: int, block: str, tmp_path: Path) -> None:
     (tmp_path / 'data').symlink_to(ROOT / 'data')

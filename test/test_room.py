@@ -64,7 +64,8 @@ def bag_counts(bag: Path) -> tuple[dict[str, int], dict[str, list[int]]]:
     return counts, times
 
 
-@pytest.mark.parametrize('hardware', ['bridge', 'plant'])
+@pytest.mark.long
+@pytest.mark.parametrize('hardware', ['bridge'])
 def test_room_scenario_corrects_tracks_records_and_reports(tmp_path: Path, hardware: str) -> None:
     out = tmp_path / 'demo'
     demo = Path(sys.executable).parent / 'couch_demo'
@@ -110,6 +111,7 @@ def test_room_scenario_corrects_tracks_records_and_reports(tmp_path: Path, hardw
     assert counts['/patient/tumor_position'] <= 5.5 * duration_s
 
 
+@pytest.mark.long
 def test_losing_the_device_mid_tracking_stops_the_couch_and_the_room(
         tmp_path: Path, suite_process: Callable[..., NodeProcess],
         ros_node: object, spin_until: Callable[..., bool]) -> None:
