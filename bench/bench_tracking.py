@@ -5,7 +5,7 @@ For each setting (predictor or none, tracked directions, imaging latency, imagin
 each liver trace of ``data/traces/kim/`` it runs the evaluator of couch_controller
 (trace → tracking controller → simulated Protura-type hexapod) and prints one JSON object:
 per setting the per-trace e_RMS static and tracked (mm), the reductions, their median and
-the target where the issue sets one.
+the target where one is set.
 
     .venv/bin/python bench/bench_tracking.py [--traces DIR] [--settings NAME ...] [--jobs 2]
 """

@@ -192,3 +192,15 @@ def test_losing_the_device_mid_tracking_stops_the_couch_and_the_room(
     assert max(joint_stamps) <= min(lost_at), 'joint states after the link was lost'
     motion = [values for name, _, values in after if name == 'couch_controller/motion']
     assert motion and motion[-1].get('state') in ('fault', 'stopped', 'disabled'), motion
+
+
+def test_ctrl_c_while_the_nodes_start_is_a_clean_stop(
+        suite_process: Callable[..., NodeProcess]) -> None:
+    """Ctrl-C a moment after the room started its nodes (still importing, on a busy machine):
+    everything ends, exit 0, and nobody prints a traceback."""
+    room = suite_process('couch_sim', 'couch_room', '--hardware', 'bridge', '--no-imaging')
+    assert room.wait_for_line('started couch_controller', timeout_s=60), room.output()
+    os.killpg(room.pid, signal.SIGINT)
+    assert room.wait(timeout_s=60) == 0, room.output()
+    assert 'Traceback' not in room.output(), room.output()
+    assert not room_processes(), room_processes()

@@ -163,15 +163,20 @@ class NodeProcess:
         self._reader.join(timeout=5.0)
         return code
 
-    def stop(self, timeout_s: float = 5.0) -> int:
+    def stop(self, timeout_s: float = 5.0, polite: bool = True) -> int:
         """Stop the child: SIGINT, then SIGTERM, then SIGKILL, each after ``timeout_s``.
+
+        With ``polite=False`` it starts with SIGTERM: every node of the suite stops on it as
+        cleanly as on SIGINT, and a child still importing its modules ends silently (SIGINT
+        would end it with a KeyboardInterrupt traceback, since Python's SIGINT handler is in
+        place long before rclpy's).
 
         After a SIGKILL the Fast DDS shared-memory segments it left are removed.
 
         Returns:
             The child's exit code.
         """
-        for sig in (signal.SIGINT, signal.SIGTERM):
+        for sig in (signal.SIGINT, signal.SIGTERM) if polite else (signal.SIGTERM,):
             if self._popen.poll() is not None:
                 break
             self._signal(sig)

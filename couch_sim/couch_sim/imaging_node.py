@@ -1,10 +1,10 @@
 """``couch_imaging``: a simulated image-guidance system that finds and verifies the setup error.
 
-As in the seeds' workflow (Litzenberg et al.: marker positions from orthogonal radiographs
+As in the papers' workflow (Litzenberg et al.: marker positions from orthogonal radiographs
 compared with the planned reference), the patient lies on the table top displaced from the
 plan by a setup error E (``setup_error_mm`` / ``setup_error_deg``, or drawn at random within
 ``random_error_mm`` / ``random_error_deg`` with ``seed``). The patient's pose in the room is
-T · E, T the measured table-top pose. "Imaging" measures it with the seeds' uncertainty
+T · E, T the measured table-top pose. "Imaging" measures it with a given uncertainty
 (±``noise_mm`` 0.1 mm and ±``noise_deg`` 0.5° per axis as two standard deviations of a
 normal distribution, seeded) and asks
 for the correction C = (T · E · noise)⁻¹ on ``/couch/correction_request``. Once the
@@ -77,7 +77,7 @@ HELP = NodeHelp(
     'couch_imaging',
     'A simulated image-guidance system: the patient lies on the table top displaced from the '
     'plan by a setup error (given, or drawn at random with seed); "imaging" measures it with '
-    'the seeds\' uncertainty and asks for the correction on /couch/correction_request. Once '
+    'a given uncertainty and asks for the correction on /couch/correction_request. Once '
     'the controller reports it settled, it images again (verification), publishes the '
     'residual on /diagnostics and corrects again while outside tolerance, up to '
     'max_attempts. It images only while the controller reports motion enabled and idle.',

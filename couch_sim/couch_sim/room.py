@@ -8,7 +8,7 @@ own process with ``--ros-args --params-file FILE`` (a ROS 2 parameter file: one 
 node name, ``ros__parameters`` under it) plus the chosen model, and supervises them: every
 line of their output prefixed with the node's name, a clear message and an orderly shutdown
 of everything when a node dies, SIGINT and SIGTERM handled, no orphans (each child leads its
-own process group and is stopped with SIGINT, SIGTERM, SIGKILL). ``--hardware plant`` runs
+own process group and is stopped with SIGTERM, then SIGKILL). ``--hardware plant`` runs
 ``couch_plant``; ``--hardware bridge`` runs ``couch_mock_device`` behind a pty and
 ``couch_bridge``. ``couch_sim/launch/room.launch.py`` mirrors it for a full Jazzy install.
 The packaged parameter file is ``couch_sim/config/room.yaml``.
@@ -158,7 +158,9 @@ class Room:
         for spec in reversed(self.specs):
             process = self.processes.get(spec.name)
             if process is not None:
-                process.stop()
+                # SIGTERM: a Ctrl-C early in the room's life finds some nodes still importing,
+                # and SIGTERM ends those without a traceback (the others stop cleanly on it).
+                process.stop(polite=False)
 
     def watch(self, until_s: float | None = None, poll_s: float = 0.1,
               done: Callable[[], bool] = lambda: False) -> int:

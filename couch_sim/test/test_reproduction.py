@@ -1,7 +1,7 @@
 """The default hexapod parameters reproduce Jöhl et al.'s published figures (short runs).
 
 The full 200 s chirps are in the README's table (``couch_chirp``) and in bench/bench_plant.py.
-The bands are the issue's: base-leg maximum speed within Table 1's mean ± max(1.3 mm/s, 2 sd),
+The bands: base-leg maximum speed within Table 1's mean ± max(1.3 mm/s, 2 sd),
 acceleration within mean ± (2 sd + 2 mm/s²), phase at 0.10 Hz within ±2°, magnitude within
 ±1 dB up to 0.3 Hz for a single direction.
 """

@@ -22,7 +22,7 @@ couch_imaging:
     random_error_mm: 5.0     # a realistic setup error: up to 5 mm
     random_error_deg: 2.0    # and 2 degrees about each axis
     seed: 11
-    noise_mm: 0.1            # imaging uncertainty of the seeds
+    noise_mm: 0.1            # imaging uncertainty (2 sd per axis)
     noise_deg: 0.5
     tolerance_mm: 0.5
     tolerance_deg: 1.0
