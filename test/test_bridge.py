@@ -56,7 +56,11 @@ def test_bit_errors_every_command_exactly_once(suite_process: Callable[..., Node
     log = tmp_path / 'executed.txt'
     device, link = mock(suite_process, tmp_path, '--model', 'pps', '--ber', '1e-4',
                         '--baud', '2000000', '--status-rate-hz', '500', '--log-commands', str(log))
-    driver = CouchDriver(str(link), 2_000_000, ack_timeout_s=0.05, retries=20)
+    # What this test is about is framing and exactly-once execution, not link loss (the
+    # disconnect test is): a generous link timeout keeps a busy machine's pause of either
+    # process from being taken for a lost device and failing every command in flight.
+    driver = CouchDriver(str(link), 2_000_000, ack_timeout_s=0.05, retries=20,
+                         link_timeout_s=3.0)
     driver.start()
     try:
         assert driver.wait_connected(10), driver.reason

@@ -284,7 +284,7 @@ def test_a_held_up_controller_holds_its_state_and_a_silent_couch_faults(
     probe = room('pps')
     probe.holding = True
     assert probe.spin(lambda: probe.motion_state() == 'idle', 10)
-    freeze(probe.processes['controller'], probe, 0.8)  # > enable (0.5 s) and state (0.25 s)
+    freeze(probe.processes['controller'], probe, 0.8)  # > enable and state timeouts (0.5 s)
     probe.spin(lambda: False, 1.0)
     motion = [s.message for s in probe.statuses if s.name == 'couch_controller/motion']
     assert probe.motion_state() == 'idle', motion

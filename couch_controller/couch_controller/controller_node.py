@@ -89,7 +89,7 @@ PARAMETERS = (
                   allowed='> 0'),
     ParameterSpec('enable_timeout_s', 0.5, 'hold-to-run: the enable must be refreshed this '
                   'often', unit='s', allowed='> 0'),
-    ParameterSpec('state_timeout_s', 0.25, 'couch state older than this faults', unit='s',
+    ParameterSpec('state_timeout_s', 0.5, 'couch state older than this faults', unit='s',
                   allowed='> 0'),
     ParameterSpec('max_request_age_s', 0.5, 'oldest accepted correction request stamp',
                   unit='s', allowed='> 0'),

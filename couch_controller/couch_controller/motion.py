@@ -255,7 +255,10 @@ class Transition:
 @dataclass(frozen=True)
 class SupervisorSettings:
     enable_timeout_s: float = 0.5  # hold-to-run: the enable must be refreshed this often
-    state_timeout_s: float = 0.25  # couch state older than this faults
+    # Couch state older than this faults. The couch streams its state at 100-250 Hz, so this
+    # is 50-125 missed states; 0.25 s faulted a healthy couch whenever the console PC was
+    # busy for a moment (a process starting, a compile), which a hospital's PC will be.
+    state_timeout_s: float = 0.5
     following_error: tuple[float, ...] = (0.01,) * 6  # m or rad per joint; beyond it faults
 
 

@@ -11,9 +11,7 @@ couch_controller:
   ros__parameters:
     control_rate_hz: 100.0
     enable_timeout_s: 0.5
-    # Seven processes share two cores here: a starting process can hold the others off for
-    # a few hundred ms, which the default 0.25 s state watchdog takes for a lost couch.
-    state_timeout_s: 0.5
+    state_timeout_s: 0.5     # seven processes share the machine's cores in the room
     directions: [lateral, longitudinal, vertical]
     predictor: pattern
     lag_s: 0.2
