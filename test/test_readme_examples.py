@@ -11,14 +11,19 @@ print a traceback.
 
 from __future__ import annotations
 
+import contextlib
+import os
 import re
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
 
 from couch_interfaces.environment import suite_environment
+from couch_interfaces.processes import clean_shared_memory
 
 ROOT = Path(__file__).resolve().parents[1]
 README = ROOT / 'README.md'
@@ -44,16 +49,40 @@ def shell_blocks() -> list[tuple[int, str]]:
 
 def script(block: str) -> str:
     """The block as a bash script that ends by itself."""
-    out = ['set -em']
+    # At the end, or when a line fails: Ctrl-C for every job still running (all of them,
+    # whatever happened), then each must have ended cleanly.
+    out = ['set -em',
+           'cleanup() { status=$?; set +e; jobs=$(jobs -p);'
+           ' for pid in $jobs; do kill -INT -- "-$pid"; done; failed=0;'
+           ' for pid in $jobs; do wait "$pid" || failed=1; done;'
+           ' [ "$status" -ne 0 ] && exit "$status"; exit "$failed"; }',
+           'trap cleanup EXIT']
     for line in block.replace('\\\n', ' ').splitlines():
         if CTRL_C in line:
             command = line.split(CTRL_C)[0].rstrip().rstrip('#').rstrip()
             out += [f'{command} &', f'sleep {RUN_BEFORE_CTRL_C_S}', 'kill -INT %+', 'wait %+']
         else:
             out.append(line)
-    # Jobs still running: Ctrl-C for each, and each must end cleanly.
-    out.append('for pid in $(jobs -p); do kill -INT -- "-$pid"; wait "$pid"; done')
     return '\n'.join(out) + '\n'
+
+
+def leftovers() -> list[tuple[int, str]]:
+    """Processes of this test worker's ROS environment (its unique ROS_LOG_DIR) still alive."""
+    mark = f'ROS_LOG_DIR={os.environ["ROS_LOG_DIR"]}'.encode()
+    found = []
+    for entry in Path('/proc').iterdir():
+        if not entry.name.isdigit() or int(entry.name) == os.getpid():
+            continue
+        try:
+            if mark not in (entry / 'environ').read_bytes().split(b'\0'):
+                continue
+            state = (entry / 'stat').read_text().rsplit(')', 1)[1].split()[0]
+            cmdline = (entry / 'cmdline').read_bytes().replace(b'\0', b' ').decode()
+        except OSError:
+            continue
+        if state != 'Z':
+            found.append((int(entry.name), cmdline))
+    return found
 
 
 def runnable() -> list[tuple[int, str]]:
@@ -71,10 +100,21 @@ def test_the_readme_has_runnable_examples() -> None:
 def test_readme_example_runs_as_written(line: int, block: str, tmp_path: Path) -> None:
     (tmp_path / 'data').symlink_to(ROOT / 'data')
     (tmp_path / '.venv').symlink_to(Path(sys.executable).parent.parent)
-    result = subprocess.run(['bash', '-c', script(block)], cwd=tmp_path,
-                            env=suite_environment(), capture_output=True, text=True,
-                            timeout=240, check=False)
+    try:
+        result = subprocess.run(['bash', '-c', script(block)], cwd=tmp_path,
+                                env=suite_environment(), capture_output=True, text=True,
+                                timeout=240, check=False)
+    finally:
+        # The block's jobs lead process groups of their own, out of the leak check's sight:
+        # whatever the block did, nothing of it may outlive the test.
+        left = leftovers()
+        for pid, _ in left:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)
+        if left:
+            time.sleep(0.5)
+            clean_shared_memory()
     output = result.stdout + result.stderr
     assert result.returncode == 0, f'README line {line}:\n{block}\n---\n{output}'
     assert 'Traceback' not in output, output
-    assert not (ROOT / 'out' / 'never').exists()
+    assert not left, left
