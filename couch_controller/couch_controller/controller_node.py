@@ -99,6 +99,9 @@ PARAMETERS = (
                   unit='m', allowed='> 0'),
     ParameterSpec('following_error_rad', 0.05, 'same for revolute joints', unit='rad',
                   allowed='> 0'),
+    ParameterSpec('following_lag_s', 0.3, 'the couch may follow the planned move this far '
+                  'behind the plan (its goal reached it late) without a following error',
+                  unit='s', allowed='>= 0'),
     ParameterSpec('tolerance_m', 1e-4, 'settled: table-top residual translation within',
                   unit='m', allowed='> 0'),
     ParameterSpec('tolerance_rad', math.radians(0.01), 'settled: residual rotation within',
@@ -166,6 +169,7 @@ class ControllerNode(Node):
                                          math.radians(p['max_rotation_deg']))
         following = np.array([p['following_error_m'] if u == 'm' else p['following_error_rad']
                               for u in self.joint_units])
+        self.following_limit = following
         self.supervisor = Supervisor(SupervisorSettings(
             p['enable_timeout_s'], p['state_timeout_s'], tuple(following)))
         self.p = p
@@ -234,6 +238,10 @@ class ControllerNode(Node):
             if not (math.isfinite(value) and value > 0.0) and key != 'lag_s':
                 raise ContractError(f'parameter {key} must be > 0, got {out[key]!r}')
             out[key] = value
+        lag = float(out['following_lag_s'])
+        if not (math.isfinite(lag) and lag >= 0.0):
+            raise ContractError(f'parameter following_lag_s must be >= 0, got {lag!r}')
+        out['following_lag_s'] = lag
         return out
 
     # ------------------------------------------------------------ helpers
@@ -456,8 +464,11 @@ class ControllerNode(Node):
             # Compared at the time the couch measured its joints, not when they arrived: on a
             # busy machine the state can be a tick or more in flight, and the plan has moved
             # on meanwhile (a false following error of speed × delay).
-            following = (self.plan.move.position(self.measured_at_s(now_s))
-                         - self.joints.position)
+            # The couch may also run up to following_lag_s behind the plan: the goal it
+            # follows reached it that much later than the plan assumes.
+            following = self.plan.move.following_error(
+                self.measured_at_s(now_s), self.joints.position,
+                lag_s=self.p['following_lag_s'], limit=self.following_limit)
         self.supervisor.tick(judged_at_s, age, following)
         self.abort_if_stopped()
         self.serve_pending(now_s)

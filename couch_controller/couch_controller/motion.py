@@ -106,6 +106,40 @@ class JointMove:
     def done(self, t_s: float) -> bool:
         return t_s >= self.t0_s + self.duration_s
 
+    def following_error(self, t_s: float, position: np.ndarray, lag_s: float = 0.0,
+                        limit: np.ndarray | None = None, samples: int = 13) -> np.ndarray:
+        """Commanded − measured joint positions at ``t_s``, letting the couch run late.
+
+        Of the plan's positions at ``t_s − τ`` for ``samples`` values of τ in ``[0, lag_s]``,
+        the one closest to ``position`` counts (closest: the smallest largest deviation in
+        units of ``limit``, per joint, default 1). A couch that follows the path up to
+        ``lag_s`` behind the plan (its goal reached it late, as on a busy machine) is not in
+        error; one off the path, stuck, or ahead of the plan is.
+
+        Args:
+            t_s: the time of the measurement, s.
+            position: shape (n,), the measured joints, m or rad.
+            lag_s: how far behind the plan the couch may run, s (>= 0).
+            limit: shape (n,), the following-error limits, to compare joints of mixed units.
+            samples: values of τ tried (the error from their spacing is at most speed ×
+                ``lag_s`` / (2 (samples − 1))).
+
+        Returns:
+            Shape (n,): commanded − measured, m or rad.
+        """
+        measured = np.asarray(position, dtype=float)
+        scale = np.ones_like(measured) if limit is None else np.asarray(limit, dtype=float)
+        best = self.position(t_s) - measured
+        if lag_s <= 0.0:
+            return best
+        best_norm = float(np.max(np.abs(best) / scale))
+        for tau in np.linspace(0.0, lag_s, samples)[1:]:
+            error = self.position(t_s - float(tau)) - measured
+            norm = float(np.max(np.abs(error) / scale))
+            if norm < best_norm:
+                best, best_norm = error, norm
+        return best
+
     def path(self, samples: int) -> np.ndarray:
         """``samples`` joint vectors evenly spaced along the path (both ends included)."""
         s = np.linspace(0.0, 1.0, max(samples, 2))

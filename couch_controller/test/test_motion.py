@@ -41,6 +41,26 @@ def test_move_is_time_optimal_and_within_limits() -> None:
     assert mid[0] * goal[5] - mid[5] * goal[0] == pytest.approx(0.0, abs=1e-12)
 
 
+def test_following_error_lets_the_couch_run_late_but_not_off_the_path() -> None:
+    move = JointMove(np.zeros(6), np.array([0.2, 0.0, 0.0, 0.0, 0.0, 0.0]), V * 5, A * 5)
+    limit = np.full(6, 0.01)
+    t = 1.0  # cruising at 0.1 m/s
+    late = move.position(t - 0.2)  # the couch got its goal 0.2 s late
+    on_time = move.following_error(t, late)
+    assert on_time[0] == pytest.approx(0.2 * V[0] * 5)  # 20 mm behind the plan at t: over 10 mm
+    within = move.following_error(t, late, lag_s=0.3, limit=limit)
+    assert np.max(np.abs(within)) <= 0.1 * 0.3 / (2 * 12) + 1e-12  # the τ grid's spacing
+    # Later than the allowance, stuck at the start, off the path or ahead: still errors.
+    later = move.following_error(t, move.position(t - 0.5), lag_s=0.3, limit=limit)
+    assert later[0] > 0.01
+    stuck = move.following_error(t, np.zeros(6), lag_s=0.3, limit=limit)
+    assert stuck[0] > 0.01
+    off = late + np.array([0.0, 0.011, 0.0, 0.0, 0.0, 0.0])
+    assert abs(move.following_error(t, off, lag_s=0.3, limit=limit)[1]) > 0.01
+    ahead = move.following_error(t, move.position(t + 0.2), lag_s=0.3, limit=limit)
+    assert ahead[0] < -0.01
+
+
 def test_short_move_is_triangular_and_scaled_move_slower() -> None:
     move = JointMove(np.zeros(6), np.full(6, 0.002), V, A)
     assert move.duration_s == pytest.approx(2 * math.sqrt(0.002 / 0.07293))
