@@ -99,7 +99,7 @@ PARAMETERS = (
                   unit='m', allowed='> 0'),
     ParameterSpec('following_error_rad', 0.05, 'same for revolute joints', unit='rad',
                   allowed='> 0'),
-    ParameterSpec('following_lag_s', 0.3, 'the couch may follow the planned move this far '
+    ParameterSpec('following_lag_s', 0.5, 'the couch may follow the planned move this far '
                   'behind the plan (its goal reached it late) without a following error',
                   unit='s', allowed='>= 0'),
     ParameterSpec('tolerance_m', 1e-4, 'settled: table-top residual translation within',
