@@ -23,7 +23,7 @@ from pathlib import Path
 import pytest
 
 from couch_interfaces.environment import suite_environment
-from couch_interfaces.processes import clean_shared_memory
+from couch_interfaces.processes import clean_shared_memory, processes_with_environment
 
 ROOT = Path(__file__).resolve().parents[1]
 README = ROOT / 'README.md'
@@ -68,21 +68,7 @@ def script(block: str) -> str:
 
 def leftovers() -> list[tuple[int, str]]:
     """Processes of this test worker's ROS environment (its unique ROS_LOG_DIR) still alive."""
-    mark = f'ROS_LOG_DIR={os.environ["ROS_LOG_DIR"]}'.encode()
-    found = []
-    for entry in Path('/proc').iterdir():
-        if not entry.name.isdigit() or int(entry.name) == os.getpid():
-            continue
-        try:
-            if mark not in (entry / 'environ').read_bytes().split(b'\0'):
-                continue
-            state = (entry / 'stat').read_text().rsplit(')', 1)[1].split()[0]
-            cmdline = (entry / 'cmdline').read_bytes().replace(b'\0', b' ').decode()
-        except OSError:
-            continue
-        if state != 'Z':
-            found.append((int(entry.name), cmdline))
-    return found
+    return processes_with_environment('ROS_LOG_DIR', os.environ['ROS_LOG_DIR'])
 
 
 def runnable() -> list[tuple[int, str]]:

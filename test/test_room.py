@@ -20,7 +20,7 @@ import pytest
 from rosbags.highlevel import AnyReader
 
 from couch_interfaces.environment import suite_environment
-from couch_interfaces.processes import NodeProcess
+from couch_interfaces.processes import NodeProcess, processes_with_environment
 from couch_sim.trace_to_bag import write_trace_bag
 from couch_sim.traces import load_trace
 
@@ -36,21 +36,7 @@ def room_processes() -> list[tuple[int, str]]:
     so the leaked-child check of conftest would not see one that was left behind: they are
     found by this worker's unique ROS_LOG_DIR in their environment.
     """
-    mark = f'ROS_LOG_DIR={os.environ["ROS_LOG_DIR"]}'.encode()
-    found = []
-    for entry in Path('/proc').iterdir():
-        if not entry.name.isdigit() or int(entry.name) == os.getpid():
-            continue
-        try:
-            if mark not in (entry / 'environ').read_bytes().split(b'\0'):
-                continue
-            state = (entry / 'stat').read_text().rsplit(')', 1)[1].split()[0]
-            cmdline = (entry / 'cmdline').read_bytes().replace(b'\0', b' ').decode()
-        except OSError:
-            continue
-        if state != 'Z':
-            found.append((int(entry.name), cmdline))
-    return found
+    return processes_with_environment('ROS_LOG_DIR', os.environ['ROS_LOG_DIR'])
 
 
 def bag_counts(bag: Path) -> tuple[dict[str, int], dict[str, list[int]]]:

@@ -50,6 +50,30 @@ def find_executable(package: str, executable: str) -> str:
     raise ExecutableNotFoundError(msg)
 
 
+def processes_with_environment(name: str, value: str) -> list[tuple[int, str]]:
+    """(pid, command line) of the live processes, other than this one, whose environment
+    has ``name=value``.
+
+    Tests give every process they start a unique ``ROS_LOG_DIR``: this finds the ones that
+    went out of reach (grandchildren, a shell's jobs in process groups of their own).
+    """
+    mark = f'{name}={value}'.encode()
+    found = []
+    for entry in Path('/proc').iterdir():
+        if not entry.name.isdigit() or int(entry.name) == os.getpid():
+            continue
+        try:
+            if mark not in (entry / 'environ').read_bytes().split(b'\0'):
+                continue
+            state = (entry / 'stat').read_text().rsplit(')', 1)[1].split()[0]
+            cmdline = (entry / 'cmdline').read_bytes().replace(b'\0', b' ').decode()
+        except OSError:
+            continue
+        if state != 'Z':
+            found.append((int(entry.name), cmdline))
+    return found
+
+
 def clean_shared_memory() -> None:
     """Remove Fast DDS shared-memory segments left by killed processes (zombies only)."""
     fastdds = shutil.which('fastdds', path=str(Path(sys.executable).parent)) or shutil.which(

@@ -59,3 +59,27 @@ def test_missing_executable_is_reported(monkeypatch: pytest.MonkeyPatch) -> None
     monkeypatch.setenv('AMENT_PREFIX_PATH', '')
     with pytest.raises(ExecutableNotFoundError, match="'couch_nothing' of package 'couch_sim'"):
         find_executable('couch_sim', 'couch_nothing')
+
+
+def test_processes_are_found_by_their_environment() -> None:
+    import subprocess
+    import time
+    import uuid
+
+    from couch_interfaces.processes import processes_with_environment
+
+    mark = uuid.uuid4().hex
+    child = subprocess.Popen(['sleep', '30'], env={'COUCH_TEST_MARK': mark})
+    try:
+        # Until the child has exec'd, /proc shows the parent's environment.
+        deadline = time.monotonic() + 10.0
+        while not (found := processes_with_environment('COUCH_TEST_MARK', mark)):
+            assert time.monotonic() < deadline
+            time.sleep(0.01)
+        assert [pid for pid, _ in found] == [child.pid]
+        assert 'sleep 30' in found[0][1]
+        assert processes_with_environment('COUCH_TEST_MARK', 'nobody') == []
+    finally:
+        child.kill()
+        child.wait()
+    assert processes_with_environment('COUCH_TEST_MARK', mark) == []
