@@ -471,7 +471,10 @@ class ControllerNode(Node):
                 lag_s=self.p['following_lag_s'], limit=self.following_limit)
         self.supervisor.tick(judged_at_s, age, following)
         self.abort_if_stopped()
-        self.serve_pending(now_s)
+        if judged_at_s == now_s:
+            # Not on a tick after a hold-up: the couch state waiting behind it would look
+            # old, and the request would be refused for it. The next tick serves it.
+            self.serve_pending(now_s)
         if self.supervisor.state is MotionState.MOVING and self.plan is not None:
             self.stream_correction(now_s)
         self.track(now_s)
