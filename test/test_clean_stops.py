@@ -91,3 +91,49 @@ def test_every_node_stops_cleanly(sig: signal.Signals, suite_process: Callable[.
             problems[name] = (codes[name], bad, process.output())
     assert not problems, '\n'.join(
         f'--- {name}: exit {code}, {bad}\n{output}' for name, (code, bad, output) in problems.items())
+
+
+def test_an_executor_cut_short_by_a_stop_is_collected_quietly(domain_id: int) -> None:
+    """A stop signal that shuts the context down while the executor is built (seen in CI:
+    ``'SingleThreadedExecutor' object has no attribute '_sigint_gc'`` from ``__del__``)."""
+    import gc
+    import sys
+
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+
+    from couch_interfaces.node_support import _Executor
+
+    def collected_complaints(executor_class: type) -> list[str]:
+        context = rclpy.Context()
+        rclpy.init(context=context, domain_id=domain_id)
+        context.shutdown()
+        complaints: list[str] = []
+        previous = sys.unraisablehook
+        sys.unraisablehook = lambda u: complaints.append(f'{u.exc_type.__name__}: {u.exc_value}')
+        try:
+            with pytest.raises(Exception):  # noqa: B017 - rclpy raises its own kinds here
+                executor_class(context=context)
+            gc.collect()
+        finally:
+            sys.unraisablehook = previous
+        return complaints
+
+    # The failure is real with rclpy's class, so the check can fail...
+    assert any('_sigint_gc' in c for c in collected_complaints(SingleThreadedExecutor))
+    # ... and the suite's executor is collected without a word.
+    assert collected_complaints(_Executor) == []
+
+
+@pytest.mark.parametrize('sig', [signal.SIGINT, signal.SIGTERM], ids=lambda s: s.name)
+def test_a_stop_right_as_a_node_comes_up_is_clean(
+        sig: signal.Signals, suite_process: Callable[..., NodeProcess]) -> None:
+    """A stop signal just after the node's first line lands while rclpy builds the executor
+    (seen: ``'SignalHandlerGuardCondition' object has no attribute '_GuardCondition__gc'``,
+    and a segmentation fault). The signal waits until the node spins, then stops it."""
+    for _ in range(3):
+        node = suite_process('couch_sim', 'couch_imaging')
+        assert node.wait_for_line(UP, timeout_s=UP_S), node.output()
+        os.killpg(node.pid, sig)
+        assert node.wait(timeout_s=STOP_S) == 0, node.output()
+        assert not NEVER.search(node.output()), node.output()

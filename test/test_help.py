@@ -148,6 +148,16 @@ def test_a_parameter_of_the_wrong_type_gives_one_line_and_exit_2(tmp_path: Path)
     assert list(tmp_path.iterdir()) == [], 'the recorder must not create its bag'
 
 
+@pytest.mark.parametrize('value', ['nan', '-1.0'])
+def test_the_controller_refuses_a_following_lag_that_is_not_a_duration(value: str,
+                                                                       tmp_path: Path) -> None:
+    code, _, err = finish(run('couch_controller', 'couch_controller', '--ros-args', '-p',
+                              f'following_lag_s:={value}', cwd=tmp_path))
+    assert code == 2
+    assert f'cannot start: parameter following_lag_s must be >= 0, got {float(value)!r}' in err
+    assert 'Traceback' not in err
+
+
 @pytest.mark.parametrize(('package', 'executable', 'parameter', 'example'), [
     ('couch_bridge', 'couch_bridge', 'port', '/dev/ttyUSB0'),
     ('couch_sim', 'couch_replay', 'bag', 'room_bag'),

@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import ast
 import os
+import signal
 import sys
+import threading
 import time
 from collections.abc import Callable, Sequence
 from typing import Any
@@ -15,6 +17,7 @@ from rclpy.exceptions import InvalidParameterTypeException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
+from rclpy.signals import SignalHandlerOptions, install_signal_handlers
 
 from couch_interfaces.domains import DomainClaim, claim_domain_id
 from couch_interfaces.environment import DISCOVERY_RANGE_VAR, apply_suite_defaults
@@ -30,10 +33,15 @@ from couch_interfaces.params import NodeHelp, ParameterSpec, format_help, wants_
 EXIT_USAGE = 2
 
 
-def init_ros(args: Sequence[str] | None = None) -> None:
-    """Apply the suite's environment defaults, then ``rclpy.init``."""
+def init_ros(args: Sequence[str] | None = None, signal_handlers: bool = True) -> None:
+    """Apply the suite's environment defaults, then ``rclpy.init``.
+
+    With ``signal_handlers=False``, rclpy's SIGINT and SIGTERM handlers are left out (the
+    caller installs them with ``rclpy.signals.install_signal_handlers`` when it is ready).
+    """
     apply_suite_defaults()
-    rclpy.init(args=None if args is None else list(args))
+    rclpy.init(args=None if args is None else list(args),
+               signal_handler_options=None if signal_handlers else SignalHandlerOptions.NO)
 
 
 def log_environment(node: Node) -> None:
@@ -72,6 +80,35 @@ def _shut_down_within(timeout_s: float) -> bool:
             return False
         time.sleep(0.01)
     return True
+
+
+class _Executor(SingleThreadedExecutor):
+    """rclpy's executor, safe to collect when its construction was cut short.
+
+    A stop signal that shuts the context down while ``Executor.__init__`` runs makes the
+    construction raise before ``_sigint_gc`` exists; rclpy's ``__del__`` then prints an
+    ``AttributeError`` traceback on an ordinary stop.
+    """
+
+    def __del__(self) -> None:
+        if getattr(self, '_sigint_gc', None) is not None:
+            super().__del__()
+
+
+class _StopRequest:
+    """Python's handler of SIGINT and SIGTERM for a node: remember the stop, raise nothing.
+
+    While the node starts, rclpy's own handlers are not installed yet, and this one only
+    remembers that a stop came. Once they are, they shut the context down (which ends the
+    spin) and call this one after theirs. Python's default (KeyboardInterrupt, or death by
+    SIGTERM) would land at whatever bytecode of rclpy's Python code runs at that moment.
+    """
+
+    def __init__(self) -> None:
+        self.requested = threading.Event()
+
+    def __call__(self, signum: int, frame: object) -> None:
+        self.requested.set()
 
 
 def publish_unless_shut_down(node: Node, publisher: object, msg: object) -> bool:
@@ -169,8 +206,27 @@ def run_node(factory: Callable[[], Node], args: Sequence[str] | None = None,
     if node_help is not None and wants_help(sys.argv[1:] if args is None else args):
         print(format_help(node_help), end='', flush=True)
         return 0
+    # Until the node spins, a stop signal only waits. A signal that rclpy's handler turns
+    # into a context shutdown while rclpy builds the node or the executor leaves half-built
+    # objects behind (a GuardCondition without its handle, an executor without
+    # ``_sigint_gc``) whose ``__del__`` prints tracebacks, and once crashed the process.
+    # Blocking the signals is not enough: numpy's BLAS threads, started at import, would
+    # take them. Every node's start is short (no waiting in a constructor), so a stop is
+    # at most that late.
+    stop = _StopRequest()
+    previous = {sig: signal.signal(sig, stop) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
-        init_ros(args)
+        return _init_and_spin(executable, factory, args, stop)
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+
+def _init_and_spin(executable: str, factory: Callable[[], Node],
+                   args: Sequence[str] | None, stop: _StopRequest) -> int:
+    """``run_node`` from ``rclpy.init`` on; rclpy's signal handlers only for the spin."""
+    try:
+        init_ros(args, signal_handlers=False)
     except _rclpy.UnknownROSArgsError as err:
         return _usage_error(executable, _ros_args_problem(err))
     except _rclpy.RCLError as err:
@@ -187,18 +243,22 @@ def run_node(factory: Callable[[], Node], args: Sequence[str] | None = None,
             rclpy.logging.get_logger('couch').fatal(f'cannot start: {err}')
             return 2
         log_environment(node)
-        executor = SingleThreadedExecutor()
+        executor = _Executor()
         executor.add_node(node)
-        executor.spin()
+        install_signal_handlers(SignalHandlerOptions.ALL)
+        # A stop that came before rclpy's handlers were in (Python runs its handlers
+        # between bytecodes, so by now this one has run): no spin at all.
+        if stop.requested.is_set():
+            rclpy.try_shutdown()  # as rclpy's handler does: the node's threads end with it
+        else:
+            executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except RuntimeError:
-        # A stop signal can land inside rclpy's C++ code: between the executor's context
-        # check and its next wait set ("failed to initialize wait set: the given context is
-        # not valid"), or while pybind11 converts an argument (the KeyboardInterrupt then
-        # surfaces as "Unable to convert call argument"). rclpy shuts the context down for
-        # the signal, from its own thread and possibly a moment later: then it was an
-        # ordinary stop. Otherwise it is a failure.
+        # A stop signal can shut the context down between the executor's context check and
+        # its next wait set ("failed to initialize wait set: the given context is not
+        # valid"). rclpy shuts the context down for the signal, possibly from its own thread
+        # and a moment later: then it was an ordinary stop. Otherwise it is a failure.
         if not _shut_down_within(STOP_SIGNAL_GRACE_S):
             raise
     finally:
