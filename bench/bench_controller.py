@@ -3,7 +3,8 @@
 
 Starts ``couch_plant`` (PPS: its drives settle fast, so many requests fit in a minute) and
 ``couch_controller`` as their own processes, holds the enable from this process, and sends
-``--requests`` small corrections one after another (each once the previous has settled). For
+``--requests`` small corrections one after another (each once the previous has settled, and
+the enable released and pressed again: one correction per press). For
 each it measures the time from publishing the request to receiving the first
 ``/couch/setpoint`` the controller publishes for it (both on this process's monotonic clock),
 and prints JSON with p50/p99/max in ms.
@@ -101,6 +102,13 @@ def main() -> int:
                 latencies.append(setpoints[before] - sent)
             spin(lambda stamp=stamp: result(stamp) is not None, 20.0)
             outcomes.append(result(stamp))
+            # One correction per press of the enable: let go of it, and press it again.
+            seen = len(statuses)
+            enable.call_async(SetBool.Request(data=False))
+            last_press[0] = time.monotonic()
+            spin(lambda seen=seen: any(s.values.get('from') == 'disabled'
+                                       and s.values.get('to') == 'idle'
+                                       for s in statuses[seen:]), 5.0)
     finally:
         node.destroy_node()
         context.try_shutdown()

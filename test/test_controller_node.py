@@ -11,30 +11,26 @@ from __future__ import annotations
 import os
 import re
 import signal
-import time
 from collections.abc import Callable
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pytest
-from diagnostic_msgs.msg import DiagnosticStatus
-from geometry_msgs.msg import PointStamped, TransformStamped, Vector3Stamped
-from sensor_msgs.msg import JointState
-from std_srvs.srv import SetBool, Trigger
 
 from couch_controller.evaluate import evaluate, rms_3d_mm
-from couch_interfaces import names, qos
 from couch_interfaces.conversions import (
     StampedTransform,
     StampedVector,
-    joint_state_from_msg,
     point_to_msg,
-    status_from_msg,
     transform_to_msg,
 )
 from couch_interfaces.processes import NodeProcess
 from couch_kinematics.poses import pose_from_correction
 from couch_sim.traces import load_trace
+
+if TYPE_CHECKING:
+    from conftest import Probe  # test/conftest.py (pytest imports it; type checkers read it)
 
 KIM = Path(__file__).resolve().parents[1] / 'data' / 'traces' / 'kim'
 #: Allowance for the delivery of the goal to the plant on a busy machine, s.
@@ -67,118 +63,6 @@ def test_correction_lands_within_tolerance(suite_process: Callable[..., NodeProc
         assert took_s <= time_factor * predicted_s + DELIVERY_MARGIN_S, client.output()
 
 
-class Probe:
-    """The test's side of the room: an operator, an imaging system and a recorder."""
-
-    def __init__(self, node: object, spin_until: Callable[..., bool], model: str) -> None:
-        self.node, self._spin = node, spin_until
-        self.joint_names = names.joint_names(model)
-        self.joints: list[np.ndarray] = []
-        self.statuses: list = []
-        self.errors: list[tuple[int, np.ndarray]] = []
-        self.holding = False
-        self._last_press = -1e9
-        self.processes: dict[str, NodeProcess] = {}
-        node.create_subscription(JointState, names.TOPIC_JOINT_STATES, self._on_joints, qos.STATE)
-        node.create_subscription(DiagnosticStatus, names.TOPIC_CORRECTION_STATUS,
-                                 lambda m: self.statuses.append(status_from_msg(m)),
-                                 qos.LATCHED_STATUS)
-        node.create_subscription(
-            Vector3Stamped, names.TOPIC_TRACKING_ERROR,
-            lambda m: self.errors.append((m.header.stamp.sec * 10**9 + m.header.stamp.nanosec,
-                                          np.array([m.vector.x, m.vector.y, m.vector.z]))),
-            qos.STATE)
-        self.request_pub = node.create_publisher(TransformStamped, names.TOPIC_CORRECTION_REQUEST,
-                                                 qos.COMMAND)
-        self.tumour_pub = node.create_publisher(PointStamped, names.TOPIC_TUMOR_POSITION, qos.STATE)
-        self.enable = node.create_client(SetBool, names.SERVICE_ENABLE)
-        self.services = {s: node.create_client(Trigger, getattr(names, f'SERVICE_{s.upper()}'))
-                         for s in ('stop', 'estop', 'reset')}
-
-    def _on_joints(self, msg: JointState) -> None:
-        self.joints.append(joint_state_from_msg(msg, expected_names=self.joint_names,
-                                                now_ns=None).position)
-
-    def now_ns(self) -> int:
-        return self.node.get_clock().now().nanoseconds
-
-    def spin(self, condition: Callable[[], bool], timeout_s: float) -> bool:
-        def check() -> bool:
-            if self.holding and time.monotonic() - self._last_press > 0.15:
-                self.enable.call_async(SetBool.Request(data=True))
-                self._last_press = time.monotonic()
-            return condition()
-        return self._spin(self.node, check, timeout_s)
-
-    def wait_ready(self) -> None:
-        assert self.spin(lambda: len(self.joints) > 5 and self.enable.service_is_ready()
-                         and self.request_pub.get_subscription_count() > 0, 60)
-
-    def call(self, service: str) -> Trigger.Response:
-        future = self.services[service].call_async(Trigger.Request())
-        assert self.spin(future.done, 10)
-        return future.result()
-
-    def press(self, on: bool) -> SetBool.Response:
-        future = self.enable.call_async(SetBool.Request(data=on))
-        assert self.spin(future.done, 10)
-        return future.result()
-
-    def request(self, correction: np.ndarray, stamp_ns: int | None = None,
-                frame_id: str = names.FRAME_ROOM) -> int:
-        stamp_ns = self.now_ns() if stamp_ns is None else stamp_ns
-        msg = transform_to_msg(StampedTransform.from_matrix(correction, stamp_ns))
-        msg.header.frame_id = frame_id
-        self.request_pub.publish(msg)
-        return stamp_ns
-
-    def result(self, stamp_ns: int, results: tuple[str, ...], timeout_s: float = 10.0):  # noqa: ANN201
-        def match():  # noqa: ANN202
-            for s in self.statuses:
-                if (s.values.get('request_stamp_ns') == str(stamp_ns)
-                        and s.values.get('result') in results):
-                    return s
-            return None
-        assert self.spin(lambda: match() is not None, timeout_s), [s.message for s in self.statuses]
-        return match()
-
-    def motion_state(self) -> str:
-        motion = [s for s in self.statuses if s.name == 'couch_controller/motion']
-        return motion[-1].values['to'] if motion else 'disabled'
-
-
-@pytest.fixture
-def room(suite_process: Callable[..., NodeProcess], ros_node: object,
-         spin_until: Callable[..., bool]) -> Callable[..., Probe]:
-    def start(model: str = 'hexapod', *params: str) -> Probe:
-        plant = suite_process('couch_sim', 'couch_plant', '--ros-args', '-p', f'model:={model}')
-        args = ['--ros-args', '-p', f'model:={model}']
-        for p in params:
-            args += ['-p', p]
-        controller = suite_process('couch_controller', 'couch_controller', *args)
-        probe = Probe(ros_node, spin_until, model)
-        probe.processes = {'plant': plant, 'controller': controller}
-        probe.wait_ready()
-        return probe
-    return start
-
-
-def still(probe: Probe, seconds: float) -> float:
-    """How far any joint moved over ``seconds`` of spinning, m or rad."""
-    start = len(probe.joints)
-    probe.spin(lambda: False, seconds)
-    window = np.array(probe.joints[start - 1:])
-    return float(np.abs(window - window[0]).max())
-
-
-def brakes_on(probe: Probe, timeout_s: float) -> bool:
-    """True once ten joint states in a row are identical: the brakes hold the couch."""
-    def frozen() -> bool:
-        tail = probe.joints[-10:]
-        return len(tail) == 10 and all(np.array_equal(tail[0], q) for q in tail)
-    return probe.spin(frozen, timeout_s)
-
-
 def test_bad_requests_are_rejected_and_the_couch_holds(room: Callable[..., Probe],
                                                       tmp_path: Path) -> None:
     zones = tmp_path / 'zones.yaml'
@@ -209,14 +93,16 @@ def test_bad_requests_are_rejected_and_the_couch_holds(room: Callable[..., Probe
     assert 'exceeds the configured maximum' in probe.result(stamp, ('rejected',)).message
     stamp = probe.request(pose_from_correction([0.0, 0.04, 0.0], [0, 0, 0]))
     assert "keep-out zone 'nozzle'" in probe.result(stamp, ('rejected',)).message
-    assert still(probe, 1.0) < 1e-6
+    assert probe.still(1.0) < 1e-6
     # And a good one after all that moves the couch.
     stamp = probe.request(ok)
     assert probe.result(stamp, ('settled',), 30).values['result'] == 'settled'
 
 
 def test_enable_timeout_stop_estop_and_reset(room: Callable[..., Probe]) -> None:
-    probe = room('pps')
+    # The test is about the operator's inputs, not the following error: on a loaded machine
+    # the simulated couch can fall behind an 80 mm move by more than the default 10 mm.
+    probe = room('pps', 'following_error_m:=0.05')
     big = pose_from_correction([0.0, 0.08, 0.0], [0, 0, 0])  # 80 mm: about 1.8 s of motion
     # Not enabled: refused.
     stamp = probe.request(big)
@@ -230,7 +116,7 @@ def test_enable_timeout_stop_estop_and_reset(room: Callable[..., Probe]) -> None
     aborted = probe.result(stamp, ('aborted',), 5)
     assert 'enable not refreshed' in aborted.message
     probe.spin(lambda: False, 1.5)  # decelerating at the limit
-    moved = still(probe, 1.0)
+    moved = probe.still(1.0)
     assert moved < 1e-5
     y = probe.joints[-1][1]
     assert 0.0 < y < 0.08 - 1e-3  # stopped part way
@@ -243,7 +129,7 @@ def test_enable_timeout_stop_estop_and_reset(room: Callable[..., Probe]) -> None
     assert probe.call('stop').success
     assert 'stop requested' in probe.result(stamp, ('aborted',)).message
     probe.spin(lambda: False, 1.5)
-    assert still(probe, 0.5) < 1e-5 and probe.motion_state() == 'stopped'
+    assert probe.still(0.5) < 1e-5 and probe.motion_state() == 'stopped'
     stamp = probe.request(big)
     assert 'motion not allowed' in probe.result(stamp, ('rejected',)).message
     probe.holding = False
@@ -259,8 +145,8 @@ def test_enable_timeout_stop_estop_and_reset(room: Callable[..., Probe]) -> None
     assert not probe.press(True).success
     # The brakes hold every joint exactly once the plant has the e-stop (states already in
     # flight from before it may still show the servo's last nanometres).
-    assert brakes_on(probe, 5.0)
-    assert still(probe, 0.5) == 0.0
+    assert probe.brakes_on(5.0)
+    assert probe.still(0.5) == 0.0
     assert probe.call('reset').success
     assert probe.spin(lambda: probe.motion_state() == 'idle', 5)  # held enable re-arms it
     stamp = probe.request(pose_from_correction([0.0, 0.0, 0.003], [0, 0, 0]))

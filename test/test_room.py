@@ -93,7 +93,9 @@ def test_room_scenario_corrects_tracks_records_and_reports(tmp_path: Path, hardw
     }
     for topic, least in expected.items():
         assert counts.get(topic, 0) >= least, (topic, counts)
-    assert counts['/couch/correction_request'] == summary['corrections']
+    # A request the controller refused for the couch's state (one correction per press: the
+    # operator had not pressed the enable again yet) is asked again: it does not count.
+    assert counts['/couch/correction_request'] >= summary['corrections']
     assert counts['/patient/tumor_position'] <= 5.5 * duration_s
 
 

@@ -26,6 +26,7 @@ Every transition and rejection goes to ``/diagnostics`` and ``/couch/correction_
 from __future__ import annotations
 
 import math
+from collections import deque
 from collections.abc import Sequence
 
 import numpy as np
@@ -33,6 +34,7 @@ import yaml
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import PointStamped, PoseStamped, TransformStamped, Vector3Stamped
 from rclpy.node import Node
+from rclpy.task import Future
 from sensor_msgs.msg import JointState
 from std_srvs.srv import SetBool, Trigger
 
@@ -47,6 +49,7 @@ from couch_controller.motion import (
 )
 from couch_controller.prediction import PREDICTORS, make_predictor, predictor_name
 from couch_controller.tracking import LEAD_FRACTION, TrackingController
+from couch_controller.tumour_input import Refusal, TumourGate, TumourLimits
 from couch_interfaces import names, qos
 from couch_interfaces.conversions import (
     JointSample,
@@ -74,6 +77,7 @@ from couch_sim.plant import PlantParameters
 
 STATUS_CORRECTION = 'couch_controller/correction'
 STATUS_MOTION = 'couch_controller/motion'
+STATUS_TUMOUR_INPUT = 'couch_controller/tumour_input'
 #: How long a correction waits for the drive to answer a reset, s.
 DRIVE_TIMEOUT_S = 2.0
 #: How often the goal of a correction is published again, s.
@@ -128,6 +132,20 @@ PARAMETERS = (
     ParameterSpec('lag_s', 0.2, 'system latency the forecast covers (initial)', unit='s'),
     ParameterSpec('lead_fraction', LEAD_FRACTION, 'forecast this fraction of the lag ahead'),
     ParameterSpec('estimate_lag', True, 're-estimate the latency from the couch response'),
+    ParameterSpec('tumour_max_future_s', 0.05, 'tumour positions stamped further ahead of '
+                  'this node\'s clock are refused (their age is bounded by '
+                  'tracking_timeout_s)', unit='s', allowed='>= 0'),
+    ParameterSpec('tumour_max_displacement_m', 0.04, 'tumour displacements farther from the '
+                  'planned position are refused as implausible', unit='m', allowed='> 0'),
+    ParameterSpec('tumour_max_speed_m_s', 0.3, 'tumour positions implying a faster motion '
+                  '(beyond tumour_noise_m) are refused as implausible', unit='m/s',
+                  allowed='> 0'),
+    ParameterSpec('tumour_noise_m', 0.002, 'imaging noise allowed on top of the speed bound',
+                  unit='m', allowed='>= 0'),
+    ParameterSpec('tracking_max_excursion_m', 0.05, 'tracking references farther from the '
+                  'baseline are refused', unit='m', allowed='> 0'),
+    ParameterSpec('tumour_max_refusals', 3, 'after this many refused tumour positions or '
+                  'references in a row, tracking soft-stops', allowed='>= 1'),
 )
 
 HELP = NodeHelp(
@@ -182,6 +200,7 @@ class ControllerNode(Node):
                                            estimate_lag=p['estimate_lag'] and p['predictor'] != 'none',
                                            stale_after_s=p['tracking_timeout_s'],
                                            lead_fraction=p['lead_fraction'])
+        self.gate = TumourGate(self._tumour_limits(p))
         self.plan: CorrectionPlan | None = None
         self.goal_sent_s: float | None = None
         self.settled_since_s: float | None = None
@@ -192,9 +211,21 @@ class ControllerNode(Node):
         self.pose: np.ndarray | None = None
         self.last_reference: np.ndarray | None = None
         self.drive_ready = True
+        # Drive calls not answered yet (by call number: action, sent at) and waiting ones.
+        self.drive_in_flight: dict[int, tuple[str, float]] = {}
+        self.drive_queue: deque[str] = deque()
+        self.drive_calls = 0
+        # When the drive last answered a reset (ns, this node's clock): a drive report
+        # stamped before it may describe the drive before that reset.
+        self.drive_reset_answered_ns = 0
+        self.drive_state: str | None = None
         self.pending: tuple[StampedTransform, float] | None = None
         self.rejections = 0
         self.accepted = 0
+        # The stamp of the last request that began to execute: a request stamped at or
+        # before it is a duplicate (repeated) or out of order, and is refused.
+        self.executed_stamp_ns: int | None = None
+        self.request_stamp_ns: int | None = None
 
         self.setpoint_pub = self.create_publisher(JointState, names.TOPIC_SETPOINT, qos.COMMAND)
         self.reference_pub = self.create_publisher(PoseStamped, names.TOPIC_REFERENCE_POSE,
@@ -209,6 +240,8 @@ class ControllerNode(Node):
         self.create_subscription(JointState, names.TOPIC_JOINT_STATES, self.on_joints, qos.STATE)
         self.create_subscription(PoseStamped, names.TOPIC_TABLE_TOP_POSE, self.on_pose, qos.STATE)
         self.create_subscription(PointStamped, names.TOPIC_TUMOR_POSITION, self.on_tumour,
+                                 qos.STATE)
+        self.create_subscription(DiagnosticArray, names.TOPIC_DIAGNOSTICS, self.on_diagnostics,
                                  qos.STATE)
         self.create_service(SetBool, names.SERVICE_ENABLE, self.on_enable)
         self.create_service(Trigger, names.SERVICE_STOP, self.on_stop)
@@ -244,6 +277,20 @@ class ControllerNode(Node):
         out['following_lag_s'] = lag
         return out
 
+    @staticmethod
+    def _tumour_limits(p: dict) -> TumourLimits:
+        try:
+            return TumourLimits(
+                max_age_s=float(p['tracking_timeout_s']),
+                max_future_s=float(p['tumour_max_future_s']),
+                max_displacement_m=float(p['tumour_max_displacement_m']),
+                max_speed_m_s=float(p['tumour_max_speed_m_s']),
+                noise_m=float(p['tumour_noise_m']),
+                max_excursion_m=float(p['tracking_max_excursion_m']),
+                max_consecutive_refusals=int(p['tumour_max_refusals']))
+        except ValueError as err:
+            raise ContractError(f'couch_controller parameters: {err}') from err
+
     # ------------------------------------------------------------ helpers
 
     def now_s(self) -> float:
@@ -274,10 +321,12 @@ class ControllerNode(Node):
         array.status = [msg]
         self.diag_pub.publish(array)
 
-    def reject(self, reason: str, stamp_ns: int | None = None) -> None:
+    def reject(self, reason: str, stamp_ns: int | None = None, retry: bool = False) -> None:
+        """Refuse a request. ``retry``: the request is sound, the couch could not take it
+        now (motion not enabled, busy, one correction per press): send it again later."""
         self.rejections += 1
         self.get_logger().warning(f'correction rejected: {reason}; the couch holds')
-        values = {'result': 'rejected', 'reason': reason}
+        values = {'result': 'rejected', 'reason': reason, 'retry': str(retry).lower()}
         if stamp_ns is not None:
             values['request_stamp_ns'] = str(stamp_ns)
         self.status(Level.ERROR, f'rejected: {reason}', values)
@@ -292,21 +341,95 @@ class ControllerNode(Node):
                                       'reason': t.reason}, name=STATUS_MOTION)
 
     def run_drive_actions(self) -> None:
+        """Pass the supervisor's drive actions on, in order, one at a time; an e-stop at once.
+
+        The drive's stop, e-stop and reset are separate services, and calls to different
+        services can overtake each other on the way. So a stop or reset waits until every
+        earlier call is answered; an e-stop never waits, drops the stops and resets queued
+        before it, and is sent again when a reset is answered while the e-stop is latched
+        here (the drive may have taken that reset after the e-stop).
+        """
         while self.supervisor.drive_actions:
             action = self.supervisor.drive_actions.popleft()
-            client = self.drive[action]
-            if not client.service_is_ready():
-                self.get_logger().warning(f'drive {action} service not available')
-                if action == 'reset':
-                    self.drive_ready = True  # nothing to reset: the drive is not there yet
-                continue
-            future = client.call_async(Trigger.Request())
-            if action == 'reset':
-                self.drive_ready = False
-                future.add_done_callback(self._reset_done)
+            if action == 'estop':
+                self.drive_queue.clear()
+                self.call_drive('estop')
+            else:
+                self.drive_queue.append(action)
+        self.send_queued_drive_action()
 
-    def _reset_done(self, _future: object) -> None:
-        self.drive_ready = True
+    def send_queued_drive_action(self) -> None:
+        now_s = self.now_s()
+        for key, (action, sent_s) in list(self.drive_in_flight.items()):
+            if now_s - sent_s > DRIVE_TIMEOUT_S:
+                self.get_logger().warning(f'drive {action} not answered within '
+                                          f'{DRIVE_TIMEOUT_S:g} s')
+                del self.drive_in_flight[key]
+                if action == 'reset':
+                    self.drive_ready = True
+        while self.drive_queue and not self.drive_in_flight:
+            self.call_drive(self.drive_queue.popleft())
+
+    def call_drive(self, action: str) -> None:
+        client = self.drive[action]
+        if not client.service_is_ready():
+            self.get_logger().warning(f'drive {action} service not available')
+            if action == 'reset':
+                self.drive_ready = True  # nothing to reset: the drive is not there yet
+            return
+        self.drive_calls += 1
+        key = self.drive_calls
+        self.drive_in_flight[key] = (action, self.now_s())
+        if action == 'reset':
+            self.drive_ready = False
+        future = client.call_async(Trigger.Request())
+        future.add_done_callback(lambda f, k=key, a=action: self._drive_answered(k, a, f))
+
+    def _drive_answered(self, key: int, action: str, future: Future) -> None:
+        self.drive_in_flight.pop(key, None)
+        if action == 'reset':
+            self.drive_ready = True
+            self.drive_reset_answered_ns = self.now_ns()
+        result = future.result() if future.done() and future.exception() is None else None
+        if result is not None and not result.success:
+            self.get_logger().warning(f'drive {action} refused: {result.message}')
+        if action != 'estop' and self.supervisor.state is MotionState.ESTOP:
+            self.call_drive('estop')  # the e-stop wins, whatever order the drive saw
+        self.send_queued_drive_action()
+
+    def on_diagnostics(self, msg: DiagnosticArray) -> None:
+        """Follow the drive's own state (its ``drive_state`` on /diagnostics)."""
+        stamp_ns = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+        for status in msg.status:
+            for pair in status.values:
+                if pair.key == names.DRIVE_STATE_KEY:
+                    self.follow_drive(pair.value, status.name, stamp_ns)
+
+    def follow_drive(self, state: str, drive: str, stamp_ns: int) -> None:
+        """The drive e-stopped, stopped or faulted on its own (a button on the couch, a
+        direct call of its services): this node follows. A drive out of an e-stop that this
+        node holds is e-stopped again. Reports that may be older than the drive's last reset
+        (stamped before its answer, or while a reset is on its way) are not acted on."""
+        self.drive_state = state
+        resetting = any(action == 'reset' for action, _ in self.drive_in_flight.values())
+        if resetting or stamp_ns < self.drive_reset_answered_ns:
+            return
+        sup, now_s = self.supervisor, self.now_s()
+        if state == names.DriveState.ESTOP.value:
+            if sup.state is not MotionState.ESTOP:
+                sup.estop(now_s, f'the drive ({drive}) reports an e-stop')
+                self.after_operator()
+        elif sup.state is MotionState.ESTOP:
+            if not self.drive_in_flight:
+                self.get_logger().warning(f'the drive ({drive}) is {state} while the e-stop is '
+                                          'latched: e-stopping it again')
+                self.call_drive('estop')
+        elif state == names.DriveState.FAULT.value and sup.may_move:
+            sup.fault(now_s, f'the drive ({drive}) reports a fault')
+            self.after_operator()
+        elif state == names.DriveState.STOPPED.value and sup.may_move:
+            sup.stop(now_s, f'the drive ({drive}) reports a stop')
+            self.after_operator()
 
     # ------------------------------------------------------------ inputs
 
@@ -334,11 +457,18 @@ class ControllerNode(Node):
             raw = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
             self.reject(f'invalid request: {err}', raw)
             return
-        if self.pending is not None:
-            self.reject('couch busy: another request waits for the drive', stamp_ns)
+        executed = self.executed_stamp_ns
+        if executed is not None and stamp_ns <= executed:
+            self.reject('duplicate request: this stamp was executed already' if stamp_ns == executed
+                        else 'request older than the last executed one', stamp_ns)
             return
-        if not self.drive_ready:
-            # The drive is answering the reset that enabling sent: plan when it has.
+        if self.pending is not None:
+            self.reject('couch busy: another request waits for the drive', stamp_ns, retry=True)
+            return
+        if not self.drive_ready or not self.state_ok():
+            # The drive is answering the reset that enabling sent: plan when it has. Or the
+            # couch state looks old: on a busy machine this callback may run late, with the
+            # fresh states still queued behind it; the next punctual tick decides.
             self.pending = (request, self.now_s())
             return
         self.start_correction(request)
@@ -348,21 +478,26 @@ class ControllerNode(Node):
         stamp_ns = request.stamp_ns
         if not self.supervisor.may_move:
             self.reject(f'motion not allowed: couch {self.supervisor.state.value} '
-                        f'({self.supervisor.reason})', stamp_ns)
+                        f'({self.supervisor.reason})', stamp_ns, retry=True)
             return
         if self.supervisor.state is not MotionState.IDLE:
-            self.reject(f'couch busy: {self.supervisor.state.value}', stamp_ns)
+            self.reject(f'couch busy: {self.supervisor.state.value}', stamp_ns, retry=True)
             return
         if (self.joints is None or self.pose is None or self.joints_received_s is None
                 or now_s - self.joints_received_s > self.p['state_timeout_s']):
-            self.reject('no current couch state', stamp_ns)
+            self.reject('no current couch state', stamp_ns, retry=True)
             return
         try:
             plan = self.planner.plan(request.matrix, self.pose, self.joints.position, now_s)
-            self.supervisor.begin(now_s, MotionState.MOVING)
-        except (CorrectionRejected, MotionRefused) as err:
+        except CorrectionRejected as err:
             self.reject(str(err), stamp_ns)
             return
+        try:
+            self.supervisor.begin(now_s, MotionState.MOVING)
+        except MotionRefused as err:
+            self.reject(str(err), stamp_ns, retry=True)
+            return
+        self.executed_stamp_ns = stamp_ns
         self.plan, self.settled_since_s = plan, None
         self.goal_sent_s = None
         self.request_stamp_ns = stamp_ns
@@ -384,24 +519,40 @@ class ControllerNode(Node):
         elif now_s - since_s > DRIVE_TIMEOUT_S:
             self.pending = None
             self.reject(f'the drive did not answer its reset within {DRIVE_TIMEOUT_S:g} s',
-                        request.stamp_ns)
+                        request.stamp_ns, retry=True)
 
     def on_tumour(self, msg: PointStamped) -> None:
+        """A tumour position: checked (stamp, plausibility) before it reaches the forecast.
+        Refusals are counted and summarized on /diagnostics every second."""
+        now_s = self.now_s()
         try:
             point = point_from_msg(msg, now_ns=None)
         except ContractError as err:
-            self.get_logger().warning(f'tumour position ignored: {err}', throttle_duration_sec=5.0)
+            self.refuse_tumour(now_s, self.gate.refuse(Refusal.MALFORMED, str(err)))
             return
         t_s = point.stamp_ns * 1e-9
-        try:
-            self.tracking.measurement(t_s, point.vector_m)
-        except ValueError as err:
-            self.get_logger().warning(f'tumour position ignored: {err}', throttle_duration_sec=5.0)
+        refusal = self.gate.check(t_s, point.vector_m, now_s)
+        if refusal is None:
+            try:
+                self.tracking.measurement(t_s, point.vector_m)
+            except ValueError as err:  # the predictor's own checks
+                refusal = self.gate.refuse(Refusal.MALFORMED, str(err))
+        if refusal is not None:
+            self.refuse_tumour(now_s, refusal)
             return
         pose = self.pose
         if pose is not None:
             error = self.tracking.tracking_error_m(point.vector_m, pose)
             self.error_pub.publish(vector3_to_msg(StampedVector(error, point.stamp_ns)))
+
+    def refuse_tumour(self, now_s: float, reason: str) -> None:
+        """A refused tumour position or reference: the couch holds; after
+        ``tumour_max_refusals`` in a row, tracking soft-stops."""
+        if self.gate.too_many and self.supervisor.state is MotionState.TRACKING:
+            self.supervisor.stop(now_s, f'tracking stopped: {self.gate.consecutive} tumour '
+                                        f'positions or references refused in a row ({reason})')
+            self.run_drive_actions()
+            self.flush_transitions()
 
     # ------------------------------------------------------------ services
 
@@ -445,6 +596,10 @@ class ControllerNode(Node):
                         {'result': 'aborted', 'reason': reason,
                          'request_stamp_ns': str(self.request_stamp_ns)})
             self.plan = None
+            # The couch stopped somewhere between the start and the target: the last
+            # settled target is no longer where it stands, and tracking must not drive it
+            # there. The next tracking starts from where the couch is.
+            self.last_target = None
 
     def on_tick(self) -> None:
         now_s = self.now_s()
@@ -556,8 +711,7 @@ class ControllerNode(Node):
             return
         if (sup.state is MotionState.IDLE and fresh and self.p['tracking_enabled']
                 and self.drive_ready and self.pose is not None):
-            if self.last_target is None:
-                trk.set_baseline(self.pose)
+            trk.set_baseline(self.tracking_baseline(self.pose))
             try:
                 sup.begin(now_s, MotionState.TRACKING)
             except MotionRefused:
@@ -565,6 +719,16 @@ class ControllerNode(Node):
         if sup.state is not MotionState.TRACKING or self.pose is None:
             return
         reference = trk.reference(now_s)
+        refusal = self.gate.check_offset(reference[:3, 3] - trk.baseline[:3, 3])
+        if refusal is None:
+            try:
+                self.kinematics.inverse(reference)
+            except KinematicsError as err:
+                refusal = self.gate.refuse(Refusal.JOINT_LIMITS,
+                                           f'tracking reference out of reach: {err}')
+        if refusal is not None:
+            self.refuse_tumour(now_s, refusal)  # the couch holds its last reference
+            return
         zone, _ = self.guard.check_pose(reference)
         if zone is not None:
             sup.fault(now_s, f'tracking reference enters keep-out zone {zone!r}')
@@ -574,17 +738,44 @@ class ControllerNode(Node):
         self.reference_pub.publish(pose_to_msg(StampedTransform.from_matrix(
             reference, self.now_ns())))
 
+    def tracking_baseline(self, pose: np.ndarray) -> np.ndarray:
+        """What tracking moves about: the last settled correction's target while the couch
+        is still within the excursion limit of it, else where the couch is (it was moved
+        since, or the last correction was aborted)."""
+        target = self.last_target
+        if target is not None:
+            translation_m, _ = pose_residual(target, pose)
+            if translation_m <= self.gate.limits.max_excursion_m:
+                return target
+        return pose
+
+    def publish_tumour_summary(self) -> DiagnosticStatus:
+        """The refusals of the last second, by kind, and in all: never silenced."""
+        recent = self.gate.counts.take_recent()
+        values = {'accepted': str(self.gate.accepted), 'refused': str(self.gate.counts.count),
+                  **{f'refused.{k.value}': str(v) for k, v in self.gate.counts.total.items()},
+                  **{f'refused_last_s.{k.value}': str(v) for k, v in recent.items()}}
+        if recent:
+            summary = ', '.join(f'{v} {k.value}' for k, v in recent.items())
+            message = f'refused in the last second: {summary}; last: {self.gate.counts.last_reason}'
+            self.get_logger().warning(f'tumour positions {message}')
+        else:
+            message = f'{self.gate.accepted} accepted, {self.gate.counts.count} refused in all'
+        return status_to_msg(Status(Level.WARN if recent else Level.OK, STATUS_TUMOUR_INPUT,
+                                    message, self.model, values))
+
     def publish_diagnostics(self) -> None:
         sup = self.supervisor
         values = {'state': sup.state.value, 'reason': sup.reason,
                   'accepted': str(self.accepted), 'rejected': str(self.rejections),
                   'tracking_lag_s': f'{self.tracking.lag_s:.3f}',
-                  'drive_ready': str(self.drive_ready).lower()}
+                  'drive_ready': str(self.drive_ready).lower(),
+                  'drive_reports': str(self.drive_state)}
         level = Level.ERROR if sup.state in (MotionState.FAULT, MotionState.ESTOP) else Level.OK
         array = DiagnosticArray()
         array.header.stamp = self.get_clock().now().to_msg()
         array.status = [status_to_msg(Status(level, STATUS_MOTION, sup.reason, self.model,
-                                             values))]
+                                             values)), self.publish_tumour_summary()]
         self.diag_pub.publish(array)
 
 

@@ -308,6 +308,9 @@ class Supervisor:
         self.transitions: deque[Transition] = deque(maxlen=1000)
         self.drive_actions: deque[str] = deque()
         self._fault_cause: str | None = None
+        # Corrections begun since the enable was last pressed: one per press, as the
+        # motion-enable and move buttons of clinical couches require.
+        self.corrections_this_press = 0
 
     # -- helpers
     def _go(self, now_s: float, new: MotionState, reason: str) -> None:
@@ -350,6 +353,7 @@ class Supervisor:
         self.enable_held = True
         if self.state in (MotionState.DISABLED, MotionState.STOPPED):
             self.drive_actions.append('reset')
+            self.corrections_this_press = 0
             self._go(now_s, MotionState.IDLE, 'enabled')
         return True, f'enabled until {self.enabled_until_s:.3f} s ({self.state.value})'
 
@@ -390,6 +394,11 @@ class Supervisor:
             raise MotionRefused(f'motion not allowed: couch {self.state.value} ({self.reason})')
         if self.state is not MotionState.IDLE and self.state is not mode:
             raise MotionRefused(f'couch busy: {self.state.value}')
+        if mode is MotionState.MOVING:
+            if self.corrections_this_press >= 1:
+                raise MotionRefused('one correction per press of the enable: release it and '
+                                    'press it again for the next')
+            self.corrections_this_press += 1
         self._go(now_s, mode, 'correction started' if mode is MotionState.MOVING
                  else 'tracking started')
 

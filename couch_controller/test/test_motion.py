@@ -187,3 +187,32 @@ def test_no_enable_without_couch_state() -> None:
     s = sup()
     ok, message = s.enable(0.0, True, state_ok=False)
     assert not ok and 'no couch state' in message and s.state is MotionState.DISABLED
+
+
+def test_one_correction_per_press_of_the_enable() -> None:
+    s = sup()
+    s.enable(0.0, True)
+    s.begin(0.0, MotionState.MOVING)
+    s.end(1.0, MotionState.MOVING, 'correction settled')
+    s.enable(1.1, True)  # still held: a refresh, not a press
+    with pytest.raises(MotionRefused, match='one correction per press'):
+        s.begin(1.2, MotionState.MOVING)
+    s.begin(1.2, MotionState.TRACKING)  # tracking is not a correction
+    s.end(1.3, MotionState.TRACKING, 'tracking input stale')
+    s.enable(1.4, False)
+    s.enable(1.5, True)
+    s.begin(1.5, MotionState.MOVING)  # a new press: the next correction
+    assert s.state is MotionState.MOVING
+
+
+def test_a_correction_cut_short_still_used_the_press() -> None:
+    s = sup()
+    s.enable(0.0, True)
+    s.begin(0.0, MotionState.MOVING)
+    s.stop(0.2)
+    s.reset(0.3)
+    with pytest.raises(MotionRefused, match='disabled'):
+        s.begin(0.4, MotionState.MOVING)
+    s.enable(0.4, True)  # after a reset the enable is pressed anew
+    s.begin(0.4, MotionState.MOVING)
+    assert s.state is MotionState.MOVING

@@ -38,6 +38,23 @@ SERVICE_DRIVE_STOP = '/couch/drive/stop'
 SERVICE_DRIVE_ESTOP = '/couch/drive/estop'
 SERVICE_DRIVE_RESET = '/couch/drive/reset'
 
+#: The key of a drive's /diagnostics status (plant node, serial bridge) that says what the
+#: drive is doing, one of :class:`DriveState`'s values. The controller follows it: a drive
+#: e-stopped on its own (a button on the couch, a direct call) e-stops the controller, and a
+#: drive that left an e-stop the controller still holds is e-stopped again.
+DRIVE_STATE_KEY = 'drive_state'
+
+
+class DriveState(enum.Enum):
+    """What a drive reports under :data:`DRIVE_STATE_KEY`."""
+
+    RUNNING = 'running'  # following setpoints and references
+    DISABLED = 'disabled'  # powered, not following (a device not enabled yet)
+    STOPPED = 'stopped'  # soft-stopped: holding, references refused
+    ESTOP = 'estop'  # brakes on, latched until reset
+    FAULT = 'fault'  # the drive found a fault of its own
+    UNKNOWN = 'unknown'  # no word from the device (link down)
+
 
 class CouchModel(enum.Enum):
     """The three couch designs of the seed papers."""

@@ -14,7 +14,10 @@ rested ``settle_s``, it images again (verification) and publishes the residual o
 true residual too, which only a simulation knows). It corrects again while the measured
 residual exceeds ``tolerance_mm`` / ``tolerance_deg``, up to ``max_attempts``, as clinics do.
 It images only while the controller reports motion enabled and idle (its statuses on
-``/couch/correction_status``). Its states: waiting, correcting, verifying, verified, failed.
+``/couch/correction_status``). The controller executes one correction per press of the
+enable: a request it refuses for the couch's state (``retry: true``: not enabled, busy, one
+correction per press) is asked again, with a new image, once the operator has pressed the
+enable anew. Its states: waiting, correcting, verifying, verified, failed.
 """
 
 from __future__ import annotations
@@ -105,6 +108,9 @@ class ImagingNode(Node):
         self.first_pose_s: float | None = None
         self.state = 'waiting'
         self.motion_state = 'disabled'
+        # A request refused for the couch's state (not enabled, busy, one correction per
+        # press) is asked again once motion is enabled anew: after a new press.
+        self.await_press = False
         self.attempt = 0
         self.request_stamp: int | None = None
         self.settled_at: float | None = None
@@ -139,15 +145,19 @@ class ImagingNode(Node):
             return
         if status.name == 'couch_controller/motion' and 'to' in status.values:
             self.motion_state = status.values['to']
+            if self.motion_state == 'idle' and status.values.get('from') in ('disabled',
+                                                                              'stopped'):
+                self.await_press = False
             return
         if self.request_stamp is None or status.values.get('request_stamp_ns') != str(self.request_stamp):
             return
         result = status.values.get('result')
-        if result == 'rejected' and 'motion not allowed' in status.message and \
+        if result == 'rejected' and status.values.get('retry') == 'true' and \
                 self.state == 'correcting':
-            # Not the correction's fault: wait until motion is enabled, and ask again.
+            # Not the correction's fault: wait until motion is enabled anew, and ask again.
             self.attempt -= 1
             self.state = 'waiting'
+            self.await_press = True
             return
         if result == 'settled' and self.state == 'correcting':
             self.state, self.settled_at = 'verifying', self.now_s()
@@ -177,7 +187,7 @@ class ImagingNode(Node):
         if self.state == 'waiting':
             if (self.first_pose_s is not None and now - self.first_pose_s >= self.p['start_delay_s']
                     and self.request_pub.get_subscription_count() >= self.p['min_subscribers']
-                    and self.motion_state == 'idle'):
+                    and self.motion_state == 'idle' and not self.await_press):
                 measured, true = self.image()
                 self.record(measured, true)
                 self.request(measured)

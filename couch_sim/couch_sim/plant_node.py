@@ -17,6 +17,7 @@ clears either; while stopped or e-stopped, references are refused.
 from __future__ import annotations
 
 import collections
+import math
 import sys
 import threading
 import time
@@ -53,6 +54,12 @@ from couch_sim.plant import Plant, PlantMode, PlantParameters
 SPIN_BEFORE_NS = 380_000
 #: Python's thread switch interval in the node, s (default 5 ms).
 GIL_SWITCH_INTERVAL_S = 0.0001
+#: How long a refused command raises the diagnostics level to WARN, s.
+REFUSAL_NEWS_S = 5.0
+#: The plant's modes as the drive states the controller follows.
+DRIVE_STATES = {PlantMode.RUNNING: names.DriveState.RUNNING,
+                PlantMode.STOPPED: names.DriveState.STOPPED,
+                PlantMode.ESTOPPED: names.DriveState.ESTOP}
 
 
 class Pacer:
@@ -142,6 +149,7 @@ class PlantNode(Node):
         self.accepted = 0
         self.refused = 0
         self.last_refusal = ''
+        self.last_refusal_s = -math.inf  # monotonic
 
         self.state_pub = self.create_publisher(JointState, names.TOPIC_JOINT_STATES, qos.STATE)
         self.pose_pub = self.create_publisher(PoseStamped, names.TOPIC_TABLE_TOP_POSE, qos.STATE)
@@ -226,6 +234,7 @@ class PlantNode(Node):
         """Log and report a refused command; the couch holds."""
         self.refused += 1
         self.last_refusal = f'{what} refused: {err}'
+        self.last_refusal_s = time.monotonic()
         self.get_logger().warning(f'{self.last_refusal}; the couch holds')
         self.publish_diagnostics()
 
@@ -260,6 +269,7 @@ class PlantNode(Node):
             self.plant.stop()
         response.success, response.message = True, f'couch {self.plant.mode.value}'
         self.get_logger().info('stop: decelerating and holding')
+        self.publish_diagnostics()  # the new drive state, before the answer
         return response
 
     def on_estop(self, _request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
@@ -268,6 +278,7 @@ class PlantNode(Node):
             self.plant.estop()
         response.success, response.message = True, 'couch estopped: brakes on'
         self.get_logger().warning('e-stop: brakes on')
+        self.publish_diagnostics()
         return response
 
     def on_reset(self, _request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
@@ -278,6 +289,7 @@ class PlantNode(Node):
                 self.plant.reset_mode()
         response.success = True
         response.message = f'couch was {previous.value}, now {self.plant.mode.value}'
+        self.publish_diagnostics()
         return response
 
     # ------------------------------------------------------------ diagnostics
@@ -288,18 +300,23 @@ class PlantNode(Node):
         elapsed_s = max((time.monotonic_ns() - pacer.start_ns) * 1e-9, 1e-9)
         lateness = pacer.percentiles_us()
         mode = self.plant.mode
+        # A refusal is news for REFUSAL_NEWS_S; then the level says the mode again (the
+        # counts and the last refusal stay in the values).
+        refusal_is_news = time.monotonic() - self.last_refusal_s <= REFUSAL_NEWS_S
         level = Level.OK
-        if mode is not PlantMode.RUNNING or self.last_refusal:
+        if mode is PlantMode.STOPPED or refusal_is_news:
             level = Level.WARN
-        if not self.thread.is_alive():
+        if mode is PlantMode.ESTOPPED or not self.thread.is_alive():
             level = Level.ERROR
         status = Status(
             level=level,
             name='couch_plant',
-            message=self.last_refusal or f'{mode.value}',
+            message=self.last_refusal if refusal_is_news else f'{mode.value}',
             hardware_id=f'simulated_{self.model}',
             values={
                 'mode': mode.value,
+                names.DRIVE_STATE_KEY: DRIVE_STATES[mode].value,
+                'last_refusal': self.last_refusal,
                 'steps': str(pacer.steps),
                 'sim_time_s': str(self.plant.time_s),
                 'step_rate_hz': str(pacer.steps / elapsed_s),

@@ -3,7 +3,8 @@
 1. ``couch_room`` starts the room: the Protura-type hexapod behind the serial bridge and the
    mock device (or the plant node with ``--hardware plant``), the controller, the imaging
    node and the recorder (MCAP, every topic of the suite).
-2. This process is the operator: it holds the hold-to-run enable, and shows progress.
+2. This process is the operator: it holds the hold-to-run enable (letting go of it and
+   pressing it again after each correction: one correction per press), and shows progress.
 3. The imaging node finds the patient's setup error, asks for the correction, verifies it
    and corrects again while it is outside tolerance.
 4. Once verified, a real liver trace (shipped in ``couch_sim/traces``) is replayed as the
@@ -16,6 +17,7 @@
 from __future__ import annotations
 
 import json
+import math
 import shutil
 import sys
 import tempfile
@@ -26,6 +28,8 @@ from couch_interfaces import names, qos
 from couch_interfaces.processes import NodeProcess, find_executable
 from couch_sim.room import DEFAULT_PARAMS, Room, replay_spec, room_nodes
 
+#: How long the operator lets go of the enable between two corrections, s.
+RELEASE_S = 0.3
 TRACE = Path(__file__).resolve().parent / 'traces' / 'LiverTraj_RegularBreathing70s_robot.txt'
 
 
@@ -36,7 +40,7 @@ def say(text: str) -> None:
 def run_room_demo(model: str, hardware: str, out_dir: Path, trace_s: float,
                   setup_timeout_s: float, echo: bool) -> int:
     import rclpy
-    from diagnostic_msgs.msg import DiagnosticArray
+    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
     from std_srvs.srv import SetBool
 
     from couch_interfaces.conversions import status_from_msg
@@ -72,11 +76,25 @@ def run_room_demo(model: str, hardware: str, out_dir: Path, trace_s: float,
     node.create_subscription(DiagnosticArray, names.TOPIC_DIAGNOSTICS, on_diag, qos.STATE)
     enable = node.create_client(SetBool, names.SERVICE_ENABLE)
     last_press = [0.0]
+    # The controller executes one correction per press of the enable, as the motion-enable
+    # and move buttons of a clinical couch: after each correction the operator lets go of
+    # the enable and presses it again for the next (RELEASE_S later).
+    release_until = [-math.inf]
+
+    def on_correction(msg: DiagnosticStatus) -> None:
+        if status_from_msg(msg).values.get('result') in ('settled', 'not_settled', 'aborted'):
+            release_until[0] = time.monotonic() + RELEASE_S
+            if enable.service_is_ready():
+                enable.call_async(SetBool.Request(data=False))
+
+    node.create_subscription(DiagnosticStatus, names.TOPIC_CORRECTION_STATUS, on_correction,
+                             qos.LATCHED_STATUS)
 
     def hold_enable() -> None:
-        if enable.service_is_ready() and time.monotonic() - last_press[0] > 0.15:
+        now = time.monotonic()
+        if enable.service_is_ready() and now >= release_until[0] and now - last_press[0] > 0.15:
             enable.call_async(SetBool.Request(data=True))
-            last_press[0] = time.monotonic()
+            last_press[0] = now
 
     def spin(seconds: float, until=lambda: False) -> bool:  # noqa: ANN001
         """Spin holding the enable; True once ``until()`` holds, False on timeout or when a

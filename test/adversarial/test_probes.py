@@ -1,0 +1,140 @@
+"""The probes of the safety review, replayed across processes: bad input never moves the couch.
+
+Each test replays one finding against the plant node and the controller (the PPS, whose
+servo rests exactly where it is held) and asserts that the couch did not move by more than
+1 µm where it must not, that the refusal was reported, and that every node lived.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from couch_kinematics.poses import pose_from_correction
+
+if TYPE_CHECKING:
+    from conftest import Probe  # test/conftest.py
+
+#: Largest motion allowed where the couch must hold, m or rad.
+HOLD = 1e-6
+
+
+def alive(probe: Probe) -> None:
+    for name, process in probe.processes.items():
+        assert process.returncode is None, f'{name} died:\n{process.output()}'
+
+
+def tracking(probe: Probe, seconds: float, position_m: object = (0.0, 0.0, 0.0),
+             rate_hz: float = 10.0) -> None:
+    """Publish ``position_m`` at ``rate_hz`` for ``seconds``, spinning in between."""
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        probe.tumour(position_m)
+        probe.spin(lambda: False, 1.0 / rate_hz)
+
+
+def transitions(probe: Probe) -> list[str]:
+    return [s.message for s in probe.statuses if s.name == 'couch_controller/motion']
+
+
+def refused(probe: Probe, kind: str) -> int:
+    status = probe.diagnostic('couch_controller/tumour_input')
+    return 0 if status is None else int(status.values.get(f'refused.{kind}', '0'))
+
+
+def test_a_future_stamped_tumour_position_neither_tracks_nor_blocks(
+        room: Callable[..., Probe]) -> None:
+    probe = room('pps')
+    probe.holding = True
+    assert probe.spin(lambda: probe.motion_state() == 'idle', 10)
+    start = len(probe.joints)
+    probe.tumour((0.0, 0.005, 0.0), probe.now_ns() + 60 * 10**9)
+    probe.spin(lambda: refused(probe, 'future') == 1, 3)
+    assert refused(probe, 'future') == 1
+    assert probe.motion_state() == 'idle', transitions(probe)
+    # The samples after it are taken: tracking starts (about a zero displacement: no motion).
+    tracking(probe, 1.5)
+    assert 'idle → tracking: tracking started' in transitions(probe)
+    moved = np.abs(np.array(probe.joints[start:]) - probe.joints[start]).max()
+    assert moved < HOLD
+    alive(probe)
+
+
+def test_tracking_after_an_aborted_correction_stays_where_the_couch_stopped(
+        room: Callable[..., Probe]) -> None:
+    probe = room('pps')
+    probe.holding = True
+    assert probe.spin(lambda: probe.motion_state() == 'idle', 10)
+    first = probe.request(pose_from_correction([0.0, 0.0, 0.003], [0, 0, 0]))
+    probe.result(first, ('settled',), 30)
+    probe.repress()
+    second = probe.request(pose_from_correction([0.0, 0.08, 0.0], [0, 0, 0]))
+    probe.result(second, ('accepted',))
+    probe.spin(lambda: False, 0.6)
+    assert probe.call('stop').success
+    probe.result(second, ('aborted',))
+    assert probe.brakes_on(5.0) or probe.still(0.5) < HOLD
+    probe.spin(lambda: False, 1.0)
+    probe.repress()
+    start = len(probe.joints)
+    tracking(probe, 2.0)
+    assert 'idle → tracking: tracking started' in transitions(probe)
+    moved = np.abs(np.array(probe.joints[start:]) - probe.joints[start]).max()
+    assert moved < HOLD, f'the couch moved {moved * 1e3:.3f} mm towards the old target'
+    alive(probe)
+
+
+def test_implausible_tumour_positions_are_refused_and_then_tracking_stops(
+        room: Callable[..., Probe]) -> None:
+    probe = room('pps')
+    probe.holding = True
+    assert probe.spin(lambda: probe.motion_state() == 'idle', 10)
+    tracking(probe, 1.0)
+    assert probe.motion_state() == 'tracking', transitions(probe)
+    start = len(probe.joints)
+    probe.tumour((0.0, 0.05, 0.0))  # one 50 mm sample
+    tracking(probe, 1.0)
+    assert probe.motion_state() == 'tracking', transitions(probe)
+    tracking(probe, 2.0, (1.0, 0.0, 0.0))  # 1 m, held for 2 s
+    assert probe.motion_state() == 'stopped', transitions(probe)
+    assert 'refused in a row' in transitions(probe)[-1]
+    tracking(probe, 0.2, (0.0, 0.05, 0.0), rate_hz=1000.0)  # a burst of them
+    probe.spin(lambda: refused(probe, 'displacement') >= 4, 3)
+    moved = np.abs(np.array(probe.joints[start:]) - probe.joints[start]).max()
+    assert moved < HOLD
+    assert refused(probe, 'displacement') >= 4
+    alive(probe)
+
+
+def test_a_repeated_request_executes_once_and_a_flood_moves_one_correction(
+        room: Callable[..., Probe]) -> None:
+    probe = room('pps')
+    probe.holding = True
+    assert probe.spin(lambda: probe.motion_state() == 'idle', 10)
+    z0 = probe.joints[-1][2]
+    one_mm = pose_from_correction([0.0, 0.0, 0.001], [0, 0, 0])
+    stamp = probe.now_ns()
+    end = time.monotonic() + 2.0
+    while time.monotonic() < end:  # the same request at 200 Hz
+        probe.request(one_mm, stamp_ns=stamp)
+        probe.spin(lambda: False, 0.005)
+    probe.result(stamp, ('settled',), 30)
+    duplicates = [s for s in probe.statuses if s.values.get('request_stamp_ns') == str(stamp)
+                  and 'duplicate' in s.message]
+    assert duplicates
+    accepted = [s for s in probe.statuses if s.values.get('result') == 'accepted']
+    assert len(accepted) == 1
+    # Distinct requests at 200 Hz while the enable stays held: none of them executes.
+    end = time.monotonic() + 2.0
+    while time.monotonic() < end:
+        probe.request(one_mm)
+        probe.spin(lambda: False, 0.005)
+    probe.spin(lambda: False, 1.0)
+    accepted = [s for s in probe.statuses if s.values.get('result') == 'accepted']
+    assert len(accepted) == 1
+    assert any('one correction per press' in s.message for s in probe.statuses)
+    assert abs(probe.joints[-1][2] - z0 - 0.001) < 2e-4
+    alive(probe)

@@ -1,0 +1,162 @@
+"""Fixtures of the cross-process tests: the test's side of a simulated room.
+
+``room(model, *params)`` starts the plant node and the controller and returns a
+:class:`Probe`: an operator (enable, stop, e-stop, reset), an imaging system (correction
+requests, tumour positions) and a recorder (joint states, statuses, tracking errors).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+
+import numpy as np
+import pytest
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from geometry_msgs.msg import PointStamped, TransformStamped, Vector3Stamped
+from sensor_msgs.msg import JointState
+from std_srvs.srv import SetBool, Trigger
+
+from couch_interfaces import names, qos
+from couch_interfaces.conversions import (
+    StampedTransform,
+    StampedVector,
+    joint_state_from_msg,
+    point_to_msg,
+    status_from_msg,
+    transform_to_msg,
+)
+from couch_interfaces.processes import NodeProcess
+
+
+class Probe:
+    """The test's side of the room: an operator, an imaging system and a recorder."""
+
+    def __init__(self, node: object, spin_until: Callable[..., bool], model: str) -> None:
+        self.node, self._spin = node, spin_until
+        self.joint_names = names.joint_names(model)
+        self.joints: list[np.ndarray] = []
+        self.statuses: list = []
+        self.diagnostics: list = []  # every status of every /diagnostics array
+        self.errors: list[tuple[int, np.ndarray]] = []
+        self.holding = False
+        self._last_press = -1e9
+        self.processes: dict[str, NodeProcess] = {}
+        node.create_subscription(JointState, names.TOPIC_JOINT_STATES, self._on_joints, qos.STATE)
+        node.create_subscription(DiagnosticStatus, names.TOPIC_CORRECTION_STATUS,
+                                 lambda m: self.statuses.append(status_from_msg(m)),
+                                 qos.LATCHED_STATUS)
+        node.create_subscription(
+            Vector3Stamped, names.TOPIC_TRACKING_ERROR,
+            lambda m: self.errors.append((m.header.stamp.sec * 10**9 + m.header.stamp.nanosec,
+                                          np.array([m.vector.x, m.vector.y, m.vector.z]))),
+            qos.STATE)
+        node.create_subscription(
+            DiagnosticArray, names.TOPIC_DIAGNOSTICS,
+            lambda m: self.diagnostics.extend(status_from_msg(x) for x in m.status), qos.STATE)
+        self.request_pub = node.create_publisher(TransformStamped, names.TOPIC_CORRECTION_REQUEST,
+                                                 qos.COMMAND)
+        self.tumour_pub = node.create_publisher(PointStamped, names.TOPIC_TUMOR_POSITION, qos.STATE)
+        self.enable = node.create_client(SetBool, names.SERVICE_ENABLE)
+        self.services = {s: node.create_client(Trigger, getattr(names, f'SERVICE_{s.upper()}'))
+                         for s in ('stop', 'estop', 'reset')}
+
+    def _on_joints(self, msg: JointState) -> None:
+        self.joints.append(joint_state_from_msg(msg, expected_names=self.joint_names,
+                                                now_ns=None).position)
+
+    def now_ns(self) -> int:
+        return self.node.get_clock().now().nanoseconds
+
+    def spin(self, condition: Callable[[], bool], timeout_s: float) -> bool:
+        def check() -> bool:
+            if self.holding and time.monotonic() - self._last_press > 0.15:
+                self.enable.call_async(SetBool.Request(data=True))
+                self._last_press = time.monotonic()
+            return condition()
+        return self._spin(self.node, check, timeout_s)
+
+    def tumour(self, position_m: object, stamp_ns: int | None = None) -> None:
+        """Publish one tumour position (displacement, m), stamped now unless given."""
+        stamp_ns = self.now_ns() if stamp_ns is None else stamp_ns
+        self.tumour_pub.publish(point_to_msg(StampedVector(np.asarray(position_m, float),
+                                                           stamp_ns)))
+
+    def diagnostic(self, name: str) -> object | None:
+        """The latest /diagnostics status called ``name``."""
+        matching = [s for s in self.diagnostics if s.name == name]
+        return matching[-1] if matching else None
+
+    def repress(self) -> None:
+        """Let go of the enable and press it again (one correction per press)."""
+        holding, self.holding = self.holding, False
+        self.press(False)
+        assert self.press(True).success
+        self.holding = holding
+        assert self.spin(lambda: self.motion_state() == 'idle', 5)
+
+    def wait_ready(self) -> None:
+        assert self.spin(lambda: len(self.joints) > 5 and self.enable.service_is_ready()
+                         and self.request_pub.get_subscription_count() > 0, 60)
+
+    def call(self, service: str) -> Trigger.Response:
+        future = self.services[service].call_async(Trigger.Request())
+        assert self.spin(future.done, 10)
+        return future.result()
+
+    def press(self, on: bool) -> SetBool.Response:
+        future = self.enable.call_async(SetBool.Request(data=on))
+        assert self.spin(future.done, 10)
+        return future.result()
+
+    def request(self, correction: np.ndarray, stamp_ns: int | None = None,
+                frame_id: str = names.FRAME_ROOM) -> int:
+        stamp_ns = self.now_ns() if stamp_ns is None else stamp_ns
+        msg = transform_to_msg(StampedTransform.from_matrix(correction, stamp_ns))
+        msg.header.frame_id = frame_id
+        self.request_pub.publish(msg)
+        return stamp_ns
+
+    def result(self, stamp_ns: int, results: tuple[str, ...], timeout_s: float = 10.0):  # noqa: ANN201
+        def match():  # noqa: ANN202
+            for s in self.statuses:
+                if (s.values.get('request_stamp_ns') == str(stamp_ns)
+                        and s.values.get('result') in results):
+                    return s
+            return None
+        assert self.spin(lambda: match() is not None, timeout_s), [s.message for s in self.statuses]
+        return match()
+
+    def motion_state(self) -> str:
+        motion = [s for s in self.statuses if s.name == 'couch_controller/motion']
+        return motion[-1].values['to'] if motion else 'disabled'
+
+    def still(self, seconds: float) -> float:
+        """How far any joint moved over ``seconds`` of spinning, m or rad."""
+        start = len(self.joints)
+        self.spin(lambda: False, seconds)
+        window = np.array(self.joints[start - 1:])
+        return float(np.abs(window - window[0]).max())
+
+    def brakes_on(self, timeout_s: float) -> bool:
+        """True once ten joint states in a row are identical: the brakes hold the couch."""
+        def frozen() -> bool:
+            tail = self.joints[-10:]
+            return len(tail) == 10 and all(np.array_equal(tail[0], q) for q in tail)
+        return self.spin(frozen, timeout_s)
+
+
+@pytest.fixture
+def room(suite_process: Callable[..., NodeProcess], ros_node: object,
+         spin_until: Callable[..., bool]) -> Callable[..., Probe]:
+    def start(model: str = 'hexapod', *params: str) -> Probe:
+        plant = suite_process('couch_sim', 'couch_plant', '--ros-args', '-p', f'model:={model}')
+        args = ['--ros-args', '-p', f'model:={model}']
+        for p in params:
+            args += ['-p', p]
+        controller = suite_process('couch_controller', 'couch_controller', *args)
+        probe = Probe(ros_node, spin_until, model)
+        probe.processes = {'plant': plant, 'controller': controller}
+        probe.wait_ready()
+        return probe
+    return start
