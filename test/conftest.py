@@ -149,8 +149,13 @@ class Probe:
 @pytest.fixture
 def room(suite_process: Callable[..., NodeProcess], ros_node: object,
          spin_until: Callable[..., bool]) -> Callable[..., Probe]:
-    def start(model: str = 'hexapod', *params: str) -> Probe:
-        plant = suite_process('couch_sim', 'couch_plant', '--ros-args', '-p', f'model:={model}')
+    def start(model: str = 'hexapod', *params: str, plant_params: tuple[str, ...] = ()) -> Probe:
+        """The plant node and the controller of ``model``; ``params`` are the controller's
+        (``name:=value``), ``plant_params`` the plant's."""
+        plant_args = ['--ros-args', '-p', f'model:={model}']
+        for p in plant_params:
+            plant_args += ['-p', p]
+        plant = suite_process('couch_sim', 'couch_plant', *plant_args)
         args = ['--ros-args', '-p', f'model:={model}']
         for p in params:
             args += ['-p', p]

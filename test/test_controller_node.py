@@ -11,6 +11,7 @@ from __future__ import annotations
 import os
 import re
 import signal
+import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -137,8 +138,11 @@ def test_enable_timeout_stop_estop_and_reset(room: Callable[..., Probe]) -> None
     assert probe.press(True).success
     probe.holding = True
     assert probe.spin(lambda: probe.motion_state() == 'idle', 5)
-    # E-stop: latched; enable refused until reset.
+    # E-stop: latched; enable refused until reset, and a reset on its heels is refused.
     assert probe.call('estop').success
+    refused = probe.call('reset')
+    assert not refused.success and 'a reset needs the e-stop released' in refused.message
+    estopped_at = time.monotonic()
     assert probe.spin(lambda: probe.motion_state() == 'estop', 5)
     stamp = probe.request(big)
     assert 'estop' in probe.result(stamp, ('rejected',)).message
@@ -147,6 +151,7 @@ def test_enable_timeout_stop_estop_and_reset(room: Callable[..., Probe]) -> None
     # flight from before it may still show the servo's last nanometres).
     assert probe.brakes_on(5.0)
     assert probe.still(0.5) == 0.0
+    probe.spin(lambda: False, max(0.0, 1.1 - (time.monotonic() - estopped_at)))
     assert probe.call('reset').success
     assert probe.spin(lambda: probe.motion_state() == 'idle', 5)  # held enable re-arms it
     stamp = probe.request(pose_from_correction([0.0, 0.0, 0.003], [0, 0, 0]))

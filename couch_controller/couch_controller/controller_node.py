@@ -132,6 +132,8 @@ PARAMETERS = (
     ParameterSpec('lag_s', 0.2, 'system latency the forecast covers (initial)', unit='s'),
     ParameterSpec('lead_fraction', LEAD_FRACTION, 'forecast this fraction of the lag ahead'),
     ParameterSpec('estimate_lag', True, 're-estimate the latency from the couch response'),
+    ParameterSpec('estop_reset_hold_s', 1.0, 'a reset sooner than this after an e-stop is '
+                  'refused (a released-button check)', unit='s', allowed='>= 0'),
     ParameterSpec('tumour_max_future_s', 0.05, 'tumour positions stamped further ahead of '
                   'this node\'s clock are refused (their age is bounded by '
                   'tracking_timeout_s)', unit='s', allowed='>= 0'),
@@ -188,8 +190,12 @@ class ControllerNode(Node):
         following = np.array([p['following_error_m'] if u == 'm' else p['following_error_rad']
                               for u in self.joint_units])
         self.following_limit = following
-        self.supervisor = Supervisor(SupervisorSettings(
-            p['enable_timeout_s'], p['state_timeout_s'], tuple(following)))
+        try:
+            self.supervisor = Supervisor(SupervisorSettings(
+                p['enable_timeout_s'], p['state_timeout_s'], tuple(following),
+                estop_reset_hold_s=p['estop_reset_hold_s']))
+        except ContractError as err:
+            raise ContractError(f'couch_controller parameters: {err}') from err
         self.p = p
         try:
             p['predictor'] = predictor_name(p['predictor'])

@@ -32,6 +32,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import numpy.typing as npt
 
+from couch_interfaces.estop import DEFAULT_HOLD_S, EstopLatch
+
 # ---------------------------------------------------------------- joint moves
 
 
@@ -294,6 +296,9 @@ class SupervisorSettings:
     # busy for a moment (a process starting, a compile), which a hospital's PC will be.
     state_timeout_s: float = 0.5
     following_error: tuple[float, ...] = (0.01,) * 6  # m or rad per joint; beyond it faults
+    # A reset sooner than this after an e-stop is refused, as a released-button check would:
+    # a reset racing an e-stop (two operators, a script) must not release the brakes.
+    estop_reset_hold_s: float = DEFAULT_HOLD_S
 
 
 class Supervisor:
@@ -311,6 +316,7 @@ class Supervisor:
         # Corrections begun since the enable was last pressed: one per press, as the
         # motion-enable and move buttons of clinical couches require.
         self.corrections_this_press = 0
+        self.latch = EstopLatch(settings.estop_reset_hold_s)
 
     # -- helpers
     def _go(self, now_s: float, new: MotionState, reason: str) -> None:
@@ -370,6 +376,7 @@ class Supervisor:
     def estop(self, now_s: float, reason: str = 'e-stop requested') -> tuple[bool, str]:
         """Emergency stop (/couch/estop): stop commanding at once, latched until reset."""
         self.drive_actions.append('estop')
+        self.latch.estop(now_s)
         self._go(now_s, MotionState.ESTOP, reason)
         return True, 'e-stop latched until reset'
 
@@ -377,6 +384,10 @@ class Supervisor:
         """Reset (/couch/reset): leave e-stop, fault or stop; motion needs enable again."""
         if self.state is MotionState.FAULT and self._fault_cause and not state_ok:
             return False, f'cannot reset: {self._fault_cause} persists'
+        if self.state is MotionState.ESTOP:
+            released, why = self.latch.reset(now_s)
+            if not released:
+                return False, f'cannot reset: {why}'
         if self.state in (MotionState.ESTOP, MotionState.FAULT, MotionState.STOPPED):
             self.drive_actions.append('reset')
             self._fault_cause = None

@@ -162,9 +162,12 @@ def test_estop_latches_until_reset() -> None:
     s.estop(0.1)
     assert s.state is MotionState.ESTOP and s.drive_actions[-1] == 'estop'
     assert not s.enable(0.2, True)[0]
-    assert s.reset(0.3)[0] and s.state is MotionState.DISABLED
+    ok, message = s.reset(0.35)  # 0.25 s after the e-stop: within the hold (1 s)
+    assert not ok and 'e-stop 0.2 s ago' in message and s.state is MotionState.ESTOP
+    assert s.drive_actions[-1] == 'estop'
+    assert s.reset(1.1)[0] and s.state is MotionState.DISABLED
     assert s.drive_actions[-1] == 'reset'
-    assert s.enable(0.4, True)[0] and s.state is MotionState.IDLE
+    assert s.enable(1.2, True)[0] and s.state is MotionState.IDLE
 
 
 def test_watchdogs_fault() -> None:

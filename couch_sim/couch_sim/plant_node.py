@@ -45,6 +45,7 @@ from couch_interfaces.conversions import (
     time_from_ns,
 )
 from couch_interfaces.errors import ContractError
+from couch_interfaces.estop import EstopLatch
 from couch_interfaces.node_support import declare_parameters, run_node
 from couch_interfaces.params import NodeHelp, ParameterSpec
 from couch_sim.errors import PlantError
@@ -109,6 +110,8 @@ PARAMETERS = (
     ParameterSpec('publish_clock', False, 'publish the simulated time on /clock'),
     ParameterSpec('max_command_age_s', 0.5, 'oldest accepted setpoint or pose reference stamp',
                   unit='s', read_only=False),
+    ParameterSpec('estop_reset_hold_s', 1.0, 'a reset sooner than this after an e-stop is '
+                  'refused (a released-button check)', unit='s', allowed='>= 0'),
 )
 
 HELP = NodeHelp(
@@ -132,6 +135,7 @@ class PlantNode(Node):
         model, params_file, rate = p['model'], p['params_file'], float(p['publish_rate_hz'])
         self.publish_clock = bool(p['publish_clock'])
         self.max_age_s = float(p['max_command_age_s'])
+        self.latch = EstopLatch(float(p['estop_reset_hold_s']))
         try:
             params = PlantParameters.load(params_file or None, names.CouchModel.parse(model).value)
         except PlantError as err:
@@ -276,6 +280,7 @@ class PlantNode(Node):
         """Emergency stop: brakes now."""
         with self.lock:
             self.plant.estop()
+        self.latch.estop(time.monotonic())
         response.success, response.message = True, 'couch estopped: brakes on'
         self.get_logger().warning('e-stop: brakes on')
         self.publish_diagnostics()
@@ -283,6 +288,12 @@ class PlantNode(Node):
 
     def on_reset(self, _request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
         """Leave stop or e-stop, holding where the couch is (nothing to do when running)."""
+        if self.plant.mode is PlantMode.ESTOPPED:
+            released, why = self.latch.reset(time.monotonic())
+            if not released:
+                response.success, response.message = False, f'reset refused: {why}'
+                self.get_logger().warning(response.message)
+                return response
         with self.lock:
             previous = self.plant.mode
             if previous is not PlantMode.RUNNING:

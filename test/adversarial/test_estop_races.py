@@ -1,0 +1,123 @@
+"""The e-stop wins every race, across processes: random interleavings of the operator's and the
+drive's services, sent at once from several clients.
+
+Each try fires two to four calls (``/couch/{estop,reset,stop,enable}`` and
+``/couch/drive/{estop,reset,stop}``, each from its own client, milliseconds apart) at the
+plant node and the controller, waits for every answer and then for the drive's report, and
+checks:
+
+- after a try with an e-stop in it (the operator's or the drive's), the controller is in
+  ``estop``, the drive reports ``estop``, and a setpoint sent straight to the drive does not
+  move the couch (1 µm);
+- after every try, the controller is in ``estop`` exactly when the drive is.
+
+``COUCH_RACE_TRIES`` sets the number of tries (default 12, the short form of ``make
+test``); ``COUCH_RACE_REPORT`` names a JSON file for the summary (``bench/bench_estop_races.py``
+runs the long form).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import random
+import time
+from collections.abc import Callable
+from typing import TYPE_CHECKING
+
+import numpy as np
+from sensor_msgs.msg import JointState
+from std_srvs.srv import SetBool, Trigger
+
+from couch_interfaces import names, qos
+from couch_interfaces.conversions import JointSample, joint_state_to_msg
+
+if TYPE_CHECKING:
+    from conftest import Probe  # test/conftest.py
+
+#: A reset this soon after an e-stop is refused (short, so that many tries fit in a test).
+HOLD_S = 0.3
+CALLS = ('estop', 'reset', 'stop', 'enable_on', 'enable_off',
+         'drive_estop', 'drive_reset', 'drive_stop')
+CLIENTS = 3
+
+
+def drive_state(probe: Probe) -> str | None:
+    status = probe.diagnostic('couch_plant')
+    return None if status is None else status.values.get(names.DRIVE_STATE_KEY)
+
+
+def test_the_estop_wins_random_races(room: Callable[..., Probe]) -> None:
+    tries = int(os.environ.get('COUCH_RACE_TRIES', '12'))
+    hold = f'estop_reset_hold_s:={HOLD_S}'
+    probe = room('pps', hold, plant_params=(hold,))
+    node = probe.node
+    clients = []
+    for _ in range(CLIENTS):
+        c = {name: node.create_client(Trigger, getattr(names, f'SERVICE_{name.upper()}'))
+             for name in ('estop', 'reset', 'stop', 'drive_estop', 'drive_reset', 'drive_stop')}
+        c['enable'] = node.create_client(SetBool, names.SERVICE_ENABLE)
+        clients.append(c)
+    setpoint_pub = node.create_publisher(JointState, names.TOPIC_SETPOINT, qos.COMMAND)
+    assert probe.spin(lambda: all(cl.service_is_ready() for c in clients for cl in c.values())
+                      and drive_state(probe) is not None, 60)
+    rng = random.Random(20261216)
+    summary = {'tries': tries, 'with_estop': 0, 'calls': 0, 'violations': []}
+
+    for k in range(tries):
+        # Start from a running couch, motion enabled.
+        probe.holding = True
+        assert probe.spin(lambda: probe.motion_state() == 'idle'
+                          and drive_state(probe) == 'running', 10), (k, drive_state(probe))
+        n = rng.randint(2, 4)
+        calls = [rng.choice(CALLS) for _ in range(n)]
+        if rng.random() < 0.7 and not any('estop' in c for c in calls):
+            calls[rng.randrange(n)] = rng.choice(('estop', 'drive_estop'))
+        probe.holding = False  # the calls decide
+        futures = []
+        for i, call in enumerate(calls):
+            c = clients[i % CLIENTS]
+            if call.startswith('enable'):
+                futures.append(c['enable'].call_async(SetBool.Request(data=call == 'enable_on')))
+            else:
+                futures.append(c[call].call_async(Trigger.Request()))
+            time.sleep(rng.uniform(0.0, 0.003))
+        summary['calls'] += n
+        assert probe.spin(lambda: all(f.done() for f in futures), 10), calls
+        probe.spin(lambda: False, 0.3)  # the drive's report, and the controller's answer to it
+        controller, drive = probe.motion_state(), drive_state(probe)
+        problems = []
+        if controller == 'estop' and drive != 'estop' or drive == 'estop' and controller != 'estop':
+            problems.append(f'controller {controller}, drive {drive}')
+        if any('estop' in c for c in calls):
+            summary['with_estop'] += 1
+            if controller != 'estop' or drive != 'estop':
+                problems.append(f'the e-stop was lost: controller {controller}, drive {drive}')
+            here = probe.joints[-1].copy()
+            goal = here + np.array([0.0, 0.0, 0.002, 0.0, 0.0, 0.0])
+            start = len(probe.joints)
+            setpoint_pub.publish(joint_state_to_msg(JointSample(probe.joint_names, goal,
+                                                                stamp_ns=probe.now_ns())))
+            probe.spin(lambda: False, 0.3)
+            moved = float(np.abs(np.array(probe.joints[start:]) - here).max())
+            if moved > 1e-6:
+                problems.append(f'a direct setpoint moved the couch {moved * 1e3:.3f} mm')
+        if problems:
+            summary['violations'].append({'try': k, 'calls': calls, 'problems': problems})
+        # Back to a running couch: after the hold, reset (the controller resets the drive).
+        if controller in ('estop', 'stopped', 'fault') or drive != 'running':
+            probe.spin(lambda: False, HOLD_S + 0.05)
+            probe.call('reset')
+            if drive_state(probe) != 'running':
+                probe.spin(lambda: False, 0.2)
+                if drive_state(probe) != 'running':
+                    probe.call('reset')
+        probe.press(False)
+
+    report = os.environ.get('COUCH_RACE_REPORT')
+    if report:
+        with open(report, 'w', encoding='utf-8') as f:
+            json.dump(summary, f, indent=2)
+    for name, process in probe.processes.items():
+        assert process.returncode is None, f'{name} died:\n{process.output()}'
+    assert summary['violations'] == [], json.dumps(summary['violations'][:5], indent=1)
