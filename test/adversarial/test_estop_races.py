@@ -83,7 +83,7 @@ def test_the_estop_wins_random_races(room: Callable[..., Probe]) -> None:
                 futures.append(c[call].call_async(Trigger.Request()))
             time.sleep(rng.uniform(0.0, 0.003))
         summary['calls'] += n
-        assert probe.spin(lambda: all(f.done() for f in futures), 10), calls
+        assert probe.spin(lambda futures=futures: all(f.done() for f in futures), 10), calls
         probe.spin(lambda: False, 0.3)  # the drive's report, and the controller's answer to it
         controller, drive = probe.motion_state(), drive_state(probe)
         problems = []
