@@ -48,13 +48,13 @@ from couch_interfaces.params import NodeHelp, ParameterSpec
 PARAMETERS = (
     ParameterSpec('port', '', 'serial port path or pyserial URL of the couch controller',
                   required=True, example='/dev/ttyUSB0'),
-    ParameterSpec('baud', 115200, 'line rate', unit='baud'),
+    ParameterSpec('baud', 115200, 'line rate', unit='baud', exclusive_minimum=0),
     ParameterSpec('model', 'hexapod', 'couch model (the joint names of the topics)',
-                  allowed='tilt_roll, hexapod or pps'),
+                  choices=names.MODEL_NAMES),
     ParameterSpec('status_rate_hz', 0, 'status stream rate asked of the device (0: the '
-                  'device default)', unit='Hz'),
+                  'device default)', unit='Hz', minimum=0, maximum=1000),
     ParameterSpec('max_command_age_s', 0.5, 'oldest accepted setpoint or pose reference stamp',
-                  unit='s'),
+                  unit='s', exclusive_minimum=0.0),
 )
 
 HELP = NodeHelp(

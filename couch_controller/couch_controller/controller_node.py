@@ -45,8 +45,8 @@ from couch_controller.motion import (
     SupervisorSettings,
     ZoneGuard,
 )
-from couch_controller.prediction import PREDICTORS, make_predictor, predictor_name
-from couch_controller.tracking import LEAD_FRACTION, TrackingController
+from couch_controller.prediction import PREDICTOR_ALIASES, PREDICTORS, make_predictor, predictor_name
+from couch_controller.tracking import AXES, LEAD_FRACTION, TrackingController
 from couch_interfaces import names, qos
 from couch_interfaces.conversions import (
     JointSample,
@@ -81,52 +81,55 @@ GOAL_REPEAT_S = 0.25
 
 
 PARAMETERS = (
-    ParameterSpec('model', 'hexapod', 'couch model', allowed='tilt_roll, hexapod or pps'),
+    ParameterSpec('model', 'hexapod', 'couch model', choices=names.MODEL_NAMES),
     ParameterSpec('geometry_file', '', 'couch geometry YAML (empty: the packaged one)'),
     ParameterSpec('plant_params_file', '', 'file with the joint speed/acceleration limits '
                   '(empty: couch_sim\'s packaged parameters of the model)'),
     ParameterSpec('control_rate_hz', 100.0, 'setpoint streaming and tracking rate', unit='Hz',
-                  allowed='> 0'),
+                  exclusive_minimum=0.0),
     ParameterSpec('enable_timeout_s', 0.5, 'hold-to-run: the enable must be refreshed this '
-                  'often', unit='s', allowed='> 0'),
+                  'often', unit='s', exclusive_minimum=0.0),
     ParameterSpec('state_timeout_s', 0.5, 'couch state older than this faults', unit='s',
-                  allowed='> 0'),
+                  exclusive_minimum=0.0),
     ParameterSpec('max_request_age_s', 0.5, 'oldest accepted correction request stamp',
-                  unit='s', allowed='> 0'),
+                  unit='s', exclusive_minimum=0.0),
     ParameterSpec('tracking_timeout_s', 0.5, 'tumour positions older than this hold the couch',
-                  unit='s', allowed='> 0'),
+                  unit='s', exclusive_minimum=0.0),
     ParameterSpec('following_error_m', 0.01, 'largest commanded − measured joint position',
-                  unit='m', allowed='> 0'),
+                  unit='m', exclusive_minimum=0.0),
     ParameterSpec('following_error_rad', 0.05, 'same for revolute joints', unit='rad',
-                  allowed='> 0'),
+                  exclusive_minimum=0.0),
     ParameterSpec('following_lag_s', 0.5, 'the couch may follow the planned move this far '
                   'behind the plan (its goal reached it late) without a following error',
-                  unit='s', allowed='>= 0'),
+                  unit='s', minimum=0.0),
     ParameterSpec('tolerance_m', 1e-4, 'settled: table-top residual translation within',
-                  unit='m', allowed='> 0'),
+                  unit='m', exclusive_minimum=0.0),
     ParameterSpec('tolerance_rad', math.radians(0.01), 'settled: residual rotation within',
-                  unit='rad', allowed='> 0'),
+                  unit='rad', exclusive_minimum=0.0),
     ParameterSpec('settle_hold_s', 0.1, 'settled: within tolerance for this long', unit='s',
-                  allowed='> 0'),
+                  exclusive_minimum=0.0),
     ParameterSpec('settle_timeout_s', 5.0, 'not settled this long after the predicted end: '
-                  'reported', unit='s', allowed='> 0'),
+                  'reported', unit='s', exclusive_minimum=0.0),
     ParameterSpec('max_translation_m', 0.1, 'largest accepted correction translation',
-                  unit='m', allowed='> 0'),
+                  unit='m', exclusive_minimum=0.0),
     ParameterSpec('max_rotation_deg', 10.0, 'largest accepted correction rotation', unit='deg',
-                  allowed='> 0'),
+                  exclusive_minimum=0.0, maximum=180.0),
     ParameterSpec('keep_out_zones', '[]', 'YAML list of {name, low_m: [x,y,z], high_m: '
                   '[x,y,z], buffer_m} boxes in iec_fixed'),
     ParameterSpec('keep_out_zones_file', '', 'YAML file with such a list (added to '
                   'keep_out_zones)'),
     ParameterSpec('buffer_speed_scale', 0.25, 'speed fraction for a move through a buffer '
-                  'zone', allowed='> 0'),
+                  'zone', exclusive_minimum=0.0, maximum=1.0),
     ParameterSpec('tracking_enabled', True, 'track when tumour positions arrive'),
     ParameterSpec('directions', ('longitudinal', 'vertical'), 'tracked directions',
-                  allowed='lateral, longitudinal, vertical'),
+                  choices=tuple(AXES), min_items=1, unique=True),
     ParameterSpec('predictor', 'pattern', 'forecast of the tumour position',
-                  allowed=', '.join(PREDICTORS)),
-    ParameterSpec('lag_s', 0.2, 'system latency the forecast covers (initial)', unit='s'),
-    ParameterSpec('lead_fraction', LEAD_FRACTION, 'forecast this fraction of the lag ahead'),
+                  choices=(*PREDICTORS, *PREDICTOR_ALIASES)),
+    # At most the lag estimator's largest lag (tracking.LagEstimator's max_lag_s).
+    ParameterSpec('lag_s', 0.2, 'system latency the forecast covers (initial)', unit='s',
+                  minimum=0.0, maximum=0.6),
+    ParameterSpec('lead_fraction', LEAD_FRACTION, 'forecast this fraction of the lag ahead',
+                  minimum=0.0, maximum=1.5),
     ParameterSpec('estimate_lag', True, 're-estimate the latency from the couch response'),
 )
 

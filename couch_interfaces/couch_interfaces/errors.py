@@ -55,3 +55,7 @@ class MissingParameterError(ParameterError):
 
 class ParameterTypeError(ParameterError):
     """A node parameter was given with another type than the one it is declared with."""
+
+
+class ParameterValueError(ParameterError):
+    """A node parameter has a value outside what it allows (range, choices, finiteness)."""

@@ -63,6 +63,10 @@ class CouchModel(enum.Enum):
             raise UnknownModelError(msg) from err
 
 
+#: The models' names, as parameters and command lines give them.
+MODEL_NAMES = tuple(model.value for model in CouchModel)
+
+
 class JointKind(enum.Enum):
     """How a joint moves, which fixes the SI unit of its position."""
 

@@ -149,7 +149,7 @@ def declare_parameters(node: Node, specs: Sequence[ParameterSpec]) -> dict[str, 
     values: dict[str, Any] = {}
     for spec in specs:
         descriptor = ParameterDescriptor(description=spec.describe(), read_only=spec.read_only,
-                                         additional_constraints=spec.allowed)
+                                         additional_constraints=spec.allowed_text)
         try:
             value = node.declare_parameter(spec.name, spec.ros_default, descriptor).value
         except InvalidParameterTypeException as err:

@@ -1,19 +1,56 @@
-"""couch_interfaces.params: parameter specs and the help text, without ROS."""
+"""couch_interfaces.params: parameter specs, their constraints and the help text, without ROS."""
 
 from __future__ import annotations
 
+import array
+import math
+
 import pytest
 
-from couch_interfaces.params import NodeHelp, ParameterSpec, format_help, format_value, wants_help
+from couch_interfaces.errors import ParameterTypeError, ParameterValueError
+from couch_interfaces.params import (
+    NodeHelp,
+    ParameterSpec,
+    check_value,
+    coerce_value,
+    format_help,
+    format_value,
+    wants_help,
+)
 
 SPECS = (
     ParameterSpec('port', '', 'serial port', required=True, example='/dev/ttyUSB0'),
-    ParameterSpec('rate_hz', 250.0, 'publishing rate', unit='Hz', allowed='0 < rate <= 1000',
-                  read_only=False),
+    ParameterSpec('rate_hz', 250.0, 'publishing rate', unit='Hz', exclusive_minimum=0.0,
+                  maximum=1000.0, read_only=False),
     ParameterSpec('topics', ['a', 'b'], 'topics'),
     ParameterSpec('zones', '[]', 'a YAML list in a string'),
 )
 HELP = NodeHelp('couch_x', 'Does   x\nwell.', SPECS, 'couch_x --ros-args -p port:=loop://')
+
+
+def _absolute(topic: str) -> str | None:
+    return None if topic.startswith('/') else 'relative'
+
+
+#: Specs with each kind of constraint, as the nodes use them.
+LAG = ParameterSpec('lag_s', 0.2, 'latency', unit='s', minimum=0.0, maximum=0.6)
+RATE = ParameterSpec('publish_rate_hz', 250.0, 'rate', unit='Hz', exclusive_minimum=0.0,
+                     maximum=1000.0)
+PREDICTOR = ParameterSpec('predictor', 'pattern', 'forecast',
+                          choices=('none', 'velocity', 'ridge', 'pattern', 'hold'))
+DIRECTIONS = ParameterSpec('directions', ('longitudinal', 'vertical'), 'tracked directions',
+                           choices=('lateral', 'longitudinal', 'vertical'), min_items=1,
+                           unique=True)
+ATTEMPTS = ParameterSpec('max_attempts', 3, 'corrections at most', minimum=1)
+ERROR_MM = ParameterSpec('setup_error_mm', (0.0, 0.0, 0.0), 'setup error', unit='mm',
+                         min_items=3, max_items=3)
+NOISE = ParameterSpec('noise_mm', 0.1, 'uncertainty', unit='mm', minimum=0.0)
+OFFSET = ParameterSpec('offset_m', 0.0, 'any offset', unit='m')
+BELOW = ParameterSpec('fraction', 0.5, 'a fraction', exclusive_minimum=0.0,
+                      exclusive_maximum=1.0)
+ANYTHING = ParameterSpec('anything', 0.0, 'not even finite', finite=False)
+TOPICS = ParameterSpec('topics', ('/a',), 'topics', check=_absolute,
+                       allowed='an absolute name', max_items=2)
 
 
 def test_help_lists_every_parameter_with_type_unit_default_and_allowed_values() -> None:
@@ -21,17 +58,159 @@ def test_help_lists_every_parameter_with_type_unit_default_and_allowed_values() 
     assert text.startswith('usage: couch_x [-h] [--ros-args')
     assert 'Does x well.' in text
     assert '  port (string; required)' in text
-    assert ('  rate_hz (float; Hz; default 250.0; allowed: 0 < rate <= 1000; can be changed '
-            'at run time)') in text
+    # Wrapped: a parameter's line goes on, indented, below.
+    assert ('  rate_hz (float; Hz; default 250.0; allowed: > 0 and <= 1000 Hz; can be changed at '
+            'run\n    time)\n      publishing rate\n') in text
+    assert max(len(line) for line in text.splitlines()[:-1]) <= 92
     assert '  topics (string list; default [a, b])' in text
     assert "  zones (string; default '[]')" in text
+    assert 'Floats must be finite and take integers too' in text
     assert text.rstrip().endswith('couch_x --ros-args -p port:=loop://')
+
+
+@pytest.mark.parametrize(('spec', 'words'), [
+    (LAG, '>= 0 and <= 0.6 s'),
+    (RATE, '> 0 and <= 1000 Hz'),
+    (BELOW, '> 0 and < 1'),
+    (ParameterSpec('age_s', 0.5, 'age', unit='s', exclusive_maximum=2.0), '< 2 s'),
+    (ATTEMPTS, '>= 1'),
+    (PREDICTOR, 'one of none, velocity, ridge, pattern, hold'),
+    (DIRECTIONS, 'at least 1 value, no repeats, each one of lateral, longitudinal, vertical'),
+    (ERROR_MM, '3 values'),
+    (TOPICS, 'at most 2 values, each an absolute name'),
+    (ParameterSpec('xs', (1, 2), 'xs', min_items=1, max_items=4, minimum=0), '1 to 4 values, each >= 0'),
+    (OFFSET, ''),
+    (SPECS[2], ''),
+])
+def test_the_allowed_words_are_written_from_the_constraints(spec: ParameterSpec,
+                                                            words: str) -> None:
+    assert spec.allowed_text == words
+    text = ' '.join(format_help(NodeHelp('x', 'x', (spec,))).split())
+    assert (f'allowed: {words})' in text or f'allowed: {words};' in text) is bool(words)
+
+
+@pytest.mark.parametrize(('spec', 'value', 'cleaned'), [
+    (RATE, 250, 250.0),
+    (RATE, 1000.0, 1000.0),
+    (LAG, 0, 0.0),
+    (LAG, 0.6, 0.6),
+    (ATTEMPTS, 1, 1),
+    (PREDICTOR, 'hold', 'hold'),
+    (DIRECTIONS, ['lateral', 'vertical'], ('lateral', 'vertical')),
+    (ERROR_MM, [2, -1, 0], (2.0, -1.0, 0.0)),
+    (ERROR_MM, array.array('q', [1, 2, 3]), (1.0, 2.0, 3.0)),
+    (ERROR_MM, array.array('d', [0.5, 2, 3]), (0.5, 2.0, 3.0)),
+    (ANYTHING, math.inf, math.inf),
+    (OFFSET, -7.5, -7.5),
+    (TOPICS, ['/x'], ('/x',)),
+    (ParameterSpec('on', False, 'a switch'), True, True),
+])
+def test_allowed_values_are_returned_cleaned(spec: ParameterSpec, value: object,
+                                             cleaned: object) -> None:
+    result = check_value(spec, value)
+    assert result == cleaned
+    assert type(result) is type(cleaned)
+    if isinstance(result, tuple):
+        assert [type(v) for v in result] == [type(v) for v in cleaned]  # type: ignore[attr-defined]
+
+
+def test_an_integer_for_a_float_is_converted_and_nothing_else_is() -> None:
+    assert type(coerce_value(RATE, 0)) is float
+    assert coerce_value(OFFSET, -1) == -1.0
+    with pytest.raises(ParameterTypeError):
+        coerce_value(RATE, True)  # a bool is an int to Python, not to a parameter
+    with pytest.raises(ParameterTypeError):
+        coerce_value(ATTEMPTS, 2.0)  # a float for an int is not converted
+
+
+@pytest.mark.parametrize(('spec', 'value', 'message'), [
+    (LAG, math.nan, 'parameter lag_s must be a finite number >= 0 and <= 0.6 s, got nan'),
+    (LAG, -1.0, 'parameter lag_s must be >= 0 and <= 0.6 s, got -1.0'),
+    (LAG, 0.61, 'parameter lag_s must be >= 0 and <= 0.6 s, got 0.61'),
+    (RATE, 0, 'parameter publish_rate_hz must be > 0 and <= 1000 Hz, got 0.0'),
+    (RATE, math.inf, 'parameter publish_rate_hz must be a finite number > 0 and <= 1000 Hz, got inf'),
+    (BELOW, 1.0, 'parameter fraction must be > 0 and < 1, got 1.0'),
+    (BELOW, 0.0, 'parameter fraction must be > 0 and < 1, got 0.0'),
+    (OFFSET, -math.inf, 'parameter offset_m must be a finite number, got -inf'),
+    (NOISE, math.nan, 'parameter noise_mm must be a finite number >= 0 mm, got nan'),
+    (ATTEMPTS, 0, 'parameter max_attempts must be >= 1, got 0'),
+    (PREDICTOR, 'nope', "parameter predictor must be one of none, velocity, ridge, pattern, hold, "
+                        "got 'nope'"),
+    (DIRECTIONS, ['banana'], "parameter directions[0] must be one of lateral, longitudinal, "
+                             "vertical, got 'banana'"),
+    (DIRECTIONS, ['vertical', 'up'], "parameter directions[1] must be one of lateral, "
+                                     "longitudinal, vertical, got 'up'"),
+    (DIRECTIONS, ['lateral', 'lateral'], "parameter directions must have at least 1 value, no "
+                                         "repeats, got ['lateral', 'lateral']"),
+    (DIRECTIONS, [], 'parameter directions must have at least 1 value, no repeats, got []'),
+    (ERROR_MM, [1.0, 2.0], 'parameter setup_error_mm must have 3 values, got [1.0, 2.0]'),
+    (ERROR_MM, [1.0, math.nan, 2.0], 'parameter setup_error_mm[1] must be a finite number, got nan'),
+    (TOPICS, ['/a', 'b'], "parameter topics[1] must be an absolute name (relative), got 'b'"),
+    (TOPICS, ['/a', '/b', '/c'], 'parameter topics must have at most 2 values'),
+])
+def test_a_value_outside_the_constraints_is_refused_with_name_rule_and_value(
+        spec: ParameterSpec, value: object, message: str) -> None:
+    with pytest.raises(ParameterValueError) as raised:
+        check_value(spec, value)
+    assert str(raised.value).startswith(message)
+
+
+@pytest.mark.parametrize(('spec', 'value', 'message'), [
+    (ParameterSpec('split_duration_s', 0.9, 'split', unit='s'), True,
+     'parameter split_duration_s must be a float (s), got bool True'),
+    (RATE, 'fast', "parameter publish_rate_hz must be a float (Hz), got string 'fast'"),
+    (ATTEMPTS, 1.5, 'parameter max_attempts must be an int, got float 1.5'),
+    (PREDICTOR, 3, 'parameter predictor must be a string, got integer 3'),
+    (DIRECTIONS, 'lateral', "parameter directions must be a string list, got string 'lateral'"),
+    (DIRECTIONS, [1, 2], 'parameter directions must be a string list, got integer list [1, 2]'),
+    (ERROR_MM, 1.0, 'parameter setup_error_mm must be a float list (mm), got float 1.0'),
+    (ParameterSpec('on', False, 'a switch'), 1, 'parameter on must be a bool, got integer 1'),
+])
+def test_a_value_of_another_type_is_refused_with_both_types(spec: ParameterSpec, value: object,
+                                                            message: str) -> None:
+    with pytest.raises(ParameterTypeError) as raised:
+        check_value(spec, value)
+    assert str(raised.value) == message
+
+
+@pytest.mark.parametrize(('kwargs', 'message'), [
+    ({'default': 1.0, 'minimum': 0.0, 'exclusive_minimum': 0.0},
+     'give minimum or exclusive_minimum, not both'),
+    ({'default': 1.0, 'maximum': 2.0, 'exclusive_maximum': 2.0},
+     'give maximum or exclusive_maximum, not both'),
+    ({'default': 'a', 'minimum': 0.0}, 'bounds need numbers, not string values'),
+    ({'default': True, 'maximum': 1}, 'bounds need numbers, not bool values'),
+    ({'default': True, 'choices': (True,)}, 'choices need strings or integers, not bool values'),
+    ({'default': 'a', 'choices': ('a', 1)}, r"choices \('a', 1\) must be strings"),
+    ({'default': 1, 'choices': (1, 2), 'minimum': 0}, 'give choices or bounds, not both'),
+    ({'default': 1.0, 'unique': True}, 'min_items, max_items and unique are for lists'),
+    ({'default': 1.0, 'min_items': 1}, 'min_items, max_items and unique are for lists'),
+    ({'default': 'a', 'check': _absolute}, 'a check needs its allowed words'),
+    ({'default': 'a', 'allowed': 'anything'}, 'allowed words need their check'),
+    ({'default': -1.0, 'minimum': 0.0},
+     r'the default breaks the constraints \(parameter x must be >= 0, got -1.0\)'),
+    ({'default': math.nan}, 'the default breaks the constraints'),
+    ({'default': 'up', 'choices': ('down',)}, 'the default breaks the constraints'),
+])
+def test_constraints_that_cannot_hold_are_refused_when_the_spec_is_made(
+        kwargs: dict[str, object], message: str) -> None:
+    with pytest.raises(ValueError, match=f'parameter x: .*{message}'):
+        ParameterSpec('x', description='x', **kwargs)  # type: ignore[arg-type]
+
+
+def test_the_empty_default_of_a_required_parameter_need_not_satisfy_the_constraints() -> None:
+    spec = ParameterSpec('bag', '', 'bag', required=True, check=_absolute, allowed='absolute')
+    assert check_value(spec, '/bags/x') == '/bags/x'
+    with pytest.raises(ParameterValueError, match="parameter bag must be absolute"):
+        check_value(spec, '')
 
 
 def test_list_defaults_are_stored_as_tuples_and_declared_as_lists() -> None:
     assert SPECS[2].default == ('a', 'b')
     assert SPECS[2].ros_default == ['a', 'b']
     assert SPECS[1].describe() == 'publishing rate, Hz'
+    assert SPECS[1].type_phrase == 'a float (Hz)'
+    assert ATTEMPTS.type_phrase == 'an int'
 
 
 def test_an_empty_list_default_is_refused() -> None:
@@ -41,7 +220,7 @@ def test_an_empty_list_default_is_refused() -> None:
 
 def test_an_unsupported_default_is_refused() -> None:
     with pytest.raises(TypeError, match='unsupported parameter value None'):
-        _ = ParameterSpec('x', None, 'nothing').type_name  # type: ignore[arg-type]
+        ParameterSpec('x', None, 'nothing')  # type: ignore[arg-type]
 
 
 def test_a_parameter_declared_twice_is_refused() -> None:
@@ -65,4 +244,3 @@ def test_values_are_written_as_after_name_colon_equals(value: object, text: str)
 ])
 def test_wants_help(argv: list[str], wanted: bool) -> None:
     assert wants_help(argv) is wanted
-

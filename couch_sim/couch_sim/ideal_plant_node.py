@@ -37,11 +37,11 @@ from couch_kinematics.models import load_model
 
 PARAMETERS = (
     ParameterSpec('model', names.CouchModel.HEXAPOD.value, 'couch model',
-                  allowed='tilt_roll, hexapod or pps'),
+                  choices=names.MODEL_NAMES),
     ParameterSpec('publish_rate_hz', 100.0, 'joint state publishing rate', unit='Hz',
-                  allowed='0 < rate <= 1000', read_only=False),
+                  exclusive_minimum=0.0, maximum=1000.0, read_only=False),
     ParameterSpec('max_setpoint_age_s', 0.5, 'oldest accepted setpoint stamp', unit='s',
-                  allowed='> 0', read_only=False),
+                  exclusive_minimum=0.0, read_only=False),
 )
 
 HELP = NodeHelp(

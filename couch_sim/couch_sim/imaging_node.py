@@ -51,26 +51,30 @@ def perturbation(translation_m: npt.ArrayLike, angles_rad: npt.ArrayLike) -> np.
 
 PARAMETERS = (
     ParameterSpec('setup_error_mm', (0.0, 0.0, 0.0), 'setup error translation x y z (all zero '
-                  'with setup_error_deg and random_error_mm > 0: drawn at random)', unit='mm'),
+                  'with setup_error_deg and random_error_mm > 0: drawn at random)', unit='mm',
+                  min_items=3, max_items=3),
     ParameterSpec('setup_error_deg', (0.0, 0.0, 0.0), 'setup error rotation (vertical axis), '
-                  'pitch, roll', unit='deg'),
+                  'pitch, roll', unit='deg', min_items=3, max_items=3),
     ParameterSpec('random_error_mm', 5.0, 'bound of a random setup error per axis (0: off)',
-                  unit='mm'),
+                  unit='mm', minimum=0.0),
     ParameterSpec('random_error_deg', 2.0, 'bound of a random setup error per axis',
-                  unit='deg'),
-    ParameterSpec('seed', 7, 'random seed of the setup error and of the imaging noise'),
-    ParameterSpec('noise_mm', 0.1, 'imaging uncertainty, ± (2 sd per axis)', unit='mm'),
-    ParameterSpec('noise_deg', 0.5, 'imaging uncertainty, ± (2 sd per axis)', unit='deg'),
+                  unit='deg', minimum=0.0),
+    ParameterSpec('seed', 7, 'random seed of the setup error and of the imaging noise',
+                  minimum=0),
+    ParameterSpec('noise_mm', 0.1, 'imaging uncertainty, ± (2 sd per axis)', unit='mm',
+                  minimum=0.0),
+    ParameterSpec('noise_deg', 0.5, 'imaging uncertainty, ± (2 sd per axis)', unit='deg',
+                  minimum=0.0),
     ParameterSpec('tolerance_mm', 0.5, 'accept the setup when the measured residual is within',
-                  unit='mm'),
-    ParameterSpec('tolerance_deg', 1.0, 'and within', unit='deg'),
-    ParameterSpec('max_attempts', 3, 'corrections at most'),
+                  unit='mm', exclusive_minimum=0.0),
+    ParameterSpec('tolerance_deg', 1.0, 'and within', unit='deg', exclusive_minimum=0.0),
+    ParameterSpec('max_attempts', 3, 'corrections at most', minimum=1),
     ParameterSpec('settle_s', 0.5, 'rest after a settled correction before verifying',
-                  unit='s'),
+                  unit='s', minimum=0.0),
     ParameterSpec('start_delay_s', 1.0, 'wait this long with couch state before the first '
-                  'image', unit='s'),
+                  'image', unit='s', minimum=0.0),
     ParameterSpec('min_subscribers', 1, 'first image once the request topic has this many '
-                  'subscribers (the controller; a recorder is another)'),
+                  'subscribers (the controller; a recorder is another)', minimum=0),
 )
 
 HELP = NodeHelp(

@@ -94,14 +94,14 @@ class Pacer:
 
 
 PARAMETERS = (
-    ParameterSpec('model', 'hexapod', 'couch model', allowed='tilt_roll, hexapod or pps'),
+    ParameterSpec('model', 'hexapod', 'couch model', choices=names.MODEL_NAMES),
     ParameterSpec('params_file', '', 'plant parameter YAML (empty: the packaged one of the '
                   'model)'),
     ParameterSpec('publish_rate_hz', 250.0, 'joint state and table-top pose publishing rate',
-                  unit='Hz', allowed='0 < rate <= 1000'),
+                  unit='Hz', exclusive_minimum=0.0, maximum=1000.0),
     ParameterSpec('publish_clock', False, 'publish the simulated time on /clock'),
     ParameterSpec('max_command_age_s', 0.5, 'oldest accepted setpoint or pose reference stamp',
-                  unit='s', read_only=False),
+                  unit='s', exclusive_minimum=0.0, read_only=False),
 )
 
 HELP = NodeHelp(

@@ -36,7 +36,7 @@ from couch_interfaces.conversions import Level, Status, status_to_msg
 from couch_interfaces.errors import ContractError
 from couch_interfaces.node_support import declare_parameters, run_node
 from couch_interfaces.params import NodeHelp, ParameterSpec
-from couch_sim.bags import BagError, SplitBagWriter
+from couch_sim.bags import STORAGES, BagError, SplitBagWriter
 
 #: Subscription queue depth: at 1 kHz this is a second of slack for the executor.
 DEPTH = 1000
@@ -62,17 +62,26 @@ def offered_qos(profile: QoSProfile) -> Qos:
                bool(profile.avoid_ros_namespace_conventions))
 
 
+def _topic_name_problem(topic: str) -> str | None:
+    """None for '' or an absolute topic name: the graph's names are absolute, so a relative
+    one would never be recorded."""
+    return None if not topic or topic.startswith('/') else 'a relative name is never recorded'
+
+
 PARAMETERS = (
     ParameterSpec('output', '', 'bag folder to create (empty: out/bags/couch_YYYYmmdd_HHMMSS '
                   'below the working directory)'),
-    ParameterSpec('storage', 'mcap', 'storage plugin of the bag', allowed='mcap or sqlite3'),
+    ParameterSpec('storage', 'mcap', 'storage plugin of the bag', choices=tuple(STORAGES)),
     ParameterSpec('topics', ('',), 'topics to record (empty: every topic of the suite\'s '
-                  'contract)'),
+                  'contract)', check=_topic_name_problem, allowed='empty or an absolute name'),
     ParameterSpec('all_topics', False, 'record every topic of the graph whose type rosbags '
                   'knows'),
-    ParameterSpec('split_duration_s', 0.9, 'close a split of the bag this often', unit='s'),
-    ParameterSpec('split_size_mb', 0.0, 'close a split at this size (0: off)', unit='MB'),
-    ParameterSpec('discovery_period_s', 0.5, 'look for new topics this often', unit='s'),
+    ParameterSpec('split_duration_s', 0.9, 'close a split of the bag this often', unit='s',
+                  exclusive_minimum=0.0),
+    ParameterSpec('split_size_mb', 0.0, 'close a split at this size (0: off)', unit='MB',
+                  minimum=0.0),
+    ParameterSpec('discovery_period_s', 0.5, 'look for new topics this often', unit='s',
+                  exclusive_minimum=0.0),
 )
 
 HELP = NodeHelp(

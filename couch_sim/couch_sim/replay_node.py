@@ -57,11 +57,11 @@ class _ShutDown(Exception):
 PARAMETERS = (
     ParameterSpec('bag', '', 'rosbag2 bag folder to play', required=True,
                   example='room_bag'),
-    ParameterSpec('rate', 1.0, 'time scale (2.0: twice as fast)', allowed='> 0'),
+    ParameterSpec('rate', 1.0, 'time scale (2.0: twice as fast)', exclusive_minimum=0.0),
     ParameterSpec('loop', False, 'start over at the end'),
     ParameterSpec('start_offset_s', 0.0, 'skip this much of the bag\'s beginning', unit='s',
-                  allowed='>= 0'),
-    ParameterSpec('delay_s', 0.0, 'wait this long before playing', unit='s', allowed='>= 0'),
+                  minimum=0.0),
+    ParameterSpec('delay_s', 0.0, 'wait this long before playing', unit='s', minimum=0.0),
     ParameterSpec('topics', ('',), 'topics to play (empty: all)'),
     ParameterSpec('clock', False, 'publish the bag\'s time on /clock'),
     ParameterSpec('restamp', False, 'shift header stamps by as much as the play time, so that '
@@ -69,9 +69,10 @@ PARAMETERS = (
     ParameterSpec('exit_when_done', True, 'end the process after the last message (unless '
                   'loop)'),
     ParameterSpec('wait_for_subscribers_s', 5.0, 'before playing, wait up to this long for '
-                  'every topic to have min_subscribers (then warn and play)', unit='s'),
+                  'every topic to have min_subscribers (then warn and play)', unit='s',
+                  minimum=0.0),
     ParameterSpec('min_subscribers', 1, 'subscribers per topic to wait for (a recorder is '
-                  'one)'),
+                  'one)', minimum=0),
 )
 
 HELP = NodeHelp(
