@@ -1,6 +1,7 @@
 """Every executable of the suite answers ``--help`` and ``-h`` before it starts anything;
 nodes refuse bad ROS arguments, parameters of the wrong type and missing required
-parameters with one line and exit status 2.
+parameters with one line and exit status 2 (values outside what a parameter allows:
+test_parameters.py).
 
 The executables are read from the five packages' entry points, so a new one is covered
 without a change here.
@@ -133,29 +134,22 @@ def test_unknown_ros_arguments_give_one_line_and_exit_2(tmp_path: Path) -> None:
 
 
 def test_a_parameter_of_the_wrong_type_gives_one_line_and_exit_2(tmp_path: Path) -> None:
+    """A string or a bool where a number is expected is a type error (an integer for a float
+    is not: test_parameters.py)."""
     processes = [
-        run('couch_sim', 'couch_plant', '--ros-args', '-p', 'publish_rate_hz:=0', cwd=tmp_path),
+        run('couch_sim', 'couch_plant', '--ros-args', '-p', 'publish_rate_hz:=fast',
+            cwd=tmp_path),
         run('couch_sim', 'couch_record', '--ros-args', '-p', 'split_duration_s:=true',
             cwd=tmp_path),
     ]
     (code, _, err), (code2, _, err2) = (finish(p) for p in processes)
     assert code == 2
     line = _one_line(err)
-    assert 'parameter publish_rate_hz must be a float (Hz), got integer 0 (write 0.0)' in line
-    assert 'couch_plant --help' in line
+    assert line == ("couch_plant: parameter publish_rate_hz must be a float (Hz), got string "
+                    "'fast'; see couch_plant --help")
     assert code2 == 2
     assert 'parameter split_duration_s must be a float (s), got bool True' in _one_line(err2)
     assert list(tmp_path.iterdir()) == [], 'the recorder must not create its bag'
-
-
-@pytest.mark.parametrize('value', ['nan', '-1.0'])
-def test_the_controller_refuses_a_following_lag_that_is_not_a_duration(value: str,
-                                                                       tmp_path: Path) -> None:
-    code, _, err = finish(run('couch_controller', 'couch_controller', '--ros-args', '-p',
-                              f'following_lag_s:={value}', cwd=tmp_path))
-    assert code == 2
-    assert f'cannot start: parameter following_lag_s must be >= 0, got {float(value)!r}' in err
-    assert 'Traceback' not in err
 
 
 @pytest.mark.parametrize(('package', 'executable', 'parameter', 'example'), [
@@ -179,7 +173,7 @@ def test_nodes_declare_parameters_only_from_their_spec(package: str, executable:
     module = importlib.import_module(entry_point.split(':')[0])
     source = Path(module.__file__).read_text(encoding='utf-8')
     assert 'declare_parameter(' not in source
-    assert 'declare_parameters(self, PARAMETERS)' in source
+    assert 'declare_parameters(self, PARAMETERS' in source
     assert f"super().__init__('{executable}')" in source, 'the node is named as its executable'
 
 

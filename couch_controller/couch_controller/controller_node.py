@@ -232,20 +232,8 @@ class ControllerNode(Node):
     # ------------------------------------------------------------ parameters
 
     def _declare_parameters(self) -> dict:
-        out = declare_parameters(self, PARAMETERS)
-        for key in ('control_rate_hz', 'enable_timeout_s', 'state_timeout_s', 'max_request_age_s',
-                    'tracking_timeout_s', 'following_error_m', 'following_error_rad',
-                    'tolerance_m', 'tolerance_rad', 'settle_timeout_s', 'max_translation_m',
-                    'max_rotation_deg', 'buffer_speed_scale', 'lag_s', 'settle_hold_s'):
-            value = float(out[key])
-            if not (math.isfinite(value) and value > 0.0) and key != 'lag_s':
-                raise ContractError(f'parameter {key} must be > 0, got {out[key]!r}')
-            out[key] = value
-        lag = float(out['following_lag_s'])
-        if not (math.isfinite(lag) and lag >= 0.0):
-            raise ContractError(f'parameter following_lag_s must be >= 0, got {lag!r}')
-        out['following_lag_s'] = lag
-        return out
+        # Every value is checked against its spec (ranges, choices, finite floats).
+        return declare_parameters(self, PARAMETERS)
 
     # ------------------------------------------------------------ helpers
 

@@ -12,11 +12,12 @@ from collections.abc import Callable, Sequence
 from typing import Any
 
 import rclpy
-from rcl_interfaces.msg import ParameterDescriptor
+from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
 from rclpy.exceptions import InvalidParameterTypeException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
+from rclpy.parameter import Parameter
 from rclpy.signals import SignalHandlerOptions, install_signal_handlers
 
 from couch_interfaces.domains import DomainClaim, claim_domain_id
@@ -27,7 +28,14 @@ from couch_interfaces.errors import (
     ParameterError,
     ParameterTypeError,
 )
-from couch_interfaces.params import NodeHelp, ParameterSpec, format_help, wants_help
+from couch_interfaces.params import (
+    NodeHelp,
+    ParameterSpec,
+    check_value,
+    coerce_value,
+    format_help,
+    wants_help,
+)
 
 #: Exit status for a command line the node cannot use (as argparse's).
 EXIT_USAGE = 2
@@ -131,45 +139,127 @@ def publish_unless_shut_down(node: Node, publisher: object, msg: object) -> bool
     return True
 
 
-def _type_phrase(spec: ParameterSpec) -> str:
-    article = 'an' if spec.type_name[0] in 'aeiou' else 'a'
-    return f'{article} {spec.type_name}' + (f' ({spec.unit})' if spec.unit else '')
+#: What a node does with parameters changed at run time: it gets their new (checked) values
+#: by name, once rclpy has stored them, and must not raise.
+OnChange = Callable[[dict[str, Any]], None]
 
 
-def declare_parameters(node: Node, specs: Sequence[ParameterSpec]) -> dict[str, Any]:
-    """Declare ``specs`` on ``node`` (with descriptors) and return their values by name.
+def declare_parameters(node: Node, specs: Sequence[ParameterSpec],
+                       on_change: OnChange | None = None) -> dict[str, Any]:
+    """Declare ``specs`` on ``node`` (with descriptors), check them, and return their values
+    by name; from then on, check every change at run time.
 
-    Each value has its spec's default's type (rclpy refuses any other), which a static type
-    cannot say per name: hence ``Any``.
+    Each value is cleaned by ``check_value`` (an integer given for a float parameter is
+    declared as that float; lists are tuples), which a static type cannot say per name:
+    hence ``Any``. At run time an integer for a float is converted too; a change to a
+    parameter the node reads only at start (``read_only``) or a value its spec does not
+    allow is refused with the reason; the accepted changes of the others go to
+    ``on_change``.
 
     Raises:
         ParameterTypeError: a parameter was given with another type than its default's.
+        ParameterValueError: a value breaks its spec's constraints.
         MissingParameterError: a required parameter was not given.
+        ValueError: a parameter is changeable at run time but ``on_change`` is missing.
     """
+    live = [spec.name for spec in specs if not spec.read_only]
+    if live and on_change is None:
+        msg = (f'{node.get_name()}: {", ".join(live)} can be changed at run time, but no '
+               'on_change applies a change')
+        raise ValueError(msg)
     values: dict[str, Any] = {}
     for spec in specs:
-        descriptor = ParameterDescriptor(description=spec.describe(), read_only=spec.read_only,
-                                         additional_constraints=spec.allowed_text)
-        try:
-            value = node.declare_parameter(spec.name, spec.ros_default, descriptor).value
-        except InvalidParameterTypeException as err:
-            # rclpy keeps the given value only in its overrides; fall back to its message.
-            given = getattr(node, '_parameter_overrides', {}).get(spec.name)
-            got = (f'got {given.type_.name.lower()} {given.value!r}' if given is not None
-                   else str(err))
-            given_value = getattr(given, 'value', None)
-            hint = ''
-            if spec.type_name == 'float' and type(given_value) is int:
-                hint = f' (write {given_value}.0)'
-            msg = f'parameter {spec.name} must be {_type_phrase(spec)}, {got}{hint}'
-            raise ParameterTypeError(msg) from err
+        value = _declare(node, spec)
         if spec.required and value == spec.ros_default:
             example = spec.example or 'VALUE'
             msg = (f'parameter {spec.name} is required ({spec.describe()}): give it as '
                    f'--ros-args -p {spec.name}:={example}')
             raise MissingParameterError(msg)
-        values[spec.name] = value
+        values[spec.name] = check_value(spec, value)
+    by_name = {spec.name: spec for spec in specs}
+    node.add_pre_set_parameters_callback(lambda params: _as_declared(by_name, params))
+    node.add_on_set_parameters_callback(
+        lambda params: _check_change(node.get_name(), by_name, params))
+    if on_change is not None:
+        node.add_post_set_parameters_callback(
+            lambda params: _apply_change(by_name, params, on_change))
     return values
+
+
+def _descriptor(spec: ParameterSpec) -> ParameterDescriptor:
+    # Not read_only in the ROS sense: rclpy would refuse a change before any callback with
+    # 'Trying to set a read-only parameter', which does not say why; _checked_change
+    # refuses it with the reason (and additional_constraints says it, for describe).
+    constraints = [f'allowed: {spec.allowed_text}'] if spec.allowed_text else []
+    constraints.append('read at start only' if spec.read_only else 'can be changed at run time')
+    return ParameterDescriptor(description=spec.describe(),
+                               additional_constraints='; '.join(constraints))
+
+
+def _declare(node: Node, spec: ParameterSpec) -> Any:
+    """Declare one parameter and return its value, with an integer for a float as a float."""
+    descriptor = _descriptor(spec)
+    try:
+        return node.declare_parameter(spec.name, spec.ros_default, descriptor).value
+    except InvalidParameterTypeException as err:
+        # rclpy keeps the given value only in its overrides, and refuses an integer for a
+        # float: coerce_value converts it (or raises the type error), and the parameter is
+        # declared with the converted value instead of the override, so its type stays the
+        # declared one.
+        given = getattr(node, '_parameter_overrides', {}).get(spec.name)
+        if given is None:
+            msg = f'parameter {spec.name} must be {spec.type_phrase}: {err}'
+            raise ParameterTypeError(msg) from err
+        value = coerce_value(spec, given.value)
+        ros_value = list(value) if isinstance(value, tuple) else value
+        return node.declare_parameter(spec.name, ros_value, descriptor,
+                                      ignore_override=True).value
+
+
+def _as_declared(specs: dict[str, ParameterSpec], params: list[Parameter]) -> list[Parameter]:
+    """rclpy's pre-set callback: integers given for float parameters as floats (rclpy would
+    refuse them as of the wrong type); anything else unchanged."""
+    converted = []
+    for param in params:
+        spec = specs.get(param.name)
+        if spec is not None and spec.element_type is float and param.type_ in (
+                Parameter.Type.INTEGER, Parameter.Type.INTEGER_ARRAY):
+            try:
+                value = coerce_value(spec, param.value)
+            except ParameterTypeError:
+                pass  # rclpy refuses it with the type it expected
+            else:
+                param = Parameter(param.name, value=list(value) if isinstance(value, tuple)
+                                  else value)
+        converted.append(param)
+    return converted
+
+
+def _check_change(node_name: str, specs: dict[str, ParameterSpec],
+                  params: list[Parameter]) -> SetParametersResult:
+    """rclpy's on-set callback: refuse a change to a start-only parameter, or a value the
+    spec does not allow, with the reason."""
+    for param in params:
+        spec = specs.get(param.name)
+        if spec is None:
+            continue  # rclpy's own (use_sim_time)
+        if spec.read_only:
+            return SetParametersResult(successful=False, reason=(
+                f'parameter {spec.name} is read only at start: restart {node_name} with '
+                f'--ros-args -p {spec.name}:=VALUE to change it'))
+        try:
+            check_value(spec, param.value)
+        except ParameterError as err:
+            return SetParametersResult(successful=False, reason=str(err))
+    return SetParametersResult(successful=True)
+
+
+def _apply_change(specs: dict[str, ParameterSpec], params: list[Parameter],
+                  on_change: OnChange) -> None:
+    """rclpy's post-set callback: the node's parameters among ``params`` to ``on_change``."""
+    changes = {p.name: check_value(specs[p.name], p.value) for p in params if p.name in specs}
+    if changes:
+        on_change(changes)
 
 
 def _usage_error(executable: str, text: str) -> int:
@@ -199,8 +289,8 @@ def run_node(factory: Callable[[], Node], args: Sequence[str] | None = None,
 
     Returns:
         The process exit code: 0 after a requested shutdown or the help, 2 for ROS
-        arguments rcl refuses, a parameter of the wrong type or missing, or parameters
-        the node refused.
+        arguments rcl refuses, a parameter of the wrong type, not allowed or missing, or
+        parameters the node refused.
     """
     executable = node_help.executable if node_help else os.path.basename(sys.argv[0])
     if node_help is not None and wants_help(sys.argv[1:] if args is None else args):

@@ -11,12 +11,11 @@ published on ``/diagnostics``; the joints hold.
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
-from rcl_interfaces.msg import SetParametersResult
 from rclpy.node import Node
-from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
 
 from couch_interfaces import names, qos
@@ -61,12 +60,10 @@ class IdealPlantNode(Node):
 
     def __init__(self) -> None:
         super().__init__('couch_ideal_plant')
-        p = declare_parameters(self, PARAMETERS)
+        p = declare_parameters(self, PARAMETERS, on_change=self._on_parameters)
         self.model = names.CouchModel.parse(p['model'])
         self.publish_rate_hz = p['publish_rate_hz']
         self.max_setpoint_age_s = p['max_setpoint_age_s']
-        self._check_rate(self.publish_rate_hz)
-        self.add_on_set_parameters_callback(self._on_set_parameters)
 
         self.joint_names = names.joint_names(self.model)
         self.kinematics = load_model(self.model.value)
@@ -87,30 +84,14 @@ class IdealPlantNode(Node):
             f'publishing at {self.publish_rate_hz:g} Hz'
         )
 
-    @staticmethod
-    def _check_rate(rate_hz: float) -> None:
-        if not 0.0 < rate_hz <= 1000.0:
-            msg = f'publish_rate_hz is {rate_hz!r}; expected 0 < rate <= 1000 Hz'
-            raise ContractError(msg)
-
-    def _on_set_parameters(self, params: Sequence[Parameter]) -> SetParametersResult:
-        for param in params:
-            if param.name == 'publish_rate_hz':
-                try:
-                    self._check_rate(float(param.value))
-                except (ContractError, TypeError, ValueError) as err:
-                    return SetParametersResult(successful=False, reason=str(err))
-            if param.name == 'max_setpoint_age_s' and not float(param.value) > 0.0:
-                return SetParametersResult(
-                    successful=False, reason=f'max_setpoint_age_s must be > 0 s, got {param.value}'
-                )
-        for param in params:
-            if param.name == 'publish_rate_hz':
-                self.publish_rate_hz = float(param.value)
-                self._state_timer.timer_period_ns = int(1e9 / self.publish_rate_hz)
-            elif param.name == 'max_setpoint_age_s':
-                self.max_setpoint_age_s = float(param.value)
-        return SetParametersResult(successful=True)
+    def _on_parameters(self, changed: dict[str, Any]) -> None:
+        """A change at run time (checked by declare_parameters): rate and setpoint age."""
+        if 'publish_rate_hz' in changed:
+            self.publish_rate_hz = changed['publish_rate_hz']
+            self._state_timer.timer_period_ns = int(1e9 / self.publish_rate_hz)
+        if 'max_setpoint_age_s' in changed:
+            self.max_setpoint_age_s = changed['max_setpoint_age_s']
+        self.get_logger().info(', '.join(f'{k} now {v:g}' for k, v in changed.items()))
 
     def _on_setpoint(self, msg: JointState) -> None:
         try:

@@ -97,8 +97,6 @@ class ImagingNode(Node):
         self.rng = np.random.default_rng(int(p['seed']))
         error_mm = np.asarray(p['setup_error_mm'], float)
         error_deg = np.asarray(p['setup_error_deg'], float)
-        if error_mm.shape != (3,) or error_deg.shape != (3,):
-            raise ContractError('setup_error_mm and setup_error_deg need three values each')
         if not np.any(error_mm) and not np.any(error_deg) and p['random_error_mm'] > 0:
             error_mm = self.rng.uniform(-1, 1, 3) * float(p['random_error_mm'])
             error_deg = self.rng.uniform(-1, 1, 3) * float(p['random_error_deg'])

@@ -21,6 +21,7 @@ import sys
 import threading
 import time
 from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
@@ -121,17 +122,14 @@ class PlantNode(Node):
 
     def __init__(self) -> None:
         super().__init__('couch_plant')
-        p = declare_parameters(self, PARAMETERS)
-        model, params_file, rate = p['model'], p['params_file'], float(p['publish_rate_hz'])
-        self.publish_clock = bool(p['publish_clock'])
-        self.max_age_s = float(p['max_command_age_s'])
+        p = declare_parameters(self, PARAMETERS, on_change=self.on_parameters)
+        model, params_file, rate = p['model'], p['params_file'], p['publish_rate_hz']
+        self.publish_clock = p['publish_clock']
+        self.max_age_s = p['max_command_age_s']
         try:
-            params = PlantParameters.load(params_file or None, names.CouchModel.parse(model).value)
+            params = PlantParameters.load(params_file or None, model)
         except PlantError as err:
             raise ContractError(str(err)) from err
-        if not 0.0 < rate <= 1000.0:
-            msg = f'publish_rate_hz is {rate!r}; expected 0 < rate <= 1000 Hz'
-            raise ContractError(msg)
         self.plant = Plant(params)
         self.model = params.model
         self.joint_names = names.joint_names(self.model)
@@ -166,6 +164,12 @@ class PlantNode(Node):
         self.get_logger().info(
             f'{self.model} plant at {1e9 / self.step_ns:.0f} Hz, publishing every '
             f'{self.publish_every} steps, parameters {params.source}')
+
+    def on_parameters(self, changed: dict[str, Any]) -> None:
+        """A change at run time (checked by declare_parameters): the command age."""
+        if 'max_command_age_s' in changed:
+            self.max_age_s = changed['max_command_age_s']
+            self.get_logger().info(f'max_command_age_s now {self.max_age_s:g} s')
 
     # ------------------------------------------------------------ real-time loop
 

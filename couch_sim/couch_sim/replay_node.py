@@ -103,10 +103,6 @@ class ReplayNode(Node):
         self.exit_when_done = bool(p['exit_when_done'])
         self.wait_for_subscribers_s = float(p['wait_for_subscribers_s'])
         self.min_subscribers = int(p['min_subscribers'])
-        if not self.rate > 0.0:
-            raise ContractError(f'rate must be > 0, got {self.rate}')
-        if self.offset_s < 0.0 or self.delay_s < 0.0:
-            raise ContractError('start_offset_s and delay_s must be >= 0')
         try:
             self.source = BagSource(bag, topics)
             self.publishers_by_topic = {}
