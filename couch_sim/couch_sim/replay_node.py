@@ -57,11 +57,11 @@ class _ShutDown(Exception):
 PARAMETERS = (
     ParameterSpec('bag', '', 'rosbag2 bag folder to play', required=True,
                   example='room_bag'),
-    ParameterSpec('rate', 1.0, 'time scale (2.0: twice as fast)', allowed='> 0'),
+    ParameterSpec('rate', 1.0, 'time scale (2.0: twice as fast)', exclusive_minimum=0.0),
     ParameterSpec('loop', False, 'start over at the end'),
     ParameterSpec('start_offset_s', 0.0, 'skip this much of the bag\'s beginning', unit='s',
-                  allowed='>= 0'),
-    ParameterSpec('delay_s', 0.0, 'wait this long before playing', unit='s', allowed='>= 0'),
+                  minimum=0.0),
+    ParameterSpec('delay_s', 0.0, 'wait this long before playing', unit='s', minimum=0.0),
     ParameterSpec('topics', ('',), 'topics to play (empty: all)'),
     ParameterSpec('clock', False, 'publish the bag\'s time on /clock'),
     ParameterSpec('restamp', False, 'shift header stamps by as much as the play time, so that '
@@ -69,9 +69,10 @@ PARAMETERS = (
     ParameterSpec('exit_when_done', True, 'end the process after the last message (unless '
                   'loop)'),
     ParameterSpec('wait_for_subscribers_s', 5.0, 'before playing, wait up to this long for '
-                  'every topic to have min_subscribers (then warn and play)', unit='s'),
+                  'every topic to have min_subscribers (then warn and play)', unit='s',
+                  minimum=0.0),
     ParameterSpec('min_subscribers', 1, 'subscribers per topic to wait for (a recorder is '
-                  'one)'),
+                  'one)', minimum=0),
 )
 
 HELP = NodeHelp(
@@ -102,10 +103,6 @@ class ReplayNode(Node):
         self.exit_when_done = bool(p['exit_when_done'])
         self.wait_for_subscribers_s = float(p['wait_for_subscribers_s'])
         self.min_subscribers = int(p['min_subscribers'])
-        if not self.rate > 0.0:
-            raise ContractError(f'rate must be > 0, got {self.rate}')
-        if self.offset_s < 0.0 or self.delay_s < 0.0:
-            raise ContractError('start_offset_s and delay_s must be >= 0')
         try:
             self.source = BagSource(bag, topics)
             self.publishers_by_topic = {}
