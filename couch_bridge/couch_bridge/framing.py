@@ -8,8 +8,11 @@ bytes and corrupted frames, and counting what it dropped.
 from __future__ import annotations
 
 import binascii
+import operator
 import struct
 from dataclasses import dataclass
+
+from couch_bridge.errors import FrameError
 
 SYNC = b'\xa5\x5a'
 VERSION = 1
@@ -31,19 +34,35 @@ class Frame:
     payload: bytes = b''
 
 
-class FrameError(ValueError):
-    """A frame that cannot be built."""
+def _header_field(value: object, what: str, largest: int) -> int:
+    try:
+        number = operator.index(value)  # type: ignore[arg-type]
+    except TypeError:
+        msg = f'{what} {value!r} is not an integer (0..{largest})'
+        raise FrameError(msg) from None
+    if not 0 <= number <= largest:
+        msg = f'{what} {number} outside 0..{largest}'
+        raise FrameError(msg)
+    return number
 
 
 def encode(frame: Frame) -> bytes:
-    """The bytes of ``frame`` on the line."""
-    if not 0 <= frame.type <= 0xFF:
-        raise FrameError(f'frame type {frame.type} outside 0..255')
-    if not 0 <= frame.seq <= 0xFFFF:
-        raise FrameError(f'sequence number {frame.seq} outside 0..65535')
-    if len(frame.payload) > MAX_PAYLOAD:
-        raise FrameError(f'payload of {len(frame.payload)} bytes exceeds {MAX_PAYLOAD}')
-    body = HEADER.pack(VERSION, frame.type, frame.seq, len(frame.payload)) + bytes(frame.payload)
+    """The bytes of ``frame`` on the line.
+
+    Raises:
+        FrameError: a type outside 0..255, a sequence number outside 0..65535, a payload
+            that is not bytes or is longer than ``MAX_PAYLOAD``.
+    """
+    ftype = _header_field(frame.type, 'frame type', 0xFF)
+    seq = _header_field(frame.seq, 'sequence number', 0xFFFF)
+    if not isinstance(frame.payload, bytes | bytearray | memoryview):
+        msg = f'payload must be bytes, got {type(frame.payload).__name__}'
+        raise FrameError(msg)
+    payload = bytes(frame.payload)
+    if len(payload) > MAX_PAYLOAD:
+        msg = f'payload of {len(payload)} bytes exceeds {MAX_PAYLOAD}'
+        raise FrameError(msg)
+    body = HEADER.pack(VERSION, ftype, seq, len(payload)) + payload
     return SYNC + body + struct.pack('<H', crc16(body))
 
 

@@ -1,19 +1,45 @@
 """Messages of the couch serial protocol (``couch_bridge/PROTOCOL.md``): payloads ↔ values.
 
-Positions travel as int32 µm (prismatic) or µrad (revolute): exact, and ±2147 m / ±2147 rad
-is far beyond any couch. Pure code.
+Positions travel as int32 µm (prismatic) or µrad (revolute): exact to 1 µ, within ±2147 m /
+±2147 rad, far beyond any couch. Every encoder checks each value against its field before it
+packs (NaN, infinities, values beyond an int32 of µ units, counts beyond a byte, rates,
+sequence numbers) and raises :class:`EncodeError` naming the field, the value and the allowed
+range; every decoder raises :class:`PayloadError` for bytes that do not decode. Nothing else
+escapes them (no ``struct.error``, no ``OverflowError``). Pure code.
 """
 
 from __future__ import annotations
 
 import enum
+import math
+import operator
+import reprlib
 import struct
 from dataclasses import dataclass
 
 import numpy as np
+import numpy.typing as npt
+
+from couch_bridge.errors import EncodeError, PayloadError
+from couch_bridge.framing import MAX_PAYLOAD
 
 PROTOCOL_VERSION = 1
 MICRO = 1e6
+INT32_MIN, INT32_MAX = -(2**31), 2**31 - 1
+#: The smallest and largest value an int32 of µ units carries, in m or rad (m/s, rad/s).
+MICRO_MIN, MICRO_MAX = INT32_MIN / MICRO, INT32_MAX / MICRO
+#: STATUS_RATE's range, status frames per second.
+STATUS_RATE_MIN_HZ, STATUS_RATE_MAX_HZ = 1, 1000
+#: Longest NACK reason text, bytes of UTF-8 (longer texts are cut at a character boundary).
+NACK_TEXT_BYTES = 400
+_STATUS_HEAD = struct.Struct('<QBHB')  # device time, state, faults, joint count
+#: Most joints a SETPOINT carries: a uint8 count and 4 bytes a joint in a frame's payload.
+SETPOINT_MAX_JOINTS = min(0xFF, (MAX_PAYLOAD - 1) // 4)
+#: Most joints a STATUS carries: positions and velocities, 8 bytes a joint, after the head
+#: and the table-top pose.
+STATUS_MAX_JOINTS = min(0xFF, (MAX_PAYLOAD - _STATUS_HEAD.size - 24) // 8)
+#: Longest HELLO_ACK identity, bytes of UTF-8.
+IDENTITY_BYTES = MAX_PAYLOAD - 4
 
 
 class T(enum.IntEnum):
@@ -58,23 +84,116 @@ class Nack(enum.IntEnum):
 FAULT_HEARTBEAT = 1 << 0
 FAULT_LIMITS = 1 << 1
 FAULT_DRIVE = 1 << 2
+FAULT_NAMES = {FAULT_HEARTBEAT: 'host heartbeat lost', FAULT_LIMITS: 'setpoint out of limits',
+               FAULT_DRIVE: 'drive fault'}
 
 
-class PayloadError(ValueError):
-    """A payload that does not decode."""
+def fault_names(faults: int) -> list[str]:
+    """The fault bits set in ``faults``, in words (unknown bits as ``bit N``)."""
+    return [FAULT_NAMES.get(1 << k, f'bit {k}') for k in range(16) if faults & (1 << k)]
 
 
-def to_micro(values: np.ndarray) -> list[int]:
-    return [int(round(float(v) * MICRO)) for v in values]
+@dataclass(frozen=True)
+class _Quantity:
+    """What a field of int32 µ units holds: its name in errors and its SI and wire units."""
+
+    name: str
+    unit: str
+    wire: str
 
 
-def joints_payload(positions: np.ndarray) -> bytes:
-    q = to_micro(positions)
-    return struct.pack(f'<B{len(q)}i', len(q), *q)
+POSITION = _Quantity('position', 'm or rad', 'µm or µrad')
+VELOCITY = _Quantity('velocity', 'm/s or rad/s', 'µm/s or µrad/s')
+TRANSLATION = _Quantity('translation', 'm', 'µm')
+ROTATION = _Quantity('rotation vector', 'rad', 'µrad')
 
 
-def pose_payload(translation_m: np.ndarray, rotvec_rad: np.ndarray) -> bytes:
-    return struct.pack('<6i', *to_micro(translation_m), *to_micro(rotvec_rad))
+def check_uint(value: object, bits: int, field: str) -> int:
+    """Return ``value`` as an int that fits an unsigned field of ``bits`` bits.
+
+    Raises:
+        EncodeError: not an integer, or outside 0..2**bits - 1.
+    """
+    largest = (1 << bits) - 1
+    try:
+        number = operator.index(value)  # type: ignore[arg-type]
+    except TypeError:
+        msg = f'{field} = {value!r} is not an integer (allowed 0..{largest}, uint{bits})'
+        raise EncodeError(msg) from None
+    if not 0 <= number <= largest:
+        msg = f'{field} = {number} is outside 0..{largest} (uint{bits})'
+        raise EncodeError(msg)
+    return number
+
+
+def _vector(values: npt.ArrayLike, field: str, length: int | None = None) -> np.ndarray:
+    try:
+        array = np.asarray(values, dtype=np.float64)
+    except (TypeError, ValueError, OverflowError) as err:
+        msg = f'{field}: expected numbers, got {reprlib.repr(values)} ({err})'
+        raise EncodeError(msg) from None
+    if array.ndim != 1:
+        msg = f'{field}: expected a 1-D sequence of numbers, got shape {array.shape}'
+        raise EncodeError(msg)
+    if length is not None and array.size != length:
+        msg = f'{field}: expected {length} values, got {array.size}'
+        raise EncodeError(msg)
+    return array
+
+
+def to_micro(values: npt.ArrayLike, field: str = 'value', quantity: _Quantity = POSITION,
+             length: int | None = None) -> list[int]:
+    """``values`` (SI) as int32 µ units, rounded to the nearest (half to even).
+
+    Args:
+        values: shape (n,), in ``quantity.unit``; ``length``, if given, is the required n.
+        field: the field's name in errors (``SETPOINT``, ``POSE``).
+        quantity: what the values are (for the error's name and units).
+
+    Raises:
+        EncodeError: a value that is NaN, infinite or outside ``MICRO_MIN``..``MICRO_MAX``
+            (after rounding), or an array of another shape; the message names the field,
+            the index, the value and the allowed range.
+    """
+    array = _vector(values, f'{field} {quantity.name}', length)
+    with np.errstate(over='ignore', invalid='ignore'):
+        micro = np.rint(array * MICRO)
+    bad = ~((micro >= INT32_MIN) & (micro <= INT32_MAX))  # NaN compares False: bad
+    if bad.any():
+        index = int(np.flatnonzero(bad)[0])
+        value = float(array[index])
+        what = 'is not a finite number' if not math.isfinite(value) else \
+            f'is outside the range of an int32 in {quantity.wire}'
+        msg = (f'{field} {quantity.name}[{index}] = {value!r} {quantity.unit} {what}: allowed '
+               f'{MICRO_MIN!r} to {MICRO_MAX!r} {quantity.unit}')
+        raise EncodeError(msg)
+    return [int(v) for v in micro]
+
+
+def joints_payload(positions: npt.ArrayLike) -> bytes:
+    """SETPOINT payload: the joint count and each position in int32 µm or µrad.
+
+    Raises:
+        EncodeError: more than ``SETPOINT_MAX_JOINTS`` joints, or a position that
+            :func:`to_micro` refuses.
+    """
+    q = _vector(positions, 'SETPOINT positions')
+    if q.size > SETPOINT_MAX_JOINTS:
+        msg = (f'SETPOINT of {q.size} joints: at most {SETPOINT_MAX_JOINTS} fit a frame '
+               f'(a uint8 count, then 4 bytes a joint, in at most {MAX_PAYLOAD} bytes)')
+        raise EncodeError(msg)
+    micro = to_micro(q, 'SETPOINT', POSITION)
+    return struct.pack(f'<B{len(micro)}i', len(micro), *micro)
+
+
+def pose_payload(translation_m: npt.ArrayLike, rotvec_rad: npt.ArrayLike) -> bytes:
+    """POSE payload: 3 × int32 translation µm, 3 × int32 rotation vector µrad.
+
+    Raises:
+        EncodeError: not 3 values each, or a value that :func:`to_micro` refuses.
+    """
+    return struct.pack('<6i', *to_micro(translation_m, 'POSE', TRANSLATION, 3),
+                       *to_micro(rotvec_rad, 'POSE', ROTATION, 3))
 
 
 def pose_from(payload: bytes) -> tuple[np.ndarray, np.ndarray]:
@@ -93,6 +212,34 @@ def joints_from(payload: bytes) -> np.ndarray:
     return np.array(struct.unpack_from(f'<{n}i', payload, 1), dtype=float) / MICRO
 
 
+def status_rate_payload(rate_hz: int) -> bytes:
+    """STATUS_RATE payload: uint16 status frames per second.
+
+    Raises:
+        EncodeError: not an integer within ``STATUS_RATE_MIN_HZ``..``STATUS_RATE_MAX_HZ``.
+    """
+    try:
+        rate = operator.index(rate_hz)
+    except TypeError:
+        msg = (f'STATUS_RATE rate = {rate_hz!r} is not an integer (allowed '
+               f'{STATUS_RATE_MIN_HZ}..{STATUS_RATE_MAX_HZ} Hz)')
+        raise EncodeError(msg) from None
+    if not STATUS_RATE_MIN_HZ <= rate <= STATUS_RATE_MAX_HZ:
+        msg = (f'STATUS_RATE rate = {rate} Hz is outside {STATUS_RATE_MIN_HZ}..'
+               f'{STATUS_RATE_MAX_HZ} Hz')
+        raise EncodeError(msg)
+    return struct.pack('<H', rate)
+
+
+def status_rate_from(payload: bytes) -> int:
+    if len(payload) != 2:
+        raise PayloadError(f'STATUS_RATE takes a uint16, got {len(payload)} bytes')
+    (rate,) = struct.unpack('<H', payload)
+    if not STATUS_RATE_MIN_HZ <= rate <= STATUS_RATE_MAX_HZ:
+        raise PayloadError(f'status rate {rate} outside {STATUS_RATE_MIN_HZ}..{STATUS_RATE_MAX_HZ} Hz')
+    return int(rate)
+
+
 @dataclass(frozen=True)
 class HelloAck:
     version: int
@@ -101,15 +248,28 @@ class HelloAck:
     identity: str  # model;device id;firmware
 
     def pack(self) -> bytes:
-        return struct.pack('<BBH', self.version, self.joints, self.status_rate_hz) + \
-            self.identity.encode()
+        """Raises: EncodeError: a field that does not fit (uint8, uint8, uint16, at most
+        ``IDENTITY_BYTES`` of UTF-8)."""
+        head = struct.pack('<BBH', check_uint(self.version, 8, 'HELLO_ACK version'),
+                           check_uint(self.joints, 8, 'HELLO_ACK joint count'),
+                           check_uint(self.status_rate_hz, 16, 'HELLO_ACK status rate (Hz)'))
+        try:
+            identity = self.identity.encode()
+        except (AttributeError, UnicodeEncodeError) as err:
+            msg = f'HELLO_ACK identity {self.identity!r} is not UTF-8 text ({err})'
+            raise EncodeError(msg) from None
+        if len(identity) > IDENTITY_BYTES:
+            msg = (f'HELLO_ACK identity of {len(identity)} bytes: at most {IDENTITY_BYTES} '
+                   f'fit a frame')
+            raise EncodeError(msg)
+        return head + identity
 
     @classmethod
     def unpack(cls, payload: bytes) -> HelloAck:
         if len(payload) < 4:
             raise PayloadError('short HELLO_ACK')
         version, joints, rate = struct.unpack_from('<BBH', payload)
-        return cls(version, joints, rate, payload[4:].decode(errors='replace'))
+        return cls(version, joints, rate, bytes(payload[4:]).decode(errors='replace'))
 
     @property
     def model(self) -> str:
@@ -127,14 +287,36 @@ class Status:
     rotvec_rad: np.ndarray
 
     def pack(self) -> bytes:
-        n = len(self.positions)
-        return struct.pack(f'<QBHB{n}i{n}i3i3i', self.time_us, int(self.state), self.faults, n,
-                           *to_micro(self.positions), *to_micro(self.velocities),
-                           *to_micro(self.translation_m), *to_micro(self.rotvec_rad))
+        """Raises: EncodeError: a field that does not fit (time uint64, faults uint16, a
+        state that is not a :class:`DeviceState`, more than ``STATUS_MAX_JOINTS`` joints,
+        positions and velocities of different lengths, a value :func:`to_micro` refuses)."""
+        time_us = check_uint(self.time_us, 64, 'STATUS device time (µs)')
+        faults = check_uint(self.faults, 16, 'STATUS fault bits')
+        try:
+            state = DeviceState(self.state)
+        except ValueError:
+            msg = f'STATUS state = {self.state!r} is not a device state (0..{int(max(DeviceState))})'
+            raise EncodeError(msg) from None
+        positions = _vector(self.positions, 'STATUS positions')
+        velocities = _vector(self.velocities, 'STATUS velocities')
+        n = positions.size
+        if velocities.size != n:
+            msg = f'STATUS: {n} positions but {velocities.size} velocities'
+            raise EncodeError(msg)
+        if n > STATUS_MAX_JOINTS:
+            msg = (f'STATUS of {n} joints: at most {STATUS_MAX_JOINTS} fit a frame (8 bytes '
+                   f'a joint after {_STATUS_HEAD.size + 24} bytes, in at most {MAX_PAYLOAD})')
+            raise EncodeError(msg)
+        values = [*to_micro(positions, 'STATUS', POSITION),
+                  *to_micro(velocities, 'STATUS', VELOCITY),
+                  *to_micro(self.translation_m, 'STATUS', TRANSLATION, 3),
+                  *to_micro(self.rotvec_rad, 'STATUS', ROTATION, 3)]
+        return _STATUS_HEAD.pack(time_us, int(state), faults, n) + \
+            struct.pack(f'<{len(values)}i', *values)
 
     @classmethod
     def unpack(cls, payload: bytes) -> Status:
-        head = struct.Struct('<QBHB')
+        head = _STATUS_HEAD
         if len(payload) < head.size:
             raise PayloadError('short STATUS')
         time_us, state, faults, n = head.unpack_from(payload)
@@ -151,15 +333,33 @@ class Status:
 
 
 def ack(seq: int) -> bytes:
-    return struct.pack('<H', seq)
+    """ACK payload. Raises: EncodeError: ``seq`` outside 0..65535."""
+    return struct.pack('<H', check_uint(seq, 16, 'ACK sequence number'))
 
 
 def nack(seq: int, reason: Nack, text: str) -> bytes:
-    return struct.pack('<HB', seq, int(reason)) + text.encode()[:400]
+    """NACK payload; ``text`` goes as UTF-8 (unencodable characters as ``?``), cut at a
+    character boundary to at most ``NACK_TEXT_BYTES``.
+
+    Raises:
+        EncodeError: ``seq`` outside 0..65535, or ``reason`` not a :class:`Nack`.
+    """
+    number = check_uint(seq, 16, 'NACK sequence number')
+    try:
+        code = Nack(reason)
+    except ValueError:
+        msg = f'NACK reason = {reason!r} is not a NACK reason code (1..{int(max(Nack))})'
+        raise EncodeError(msg) from None
+    data = str(text).encode(errors='replace')[:NACK_TEXT_BYTES]
+    return struct.pack('<HB', number, int(code)) + data.decode(errors='ignore').encode()
 
 
 def unpack_nack(payload: bytes) -> tuple[int, Nack, str]:
     if len(payload) < 3:
         raise PayloadError('short NACK')
     seq, reason = struct.unpack_from('<HB', payload)
-    return seq, Nack(reason), payload[3:].decode(errors='replace')
+    try:
+        code = Nack(reason)
+    except ValueError:
+        raise PayloadError(f'unknown NACK reason {reason}') from None
+    return seq, code, bytes(payload[3:]).decode(errors='replace')

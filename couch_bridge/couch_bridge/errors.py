@@ -1,0 +1,22 @@
+"""Errors of the couch serial protocol: one small hierarchy, every one a ``ValueError``.
+
+A caller that sends or receives protocol bytes can refuse anything the protocol cannot carry
+with one ``except ProtocolError`` and still report the specific reason.
+"""
+
+
+class ProtocolError(ValueError):
+    """A value or byte string that the couch serial protocol cannot carry."""
+
+
+class FrameError(ProtocolError):
+    """A frame that cannot be built (type, sequence number or payload size out of range)."""
+
+
+class EncodeError(ProtocolError):
+    """A value that does not fit its field of a payload (the message names the field, the
+    value and the allowed range)."""
+
+
+class PayloadError(ProtocolError):
+    """A payload that does not decode."""
