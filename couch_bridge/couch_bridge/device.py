@@ -6,12 +6,14 @@ drives a ``couch_sim`` plant. It executes each command at most once (the last 64
 numbers are remembered; a repeat is acknowledged again, not executed), acts on ESTOP as soon
 as its frame checks, answers everything before HELLO with NACK 3, stops the couch when the
 host falls silent for ``host_timeout_s``, and sends STATUS at the configured rate and a
-HEARTBEAT every 100 ms.
+HEARTBEAT every 100 ms. It never dies on what it encodes: its configuration is checked
+against the protocol's fields when it is made, and a status it cannot encode (a plant state
+beyond an int32 of µ units, or NaN) is not sent, but counted in ``encode_errors`` with the
+reason in ``last_encode_error``; the host then sees the status stream late.
 """
 
 from __future__ import annotations
 
-import struct
 from collections import deque
 from collections.abc import Callable
 
@@ -33,6 +35,8 @@ from couch_bridge.messages import (
     joints_from,
     nack,
     pose_from,
+    status_rate_from,
+    status_rate_payload,
 )
 from couch_sim.errors import CommandError
 from couch_sim.plant import Plant, PlantMode
@@ -45,6 +49,9 @@ REMEMBERED = 64
 class CouchDevice:
     def __init__(self, plant: Plant, device_id: str = 'couch-mock-1', status_rate_hz: int = 100,
                  host_timeout_s: float = 0.5) -> None:
+        """Raises: EncodeError: a status rate outside 1..1000 Hz, or an identity (model and
+        ``device_id``) too long for HELLO_ACK."""
+        status_rate_payload(status_rate_hz)
         self.plant = plant
         self.device_id = device_id
         self.status_rate_hz = status_rate_hz
@@ -60,6 +67,9 @@ class CouchDevice:
         self._next_status_s = 0.0
         self._next_heartbeat_s = 0.0
         self._own_seq = 0
+        self.encode_errors = 0
+        self.last_encode_error = ''
+        self._hello_ack()  # refuses an identity that does not fit, now rather than on HELLO
         # Called with (seq, type, payload) of each executed command, for logs and tests.
         self.on_execute: Callable[[int, T, bytes], object] | None = None
 
@@ -110,9 +120,7 @@ class CouchDevice:
                            frame.seq)
                 return
             self.greeted = True
-            identity = f'{self.plant.params.model};{self.device_id};couch_sim mock 1'
-            self._send(T.HELLO_ACK, HelloAck(PROTOCOL_VERSION, 6, self.status_rate_hz,
-                                             identity).pack(), frame.seq)
+            self._send(T.HELLO_ACK, self._hello_ack(), frame.seq)
             return
         if not self.greeted:
             self._send(T.NACK, nack(frame.seq, Nack.NOT_ALLOWED, 'no HELLO yet'), frame.seq)
@@ -185,12 +193,14 @@ class CouchDevice:
             except CommandError as err:
                 raise _Refused(Nack.OUT_OF_LIMITS, str(err)) from None
         elif ftype is T.STATUS_RATE:
-            if len(payload) != 2:
-                raise _Refused(Nack.BAD_PAYLOAD, 'STATUS_RATE takes a uint16')
-            (rate,) = struct.unpack('<H', payload)
-            if not 1 <= rate <= 1000:
-                raise _Refused(Nack.BAD_PAYLOAD, f'status rate {rate} outside 1..1000 Hz')
-            self.status_rate_hz = rate
+            try:
+                self.status_rate_hz = status_rate_from(payload)
+            except PayloadError as err:
+                raise _Refused(Nack.BAD_PAYLOAD, str(err)) from None
+
+    def _hello_ack(self) -> bytes:
+        identity = f'{self.plant.params.model};{self.device_id};couch_sim mock 1'
+        return HelloAck(PROTOCOL_VERSION, 6, self.status_rate_hz, identity).pack()
 
     # -- time
     def tick(self, now_s: float) -> None:
@@ -207,7 +217,14 @@ class CouchDevice:
             return
         if now_s >= self._next_status_s:
             self._next_status_s = max(self._next_status_s + 1.0 / self.status_rate_hz, now_s - 0.05)
-            self._send(T.STATUS, self.status(now_s).pack())
+            try:
+                payload = self.status(now_s).pack()
+            except ValueError as err:  # EncodeError, or scipy refusing a NaN rotation
+                # Nothing is sent rather than a state that is not the couch's.
+                self.encode_errors += 1
+                self.last_encode_error = str(err)
+            else:
+                self._send(T.STATUS, payload)
         if now_s >= self._next_heartbeat_s:
             self._next_heartbeat_s = now_s + HEARTBEAT_PERIOD_S
             self._send(T.DEVICE_HEARTBEAT)

@@ -37,6 +37,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from couch_bridge.device import CouchDevice
+from couch_bridge.messages import STATUS_RATE_MAX_HZ, STATUS_RATE_MIN_HZ
 from couch_sim.plant import Plant, PlantParameters
 
 #: What --help says it does, and its example command line.
@@ -147,6 +148,7 @@ def run(args: argparse.Namespace) -> int:
     disconnected_until: float | None = None
     reconnected = False
     reported = 0.0
+    reported_errors = 0
     while not stop:
         now = time.monotonic()
         t = now - start
@@ -213,6 +215,12 @@ def run(args: argparse.Namespace) -> int:
             # A line slower than the stream, or a host that does not read: the oldest status
             # frames are dropped, as a device streams its present state, never a backlog.
             bulk.popleft()
+        # A status that does not encode: the first at once, then with the periodic report.
+        first_error = device.encode_errors and not reported_errors
+        if device.encode_errors > reported_errors and (first_error or t - reported >= 10.0):
+            reported_errors = device.encode_errors
+            print(f'couch_mock_device: {device.encode_errors} status frame(s) not sent, the '
+                  f'state does not encode: {device.last_encode_error}', flush=True)
         if t - reported >= 10.0:
             reported = t
             stats = device.decoder.stats
@@ -258,6 +266,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         if getattr(args, name) < 0:
             print(f'couch_mock_device: --{name.replace("_", "-")} must be >= 0', file=sys.stderr)
             return 2
+    if not STATUS_RATE_MIN_HZ <= args.status_rate_hz <= STATUS_RATE_MAX_HZ:
+        print(f'couch_mock_device: --status-rate-hz must be within {STATUS_RATE_MIN_HZ}..'
+              f'{STATUS_RATE_MAX_HZ} (the protocol\'s STATUS_RATE), got {args.status_rate_hz}',
+              file=sys.stderr)
+        return 2
     return run(args)
 
 

@@ -1,12 +1,18 @@
-"""The device engine without I/O: handshake, exactly once, e-stop first, watchdog, refusals."""
+"""The device engine without I/O: handshake, exactly once, e-stop first, watchdog, refusals,
+and nothing it receives or encodes kills it."""
 
 from __future__ import annotations
 
+import functools
 import struct
 
 import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from couch_bridge.device import CouchDevice
+from couch_bridge.errors import EncodeError
 from couch_bridge.framing import Decoder, Frame, encode
 from couch_bridge.messages import (
     FAULT_HEARTBEAT,
@@ -16,6 +22,7 @@ from couch_bridge.messages import (
     Status,
     T,
     joints_payload,
+    status_rate_payload,
     unpack_nack,
 )
 from couch_sim.plant import Plant, PlantMode, default_parameters
@@ -106,3 +113,83 @@ def test_pose_references_are_converted_by_the_device() -> None:
     assert np.isclose(dev.plant.reference[0][0], 0.01)
     (answer,) = send(dev, dec, T.POSE, 4, pose_payload(np.array([5.0, 0.0, 0.0]), np.zeros(3)))
     assert unpack_nack(answer.payload)[1] is Nack.OUT_OF_LIMITS
+
+
+def test_a_status_that_does_not_encode_is_not_sent_and_the_device_lives() -> None:
+    dev, dec = device()
+    send(dev, dec, T.HELLO, 1, b'\x01')
+    dev.tick(0.0)
+    assert [f for f in dec.feed(dev.outgoing()) if f.type == T.STATUS]  # one, as it should
+    honest = dev.status
+
+    def beyond(now_s: float) -> Status:  # a plant state no int32 of µm carries
+        s = honest(now_s)
+        return Status(s.time_us, s.state, s.faults, np.full(6, 3000.0), s.velocities,
+                      s.translation_m, s.rotvec_rad)
+
+    dev.status = beyond  # type: ignore[method-assign]
+    for k in range(1, 31):
+        dev.tick(k * 0.01)
+    frames = dec.feed(dev.outgoing())
+    assert not [f for f in frames if f.type == T.STATUS]  # nothing sent rather than a lie
+    assert [f for f in frames if f.type == T.DEVICE_HEARTBEAT]  # but the device lives
+    assert dev.encode_errors >= 25
+    assert dev.last_encode_error.startswith('STATUS position[0] = 3000.0 m or rad is outside')
+    # The device still answers commands, and sends status again once its state encodes.
+    (answer,) = send(dev, dec, T.ENABLE, 2, b'\x01', now=0.31)
+    assert answer.type == T.ACK
+    dev.status = honest  # type: ignore[method-assign]
+    dev.tick(0.5)
+    assert [f for f in dec.feed(dev.outgoing()) if f.type == T.STATUS]
+
+
+@pytest.mark.parametrize('rate', [0, 1001, 70_000])
+def test_the_device_refuses_a_status_rate_the_protocol_cannot_carry(rate: int) -> None:
+    with pytest.raises(EncodeError, match=f'STATUS_RATE rate = {rate} Hz is outside 1..1000 Hz'):
+        CouchDevice(Plant(default_parameters('pps')), status_rate_hz=rate)
+
+
+def test_the_device_refuses_an_identity_too_long_for_hello_ack() -> None:
+    with pytest.raises(EncodeError, match='HELLO_ACK identity of 6.. bytes: at most 508'):
+        CouchDevice(Plant(default_parameters('pps')), device_id='x' * 600)
+
+
+def test_status_rate_commands_are_checked() -> None:
+    dev, dec = device()
+    send(dev, dec, T.HELLO, 1, b'\x01')
+    (answer,) = send(dev, dec, T.STATUS_RATE, 2, struct.pack('<H', 5000))
+    assert unpack_nack(answer.payload)[1:] == (Nack.BAD_PAYLOAD, 'status rate 5000 outside 1..1000 Hz')
+    (answer,) = send(dev, dec, T.STATUS_RATE, 3, status_rate_payload(250))
+    assert answer.type == T.ACK and dev.status_rate_hz == 250
+
+
+@functools.cache
+def shared_device() -> tuple[CouchDevice, Decoder]:
+    """One device for all examples (a plant each time would cost more than the test)."""
+    return device()
+
+
+COMMAND_TYPES = st.one_of(st.sampled_from(sorted(int(t) for t in T)), st.integers(0, 255))
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.lists(st.tuples(COMMAND_TYPES, st.integers(0, 0xFFFF),
+                          st.one_of(st.binary(max_size=30), st.binary(min_size=20, max_size=512))),
+                min_size=1, max_size=10))
+def test_any_frames_are_answered_and_never_kill_the_device(
+        frames: list[tuple[int, int, bytes]]) -> None:
+    """Whatever arrives, the device answers every command with ACK or NACK under its sequence
+    number (heartbeats are not answered) and the couch stays within its limits."""
+    dev, dec = shared_device()
+    send(dev, dec, T.HELLO, 0, b'\x01')
+    for ftype, seq, payload in frames:
+        answers = send(dev, dec, ftype, seq, payload)  # type: ignore[arg-type]
+        if ftype == T.HEARTBEAT:
+            assert answers == []
+        else:
+            assert [a.seq for a in answers] == [seq] and answers[0].type in (T.ACK, T.NACK, T.HELLO_ACK)
+        dev.plant.step()
+        dev.tick(dev.plant.time_s)
+    assert np.all(np.isfinite(dev.plant.reference))
+    assert dev.encode_errors == 0
+
