@@ -4,11 +4,14 @@ The port is a setting: a device path (``/dev/ttyUSB0``), a pty path, or any pyse
 (``serial.serial_for_url``), so the same code runs against real hardware and the mock
 device. One thread does all I/O. Commands are framed with a new sequence number, retried
 with the same number until acknowledged (the device executes each number at most once),
-and completed with ACK, NACK or a timeout. ESTOP jumps the queue and goes three times. A
-heartbeat goes every 100 ms. The link state is ``connecting`` (port opening, handshake),
-``connected``, ``degraded`` (retries or corrupted frames within the last second, or the
-status stream late) or ``lost`` (nothing valid for ``link_timeout_s``, or the port gone);
-after a loss the driver reopens the port and shakes hands again, by itself.
+and completed with ACK, NACK or a timeout. A command is framed when it is queued, so that
+one that cannot be framed is refused to the caller (``FrameError``) and never reaches the
+I/O thread. ESTOP jumps the queue and goes three times. A heartbeat goes every 100 ms.
+With ``status_rate_hz``, every handshake is followed by a STATUS_RATE command. The link
+state is ``connecting`` (port opening, handshake), ``connected``, ``degraded`` (retries or
+corrupted frames within the last second, or the status stream late) or ``lost`` (nothing
+valid for ``link_timeout_s``, or the port gone); after a loss the driver reopens the port
+and shakes hands again, by itself.
 """
 
 from __future__ import annotations
@@ -29,6 +32,7 @@ from couch_bridge.messages import (
     PayloadError,
     Status,
     T,
+    status_rate_payload,
     unpack_nack,
 )
 
@@ -45,6 +49,7 @@ class Command:
     """A command in flight; ``wait()`` for its outcome."""
 
     frame: Frame
+    data: bytes = b''  # the frame's bytes on the line
     tries: int = 0
     sent_at: float = 0.0
     created: float = field(default_factory=time.monotonic)
@@ -82,6 +87,8 @@ class CouchDriver:
         self.port, self.baud = port, baud
         self.ack_timeout_s, self.retries = ack_timeout_s, retries
         self.heartbeat_s, self.link_timeout_s = heartbeat_s, link_timeout_s
+        # Checked here (EncodeError), not in the I/O thread after each handshake.
+        self._status_rate = None if status_rate_hz is None else status_rate_payload(status_rate_hz)
         self.status_rate_hz = status_rate_hz
         self.on_status, self.on_state = on_status, on_state
         self.state = LinkState.CONNECTING
@@ -115,10 +122,16 @@ class CouchDriver:
         self._close_port('closed')
 
     def command(self, ftype: T, payload: bytes = b'') -> Command:
-        """Queue a command (ESTOP goes first); returns at once."""
+        """Queue a command (ESTOP goes first); returns at once.
+
+        Raises:
+            FrameError: a payload that does not fit a frame (nothing is queued).
+        """
         with self._lock:
-            self._seq = (self._seq + 1) & 0xFFFF
-            cmd = Command(Frame(int(ftype), self._seq, payload))
+            seq = (self._seq + 1) & 0xFFFF
+            frame = Frame(int(ftype), seq, payload)
+            cmd = Command(frame, encode(frame))
+            self._seq = seq
             if ftype is T.ESTOP:
                 self._queue.appendleft(cmd)
             else:
@@ -199,7 +212,7 @@ class CouchDriver:
                 with self._lock:  # no commands before the handshake: keep it for later
                     self._queue.append(cmd)
                 continue
-            data = encode(cmd.frame)
+            data = cmd.data
             self._write(data * 3 if cmd.frame.type == T.ESTOP else data)
             cmd.tries, cmd.sent_at = 1, now
             self.stats.sent += 1
@@ -212,7 +225,7 @@ class CouchDriver:
                     cmd.done.set()
                     del self._inflight[seq]
                     continue
-                self._write(encode(cmd.frame))
+                self._write(cmd.data)
                 cmd.tries += 1
                 cmd.sent_at = now
                 self.stats.retries += 1
@@ -243,7 +256,8 @@ class CouchDriver:
             self._close_port(f'nothing valid from the device for {silence:.2f} s')
             return
         if self.identity is not None:
-            late = self.latest is None or silence > max(10.0 / max(self.identity.status_rate_hz, 1), 0.1)
+            rate_hz = self.status_rate_hz or self.identity.status_rate_hz
+            late = self.latest is None or silence > max(10.0 / max(rate_hz, 1), 0.1)
             if self._trouble or late:
                 what = 'retries or corrupted frames in the last second' if self._trouble \
                     else 'status stream late'
@@ -285,5 +299,8 @@ class CouchDriver:
                         self.identity = HelloAck.unpack(frame.payload)
                     except PayloadError:
                         cmd.outcome = 'nack: bad HELLO_ACK'
+                    else:
+                        if self._status_rate is not None:
+                            self.command(T.STATUS_RATE, self._status_rate)
             cmd.answered_at = now
             cmd.done.set()
