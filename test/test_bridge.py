@@ -2,7 +2,9 @@
 
 Handshake and a correction through the bridge; bit errors at 1e-4 over ten minutes' worth of
 traffic with every command executed exactly once and nothing corrupted acted on; host
-silence stops the couch; a disconnect and a reconnect recover with no process restarted.
+silence stops the couch; a disconnect and a reconnect recover with no process restarted;
+commands the protocol cannot carry are refused and the bridge lives; diagnostics tell the
+device's state at once and a refusal ages out; a reset right after an e-stop is refused.
 """
 
 from __future__ import annotations
@@ -15,12 +17,24 @@ from pathlib import Path
 import numpy as np
 import pytest
 from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import PoseStamped
 from sensor_msgs.msg import JointState
+from std_srvs.srv import Trigger
 
 from couch_bridge.driver import CouchDriver
 from couch_bridge.messages import FAULT_HEARTBEAT, DeviceState, T, joints_payload
 from couch_interfaces import names, qos
-from couch_interfaces.conversions import status_from_msg
+from couch_interfaces.conversions import (
+    JointSample,
+    Level,
+    StampedTransform,
+    Status,
+    joint_state_from_msg,
+    joint_state_to_msg,
+    ns_from_time,
+    pose_to_msg,
+    status_from_msg,
+)
 from couch_interfaces.processes import NodeProcess
 
 SETTLED = re.compile(r'settled: residual ([\d.]+) mm, ([\d.]+)°')
@@ -150,3 +164,204 @@ def test_disconnect_and_reconnect_recover(suite_process: Callable[..., NodeProce
     assert 'back on' in device.output()
     assert bridge.returncode is None and device.returncode is None  # nothing restarted
 
+
+
+HEXAPOD = names.joint_names('hexapod')
+
+
+class BridgeProbe:
+    """The test's side of the bridge: its joint states and diagnostics (with their stamps),
+    publishers of setpoints and pose references, clients of the drive services."""
+
+    def __init__(self, node: object, spin_until: Callable[..., bool]) -> None:
+        self.node, self._spin = node, spin_until
+        self.joints: list[np.ndarray] = []
+        self.diags: list[tuple[int, Status]] = []  # (header stamp ns, couch_bridge's status)
+        node.create_subscription(  # type: ignore[attr-defined]
+            JointState, names.TOPIC_JOINT_STATES, lambda m: self.joints.append(
+                joint_state_from_msg(m, expected_names=HEXAPOD, now_ns=None).position), qos.STATE)
+        node.create_subscription(  # type: ignore[attr-defined]
+            DiagnosticArray, names.TOPIC_DIAGNOSTICS, self._on_diag, qos.STATE)
+        self.setpoint_pub = node.create_publisher(  # type: ignore[attr-defined]
+            JointState, names.TOPIC_SETPOINT, qos.COMMAND)
+        self.pose_pub = node.create_publisher(  # type: ignore[attr-defined]
+            PoseStamped, names.TOPIC_REFERENCE_POSE, qos.COMMAND)
+        self.services = {s: node.create_client(  # type: ignore[attr-defined]
+            Trigger, getattr(names, f'SERVICE_DRIVE_{s.upper()}')) for s in ('stop', 'estop', 'reset')}
+
+    def _on_diag(self, msg: DiagnosticArray) -> None:
+        for raw in msg.status:
+            if raw.name == 'couch_bridge':
+                self.diags.append((ns_from_time(msg.header.stamp), status_from_msg(raw)))
+
+    def spin(self, condition: Callable[[], bool], timeout_s: float) -> bool:
+        return self._spin(self.node, condition, timeout_s)
+
+    def now_ns(self) -> int:
+        return self.node.get_clock().now().nanoseconds  # type: ignore[attr-defined]
+
+    def wait_ready(self, bridge: NodeProcess) -> None:
+        """Until the device is enabled and streaming and the bridge hears commands."""
+        assert self.spin(lambda: self.find(0, device_state='enabled', link='connected') is not None
+                         and len(self.joints) > 10
+                         and self.setpoint_pub.get_subscription_count() > 0
+                         and self.pose_pub.get_subscription_count() > 0
+                         and all(c.service_is_ready() for c in self.services.values()), 60), \
+            bridge.output()
+
+    def find(self, start: int, **values: str) -> int | None:
+        """Index of the first status from ``start`` on whose values include ``values``."""
+        for k in range(start, len(self.diags)):
+            status = self.diags[k][1]
+            if all(status.values.get(key) == want for key, want in values.items()):
+                return k
+        return None
+
+    def call(self, service: str) -> tuple[Trigger.Response, int]:
+        """Call a drive service; its response and when it arrived (ns, the ROS clock)."""
+        future = self.services[service].call_async(Trigger.Request())
+        assert self.spin(future.done, 10), service
+        return future.result(), self.now_ns()
+
+
+def test_commands_the_protocol_cannot_carry_are_refused_and_the_bridge_lives(
+        suite_process: Callable[..., NodeProcess], ros_node: object,
+        spin_until: Callable[..., bool], tmp_path: Path) -> None:
+    """Issue 14: a setpoint of 2148 m and a pose reference of 1e6 m (beyond an int32 of µm)
+    killed the bridge with a struct.error. Now each is refused with its reason, nothing
+    reaches the device, the couch holds, and an e-stop right after works."""
+    log = tmp_path / 'executed.txt'
+    device, link = mock(suite_process, tmp_path, '--log-commands', str(log))
+    bridge = suite_process('couch_bridge', 'couch_bridge', '--ros-args', '-p', f'port:={link}')
+    probe = BridgeProbe(ros_node, spin_until)
+    probe.wait_ready(bridge)
+    at_rest = probe.joints[-1].copy()
+    first = len(probe.joints)
+    now_ns = probe.now_ns()
+    probe.setpoint_pub.publish(joint_state_to_msg(JointSample(HEXAPOD, np.full(6, 2148.0),
+                                                              stamp_ns=now_ns)))
+    far = np.eye(4)
+    far[0, 3] = 1e6
+    probe.pose_pub.publish(pose_to_msg(StampedTransform.from_matrix(far, now_ns)))
+    setpoint = 'setpoint refused: SETPOINT position[0] = 2148.0 m or rad is outside the range of an int32'
+    pose = 'pose reference refused: POSE translation[0] = 1000000.0 m is outside the range of an int32'
+    for refusal in (setpoint, pose):
+        assert spin_until(ros_node, lambda r=refusal: any(
+            r in s.values.get('last_refusal', '') and s.level is Level.WARN and r in s.message
+            for _, s in probe.diags), 10), (refusal, probe.diags[-1:], bridge.output())
+        assert bridge.wait_for_line(refusal, timeout_s=5), bridge.output()
+    assert 'allowed -2147.483648 to 2147.483647' in bridge.output()
+    # The couch holds: a second of joint states after the refusals, none moved by 1 µm.
+    assert probe.spin(lambda: len(probe.joints) > first + 50, 10)
+    moved = np.max(np.abs(np.array(probe.joints[first:]) - at_rest))
+    assert moved <= 1e-6, moved
+    assert bridge.returncode is None and device.returncode is None, bridge.output()
+    # No command of the refused ones reached the device.
+    executed = [line.split()[1] for line in log.read_text().splitlines()]
+    assert 'SETPOINT' not in executed and 'POSE' not in executed, executed
+    # The range checks stand in no e-stop's way.
+    response, _ = probe.call('estop')
+    assert response.success, response.message
+    assert probe.spin(lambda: probe.find(0, device_state='estopped') is not None, 5)
+    assert int(probe.diags[-1][1].values['refused']) == 2
+    assert bridge.returncode is None
+
+
+def test_diagnostics_tell_the_device_state_and_a_reset_waits_out_the_estop_hold(
+        suite_process: Callable[..., NodeProcess], ros_node: object,
+        spin_until: Callable[..., bool], tmp_path: Path) -> None:
+    """Levels: enabled OK, stopped WARN, e-stopped ERROR, with the device state in the
+    message, published when the state changes (stamped within 0.3 s of the service's
+    answer; the once-a-second report alone would pass the three at 3 %); a refusal is WARN
+    for refusal_report_s (1 s here) and then ages out, its count kept; a reset right after
+    the e-stop is refused with the reason, one after the hold (1 s) goes through."""
+    device, link = mock(suite_process, tmp_path)
+    bridge = suite_process('couch_bridge', 'couch_bridge', '--ros-args', '-p', f'port:={link}',
+                           '-p', 'refusal_report_s:=1.0')
+    probe = BridgeProbe(ros_node, spin_until)
+    probe.wait_ready(bridge)
+    enabled = probe.diags[probe.find(0, device_state='enabled', link='connected')][1]  # type: ignore[index]
+    assert 'device enabled' in enabled.message and enabled.level is Level.OK, enabled
+    # A refusal: WARN at once, OK again once it is 1 s old, the count kept.
+    mark = len(probe.diags)
+    probe.setpoint_pub.publish(joint_state_to_msg(JointSample(HEXAPOD, np.full(6, -3000.0),
+                                                              stamp_ns=probe.now_ns())))
+    assert probe.spin(lambda: probe.find(mark, refused='1') is not None, 10), bridge.output()
+    warned_at, warned = probe.diags[probe.find(mark, refused='1')]  # type: ignore[index]
+    assert warned.level is Level.WARN and 'setpoint refused' in warned.message, warned
+    assert probe.spin(lambda: any(s.level is Level.OK for t, s in probe.diags if t > warned_at), 10)
+    back_at, back = next((t, s) for t, s in probe.diags if t > warned_at and s.level is Level.OK)
+    # Not before 1 s; at once after it, unless the link was degraded (a busy machine).
+    assert 1.0e9 <= back_at - warned_at < 2.5e9, (back_at - warned_at) / 1e9
+    assert back.values['refused'] == '1' and 'setpoint refused' in back.values['last_refusal']
+    assert 'refused' not in back.message
+    # Stop: WARN, the device stopped.
+    response, answered_ns = probe.call('stop')
+    assert response.success, response.message
+    assert probe.spin(lambda: probe.find(mark, device_state='stopped') is not None, 5)
+    stamp, stopped = probe.diags[probe.find(mark, device_state='stopped')]  # type: ignore[index]
+    assert stopped.level is Level.WARN and 'device stopped' in stopped.message, stopped
+    assert stamp - answered_ns < 0.3e9
+    # E-stop: ERROR, latched.
+    response, estop_ns = probe.call('estop')
+    assert response.success, response.message
+    assert probe.spin(lambda: probe.find(mark, device_state='estopped') is not None, 5)
+    stamp, estopped = probe.diags[probe.find(mark, device_state='estopped')]  # type: ignore[index]
+    assert estopped.level is Level.ERROR and 'device estopped' in estopped.message, estopped
+    assert estopped.values['estop_latched'] == 'true'
+    assert stamp - estop_ns < 0.3e9
+    # A reset at once is refused with the reason; the device stays e-stopped.
+    response, _ = probe.call('reset')
+    assert not response.success
+    assert re.fullmatch(r'reset refused: e-stop \d\.\d s ago: a reset needs the e-stop released '
+                        r'for at least 1 s', response.message), response.message
+    assert probe.spin(lambda: probe.find(mark, refused='2') is not None, 5)
+    refused = probe.diags[probe.find(mark, refused='2')][1]  # type: ignore[index]
+    assert refused.level is Level.ERROR and 'reset refused: e-stop' in refused.message, refused
+    assert probe.diags[-1][1].values['device_state'] == 'estopped'
+    # Once the e-stop is 1 s old (1.2 s from its answer here), the reset goes through.
+    probe.spin(lambda: probe.now_ns() > estop_ns + 1.2e9, 5)
+    after = len(probe.diags)
+    response, reset_ns = probe.call('reset')
+    assert response.success, response.message
+    assert probe.spin(lambda: probe.find(after, device_state='enabled') is not None, 5)
+    stamp, again = probe.diags[probe.find(after, device_state='enabled')]  # type: ignore[index]
+    # OK (the refused reset is older than 1 s): WARN only for a link degraded meanwhile.
+    assert again.level is (Level.OK if again.values['link'] == 'connected' else Level.WARN), again
+    assert 'device enabled' in again.message and again.values['estop_latched'] == 'false', again
+    assert stamp - reset_ns < 0.3e9
+    assert again.values['refused'] == '2'
+    assert bridge.returncode is None and device.returncode is None
+
+
+@pytest.mark.parametrize(('parameter', 'said'), [
+    ('estop_reset_hold_s:=-1.0', 'parameter estop_reset_hold_s must be >= 0, got -1.0'),
+    ('refusal_report_s:=0.0', 'parameter refusal_report_s must be > 0, got 0.0'),
+    ('status_rate_hz:=70000', 'parameter status_rate_hz must be 0 (the device default) or '
+                              'within 1..1000 Hz, got 70000'),
+])
+def test_the_bridge_refuses_parameters_out_of_range(
+        parameter: str, said: str, suite_process: Callable[..., NodeProcess]) -> None:
+    bridge = suite_process('couch_bridge', 'couch_bridge', '--ros-args', '-p', 'port:=/nonexistent',
+                           '-p', parameter)
+    assert bridge.wait(timeout_s=60) == 2, bridge.output()
+    assert f'cannot start: {said}' in bridge.output()
+    assert 'Traceback' not in bridge.output()
+
+
+def test_the_driver_asks_for_its_status_rate(suite_process: Callable[..., NodeProcess],
+                                             tmp_path: Path) -> None:
+    """status_rate_hz goes to the device after the handshake: 20 status frames a second
+    instead of the device's 100."""
+    device, link = mock(suite_process, tmp_path)
+    driver = CouchDriver(str(link), status_rate_hz=20)
+    driver.start()
+    try:
+        assert driver.wait_connected(10), driver.reason
+        time.sleep(0.5)
+        before = driver.stats.statuses
+        time.sleep(2.0)
+        count = driver.stats.statuses - before
+    finally:
+        driver.close()
+    assert 30 <= count <= 50, count

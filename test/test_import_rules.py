@@ -29,7 +29,21 @@ PURE_MODULES = [
     'couch_interfaces/couch_interfaces/processes.py',
     'couch_interfaces/couch_interfaces/conversions.py',
     'couch_interfaces/couch_interfaces/params.py',
+    'couch_interfaces/couch_interfaces/estop.py',
+    'couch_bridge/couch_bridge/errors.py',
+    'couch_bridge/couch_bridge/framing.py',
+    'couch_bridge/couch_bridge/messages.py',
+    'couch_bridge/couch_bridge/health.py',
 ]
+
+#: Cores that take every time as an argument: they import no clock.
+CLOCK_FREE_MODULES = [
+    'couch_interfaces/couch_interfaces/estop.py',
+    'couch_bridge/couch_bridge/framing.py',
+    'couch_bridge/couch_bridge/messages.py',
+    'couch_bridge/couch_bridge/health.py',
+]
+CLOCKS = {'time', 'datetime'}
 
 
 def _imported_top_levels(path: Path) -> set[str]:
@@ -63,3 +77,8 @@ def test_kinematics_is_pure() -> None:
 @pytest.mark.parametrize('module', PURE_MODULES)
 def test_pure_modules_do_not_import_rclpy(module: str) -> None:
     assert not _imported_top_levels(ROOT / module) & ROS
+
+
+@pytest.mark.parametrize('module', CLOCK_FREE_MODULES)
+def test_clock_free_modules_import_no_clock(module: str) -> None:
+    assert not _imported_top_levels(ROOT / module) & CLOCKS

@@ -8,16 +8,23 @@ takes ``/couch/setpoint`` and ``/couch/reference_pose`` and sends SETPOINT and P
 (the device converts poses itself, as the couch's internal controller does); publishes ``/couch/joint_states`` and
 ``/couch/table_top_pose`` from the device's status stream; serves ``/couch/drive/stop``,
 ``/couch/drive/estop`` and ``/couch/drive/reset`` (reset also re-enables the drives). Input is
-validated by couch_interfaces first; a refusal (here or a NACK from the device) is logged
-and reported on ``/diagnostics``, and the couch holds. The link state (connecting,
-connected, degraded, lost) goes to ``/diagnostics`` at every change and every second; on a
-lost link it sends STOP when it still can, reports a fault, keeps running and
-shakes hands again when the device returns.
+validated by couch_interfaces first, then range-checked as it is encoded (a value beyond an
+int32 of µm or µrad, say); a refusal (here or a NACK from the device) is counted, logged
+and reported on ``/diagnostics``, nothing is sent, and the couch holds. A reset within
+``estop_reset_hold_s`` of an e-stop is refused (``couch_interfaces.estop.EstopLatch``).
+``/diagnostics`` carries the link state (connecting, connected, degraded, lost), the
+device's state and a recent refusal (``couch_bridge.health``), at every change of either
+and every second; on a lost link it sends STOP when it still can, reports a fault, keeps
+running and shakes hands again when the device returns.
 """
 
 from __future__ import annotations
 
+import math
+import time
+from collections import deque
 from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
@@ -28,7 +35,17 @@ from sensor_msgs.msg import JointState
 from std_srvs.srv import Trigger
 
 from couch_bridge.driver import CouchDriver, LinkState
-from couch_bridge.messages import DeviceState, Status, T, joints_payload, pose_payload
+from couch_bridge.errors import ProtocolError
+from couch_bridge.health import DEVICE_LEVELS, bridge_health
+from couch_bridge.messages import (
+    STATUS_RATE_MAX_HZ,
+    STATUS_RATE_MIN_HZ,
+    DeviceState,
+    Status,
+    T,
+    joints_payload,
+    pose_payload,
+)
 from couch_interfaces import names, qos
 from couch_interfaces.conversions import (
     JointSample,
@@ -42,6 +59,7 @@ from couch_interfaces.conversions import (
 )
 from couch_interfaces.conversions import Status as DiagStatus
 from couch_interfaces.errors import ContractError
+from couch_interfaces.estop import DEFAULT_HOLD_S, EstopLatch
 from couch_interfaces.node_support import declare_parameters, publish_unless_shut_down, run_node
 from couch_interfaces.params import NodeHelp, ParameterSpec
 
@@ -51,10 +69,16 @@ PARAMETERS = (
     ParameterSpec('baud', 115200, 'line rate', unit='baud'),
     ParameterSpec('model', 'hexapod', 'couch model (the joint names of the topics)',
                   allowed='tilt_roll, hexapod or pps'),
-    ParameterSpec('status_rate_hz', 0, 'status stream rate asked of the device (0: the '
-                  'device default)', unit='Hz'),
+    ParameterSpec('status_rate_hz', 0, 'status stream rate asked of the device after each '
+                  'handshake (0: the device default)', unit='Hz',
+                  allowed=f'0, or {STATUS_RATE_MIN_HZ} to {STATUS_RATE_MAX_HZ}'),
     ParameterSpec('max_command_age_s', 0.5, 'oldest accepted setpoint or pose reference stamp',
                   unit='s'),
+    ParameterSpec('estop_reset_hold_s', DEFAULT_HOLD_S, 'a /couch/drive/reset this soon after '
+                  'an e-stop is refused: the e-stop must be released this long, as a '
+                  'released-button check would have it', unit='s', allowed='>= 0'),
+    ParameterSpec('refusal_report_s', 5.0, 'a refused command keeps /diagnostics at WARN this '
+                  'long after the latest refusal (the counts stay)', unit='s', allowed='> 0'),
 )
 
 HELP = NodeHelp(
@@ -63,24 +87,56 @@ HELP = NodeHelp(
     '(PROTOCOL.md): takes /couch/setpoint and /couch/reference_pose and sends SETPOINT and '
     'POSE commands, publishes /couch/joint_states and /couch/table_top_pose from the '
     'device\'s status stream, and serves /couch/drive/stop, /couch/drive/estop and '
-    '/couch/drive/reset, exactly as the plant node does. Refusals and the link state '
-    '(connecting, connected, degraded, lost) go to /diagnostics; on a lost link it sends STOP '
-    'when it can and shakes hands again when the device returns.',
+    '/couch/drive/reset, exactly as the plant node does. A command with a value the protocol '
+    'cannot carry is refused, never sent; a reset right after an e-stop is refused. '
+    'Refusals, the link state (connecting, connected, degraded, lost) and the device state '
+    'go to /diagnostics; on a lost link it sends STOP when it can and shakes hands again '
+    'when the device returns.',
     PARAMETERS,
     'couch_bridge --ros-args -p port:=/dev/ttyUSB0 -p baud:=921600 -p model:=hexapod',
 )
 
 
+def check_parameters(p: dict[str, Any]) -> dict[str, Any]:
+    """The bridge's own checks of its parameters (beyond their types); returns them cleaned.
+
+    Raises:
+        ContractError: a status rate other than 0 or 1..1000 Hz, a negative or non-finite
+            ``estop_reset_hold_s``, a ``refusal_report_s`` that is not > 0.
+    """
+    out = dict(p)
+    rate = int(p['status_rate_hz'])
+    if rate != 0 and not STATUS_RATE_MIN_HZ <= rate <= STATUS_RATE_MAX_HZ:
+        msg = (f'parameter status_rate_hz must be 0 (the device default) or within '
+               f'{STATUS_RATE_MIN_HZ}..{STATUS_RATE_MAX_HZ} Hz, got {rate}')
+        raise ContractError(msg)
+    hold = float(p['estop_reset_hold_s'])
+    if not (math.isfinite(hold) and hold >= 0.0):
+        raise ContractError(f'parameter estop_reset_hold_s must be >= 0, got {hold!r}')
+    report = float(p['refusal_report_s'])
+    if not (math.isfinite(report) and report > 0.0):
+        raise ContractError(f'parameter refusal_report_s must be > 0, got {report!r}')
+    out.update(status_rate_hz=rate, estop_reset_hold_s=hold, refusal_report_s=report)
+    return out
+
+
 class BridgeNode(Node):
     def __init__(self) -> None:
         super().__init__('couch_bridge')
-        p = declare_parameters(self, PARAMETERS)
-        port, baud, rate = p['port'], int(p['baud']), int(p['status_rate_hz'])
+        p = check_parameters(declare_parameters(self, PARAMETERS))
+        port, baud, rate = p['port'], int(p['baud']), p['status_rate_hz']
         self.model = p['model']
         self.max_age_s = float(p['max_command_age_s'])
+        self.refusal_report_s = p['refusal_report_s']
         self.joint_names = names.joint_names(self.model)
         self.refused = 0
         self.last_refusal = ''
+        self.last_refusal_s: float | None = None  # monotonic
+        self.refusal_shown = False
+        self.latch = EstopLatch(p['estop_reset_hold_s'])
+        # Device state changes, from the driver's thread to the node's (deque: thread-safe).
+        self.seen_device: tuple[DeviceState, int] | None = None
+        self.device_changes: deque[tuple[DeviceState, int]] = deque()
         self.enabled = False
         self.state_pub = self.create_publisher(JointState, names.TOPIC_JOINT_STATES, qos.STATE)
         self.pose_pub = self.create_publisher(PoseStamped, names.TOPIC_TABLE_TOP_POSE, qos.STATE)
@@ -105,6 +161,9 @@ class BridgeNode(Node):
         """From the driver's thread: publish the couch's state (rclpy publishers are
         thread-safe); nothing once a stop signal has shut the context down."""
         stamp = self.get_clock().now().nanoseconds
+        if (status.state, status.faults) != self.seen_device:
+            self.seen_device = (status.state, status.faults)
+            self.device_changes.append(self.seen_device)
         if status.positions.size != len(self.joint_names):
             return
         if not publish_unless_shut_down(self, self.state_pub, joint_state_to_msg(JointSample(
@@ -120,6 +179,7 @@ class BridgeNode(Node):
     def refuse(self, what: str, err: object) -> None:
         self.refused += 1
         self.last_refusal = f'{what} refused: {err}'
+        self.last_refusal_s = time.monotonic()
         self.get_logger().warning(f'{self.last_refusal}; the couch holds')
         self.publish_diagnostics()
 
@@ -127,7 +187,12 @@ class BridgeNode(Node):
         if self.driver.state not in (LinkState.CONNECTED, LinkState.DEGRADED):
             self.refuse(what, f'link {self.driver.state.value}')
             return
-        self.pending.append((what, self.driver.command(ftype, payload)))
+        try:
+            cmd = self.driver.command(ftype, payload)
+        except ProtocolError as err:  # a payload too long for a frame
+            self.refuse(what, err)
+            return
+        self.pending.append((what, cmd))
 
     def on_setpoint(self, msg: JointState) -> None:
         try:
@@ -137,8 +202,13 @@ class BridgeNode(Node):
         except ContractError as err:
             self.refuse('setpoint', err)
             return
+        try:  # what the protocol cannot carry (beyond ±2147 m or rad, say) is not sent
+            payload = joints_payload(sample.position)
+        except ProtocolError as err:
+            self.refuse('setpoint', err)
+            return
         # Joint limits are the device's to check: it refuses with NACK 4, reported here.
-        self.send(T.SETPOINT, joints_payload(sample.position), 'setpoint')
+        self.send(T.SETPOINT, payload, 'setpoint')
 
     def on_pose(self, msg: PoseStamped) -> None:
         try:
@@ -147,10 +217,14 @@ class BridgeNode(Node):
         except ContractError as err:
             self.refuse('pose reference', err)
             return
+        try:
+            payload = pose_payload(pose.translation_m, pose.rotation.as_rotvec())
+        except ProtocolError as err:
+            self.refuse('pose reference', err)
+            return
         # The couch converts pose references itself (its internal controller's reference
         # conversion, Jöhl et al. Fig. 4): the device answers NACK 4 for an unreachable pose.
-        self.send(T.POSE, pose_payload(pose.translation_m, pose.rotation.as_rotvec()),
-                  'pose reference')
+        self.send(T.POSE, payload, 'pose reference')
 
     def _call(self, ftype: T, response: Trigger.Response, *then: T) -> Trigger.Response:
         cmd = self.driver.command(ftype)
@@ -166,9 +240,19 @@ class BridgeNode(Node):
         return self._call(T.STOP, response)
 
     def on_estop(self, _req: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
+        # No check stands in an e-stop's way: the latch only notes the time.
+        self.latch.estop(time.monotonic())
         return self._call(T.ESTOP, response)
 
     def on_reset(self, _req: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
+        was_latched = self.latch.latched
+        ok, why = self.latch.reset(time.monotonic())
+        if not ok:
+            self.refuse('reset', why)
+            response.success, response.message = False, f'reset refused: {why}'
+            return response
+        if was_latched:
+            self.get_logger().info(why)
         latest = self.driver.latest
         if latest is not None and latest.state is DeviceState.ENABLED:
             response.success, response.message = True, 'device enabled: nothing to reset'
@@ -179,9 +263,7 @@ class BridgeNode(Node):
     def on_tick(self) -> None:
         while self.changes:
             state, reason = self.changes.pop(0)
-            level = {LinkState.CONNECTED: Level.OK, LinkState.CONNECTING: Level.WARN,
-                     LinkState.DEGRADED: Level.WARN, LinkState.LOST: Level.ERROR}[state]
-            if level is Level.ERROR:
+            if state is LinkState.LOST:
                 self.get_logger().error(f'link {state.value}: {reason}')
             else:
                 self.get_logger().info(f'link {state.value}: {reason}')
@@ -191,7 +273,23 @@ class BridgeNode(Node):
             if state is LinkState.LOST:
                 self.driver.command(T.STOP)  # goes if the port still takes bytes
                 self.enabled = False
-            self.publish_diagnostics(level)
+            self.publish_diagnostics((state, reason))
+        while self.device_changes:
+            device, faults = self.device_changes.popleft()
+            if device is DeviceState.ESTOPPED and not self.latch.latched:
+                self.latch.estop(time.monotonic())  # an e-stop of the device's own
+            text = f'device {device.name.lower()}, fault bits 0x{faults:04x}'
+            level = DEVICE_LEVELS[device]
+            if level is Level.ERROR:
+                self.get_logger().error(text)
+            elif level is Level.WARN:
+                self.get_logger().warning(text)
+            else:
+                self.get_logger().info(text)
+            self.publish_diagnostics(device=(device, faults))
+        if self.refusal_shown and self.last_refusal_s is not None and \
+                time.monotonic() - self.last_refusal_s >= self.refusal_report_s:
+            self.publish_diagnostics()  # the refusal ages out of the level now, not in a second
         still = []
         for what, cmd in self.pending:
             if not cmd.done.is_set():
@@ -200,24 +298,35 @@ class BridgeNode(Node):
                 self.refuse(what, f'device: {cmd.outcome}')
         self.pending = still[-200:]
 
-    def publish_diagnostics(self, level: Level | None = None) -> None:
+    def publish_diagnostics(self, link: tuple[LinkState, str] | None = None,
+                            device: tuple[DeviceState, int] | None = None) -> None:
+        """Publish the bridge's status; ``link`` (state, reason) and ``device`` (state, fault
+        bits) are changes to report, the driver's present ones otherwise."""
         d = self.driver
-        if level is None:
-            level = {LinkState.CONNECTED: Level.OK, LinkState.DEGRADED: Level.WARN,
-                     LinkState.CONNECTING: Level.WARN, LinkState.LOST: Level.ERROR}[d.state]
+        state, reason = link if link is not None else (d.state, d.reason)
+        latest = d.latest
+        if device is None and latest is not None:
+            device = (latest.state, latest.faults)
+        now_s = time.monotonic()
+        health = bridge_health(
+            state, reason, None if device is None else device[0],
+            0 if device is None else device[1], self.last_refusal,
+            None if self.last_refusal_s is None else now_s - self.last_refusal_s,
+            self.refusal_report_s)
+        self.refusal_shown = health.refusal_shown
         s = d.stats
-        values = {'link': d.state.value, 'reason': d.reason, 'sent': str(s.sent),
+        values = {'link': state.value, 'reason': reason, 'sent': str(s.sent),
                   'retries': str(s.retries), 'acks': str(s.acks), 'nacks': str(s.nacks),
                   'timeouts': str(s.timeouts), 'statuses': str(s.statuses),
                   'bad_frames': str(s.bad_frames), 'reconnects': str(s.reconnects),
-                  'refused': str(self.refused), 'last_refusal': self.last_refusal}
-        if d.latest is not None:
-            values['device_state'] = d.latest.state.name.lower()
-            values['device_faults'] = str(d.latest.faults)
+                  'refused': str(self.refused), 'last_refusal': self.last_refusal,
+                  'estop_latched': str(self.latch.latched).lower()}
+        if device is not None:
+            values['device_state'] = device[0].name.lower()
+            values['device_faults'] = str(device[1])
         array = DiagnosticArray()
         array.header.stamp = self.get_clock().now().to_msg()
-        array.status = [status_to_msg(DiagStatus(level, 'couch_bridge',
-                                                 f'link {d.state.value}: {d.reason}',
+        array.status = [status_to_msg(DiagStatus(health.level, 'couch_bridge', health.message,
                                                  d.identity.identity if d.identity else '',
                                                  values))]
         self.diag_pub.publish(array)
