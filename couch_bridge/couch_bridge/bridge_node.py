@@ -34,7 +34,7 @@ from std_srvs.srv import Trigger
 
 from couch_bridge.driver import CouchDriver, LinkState
 from couch_bridge.errors import ProtocolError
-from couch_bridge.health import DEVICE_LEVELS, bridge_health
+from couch_bridge.health import DEVICE_LEVELS, bridge_health, drive_state
 from couch_bridge.messages import (
     STATUS_RATE_MAX_HZ,
     STATUS_RATE_MIN_HZ,
@@ -305,7 +305,9 @@ class BridgeNode(Node):
                   'timeouts': str(s.timeouts), 'statuses': str(s.statuses),
                   'bad_frames': str(s.bad_frames), 'reconnects': str(s.reconnects),
                   'refused': str(self.refused), 'last_refusal': self.last_refusal,
-                  'estop_latched': str(self.latch.latched).lower()}
+                  'estop_latched': str(self.latch.latched).lower(),
+                  names.DRIVE_STATE_KEY: drive_state(
+                      state, None if device is None else device[0]).value}
         if device is not None:
             values['device_state'] = device[0].name.lower()
             values['device_faults'] = str(device[1])

@@ -16,6 +16,7 @@ from dataclasses import dataclass
 from couch_bridge.driver import LinkState
 from couch_bridge.messages import DeviceState, fault_names
 from couch_interfaces.conversions import Level
+from couch_interfaces.names import DriveState
 
 LINK_LEVELS = {LinkState.CONNECTED: Level.OK, LinkState.CONNECTING: Level.WARN,
                LinkState.DEGRADED: Level.WARN, LinkState.LOST: Level.ERROR}
@@ -24,6 +25,18 @@ DEVICE_LEVELS = {DeviceState.ENABLED: Level.OK, DeviceState.DISABLED: Level.WARN
                  DeviceState.FAULT: Level.ERROR}
 #: Link states in which the device's status stream is current.
 LINK_UP = (LinkState.CONNECTED, LinkState.DEGRADED)
+#: The device's states as the drive states the controller follows.
+DRIVE_STATES = {DeviceState.ENABLED: DriveState.RUNNING, DeviceState.DISABLED: DriveState.DISABLED,
+                DeviceState.STOPPED: DriveState.STOPPED, DeviceState.ESTOPPED: DriveState.ESTOP,
+                DeviceState.FAULT: DriveState.FAULT}
+
+
+def drive_state(link: LinkState, device: DeviceState | None) -> DriveState:
+    """What the drive is doing, for the controller: the device's state while the link is up
+    and the device has reported one, else unknown."""
+    if link not in LINK_UP or device is None:
+        return DriveState.UNKNOWN
+    return DRIVE_STATES[device]
 
 
 @dataclass(frozen=True)
