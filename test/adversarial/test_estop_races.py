@@ -105,13 +105,15 @@ def test_the_estop_wins_random_races(room: Callable[..., Probe]) -> None:
         if problems:
             summary['violations'].append({'try': k, 'calls': calls, 'problems': problems})
         # Back to a running couch: after the hold, reset (the controller resets the drive).
-        if controller in ('estop', 'stopped', 'fault') or drive != 'running':
+        # The drive may refuse a reset within the hold of an e-stop the controller sent again
+        # (the controller then follows it back into estop): wait out the hold once more.
+        for _ in range(5):
+            if probe.motion_state() not in ('estop', 'stopped', 'fault') and \
+                    drive_state(probe) == 'running':
+                break
             probe.spin(lambda: False, HOLD_S + 0.05)
             probe.call('reset')
-            if drive_state(probe) != 'running':
-                probe.spin(lambda: False, 0.2)
-                if drive_state(probe) != 'running':
-                    probe.call('reset')
+            probe.spin(lambda: False, 0.2)
         probe.press(False)
 
     report = os.environ.get('COUCH_RACE_REPORT')
