@@ -149,6 +149,14 @@ def test_sigkill_loses_at_most_the_last_second(
     assert len(back) >= before_last_second, (len(back), before_last_second, len(sent_at))
     assert before_last_second > 500
     assert mcap_count(bag) == sum(len(v) for v in everything.values())
+    # The bag folder holds the bag only: the split that was being written lived beside it,
+    # and the next recorder in that folder clears it away.
+    assert sorted(p.name for p in bag.iterdir() if p.name.startswith('.')) == []
+    assert len(list(bag.parent.glob(f'.{bag.name}.recording-*'))) == 1
+    from couch_sim.bags import SplitBagWriter
+
+    SplitBagWriter(bag.parent / 'next').close()
+    assert list(bag.parent.glob(f'.{bag.name}.recording-*')) == []
 
 
 def play(suite_process: Callable[..., NodeProcess], bag: Path, *params: str) -> NodeProcess:

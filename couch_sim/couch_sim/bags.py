@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import os
 import shutil
-import tempfile
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -58,6 +57,24 @@ class WriterStats:
     files: list[str] = field(default_factory=list)
 
 
+#: The scratch folder of a bag being written: ``.<bag name>.recording-<writer pid>``.
+SCRATCH_MARK = '.recording-'
+
+
+def _clear_dead_scratch(parent: Path) -> None:
+    """Remove scratch folders in ``parent`` whose writer process is gone."""
+    for folder in parent.glob(f'.*{SCRATCH_MARK}*'):
+        pid = folder.name.rpartition(SCRATCH_MARK)[2]
+        if not pid.isdigit() or int(pid) == os.getpid():
+            continue
+        try:
+            os.kill(int(pid), 0)
+        except ProcessLookupError:
+            shutil.rmtree(folder, ignore_errors=True)
+        except PermissionError:
+            pass  # alive, someone else's
+
+
 class SplitBagWriter:
     """A rosbag2 bag written in closed splits; see the module docstring."""
 
@@ -76,7 +93,12 @@ class SplitBagWriter:
         self.split_size_bytes = split_size_bytes
         self.typestore = jazzy_typestore()
         self.path.mkdir(parents=True)
-        self._scratch = Path(tempfile.mkdtemp(prefix='.split-', dir=self.path))
+        # The split being written lives beside the bag, not in it: a SIGKILL must leave the
+        # bag folder a bag. A writer that starts clears what dead writers left beside it.
+        _clear_dead_scratch(self.path.parent)
+        self._scratch = self.path.parent / f'.{self.path.name}{SCRATCH_MARK}{os.getpid()}'
+        shutil.rmtree(self._scratch, ignore_errors=True)
+        self._scratch.mkdir()
         self._topics: dict[str, _Topic] = {}
         self._files: list[dict] = []
         self._closed_counts: dict[str, int] = {}
