@@ -138,6 +138,11 @@ class Probe:
         window = np.array(self.joints[start - 1:])
         return float(np.abs(window - window[0]).max())
 
+    def moved_since(self, start: int) -> float:
+        """How far any joint moved from the joint state numbered ``start`` on, m or rad."""
+        window = np.array(self.joints[start:])
+        return float(np.abs(window - window[0]).max())
+
     def brakes_on(self, timeout_s: float) -> bool:
         """True once ten joint states in a row are identical: the brakes hold the couch."""
         def frozen() -> bool:

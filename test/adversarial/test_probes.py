@@ -11,8 +11,6 @@ import time
 from collections.abc import Callable
 from typing import TYPE_CHECKING
 
-import numpy as np
-
 from couch_kinematics.poses import pose_from_correction
 
 if TYPE_CHECKING:
@@ -58,7 +56,7 @@ def test_a_future_stamped_tumour_position_neither_tracks_nor_blocks(
     # The samples after it are taken: tracking starts (about a zero displacement: no motion).
     tracking(probe, 1.5)
     assert 'idle → tracking: tracking started' in transitions(probe)
-    moved = np.abs(np.array(probe.joints[start:]) - probe.joints[start]).max()
+    moved = probe.moved_since(start)
     assert moved < HOLD
     alive(probe)
 
@@ -82,7 +80,7 @@ def test_tracking_after_an_aborted_correction_stays_where_the_couch_stopped(
     start = len(probe.joints)
     tracking(probe, 2.0)
     assert 'idle → tracking: tracking started' in transitions(probe)
-    moved = np.abs(np.array(probe.joints[start:]) - probe.joints[start]).max()
+    moved = probe.moved_since(start)
     assert moved < HOLD, f'the couch moved {moved * 1e3:.3f} mm towards the old target'
     alive(probe)
 
@@ -103,7 +101,7 @@ def test_implausible_tumour_positions_are_refused_and_then_tracking_stops(
     assert 'refused in a row' in transitions(probe)[-1]
     tracking(probe, 0.2, (0.0, 0.05, 0.0), rate_hz=1000.0)  # a burst of them
     probe.spin(lambda: refused(probe, 'displacement') >= 4, 3)
-    moved = np.abs(np.array(probe.joints[start:]) - probe.joints[start]).max()
+    moved = probe.moved_since(start)
     assert moved < HOLD
     assert refused(probe, 'displacement') >= 4
     alive(probe)
