@@ -411,10 +411,15 @@ class ControllerNode(Node):
         direct call of its services): this node follows. A drive out of an e-stop that this
         node holds is e-stopped again. A report stamped before the last drive reset was sent
         is older than that reset and not acted on; one that comes while the reset is on its
-        way waits for the reset's answer (it may describe the drive before the reset)."""
+        way, or waits behind an earlier call, waits for the reset's answer (it may describe
+        the drive before the reset)."""
         self.drive_state = state
         self.drive_report = (state, drive, stamp_ns)
-        resetting = any(action == 'reset' for action, _ in self.drive_in_flight.values())
+        # A reset waiting its turn counts too: an enable pressed while this node's own stop
+        # is on its way queues a reset behind it, and the drive's report of that stop must
+        # not stop the couch again.
+        resetting = (any(action == 'reset' for action, _ in self.drive_in_flight.values())
+                     or 'reset' in self.drive_queue)
         if resetting or stamp_ns < self.drive_reset_sent_ns:
             return
         sup, now_s = self.supervisor, self.now_s()

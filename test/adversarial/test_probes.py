@@ -12,6 +12,7 @@ from collections.abc import Callable
 from typing import TYPE_CHECKING
 
 import numpy as np
+from std_srvs.srv import SetBool
 
 from couch_kinematics.poses import pose_from_correction
 
@@ -137,4 +138,25 @@ def test_a_repeated_request_executes_once_and_a_flood_moves_one_correction(
     assert len(accepted) == 1
     assert any('one correction per press' in s.message for s in probe.statuses)
     assert abs(probe.joints[-1][2] - z0 - 0.001) < 2e-4
+    alive(probe)
+
+
+def test_a_press_right_after_a_release_is_not_undone_by_the_report_of_that_stop(
+        room: Callable[..., Probe]) -> None:
+    """Found while writing couch_fuzz (its release and press made the probes above fail two
+    runs in three): the release sends the drive a stop; a press while that stop is on its way
+    queues a reset behind it, and the drive's report of the stop, arriving meanwhile, was
+    followed as a stop of the drive's own, undoing the press."""
+    probe = room('pps')
+    probe.holding = True
+    assert probe.spin(lambda: probe.motion_state() == 'idle', 10)
+    for _ in range(10):
+        probe.holding = False
+        calls = [probe.enable.call_async(SetBool.Request(data=on)) for on in (False, True)]
+        assert probe.spin(lambda calls=calls: all(c.done() for c in calls), 10)
+        assert calls[1].result().success, calls[1].result().message
+        probe.holding = True
+        probe.spin(lambda: False, 0.5)  # the drive's reports of the stop arrive
+        assert probe.motion_state() == 'idle', transitions(probe)[-4:]
+    assert not [t for t in transitions(probe) if 'reports a stop' in t]
     alive(probe)
