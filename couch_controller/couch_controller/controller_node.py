@@ -719,11 +719,16 @@ class ControllerNode(Node):
             return
         if (sup.state is MotionState.IDLE and fresh and self.p['tracking_enabled']
                 and self.drive_ready and self.pose is not None):
-            trk.set_baseline(self.tracking_baseline(self.pose))
+            baseline = self.tracking_baseline(self.pose)
             try:
                 sup.begin(now_s, MotionState.TRACKING)
             except MotionRefused:
                 return
+            trk.set_baseline(baseline)
+            # Tracking that stops and starts again (a release of the enable, a stop) goes on
+            # about the same baseline: where the couch stands then is already shifted
+            # against the tumour, and taken as the baseline it would be shifted once more.
+            self.last_target = baseline
         if sup.state is not MotionState.TRACKING or self.pose is None:
             return
         reference = trk.reference(now_s)
@@ -747,9 +752,9 @@ class ControllerNode(Node):
             reference, self.now_ns())))
 
     def tracking_baseline(self, pose: np.ndarray) -> np.ndarray:
-        """What tracking moves about: the last settled correction's target while the couch
-        is still within the excursion limit of it, else where the couch is (it was moved
-        since, or the last correction was aborted)."""
+        """What tracking moves about: the last settled correction's target, or the baseline
+        of the last tracking, while the couch is still within the excursion limit of it,
+        else where the couch is (it was moved since, or the last correction was aborted)."""
         target = self.last_target
         if target is not None:
             translation_m, _ = pose_residual(target, pose)

@@ -141,6 +141,36 @@ def test_a_repeated_request_executes_once_and_a_flood_moves_one_correction(
     alive(probe)
 
 
+def test_tracking_resumed_after_a_release_does_not_walk_the_couch_away(
+        room: Callable[..., Probe]) -> None:
+    """Found while writing couch_fuzz (its enabled phase): each time tracking started again
+    while the tumour was displaced, the baseline was taken where the couch stood, already
+    shifted by that displacement, and the displacement was subtracted once more. With the tumour held
+    20 mm off, the couch belongs 20 mm off; every release and press of the enable walked it
+    another 20 mm."""
+    probe = room('pps')
+    probe.holding = True
+    assert probe.spin(lambda: probe.motion_state() == 'idle', 10)
+    start = probe.joints[-1].copy()
+    tracking(probe, 1.0)
+    assert probe.motion_state() == 'tracking', transitions(probe)
+    for k in range(1, 6):  # to 20 mm towards the gantry at 40 mm/s
+        tracking(probe, 0.1, (0.0, 0.004 * k, 0.0))
+    tumour = (0.0, 0.02, 0.0)
+    tracking(probe, 2.5, tumour)
+    longitudinal = [float(probe.joints[-1][1] - start[1])]
+    for _ in range(2):
+        probe.repress()
+        tracking(probe, 2.5, tumour)
+        assert probe.motion_state() == 'tracking', transitions(probe)
+        longitudinal.append(float(probe.joints[-1][1] - start[1]))
+    shown = ', '.join(f'{1e3 * y:.1f}' for y in longitudinal)
+    assert abs(longitudinal[0] + 0.02) < 0.003, f'longitudinal after each press: {shown} mm'
+    for y in longitudinal[1:]:
+        assert abs(y - longitudinal[0]) < 0.002, f'longitudinal after each press: {shown} mm'
+    alive(probe)
+
+
 def test_a_press_right_after_a_release_is_not_undone_by_the_report_of_that_stop(
         room: Callable[..., Probe]) -> None:
     """Found while writing couch_fuzz (its release and press made the probes above fail two
