@@ -411,10 +411,15 @@ class ControllerNode(Node):
         direct call of its services): this node follows. A drive out of an e-stop that this
         node holds is e-stopped again. A report stamped before the last drive reset was sent
         is older than that reset and not acted on; one that comes while the reset is on its
-        way waits for the reset's answer (it may describe the drive before the reset)."""
+        way, or waits behind an earlier call, waits for the reset's answer (it may describe
+        the drive before the reset)."""
         self.drive_state = state
         self.drive_report = (state, drive, stamp_ns)
-        resetting = any(action == 'reset' for action, _ in self.drive_in_flight.values())
+        # A reset waiting its turn counts too: an enable pressed while this node's own stop
+        # is on its way queues a reset behind it, and the drive's report of that stop must
+        # not stop the couch again.
+        resetting = (any(action == 'reset' for action, _ in self.drive_in_flight.values())
+                     or 'reset' in self.drive_queue)
         if resetting or stamp_ns < self.drive_reset_sent_ns:
             return
         sup, now_s = self.supervisor, self.now_s()
@@ -714,11 +719,16 @@ class ControllerNode(Node):
             return
         if (sup.state is MotionState.IDLE and fresh and self.p['tracking_enabled']
                 and self.drive_ready and self.pose is not None):
-            trk.set_baseline(self.tracking_baseline(self.pose))
+            baseline = self.tracking_baseline(self.pose)
             try:
                 sup.begin(now_s, MotionState.TRACKING)
             except MotionRefused:
                 return
+            trk.set_baseline(baseline)
+            # Tracking that stops and starts again (a release of the enable, a stop) goes on
+            # about the same baseline: where the couch stands then is already shifted
+            # against the tumour, and taken as the baseline it would be shifted once more.
+            self.last_target = baseline
         if sup.state is not MotionState.TRACKING or self.pose is None:
             return
         reference = trk.reference(now_s)
@@ -742,9 +752,9 @@ class ControllerNode(Node):
             reference, self.now_ns())))
 
     def tracking_baseline(self, pose: np.ndarray) -> np.ndarray:
-        """What tracking moves about: the last settled correction's target while the couch
-        is still within the excursion limit of it, else where the couch is (it was moved
-        since, or the last correction was aborted)."""
+        """What tracking moves about: the last settled correction's target, or the baseline
+        of the last tracking, while the couch is still within the excursion limit of it,
+        else where the couch is (it was moved since, or the last correction was aborted)."""
         target = self.last_target
         if target is not None:
             translation_m, _ = pose_residual(target, pose)

@@ -11,6 +11,8 @@ import time
 from collections.abc import Callable
 from typing import TYPE_CHECKING
 
+from std_srvs.srv import SetBool
+
 from couch_kinematics.poses import pose_from_correction
 
 if TYPE_CHECKING:
@@ -135,4 +137,55 @@ def test_a_repeated_request_executes_once_and_a_flood_moves_one_correction(
     assert len(accepted) == 1
     assert any('one correction per press' in s.message for s in probe.statuses)
     assert abs(probe.joints[-1][2] - z0 - 0.001) < 2e-4
+    alive(probe)
+
+
+def test_tracking_resumed_after_a_release_does_not_walk_the_couch_away(
+        room: Callable[..., Probe]) -> None:
+    """Found while writing couch_fuzz (its enabled phase): each time tracking started again
+    while the tumour was displaced, the baseline was taken where the couch stood, already
+    shifted by that displacement, and the displacement was subtracted once more. With the tumour held
+    20 mm off, the couch belongs 20 mm off; every release and press of the enable walked it
+    another 20 mm."""
+    probe = room('pps')
+    probe.holding = True
+    assert probe.spin(lambda: probe.motion_state() == 'idle', 10)
+    start = probe.joints[-1].copy()
+    tracking(probe, 1.0)
+    assert probe.motion_state() == 'tracking', transitions(probe)
+    for k in range(1, 6):  # to 20 mm towards the gantry at 40 mm/s
+        tracking(probe, 0.1, (0.0, 0.004 * k, 0.0))
+    tumour = (0.0, 0.02, 0.0)
+    tracking(probe, 2.5, tumour)
+    longitudinal = [float(probe.joints[-1][1] - start[1])]
+    for _ in range(2):
+        probe.repress()
+        tracking(probe, 2.5, tumour)
+        assert probe.motion_state() == 'tracking', transitions(probe)
+        longitudinal.append(float(probe.joints[-1][1] - start[1]))
+    shown = ', '.join(f'{1e3 * y:.1f}' for y in longitudinal)
+    assert abs(longitudinal[0] + 0.02) < 0.003, f'longitudinal after each press: {shown} mm'
+    for y in longitudinal[1:]:
+        assert abs(y - longitudinal[0]) < 0.002, f'longitudinal after each press: {shown} mm'
+    alive(probe)
+
+
+def test_a_press_right_after_a_release_is_not_undone_by_the_report_of_that_stop(
+        room: Callable[..., Probe]) -> None:
+    """Found while writing couch_fuzz (its release and press made the probes above fail two
+    runs in three): the release sends the drive a stop; a press while that stop is on its way
+    queues a reset behind it, and the drive's report of the stop, arriving meanwhile, was
+    followed as a stop of the drive's own, undoing the press."""
+    probe = room('pps')
+    probe.holding = True
+    assert probe.spin(lambda: probe.motion_state() == 'idle', 10)
+    for _ in range(10):
+        probe.holding = False
+        calls = [probe.enable.call_async(SetBool.Request(data=on)) for on in (False, True)]
+        assert probe.spin(lambda calls=calls: all(c.done() for c in calls), 10)
+        assert calls[1].result().success, calls[1].result().message
+        probe.holding = True
+        probe.spin(lambda: False, 0.5)  # the drive's reports of the stop arrive
+        assert probe.motion_state() == 'idle', transitions(probe)[-4:]
+    assert not [t for t in transitions(probe) if 'reports a stop' in t]
     alive(probe)
