@@ -76,7 +76,8 @@ BAD_VALUES = [
     ('couch_sim', 'couch_replay', ('bag:=room_bag',), 'rate:=0',
      'parameter rate must be > 0, got 0.0'),
     ('couch_bridge', 'couch_bridge', ('port:=loop://',), 'status_rate_hz:=5000',
-     'parameter status_rate_hz must be >= 0 and <= 1000 Hz, got 5000'),
+     'parameter status_rate_hz must be 0, or 1 to 1000 (outside the rates the protocol '
+     'carries), got 5000'),
 ]
 
 

@@ -225,11 +225,11 @@ class ControllerNode(Node):
         self.drive_in_flight: dict[int, tuple[str, float]] = {}
         self.drive_queue: deque[str] = deque()
         self.drive_calls = 0
-        # When the last drive reset was sent (ns, this node's clock): a drive report stamped
-        # before it describes the drive before that reset.
-        self.drive_reset_sent_ns = 0
+        # When the drive last answered a reset (ns, this node's clock): a drive report
+        # stamped before it may describe the drive before that reset (the drive's reports and
+        # its answers travel on different topics, and either can arrive first).
+        self.drive_reset_answered_ns = 0
         self.drive_state: str | None = None
-        self.drive_report: tuple[str, str, int] | None = None  # the latest: state, drive, stamp
         self.pending: tuple[StampedTransform, float] | None = None
         self.rejections = 0
         self.accepted = 0
@@ -381,7 +381,6 @@ class ControllerNode(Node):
         self.drive_in_flight[key] = (action, self.now_s())
         if action == 'reset':
             self.drive_ready = False
-            self.drive_reset_sent_ns = self.now_ns()
         future = client.call_async(Trigger.Request())
         future.add_done_callback(lambda f, k=key, a=action: self._drive_answered(k, a, f))
 
@@ -389,13 +388,12 @@ class ControllerNode(Node):
         self.drive_in_flight.pop(key, None)
         if action == 'reset':
             self.drive_ready = True
+            self.drive_reset_answered_ns = self.now_ns()
         result = future.result() if future.done() and future.exception() is None else None
         if result is not None and not result.success:
             self.get_logger().warning(f'drive {action} refused: {result.message}')
         if action != 'estop' and self.supervisor.state is MotionState.ESTOP:
             self.call_drive('estop')  # the e-stop wins, whatever order the drive saw
-        elif action == 'reset' and self.drive_report is not None:
-            self.follow_drive(*self.drive_report)  # what came while the reset was on its way
         self.send_queued_drive_action()
 
     def on_diagnostics(self, msg: DiagnosticArray) -> None:
@@ -409,18 +407,17 @@ class ControllerNode(Node):
     def follow_drive(self, state: str, drive: str, stamp_ns: int) -> None:
         """The drive e-stopped, stopped or faulted on its own (a button on the couch, a
         direct call of its services): this node follows. A drive out of an e-stop that this
-        node holds is e-stopped again. A report stamped before the last drive reset was sent
-        is older than that reset and not acted on; one that comes while the reset is on its
-        way, or waits behind an earlier call, waits for the reset's answer (it may describe
-        the drive before the reset)."""
+        node holds is e-stopped again. Reports that may describe the drive before its last
+        reset are not acted on: those that come while a reset is on its way or waits behind
+        an earlier call, and those stamped before the reset's answer. A drive that changed
+        after the reset is still seen: it reports its state every second."""
         self.drive_state = state
-        self.drive_report = (state, drive, stamp_ns)
         # A reset waiting its turn counts too: an enable pressed while this node's own stop
         # is on its way queues a reset behind it, and the drive's report of that stop must
         # not stop the couch again.
         resetting = (any(action == 'reset' for action, _ in self.drive_in_flight.values())
                      or 'reset' in self.drive_queue)
-        if resetting or stamp_ns < self.drive_reset_sent_ns:
+        if resetting or stamp_ns < self.drive_reset_answered_ns:
             return
         sup, now_s = self.supervisor, self.now_s()
         if state == names.DriveState.ESTOP.value:
