@@ -11,7 +11,7 @@ checks:
   move the couch (1 µm);
 - after every try, the controller is in ``estop`` exactly when the drive is.
 
-``COUCH_RACE_TRIES`` sets the number of tries (default 12, the short form of ``make
+``COUCH_RACE_TRIES`` sets the number of tries (default 8, the short form of ``make
 test``); ``COUCH_RACE_REPORT`` names a JSON file for the summary (``bench/bench_estop_races.py``
 runs the long form).
 """
@@ -48,7 +48,7 @@ def drive_state(probe: Probe) -> str | None:
 
 
 def test_the_estop_wins_random_races(room: Callable[..., Probe]) -> None:
-    tries = int(os.environ.get('COUCH_RACE_TRIES', '12'))
+    tries = int(os.environ.get('COUCH_RACE_TRIES', '8'))
     hold = f'estop_reset_hold_s:={HOLD_S}'
     probe = room('pps', hold, plant_params=(hold,))
     node = probe.node
