@@ -51,6 +51,7 @@ from couch_controller.prediction import PREDICTOR_ALIASES, PREDICTORS, make_pred
 from couch_controller.tracking import AXES, LEAD_FRACTION, TrackingController
 from couch_controller.tumour_input import Refusal, TumourGate, TumourLimits
 from couch_interfaces import names, qos
+from couch_interfaces.checks import MAX_FUTURE_S
 from couch_interfaces.conversions import (
     JointSample,
     Level,
@@ -219,6 +220,7 @@ class ControllerNode(Node):
         self.joints_received_s: float | None = None
         self.last_tick_s: float | None = None
         self.pose: np.ndarray | None = None
+        self.pose_stamp_ns: int | None = None
         self.last_reference: np.ndarray | None = None
         self.drive_ready = True
         # Drive calls not answered yet (by call number: action, sent at) and waiting ones.
@@ -441,19 +443,53 @@ class ControllerNode(Node):
 
     # ------------------------------------------------------------ inputs
 
+    # The couch's state must be its newest: a state stamped long before the newest one (a
+    # bag played back with its own stamps beside the running couch) or ahead of this node's
+    # clock would be taken for where the couch is now, and a tracking baseline or a
+    # correction planned from it. The stamps are compared with each other, not with this
+    # node's clock: a simulated couch stamps its own time, which falls behind the clock
+    # when the machine is too busy to step it in real time.
+
+    def old_state(self, stamp_ns: int, newest_ns: int | None) -> str | None:
+        """Why a couch state stamped ``stamp_ns`` is not taken, or None."""
+        ahead_s = (stamp_ns - self.now_ns()) * 1e-9
+        if ahead_s > MAX_FUTURE_S:
+            return (f'stamped {ahead_s:.3f} s ahead of this node\'s clock; at most '
+                    f'{MAX_FUTURE_S:g} s is accepted')
+        if newest_ns is not None:
+            behind_s = (newest_ns - stamp_ns) * 1e-9
+            if behind_s > self.p['state_timeout_s']:
+                return (f'stamped {behind_s:.3f} s before the newest couch state; at most '
+                        f'{self.p["state_timeout_s"]:g} s is accepted')
+        return None
+
     def on_joints(self, msg: JointState) -> None:
         try:
-            self.joints = joint_state_from_msg(msg, expected_names=self.joint_names,
-                                               now_ns=None)
-            self.joints_received_s = self.now_s()
+            joints = joint_state_from_msg(msg, expected_names=self.joint_names, now_ns=None)
         except ContractError as err:
             self.get_logger().warning(f'joint state ignored: {err}', throttle_duration_sec=5.0)
+            return
+        newest = None if self.joints is None else self.joints.stamp_ns
+        why = self.old_state(joints.stamp_ns, newest)
+        if why is not None:
+            self.get_logger().warning(f'joint state ignored: {why}', throttle_duration_sec=5.0)
+            return
+        if newest is None or joints.stamp_ns >= newest:
+            self.joints = joints
+        self.joints_received_s = self.now_s()
 
     def on_pose(self, msg: PoseStamped) -> None:
         try:
-            self.pose = pose_from_msg(msg, now_ns=None).matrix
+            pose = pose_from_msg(msg, now_ns=None)
         except ContractError as err:
             self.get_logger().warning(f'table-top pose ignored: {err}', throttle_duration_sec=5.0)
+            return
+        why = self.old_state(pose.stamp_ns, self.pose_stamp_ns)
+        if why is not None:
+            self.get_logger().warning(f'table-top pose ignored: {why}', throttle_duration_sec=5.0)
+            return
+        if self.pose_stamp_ns is None or pose.stamp_ns >= self.pose_stamp_ns:
+            self.pose, self.pose_stamp_ns = pose.matrix, pose.stamp_ns
 
     def on_request(self, msg: TransformStamped) -> None:
         stamp_ns = None

@@ -12,8 +12,11 @@ from collections.abc import Callable
 from typing import TYPE_CHECKING
 
 import numpy as np
+from geometry_msgs.msg import PoseStamped
 from std_srvs.srv import SetBool
 
+from couch_interfaces import names, qos
+from couch_interfaces.conversions import StampedTransform, pose_to_msg
 from couch_kinematics.poses import pose_from_correction
 
 if TYPE_CHECKING:
@@ -190,3 +193,31 @@ def test_a_press_right_after_a_release_is_not_undone_by_the_report_of_that_stop(
         assert probe.motion_state() == 'idle', transitions(probe)[-4:]
     assert not [t for t in transitions(probe) if 'reports a stop' in t]
     alive(probe)
+
+
+def test_a_stale_table_top_pose_is_not_taken_for_where_the_couch_is(
+        room: Callable[..., Probe]) -> None:
+    """Found while writing couch_fuzz (its spoofed table-top poses stamped long ago): the
+    controller took any stamp of the couch's state, so an old pose on /couch/table_top_pose
+    (a bag played back with its own stamps) became where the couch stood, and tracking
+    started about it, 100 mm away. Couch state stamped more than state_timeout_s before the
+    newest one (or ahead of the clock) is refused."""
+    probe = room('pps')
+    spoof = probe.node.create_publisher(PoseStamped, names.TOPIC_TABLE_TOP_POSE, qos.STATE)
+    away = np.eye(4)
+    away[1, 3] = 0.1
+    probe.holding = True
+    assert probe.spin(lambda: probe.motion_state() == 'idle', 10)
+    start = len(probe.joints)
+    end = time.monotonic() + 3.0
+    while time.monotonic() < end:  # the old pose at 1 kHz, tumour positions at 10 Hz
+        for _ in range(100):
+            spoof.publish(pose_to_msg(StampedTransform.from_matrix(
+                away, probe.now_ns() - 10 * 10**9)))
+            probe.spin(lambda: False, 0.001)
+        probe.tumour((0.0, 0.0, 0.0))
+    assert 'idle → tracking: tracking started' in transitions(probe)
+    moved = np.abs(np.array(probe.joints[start:]) - probe.joints[start]).max()
+    assert moved < HOLD, f'the couch moved {moved * 1e3:.1f} mm towards the old pose'
+    alive(probe)
+
