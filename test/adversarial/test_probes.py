@@ -12,7 +12,10 @@ from collections.abc import Callable
 from typing import TYPE_CHECKING
 
 import numpy as np
+import pytest
 from geometry_msgs.msg import PoseStamped
+from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
+from rcl_interfaces.srv import SetParameters
 from std_srvs.srv import SetBool
 
 from couch_interfaces import names, qos
@@ -221,3 +224,42 @@ def test_a_stale_table_top_pose_is_not_taken_for_where_the_couch_is(
     assert moved < HOLD, f'the couch moved {moved * 1e3:.1f} mm towards the old pose'
     alive(probe)
 
+
+def set_parameter(probe: Probe, node: str, name: str, value: ParameterValue) -> object:
+    """Call ``node``'s set_parameters; the result, or None when no answer came within 3 s."""
+    client = probe.node.create_client(SetParameters, f'/{node}/set_parameters')
+    assert probe.spin(client.service_is_ready, 10)
+    future = client.call_async(SetParameters.Request(
+        parameters=[Parameter(name=name, value=value)]))
+    probe.spin(future.done, 3.0)
+    return future.result().results[0] if future.done() else None
+
+
+@pytest.mark.xfail(strict=True, reason="found while writing couch_fuzz, not fixed: rclpy's "
+                   'parameter service raises ValueError for a ParameterValue type it does not know '
+                   '(Parameter.from_parameter_msg), in the executor, and the node dies; a '
+                   'guard belongs with the parameter handling of couch_interfaces.node_support')
+def test_a_parameter_value_of_an_unknown_type_leaves_the_nodes_running(
+        room: Callable[..., Probe]) -> None:
+    probe = room('pps')
+    for node in ('couch_plant', 'couch_controller'):
+        set_parameter(probe, node, 'max_command_age_s', ParameterValue(type=200, double_value=1.0))
+    probe.spin(lambda: False, 1.0)
+    alive(probe)
+
+
+@pytest.mark.xfail(strict=True, reason='found while writing couch_fuzz, not fixed: use_sim_time '
+                   "(rclpy's own parameter, outside the specs that declare_parameters checks) "
+                   "is changed at run time; the controller's clock then waits for /clock and "
+                   'its timers stop: no control loop, no enable or state watchdog, no '
+                   'diagnostics')
+def test_use_sim_time_is_not_changed_at_run_time(room: Callable[..., Probe]) -> None:
+    probe = room('pps')
+    result = set_parameter(probe, 'couch_controller', 'use_sim_time',
+                           ParameterValue(type=ParameterType.PARAMETER_BOOL, bool_value=True))
+    seen = len(probe.diagnostics)
+    probe.spin(lambda: False, 2.5)
+    reports = [s for s in probe.diagnostics[seen:] if s.name == 'couch_controller/motion']
+    assert reports, 'the controller stopped reporting (its timers stopped)'
+    assert result is not None and not result.successful
+    alive(probe)
