@@ -36,6 +36,7 @@ setup(
             'couch_bag_report = couch_sim.bag_report:main',
             'couch_imaging = couch_sim.imaging_node:main',
             'couch_room = couch_sim.room:main',
+            'couch_fuzz = couch_sim.fuzz:main',
         ],
     },
 )

@@ -34,11 +34,13 @@ PURE_MODULES = [
     'couch_bridge/couch_bridge/framing.py',
     'couch_bridge/couch_bridge/messages.py',
     'couch_bridge/couch_bridge/health.py',
+    'couch_sim/couch_sim/fuzz_inputs.py',
 ]
 
 #: Cores that take every time as an argument: they import no clock.
 CLOCK_FREE_MODULES = [
     'couch_interfaces/couch_interfaces/estop.py',
+    'couch_sim/couch_sim/fuzz_inputs.py',
     'couch_bridge/couch_bridge/framing.py',
     'couch_bridge/couch_bridge/messages.py',
     'couch_bridge/couch_bridge/health.py',
