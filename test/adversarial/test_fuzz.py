@@ -1,0 +1,515 @@
+"""couch_fuzz: its seeded plans really are bad input, and the short form passes.
+
+The plan tests run without ROS: each generated message is built as couch_fuzz builds it and
+given to the contract's decoders (with the receiver's clock), the controller's tumour gate
+and correction planner, the couch model's limits and the nodes' parameter specs, exactly as
+the receiving node would, and each one must be refused. The last tests run the tool against
+the plant node and the controller, and against a couch that something else moves.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+import pytest
+
+from couch_controller.controller_node import PARAMETERS as CONTROLLER_PARAMETERS
+from couch_controller.correction import CorrectionPlanner, CorrectionRejected
+from couch_controller.tumour_input import TumourGate
+from couch_interfaces import names
+from couch_interfaces.conversions import (
+    JointSample,
+    joint_state_from_msg,
+    joint_state_to_msg,
+    point_from_msg,
+    pose_from_msg,
+    status_from_msg,
+    transform_from_msg,
+)
+from couch_interfaces.environment import suite_environment
+from couch_interfaces.errors import ContractError
+from couch_interfaces.params import check_value
+from couch_interfaces.processes import find_executable
+from couch_kinematics.errors import KinematicsError
+from couch_kinematics.models import load_model
+from couch_sim.fuzz import OutputScanner, PhaseWatch, main, to_message
+from couch_sim.fuzz_inputs import (
+    ALL_KINDS,
+    BAD_MESSAGE_KINDS,
+    KINDS,
+    KNOWN_FAILURES,
+    PARAMETER_NOT_SET,
+    STOPPING_REPORTS,
+    Channel,
+    Diagnostics,
+    FuzzInput,
+    InputPlanner,
+    ParameterChange,
+    Phase,
+    Rates,
+    Stamp,
+    StampBase,
+    channel_of,
+    count_kinds,
+    time_fields,
+)
+from couch_sim.plant import PlantParameters
+from couch_sim.plant_node import PARAMETERS as PLANT_PARAMETERS
+
+if TYPE_CHECKING:
+    from conftest import Probe  # test/conftest.py
+
+#: The receiver's clock in the offline replay of a plan, ns (an arbitrary recent epoch).
+T0_NS = 1_800_000_000 * 10**9
+SPECS = {'couch_plant': {s.name: s for s in PLANT_PARAMETERS},
+         'couch_controller': {s.name: s for s in CONTROLLER_PARAMETERS}}
+
+
+def planner(model: str = 'pps', seed: int = 1, **kwargs: object) -> InputPlanner:
+    return InputPlanner(seed, load_model(model), **kwargs)
+
+
+def replay(plan: list[FuzzInput]) -> list[tuple[FuzzInput, object, int]]:
+    """(input, message, receiver's clock in ns) for every message of a plan, each sent and
+    received at its planned time."""
+    sent: dict[int, int] = {}
+    out = []
+    for item in plan:
+        if item.stamp is None:
+            continue
+        now_ns = T0_NS + int(item.t_s * 1e9)
+        msg, sent[item.index] = to_message(item, item.stamp.resolve(now_ns, sent))
+        out.append((item, msg, now_ns))
+    return out
+
+
+# ------------------------------------------------------------------ the plan itself
+
+
+def test_every_kind_is_produced_in_the_two_phases() -> None:
+    fuzz = planner(include_known_failures=True)
+    seen = set(count_kinds(fuzz.plan(Phase.DISABLED, 60.0))) | set(
+        count_kinds(fuzz.plan(Phase.ENABLED, 60.0)))
+    assert seen == set(ALL_KINDS)
+    assert {channel_of(k) for k in seen} == set(Channel)
+
+
+def test_the_known_failures_are_left_out_unless_asked_for() -> None:
+    kinds = set(count_kinds(planner().plan(Phase.ENABLED, 60.0)))
+    assert not kinds & set(KNOWN_FAILURES)
+    assert set(KNOWN_FAILURES) <= set(ALL_KINDS)
+
+
+@pytest.mark.parametrize('model', ['pps', 'hexapod', 'tilt_roll'])
+def test_a_seed_gives_the_same_plan_and_another_seed_another(model: str) -> None:
+    # Compared as text: a NaN is not equal to itself.
+    first = repr(planner(model, 7).plan(Phase.ENABLED, 5.0))
+    assert first == repr(planner(model, 7).plan(Phase.ENABLED, 5.0))
+    assert first != repr(planner(model, 8).plan(Phase.ENABLED, 5.0))
+    assert first != repr(planner(model, 7).plan(Phase.DISABLED, 5.0))
+
+
+def test_a_plan_is_in_time_order_and_refers_only_to_earlier_inputs() -> None:
+    plan = planner().plan(Phase.ENABLED, 20.0)
+    assert [item.index for item in plan] == list(range(len(plan)))
+    assert all(a.t_s <= b.t_s for a, b in zip(plan, plan[1:]))
+    assert all(0.0 <= item.t_s < 20.0 + 0.06 for item in plan)
+    for item in plan:
+        if item.stamp is not None and item.stamp.base is StampBase.INPUT:
+            assert 0 <= item.stamp.ref < item.index
+
+
+def test_the_disabled_phase_never_presses_the_enable() -> None:
+    kinds = count_kinds(planner(include_known_failures=True).plan(Phase.DISABLED, 60.0))
+    assert 'call.enable_false' in kinds
+    assert 'call.enable_true' not in kinds
+    assert not [k for k in kinds if k.startswith('operator.')]
+
+
+def test_the_enabled_phase_presses_the_enable_first_and_lets_go_now_and_then() -> None:
+    plan = planner().plan(Phase.ENABLED, 30.0)
+    assert [item.kind for item in plan[:2]] == ['operator.reset', 'operator.press']
+    operator = [item.kind for item in plan if item.channel is Channel.OPERATOR][2:]
+    assert operator and operator == ['operator.release', 'operator.press'] * (len(operator) // 2)
+
+
+def test_bursts_come_at_1_khz() -> None:
+    plan = planner().plan(Phase.DISABLED, 60.0)
+    bursts: dict[int, list[FuzzInput]] = {}
+    for item in plan:
+        if item.burst:
+            bursts.setdefault(item.burst, []).append(item)
+    assert len(bursts) >= 3
+    spoofs = (Channel.TUMOUR, Channel.TABLE_TOP_POSE, Channel.JOINT_STATES)
+    for items in bursts.values():
+        assert 10 <= len(items) <= 50
+        assert len({item.channel for item in items}) == 1 and items[0].channel in spoofs
+        assert np.allclose(np.diff([item.t_s for item in items]), 0.001)
+    assert Channel.TUMOUR in {items[0].channel for items in bursts.values()}
+
+
+def test_a_burst_of_old_table_top_poses_follows_every_other_press() -> None:
+    plan = planner().plan(Phase.ENABLED, 60.0)
+    presses = [item.t_s for item in plan if item.kind == 'operator.press'][1:]
+    after = [item for item in plan if item.burst and item.channel is Channel.TABLE_TOP_POSE
+             and any(0.0 <= item.t_s - t < 0.2 for t in presses)]
+    assert after and all(item.kind in ('table_top_pose.stale', 'table_top_pose.future')
+                         for item in after)
+
+
+def test_counts_of_setpoint_entries_reach_from_0_to_10_000() -> None:
+    plan = planner().plan(Phase.DISABLED, 60.0)
+    counts = {len(item.payload.position) for item in plan
+              if item.kind in ('setpoint.count', 'setpoint.position_length')}
+    assert 0 in counts and max(counts) > 1000 and 6 not in counts
+
+
+# ------------------------------------------------------------------ every input is refused
+
+
+def refused_by_the_receiver(item: FuzzInput, msg: object, now_ns: int, fuzz: InputPlanner,
+                            correction_planner: CorrectionPlanner) -> bool:
+    """Whether the node that receives ``msg`` refuses it, as that node checks it."""
+    kinematics = fuzz.kinematics
+    channel = item.channel
+    try:
+        if channel is Channel.REQUEST:
+            request = transform_from_msg(msg, now_ns=now_ns, max_age_s=0.5)
+            correction_planner.plan(request.matrix, fuzz.start_pose, fuzz.start_joints, 0.0)
+        elif channel is Channel.SETPOINT:
+            sample = joint_state_from_msg(msg, expected_names=kinematics.joint_names,
+                                          now_ns=now_ns, max_age_s=0.5)
+            kinematics.check_joints(sample.position)
+        elif channel is Channel.REFERENCE:
+            kinematics.inverse(pose_from_msg(msg, now_ns=now_ns, max_age_s=0.5).matrix)
+        elif channel is Channel.JOINT_STATES:
+            joint_state_from_msg(msg, expected_names=kinematics.joint_names, now_ns=now_ns,
+                                 max_age_s=0.5)
+        elif channel is Channel.TABLE_TOP_POSE:
+            pose_from_msg(msg, now_ns=now_ns, max_age_s=0.5)
+        elif channel is Channel.DIAGNOSTICS:
+            for status in msg.status:
+                status_from_msg(status)
+        else:
+            raise AssertionError(item.kind)
+    except (ContractError, CorrectionRejected, KinematicsError):
+        return True
+    return False
+
+
+@pytest.mark.filterwarnings('ignore:overflow encountered:RuntimeWarning')  # |1e308 m|
+@pytest.mark.parametrize('model', ['pps', 'hexapod', 'tilt_roll'])
+@pytest.mark.parametrize('phase', list(Phase))
+def test_every_bad_message_is_refused_by_its_receiver(model: str, phase: Phase) -> None:
+    fuzz = planner(model, seed=3)
+    limits = PlantParameters.load(None, model)
+    correction_planner = CorrectionPlanner(fuzz.kinematics, limits.speed_limit,
+                                           limits.accel_limit)
+    checked: dict[str, int] = {}
+    for item, msg, now_ns in replay(fuzz.plan(phase, 40.0)):
+        if item.kind not in BAD_MESSAGE_KINDS or item.channel is Channel.TUMOUR:
+            continue
+        assert refused_by_the_receiver(item, msg, now_ns, fuzz, correction_planner), \
+            (item.kind, msg)
+        checked[item.kind] = checked.get(item.kind, 0) + 1
+    expected = {k for k in BAD_MESSAGE_KINDS if not k.startswith('tumour.')}
+    assert set(checked) == expected
+
+
+@pytest.mark.parametrize('phase', list(Phase))
+def test_every_bad_tumour_position_is_refused_and_every_plausible_one_taken(phase: Phase) -> None:
+    """In the order they are sent, through one gate as in the controller."""
+    gate = TumourGate()
+    refused: dict[str, int] = {}
+    for item, msg, now_ns in replay(planner(seed=5).plan(phase, 40.0)):
+        if item.channel is not Channel.TUMOUR:
+            continue
+        try:
+            point = point_from_msg(msg, now_ns=None)
+            refusal = gate.check(point.stamp_ns * 1e-9, point.vector_m, now_ns * 1e-9)
+        except ContractError as err:
+            refusal = str(err)
+        if item.kind == 'tumour.plausible':
+            assert refusal is None, (item, refusal)
+        else:
+            assert refusal is not None, item
+            refused[item.kind] = refused.get(item.kind, 0) + 1
+    assert set(refused) == {k for k in BAD_MESSAGE_KINDS if k.startswith('tumour.')}
+    assert gate.accepted > 100
+
+
+def test_the_spoofed_drive_reports_say_what_their_kind_says() -> None:
+    seen = set()
+    for item in planner().plan(Phase.DISABLED, 60.0):
+        if item.channel is not Channel.DIAGNOSTICS or item.kind == 'diagnostics.malformed':
+            continue
+        assert isinstance(item.payload, Diagnostics)
+        (report,) = item.payload.statuses
+        state = dict(report.values)[names.DRIVE_STATE_KEY]
+        if item.kind in STOPPING_REPORTS:
+            assert state == STOPPING_REPORTS[item.kind]
+        elif item.kind == 'diagnostics.drive_running':
+            assert state == names.DriveState.RUNNING.value
+        else:
+            assert state not in {s.value for s in names.DriveState}
+        seen.add(item.kind)
+    assert len(seen) == len(KINDS[Channel.DIAGNOSTICS]) - 1
+
+
+def test_every_parameter_change_is_one_the_node_must_refuse() -> None:
+    seen = set()
+    for item in planner(include_known_failures=True).plan(Phase.ENABLED, 60.0):
+        if item.channel is not Channel.PARAMETERS:
+            continue
+        change = item.payload
+        assert isinstance(change, ParameterChange)
+        seen.add(item.kind)
+        spec = SPECS[change.node].get(change.name)
+        if spec is None:  # undeclared; use_sim_time is rclpy's own, a known failure
+            assert item.kind in ('parameters.undeclared', 'parameters.use_sim_time'), item
+            continue
+        if spec.read_only or change.type == PARAMETER_NOT_SET or change.type > 9:
+            continue  # refused at run time whatever the value (not_set would undeclare it)
+        with pytest.raises(ContractError):
+            check_value(spec, change.value)
+    assert seen == {f'parameters.{k}' for k in KINDS[Channel.PARAMETERS]}
+
+
+def test_a_repeated_input_is_an_earlier_bad_one_sent_again_with_its_stamp() -> None:
+    plan = planner().plan(Phase.DISABLED, 40.0)
+    sent = {item.index: (item, msg) for item, msg, _ in replay(plan)}
+    repeated = [item for item in plan if item.kind.endswith('.repeated')
+                and item.channel is not Channel.TUMOUR]
+    assert len(repeated) > 10
+    for item in repeated:
+        assert item.stamp is not None
+        earlier, earlier_msg = sent[item.stamp.ref]
+        assert earlier.channel is item.channel and earlier.payload == item.payload
+        assert not earlier.kind.endswith('.future')  # time would make it current
+        assert sent[item.index][1].header.stamp == earlier_msg.header.stamp
+
+
+def test_out_of_reach_corrections_stay_out_of_reach_within_the_excursion() -> None:
+    for model in ('pps', 'hexapod', 'tilt_roll'):
+        fuzz = planner(model)
+        for correction in fuzz.unreachable_corrections:
+            assert np.linalg.norm(correction[:3, 3]) <= 0.1
+            for pose in fuzz._nearby_poses():
+                with pytest.raises(KinematicsError):
+                    fuzz.kinematics.inverse(correction @ pose)
+
+
+# ------------------------------------------------------------------ the pieces
+
+
+def test_stamps_resolve_against_now_an_earlier_input_or_the_epoch() -> None:
+    assert Stamp(-5).resolve(100, {}) == 95
+    assert Stamp(3, StampBase.INPUT, 2).resolve(100, {2: 40}) == 43
+    assert Stamp(7, StampBase.ABSOLUTE).resolve(100, {}) == 7
+    with pytest.raises(KeyError):
+        Stamp(0, StampBase.INPUT, 9).resolve(100, {})
+
+
+def test_time_fields_split_and_clip_to_the_int32_seconds_of_a_ros_time() -> None:
+    assert time_fields(1_500_000_001) == (1, 500_000_001)
+    assert time_fields(-1) == (-1, 999_999_999)
+    assert time_fields(10**30) == (2**31 - 1, 999_999_999)
+    assert time_fields(-(10**30)) == (-(2**31), 0)
+
+
+def test_unknown_kinds_rates_durations_and_clients_are_refused() -> None:
+    with pytest.raises(ValueError, match="unknown fuzz input kind 'setpoint.tea'"):
+        channel_of('setpoint.tea')
+    with pytest.raises(ValueError, match="unknown fuzz input kind 'nothing'"):
+        channel_of('nothing')
+    with pytest.raises(ValueError, match='fuzz rate calls_hz must be a finite number >= 0'):
+        Rates(calls_hz=math.nan)
+    with pytest.raises(ValueError, match='duration must be a finite number > 0 s, got 0.0'):
+        planner().plan(Phase.DISABLED, 0.0)
+    with pytest.raises(ValueError, match='clients must be >= 1, got 0'):
+        planner(clients=0)
+
+
+def test_a_call_is_not_a_message() -> None:
+    item = FuzzInput(0, 0.0, 'call.stop')
+    with pytest.raises(ValueError, match='call.stop is not a message'):
+        to_message(item, 1)
+
+
+def test_the_watch_of_the_disabled_phase_finds_motion_and_acceptance() -> None:
+    kinematics = load_model('pps')
+    watch = PhaseWatch(Phase.DISABLED, kinematics.joint_names, kinematics)
+    assert watch.violations(1e-6, 0.055) == ['no joint state of the plant arrived']
+    for k, dz in enumerate([0.0, 4e-7, 2e-6]):
+        watch.joints(0.01 * k, np.array([0.0, 0.0, dz, 0.0, 0.0, 0.0]))
+        watch.controller(0.01 * k, 'disabled')
+    watch.plant_accepted += [3, 4]
+    watch.transition('disabled', 'idle', 'enabled')
+    found = watch.violations(1e-6, 0.055)
+    assert found[0] == 'the couch moved while disabled: joint vertical by 2e-06 (limit 1e-06, m or rad)'
+    assert 'the plant accepted 1 command(s) while the enable was never pressed' in found
+    assert 'controller went disabled → idle (enabled) while the enable was never pressed' in found
+    assert watch.summary()['largest_joint_motion'] == {'joint': 'vertical', 'value': 2e-6,
+                                                       'unit': 'm'}
+
+
+def test_the_watch_of_the_enabled_phase_finds_the_envelope_limits_and_pauses() -> None:
+    kinematics = load_model('pps')
+    watch = PhaseWatch(Phase.ENABLED, kinematics.joint_names, kinematics)
+    pose = np.eye(4)
+    watch.pose(pose)
+    pose[1, 3] = 0.06
+    watch.pose(pose)
+    watch.joints(0.0, np.zeros(6))
+    watch.joints(3.0, np.array([0.0, 0.0, 0.0, 0.0, 0.1, 0.0]))  # pitch beyond 3°
+    watch.accepted_requests.append('request.stale')
+    watch.close(3.0)
+    found = watch.violations(1e-6, 0.055)
+    assert found[0] == ('the table top went 60.0 mm from where it started, beyond the envelope '
+                        'of 55.0 mm')
+    assert found[1].startswith('joint pitch at 0.1 rad, outside [-0.0523599, 0.0523599] rad')
+    assert 'a bad correction request was accepted: request.stale' in found
+    assert "the plant's joint states paused for 3.0 s" in found
+    assert "the controller's diagnostics paused for 3.0 s" not in found  # 5 s allowed
+
+
+def test_the_output_scanner_keeps_a_traceback_with_what_follows() -> None:
+    scanner = OutputScanner(context_lines=2)
+    scanner.write('[INFO] fine\n[INFO] still fine\nTraceback (most recent call last):\n')
+    scanner.write('  File "x.py", line 1\nValueError: bad\nlater\n')
+    scanner.write('[FATAL] [1.0] [couch_plant]: plant fault\n')
+    assert scanner.failures == [
+        ['[INFO] fine', '[INFO] still fine', 'Traceback (most recent call last):',
+         '  File "x.py", line 1', 'ValueError: bad'],
+        ['  File "x.py", line 1', 'ValueError: bad', 'later',
+         '[FATAL] [1.0] [couch_plant]: plant fault']]
+    assert scanner.lines == 7
+
+
+@pytest.mark.parametrize(('args', 'message'), [
+    (['--duration-s', '0'], '--duration-s must be a finite number > 0, got 0.0'),
+    (['--rate-hz', 'nan'], '--rate-hz must be a finite number >= 0, got nan'),
+    (['--clients', '0'], '--clients must be >= 1, got 0'),
+    (['--phases', 'enabled', 'enabled'], '--phases names a phase twice: enabled enabled'),
+])
+def test_bad_arguments_exit_2_with_one_line(args: list[str], message: str,
+                                            capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert f'couch_fuzz: error: {message}' in err
+
+
+def test_an_unknown_model_exits_2(capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as exit_info:
+        main(['--model', 'gurney'])
+    assert exit_info.value.code == 2
+    assert "invalid choice: 'gurney'" in capsys.readouterr().err
+
+
+# ------------------------------------------------------------------ against the nodes
+
+#: The short form of make test: per phase, s (the whole run takes about three times this).
+SHORT_PHASE_S = 12.0
+
+
+def run_fuzz(*args: str, cwd: Path, timeout_s: float = 240.0) -> tuple[int, dict, str]:
+    done = subprocess.run([find_executable('couch_sim', 'couch_fuzz'), *args], cwd=cwd,
+                          env=suite_environment(), capture_output=True, text=True,
+                          timeout=timeout_s, check=False)
+    summary = json.loads(done.stdout) if done.stdout.strip().startswith('{') else {}
+    return done.returncode, summary, done.stderr
+
+
+@pytest.mark.long
+def test_the_short_form_passes_against_the_plant_and_the_controller(tmp_path: Path) -> None:
+    started = time.monotonic()
+    code, summary, err = run_fuzz('--start', '--seed', '1', '--duration-s', str(SHORT_PHASE_S),
+                                  '--json', str(tmp_path / 'summary.json'), cwd=tmp_path)
+    took_s = time.monotonic() - started
+    assert code == 0, (summary.get('reasons'), err[-3000:])
+    assert summary['pass'] and summary['reasons'] == []
+    assert json.loads((tmp_path / 'summary.json').read_text()) == summary
+    disabled, enabled = summary['phases']['disabled'], summary['phases']['enabled']
+    # It sent what it says, of every bad kind, and the nodes saw it.
+    assert summary['total'] == disabled['total'] + enabled['total'] > 2000
+    sent = set(summary['inputs'])
+    assert set(BAD_MESSAGE_KINDS) <= sent, set(BAD_MESSAGE_KINDS) - sent
+    assert int(summary['refusals_seen']['plant_refused_commands']) > 100
+    assert int(summary['refusals_seen']['controller_rejected_requests']) > 100
+    assert int(summary['refusals_seen']['controller_tumour_input']['refused.speed']) > 0
+    # The disabled couch held; the enabled one tracked, and within its envelope.
+    assert disabled['largest_joint_motion']['value'] <= 1e-6
+    assert disabled['plant_joint_states'] > 100
+    assert enabled['tracking_started'] >= 1
+    assert 0.001 < enabled['largest_table_top_translation_m'] <= 0.055
+    assert all(node['ran_to_the_end'] and node['exit_code'] == 0
+               for node in summary['nodes'].values())
+    assert took_s < 3 * SHORT_PHASE_S + 40, f'{took_s:.0f} s'
+
+
+@pytest.mark.long
+def test_it_fails_when_the_couch_moves_while_disabled(room: Callable[..., Probe],
+                                                      tmp_path: Path) -> None:
+    """Attached to a running couch that something else moves (valid setpoints published
+    straight to the plant): the watch sees the plant's own motion and says so. (Tumour input
+    and parameter changes only: the probe's own recorder takes no spoofed joint states, and
+    no stop may keep the plant from taking the setpoints.)"""
+    from sensor_msgs.msg import JointState
+
+    from couch_interfaces import qos
+
+    probe = room('pps')
+    setpoint = probe.node.create_publisher(JointState, names.TOPIC_SETPOINT, qos.COMMAND)
+    fuzz = subprocess.Popen([find_executable('couch_sim', 'couch_fuzz'), '--phases', 'disabled',
+                             '--duration-s', '6', '--rate-hz', '0', '--calls-hz', '0'],
+                            cwd=tmp_path, env=suite_environment(), stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    lines: list[str] = []
+    reader = threading.Thread(target=lambda: lines.extend(fuzz.stderr), daemon=True)
+    reader.start()
+    try:
+        assert probe.spin(lambda: any('disabled phase' in line for line in lines), 60), lines
+        probe.spin(lambda: False, 1.0)
+        q = probe.joints[-1].copy()
+        for _ in range(3):
+            q[2] += 0.001
+            setpoint.publish(joint_state_to_msg(JointSample(probe.joint_names, q.copy(),
+                                                            stamp_ns=probe.now_ns())))
+            probe.spin(lambda: False, 0.3)
+        out = fuzz.stdout.read()
+        fuzz.wait(timeout=120)
+        reader.join(timeout=10)
+    finally:
+        if fuzz.poll() is None:
+            fuzz.kill()
+            fuzz.wait()
+    err = ''.join(lines)
+    assert fuzz.returncode == 1, err
+    summary = json.loads(out)
+    assert not summary['pass']
+    reasons = summary['reasons']
+    assert any(r.startswith('disabled: the couch moved while disabled: joint vertical by')
+               for r in reasons), reasons
+    assert any(re.search(r'the plant accepted \d+ command\(s\) while the enable was never '
+                         'pressed', r) for r in reasons), reasons
+    assert 'couch_fuzz: VIOLATION: disabled: the couch moved while disabled' in err
+    assert summary['phases']['disabled']['largest_joint_motion']['value'] > 2e-3
+
+
+def test_the_help_names_the_phases_and_the_exit_status() -> None:
+    done = subprocess.run([sys.executable, '-m', 'couch_sim.fuzz', '--help'],
+                          capture_output=True, text=True, timeout=60, check=False)
+    assert done.returncode == 0
+    assert 'disabled' in done.stdout and 'enabled' in done.stdout
+    assert 'exit status 0 on pass, 1 on a violation, 2 for bad arguments' in ' '.join(
+        done.stdout.split())
