@@ -107,7 +107,9 @@ def test_implausible_tumour_positions_are_refused_and_then_tracking_stops(
     probe.tumour((0.0, 0.05, 0.0))  # one 50 mm sample
     tracking(probe, 1.0)
     assert probe.motion_state() == 'tracking', transitions(probe)
-    tracking(probe, 2.0, (1.0, 0.0, 0.0))  # 1 m, held for 2 s
+    # 1 m, held for 2 s; at 50 Hz, so that three refusals come well within the 0.5 s after
+    # which the stale watchdog would end tracking first on a loaded machine.
+    tracking(probe, 2.0, (1.0, 0.0, 0.0), rate_hz=50.0)
     assert probe.motion_state() == 'stopped', transitions(probe)
     assert 'refused in a row' in transitions(probe)[-1]
     tracking(probe, 0.2, (0.0, 0.05, 0.0), rate_hz=1000.0)  # a burst of them
