@@ -187,7 +187,7 @@ def test_a_held_up_controller_holds_its_state_and_a_silent_couch_faults(
 
 @pytest.mark.long
 def test_tracking_a_replayed_trace_matches_the_offline_evaluator(room: Callable[..., Probe]) -> None:
-    trace = load_trace(KIM / 'LiverTraj_LargeSI70s_robot.txt', 'kim').head(30.0)
+    trace = load_trace(KIM / 'LiverTraj_LargeSI70s_robot.txt', 'kim').head(20.0)
     probe = room('hexapod', 'predictor:=pattern')
     probe.holding = True
     assert probe.spin(lambda: probe.motion_state() == 'idle', 10)

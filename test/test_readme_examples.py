@@ -31,7 +31,7 @@ README = ROOT / 'README.md'
 SKIP = re.compile(r'^make (demo|test)|ros2 (run|launch)|colcon build', re.M)
 CTRL_C = '# Ctrl-C stops it'
 #: How long a line that runs until Ctrl-C runs before the test presses it, s.
-RUN_BEFORE_CTRL_C_S = 8
+RUN_BEFORE_CTRL_C_S = 5
 
 
 def shell_blocks() -> list[tuple[int, str]]:

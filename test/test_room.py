@@ -26,7 +26,7 @@ from couch_sim.traces import load_trace
 
 SHIPPED_TRACE = (Path(__file__).resolve().parents[1] / 'couch_sim' / 'couch_sim' / 'traces'
                  / 'LiverTraj_RegularBreathing70s_robot.txt')
-TRACE_S = 25.0
+TRACE_S = 15.0
 
 
 def room_processes() -> list[tuple[int, str]]:

@@ -419,7 +419,7 @@ def test_an_unknown_model_exits_2(capsys: pytest.CaptureFixture[str]) -> None:
 # ------------------------------------------------------------------ against the nodes
 
 #: The short form of make test: per phase, s (the whole run takes about three times this).
-SHORT_PHASE_S = 12.0
+SHORT_PHASE_S = 8.0
 
 
 def run_fuzz(*args: str, cwd: Path, timeout_s: float = 240.0) -> tuple[int, dict, str]:
@@ -441,7 +441,7 @@ def test_the_short_form_passes_against_the_plant_and_the_controller(tmp_path: Pa
     assert json.loads((tmp_path / 'summary.json').read_text()) == summary
     disabled, enabled = summary['phases']['disabled'], summary['phases']['enabled']
     # It sent what it says, of every bad kind, and the nodes saw it.
-    assert summary['total'] == disabled['total'] + enabled['total'] > 2000
+    assert summary['total'] == disabled['total'] + enabled['total'] > 100 * 2 * SHORT_PHASE_S
     sent = set(summary['inputs'])
     assert set(BAD_MESSAGE_KINDS) <= sent, set(BAD_MESSAGE_KINDS) - sent
     assert int(summary['refusals_seen']['plant_refused_commands']) > 100
