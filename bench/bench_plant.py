@@ -9,7 +9,7 @@ Prints one JSON object:
   joint states from another process: achieved step rate, wake-up lateness p50/p99/p99.9
   (from the node's /diagnostics), late steps, delivered publish rate and the node's CPU.
 
-    .venv/bin/python bench/bench_plant.py [--node-seconds 60] [--skip-node]
+    .venv/bin/python bench/bench_plant.py [--node-seconds 60] [--skip-node] [--busy-wait-s S]
 """
 
 from __future__ import annotations
@@ -59,8 +59,18 @@ def _cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf('SC_CLK_TCK')
 
 
-def bench_node(seconds: float) -> dict[str, float]:
-    """Run couch_plant for ``seconds`` and measure it from this process."""
+def _is_number(text: str) -> bool:
+    """True for a diagnostics value that is a number (the figures, not the states)."""
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
+
+
+def bench_node(seconds: float, busy_wait_s: float | None = None) -> dict[str, float]:
+    """Run couch_plant for ``seconds`` (its ``busy_wait_s``, None: its default) and measure
+    it from this process."""
     import rclpy
     from diagnostic_msgs.msg import DiagnosticArray
     from rclpy.executors import SingleThreadedExecutor
@@ -74,8 +84,10 @@ def bench_node(seconds: float) -> dict[str, float]:
     env = suite_environment()
     env.setdefault('ROS_DOMAIN_ID', str(90 + os.getpid() % 10))
     os.environ['ROS_DOMAIN_ID'] = env['ROS_DOMAIN_ID']
-    node_process = NodeProcess('plant', [find_executable('couch_sim', 'couch_plant')], env=env,
-                               echo=None)
+    command = [find_executable('couch_sim', 'couch_plant')]
+    if busy_wait_s is not None:
+        command += ['--ros-args', '-p', f'busy_wait_s:={busy_wait_s!r}']
+    node_process = NodeProcess('plant', command, env=env, echo=None)
     context = rclpy.Context()
     rclpy.init(context=context, domain_id=int(env['ROS_DOMAIN_ID']))
     node = rclpy.create_node('bench_plant_probe', context=context)
@@ -89,7 +101,7 @@ def bench_node(seconds: float) -> dict[str, float]:
         for status in msg.status:
             s = status_from_msg(status)
             if s.name == 'couch_plant':
-                stats.update({k: float(v) for k, v in s.values.items() if k != 'mode'})
+                stats.update({k: float(v) for k, v in s.values.items() if _is_number(v)})
 
     node.create_subscription(JointState, names.TOPIC_JOINT_STATES, on_state, qos.STATE)
     node.create_subscription(DiagnosticArray, names.TOPIC_DIAGNOSTICS, on_diag, qos.STATE)
@@ -130,6 +142,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split('\n')[0])
     parser.add_argument('--node-seconds', type=float, default=60.0)
     parser.add_argument('--skip-node', action='store_true')
+    parser.add_argument('--busy-wait-s', type=float, default=None,
+                        help="the node's busy_wait_s (default: the node's default)")
     parser.add_argument('--chirp-seconds', type=float, default=200.0)
     args = parser.parse_args()
     report: dict[str, object] = {}
@@ -138,7 +152,7 @@ def main() -> None:
     report['chirp_real_time_factor'] = run.real_time_factor
     report['batch_real_time_factor'] = bench_batch()
     if not args.skip_node:
-        node = bench_node(args.node_seconds)
+        node = bench_node(args.node_seconds, args.busy_wait_s)
         report['node'] = node
         report['node_steps_per_s'] = node['steps_per_s']
         report['node_lateness_p99_us'] = node['lateness_p99_us']

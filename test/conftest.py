@@ -156,8 +156,14 @@ def room(suite_process: Callable[..., NodeProcess], ros_node: object,
          spin_until: Callable[..., bool]) -> Callable[..., Probe]:
     def start(model: str = 'hexapod', *params: str, plant_params: tuple[str, ...] = ()) -> Probe:
         """The plant node and the controller of ``model``; ``params`` are the controller's
-        (``name:=value``), ``plant_params`` the plant's."""
-        plant_args = ['--ros-args', '-p', f'model:={model}']
+        (``name:=value``), ``plant_params`` the plant's.
+
+        The plant sleeps between its steps (``busy_wait_s:=0``), as in ``couch_room``: the
+        suite's workers share the machine's cores, and an active wait would take a third of
+        one from them. Its steps are then later (p99 about 0.3 ms instead of 0.05 ms), and
+        simulated time is just as exact.
+        """
+        plant_args = ['--ros-args', '-p', f'model:={model}', '-p', 'busy_wait_s:=0.0']
         for p in plant_params:
             plant_args += ['-p', p]
         plant = suite_process('couch_sim', 'couch_plant', *plant_args)

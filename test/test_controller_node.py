@@ -43,7 +43,8 @@ SETTLED = re.compile(r'settled: residual ([\d.]+) mm, ([\d.]+)° after ([\d.]+) 
                                                      ('hexapod', None)])
 def test_correction_lands_within_tolerance(suite_process: Callable[..., NodeProcess],
                                           model: str, time_factor: float | None) -> None:
-    plant = suite_process('couch_sim', 'couch_plant', '--ros-args', '-p', f'model:={model}')
+    plant = suite_process('couch_sim', 'couch_plant', '--ros-args', '-p', f'model:={model}',
+                          '-p', 'busy_wait_s:=0.0')  # as the room fixture's (conftest)
     controller = suite_process('couch_controller', 'couch_controller', '--ros-args',
                                '-p', f'model:={model}')
     client = suite_process('couch_controller', 'couch_send_correction', '--translation-mm',

@@ -65,6 +65,8 @@ BAD_VALUES = [
      'parameter publish_rate_hz must be > 0 and <= 1000 Hz, got 0.0'),
     ('couch_sim', 'couch_plant', (), 'max_command_age_s:=nan',
      'parameter max_command_age_s must be a finite number > 0 s, got nan'),
+    ('couch_sim', 'couch_plant', (), 'busy_wait_s:=0.01',
+     'parameter busy_wait_s must be >= 0 and <= 0.001 s, got 0.01'),
     ('couch_sim', 'couch_imaging', (), 'noise_mm:=nan',
      'parameter noise_mm must be a finite number >= 0 mm, got nan'),
     ('couch_sim', 'couch_imaging', (), 'max_attempts:=0',

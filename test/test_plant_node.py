@@ -5,6 +5,7 @@ from __future__ import annotations
 from collections.abc import Callable
 
 import numpy as np
+import pytest
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped
 from rosgraph_msgs.msg import Clock
@@ -78,3 +79,24 @@ def test_bad_pose_is_refused_and_estop_holds(
     count = len(states)
     assert spin_until(node, lambda: len(states) > count + 50, 10)
     assert np.abs(np.array(states[count:])).max() < 1e-6
+
+
+def test_a_plant_that_sleeps_between_steps_keeps_time_and_says_so(
+    suite_process: Callable[..., NodeProcess], ros_node: object,
+    spin_until: Callable[..., bool],
+) -> None:
+    """busy_wait_s:=0 (the room's setting): steps still come at 1 kHz on average, late ones
+    are caught up, and /diagnostics reports the setting in effect."""
+    suite_process('couch_sim', 'couch_plant', '--ros-args', '-p', 'busy_wait_s:=0.0')
+    reports: list[dict[str, str]] = []
+    ros_node.create_subscription(
+        DiagnosticArray, names.TOPIC_DIAGNOSTICS,
+        lambda m: reports.extend(s.values for s in map(status_from_msg, m.status)
+                                 if s.name == 'couch_plant'), qos.STATE)
+    assert spin_until(ros_node, lambda: len(reports) >= 3, 30)
+    last = reports[-1]
+    assert float(last['busy_wait_s']) == 0.0
+    assert last['timer_slack'] == 'tight'
+    # Simulated time is exact: one step per millisecond since the start, caught up.
+    assert float(last['step_rate_hz']) == pytest.approx(1000.0, rel=0.01)
+    assert float(last['sim_time_s']) == pytest.approx(int(last['steps']) * 1e-3)

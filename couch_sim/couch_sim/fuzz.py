@@ -704,11 +704,15 @@ def _check_arguments(parser: argparse.ArgumentParser, args: argparse.Namespace) 
 def _start_stack(model: str, verbose: bool) -> dict[str, tuple[NodeProcess, OutputScanner]]:
     env = suite_environment()
     stack: dict[str, tuple[NodeProcess, OutputScanner]] = {}
-    for name, package, executable in (('plant', 'couch_sim', 'couch_plant'),
-                                      ('controller', 'couch_controller', 'couch_controller')):
+    # The plant sleeps between its steps, as in couch_room: the fuzzer and the controller
+    # share the cores with it.
+    for name, package, executable, extra in (
+            ('plant', 'couch_sim', 'couch_plant', ['-p', 'busy_wait_s:=0.0']),
+            ('controller', 'couch_controller', 'couch_controller', [])):
         scanner = OutputScanner(echo=sys.stderr if verbose else None)
         process = NodeProcess(executable, [find_executable(package, executable), '--ros-args',
-                                           '-p', f'model:={model}'], env=env, echo=scanner)  # type: ignore[arg-type]
+                                           '-p', f'model:={model}', *extra], env=env,
+                              echo=scanner)  # type: ignore[arg-type]
         stack[name] = (process, scanner)
     return stack
 

@@ -17,6 +17,7 @@ clears either; while stopped or e-stopped, references are refused.
 from __future__ import annotations
 
 import collections
+import ctypes
 import math
 import sys
 import threading
@@ -52,8 +53,10 @@ from couch_interfaces.params import NodeHelp, ParameterSpec
 from couch_sim.errors import PlantError
 from couch_sim.plant import Plant, PlantMode, PlantParameters
 
-#: The pacing thread sleeps until this long before a deadline, then waits actively, ns.
-SPIN_BEFORE_NS = 380_000
+#: The pacing thread's default active wait before each deadline, s (see ``Pacer``).
+BUSY_WAIT_S = 380e-6
+#: prctl(2) option that sets the calling thread's timer slack (linux/prctl.h).
+_PR_SET_TIMERSLACK = 29
 #: Python's thread switch interval in the node, s (default 5 ms).
 GIL_SWITCH_INTERVAL_S = 0.0001
 #: How long a refused command raises the diagnostics level to WARN, s.
@@ -64,16 +67,37 @@ DRIVE_STATES = {PlantMode.RUNNING: names.DriveState.RUNNING,
                 PlantMode.ESTOPPED: names.DriveState.ESTOP}
 
 
+def tighten_timer_slack(slack_ns: int = 1_000) -> bool:
+    """Ask the kernel to wake this thread within ``slack_ns`` of a sleep's end.
+
+    Linux lets a sleeping thread oversleep by its timer slack (50 µs by default) so that it
+    can batch wake-ups. Python's standard library has no prctl, and this one call does not
+    warrant a dependency. Returns False where the call is not available.
+    """
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        return bool(libc.prctl(_PR_SET_TIMERSLACK, slack_ns, 0, 0, 0) == 0)
+    except (OSError, AttributeError):
+        return False
+
+
 class Pacer:
     """Fixed-rate stepping on the monotonic clock, with catch-up and lateness statistics.
+
+    Each wait sleeps until ``busy_wait_ns`` before the deadline and then waits actively.
+    The active wait makes wake-ups punctual on a core the process has to itself, at the cost
+    of that share of the core; on a shared machine it takes the core from the other work.
 
     Args:
         period_ns: step period.
         window: how many recent wake-up latenesses to keep for percentiles.
+        busy_wait_ns: the active wait before each deadline, 0 to sleep only.
     """
 
-    def __init__(self, period_ns: int, window: int = 60_000) -> None:
+    def __init__(self, period_ns: int, window: int = 60_000,
+                 busy_wait_ns: int = int(BUSY_WAIT_S * 1e9)) -> None:
         self.period_ns = period_ns
+        self.busy_wait_ns = busy_wait_ns
         self.start_ns = time.monotonic_ns()
         self.steps = 0
         self.late_steps = 0  # steps that started more than one period after their deadline
@@ -83,8 +107,8 @@ class Pacer:
         """Block until the next step is due; return how many steps are due now (>= 1)."""
         deadline = self.start_ns + (self.steps + 1) * self.period_ns
         now = time.monotonic_ns()
-        if deadline - now > SPIN_BEFORE_NS:
-            time.sleep((deadline - now - SPIN_BEFORE_NS) * 1e-9)
+        if deadline - now > self.busy_wait_ns:
+            time.sleep((deadline - now - self.busy_wait_ns) * 1e-9)
         while (now := time.monotonic_ns()) < deadline:
             pass
         self.lateness_ns.append(now - deadline)
@@ -113,6 +137,9 @@ PARAMETERS = (
                   unit='s', exclusive_minimum=0.0, read_only=False),
     ParameterSpec('estop_reset_hold_s', 1.0, 'a reset sooner than this after an e-stop is '
                   'refused (a released-button check)', unit='s', minimum=0.0),
+    ParameterSpec('busy_wait_s', BUSY_WAIT_S, 'the stepping thread waits actively for this '
+                  'long before each step (punctual steps on a core of its own, at that share '
+                  'of the core); 0 sleeps only', unit='s', minimum=0.0, maximum=1e-3),
 )
 
 HELP = NodeHelp(
@@ -169,7 +196,8 @@ class PlantNode(Node):
         # The pacing thread must get the GIL back quickly when it wakes: with Python's default
         # 5 ms switch interval another thread in the interpreter could hold it that long.
         sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
-        self.pacer = Pacer(self.step_ns)
+        self.pacer = Pacer(self.step_ns, busy_wait_ns=int(round(p['busy_wait_s'] * 1e9)))
+        self.timer_slack_tight = False  # set by the stepping thread
         self.running = True
         self.thread = threading.Thread(target=self.loop, name='couch-plant-1kHz', daemon=True)
         self.thread.start()
@@ -191,6 +219,7 @@ class PlantNode(Node):
 
     def loop(self) -> None:
         """The pacing thread: step, publish, repeat until ``running`` is cleared."""
+        self.timer_slack_tight = tighten_timer_slack()
         try:
             while self.running:
                 due = self.pacer.wait()
@@ -343,6 +372,8 @@ class PlantNode(Node):
                 'accepted_commands': str(self.accepted),
                 'refused_commands': str(self.refused),
                 'extension_angle_rad': str(float(self.plant.extension_angle_rad[0])),
+                'busy_wait_s': str(pacer.busy_wait_ns * 1e-9),
+                'timer_slack': 'tight' if self.timer_slack_tight else 'default',
             },
         )
         array = DiagnosticArray()

@@ -4,6 +4,7 @@
 couch_plant:
   ros__parameters:
     publish_rate_hz: 250.0
+    busy_wait_s: 0.0         # sleep between steps: the room's processes share the cores
 couch_bridge:
   ros__parameters:
     baud: 921600             # the mock device runs at the same rate
