@@ -21,7 +21,7 @@ from geometry_msgs.msg import PoseStamped
 from sensor_msgs.msg import JointState
 from std_srvs.srv import Trigger
 
-from couch_bridge.driver import CouchDriver
+from couch_bridge.driver import CouchDriver, LinkState
 from couch_bridge.messages import FAULT_HEARTBEAT, DeviceState, T, joints_payload
 from couch_interfaces import names, qos
 from couch_interfaces.conversions import (
@@ -52,7 +52,8 @@ def test_handshake_and_a_correction_through_the_bridge(
     device, link = mock(suite_process, tmp_path)
     bridge = suite_process('couch_bridge', 'couch_bridge', '--ros-args', '-p', f'port:={link}')
     controller = suite_process('couch_controller', 'couch_controller')
-    assert bridge.wait_for_line('link connected: hexapod;couch-mock-1', timeout_s=30), bridge.output()
+    assert bridge.wait_for_line(f'link connected: hexapod;couch-mock-{device.pid};',
+                                timeout_s=30), bridge.output()
     client = suite_process('couch_controller', 'couch_send_correction', '--translation-mm', '3',
                            '-2', '4', '--rotation-deg', '1', '0.5', '-0.8', '--wait',
                            '--hold-enable', '--timeout-s', '40')
@@ -164,6 +165,61 @@ def test_disconnect_and_reconnect_recover(suite_process: Callable[..., NodeProce
     assert 'back on' in device.output()
     assert bridge.returncode is None and device.returncode is None  # nothing restarted
 
+
+
+def test_a_device_of_another_model_is_refused_and_nothing_it_says_is_taken(
+        suite_process: Callable[..., NodeProcess], tmp_path: Path) -> None:
+    """A pps couch on the line of a host that drives a hexapod (both have six joints): the
+    handshake is refused, its status stream is never taken, and the link says why."""
+    _, link = mock(suite_process, tmp_path, '--model', 'pps')
+    taken: list[object] = []
+    driver = CouchDriver(str(link), model='hexapod', on_status=taken.append,
+                         wrong_device_retry_s=0.3)
+    driver.start()
+    try:
+        deadline = time.monotonic() + 20
+        while driver.stats.wrong_devices < 2 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert driver.stats.wrong_devices >= 2, (driver.state, driver.reason)  # asked again
+        assert driver.state is LinkState.LOST
+        assert "is a 'pps' couch" in driver.reason and "drives a 'hexapod'" in driver.reason
+        assert not driver.wait_connected(1.0)
+    finally:
+        driver.close()
+    assert taken == [] and driver.stats.statuses == 0
+
+
+def test_another_device_on_the_port_after_a_reconnect_is_refused(
+        suite_process: Callable[..., NodeProcess], tmp_path: Path) -> None:
+    """The device dies and another one comes up on the same port (a pty number reused, a
+    swapped cable): the host does not take its state for the couch's; the same device coming
+    back is taken again."""
+    first, link = mock(suite_process, tmp_path, '--device-id', 'couch-A')
+    taken: list[object] = []
+    driver = CouchDriver(str(link), model='hexapod', on_status=taken.append,
+                         wrong_device_retry_s=0.3)
+    driver.start()
+    try:
+        assert driver.wait_connected(20), driver.reason
+        assert driver.device_id == 'couch-A'
+        assert first.stop() == 0
+        deadline = time.monotonic() + 20
+        while driver.state is not LinkState.LOST and time.monotonic() < deadline:
+            time.sleep(0.02)
+        other, _ = mock(suite_process, tmp_path, '--device-id', 'couch-B')
+        while driver.stats.wrong_devices < 1 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        before = len(taken)
+        time.sleep(1.0)
+        assert driver.stats.wrong_devices >= 1, (driver.state, driver.reason)
+        assert "another device answered" in driver.reason and "'couch-B'" in driver.reason
+        assert driver.state is LinkState.LOST and len(taken) == before
+        assert other.stop() == 0
+        mock(suite_process, tmp_path, '--device-id', 'couch-A')
+        assert driver.wait_connected(20), driver.reason
+        assert driver.identity is not None and driver.identity.device_id == 'couch-A'
+    finally:
+        driver.close()
 
 
 HEXAPOD = names.joint_names('hexapod')

@@ -73,8 +73,10 @@ PARAMETERS = (
     ParameterSpec('port', '', 'serial port path or pyserial URL of the couch controller',
                   required=True, example='/dev/ttyUSB0'),
     ParameterSpec('baud', 115200, 'line rate', unit='baud', exclusive_minimum=0),
-    ParameterSpec('model', 'hexapod', 'couch model (the joint names of the topics)',
-                  choices=names.MODEL_NAMES),
+    ParameterSpec('model', 'hexapod', 'couch model (the joint names of the topics); a device '
+                  'of another model is refused at the handshake', choices=names.MODEL_NAMES),
+    ParameterSpec('device_id', '', 'the device id (serial number) of the couch to drive; '
+                  'empty: the first device that answers, and after a reconnect only that one'),
     ParameterSpec('status_rate_hz', 0, 'status stream rate asked of the device after each '
                   'handshake (0: the device default)', unit='Hz',
                   check=_status_rate_problem,
@@ -134,7 +136,8 @@ class BridgeNode(Node):
         self.changes: list[tuple[LinkState, str]] = []
         self.driver = CouchDriver(port, baud, status_rate_hz=rate or None,
                                   on_status=self.on_status,
-                                  on_state=lambda s, r: self.changes.append((s, r)))
+                                  on_state=lambda s, r: self.changes.append((s, r)),
+                                  model=self.model, device_id=p['device_id'] or None)
         self.pending: list = []
         self.create_timer(0.02, self.on_tick)
         self.create_timer(1.0, self.publish_diagnostics)

@@ -76,6 +76,8 @@ class DriverStats:
     statuses: int = 0
     reconnects: int = 0
     bad_frames: int = 0
+    wrong_devices: int = 0  # handshakes refused: another model or another device
+    early_statuses: int = 0  # status frames before the handshake, not taken
 
 
 class CouchDriver:
@@ -83,8 +85,19 @@ class CouchDriver:
                  retries: int = 8, heartbeat_s: float = 0.1, link_timeout_s: float = 0.5,
                  status_rate_hz: int | None = None,
                  on_status: Callable[[Status], None] | None = None,
-                 on_state: Callable[[LinkState, str], None] | None = None) -> None:
+                 on_state: Callable[[LinkState, str], None] | None = None,
+                 model: str | None = None, device_id: str | None = None,
+                 wrong_device_retry_s: float = 1.0) -> None:
+        """``model``: the couch model this host drives; a device of another model is refused.
+        ``device_id``: the device to take; None takes the first that answers, and from then
+        on only that one (after a reconnect, another device on the same port, as a pty
+        number reused or a swapped cable, is refused rather than taken for this couch).
+        A refused device is asked again every ``wrong_device_retry_s``."""
         self.port, self.baud = port, baud
+        self.model, self.device_id = model, device_id
+        self.wrong_device_retry_s = wrong_device_retry_s
+        self._refused: str | None = None  # why the device on the line was refused
+        self._reopen_at = 0.0
         self.ack_timeout_s, self.retries = ack_timeout_s, retries
         self.heartbeat_s, self.link_timeout_s = heartbeat_s, link_timeout_s
         # Checked here (EncodeError), not in the I/O thread after each handshake.
@@ -189,12 +202,19 @@ class CouchDriver:
     def _loop(self) -> None:
         while self._running:
             if self._serial is None:
+                if time.monotonic() < self._reopen_at:
+                    time.sleep(0.05)
+                    continue
                 if not self._open_port():
                     time.sleep(0.2)
                     continue
                 self.stats.reconnects += 1 if self.stats.statuses else 0
             try:
                 self._service()
+                if self._refused is not None:
+                    reason, self._refused = self._refused, None
+                    self._reopen_at = time.monotonic() + self.wrong_device_retry_s
+                    self._close_port(reason)
             except (serial.SerialException, OSError) as err:
                 self._close_port(f'port error: {err}')
                 time.sleep(0.1)
@@ -265,12 +285,26 @@ class CouchDriver:
             else:
                 self._set_state(LinkState.CONNECTED, f'{self.identity.identity} on {self.port}')
 
+    def _wrong_device(self, hello: HelloAck) -> str | None:
+        """Why the device that answered the handshake is not this host's couch, or None."""
+        if self.model is not None and hello.model != self.model:
+            return (f'the device on {self.port} is a {hello.model!r} couch ({hello.identity}), '
+                    f'this host drives a {self.model!r} couch')
+        if self.device_id is not None and hello.device_id != self.device_id:
+            return (f'another device answered on {self.port}: {hello.device_id!r} '
+                    f'({hello.identity}), this host drives {self.device_id!r}')
+        return None
+
     def _on_frame(self, frame: Frame, now: float) -> None:
         try:
             ftype = T(frame.type)
         except ValueError:
             return
         if ftype is T.STATUS:
+            if self.identity is None:
+                # Not from a device this host has accepted (yet): nothing it says is taken.
+                self.stats.early_statuses += 1
+                return
             try:
                 self.latest = Status.unpack(frame.payload)
             except PayloadError:
@@ -296,11 +330,19 @@ class CouchDriver:
                 self.stats.acks += 1
                 if ftype is T.HELLO_ACK:
                     try:
-                        self.identity = HelloAck.unpack(frame.payload)
+                        hello = HelloAck.unpack(frame.payload)
                     except PayloadError:
                         cmd.outcome = 'nack: bad HELLO_ACK'
                     else:
-                        if self._status_rate is not None:
-                            self.command(T.STATUS_RATE, self._status_rate)
+                        wrong = self._wrong_device(hello)
+                        if wrong is not None:
+                            cmd.outcome = f'refused: {wrong}'
+                            self.stats.wrong_devices += 1
+                            self._refused = wrong
+                        else:
+                            self.identity = hello
+                            self.device_id = hello.device_id
+                            if self._status_rate is not None:
+                                self.command(T.STATUS_RATE, self._status_rate)
             cmd.answered_at = now
             cmd.done.set()

@@ -275,6 +275,12 @@ class HelloAck:
     def model(self) -> str:
         return self.identity.split(';')[0]
 
+    @property
+    def device_id(self) -> str:
+        """The device's own id (its serial number), '' when the identity names none."""
+        parts = self.identity.split(';')
+        return parts[1] if len(parts) > 1 else ''
+
 
 @dataclass(frozen=True)
 class Status:

@@ -122,8 +122,8 @@ def run(args: argparse.Namespace) -> int:
     # busy machine for a host's handshake to time out.
     Plant(params).step()
     plant = Plant(params)
-    device = CouchDevice(plant, status_rate_hz=args.status_rate_hz,
-                         host_timeout_s=args.host_timeout_s)
+    device = CouchDevice(plant, device_id=args.device_id or f'couch-mock-{os.getpid()}',
+                         status_rate_hz=args.status_rate_hz, host_timeout_s=args.host_timeout_s)
     line = PtyLine(Path(args.port_link) if args.port_link else None)
     log = open(args.log_commands, 'w', encoding='utf-8') if args.log_commands else None  # noqa: SIM115
     if log is not None:
@@ -244,6 +244,8 @@ def build_parser() -> argparse.ArgumentParser:
         epilog=f'example:\n  {_EXAMPLE}', formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument('--port-link', help='symlink to create to the pty slave (default: print it)')
     p.add_argument('--model', default='hexapod', choices=('tilt_roll', 'hexapod', 'pps'))
+    p.add_argument('--device-id', default='',
+                   help='the id (serial number) in its HELLO_ACK (default: couch-mock-PID)')
     p.add_argument('--params', help='plant parameter file (default: the packaged one)')
     p.add_argument('--baud', type=int, default=115200)
     p.add_argument('--status-rate-hz', type=int, default=100)
