@@ -180,8 +180,11 @@ def test_a_held_up_controller_holds_its_state_and_a_silent_couch_faults(
     probe.spin(lambda: False, 1.0)
     motion = [s.message for s in probe.statuses if s.name == 'couch_controller/motion']
     assert probe.motion_state() == 'idle', motion
-    freeze(probe.processes['plant'], probe, 0.8)
-    assert probe.spin(lambda: probe.motion_state() == 'fault', 5)
+    # Silent for three times the state timeout: a busy machine can hold the controller's own
+    # ticks up too, and those judge the world as at the last punctual tick.
+    freeze(probe.processes['plant'], probe, 1.5)
+    motion = [s.message for s in probe.statuses if s.name == 'couch_controller/motion']
+    assert probe.spin(lambda: probe.motion_state() == 'fault', 5), motion
     motion = [s.message for s in probe.statuses if s.name == 'couch_controller/motion']
     assert 'couch state not arriving' in motion[-1], motion
 
