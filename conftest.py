@@ -112,9 +112,11 @@ def ros_node() -> Iterator[object]:
     """An rclpy node in this test process, on the test domain, in its own context."""
     import rclpy
 
+    from couch_interfaces.node_support import CouchNode
+
     context = rclpy.Context()
     rclpy.init(context=context, domain_id=int(os.environ['ROS_DOMAIN_ID']))
-    node = rclpy.create_node('couch_test_probe', context=context)
+    node = CouchNode('couch_test_probe', context=context)
     try:
         yield node
     finally:

@@ -27,7 +27,6 @@ from collections.abc import Sequence
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped
-from rclpy.node import Node
 from scipy.spatial.transform import Rotation
 from sensor_msgs.msg import JointState
 from std_srvs.srv import Trigger
@@ -58,7 +57,12 @@ from couch_interfaces.conversions import (
 from couch_interfaces.conversions import Status as DiagStatus
 from couch_interfaces.errors import ContractError
 from couch_interfaces.estop import DEFAULT_HOLD_S, EstopLatch
-from couch_interfaces.node_support import declare_parameters, publish_unless_shut_down, run_node
+from couch_interfaces.node_support import (
+    CouchNode,
+    declare_parameters,
+    publish_unless_shut_down,
+    run_node,
+)
 from couch_interfaces.params import NodeHelp, ParameterSpec
 
 
@@ -107,7 +111,7 @@ HELP = NodeHelp(
 )
 
 
-class BridgeNode(Node):
+class BridgeNode(CouchNode):
     def __init__(self) -> None:
         super().__init__('couch_bridge')
         p = declare_parameters(self, PARAMETERS)

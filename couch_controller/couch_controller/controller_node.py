@@ -33,7 +33,6 @@ import numpy as np
 import yaml
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import PointStamped, PoseStamped, TransformStamped, Vector3Stamped
-from rclpy.node import Node
 from rclpy.task import Future
 from sensor_msgs.msg import JointState
 from std_srvs.srv import SetBool, Trigger
@@ -68,7 +67,7 @@ from couch_interfaces.conversions import (
     vector3_to_msg,
 )
 from couch_interfaces.errors import ContractError
-from couch_interfaces.node_support import declare_parameters, run_node
+from couch_interfaces.node_support import CouchNode, declare_parameters, run_node
 from couch_interfaces.params import NodeHelp, ParameterSpec
 from couch_kinematics.errors import KinematicsError
 from couch_kinematics.models import load_model
@@ -170,7 +169,7 @@ HELP = NodeHelp(
 )
 
 
-class ControllerNode(Node):
+class ControllerNode(CouchNode):
     """See the module docstring."""
 
     def __init__(self) -> None:

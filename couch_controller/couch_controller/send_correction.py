@@ -30,7 +30,6 @@ import numpy as np
 import rclpy
 from diagnostic_msgs.msg import DiagnosticStatus
 from geometry_msgs.msg import TransformStamped
-from rclpy.node import Node
 from std_srvs.srv import SetBool
 
 from couch_controller.controller_node import STATUS_CORRECTION
@@ -41,7 +40,7 @@ from couch_interfaces.conversions import (
     transform_to_msg,
 )
 from couch_interfaces.errors import ContractError
-from couch_interfaces.node_support import init_ros, log_environment, spin_until
+from couch_interfaces.node_support import CouchNode, init_ros, log_environment, spin_until
 from couch_kinematics.poses import pose_from_correction
 
 #: What --help says it does, and its example command line.
@@ -64,7 +63,7 @@ EXIT_INVALID = 2
 ENABLE_PERIOD_S = 0.15
 
 
-class CorrectionClient(Node):
+class CorrectionClient(CouchNode):
     def __init__(self) -> None:
         super().__init__('couch_send_correction')
         self.statuses: list = []

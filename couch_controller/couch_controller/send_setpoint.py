@@ -21,13 +21,12 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 import rclpy
-from rclpy.node import Node
 from sensor_msgs.msg import JointState
 
 from couch_interfaces import names, qos
 from couch_interfaces.conversions import JointSample, joint_state_from_msg, joint_state_to_msg
 from couch_interfaces.errors import ContractError
-from couch_interfaces.node_support import init_ros, log_environment, spin_until
+from couch_interfaces.node_support import CouchNode, init_ros, log_environment, spin_until
 
 #: What --help says it does, and its example command line.
 _SUMMARY = (
@@ -105,7 +104,7 @@ def requested_positions(
     return wanted
 
 
-class SetpointClient(Node):
+class SetpointClient(CouchNode):
     """Publishes one setpoint and follows the joint states."""
 
     def __init__(self, model: names.CouchModel) -> None:

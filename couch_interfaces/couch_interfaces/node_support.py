@@ -13,12 +13,18 @@ from typing import Any
 
 import rclpy
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
+from rclpy.callback_groups import CallbackGroup
+from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
 from rclpy.exceptions import InvalidParameterTypeException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
 from rclpy.parameter import Parameter
+from rclpy.publisher import Publisher
+from rclpy.qos import QoSProfile
+from rclpy.qos_overriding_options import QoSOverridingOptions
 from rclpy.signals import SignalHandlerOptions, install_signal_handlers
+from rclpy.subscription import Subscription
 
 from couch_interfaces.domains import DomainClaim, claim_domain_id
 from couch_interfaces.environment import DISCOVERY_RANGE_VAR, apply_suite_defaults
@@ -88,6 +94,43 @@ def _shut_down_within(timeout_s: float) -> bool:
             return False
         time.sleep(0.01)
     return True
+
+
+class CouchNode(Node):
+    """rclpy's Node, whose publishers and subscriptions carry no QoS event handlers unless
+    asked for.
+
+    By default rclpy gives every publisher and subscription two handlers (incompatible QoS,
+    incompatible type) that only log a warning. Each is a waitable that the Python executor
+    enters, counts, adds to the wait set and checks on every wake-up: in the controller, with
+    its states at 250 Hz, they cost a third of its CPU (40 % of a core instead of 28 %). The
+    suite's own endpoints share the QoS profiles of ``couch_interfaces.qos``; a foreign node
+    with an incompatible profile still warns on its side.
+    """
+
+    def create_publisher(
+            self, msg_type: Any, topic: str, qos_profile: QoSProfile | int, *,
+            callback_group: CallbackGroup | None = None,
+            event_callbacks: PublisherEventCallbacks | None = None,
+            qos_overriding_options: QoSOverridingOptions | None = None,
+            publisher_class: type[Publisher] = Publisher) -> Publisher:
+        return super().create_publisher(
+            msg_type, topic, qos_profile, callback_group=callback_group,
+            event_callbacks=event_callbacks or PublisherEventCallbacks(
+                use_default_callbacks=False),
+            qos_overriding_options=qos_overriding_options, publisher_class=publisher_class)
+
+    def create_subscription(
+            self, msg_type: Any, topic: str, callback: Callable[[Any], None],
+            qos_profile: QoSProfile | int, *, callback_group: CallbackGroup | None = None,
+            event_callbacks: SubscriptionEventCallbacks | None = None,
+            qos_overriding_options: QoSOverridingOptions | None = None,
+            raw: bool = False) -> Subscription:
+        return super().create_subscription(
+            msg_type, topic, callback, qos_profile, callback_group=callback_group,
+            event_callbacks=event_callbacks or SubscriptionEventCallbacks(
+                use_default_callbacks=False),
+            qos_overriding_options=qos_overriding_options, raw=raw)
 
 
 class _Executor(SingleThreadedExecutor):

@@ -57,7 +57,6 @@ from geometry_msgs.msg import PointStamped, PoseStamped, TransformStamped
 from rcl_interfaces.msg import Parameter, ParameterValue
 from rcl_interfaces.srv import SetParameters
 from rclpy.executors import SingleThreadedExecutor
-from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
 from sensor_msgs.msg import JointState
 from std_srvs.srv import SetBool, Trigger
@@ -71,7 +70,7 @@ from couch_interfaces.conversions import (
 )
 from couch_interfaces.environment import apply_suite_defaults, suite_environment
 from couch_interfaces.errors import ContractError
-from couch_interfaces.node_support import isolate_domain
+from couch_interfaces.node_support import CouchNode, isolate_domain
 from couch_interfaces.processes import NodeProcess, find_executable
 from couch_kinematics.base import CouchKinematics
 from couch_kinematics.models import load_model
@@ -386,8 +385,8 @@ class Fuzzer:
     """The ROS side: publishers, clients and the watch, spun in a thread of their own."""
 
     def __init__(self, context: rclpy.Context, kinematics: CouchKinematics, clients: int) -> None:
-        self.node = Node('couch_fuzz', context=context, enable_rosout=False,
-                         start_parameter_services=False)
+        self.node = CouchNode('couch_fuzz', context=context, enable_rosout=False,
+                              start_parameter_services=False)
         node = self.node
         self.kinematics = kinematics
         self.joint_names = tuple(kinematics.joint_names)

@@ -15,7 +15,6 @@ from typing import Any
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
-from rclpy.node import Node
 from sensor_msgs.msg import JointState
 
 from couch_interfaces import names, qos
@@ -29,7 +28,7 @@ from couch_interfaces.conversions import (
     time_from_ns,
 )
 from couch_interfaces.errors import ContractError
-from couch_interfaces.node_support import declare_parameters, run_node
+from couch_interfaces.node_support import CouchNode, declare_parameters, run_node
 from couch_interfaces.params import NodeHelp, ParameterSpec
 from couch_kinematics.errors import KinematicsError
 from couch_kinematics.models import load_model
@@ -55,7 +54,7 @@ HELP = NodeHelp(
 )
 
 
-class IdealPlantNode(Node):
+class IdealPlantNode(CouchNode):
     """Publishes ``/couch/joint_states`` equal to the last accepted ``/couch/setpoint``."""
 
     def __init__(self) -> None:

@@ -29,7 +29,6 @@ import numpy as np
 import numpy.typing as npt
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import PoseStamped, TransformStamped
-from rclpy.node import Node
 
 from couch_interfaces import names, qos
 from couch_interfaces.conversions import (
@@ -42,7 +41,7 @@ from couch_interfaces.conversions import (
     transform_to_msg,
 )
 from couch_interfaces.errors import ContractError
-from couch_interfaces.node_support import declare_parameters, run_node
+from couch_interfaces.node_support import CouchNode, declare_parameters, run_node
 from couch_interfaces.params import NodeHelp, ParameterSpec
 from couch_kinematics.poses import pose_from_correction, pose_residual
 
@@ -93,7 +92,7 @@ HELP = NodeHelp(
 )
 
 
-class ImagingNode(Node):
+class ImagingNode(CouchNode):
     def __init__(self) -> None:
         super().__init__('couch_imaging')
         p = declare_parameters(self, PARAMETERS)

@@ -28,7 +28,6 @@ from typing import Any
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped
-from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 from std_srvs.srv import Trigger
@@ -48,7 +47,7 @@ from couch_interfaces.conversions import (
 )
 from couch_interfaces.errors import ContractError
 from couch_interfaces.estop import EstopLatch
-from couch_interfaces.node_support import declare_parameters, run_node
+from couch_interfaces.node_support import CouchNode, declare_parameters, run_node
 from couch_interfaces.params import NodeHelp, ParameterSpec
 from couch_sim.errors import PlantError
 from couch_sim.plant import Plant, PlantMode, PlantParameters
@@ -154,7 +153,7 @@ HELP = NodeHelp(
 )
 
 
-class PlantNode(Node):
+class PlantNode(CouchNode):
     """Runs the plant in real time and speaks the suite's topics and services."""
 
     def __init__(self) -> None:

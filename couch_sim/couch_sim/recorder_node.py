@@ -27,14 +27,13 @@ from pathlib import Path
 
 from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.event_handler import SubscriptionEventCallbacks
-from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rosbags.interfaces import Qos, QosDurability, QosHistory, QosLiveliness, QosReliability, QosTime
 
 from couch_interfaces import contract, names, qos
 from couch_interfaces.conversions import Level, Status, status_to_msg
 from couch_interfaces.errors import ContractError
-from couch_interfaces.node_support import declare_parameters, run_node
+from couch_interfaces.node_support import CouchNode, declare_parameters, run_node
 from couch_interfaces.params import NodeHelp, ParameterSpec
 from couch_sim.bags import STORAGES, BagError, SplitBagWriter
 
@@ -96,7 +95,7 @@ HELP = NodeHelp(
 )
 
 
-class RecorderNode(Node):
+class RecorderNode(CouchNode):
     def __init__(self) -> None:
         super().__init__('couch_record')
         p = declare_parameters(self, PARAMETERS)

@@ -31,14 +31,18 @@ from collections.abc import Callable, Sequence
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.duration import Duration
-from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock
 
 from couch_interfaces import names, qos
 from couch_interfaces.conversions import Level, Status, status_to_msg, time_from_ns
 from couch_interfaces.errors import ContractError
-from couch_interfaces.node_support import declare_parameters, publish_unless_shut_down, run_node
+from couch_interfaces.node_support import (
+    CouchNode,
+    declare_parameters,
+    publish_unless_shut_down,
+    run_node,
+)
 from couch_interfaces.params import NodeHelp, ParameterSpec
 from couch_sim.bags import BagError, BagSource, read_stamp_ns, restamp_cdr
 from couch_sim.recorder_node import message_class
@@ -88,7 +92,7 @@ HELP = NodeHelp(
 )
 
 
-class ReplayNode(Node):
+class ReplayNode(CouchNode):
     def __init__(self) -> None:
         super().__init__('couch_replay')
         p = declare_parameters(self, PARAMETERS)

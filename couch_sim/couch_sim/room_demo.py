@@ -44,7 +44,7 @@ def run_room_demo(model: str, hardware: str, out_dir: Path, trace_s: float,
     from std_srvs.srv import SetBool
 
     from couch_interfaces.conversions import status_from_msg
-    from couch_interfaces.node_support import init_ros, spin_until
+    from couch_interfaces.node_support import CouchNode, init_ros, spin_until
     from couch_sim.trace_to_bag import write_trace_bag
     from couch_sim.traces import load_trace
 
@@ -61,7 +61,7 @@ def run_room_demo(model: str, hardware: str, out_dir: Path, trace_s: float,
     specs = room_nodes(model, hardware, DEFAULT_PARAMS, work, str(bag), None, True, True)
     room = Room(specs, DEFAULT_PARAMS, echo=echo)
     init_ros()
-    node = rclpy.create_node('couch_demo_operator')
+    node = CouchNode('couch_demo_operator')
     imaging: dict[str, str] = {}
     controller: dict[str, str] = {}
 

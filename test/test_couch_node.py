@@ -1,0 +1,42 @@
+"""CouchNode: the suite's publishers and subscriptions carry no QoS event handlers unless a
+caller asks for one, and every node of the suite is one."""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
+from std_msgs.msg import String
+
+from couch_interfaces.node_support import CouchNode
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_endpoints_have_no_event_handlers_unless_asked_for(ros_node: CouchNode) -> None:
+    plain_pub = ros_node.create_publisher(String, 'couch_test/a', 10)
+    plain_sub = ros_node.create_subscription(String, 'couch_test/a', lambda m: None, 10)
+    assert plain_pub.event_handlers == [] and plain_sub.event_handlers == []
+    # rclpy's Node would have given each two (incompatible QoS, incompatible type).
+    asked_pub = ros_node.create_publisher(
+        String, 'couch_test/b', 10,
+        event_callbacks=PublisherEventCallbacks(incompatible_qos=lambda e: None))
+    asked_sub = ros_node.create_subscription(
+        String, 'couch_test/b', lambda m: None, 10,
+        event_callbacks=SubscriptionEventCallbacks(incompatible_qos=lambda e: None))
+    assert len(asked_pub.event_handlers) >= 1 and len(asked_sub.event_handlers) >= 1
+    # The node's own endpoints (parameter events) go through it too.
+    assert all(p.event_handlers == [] for p in ros_node.publishers if p is not asked_pub)
+
+
+def test_every_node_class_of_the_suite_is_a_couch_node() -> None:
+    found = []
+    for path in ROOT.glob('couch_*/couch_*/*.py'):
+        for node in ast.walk(ast.parse(path.read_text(encoding='utf-8'))):
+            if isinstance(node, ast.ClassDef) and node.name != 'CouchNode':
+                bases = {b.id for b in node.bases if isinstance(b, ast.Name)}
+                if bases & {'Node', 'CouchNode'}:
+                    found.append((path.name, node.name, 'CouchNode' in bases))
+    assert len(found) >= 9, found
+    assert all(ok for *_, ok in found), [f for f in found if not f[2]]
