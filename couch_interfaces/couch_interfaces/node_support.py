@@ -13,6 +13,7 @@ from typing import Any
 
 import rclpy
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
+from rcl_interfaces.srv import SetParameters, SetParametersAtomically
 from rclpy.callback_groups import CallbackGroup
 from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
 from rclpy.exceptions import InvalidParameterTypeException
@@ -108,6 +109,13 @@ class CouchNode(Node):
     with an incompatible profile still warns on its side.
     """
 
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        for service in self.services:
+            if service.srv_type in (SetParameters, SetParametersAtomically):
+                service.callback = _guard_parameter_values(service.callback,
+                                                           service.srv_type is SetParameters)
+
     def create_publisher(
             self, msg_type: Any, topic: str, qos_profile: QoSProfile | int, *,
             callback_group: CallbackGroup | None = None,
@@ -131,6 +139,37 @@ class CouchNode(Node):
             event_callbacks=event_callbacks or SubscriptionEventCallbacks(
                 use_default_callbacks=False),
             qos_overriding_options=qos_overriding_options, raw=raw)
+
+
+def _unreadable_value(request: Any) -> str | None:
+    """Why rclpy cannot read a value of a SetParameters(Atomically) request, or None."""
+    for msg in request.parameters:
+        try:
+            Parameter.from_parameter_msg(msg)
+        except (TypeError, ValueError) as err:
+            return (f'parameter {msg.name}: a value of type {msg.value.type}, which is not a '
+                    f'ROS parameter type ({err})')
+    return None
+
+
+def _guard_parameter_values(callback: Callable[[Any, Any], Any],
+                            per_parameter: bool) -> Callable[[Any, Any], Any]:
+    """rclpy's set-parameters service callback, refusing a request with a value it cannot read.
+
+    rclpy's own callback raises ValueError for a ParameterValue type it does not know, in
+    the executor, and the node dies (found by couch_fuzz).
+    """
+    def guarded(request: Any, response: Any) -> Any:
+        problem = _unreadable_value(request)
+        if problem is None:
+            return callback(request, response)
+        refusal = SetParametersResult(successful=False, reason=problem)
+        if per_parameter:
+            response.results = [refusal for _ in request.parameters]
+        else:
+            response.result = refusal
+        return response
+    return guarded
 
 
 class _Executor(SingleThreadedExecutor):
@@ -221,8 +260,7 @@ def declare_parameters(node: Node, specs: Sequence[ParameterSpec],
         values[spec.name] = check_value(spec, value)
     by_name = {spec.name: spec for spec in specs}
     node.add_pre_set_parameters_callback(lambda params: _as_declared(by_name, params))
-    node.add_on_set_parameters_callback(
-        lambda params: _check_change(node.get_name(), by_name, params))
+    node.add_on_set_parameters_callback(lambda params: _check_change(node, by_name, params))
     if on_change is not None:
         node.add_post_set_parameters_callback(
             lambda params: _apply_change(by_name, params, on_change))
@@ -278,14 +316,27 @@ def _as_declared(specs: dict[str, ParameterSpec], params: list[Parameter]) -> li
     return converted
 
 
-def _check_change(node_name: str, specs: dict[str, ParameterSpec],
+def _check_change(node: Node, specs: dict[str, ParameterSpec],
                   params: list[Parameter]) -> SetParametersResult:
     """rclpy's on-set callback: refuse a change to a start-only parameter, or a value the
-    spec does not allow, with the reason."""
+    spec does not allow, with the reason.
+
+    rclpy's ``use_sim_time`` is start-only too: changed at run time, the node's clock would
+    wait for /clock and its timers (control loop, watchdogs, diagnostics) would stop. This
+    callback runs before rclpy's time source sees the change (rclpy calls the callbacks
+    added last first, and stops at the first refusal).
+    """
+    node_name = node.get_name()
     for param in params:
         spec = specs.get(param.name)
         if spec is None:
-            continue  # rclpy's own (use_sim_time)
+            if (param.name == 'use_sim_time' and node.has_parameter(param.name)
+                    and param.value != node.get_parameter(param.name).value):
+                return SetParametersResult(successful=False, reason=(
+                    f'parameter use_sim_time is read only at start: restart {node_name} '
+                    f'with --ros-args -p use_sim_time:={str(param.value).lower()} to '
+                    'change it'))
+            continue
         if spec.read_only:
             return SetParametersResult(successful=False, reason=(
                 f'parameter {spec.name} is read only at start: restart {node_name} with '

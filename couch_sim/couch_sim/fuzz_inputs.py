@@ -27,8 +27,8 @@ only in that way (the rest of it is sound, so that a missing check would show):
   start it (``running``);
 - calls of the nodes' ``set_parameters`` services that must be refused: NaN, infinite,
   negative or zero values, wrong types, undeclared names, undeclaring, sound values of
-  parameters read only at start, and (:data:`KNOWN_FAILURES`, left out unless asked for) a
-  change of ``use_sim_time`` and a value type rclpy does not know.
+  parameters read only at start, a change of ``use_sim_time`` and a value type rclpy does
+  not know (kinds in :data:`KNOWN_FAILURES` are left out unless asked for).
 
 Beside them: plausible tumour positions (a breathing motion within 22 mm,
 ``tumour.plausible``)
@@ -160,15 +160,11 @@ BAD_MESSAGE_KINDS: tuple[str, ...] = tuple(
 ) + ('diagnostics.malformed',)
 #: Kinds that make a node fail (found by couch_fuzz, not fixed yet: the regression tests in
 #: test/adversarial/test_probes.py are marked xfail): left out of a plan unless asked for.
-KNOWN_FAILURES: dict[str, str] = {
-    'parameters.unknown_type': "a SetParameters request with a value type rclpy does not know "
-                               "(ParameterValue.type 10-255) raises ValueError in rclpy's "
-                               'parameter service, and the node dies',
-    'parameters.use_sim_time': 'use_sim_time is changed at run time (rclpy\'s own parameter, '
-                               "outside the node's specs): the node's clock then waits for "
-                               '/clock, and the timers stop (the control loop, the enable and '
-                               'state watchdogs, the diagnostics)',
-}
+#: Kinds known to kill or stop a node, by kind: why (left out unless asked for). None today:
+#: the two it found (a SetParameters value of a type rclpy does not know, which killed the
+#: node; use_sim_time changed at run time, which stopped its timers) are refused by
+#: couch_interfaces.node_support since.
+KNOWN_FAILURES: dict[str, str] = {}
 #: The nodes whose parameter services are called, and their float parameters: (name, whether
 #: it may change at run time). couch_plant's max_command_age_s is the only run-time one.
 PARAMETER_TARGETS: dict[str, tuple[tuple[str, bool], ...]] = {

@@ -104,10 +104,22 @@ def test_every_kind_is_produced_in_the_two_phases() -> None:
     assert {channel_of(k) for k in seen} == set(Channel)
 
 
-def test_the_known_failures_are_left_out_unless_asked_for() -> None:
+def test_the_inputs_that_once_killed_a_node_are_sent_by_default() -> None:
     kinds = set(count_kinds(planner().plan(Phase.ENABLED, 60.0)))
+    assert {'parameters.unknown_type', 'parameters.use_sim_time'} <= kinds
     assert not kinds & set(KNOWN_FAILURES)
-    assert set(KNOWN_FAILURES) <= set(ALL_KINDS)
+
+
+def test_a_known_failure_is_left_out_unless_asked_for(monkeypatch: pytest.MonkeyPatch) -> None:
+    import couch_sim.fuzz_inputs
+
+    monkeypatch.setattr(couch_sim.fuzz_inputs, 'KNOWN_FAILURES',
+                        {'parameters.use_sim_time': 'a finding not fixed yet'})
+    left_out = planner()
+    assert 'parameters.use_sim_time' not in count_kinds(left_out.plan(Phase.ENABLED, 60.0))
+    assert left_out.skipped == {'parameters.use_sim_time': 'a finding not fixed yet'}
+    assert 'parameters.use_sim_time' in count_kinds(
+        planner(include_known_failures=True).plan(Phase.ENABLED, 60.0))
 
 
 @pytest.mark.parametrize('model', ['pps', 'hexapod', 'tilt_roll'])
@@ -275,7 +287,7 @@ def test_every_parameter_change_is_one_the_node_must_refuse() -> None:
         assert isinstance(change, ParameterChange)
         seen.add(item.kind)
         spec = SPECS[change.node].get(change.name)
-        if spec is None:  # undeclared; use_sim_time is rclpy's own, a known failure
+        if spec is None:  # undeclared; use_sim_time is rclpy's own (refused at run time)
             assert item.kind in ('parameters.undeclared', 'parameters.use_sim_time'), item
             continue
         if spec.read_only or change.type == PARAMETER_NOT_SET or change.type > 9:

@@ -239,25 +239,24 @@ def set_parameter(probe: Probe, node: str, name: str, value: ParameterValue) -> 
     return future.result().results[0] if future.done() else None
 
 
-@pytest.mark.xfail(strict=True, reason="found while writing couch_fuzz, not fixed: rclpy's "
-                   'parameter service raises ValueError for a ParameterValue type it does not know '
-                   '(Parameter.from_parameter_msg), in the executor, and the node dies; a '
-                   'guard belongs with the parameter handling of couch_interfaces.node_support')
 def test_a_parameter_value_of_an_unknown_type_leaves_the_nodes_running(
         room: Callable[..., Probe]) -> None:
+    """Found by couch_fuzz: rclpy's parameter service raised ValueError for a ParameterValue
+    type it does not know, in the executor, and the node died."""
     probe = room('pps')
     for node in ('couch_plant', 'couch_controller'):
-        set_parameter(probe, node, 'max_command_age_s', ParameterValue(type=200, double_value=1.0))
+        result = set_parameter(probe, node, 'max_command_age_s',
+                               ParameterValue(type=200, double_value=1.0))
+        assert result is not None and not result.successful
+        assert 'max_command_age_s: a value of type 200' in result.reason, result.reason
     probe.spin(lambda: False, 1.0)
     alive(probe)
 
 
-@pytest.mark.xfail(strict=True, reason='found while writing couch_fuzz, not fixed: use_sim_time '
-                   "(rclpy's own parameter, outside the specs that declare_parameters checks) "
-                   "is changed at run time; the controller's clock then waits for /clock and "
-                   'its timers stop: no control loop, no enable or state watchdog, no '
-                   'diagnostics')
 def test_use_sim_time_is_not_changed_at_run_time(room: Callable[..., Probe]) -> None:
+    """Found by couch_fuzz: use_sim_time (rclpy's own parameter) changed at run time made the
+    controller's clock wait for /clock, and its timers stopped: no control loop, no enable or
+    state watchdog, no diagnostics."""
     probe = room('pps')
     result = set_parameter(probe, 'couch_controller', 'use_sim_time',
                            ParameterValue(type=ParameterType.PARAMETER_BOOL, bool_value=True))
