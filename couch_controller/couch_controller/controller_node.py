@@ -218,6 +218,10 @@ class ControllerNode(CouchNode):
         self.joints: JointSample | None = None
         self.joints_received_s: float | None = None
         self.last_tick_s: float | None = None
+        # After a hold-up: until when the watchdogs still judge the world as at the last
+        # punctual tick, and that tick's time.
+        self.held_up_until_s = -math.inf
+        self.punctual_tick_s = 0.0
         self.pose: np.ndarray | None = None
         self.pose_stamp_ns: int | None = None
         self.last_reference: np.ndarray | None = None
@@ -645,13 +649,21 @@ class ControllerNode(CouchNode):
         now_s = self.now_s()
         previous_s, self.last_tick_s = self.last_tick_s, now_s
         judged_at_s = now_s
-        if previous_s is not None and now_s - previous_s > self.p['state_timeout_s'] / 2:
+        if (previous_s is not None and now_s - previous_s > self.p['state_timeout_s'] / 2
+                and now_s >= self.held_up_until_s):
             # This node was held up (a busy machine): the states and enables that arrived
-            # meanwhile wait behind this tick in the executor, so the watchdogs judge the
-            # world as it was at the last punctual tick; the next tick, right after those
-            # callbacks, judges the present. A couch that went silent is caught one tick
-            # later, never missed.
-            judged_at_s = previous_s
+            # meanwhile are still on their way in, behind this tick in the executor or
+            # still in the middleware's own threads, which were held up too (one tick, as
+            # this was first, was not enough on a loaded machine, nor was 0.2 s). For one
+            # state timeout the watchdogs judge the world as it was at the last punctual
+            # tick; then they judge the present. A couch that went silent, or an enable
+            # that really stopped, is caught that much later, never missed (a hold-up within
+            # that time does not extend it: a machine that holds this node up again and
+            # again does not keep the watchdogs in the past).
+            self.held_up_until_s = now_s + self.p['state_timeout_s']
+            self.punctual_tick_s = previous_s
+        if now_s < self.held_up_until_s:
+            judged_at_s = self.punctual_tick_s
         age = None if self.joints_received_s is None else \
             max(0.0, judged_at_s - self.joints_received_s)
         following = None
