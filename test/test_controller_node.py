@@ -189,6 +189,28 @@ def test_a_held_up_controller_holds_its_state_and_a_silent_couch_faults(
     assert 'couch state not arriving' in motion[-1], motion
 
 
+def test_a_controller_held_up_again_and_again_still_finds_a_silent_couch(
+        room: Callable[..., Probe]) -> None:
+    """Each hold-up lets the watchdogs judge the world as at the last punctual tick for a
+    while; hold-ups that keep coming (0.3 s each, 50 ms apart) must not hide a couch that
+    stopped sending its state."""
+    probe = room('pps')
+    probe.holding = True
+    assert probe.spin(lambda: probe.motion_state() == 'idle', 10)
+    plant, controller = probe.processes['plant'], probe.processes['controller']
+    os.killpg(plant.pid, signal.SIGSTOP)  # the couch falls silent
+    try:
+        deadline = time.monotonic() + 6.0
+        while time.monotonic() < deadline and probe.motion_state() != 'fault':
+            freeze(controller, probe, 0.3)  # > state_timeout_s / 2: a hold-up each time
+            probe.spin(lambda: probe.motion_state() == 'fault', 0.05)
+    finally:
+        os.killpg(plant.pid, signal.SIGCONT)
+    motion = [s.message for s in probe.statuses if s.name == 'couch_controller/motion']
+    assert probe.spin(lambda: probe.motion_state() == 'fault', 2), motion
+    assert 'couch state not arriving' in motion[-1], motion
+
+
 @pytest.mark.long
 def test_tracking_a_replayed_trace_matches_the_offline_evaluator(room: Callable[..., Probe]) -> None:
     trace = load_trace(KIM / 'LiverTraj_LargeSI70s_robot.txt', 'kim').head(20.0)
