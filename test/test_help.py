@@ -78,21 +78,28 @@ def test_the_five_packages_have_the_executables() -> None:
 def test_help_exits_0_before_starting_anything(package: str, executable: str,
                                                entry_point: str, tmp_path: Path) -> None:
     helped = node_help(entry_point)
-    flags = [('--help',), ('-h',)]
-    # Started together: each costs about a second of interpreter start and imports.
-    processes = [run(package, executable, *flag, cwd=tmp_path) for flag in flags]
-    results = [finish(p) for p in processes]
-    for flag, (code, out, err) in zip(flags, results):
-        assert code == 0, (flag, out, err)
-        assert executable in out, (flag, out)
-        assert 'example' in out.lower(), (flag, out)
-        assert 'Traceback' not in err, (flag, err)
-        if helped is not None:
-            assert helped.executable == executable
-            for spec in helped.parameters:
-                assert f'  {spec.name} (' in out, (flag, spec.name, out)
-    assert results[0][1] == results[1][1], '--help and -h differ'
+    code, out, err = finish(run(package, executable, '--help', cwd=tmp_path))
+    assert code == 0, (out, err)
+    assert executable in out, out
+    assert 'example' in out.lower(), out
+    assert 'Traceback' not in err, err
+    if helped is not None:
+        assert helped.executable == executable
+        for spec in helped.parameters:
+            assert f'  {spec.name} (' in out, (spec.name, out)
     assert list(tmp_path.iterdir()) == [], 'the help created files'
+
+
+@pytest.mark.parametrize(('package', 'executable'), [('couch_sim', 'couch_plant'),
+                                                     ('couch_controller', 'couch_track')])
+def test_minus_h_is_the_same_help(package: str, executable: str, tmp_path: Path) -> None:
+    """-h is --help, for a node (couch_interfaces.node_support) and for a command-line tool
+    (argparse); every executable is one of the two."""
+    # Started together: each costs about a second of interpreter start and imports.
+    processes = [run(package, executable, flag, cwd=tmp_path) for flag in ('--help', '-h')]
+    (code_long, out_long, _), (code_short, out_short, err) = [finish(p) for p in processes]
+    assert code_long == code_short == 0, err
+    assert out_short == out_long and executable in out_short
 
 
 def test_help_after_ros_args_is_the_help(tmp_path: Path) -> None:
