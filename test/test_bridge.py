@@ -9,6 +9,7 @@ device's state at once and a refusal ages out; a reset right after an e-stop is 
 
 from __future__ import annotations
 
+import os
 import re
 import time
 from collections.abc import Callable
@@ -421,3 +422,22 @@ def test_the_driver_asks_for_its_status_rate(suite_process: Callable[..., NodePr
     finally:
         driver.close()
     assert 30 <= count <= 50, count
+
+
+def test_a_device_with_no_host_waits_rather_than_spins(
+        suite_process: Callable[..., NodeProcess], tmp_path: Path) -> None:
+    """Nobody on the pty: its master is 'ready' with EIO at once, and the device's loop took
+    a whole core until it waited between passes (with a host: about a fifth of one)."""
+    device, _ = mock(suite_process, tmp_path)
+    clock_hz = os.sysconf('SC_CLK_TCK')
+
+    def cpu_s() -> float:
+        fields = Path(f'/proc/{device.pid}/stat').read_text().rsplit(')', 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / clock_hz  # utime, stime
+
+    time.sleep(1.0)
+    start_cpu, start = cpu_s(), time.monotonic()
+    time.sleep(3.0)
+    share = (cpu_s() - start_cpu) / (time.monotonic() - start)
+    assert share < 0.4, f'{share:.0%} of a core with no host'
+    assert device.returncode is None

@@ -78,6 +78,10 @@ class Faults:
         return bytes(out)
 
 
+#: The longest wait for the host's bytes in one pass (they end it at once), s: the plant is
+#: stepped and the status stream sent at least this often. 0.5 ms cost 28 % of a core.
+POLL_S = 0.001
+
 class PtyLine:
     """The device end of a pseudo-terminal pair, with a stable link path to the slave."""
 
@@ -177,16 +181,19 @@ def run(args: argparse.Namespace) -> int:
         t = now - start
         connected = line.master >= 0
         if connected and not silent:
-            ready, _, _ = select.select([line.master], [], [], 0.0005)
+            ready, _, _ = select.select([line.master], [], [], POLL_S)
             if ready:
                 try:
                     data = os.read(line.master, 4096)
                 except OSError:
-                    data = b''  # nobody on the other end yet
+                    # Nobody on the other end (yet): the master is "ready" with EIO at once,
+                    # and without this wait the loop took a whole core.
+                    data = b''
+                    time.sleep(POLL_S)
                 if data:
                     device.receive(from_host.apply(data), t)
         else:
-            time.sleep(0.0005)
+            time.sleep(POLL_S)
         device.tick(t)
         produced = device.outgoing_frames()
         if not (silent or not connected):
