@@ -168,15 +168,22 @@ def test_disconnect_and_reconnect_recover(suite_process: Callable[..., NodeProce
 
 
 
+def hexapod_host(link: Path) -> tuple[CouchDriver, list[object]]:
+    """A started driver of a hexapod host on ``link`` that asks a refused device again every
+    0.3 s, and the statuses it takes."""
+    taken: list[object] = []
+    driver = CouchDriver(str(link), model='hexapod', on_status=taken.append,
+                         wrong_device_retry_s=0.3)
+    driver.start()
+    return driver, taken
+
+
 def test_a_device_of_another_model_is_refused_and_nothing_it_says_is_taken(
         suite_process: Callable[..., NodeProcess], tmp_path: Path) -> None:
     """A pps couch on the line of a host that drives a hexapod (both have six joints): the
     handshake is refused, its status stream is never taken, and the link says why."""
     _, link = mock(suite_process, tmp_path, '--model', 'pps')
-    taken: list[object] = []
-    driver = CouchDriver(str(link), model='hexapod', on_status=taken.append,
-                         wrong_device_retry_s=0.3)
-    driver.start()
+    driver, taken = hexapod_host(link)
     try:
         deadline = time.monotonic() + 20
         while driver.stats.wrong_devices < 2 and time.monotonic() < deadline:
@@ -196,10 +203,7 @@ def test_another_device_on_the_port_after_a_reconnect_is_refused(
     swapped cable): the host does not take its state for the couch's; the same device coming
     back is taken again."""
     first, link = mock(suite_process, tmp_path, '--device-id', 'couch-A')
-    taken: list[object] = []
-    driver = CouchDriver(str(link), model='hexapod', on_status=taken.append,
-                         wrong_device_retry_s=0.3)
-    driver.start()
+    driver, taken = hexapod_host(link)
     try:
         assert driver.wait_connected(20), driver.reason
         assert driver.device_id == 'couch-A'
