@@ -41,7 +41,6 @@ def _trace_bag(tmp_path: Path) -> Path:
     return tmp_path / 'trace'
 
 
-@pytest.mark.long
 @pytest.mark.parametrize('sig', [signal.SIGINT, signal.SIGTERM], ids=['SIGINT', 'SIGTERM'])
 def test_every_node_stops_cleanly(sig: signal.Signals, suite_process: Callable[..., NodeProcess],
                                   tmp_path: Path) -> None:

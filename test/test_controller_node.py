@@ -101,7 +101,6 @@ def test_bad_requests_are_rejected_and_the_couch_holds(room: Callable[..., Probe
     assert probe.result(stamp, ('settled',), 30).values['result'] == 'settled'
 
 
-@pytest.mark.long
 def test_enable_timeout_stop_estop_and_reset(room: Callable[..., Probe]) -> None:
     # The test is about the operator's inputs, not the following error: on a loaded machine
     # the simulated couch can fall behind an 80 mm move by more than the default 10 mm.

@@ -82,7 +82,6 @@ def test_the_readme_has_runnable_examples() -> None:
 
 
 @pytest.mark.long
-@pytest.mark.long
 @pytest.mark.parametrize(('line', 'block'), runnable(), ids=lambda v: f'line{v}' if isinstance(v, int) else '')
 def test_readme_example_runs_as_written(line: int, block: str, tmp_path: Path) -> None:
     (tmp_path / 'data').symlink_to(ROOT / 'data')

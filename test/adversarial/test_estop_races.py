@@ -26,7 +26,6 @@ from collections.abc import Callable
 from typing import TYPE_CHECKING
 
 import numpy as np
-import pytest
 from sensor_msgs.msg import JointState
 from std_srvs.srv import SetBool, Trigger
 
@@ -48,7 +47,6 @@ def drive_state(probe: Probe) -> str | None:
     return None if status is None else status.values.get(names.DRIVE_STATE_KEY)
 
 
-@pytest.mark.long
 def test_the_estop_wins_random_races(room: Callable[..., Probe]) -> None:
     tries = int(os.environ.get('COUCH_RACE_TRIES', '8'))
     hold = f'estop_reset_hold_s:={HOLD_S}'

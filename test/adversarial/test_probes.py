@@ -12,7 +12,6 @@ from collections.abc import Callable
 from typing import TYPE_CHECKING
 
 import numpy as np
-import pytest
 from geometry_msgs.msg import PoseStamped
 from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
 from rcl_interfaces.srv import SetParameters
@@ -70,7 +69,6 @@ def test_a_future_stamped_tumour_position_neither_tracks_nor_blocks(
     alive(probe)
 
 
-@pytest.mark.long
 def test_tracking_after_an_aborted_correction_stays_where_the_couch_stopped(
         room: Callable[..., Probe]) -> None:
     # About the tracking baseline, not the following error: on a loaded machine the simulated
@@ -121,7 +119,6 @@ def test_implausible_tumour_positions_are_refused_and_then_tracking_stops(
     alive(probe)
 
 
-@pytest.mark.long
 def test_a_repeated_request_executes_once_and_a_flood_moves_one_correction(
         room: Callable[..., Probe]) -> None:
     probe = room('pps')
@@ -153,7 +150,6 @@ def test_a_repeated_request_executes_once_and_a_flood_moves_one_correction(
     alive(probe)
 
 
-@pytest.mark.long
 def test_tracking_resumed_after_a_release_does_not_walk_the_couch_away(
         room: Callable[..., Probe]) -> None:
     """Found while writing couch_fuzz (its enabled phase): each time tracking started again
