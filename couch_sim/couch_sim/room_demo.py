@@ -82,7 +82,12 @@ def run_room_demo(model: str, hardware: str, out_dir: Path, trace_s: float,
     release_until = [-math.inf]
 
     def on_correction(msg: DiagnosticStatus) -> None:
-        if status_from_msg(msg).values.get('result') in ('settled', 'not_settled', 'aborted'):
+        values = status_from_msg(msg).values
+        # A request refused for the couch's state (retry: true, e.g. no couch state yet) is
+        # asked again by the imaging node once the enable is pressed anew: without the
+        # release, the room waited for that press until the setup timed out.
+        if values.get('result') in ('settled', 'not_settled', 'aborted') or (
+                values.get('result') == 'rejected' and values.get('retry') == 'true'):
             release_until[0] = time.monotonic() + RELEASE_S
             if enable.service_is_ready():
                 enable.call_async(SetBool.Request(data=False))
