@@ -81,6 +81,8 @@ class Faults:
 #: The longest wait for the host's bytes in one pass (they end it at once), s: the plant is
 #: stepped and the status stream sent at least this often. 0.5 ms cost 28 % of a core.
 POLL_S = 0.001
+#: Longest --device-id: what HELLO_ACK's identity leaves beside the model and firmware.
+MAX_DEVICE_ID_BYTES = 200
 
 class PtyLine:
     """The device end of a pseudo-terminal pair, with a stable link path to the slave."""
@@ -279,6 +281,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f'couch_mock_device: --status-rate-hz must be within {STATUS_RATE_MIN_HZ}..'
               f'{STATUS_RATE_MAX_HZ} (the protocol\'s STATUS_RATE), got {args.status_rate_hz}',
               file=sys.stderr)
+        return 2
+    # The id is a field of HELLO_ACK's `model;device id;firmware`, at most its 508 bytes.
+    if ';' in args.device_id or len(args.device_id.encode()) > MAX_DEVICE_ID_BYTES:
+        print(f'couch_mock_device: --device-id must have no ";" and at most '
+              f'{MAX_DEVICE_ID_BYTES} bytes, got {args.device_id[:40]!r}'
+              f'{"…" if len(args.device_id) > 40 else ""}', file=sys.stderr)
         return 2
     return run(args)
 

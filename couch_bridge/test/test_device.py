@@ -193,3 +193,12 @@ def test_any_frames_are_answered_and_never_kill_the_device(
     assert np.all(np.isfinite(dev.plant.reference))
     assert dev.encode_errors == 0
 
+
+
+@pytest.mark.parametrize('device_id', ['a;b', 'x' * 600])
+def test_a_device_id_the_handshake_cannot_carry_is_refused_at_the_start(
+        device_id: str, capsys: pytest.CaptureFixture[str]) -> None:
+    from couch_bridge.mock_device import main
+
+    assert main(['--device-id', device_id]) == 2
+    assert '--device-id must have no ";"' in capsys.readouterr().err
