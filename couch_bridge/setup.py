@@ -22,8 +22,8 @@ setup(
     tests_require=['pytest'],
     entry_points={
         'console_scripts': [
-            'couch_mock_device = couch_bridge.mock_device:main',
-            'couch_bridge = couch_bridge.bridge_node:main',
+            'couch_mock_device = couch_bridge.entry:couch_mock_device',
+            'couch_bridge = couch_bridge.entry:couch_bridge',
         ],
     },
 )

@@ -19,10 +19,10 @@ setup(
     tests_require=['pytest'],
     entry_points={
         'console_scripts': [
-            'couch_send_setpoint = couch_controller.send_setpoint:main',
-            'couch_track = couch_controller.track_cli:main',
-            'couch_controller = couch_controller.controller_node:main',
-            'couch_send_correction = couch_controller.send_correction:main',
+            'couch_send_setpoint = couch_controller.entry:couch_send_setpoint',
+            'couch_track = couch_controller.entry:couch_track',
+            'couch_controller = couch_controller.entry:couch_controller',
+            'couch_send_correction = couch_controller.entry:couch_send_correction',
         ],
     },
 )

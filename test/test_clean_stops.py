@@ -12,6 +12,7 @@ from __future__ import annotations
 import os
 import re
 import signal
+import time
 from collections.abc import Callable
 from pathlib import Path
 
@@ -137,3 +138,31 @@ def test_a_stop_right_as_a_node_comes_up_is_clean(
         os.killpg(node.pid, sig)
         assert node.wait(timeout_s=STOP_S) == 0, node.output()
         assert not NEVER.search(node.output()), node.output()
+
+
+def _has_loaded(pid: int, library: str) -> bool:
+    try:
+        return library in Path(f'/proc/{pid}/maps').read_text()
+    except OSError:
+        return False
+
+
+@pytest.mark.parametrize(('sig', 'package', 'executable'), [
+    (signal.SIGINT, 'couch_controller', 'couch_controller'),
+    (signal.SIGTERM, 'couch_sim', 'couch_plant'),
+    (signal.SIGINT, 'couch_bridge', 'couch_bridge'),
+], ids=lambda v: v.name if isinstance(v, signal.Signals) else v)
+def test_a_stop_while_the_executable_still_imports_is_one_line_and_exit_0(
+        sig: signal.Signals, package: str, executable: str,
+        suite_process: Callable[..., NodeProcess]) -> None:
+    """Ctrl-C before the node is up (its imports take seconds on a busy machine): one line,
+    exit 0, not a KeyboardInterrupt traceback from inside numba's import."""
+    node = suite_process(package, executable)
+    deadline = time.monotonic() + UP_S
+    # numpy's extension is loaded by the module's imports, after the entry point's handler.
+    while not _has_loaded(node.pid, '_multiarray_umath') and time.monotonic() < deadline:
+        time.sleep(0.005)
+    assert not node.lines, node.output()  # still importing
+    os.killpg(node.pid, sig)
+    assert node.wait(timeout_s=STOP_S) == 0, node.output()
+    assert node.output().strip() == f'{executable}: stopped while starting', node.output()

@@ -17,6 +17,7 @@ from pathlib import Path
 
 import pytest
 
+from couch_interfaces.entry import EntryPoint
 from couch_interfaces.environment import suite_environment
 from couch_interfaces.params import NodeHelp
 from couch_interfaces.processes import find_executable
@@ -28,12 +29,15 @@ TIMEOUT_S = 60.0
 
 
 def _console_scripts() -> list[tuple[str, str, str]]:
-    """(package, executable, module:function) of every console script of the suite."""
+    """(package, executable, module:function) of every console script of the suite: the
+    ``main`` of the module an ``EntryPoint`` imports when the script runs."""
     scripts = []
     for package in PACKAGES:
         for entry in distribution(package).entry_points:
             if entry.group == 'console_scripts':
-                scripts.append((package, entry.name, entry.value))
+                target = entry.load()
+                value = f'{target.module}:main' if isinstance(target, EntryPoint) else entry.value
+                scripts.append((package, entry.name, value))
     return sorted(scripts)
 
 
@@ -112,6 +116,17 @@ def test_help_after_ros_args_is_the_help(tmp_path: Path) -> None:
 
 
 NODES = [(package, name, entry) for package, name, entry in SCRIPTS if node_help(entry)]
+
+
+def test_every_executable_but_the_kinematics_cli_starts_through_an_entry_point() -> None:
+    """So that a stop while it imports is quiet (couch_interfaces.entry); couch_kinematics
+    does not depend on couch_interfaces, and its one tool imports in half a second."""
+    direct = set()
+    for package in PACKAGES:
+        for entry in distribution(package).entry_points:
+            if entry.group == 'console_scripts' and not isinstance(entry.load(), EntryPoint):
+                direct.add(entry.name)
+    assert direct == {'couch_correct'}
 
 
 def test_every_ros_node_has_a_help() -> None:
