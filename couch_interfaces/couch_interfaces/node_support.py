@@ -24,7 +24,7 @@ from rclpy.parameter import Parameter
 from rclpy.publisher import Publisher
 from rclpy.qos import QoSProfile
 from rclpy.qos_overriding_options import QoSOverridingOptions
-from rclpy.signals import SignalHandlerOptions, install_signal_handlers
+from rclpy.signals import SignalHandlerOptions
 from rclpy.subscription import Subscription
 
 from couch_interfaces.domains import DomainClaim, claim_domain_id
@@ -82,9 +82,11 @@ def spin_until(node: Node, condition: Callable[[], bool], timeout_s: float,
     return True
 
 
-#: How long after a RuntimeError in the executor rclpy may take to shut the context down for
-#: the stop signal that caused it, s.
+#: How long after a RuntimeError in the executor a node's own shutdown may take to shut the
+#: context down, s.
 STOP_SIGNAL_GRACE_S = 1.0
+#: The longest a node's spin waits before it looks at a stop signal again, s.
+STOP_POLL_S = 0.1
 
 
 def _shut_down_within(timeout_s: float) -> bool:
@@ -188,10 +190,9 @@ class _Executor(SingleThreadedExecutor):
 class _StopRequest:
     """Python's handler of SIGINT and SIGTERM for a node: remember the stop, raise nothing.
 
-    While the node starts, rclpy's own handlers are not installed yet, and this one only
-    remembers that a stop came. Once they are, they shut the context down (which ends the
-    spin) and call this one after theirs. Python's default (KeyboardInterrupt, or death by
-    SIGTERM) would land at whatever bytecode of rclpy's Python code runs at that moment.
+    ``run_node`` ends the spin when it sees the request. Python's default (KeyboardInterrupt,
+    or death by SIGTERM) would land at whatever bytecode of rclpy's Python code runs at that
+    moment, and rclpy's own handler shuts the context down under the node's callbacks.
     """
 
     def __init__(self) -> None:
@@ -390,8 +391,9 @@ def run_node(factory: Callable[[], Node], args: Sequence[str] | None = None,
     if node_help is not None and wants_help(sys.argv[1:] if args is None else args):
         print(format_help(node_help), end='', flush=True)
         return 0
-    # Until the node spins, a stop signal only waits. A signal that rclpy's handler turns
-    # into a context shutdown while rclpy builds the node or the executor leaves half-built
+    # A stop signal only sets a flag, looked at between callbacks of the spin (and not
+    # before it). A signal that rclpy's handler turned into a context shutdown while rclpy
+    # built the node or the executor left half-built
     # objects behind (a GuardCondition without its handle, an executor without
     # ``_sigint_gc``) whose ``__del__`` prints tracebacks, and once crashed the process.
     # Blocking the signals is not enough: numpy's BLAS threads, started at import, would
@@ -408,7 +410,7 @@ def run_node(factory: Callable[[], Node], args: Sequence[str] | None = None,
 
 def _init_and_spin(executable: str, factory: Callable[[], Node],
                    args: Sequence[str] | None, stop: _StopRequest) -> int:
-    """``run_node`` from ``rclpy.init`` on; rclpy's signal handlers only for the spin."""
+    """``run_node`` from ``rclpy.init`` on (rclpy's own signal handlers are never in)."""
     try:
         init_ros(args, signal_handlers=False)
     except _rclpy.UnknownROSArgsError as err:
@@ -429,20 +431,21 @@ def _init_and_spin(executable: str, factory: Callable[[], Node],
         log_environment(node)
         executor = _Executor()
         executor.add_node(node)
-        install_signal_handlers(SignalHandlerOptions.ALL)
-        # A stop that came before rclpy's handlers were in (Python runs its handlers
-        # between bytecodes, so by now this one has run): no spin at all.
-        if stop.requested.is_set():
-            rclpy.try_shutdown()  # as rclpy's handler does: the node's threads end with it
-        else:
-            executor.spin()
+        # The stop is this process's own, not rclpy's: rclpy's handler shuts the context
+        # down from another thread at once, while a callback of the node may still run,
+        # and whatever that callback logs or publishes then fails ("Failed to publish log
+        # message to rosout: publisher's context is invalid"). Here the signal only sets a
+        # flag; the spin ends between callbacks (within STOP_POLL_S), the node is destroyed
+        # (its threads stopped) and only then is the context shut down.
+        while not stop.requested.is_set() and node.context.ok():
+            executor.spin_once(timeout_sec=STOP_POLL_S)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except RuntimeError:
-        # A stop signal can shut the context down between the executor's context check and
-        # its next wait set ("failed to initialize wait set: the given context is not
-        # valid"). rclpy shuts the context down for the signal, possibly from its own thread
-        # and a moment later: then it was an ordinary stop. Otherwise it is a failure.
+        # A shutdown of the node's own (a recorder at the end of its duration, from another
+        # thread) can land between the executor's context check and its next wait set
+        # ("failed to initialize wait set: the given context is not valid"): then it was an
+        # ordinary stop. Otherwise it is a failure.
         if not _shut_down_within(STOP_SIGNAL_GRACE_S):
             raise
     finally:
