@@ -3,8 +3,8 @@
 - Each pytest process (the run, or each xdist worker) takes a ``ROS_DOMAIN_ID`` in 1–100
   that no other running test process on this machine holds (a lock file per id), so
   concurrent runs never see each other's nodes.
-- ``ROS_LOG_DIR`` points into a temporary folder; ``ROS_AUTOMATIC_DISCOVERY_RANGE`` is
-  ``LOCALHOST`` unless the user set it.
+- ``ROS_LOG_DIR`` points into a temporary folder, removed at the end;
+  ``ROS_AUTOMATIC_DISCOVERY_RANGE`` is ``LOCALHOST`` unless the user set it.
 - ``suite_process`` starts executables of the suite and stops them after the test; every
   test fails if it leaves a child process running.
 """
@@ -12,6 +12,7 @@
 from __future__ import annotations
 
 import os
+import shutil
 import tempfile
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -41,6 +42,14 @@ def pytest_configure(config: pytest.Config) -> None:
     log_dir = tempfile.mkdtemp(prefix='couch-test-ros-log-')
     os.environ['ROS_LOG_DIR'] = log_dir
     os.environ.update(suite_environment())
+
+
+def pytest_unconfigure(config: pytest.Config) -> None:
+    """Remove this process's ROS log folder (what a test needs from a log, it reads from the
+    process's output)."""
+    log_dir = os.environ.get('ROS_LOG_DIR', '')
+    if os.path.basename(log_dir).startswith('couch-test-ros-log-'):
+        shutil.rmtree(log_dir, ignore_errors=True)
 
 
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
