@@ -7,9 +7,13 @@ Prints one JSON object:
 - ``batch``: aggregate real-time factor of N plants stepped together (N = 100);
 - ``node``: ``couch_plant`` run for ``--node-seconds`` with this process subscribed to its
   joint states from another process: achieved step rate, wake-up lateness p50/p99/p99.9
-  (from the node's /diagnostics), late steps, delivered publish rate and the node's CPU.
+  (from the node's /diagnostics), late steps, delivered publish rate, the node's CPU and
+  its real-time policy;
+- ``node_loaded`` (with ``--load N``): the same with N CPU-bound processes running beside it
+  (``python -c 'while True: pass'``), as on a console PC that does other work.
 
     .venv/bin/python bench/bench_plant.py [--node-seconds 60] [--skip-node] [--busy-wait-s S]
+        [--thread-priority P] [--load N]
 """
 
 from __future__ import annotations
@@ -17,8 +21,11 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import subprocess
 import sys
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 
 import numpy as np
 
@@ -27,7 +34,10 @@ from couch_sim.chirp import Chirp, run_chirp
 from couch_sim.plant import Plant, default_parameters
 
 TARGETS = {'core_us_per_step': 50.0, 'chirp_real_time_factor': 20.0, 'batch_real_time_factor': 1000.0,
-           'node_steps_per_s': 999.0, 'node_lateness_p99_us': 250.0, 'node_cpu_percent': 50.0}
+           'node_steps_per_s': 999.0, 'node_lateness_p99_us': 250.0, 'node_cpu_percent': 50.0,
+           'node_loaded_lateness_p99_us': 250.0, 'node_loaded_late_fraction': 0.001}
+LOWER_IS_BETTER = {'core_us_per_step', 'node_lateness_p99_us', 'node_cpu_percent',
+                   'node_loaded_lateness_p99_us', 'node_loaded_late_fraction'}
 
 
 def bench_core(steps: int = 20000) -> float:
@@ -68,9 +78,22 @@ def _is_number(text: str) -> bool:
     return True
 
 
-def bench_node(seconds: float, busy_wait_s: float | None = None) -> dict[str, float]:
-    """Run couch_plant for ``seconds`` (its ``busy_wait_s``, None: its default) and measure
-    it from this process."""
+@contextmanager
+def cpu_load(processes: int) -> Iterator[None]:
+    """``processes`` CPU-bound Python processes running until the block ends."""
+    hogs = [subprocess.Popen([sys.executable, '-c', 'while True: pass']) for _ in range(processes)]
+    try:
+        yield
+    finally:
+        for hog in hogs:
+            hog.kill()
+            hog.wait()
+
+
+def bench_node(seconds: float, busy_wait_s: float | None = None,
+               thread_priority: int | None = None, load: int = 0) -> dict[str, object]:
+    """Run couch_plant for ``seconds`` (its ``busy_wait_s`` and ``thread_priority``, None:
+    its defaults) beside ``load`` CPU-bound processes and measure it from this process."""
     import rclpy
     from diagnostic_msgs.msg import DiagnosticArray
     from rclpy.executors import SingleThreadedExecutor
@@ -84,15 +107,18 @@ def bench_node(seconds: float, busy_wait_s: float | None = None) -> dict[str, fl
     env = suite_environment()
     env.setdefault('ROS_DOMAIN_ID', str(90 + os.getpid() % 10))
     os.environ['ROS_DOMAIN_ID'] = env['ROS_DOMAIN_ID']
-    command = [find_executable('couch_sim', 'couch_plant')]
+    command = [find_executable('couch_sim', 'couch_plant'), '--ros-args']
     if busy_wait_s is not None:
-        command += ['--ros-args', '-p', f'busy_wait_s:={busy_wait_s!r}']
+        command += ['-p', f'busy_wait_s:={busy_wait_s!r}']
+    if thread_priority is not None:
+        command += ['-p', f'thread_priority:={thread_priority}']
     node_process = NodeProcess('plant', command, env=env, echo=None)
     context = rclpy.Context()
     rclpy.init(context=context, domain_id=int(env['ROS_DOMAIN_ID']))
     node = rclpy.create_node('bench_plant_probe', context=context)
     received = []
     stats: dict[str, float] = {}
+    words: dict[str, str] = {}
 
     def on_state(_msg: JointState) -> None:
         received.append(time.monotonic())
@@ -102,40 +128,54 @@ def bench_node(seconds: float, busy_wait_s: float | None = None) -> dict[str, fl
             s = status_from_msg(status)
             if s.name == 'couch_plant':
                 stats.update({k: float(v) for k, v in s.values.items() if _is_number(v)})
+                words.update({k: v for k, v in s.values.items() if not _is_number(v)})
 
     node.create_subscription(JointState, names.TOPIC_JOINT_STATES, on_state, qos.STATE)
     node.create_subscription(DiagnosticArray, names.TOPIC_DIAGNOSTICS, on_diag, qos.STATE)
     executor = SingleThreadedExecutor(context=context)
     executor.add_node(node)
     try:
-        deadline = time.monotonic() + 30.0
-        while not received and time.monotonic() < deadline:
-            executor.spin_once(timeout_sec=0.1)
-        cpu0, wall0, count0 = _cpu_s(node_process.pid), time.monotonic(), len(received)
-        steps0 = stats.get('steps', 0.0)
-        while time.monotonic() - wall0 < seconds:
-            executor.spin_once(timeout_sec=0.1)
-        wall = time.monotonic() - wall0
-        cpu = _cpu_s(node_process.pid) - cpu0
-        delivered = (len(received) - count0) / wall
-        for _ in range(15):  # the next diagnostics (1 Hz) for the lateness figures
-            executor.spin_once(timeout_sec=0.1)
-        return {
-            'seconds': wall,
-            'steps_per_s': (stats.get('steps', 0.0) - steps0) / wall if steps0 else stats.get('step_rate_hz', 0.0),
-            'late_steps': stats.get('late_steps', -1.0),
-            'lateness_p50_us': stats.get('lateness_p50_us', -1.0),
-            'lateness_p99_us': stats.get('lateness_p99_us', -1.0),
-            'lateness_p999_us': stats.get('lateness_p999_us', -1.0),
-            'lateness_max_us': stats.get('lateness_max_us', -1.0),
-            'delivered_publish_hz': delivered,
-            'cpu_percent': 100.0 * cpu / wall,
-        }
+        with cpu_load(load):
+            return _measure(executor, node_process.pid, received, stats, words, seconds, load)
     finally:
         executor.shutdown()
         node.destroy_node()
         context.try_shutdown()
         node_process.stop()
+
+
+def _measure(executor: object, pid: int, received: list[float], stats: dict[str, float],
+             words: dict[str, str], seconds: float, load: int) -> dict[str, object]:
+    """Spin ``executor`` for ``seconds`` once the first joint state came; the figures."""
+    spin_once = executor.spin_once  # type: ignore[attr-defined]
+    deadline = time.monotonic() + 30.0
+    while not received and time.monotonic() < deadline:
+        spin_once(timeout_sec=0.1)
+    cpu0, wall0, count0 = _cpu_s(pid), time.monotonic(), len(received)
+    steps0, late0 = stats.get('steps', 0.0), stats.get('late_steps', 0.0)
+    while time.monotonic() - wall0 < seconds:
+        spin_once(timeout_sec=0.1)
+    wall = time.monotonic() - wall0
+    cpu = _cpu_s(pid) - cpu0
+    delivered = (len(received) - count0) / wall
+    for _ in range(15):  # the next diagnostics (1 Hz) for the lateness figures
+        spin_once(timeout_sec=0.1)
+    steps = stats.get('steps', 0.0) - steps0
+    late = stats.get('late_steps', 0.0) - late0
+    return {
+        'seconds': wall,
+        'load_processes': load,
+        'realtime': words.get('realtime', 'not reported'),
+        'steps_per_s': steps / wall if steps0 else stats.get('step_rate_hz', 0.0),
+        'late_steps': late,
+        'late_fraction': late / steps if steps > 0 else -1.0,
+        'lateness_p50_us': stats.get('lateness_p50_us', -1.0),
+        'lateness_p99_us': stats.get('lateness_p99_us', -1.0),
+        'lateness_p999_us': stats.get('lateness_p999_us', -1.0),
+        'lateness_max_us': stats.get('lateness_max_us', -1.0),
+        'delivered_publish_hz': delivered,
+        'cpu_percent': 100.0 * cpu / wall,
+    }
 
 
 def main() -> None:
@@ -144,6 +184,10 @@ def main() -> None:
     parser.add_argument('--skip-node', action='store_true')
     parser.add_argument('--busy-wait-s', type=float, default=None,
                         help="the node's busy_wait_s (default: the node's default)")
+    parser.add_argument('--thread-priority', type=int, default=None,
+                        help="the node's thread_priority (default: the node's default)")
+    parser.add_argument('--load', type=int, default=0, metavar='N',
+                        help='also measure the node beside N CPU-bound processes')
     parser.add_argument('--chirp-seconds', type=float, default=200.0)
     args = parser.parse_args()
     report: dict[str, object] = {}
@@ -152,15 +196,20 @@ def main() -> None:
     report['chirp_real_time_factor'] = run.real_time_factor
     report['batch_real_time_factor'] = bench_batch()
     if not args.skip_node:
-        node = bench_node(args.node_seconds, args.busy_wait_s)
+        node = bench_node(args.node_seconds, args.busy_wait_s, args.thread_priority)
         report['node'] = node
         report['node_steps_per_s'] = node['steps_per_s']
         report['node_lateness_p99_us'] = node['lateness_p99_us']
         report['node_cpu_percent'] = node['cpu_percent']
+        if args.load > 0:
+            loaded = bench_node(args.node_seconds, args.busy_wait_s, args.thread_priority,
+                                args.load)
+            report['node_loaded'] = loaded
+            report['node_loaded_lateness_p99_us'] = loaded['lateness_p99_us']
+            report['node_loaded_late_fraction'] = loaded['late_fraction']
     report['targets'] = {
         key: {'target': target, 'measured': report[key],
-              'met': (report[key] <= target) if key in ('core_us_per_step', 'node_lateness_p99_us',
-                                                        'node_cpu_percent') else report[key] >= target}
+              'met': (report[key] <= target) if key in LOWER_IS_BETTER else report[key] >= target}
         for key, target in TARGETS.items() if key in report
     }
     json.dump(report, sys.stdout, indent=2)

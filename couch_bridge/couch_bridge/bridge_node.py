@@ -64,6 +64,7 @@ from couch_interfaces.node_support import (
     run_node,
 )
 from couch_interfaces.params import NodeHelp, ParameterSpec
+from couch_interfaces.realtime import realtime_parameters, request_from_parameters
 
 
 def _status_rate_problem(rate_hz: int) -> str | None:
@@ -93,6 +94,7 @@ PARAMETERS = (
     ParameterSpec('refusal_report_s', 5.0, 'a refused command keeps /diagnostics at WARN this '
                   'long after the latest refusal (the counts stay)', unit='s',
                   exclusive_minimum=0.0),
+    *realtime_parameters('serial I/O thread'),
 )
 
 HELP = NodeHelp(
@@ -141,8 +143,10 @@ class BridgeNode(CouchNode):
         self.driver = CouchDriver(port, baud, status_rate_hz=rate or None,
                                   on_status=self.on_status,
                                   on_state=lambda s, r: self.changes.append((s, r)),
-                                  model=self.model, device_id=p['device_id'] or None)
+                                  model=self.model, device_id=p['device_id'] or None,
+                                  realtime=request_from_parameters(p))
         self.pending: list = []
+        self.realtime_reported = False
         self.create_timer(0.02, self.on_tick)
         self.create_timer(1.0, self.publish_diagnostics)
         self.driver.start()
@@ -253,6 +257,11 @@ class BridgeNode(CouchNode):
 
     # -- link supervision
     def on_tick(self) -> None:
+        policy = self.driver.realtime_policy
+        if policy is not None and not self.realtime_reported:
+            self.realtime_reported = True
+            for problem in policy.problems:
+                self.get_logger().warning(f'serial I/O thread: {problem}')
         while self.changes:
             state, reason = self.changes.pop(0)
             if state is LinkState.LOST:
@@ -313,6 +322,7 @@ class BridgeNode(CouchNode):
                   'bad_frames': str(s.bad_frames), 'reconnects': str(s.reconnects),
                   'refused': str(self.refused), 'last_refusal': self.last_refusal,
                   'estop_latched': str(self.latch.latched).lower(),
+                  'realtime': d.realtime_policy.describe() if d.realtime_policy else 'starting',
                   names.DRIVE_STATE_KEY: drive_state(
                       state, None if device is None else device[0]).value}
         if device is not None:

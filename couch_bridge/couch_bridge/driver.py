@@ -35,6 +35,7 @@ from couch_bridge.messages import (
     status_rate_payload,
     unpack_nack,
 )
+from couch_interfaces.realtime import RealtimePolicy, RealtimeRequest, make_thread_realtime
 
 
 class LinkState(enum.Enum):
@@ -87,12 +88,15 @@ class CouchDriver:
                  on_status: Callable[[Status], None] | None = None,
                  on_state: Callable[[LinkState, str], None] | None = None,
                  model: str | None = None, device_id: str | None = None,
-                 wrong_device_retry_s: float = 1.0) -> None:
+                 wrong_device_retry_s: float = 1.0,
+                 realtime: RealtimeRequest | None = None) -> None:
         """``model``: the couch model this host drives; a device of another model is refused.
         ``device_id``: the device to take; None takes the first that answers, and from then
         on only that one (after a reconnect, another device on the same port, as a pty
         number reused or a swapped cable, is refused rather than taken for this couch).
-        A refused device is asked again every ``wrong_device_retry_s``."""
+        A refused device is asked again every ``wrong_device_retry_s``. ``realtime``: the
+        scheduling of the I/O thread (None: the default policy); ``realtime_policy`` says
+        what it got once the thread runs."""
         self.port, self.baud = port, baud
         self.model, self.device_id = model, device_id
         self.wrong_device_retry_s = wrong_device_retry_s
@@ -121,6 +125,8 @@ class CouchDriver:
         self._last_hb = 0.0
         self._trouble: deque[float] = deque()  # times of retries and bad frames
         self._hello: Command | None = None
+        self.realtime_request = realtime
+        self.realtime_policy: RealtimePolicy | None = None
 
     # -- public
     def start(self) -> None:
@@ -200,6 +206,8 @@ class CouchDriver:
         self._serial.write(data)
 
     def _loop(self) -> None:
+        if self.realtime_request is not None:
+            self.realtime_policy = make_thread_realtime(self.realtime_request)
         while self._running:
             if self._serial is None:
                 if time.monotonic() < self._reopen_at:

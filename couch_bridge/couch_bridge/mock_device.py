@@ -38,6 +38,7 @@ from pathlib import Path
 
 from couch_bridge.device import CouchDevice
 from couch_bridge.messages import STATUS_RATE_MAX_HZ, STATUS_RATE_MIN_HZ
+from couch_interfaces.realtime import DEFAULT_PRIORITY, RealtimeRequest, make_thread_realtime
 from couch_sim.plant import Plant, PlantParameters
 
 #: What --help says it does, and its example command line.
@@ -130,6 +131,12 @@ def run(args: argparse.Namespace) -> int:
     plant = Plant(params)
     device = CouchDevice(plant, device_id=args.device_id or f'couch-mock-{os.getpid()}',
                          status_rate_hz=args.status_rate_hz, host_timeout_s=args.host_timeout_s)
+    # The device's loop is its 1 kHz plant and its line: real time, ahead of other work.
+    realtime = make_thread_realtime(RealtimeRequest(
+        priority=args.thread_priority, lock_memory=args.lock_memory,
+        cpus=() if args.cpu == -1 else (args.cpu,)))
+    for problem in realtime.problems:
+        print(f'couch_mock_device: {problem}', file=sys.stderr, flush=True)
     line = PtyLine(Path(args.port_link) if args.port_link else None)
     log = open(args.log_commands, 'w', encoding='utf-8') if args.log_commands else None  # noqa: SIM115
     if log is not None:
@@ -138,7 +145,7 @@ def run(args: argparse.Namespace) -> int:
     to_host = Faults(args.ber, args.drop_rate, args.seed)
     from_host = Faults(args.ber, args.drop_rate, args.seed + 1)
     print(f'couch_mock_device: {args.model} couch on {line.path} ({line.slave_name}), '
-          f'{args.baud} baud', flush=True)
+          f'{args.baud} baud, {realtime.describe()}', flush=True)
     stop = []
     signal.signal(signal.SIGTERM, lambda *_: stop.append(1))
     signal.signal(signal.SIGINT, lambda *_: stop.append(1))
@@ -268,6 +275,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument('--disconnect-s', type=float, default=0.0)
     p.add_argument('--seed', type=int, default=1)
     p.add_argument('--log-commands', help='write every executed command (seq type payload) here')
+    p.add_argument('--thread-priority', type=int, default=DEFAULT_PRIORITY,
+                   help='SCHED_FIFO priority of its loop, 0 for the default policy (default: '
+                        '%(default)s; refused without the privilege, with one warning)')
+    p.add_argument('--lock-memory', action='store_true', help='lock its memory (mlockall)')
+    p.add_argument('--cpu', type=int, default=-1, help='the CPU its loop runs on (default: any)')
     return p
 
 
@@ -281,6 +293,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f'couch_mock_device: --status-rate-hz must be within {STATUS_RATE_MIN_HZ}..'
               f'{STATUS_RATE_MAX_HZ} (the protocol\'s STATUS_RATE), got {args.status_rate_hz}',
               file=sys.stderr)
+        return 2
+    problem = RealtimeRequest(priority=args.thread_priority,
+                              cpus=() if args.cpu == -1 else (args.cpu,)).problem()
+    if problem is not None:
+        print(f'couch_mock_device: {problem}', file=sys.stderr)
         return 2
     # The id is a field of HELLO_ACK's `model;device id;firmware`, at most its 508 bytes.
     if ';' in args.device_id or len(args.device_id.encode()) > MAX_DEVICE_ID_BYTES:

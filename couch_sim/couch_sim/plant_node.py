@@ -17,7 +17,6 @@ clears either; while stopped or e-stopped, references are refused.
 from __future__ import annotations
 
 import collections
-import ctypes
 import math
 import sys
 import threading
@@ -49,13 +48,17 @@ from couch_interfaces.errors import ContractError
 from couch_interfaces.estop import EstopLatch
 from couch_interfaces.node_support import CouchNode, declare_parameters, run_node
 from couch_interfaces.params import NodeHelp, ParameterSpec
+from couch_interfaces.realtime import (
+    RealtimePolicy,
+    make_thread_realtime,
+    realtime_parameters,
+    request_from_parameters,
+)
 from couch_sim.errors import PlantError
 from couch_sim.plant import Plant, PlantMode, PlantParameters
 
 #: The pacing thread's default active wait before each deadline, s (see ``Pacer``).
 BUSY_WAIT_S = 380e-6
-#: prctl(2) option that sets the calling thread's timer slack (linux/prctl.h).
-_PR_SET_TIMERSLACK = 29
 #: Python's thread switch interval in the node, s (default 5 ms).
 GIL_SWITCH_INTERVAL_S = 0.0001
 #: How long a refused command raises the diagnostics level to WARN, s.
@@ -64,20 +67,6 @@ REFUSAL_NEWS_S = 5.0
 DRIVE_STATES = {PlantMode.RUNNING: names.DriveState.RUNNING,
                 PlantMode.STOPPED: names.DriveState.STOPPED,
                 PlantMode.ESTOPPED: names.DriveState.ESTOP}
-
-
-def tighten_timer_slack(slack_ns: int = 1_000) -> bool:
-    """Ask the kernel to wake this thread within ``slack_ns`` of a sleep's end.
-
-    Linux lets a sleeping thread oversleep by its timer slack (50 µs by default) so that it
-    can batch wake-ups. Python's standard library has no prctl, and this one call does not
-    warrant a dependency. Returns False where the call is not available.
-    """
-    try:
-        libc = ctypes.CDLL(None, use_errno=True)
-        return bool(libc.prctl(_PR_SET_TIMERSLACK, slack_ns, 0, 0, 0) == 0)
-    except (OSError, AttributeError):
-        return False
 
 
 class Pacer:
@@ -139,6 +128,7 @@ PARAMETERS = (
     ParameterSpec('busy_wait_s', BUSY_WAIT_S, 'the stepping thread waits actively for this '
                   'long before each step (punctual steps on a core of its own, at that share '
                   'of the core); 0 sleeps only', unit='s', minimum=0.0, maximum=1e-3),
+    *realtime_parameters('stepping thread'),
 )
 
 HELP = NodeHelp(
@@ -196,7 +186,8 @@ class PlantNode(CouchNode):
         # 5 ms switch interval another thread in the interpreter could hold it that long.
         sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
         self.pacer = Pacer(self.step_ns, busy_wait_ns=int(round(p['busy_wait_s'] * 1e9)))
-        self.timer_slack_tight = False  # set by the stepping thread
+        self.realtime_request = request_from_parameters(p)
+        self.realtime: RealtimePolicy | None = None  # set by the stepping thread
         self.running = True
         self.thread = threading.Thread(target=self.loop, name='couch-plant-1kHz', daemon=True)
         self.thread.start()
@@ -218,7 +209,9 @@ class PlantNode(CouchNode):
 
     def loop(self) -> None:
         """The pacing thread: step, publish, repeat until ``running`` is cleared."""
-        self.timer_slack_tight = tighten_timer_slack()
+        self.realtime = make_thread_realtime(self.realtime_request)
+        for problem in self.realtime.problems:
+            self.get_logger().warning(f'stepping thread: {problem}')
         try:
             while self.running:
                 due = self.pacer.wait()
@@ -372,7 +365,9 @@ class PlantNode(CouchNode):
                 'refused_commands': str(self.refused),
                 'extension_angle_rad': str(float(self.plant.extension_angle_rad[0])),
                 'busy_wait_s': str(pacer.busy_wait_ns * 1e-9),
-                'timer_slack': 'tight' if self.timer_slack_tight else 'default',
+                'timer_slack': 'tight' if self.realtime and self.realtime.timer_slack_ns >= 0
+                               else 'default',
+                'realtime': self.realtime.describe() if self.realtime else 'starting',
             },
         )
         array = DiagnosticArray()

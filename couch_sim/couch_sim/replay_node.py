@@ -44,6 +44,12 @@ from couch_interfaces.node_support import (
     run_node,
 )
 from couch_interfaces.params import NodeHelp, ParameterSpec
+from couch_interfaces.realtime import (
+    RealtimePolicy,
+    make_thread_realtime,
+    realtime_parameters,
+    request_from_parameters,
+)
 from couch_sim.bags import BagError, BagSource, read_stamp_ns, restamp_cdr
 from couch_sim.recorder_node import message_class
 
@@ -77,6 +83,7 @@ PARAMETERS = (
                   minimum=0.0),
     ParameterSpec('min_subscribers', 1, 'subscribers per topic to wait for (a recorder is '
                   'one)', minimum=0),
+    *realtime_parameters('playing thread'),
 )
 
 HELP = NodeHelp(
@@ -107,6 +114,8 @@ class ReplayNode(CouchNode):
         self.exit_when_done = bool(p['exit_when_done'])
         self.wait_for_subscribers_s = float(p['wait_for_subscribers_s'])
         self.min_subscribers = int(p['min_subscribers'])
+        self.realtime_request = request_from_parameters(p)
+        self.realtime: RealtimePolicy | None = None  # set by the playing thread
         try:
             self.source = BagSource(bag, topics)
             self.publishers_by_topic = {}
@@ -183,6 +192,9 @@ class ReplayNode(CouchNode):
             time.sleep(0.01)
 
     def play(self) -> None:
+        self.realtime = make_thread_realtime(self.realtime_request)
+        for problem in self.realtime.problems:
+            self.get_logger().warning(f'playing thread: {problem}')
         try:
             self._wait_for_subscribers()
             first_ns = self.source.start_ns + int(self.offset_s * 1e9)
@@ -257,7 +269,8 @@ class ReplayNode(CouchNode):
     def publish_diagnostics(self) -> None:
         stats = self.lateness_stats()
         values = {'published': str(self.published), 'loops': str(self.loops),
-                  'done': str(self.done).lower(), **{k: f'{v:.4f}' for k, v in stats.items()}}
+                  'done': str(self.done).lower(), **{k: f'{v:.4f}' for k, v in stats.items()},
+                  'realtime': self.realtime.describe() if self.realtime else 'starting'}
         array = DiagnosticArray()
         array.header.stamp = self.get_clock().now().to_msg()
         array.status = [status_to_msg(Status(Level.OK, 'couch_replay',

@@ -3,13 +3,11 @@ active wait before each deadline."""
 
 from __future__ import annotations
 
-import ctypes
-import threading
 import time
 
 import pytest
 
-from couch_sim.plant_node import BUSY_WAIT_S, Pacer, tighten_timer_slack
+from couch_sim.plant_node import BUSY_WAIT_S, Pacer
 
 
 @pytest.mark.parametrize('busy_wait_ns', [0, int(BUSY_WAIT_S * 1e9)])
@@ -29,18 +27,3 @@ def test_steps_land_on_the_grid_and_late_ones_are_caught_up(busy_wait_ns: int) -
     assert len(pacer.lateness_ns) == waits + 1
     assert set(pacer.percentiles_us()) == {'p50', 'p99', 'p999', 'max'}
 
-
-def test_the_timer_slack_is_tightened_for_the_calling_thread_only() -> None:
-    libc = ctypes.CDLL(None)
-    pr_get_timerslack = 30  # linux/prctl.h
-    before = libc.prctl(pr_get_timerslack, 0, 0, 0, 0)
-    seen: list[tuple[bool, int]] = []
-
-    def stepping_thread() -> None:
-        seen.append((tighten_timer_slack(), libc.prctl(pr_get_timerslack, 0, 0, 0, 0)))
-
-    thread = threading.Thread(target=stepping_thread)
-    thread.start()
-    thread.join()
-    assert seen == [(True, 1_000)]
-    assert libc.prctl(pr_get_timerslack, 0, 0, 0, 0) == before

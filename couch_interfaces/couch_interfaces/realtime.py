@@ -1,0 +1,202 @@
+"""Real-time scheduling for the suite's 1 kHz loops: priority, locked memory, CPU affinity.
+
+A loop that must wake every millisecond (the plant's stepping thread, the mock device, the
+bridge's serial I/O, the replay's pacing) waits behind every other runnable process of the
+machine under Linux's default policy (SCHED_OTHER): with two CPU-bound processes on two
+cores it woke milliseconds late. Under SCHED_FIFO the kernel runs it as soon as it is
+runnable, ahead of every SCHED_OTHER thread, as ros2_control's controller manager and
+``realtime_tools`` run their loops. The kernel's real-time throttling
+(``/proc/sys/kernel/sched_rt_runtime_us``, 95 % by default) keeps a share of each core for the
+rest of the system even if such a loop never slept.
+
+``make_thread_realtime`` applies a ``RealtimeRequest`` to the calling thread and says what
+was granted: without the privilege (CAP_SYS_NICE, or an rtprio limit) the thread keeps
+SCHED_OTHER and the refusal is one line of ``RealtimePolicy.problems``, never an exception.
+Python's ``os`` module has the scheduler and affinity calls; ``mlockall`` and the timer
+slack (``prctl``) are not in the standard library and are called through ctypes, which for
+two calls does not warrant a dependency. No clock is read here.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import os
+import threading
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+from couch_interfaces.params import ParameterSpec
+
+#: The default SCHED_FIFO priority of a 1 kHz loop (ros2_control's controller manager uses 50).
+DEFAULT_PRIORITY = 50
+#: SCHED_FIFO priorities Linux allows.
+PRIORITY_MIN, PRIORITY_MAX = 1, 99
+#: prctl(2) options that set and get the calling thread's timer slack (linux/prctl.h).
+_PR_SET_TIMERSLACK, _PR_GET_TIMERSLACK = 29, 30
+#: mlockall(2) flags (sys/mman.h): the pages mapped now, and those mapped later.
+_MCL_CURRENT, _MCL_FUTURE = 1, 2
+
+
+@dataclass(frozen=True)
+class RealtimeRequest:
+    """What a loop asks for.
+
+    Attributes:
+        priority: SCHED_FIFO priority 1-99; 0 keeps the default policy (SCHED_OTHER).
+        lock_memory: lock the process's pages in RAM (``mlockall``), so that no page fault
+            waits for the disk inside the loop.
+        cpus: the CPUs the thread may run on; empty for any.
+        timer_slack_ns: how late the kernel may end the thread's sleeps to batch wake-ups
+            (Linux's default is 50 µs).
+    """
+
+    priority: int = DEFAULT_PRIORITY
+    lock_memory: bool = False
+    cpus: tuple[int, ...] = ()
+    timer_slack_ns: int = 1_000
+
+    def problem(self) -> str | None:
+        """Why this request is not valid, or None."""
+        if not (self.priority == 0 or PRIORITY_MIN <= self.priority <= PRIORITY_MAX):
+            return (f'thread priority must be 0 (off) or {PRIORITY_MIN}..{PRIORITY_MAX} '
+                    f'(SCHED_FIFO), got {self.priority}')
+        available = os.cpu_count() or 1
+        bad = [c for c in self.cpus if not 0 <= c < available]
+        if bad:
+            return f'CPU affinity {list(self.cpus)}: this machine has CPUs 0..{available - 1}'
+        if len(set(self.cpus)) != len(self.cpus):
+            return f'CPU affinity {list(self.cpus)} names a CPU twice'
+        if self.timer_slack_ns < 1:
+            return f'timer slack must be at least 1 ns, got {self.timer_slack_ns}'
+        return None
+
+
+@dataclass(frozen=True)
+class RealtimePolicy:
+    """What the calling thread got.
+
+    Attributes:
+        policy: ``'SCHED_FIFO'`` or ``'SCHED_OTHER'``.
+        priority: the SCHED_FIFO priority, 0 under SCHED_OTHER.
+        memory_locked: the process's pages are locked.
+        cpus: the CPUs the thread may run on.
+        timer_slack_ns: the thread's timer slack after the request (a real-time thread has
+            none on recent kernels), -1 if it could not be set.
+        problems: one line per part of the request that the system refused.
+    """
+
+    policy: str
+    priority: int
+    memory_locked: bool
+    cpus: tuple[int, ...]
+    timer_slack_ns: int
+    problems: tuple[str, ...] = field(default=())
+
+    def describe(self) -> str:
+        """One line, as /diagnostics reports it: ``SCHED_FIFO 50, memory locked, CPUs 1``."""
+        parts = [f'{self.policy} {self.priority}' if self.priority else self.policy]
+        parts.append('memory locked' if self.memory_locked else 'memory not locked')
+        parts.append('CPUs ' + ','.join(str(c) for c in self.cpus))
+        return ', '.join(parts)
+
+
+def _libc() -> ctypes.CDLL | None:
+    try:
+        return ctypes.CDLL(None, use_errno=True)
+    except OSError:
+        return None
+
+
+def tighten_timer_slack(slack_ns: int = 1_000) -> bool:
+    """Ask the kernel to wake the calling thread within ``slack_ns`` of a sleep's end.
+
+    Linux lets a sleeping thread oversleep by its timer slack (50 µs by default) so that it
+    can batch wake-ups. Returns False where the call is not available.
+    """
+    libc = _libc()
+    try:
+        return libc is not None and bool(libc.prctl(_PR_SET_TIMERSLACK, slack_ns, 0, 0, 0) == 0)
+    except AttributeError:
+        return False
+
+
+def _timer_slack_ns() -> int:
+    """The calling thread's timer slack, as the kernel applies it (0 for a real-time
+    thread on recent kernels: no slack at all); -1 where it cannot be read."""
+    libc = _libc()
+    try:
+        return -1 if libc is None else int(libc.prctl(_PR_GET_TIMERSLACK, 0, 0, 0, 0))
+    except AttributeError:
+        return -1
+
+
+def _lock_memory() -> str | None:
+    libc = _libc()
+    if libc is None or not hasattr(libc, 'mlockall'):
+        return 'memory not locked: mlockall is not available here'
+    if libc.mlockall(_MCL_CURRENT | _MCL_FUTURE) != 0:
+        return f'memory not locked: mlockall: {os.strerror(ctypes.get_errno())}'
+    return None
+
+
+def make_thread_realtime(request: RealtimeRequest) -> RealtimePolicy:
+    """Apply ``request`` to the calling thread (the memory lock to the whole process).
+
+    Raises:
+        ValueError: an invalid request (see ``RealtimeRequest.problem``).
+    """
+    why = request.problem()
+    if why is not None:
+        raise ValueError(why)
+    problems: list[str] = []
+    # On Linux, pid 0 in these calls is the calling thread, not the whole process.
+    tid = threading.get_native_id()
+    priority = 0
+    if request.priority:
+        try:
+            os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(request.priority))
+            priority = request.priority
+        except (OSError, AttributeError) as err:
+            problems.append(f'SCHED_FIFO {request.priority} refused ({err}); the loop runs '
+                            f'under SCHED_OTHER')
+    if request.cpus:
+        try:
+            os.sched_setaffinity(tid, request.cpus)
+        except (OSError, AttributeError) as err:
+            problems.append(f'CPU affinity {list(request.cpus)} refused ({err})')
+    locked = False
+    if request.lock_memory:
+        why = _lock_memory()
+        locked = why is None
+        if why is not None:
+            problems.append(why)
+    slack = _timer_slack_ns() if tighten_timer_slack(request.timer_slack_ns) else -1
+    try:
+        cpus = tuple(sorted(os.sched_getaffinity(tid)))
+    except (OSError, AttributeError):
+        cpus = request.cpus
+    return RealtimePolicy('SCHED_FIFO' if priority else 'SCHED_OTHER', priority, locked, cpus,
+                          slack, tuple(problems))
+
+
+def realtime_parameters(loop: str) -> tuple[ParameterSpec, ...]:
+    """The ROS parameters of a node with a real-time loop (``loop`` names it in the help):
+    ``thread_priority``, ``lock_memory`` and ``cpu``, read at start."""
+    return (
+        ParameterSpec('thread_priority', DEFAULT_PRIORITY,
+                      f'SCHED_FIFO priority of the {loop} (0: the default policy); refused '
+                      f'without the privilege, with one warning', minimum=0,
+                      maximum=PRIORITY_MAX),
+        ParameterSpec('lock_memory', False, 'lock the process\'s memory in RAM (mlockall)'),
+        ParameterSpec('cpu', -1, f'the CPU the {loop} runs on (-1: any)', minimum=-1,
+                      maximum=(os.cpu_count() or 1) - 1),
+    )
+
+
+def request_from_parameters(values: Mapping[str, Any]) -> RealtimeRequest:
+    """The request that ``realtime_parameters``' values make."""
+    cpu = int(values['cpu'])
+    return RealtimeRequest(priority=int(values['thread_priority']),
+                           lock_memory=bool(values['lock_memory']),
+                           cpus=() if cpu < 0 else (cpu,))
