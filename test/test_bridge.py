@@ -37,6 +37,7 @@ from couch_interfaces.conversions import (
     status_from_msg,
 )
 from couch_interfaces.processes import NodeProcess
+from couch_interfaces.realtime import may_use_fifo
 
 SETTLED = re.compile(r'settled: residual ([\d.]+) mm, ([\d.]+)°')
 
@@ -51,6 +52,9 @@ def mock(suite_process: Callable[..., NodeProcess], tmp_path: Path, *args: str) 
 def test_handshake_and_a_correction_through_the_bridge(
         suite_process: Callable[..., NodeProcess], tmp_path: Path) -> None:
     device, link = mock(suite_process, tmp_path)
+    # The device's loop runs under SCHED_FIFO where this machine allows it (as root here).
+    expected = 'SCHED_FIFO 50' if may_use_fifo() else 'SCHED_OTHER'
+    assert f'baud, {expected}, memory not locked' in device.output(), device.output()
     bridge = suite_process('couch_bridge', 'couch_bridge', '--ros-args', '-p', f'port:={link}')
     controller = suite_process('couch_controller', 'couch_controller')
     assert bridge.wait_for_line(f'link connected: hexapod;couch-mock-{device.pid};',
@@ -342,6 +346,9 @@ def test_diagnostics_tell_the_device_state_and_a_reset_waits_out_the_estop_hold(
     probe = BridgeProbe(ros_node, spin_until)
     probe.wait_ready(bridge)
     enabled = probe.diags[probe.find(0, device_state='enabled', link='connected')][1]  # type: ignore[index]
+    # The serial I/O thread's scheduling (SCHED_FIFO where allowed, as root here).
+    expected = 'SCHED_FIFO 50' if may_use_fifo() else 'SCHED_OTHER'
+    assert enabled.values['realtime'].startswith(f'{expected}, '), enabled.values['realtime']
     assert 'device enabled' in enabled.message and enabled.level is Level.OK, enabled
     # A refusal: WARN at once, OK again once it is 1 s old, the count kept.
     mark = len(probe.diags)

@@ -21,6 +21,7 @@ from couch_interfaces.conversions import (
     status_from_msg,
 )
 from couch_interfaces.processes import NodeProcess
+from couch_interfaces.realtime import may_use_fifo
 from couch_kinematics.poses import pose_from_correction
 
 HEXAPOD = names.joint_names('hexapod')
@@ -97,6 +98,9 @@ def test_a_plant_that_sleeps_between_steps_keeps_time_and_says_so(
     last = reports[-1]
     assert float(last['busy_wait_s']) == 0.0
     assert last['timer_slack'] == 'tight'
+    # Its stepping thread runs under SCHED_FIFO where this machine allows it (as root here).
+    expected = 'SCHED_FIFO 50' if may_use_fifo() else 'SCHED_OTHER'
+    assert last['realtime'].startswith(f'{expected}, memory not locked, CPUs '), last['realtime']
     # Simulated time is exact: one step per millisecond since the start, caught up.
     assert float(last['step_rate_hz']) == pytest.approx(1000.0, rel=0.01)
     assert float(last['sim_time_s']) == pytest.approx(int(last['steps']) * 1e-3)

@@ -202,3 +202,17 @@ def test_a_device_id_the_handshake_cannot_carry_is_refused_at_the_start(
 
     assert main(['--device-id', device_id]) == 2
     assert '--device-id must have no ";"' in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(('args', 'why'), [
+    (['--thread-priority', '100'], 'thread priority must be 0 (off) or 1..99'),
+    (['--thread-priority', '-3'], 'thread priority must be 0 (off) or 1..99'),
+    (['--cpu', '4096'], 'CPU affinity [4096]: this machine has CPUs 0..'),
+    (['--cpu', '-2'], 'CPU affinity [-2]: this machine has CPUs 0..'),
+])
+def test_a_scheduling_request_the_system_cannot_take_is_refused_at_the_start(
+        args: list[str], why: str, capsys: pytest.CaptureFixture[str]) -> None:
+    from couch_bridge.mock_device import main
+
+    assert main(args) == 2
+    assert why in capsys.readouterr().err

@@ -101,6 +101,12 @@ class RealtimePolicy:
         return ', '.join(parts)
 
 
+def may_use_fifo() -> bool:
+    """Whether this process may set SCHED_FIFO: root (CAP_SYS_NICE) or an rtprio limit."""
+    import resource
+    return os.geteuid() == 0 or resource.getrlimit(resource.RLIMIT_RTPRIO)[0] > 0
+
+
 def _libc() -> ctypes.CDLL | None:
     try:
         return ctypes.CDLL(None, use_errno=True)

@@ -15,16 +15,11 @@ from couch_interfaces.realtime import (
     RealtimePolicy,
     RealtimeRequest,
     make_thread_realtime,
+    may_use_fifo,
     tighten_timer_slack,
 )
 
 _PR_GET_TIMERSLACK = 30  # linux/prctl.h
-
-
-def _may_use_fifo() -> bool:
-    """Root (CAP_SYS_NICE) or an rtprio limit lets this process use SCHED_FIFO."""
-    import resource
-    return os.geteuid() == 0 or resource.getrlimit(resource.RLIMIT_RTPRIO)[0] > 0
 
 
 def _in_a_thread(request: RealtimeRequest) -> tuple[RealtimePolicy, int, int, int]:
@@ -44,7 +39,7 @@ def _in_a_thread(request: RealtimeRequest) -> tuple[RealtimePolicy, int, int, in
     return seen[0]
 
 
-@pytest.mark.skipif(not _may_use_fifo(), reason='this process may not use SCHED_FIFO')
+@pytest.mark.skipif(not may_use_fifo(), reason='this process may not use SCHED_FIFO')
 def test_a_loop_thread_gets_sched_fifo_and_the_rest_of_the_process_does_not() -> None:
     policy, scheduler, priority, slack = _in_a_thread(RealtimeRequest(priority=42))
     assert (policy.policy, policy.priority, policy.problems) == ('SCHED_FIFO', 42, ())
