@@ -73,11 +73,11 @@ from couch_kinematics.errors import KinematicsError
 from couch_kinematics.models import load_model
 from couch_kinematics.poses import pose_residual
 from couch_sim.errors import PlantError
-from couch_sim.plant import PlantParameters
+from couch_sim.plant_parameters import PlantParameters
 
-STATUS_CORRECTION = 'couch_controller/correction'
-STATUS_MOTION = 'couch_controller/motion'
-STATUS_TUMOUR_INPUT = 'couch_controller/tumour_input'
+STATUS_CORRECTION = names.STATUS_CORRECTION
+STATUS_MOTION = names.STATUS_MOTION
+STATUS_TUMOUR_INPUT = names.STATUS_TUMOUR_INPUT
 #: How long a correction waits for the drive to answer a reset, s.
 DRIVE_TIMEOUT_S = 2.0
 #: How often the goal of a correction is published again, s.

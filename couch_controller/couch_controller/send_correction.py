@@ -32,7 +32,6 @@ from diagnostic_msgs.msg import DiagnosticStatus
 from geometry_msgs.msg import TransformStamped
 from std_srvs.srv import SetBool
 
-from couch_controller.controller_node import STATUS_CORRECTION
 from couch_interfaces import names, qos
 from couch_interfaces.conversions import (
     StampedTransform,
@@ -97,7 +96,7 @@ class CorrectionClient(CouchNode):
 
     def status_for(self, stamp_ns: int, results: Sequence[str]):  # noqa: ANN201
         for status in self.statuses:
-            if (status.name == STATUS_CORRECTION
+            if (status.name == names.STATUS_CORRECTION
                     and status.values.get('request_stamp_ns') == str(stamp_ns)
                     and status.values.get('result') in results):
                 return status

@@ -44,6 +44,13 @@ SERVICE_DRIVE_RESET = '/couch/drive/reset'
 #: drive that left an e-stop the controller still holds is e-stopped again.
 DRIVE_STATE_KEY = 'drive_state'
 
+#: The controller's /diagnostics statuses, by name: one per correction request and its
+#: outcome, the motion state (idle, moving, tracking, faulted, estop; with ``from`` and
+#: ``to`` on a change), and the tumour-position gate's refusals.
+STATUS_CORRECTION = 'couch_controller/correction'
+STATUS_MOTION = 'couch_controller/motion'
+STATUS_TUMOUR_INPUT = 'couch_controller/tumour_input'
+
 
 class DriveState(enum.Enum):
     """What a drive reports under :data:`DRIVE_STATE_KEY`."""

@@ -119,8 +119,8 @@ CONTROLLER_GAP_S = 5.0
 FAILURE_MARKS = ('Traceback (most recent call last)', '[FATAL]')
 #: Controller states in which motion may be commanded: never while the enable is not pressed.
 MOVING_STATES = ('idle', 'moving', 'tracking')
-STATUS_MOTION = 'couch_controller/motion'
-STATUS_TUMOUR = 'couch_controller/tumour_input'
+STATUS_MOTION = names.STATUS_MOTION
+STATUS_TUMOUR = names.STATUS_TUMOUR_INPUT
 STATUS_PLANT = 'couch_plant'
 
 

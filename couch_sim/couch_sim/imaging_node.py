@@ -144,7 +144,7 @@ class ImagingNode(CouchNode):
             status = status_from_msg(msg)
         except ContractError:
             return
-        if status.name == 'couch_controller/motion' and 'to' in status.values:
+        if status.name == names.STATUS_MOTION and 'to' in status.values:
             self.motion_state = status.values['to']
             if self.motion_state == 'idle' and status.values.get('from') in ('disabled',
                                                                               'stopped'):

@@ -70,7 +70,7 @@ def run_room_demo(model: str, hardware: str, out_dir: Path, trace_s: float,
             s = status_from_msg(raw)
             if s.name == 'couch_imaging':
                 imaging.update(s.values)
-            elif s.name == 'couch_controller/motion':
+            elif s.name == names.STATUS_MOTION:
                 controller.update(s.values)
 
     node.create_subscription(DiagnosticArray, names.TOPIC_DIAGNOSTICS, on_diag, qos.STATE)
