@@ -359,8 +359,10 @@ def test_diagnostics_tell_the_device_state_and_a_reset_waits_out_the_estop_hold(
     assert warned.level is Level.WARN and 'setpoint refused' in warned.message, warned
     assert probe.spin(lambda: any(s.level is Level.OK for t, s in probe.diags if t > warned_at), 10)
     back_at, back = next((t, s) for t, s in probe.diags if t > warned_at and s.level is Level.OK)
-    # Not before 1 s; at once after it, unless the link was degraded (a busy machine).
-    assert 1.0e9 <= back_at - warned_at < 2.5e9, (back_at - warned_at) / 1e9
+    # Not before 1 s after the refusal (the WARN report is stamped a moment after it, hence
+    # 0.95 s between the two reports); at once after it, unless the link was degraded (a
+    # busy machine).
+    assert 0.95e9 <= back_at - warned_at < 2.5e9, (back_at - warned_at) / 1e9
     assert back.values['refused'] == '1' and 'setpoint refused' in back.values['last_refusal']
     assert 'refused' not in back.message
     # Stop: WARN, the device stopped.

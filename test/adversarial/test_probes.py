@@ -215,13 +215,20 @@ def test_a_stale_table_top_pose_is_not_taken_for_where_the_couch_is(
     probe.holding = True
     assert probe.spin(lambda: probe.motion_state() == 'idle', 10)
     start = len(probe.joints)
-    end = time.monotonic() + 3.0
-    while time.monotonic() < end:  # the old pose at 1 kHz, tumour positions at 10 Hz
-        for _ in range(100):
-            spoof.publish(pose_to_msg(StampedTransform.from_matrix(
-                away, probe.now_ns() - 10 * 10**9)))
-            probe.spin(lambda: False, 0.001)
-        probe.tumour((0.0, 0.0, 0.0))
+    began = time.monotonic()
+    next_tumour = began
+    # The old pose at up to 1 kHz, tumour positions at 10 Hz, for 3 s and until tracking has
+    # started (on a busy machine this process sends fewer poses, and the controller's
+    # report of the start comes later).
+    while time.monotonic() < began + 3.0 or (
+            'idle → tracking: tracking started' not in transitions(probe)
+            and time.monotonic() < began + 20.0):
+        spoof.publish(pose_to_msg(StampedTransform.from_matrix(
+            away, probe.now_ns() - 10 * 10**9)))
+        probe.spin(lambda: False, 0.001)
+        if time.monotonic() >= next_tumour:
+            probe.tumour((0.0, 0.0, 0.0))
+            next_tumour += 0.1
     assert 'idle → tracking: tracking started' in transitions(probe)
     moved = np.abs(np.array(probe.joints[start:]) - probe.joints[start]).max()
     assert moved < HOLD, f'the couch moved {moved * 1e3:.1f} mm towards the old pose'
