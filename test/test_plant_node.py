@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 from collections.abc import Callable
 
 import numpy as np
@@ -104,3 +105,48 @@ def test_a_plant_that_sleeps_between_steps_keeps_time_and_says_so(
     # Simulated time is exact: one step per millisecond since the start, caught up.
     assert float(last['step_rate_hz']) == pytest.approx(1000.0, rel=0.01)
     assert float(last['sim_time_s']) == pytest.approx(int(last['steps']) * 1e-3)
+
+
+def test_a_flood_of_bad_setpoints_is_counted_and_summed_up_not_logged_line_by_line(
+    suite_process: Callable[..., NodeProcess], ros_node: object,
+    spin_until: Callable[..., bool],
+) -> None:
+    """500 setpoints with a NaN, as fast as this process sends them (the command QoS keeps
+    the newest few when the plant falls behind): every one it takes is counted on
+    /diagnostics, the log says the first at once and then how many per second, and the
+    couch holds."""
+    plant = suite_process('couch_sim', 'couch_plant', '--ros-args', '-p', 'busy_wait_s:=0.0')
+    reports: list[dict[str, str]] = []
+    states: list[np.ndarray] = []
+    ros_node.create_subscription(
+        DiagnosticArray, names.TOPIC_DIAGNOSTICS,
+        lambda m: reports.extend(s.values for s in map(status_from_msg, m.status)
+                                 if s.name == 'couch_plant'), qos.STATE)
+    ros_node.create_subscription(
+        JointState, names.TOPIC_JOINT_STATES,
+        lambda m: states.append(joint_state_from_msg(m, expected_names=HEXAPOD,
+                                                     now_ns=None).position), qos.STATE)
+    pub = ros_node.create_publisher(JointState, names.TOPIC_SETPOINT, qos.COMMAND)
+    assert spin_until(ros_node, lambda: len(states) > 10 and pub.get_subscription_count() > 0,
+                      60), plant.output()
+    start = len(states)
+    for k in range(500):
+        msg = JointState(name=list(HEXAPOD), position=[float('nan')] + [0.0] * 5)
+        msg.header.stamp = ros_node.get_clock().now().to_msg()
+        pub.publish(msg)
+        if k % 10 == 0:
+            spin_until(ros_node, lambda: False, 0.002)
+
+    def summed() -> int:
+        lines = [x for x in plant.lines if 'setpoint refused' in x]
+        return sum(int(m.group(1)) if (m := re.search(r'\((\d+) refused since', x)) else 1
+                   for x in lines)
+
+    # Once the flood is over, the log has summed up every refusal the diagnostics count.
+    assert spin_until(ros_node, lambda: len(reports) > 2 and reports[-1]['refused_commands']
+                      == reports[-2]['refused_commands'] == str(summed()), 20), \
+        (reports[-1:], plant.output())
+    refused = int(reports[-1]['refused_commands'])
+    lines = [x for x in plant.lines if 'setpoint refused' in x]
+    assert refused >= 50 and 2 <= len(lines) <= 12, (refused, lines)
+    assert np.abs(np.array(states[start:]) - states[start]).max() < 1e-6

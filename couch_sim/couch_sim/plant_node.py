@@ -63,6 +63,8 @@ BUSY_WAIT_S = 380e-6
 GIL_SWITCH_INTERVAL_S = 0.0001
 #: How long a refused command raises the diagnostics level to WARN, s.
 REFUSAL_NEWS_S = 5.0
+#: Refusals are logged at most this often (the rest summed up in the next line), s.
+REFUSAL_LOG_S = 1.0
 #: The plant's modes as the drive states the controller follows.
 DRIVE_STATES = {PlantMode.RUNNING: names.DriveState.RUNNING,
                 PlantMode.STOPPED: names.DriveState.STOPPED,
@@ -168,6 +170,8 @@ class PlantNode(CouchNode):
         self.refused = 0
         self.last_refusal = ''
         self.last_refusal_s = -math.inf  # monotonic
+        self.refused_unreported = 0  # refusals not logged yet
+        self.refusal_logged_s = -math.inf  # monotonic
 
         self.state_pub = self.create_publisher(JointState, names.TOPIC_JOINT_STATES, qos.STATE)
         self.pose_pub = self.create_publisher(PoseStamped, names.TOPIC_TABLE_TOP_POSE, qos.STATE)
@@ -181,6 +185,7 @@ class PlantNode(CouchNode):
         self.create_service(Trigger, names.SERVICE_DRIVE_ESTOP, self.on_estop)
         self.create_service(Trigger, names.SERVICE_DRIVE_RESET, self.on_reset)
         self.create_timer(1.0, self.publish_diagnostics)
+        self.create_timer(REFUSAL_LOG_S, self.report_refusals)
 
         # The pacing thread must get the GIL back quickly when it wakes: with Python's default
         # 5 ms switch interval another thread in the interpreter could hold it that long.
@@ -260,11 +265,27 @@ class PlantNode(CouchNode):
     # ------------------------------------------------------------ commands
 
     def refuse(self, what: str, err: Exception) -> None:
-        """Log and report a refused command; the couch holds."""
+        """Count, log and report a refused command; the couch holds.
+
+        The first refusal after a quiet second is logged and published at once; a flood
+        (a broken neighbour at 1 kHz) is summed up once a second by ``report_refusals``,
+        so that the log and /diagnostics say how many and the last, without a line each.
+        """
         self.refused += 1
+        self.refused_unreported += 1
         self.last_refusal = f'{what} refused: {err}'
         self.last_refusal_s = time.monotonic()
-        self.get_logger().warning(f'{self.last_refusal}; the couch holds')
+        if self.last_refusal_s - self.refusal_logged_s >= REFUSAL_LOG_S:
+            self.report_refusals()
+
+    def report_refusals(self) -> None:
+        """Log the refusals since the last report (if any) and publish /diagnostics."""
+        count, self.refused_unreported = self.refused_unreported, 0
+        if count == 0:
+            return
+        self.refusal_logged_s = time.monotonic()
+        more = f' ({count} refused since the last report)' if count > 1 else ''
+        self.get_logger().warning(f'{self.last_refusal}; the couch holds{more}')
         self.publish_diagnostics()
 
     def on_setpoint(self, msg: JointState) -> None:
