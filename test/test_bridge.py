@@ -161,10 +161,19 @@ def test_disconnect_and_reconnect_recover(suite_process: Callable[..., NodeProce
         status_from_msg(s).values['link'] for s in m.status if s.name == 'couch_bridge'), qos.STATE)
     node.create_subscription(JointState, names.TOPIC_JOINT_STATES,
                              lambda m: joints.append(time.monotonic()), qos.STATE)
+    # The disconnect comes 4 s after the first handshake. The bridge's log says each change
+    # of the link; this process's subscription may match the bridge only later on a busy
+    # machine, so /diagnostics is checked once the link is back.
+    assert bridge.wait_for_line('link connected', 30), bridge.output()
+    assert bridge.wait_for_line('link lost', 15), bridge.output() + device.output()
+
+    def back_after_loss() -> bool:
+        lines = list(bridge.lines)
+        lost = next(i for i, x in enumerate(lines) if 'link lost' in x)
+        return any('link connected' in x for x in lines[lost:])
+
+    assert spin_until(node, back_after_loss, 20), bridge.output()
     assert spin_until(node, lambda: 'connected' in links, 20), bridge.output()
-    assert spin_until(node, lambda: 'lost' in links, 15), bridge.output() + device.output()
-    lost_at = len(links)
-    assert spin_until(node, lambda: 'connected' in links[lost_at:], 20), bridge.output()
     back = time.monotonic()
     assert spin_until(node, lambda: joints and joints[-1] > back + 0.5, 10)
     assert 'back on' in device.output()
@@ -172,11 +181,14 @@ def test_disconnect_and_reconnect_recover(suite_process: Callable[..., NodeProce
 
 
 
-def hexapod_host(link: Path) -> tuple[CouchDriver, list[object]]:
+def hexapod_host(link: Path, changes: list[tuple[LinkState, str]] | None = None,
+                 ) -> tuple[CouchDriver, list[object]]:
     """A started driver of a hexapod host on ``link`` that asks a refused device again every
-    0.3 s, and the statuses it takes."""
+    0.3 s, and the statuses it takes; its link changes go to ``changes`` if given."""
     taken: list[object] = []
     driver = CouchDriver(str(link), model='hexapod', on_status=taken.append,
+                         on_state=None if changes is None else
+                         lambda state, reason: changes.append((state, reason)),
                          wrong_device_retry_s=0.3)
     driver.start()
     return driver, taken
@@ -207,7 +219,8 @@ def test_another_device_on_the_port_after_a_reconnect_is_refused(
     swapped cable): the host does not take its state for the couch's; the same device coming
     back is taken again."""
     first, link = mock(suite_process, tmp_path, '--device-id', 'couch-A')
-    driver, taken = hexapod_host(link)
+    changes: list[tuple[LinkState, str]] = []
+    driver, taken = hexapod_host(link, changes)
     try:
         assert driver.wait_connected(20), driver.reason
         assert driver.device_id == 'couch-A'
@@ -218,11 +231,14 @@ def test_another_device_on_the_port_after_a_reconnect_is_refused(
         other, _ = mock(suite_process, tmp_path, '--device-id', 'couch-B')
         while driver.stats.wrong_devices < 1 and time.monotonic() < deadline:
             time.sleep(0.05)
-        before = len(taken)
+        before, seen = len(taken), len(changes)
         time.sleep(1.0)
         assert driver.stats.wrong_devices >= 1, (driver.state, driver.reason)
-        assert "another device answered" in driver.reason and "'couch-B'" in driver.reason
-        assert driver.state is LinkState.LOST and len(taken) == before
+        # Refused at each try (every 0.3 s it asks again: connecting, then lost), never taken.
+        refusals = [r for s, r in changes if s is LinkState.LOST and 'another device answered' in r]
+        assert refusals and all("'couch-B'" in r for r in refusals), changes
+        assert not [c for c in changes[seen:] if c[0] is LinkState.CONNECTED], changes[seen:]
+        assert driver.state is not LinkState.CONNECTED and len(taken) == before
         assert other.stop() == 0
         mock(suite_process, tmp_path, '--device-id', 'couch-A')
         assert driver.wait_connected(20), driver.reason

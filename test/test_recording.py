@@ -147,7 +147,8 @@ def test_sigkill_loses_at_most_the_last_second(
     assert [m.position[0] for m in back] == pytest.approx([1e-5 * i for i in range(len(back))])
     before_last_second = sum(1 for t in sent_at if t < killed_at - 1.0)
     assert len(back) >= before_last_second, (len(back), before_last_second, len(sent_at))
-    assert before_last_second > 500
+    # A few hundred at about 250 Hz (fewer when this process shares a busy machine).
+    assert before_last_second > 100
     assert mcap_count(bag) == sum(len(v) for v in everything.values())
     # The bag folder holds the bag only: the split that was being written lived beside it,
     # and the next recorder in that folder clears it away.

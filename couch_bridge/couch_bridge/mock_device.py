@@ -14,7 +14,8 @@ the slave side through the kernel's tty layer, exactly as to a USB-serial adapte
 ``baud / 10`` bytes per second (a pty itself has no baud rate). Faults: bit errors at a given
 rate (``--ber``) and dropped bytes (``--drop-rate``) on both directions, added latency on
 what it sends, a silence (it stops sending and reading) and a disconnect (the pty closes and
-a new one appears at the same link path after ``--disconnect-s``).
+a new one appears at the same link path after ``--disconnect-s``); the silence and the
+disconnect come ``--silence-at-s`` and ``--disconnect-at-s`` after the first handshake.
 
 What it does not emulate: electrical effects, flow control (RTS/CTS, XON/XOFF), the
 host→device line rate (bytes from the host arrive as fast as the pty delivers them),
@@ -24,6 +25,7 @@ drive faults or the timing jitter of a real controller's firmware.
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import random
 import select
@@ -48,7 +50,8 @@ _SUMMARY = (
     'status stream, heartbeats, host-silence watchdog) and runs the couch_sim plant of the '
     'model in real time at 1 kHz. --port-link makes a stable path to the pty; the line '
     'speed and faults (bit errors, dropped bytes, latency, silence, disconnect) are '
-    'emulated; electrical effects, flow control and firmware timing jitter are not.'
+    'emulated (the silence and the disconnect timed from the first handshake); electrical '
+    'effects, flow control and firmware timing jitter are not.'
 )
 _EXAMPLE = 'couch_mock_device --port-link /tmp/couch_tty --model hexapod --baud 921600'
 
@@ -162,15 +165,20 @@ def run(args: argparse.Namespace) -> int:
     reconnected = False
     reported = 0.0
     reported_errors = 0
+    greeted_at: float | None = None  # t of the first handshake: the faults count from it
     while not stop:
         now = time.monotonic()
         t = now - start
-        # Faults of the line as a whole.
-        silent = args.silence_s > 0 and args.silence_at_s <= t < args.silence_at_s + args.silence_s
+        if greeted_at is None and device.greeted:
+            greeted_at = t
+        # Faults of the line as a whole, timed from the first handshake (so that a host that
+        # starts late on a busy machine still meets them connected).
+        f = -math.inf if greeted_at is None else t - greeted_at
+        silent = args.silence_s > 0 and args.silence_at_s <= f < args.silence_at_s + args.silence_s
         if (disconnected_until is None and not reconnected and args.disconnect_s > 0
-                and args.disconnect_at_s <= t < args.disconnect_at_s + args.disconnect_s):
+                and args.disconnect_at_s <= f < args.disconnect_at_s + args.disconnect_s):
             line.close()
-            disconnected_until = args.disconnect_at_s + args.disconnect_s
+            disconnected_until = t + args.disconnect_s
             print('couch_mock_device: disconnected', flush=True)
         if disconnected_until is not None and t >= disconnected_until:
             line.open()
@@ -269,10 +277,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument('--ber', type=float, default=0.0, help='bit error rate, both directions')
     p.add_argument('--drop-rate', type=float, default=0.0, help='fraction of bytes dropped')
     p.add_argument('--latency-s', type=float, default=0.0, help='added to what the device sends')
-    p.add_argument('--silence-at-s', type=float, default=0.0)
-    p.add_argument('--silence-s', type=float, default=0.0)
-    p.add_argument('--disconnect-at-s', type=float, default=0.0)
-    p.add_argument('--disconnect-s', type=float, default=0.0)
+    p.add_argument('--silence-at-s', type=float, default=0.0,
+                   help='go silent (send and read nothing) this long after the first handshake')
+    p.add_argument('--silence-s', type=float, default=0.0, help='for this long (0: never)')
+    p.add_argument('--disconnect-at-s', type=float, default=0.0,
+                   help='close the pty this long after the first handshake')
+    p.add_argument('--disconnect-s', type=float, default=0.0,
+                   help='open a new one at the same link after this long (0: never close)')
     p.add_argument('--seed', type=int, default=1)
     p.add_argument('--log-commands', help='write every executed command (seq type payload) here')
     p.add_argument('--thread-priority', type=int, default=DEFAULT_PRIORITY,

@@ -253,8 +253,10 @@ class ControllerNode(CouchNode):
         self.diag_pub = self.create_publisher(DiagnosticArray, names.TOPIC_DIAGNOSTICS, qos.STATE)
         self.create_subscription(TransformStamped, names.TOPIC_CORRECTION_REQUEST,
                                  self.on_request, qos.COMMAND)
-        self.create_subscription(JointState, names.TOPIC_JOINT_STATES, self.on_joints, qos.STATE)
-        self.create_subscription(PoseStamped, names.TOPIC_TABLE_TOP_POSE, self.on_pose, qos.STATE)
+        self.create_subscription(JointState, names.TOPIC_JOINT_STATES, self.on_joints,
+                                 qos.STATE_LATEST)
+        self.create_subscription(PoseStamped, names.TOPIC_TABLE_TOP_POSE, self.on_pose,
+                                 qos.STATE_LATEST)
         self.create_subscription(PointStamped, names.TOPIC_TUMOR_POSITION, self.on_tumour,
                                  qos.STATE)
         self.create_subscription(DiagnosticArray, names.TOPIC_DIAGNOSTICS, self.on_diagnostics,

@@ -112,7 +112,8 @@ class SetpointClient(CouchNode):
         self.joint_names = names.joint_names(model)
         self.latest: JointSample | None = None
         self.publisher = self.create_publisher(JointState, names.TOPIC_SETPOINT, qos.COMMAND)
-        self.create_subscription(JointState, names.TOPIC_JOINT_STATES, self._on_state, qos.STATE)
+        self.create_subscription(JointState, names.TOPIC_JOINT_STATES, self._on_state,
+                                 qos.STATE_LATEST)
 
     def _on_state(self, msg: JointState) -> None:
         try:

@@ -5,7 +5,10 @@
 - High-rate state (joint states, table-top pose, tumour position, tracking error):
   published reliable, keep last 100, so that a recorder that asks for reliable delivery gets
   every sample, while a best-effort subscriber (``STATE_BEST_EFFORT``) also matches and
-  only ever sees the newest samples.
+  only ever sees the newest samples. A node that acts on the couch's present state (the
+  controller, the imaging node) subscribes with ``STATE_LATEST``: reliable, keep last 2, so
+  that when it falls behind (a busy machine) it takes the newest sample instead of working
+  through a backlog of old ones.
 - Latched status (correction status, the plant's state): reliable, transient local,
   keep last 1, so that a late operator console sees the current status.
 """
@@ -34,6 +37,13 @@ STATE = QoSProfile(
     liveliness=LivelinessPolicy.AUTOMATIC,
 )
 
+STATE_LATEST = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST,
+    depth=2,
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.VOLATILE,
+    liveliness=LivelinessPolicy.AUTOMATIC,
+)
 STATE_BEST_EFFORT = QoSProfile(
     history=HistoryPolicy.KEEP_LAST,
     depth=10,

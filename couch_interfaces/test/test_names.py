@@ -54,12 +54,16 @@ def test_commands_are_reliable_and_not_latched() -> None:
 
 
 def test_state_serves_reliable_and_best_effort_subscribers() -> None:
-    for subscriber in (qos.STATE, qos.STATE_BEST_EFFORT):
+    for subscriber in (qos.STATE, qos.STATE_LATEST, qos.STATE_BEST_EFFORT):
         compatibility, _ = qos_check_compatible(qos.STATE, subscriber)
         assert compatibility == QoSCompatibility.OK
     # The reverse does not hold, which is why state is published reliable.
     compatibility, _ = qos_check_compatible(qos.STATE_BEST_EFFORT, qos.STATE)
     assert compatibility == QoSCompatibility.ERROR
+    # A node that acts on the present state keeps only the newest samples, and is still
+    # sent every one reliably (a bridge's or plant's publisher cannot tell it apart).
+    assert qos.STATE_LATEST.depth == 2
+    assert qos.STATE_LATEST.reliability is ReliabilityPolicy.RELIABLE
 
 
 def test_status_is_latched_for_late_subscribers() -> None:

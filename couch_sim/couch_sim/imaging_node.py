@@ -119,7 +119,8 @@ class ImagingNode(CouchNode):
         self.request_pub = self.create_publisher(TransformStamped, names.TOPIC_CORRECTION_REQUEST,
                                                  qos.COMMAND)
         self.diag_pub = self.create_publisher(DiagnosticArray, names.TOPIC_DIAGNOSTICS, qos.STATE)
-        self.create_subscription(PoseStamped, names.TOPIC_TABLE_TOP_POSE, self.on_pose, qos.STATE)
+        self.create_subscription(PoseStamped, names.TOPIC_TABLE_TOP_POSE, self.on_pose,
+                                 qos.STATE_LATEST)
         self.create_subscription(DiagnosticStatus, names.TOPIC_CORRECTION_STATUS, self.on_status,
                                  qos.LATCHED_STATUS)
         self.create_timer(0.05, self.on_tick)
