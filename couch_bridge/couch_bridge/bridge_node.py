@@ -31,6 +31,7 @@ from scipy.spatial.transform import Rotation
 from sensor_msgs.msg import JointState
 from std_srvs.srv import Trigger
 
+from couch_bridge.device_clock import DeviceClock
 from couch_bridge.driver import CouchDriver, LinkState
 from couch_bridge.errors import ProtocolError
 from couch_bridge.health import DEVICE_LEVELS, bridge_health, drive_state
@@ -140,9 +141,10 @@ class BridgeNode(CouchNode):
         self.create_service(Trigger, names.SERVICE_DRIVE_ESTOP, self.on_estop)
         self.create_service(Trigger, names.SERVICE_DRIVE_RESET, self.on_reset)
         self.changes: list[tuple[LinkState, str]] = []
+        # The device's time of each status, as host time (its arrival can be late).
+        self.device_clock = DeviceClock()
         self.driver = CouchDriver(port, baud, status_rate_hz=rate or None,
-                                  on_status=self.on_status,
-                                  on_state=lambda s, r: self.changes.append((s, r)),
+                                  on_status=self.on_status, on_state=self.on_link_change,
                                   model=self.model, device_id=p['device_id'] or None,
                                   realtime=request_from_parameters(p))
         self.pending: list = []
@@ -153,10 +155,18 @@ class BridgeNode(CouchNode):
         self.get_logger().info(f'bridge to {port} at {baud} baud, {self.model} joints')
 
     # -- device → ROS
+    def on_link_change(self, state: LinkState, reason: str) -> None:
+        """From the driver's thread: a new link may be to another device, with another
+        clock."""
+        if state is LinkState.CONNECTING:
+            self.device_clock.reset()
+        self.changes.append((state, reason))
+
     def on_status(self, status: Status) -> None:
         """From the driver's thread: publish the couch's state (rclpy publishers are
-        thread-safe); nothing once a stop signal has shut the context down."""
-        stamp = self.get_clock().now().nanoseconds
+        thread-safe), stamped when the device measured it; nothing once a stop signal has
+        shut the context down."""
+        stamp = self.device_clock.stamp_ns(status.time_us, self.get_clock().now().nanoseconds)
         if (status.state, status.faults) != self.seen_device:
             self.seen_device = (status.state, status.faults)
             self.device_changes.append(self.seen_device)
