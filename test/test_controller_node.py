@@ -20,6 +20,7 @@ import numpy as np
 import pytest
 
 from couch_controller.evaluate import evaluate, rms_3d_mm
+from couch_interfaces import names
 from couch_interfaces.conversions import (
     StampedTransform,
     StampedVector,
@@ -27,6 +28,7 @@ from couch_interfaces.conversions import (
     transform_to_msg,
 )
 from couch_interfaces.processes import NodeProcess
+from couch_interfaces.realtime import may_use_fifo
 from couch_kinematics.poses import pose_from_correction
 from couch_sim.traces import load_trace
 
@@ -73,6 +75,15 @@ def test_bad_requests_are_rejected_and_the_couch_holds(room: Callable[..., Probe
     probe = room('hexapod', f'keep_out_zones_file:={zones}')
     probe.holding = True
     assert probe.spin(lambda: probe.motion_state() == 'idle', 10)
+    # The control loop (and the middleware's threads) under SCHED_FIFO 40 where allowed.
+    def reported() -> list:
+        return [s for s in probe.diagnostics if s.name == names.STATUS_MOTION
+                and 'realtime' in s.values]
+
+    assert probe.spin(lambda: bool(reported()), 5)
+    motion = reported()
+    expected = 'SCHED_FIFO 40' if may_use_fifo() else 'SCHED_OTHER'
+    assert motion[-1].values['realtime'].startswith(f'{expected}, '), motion[-1].values
     ok = pose_from_correction([0.0, 0.0, 0.002], [0, 0, 0])
     nan_request = transform_to_msg(StampedTransform.from_matrix(ok, probe.now_ns()))
     nan_request.transform.translation.x = float('nan')

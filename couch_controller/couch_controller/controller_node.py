@@ -69,12 +69,19 @@ from couch_interfaces.conversions import (
 from couch_interfaces.errors import ContractError
 from couch_interfaces.node_support import CouchNode, declare_parameters, run_node
 from couch_interfaces.params import NodeHelp, ParameterSpec
+from couch_interfaces.realtime import (
+    make_process_realtime,
+    realtime_parameters,
+    request_from_parameters,
+)
 from couch_kinematics.errors import KinematicsError
 from couch_kinematics.models import load_model
 from couch_kinematics.poses import pose_residual
 from couch_sim.errors import PlantError
 from couch_sim.plant_parameters import PlantParameters
 
+#: The control loop's default SCHED_FIFO priority.
+CONTROL_PRIORITY = 40
 STATUS_CORRECTION = names.STATUS_CORRECTION
 STATUS_MOTION = names.STATUS_MOTION
 STATUS_TUMOUR_INPUT = names.STATUS_TUMOUR_INPUT
@@ -152,6 +159,9 @@ PARAMETERS = (
                   'baseline are refused', unit='m', exclusive_minimum=0.0),
     ParameterSpec('tumour_max_refusals', 3, 'after this many refused tumour positions or '
                   'references in a row, tracking soft-stops', minimum=1),
+    # Below the couch's own 1 kHz loops (50): the couch keeps its pace before this node.
+    *realtime_parameters('control loop (the executor and the middleware\'s threads)',
+                         priority=CONTROL_PRIORITY),
 )
 
 HELP = NodeHelp(
@@ -272,6 +282,10 @@ class ControllerNode(CouchNode):
         }
         self.create_timer(1.0 / p['control_rate_hz'], self.on_tick)
         self.create_timer(1.0, self.publish_diagnostics)
+        # The executor runs in this thread: the control loop, with the middleware's threads.
+        self.realtime = make_process_realtime(request_from_parameters(p))
+        for problem in self.realtime.problems:
+            self.get_logger().warning(f'control loop: {problem}')
         self.get_logger().info(
             f'{self.model} controller: {len(zones)} keep-out zone(s), tracking '
             f'{"/".join(self.tracking.directions)} with {p["predictor"]} prediction, '
@@ -829,7 +843,8 @@ class ControllerNode(CouchNode):
                   'accepted': str(self.accepted), 'rejected': str(self.rejections),
                   'tracking_lag_s': f'{self.tracking.lag_s:.3f}',
                   'drive_ready': str(self.drive_ready).lower(),
-                  'drive_reports': str(self.drive_state)}
+                  'drive_reports': str(self.drive_state),
+                  'realtime': self.realtime.describe()}
         level = Level.ERROR if sup.state in (MotionState.FAULT, MotionState.ESTOP) else Level.OK
         array = DiagnosticArray()
         array.header.stamp = self.get_clock().now().to_msg()

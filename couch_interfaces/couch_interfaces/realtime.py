@@ -186,11 +186,36 @@ def make_thread_realtime(request: RealtimeRequest) -> RealtimePolicy:
                           slack, tuple(problems))
 
 
-def realtime_parameters(loop: str) -> tuple[ParameterSpec, ...]:
+def make_process_realtime(request: RealtimeRequest) -> RealtimePolicy:
+    """``make_thread_realtime`` for every thread of this process that runs now (the calling
+    one's policy is returned; threads started later inherit their creator's): for a node
+    whose loop is its executor, so that the middleware's threads that hand it its messages
+    run at the same priority.
+
+    Raises:
+        ValueError: an invalid request.
+    """
+    policy = make_thread_realtime(request)
+    if policy.priority:
+        me = threading.get_native_id()
+        for entry in os.listdir('/proc/self/task'):
+            tid = int(entry)
+            if tid == me:
+                continue
+            try:
+                os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(policy.priority))
+                if request.cpus:
+                    os.sched_setaffinity(tid, request.cpus)
+            except OSError:
+                pass  # a thread that ended meanwhile
+    return policy
+
+
+def realtime_parameters(loop: str, priority: int = DEFAULT_PRIORITY) -> tuple[ParameterSpec, ...]:
     """The ROS parameters of a node with a real-time loop (``loop`` names it in the help):
-    ``thread_priority``, ``lock_memory`` and ``cpu``, read at start."""
+    ``thread_priority`` (default ``priority``), ``lock_memory`` and ``cpu``, read at start."""
     return (
-        ParameterSpec('thread_priority', DEFAULT_PRIORITY,
+        ParameterSpec('thread_priority', priority,
                       f'SCHED_FIFO priority of the {loop} (0: the default policy); refused '
                       f'without the privilege, with one warning', minimum=0,
                       maximum=PRIORITY_MAX),
