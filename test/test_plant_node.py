@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import os
 import re
 from collections.abc import Callable
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -89,7 +91,7 @@ def test_a_plant_that_sleeps_between_steps_keeps_time_and_says_so(
 ) -> None:
     """busy_wait_s:=0 (the room's setting): steps still come at 1 kHz on average, late ones
     are caught up, and /diagnostics reports the setting in effect."""
-    suite_process('couch_sim', 'couch_plant', '--ros-args', '-p', 'busy_wait_s:=0.0')
+    plant = suite_process('couch_sim', 'couch_plant', '--ros-args', '-p', 'busy_wait_s:=0.0')
     reports: list[dict[str, str]] = []
     ros_node.create_subscription(
         DiagnosticArray, names.TOPIC_DIAGNOSTICS,
@@ -102,6 +104,11 @@ def test_a_plant_that_sleeps_between_steps_keeps_time_and_says_so(
     # Its stepping thread runs under SCHED_FIFO where this machine allows it (as root here).
     expected = 'SCHED_FIFO 50' if may_use_fifo() else 'SCHED_OTHER'
     assert last['realtime'].startswith(f'{expected}, memory not locked, CPUs '), last['realtime']
+    # Every thread of the process, not the stepping thread alone: they share the interpreter
+    # lock, and one under the default policy would hold the stepping thread up.
+    policies = {int(stat.read_text().rsplit(')', 1)[1].split()[38])
+                for stat in Path(f'/proc/{plant.pid}/task').glob('*/stat')}
+    assert policies == ({os.SCHED_FIFO} if may_use_fifo() else {os.SCHED_OTHER}), policies
     # Simulated time is exact: one step per millisecond since the start, caught up.
     assert float(last['step_rate_hz']) == pytest.approx(1000.0, rel=0.01)
     assert float(last['sim_time_s']) == pytest.approx(int(last['steps']) * 1e-3)

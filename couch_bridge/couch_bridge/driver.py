@@ -35,7 +35,7 @@ from couch_bridge.messages import (
     status_rate_payload,
     unpack_nack,
 )
-from couch_interfaces.realtime import RealtimePolicy, RealtimeRequest, make_thread_realtime
+from couch_interfaces.realtime import RealtimePolicy, RealtimeRequest, make_process_realtime
 
 
 class LinkState(enum.Enum):
@@ -95,8 +95,10 @@ class CouchDriver:
         on only that one (after a reconnect, another device on the same port, as a pty
         number reused or a swapped cable, is refused rather than taken for this couch).
         A refused device is asked again every ``wrong_device_retry_s``. ``realtime``: the
-        scheduling of the I/O thread (None: the default policy); ``realtime_policy`` says
-        what it got once the thread runs."""
+        scheduling of the I/O thread and of the process's other threads (they share the
+        interpreter lock: one of them under the default policy would hold the I/O thread
+        up whenever the machine is busy); None keeps the default policy.
+        ``realtime_policy`` says what it got once the thread runs."""
         self.port, self.baud = port, baud
         self.model, self.device_id = model, device_id
         self.wrong_device_retry_s = wrong_device_retry_s
@@ -207,7 +209,7 @@ class CouchDriver:
 
     def _loop(self) -> None:
         if self.realtime_request is not None:
-            self.realtime_policy = make_thread_realtime(self.realtime_request)
+            self.realtime_policy = make_process_realtime(self.realtime_request)
         while self._running:
             if self._serial is None:
                 if time.monotonic() < self._reopen_at:

@@ -40,7 +40,7 @@ from pathlib import Path
 
 from couch_bridge.device import CouchDevice
 from couch_bridge.messages import STATUS_RATE_MAX_HZ, STATUS_RATE_MIN_HZ
-from couch_interfaces.realtime import DEFAULT_PRIORITY, RealtimeRequest, make_thread_realtime
+from couch_interfaces.realtime import DEFAULT_PRIORITY, RealtimeRequest, make_process_realtime
 from couch_sim.plant import Plant, PlantParameters
 
 #: What --help says it does, and its example command line.
@@ -135,7 +135,7 @@ def run(args: argparse.Namespace) -> int:
     device = CouchDevice(plant, device_id=args.device_id or f'couch-mock-{os.getpid()}',
                          status_rate_hz=args.status_rate_hz, host_timeout_s=args.host_timeout_s)
     # The device's loop is its 1 kHz plant and its line: real time, ahead of other work.
-    realtime = make_thread_realtime(RealtimeRequest(
+    realtime = make_process_realtime(RealtimeRequest(
         priority=args.thread_priority, lock_memory=args.lock_memory,
         cpus=() if args.cpu == -1 else (args.cpu,)))
     for problem in realtime.problems:

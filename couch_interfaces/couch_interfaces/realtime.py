@@ -188,9 +188,14 @@ def make_thread_realtime(request: RealtimeRequest) -> RealtimePolicy:
 
 def make_process_realtime(request: RealtimeRequest) -> RealtimePolicy:
     """``make_thread_realtime`` for every thread of this process that runs now (the calling
-    one's policy is returned; threads started later inherit their creator's): for a node
-    whose loop is its executor, so that the middleware's threads that hand it its messages
-    run at the same priority.
+    one's policy is returned; threads started later inherit their creator's).
+
+    A Python loop thread cannot be real-time alone: it needs the interpreter lock, and a
+    thread of the same process under the default policy that holds it (the executor in a
+    callback) is preempted by every busy process of the machine, and the loop waits with it
+    (a priority inversion: a bridge's I/O thread stood still for more than 0.5 s on a
+    loaded machine, and its device latched a host-silence fault). So the whole process
+    runs at the loop's priority, the middleware's threads that hand it its messages too.
 
     Raises:
         ValueError: an invalid request.

@@ -50,7 +50,7 @@ from couch_interfaces.node_support import CouchNode, declare_parameters, run_nod
 from couch_interfaces.params import NodeHelp, ParameterSpec
 from couch_interfaces.realtime import (
     RealtimePolicy,
-    make_thread_realtime,
+    make_process_realtime,
     realtime_parameters,
     request_from_parameters,
 )
@@ -214,7 +214,7 @@ class PlantNode(CouchNode):
 
     def loop(self) -> None:
         """The pacing thread: step, publish, repeat until ``running`` is cleared."""
-        self.realtime = make_thread_realtime(self.realtime_request)
+        self.realtime = make_process_realtime(self.realtime_request)
         for problem in self.realtime.problems:
             self.get_logger().warning(f'stepping thread: {problem}')
         try:

@@ -46,7 +46,7 @@ from couch_interfaces.node_support import (
 from couch_interfaces.params import NodeHelp, ParameterSpec
 from couch_interfaces.realtime import (
     RealtimePolicy,
-    make_thread_realtime,
+    make_process_realtime,
     realtime_parameters,
     request_from_parameters,
 )
@@ -192,7 +192,7 @@ class ReplayNode(CouchNode):
             time.sleep(0.01)
 
     def play(self) -> None:
-        self.realtime = make_thread_realtime(self.realtime_request)
+        self.realtime = make_process_realtime(self.realtime_request)
         for problem in self.realtime.problems:
             self.get_logger().warning(f'playing thread: {problem}')
         try:
