@@ -51,8 +51,8 @@ def mock(suite_process: Callable[..., NodeProcess], tmp_path: Path, *args: str) 
 
 def test_handshake_and_a_correction_through_the_bridge(
         suite_process: Callable[..., NodeProcess], tmp_path: Path) -> None:
-    device, link = mock(suite_process, tmp_path)
-    # The device's loop runs under SCHED_FIFO where this machine allows it (as root here).
+    device, link = mock(suite_process, tmp_path, '--thread-priority', '50')
+    # The device's loop runs under SCHED_FIFO as asked, where this machine allows it.
     expected = 'SCHED_FIFO 50' if may_use_fifo() else 'SCHED_OTHER'
     assert f'baud, {expected}, memory not locked' in device.output(), device.output()
     bridge = suite_process('couch_bridge', 'couch_bridge', '--ros-args', '-p', f'port:={link}')
@@ -358,11 +358,11 @@ def test_diagnostics_tell_the_device_state_and_a_reset_waits_out_the_estop_hold(
     the e-stop is refused with the reason, one after the hold (1 s) goes through."""
     device, link = mock(suite_process, tmp_path)
     bridge = suite_process('couch_bridge', 'couch_bridge', '--ros-args', '-p', f'port:={link}',
-                           '-p', 'refusal_report_s:=1.0')
+                           '-p', 'refusal_report_s:=1.0', '-p', 'thread_priority:=50')
     probe = BridgeProbe(ros_node, spin_until)
     probe.wait_ready(bridge)
     enabled = probe.diags[probe.find(0, device_state='enabled', link='connected')][1]  # type: ignore[index]
-    # The serial I/O thread's scheduling (SCHED_FIFO where allowed, as root here).
+    # The serial I/O thread's scheduling, as asked (SCHED_FIFO where allowed, as root here).
     expected = 'SCHED_FIFO 50' if may_use_fifo() else 'SCHED_OTHER'
     assert enabled.values['realtime'].startswith(f'{expected}, '), enabled.values['realtime']
     assert 'device enabled' in enabled.message and enabled.level is Level.OK, enabled

@@ -72,10 +72,10 @@ def test_bad_requests_are_rejected_and_the_couch_holds(room: Callable[..., Probe
     zones = tmp_path / 'zones.yaml'
     zones.write_text('- {name: nozzle, low_m: [-0.1, 0.63, -0.3], high_m: [0.1, 0.8, 0.0], '
                      'buffer_m: 0.02}\n')
-    probe = room('hexapod', f'keep_out_zones_file:={zones}')
+    probe = room('hexapod', f'keep_out_zones_file:={zones}', 'thread_priority:=40')
     probe.holding = True
     assert probe.spin(lambda: probe.motion_state() == 'idle', 10)
-    # The control loop (and the middleware's threads) under SCHED_FIFO 40 where allowed.
+    # The control loop (and the middleware's threads) under SCHED_FIFO 40 as asked.
     def reported() -> list:
         return [s for s in probe.diagnostics if s.name == names.STATUS_MOTION
                 and 'realtime' in s.values]

@@ -91,7 +91,8 @@ def test_a_plant_that_sleeps_between_steps_keeps_time_and_says_so(
 ) -> None:
     """busy_wait_s:=0 (the room's setting): steps still come at 1 kHz on average, late ones
     are caught up, and /diagnostics reports the setting in effect."""
-    plant = suite_process('couch_sim', 'couch_plant', '--ros-args', '-p', 'busy_wait_s:=0.0')
+    plant = suite_process('couch_sim', 'couch_plant', '--ros-args', '-p', 'busy_wait_s:=0.0',
+                          '-p', 'thread_priority:=50')
     reports: list[dict[str, str]] = []
     ros_node.create_subscription(
         DiagnosticArray, names.TOPIC_DIAGNOSTICS,
@@ -101,7 +102,7 @@ def test_a_plant_that_sleeps_between_steps_keeps_time_and_says_so(
     last = reports[-1]
     assert float(last['busy_wait_s']) == 0.0
     assert last['timer_slack'] == 'tight'
-    # Its stepping thread runs under SCHED_FIFO where this machine allows it (as root here).
+    # Its stepping thread runs under SCHED_FIFO 50 as asked, where this machine allows it.
     expected = 'SCHED_FIFO 50' if may_use_fifo() else 'SCHED_OTHER'
     assert last['realtime'].startswith(f'{expected}, memory not locked, CPUs '), last['realtime']
     # Every thread of the process, not the stepping thread alone: they share the interpreter
@@ -154,6 +155,8 @@ def test_a_flood_of_bad_setpoints_is_counted_and_summed_up_not_logged_line_by_li
                       == reports[-2]['refused_commands'] == str(summed()), 20), \
         (reports[-1:], plant.output())
     refused = int(reports[-1]['refused_commands'])
+    # Real-time scheduling is off unless asked for (the room asks).
+    assert reports[-1]['realtime'].startswith('SCHED_OTHER, '), reports[-1]['realtime']
     lines = [x for x in plant.lines if 'setpoint refused' in x]
     assert refused >= 50 and 2 <= len(lines) <= 12, (refused, lines)
     assert np.abs(np.array(states[start:]) - states[start]).max() < 1e-6

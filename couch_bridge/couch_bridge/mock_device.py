@@ -40,7 +40,7 @@ from pathlib import Path
 
 from couch_bridge.device import CouchDevice
 from couch_bridge.messages import STATUS_RATE_MAX_HZ, STATUS_RATE_MIN_HZ
-from couch_interfaces.realtime import DEFAULT_PRIORITY, RealtimeRequest, make_process_realtime
+from couch_interfaces.realtime import RealtimeRequest, make_process_realtime
 from couch_sim.plant import Plant, PlantParameters
 
 #: What --help says it does, and its example command line.
@@ -286,9 +286,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help='open a new one at the same link after this long (0: never close)')
     p.add_argument('--seed', type=int, default=1)
     p.add_argument('--log-commands', help='write every executed command (seq type payload) here')
-    p.add_argument('--thread-priority', type=int, default=DEFAULT_PRIORITY,
+    p.add_argument('--thread-priority', type=int, default=0,
                    help='SCHED_FIFO priority of its loop, 0 for the default policy (default: '
-                        '%(default)s; refused without the privilege, with one warning)')
+                        '%(default)s; the room uses 50; refused without the privilege, with '
+                        'one warning)')
     p.add_argument('--lock-memory', action='store_true', help='lock its memory (mlockall)')
     p.add_argument('--cpu', type=int, default=-1, help='the CPU its loop runs on (default: any)')
     return p

@@ -80,8 +80,6 @@ from couch_kinematics.poses import pose_residual
 from couch_sim.errors import PlantError
 from couch_sim.plant_parameters import PlantParameters
 
-#: The control loop's default SCHED_FIFO priority.
-CONTROL_PRIORITY = 40
 STATUS_CORRECTION = names.STATUS_CORRECTION
 STATUS_MOTION = names.STATUS_MOTION
 STATUS_TUMOUR_INPUT = names.STATUS_TUMOUR_INPUT
@@ -159,9 +157,8 @@ PARAMETERS = (
                   'baseline are refused', unit='m', exclusive_minimum=0.0),
     ParameterSpec('tumour_max_refusals', 3, 'after this many refused tumour positions or '
                   'references in a row, tracking soft-stops', minimum=1),
-    # Below the couch's own 1 kHz loops (50): the couch keeps its pace before this node.
-    *realtime_parameters('control loop (the executor and the middleware\'s threads)',
-                         priority=CONTROL_PRIORITY),
+    # The room's: 40, below the couch's own 1 kHz loops (50).
+    *realtime_parameters('control loop (the executor and the middleware\'s threads)'),
 )
 
 HELP = NodeHelp(

@@ -28,8 +28,11 @@ from typing import Any
 
 from couch_interfaces.params import ParameterSpec
 
-#: The default SCHED_FIFO priority of a 1 kHz loop (ros2_control's controller manager uses 50).
-DEFAULT_PRIORITY = 50
+#: The SCHED_FIFO priority the room gives a 1 kHz loop (ros2_control's controller manager
+#: uses 50). The nodes' own default is 0 (off): several real-time processes that together
+#: want more than the machine's cores (three test rooms on two cores) starve each other and
+#: everything else, which the default policy would have shared out.
+LOOP_PRIORITY = 50
 #: SCHED_FIFO priorities Linux allows.
 PRIORITY_MIN, PRIORITY_MAX = 1, 99
 #: prctl(2) options that set and get the calling thread's timer slack (linux/prctl.h).
@@ -51,7 +54,7 @@ class RealtimeRequest:
             (Linux's default is 50 µs).
     """
 
-    priority: int = DEFAULT_PRIORITY
+    priority: int = LOOP_PRIORITY
     lock_memory: bool = False
     cpus: tuple[int, ...] = ()
     timer_slack_ns: int = 1_000
@@ -216,7 +219,7 @@ def make_process_realtime(request: RealtimeRequest) -> RealtimePolicy:
     return policy
 
 
-def realtime_parameters(loop: str, priority: int = DEFAULT_PRIORITY) -> tuple[ParameterSpec, ...]:
+def realtime_parameters(loop: str, priority: int = 0) -> tuple[ParameterSpec, ...]:
     """The ROS parameters of a node with a real-time loop (``loop`` names it in the help):
     ``thread_priority`` (default ``priority``), ``lock_memory`` and ``cpu``, read at start."""
     return (

@@ -172,8 +172,11 @@ class ReplayNode(CouchNode):
                 self._publish(self.clock_pub,
                               Clock(clock=time_from_ns(bag_ns_at(time.monotonic()))))
                 continue
-            if remaining > SPIN_BEFORE_S:
-                time.sleep(remaining - SPIN_BEFORE_S)
+            # Under SCHED_FIFO the sleep ends on time: an active wait there would take the
+            # core from every other process, and did (a replay at 1.3 cores).
+            spin_s = 0.0 if self.realtime is not None and self.realtime.priority else SPIN_BEFORE_S
+            if remaining > spin_s:
+                time.sleep(remaining - spin_s)
 
     def _wait_for_subscribers(self) -> None:
         """Return once every topic has ``min_subscribers``, or after ``wait_for_subscribers_s``."""

@@ -57,12 +57,22 @@ class NodeSpec:
     expected_exit: bool = False  # may end by itself (a replay)
 
 
-def bridge_baud(params: Path) -> int:
-    """The bridge's line rate in the parameter file (the mock device runs at the same)."""
+def _bridge_parameter(params: Path, name: str, default: int) -> int:
     import yaml
 
     data = yaml.safe_load(params.read_text()) or {}
-    return int(data.get('couch_bridge', {}).get('ros__parameters', {}).get('baud', 115200))
+    return int(data.get('couch_bridge', {}).get('ros__parameters', {}).get(name, default))
+
+
+def bridge_baud(params: Path) -> int:
+    """The bridge's line rate in the parameter file (the mock device runs at the same)."""
+    return _bridge_parameter(params, 'baud', 115200)
+
+
+def bridge_priority(params: Path) -> int:
+    """The bridge's thread priority in the parameter file (the mock device, the couch's own
+    controller, runs at the same)."""
+    return _bridge_parameter(params, 'thread_priority', 0)
 
 
 def room_nodes(model: str, hardware: str, params: Path, work: Path, record: str | None,
@@ -78,7 +88,8 @@ def room_nodes(model: str, hardware: str, params: Path, work: Path, record: str 
         link = work / 'couch_tty'
         nodes.append(NodeSpec('couch_mock_device', 'couch_bridge', 'couch_mock_device',
                               ('--port-link', str(link), '--model', model,
-                               '--baud', str(bridge_baud(params))), ros=False))
+                               '--baud', str(bridge_baud(params)),
+                               '--thread-priority', str(bridge_priority(params))), ros=False))
         nodes.append(NodeSpec('couch_bridge', 'couch_bridge', 'couch_bridge',
                               ('-p', f'port:={link}', '-p', f'model:={model}')))
     if controller:

@@ -5,12 +5,15 @@ couch_plant:
   ros__parameters:
     publish_rate_hz: 250.0
     busy_wait_s: 0.0         # sleep between steps: the room's processes share the cores
+    thread_priority: 50      # SCHED_FIFO where allowed (off by default: 0)
 couch_bridge:
   ros__parameters:
     baud: 921600             # the mock device runs at the same rate
+    thread_priority: 50      # and at the same priority
 couch_controller:
   ros__parameters:
     control_rate_hz: 100.0
+    thread_priority: 40      # below the couch's own loops
     enable_timeout_s: 0.5
     state_timeout_s: 0.5     # seven processes share the machine's cores in the room
     directions: [lateral, longitudinal, vertical]
@@ -32,4 +35,5 @@ couch_record:
     split_duration_s: 0.9
 couch_replay:
   ros__parameters:
+    thread_priority: 50
     rate: 1.0
