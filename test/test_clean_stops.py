@@ -12,6 +12,7 @@ from __future__ import annotations
 import os
 import re
 import signal
+import subprocess
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -29,6 +30,17 @@ STOP_S = 30.0
 
 #: A ROS node is up once run_node has logged its environment.
 UP = 'discovery range'
+
+
+def _wait_or_dump(name: str, process: NodeProcess) -> int:
+    """The exit code; a node still running after STOP_S fails the test with every thread's
+    stack (SIGUSR1: run_node's faulthandler)."""
+    try:
+        return process.wait(timeout_s=STOP_S)
+    except subprocess.TimeoutExpired:
+        os.kill(process.pid, signal.SIGUSR1)
+        time.sleep(2.0)
+        pytest.fail(f'{name} still running {STOP_S:g} s after the signal:\n{process.output()}')
 
 
 def _trace_bag(tmp_path: Path) -> Path:
@@ -78,7 +90,7 @@ def test_every_node_stops_cleanly(sig: signal.Signals, suite_process: Callable[.
     for name, (process, _) in stopping[:-1]:
         signalled_at[name] = len(process.lines)
         os.killpg(process.pid, sig)
-    codes = {name: process.wait(timeout_s=STOP_S) for name, (process, _) in stopping[:-1]}
+    codes = {name: _wait_or_dump(name, process) for name, (process, _) in stopping[:-1]}
     signalled_at['couch_mock_device'] = len(device.lines)
     os.killpg(device.pid, sig)
     codes['couch_mock_device'] = device.wait(timeout_s=STOP_S)
@@ -166,3 +178,16 @@ def test_a_stop_while_the_executable_still_imports_is_one_line_and_exit_0(
     os.killpg(node.pid, sig)
     assert node.wait(timeout_s=STOP_S) == 0, node.output()
     assert node.output().strip() == f'{executable}: stopped while starting', node.output()
+
+
+def test_sigusr1_prints_every_threads_stack_and_the_node_runs_on(
+        suite_process: Callable[..., NodeProcess]) -> None:
+    """For a node that does not stop or stalls: its stacks, without stopping it."""
+    node = suite_process('couch_sim', 'couch_imaging')
+    assert node.wait_for_line(UP, timeout_s=UP_S), node.output()
+    os.kill(node.pid, signal.SIGUSR1)
+    assert node.wait_for_line('most recent call first', timeout_s=10), node.output()
+    assert 'spin_once' in node.output()  # the main thread, in the node's spin
+    assert node.returncode is None
+    os.killpg(node.pid, signal.SIGINT)
+    assert node.wait(timeout_s=STOP_S) == 0, node.output()

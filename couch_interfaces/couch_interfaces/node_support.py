@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import ast
+import faulthandler
 import os
 import signal
 import sys
@@ -401,6 +402,8 @@ def run_node(factory: Callable[[], Node], args: Sequence[str] | None = None,
     # at most that late.
     stop = _StopRequest()
     previous = {sig: signal.signal(sig, stop) for sig in (signal.SIGINT, signal.SIGTERM)}
+    # SIGUSR1 prints every thread's stack to stderr: for a node that does not stop, or stalls.
+    faulthandler.register(signal.SIGUSR1, all_threads=True, chain=False)
     try:
         return _init_and_spin(executable, factory, args, stop)
     finally:
