@@ -190,10 +190,9 @@ class NodeProcess:
     def stop(self, timeout_s: float = 5.0, polite: bool = True) -> int:
         """Stop the child: SIGINT, then SIGTERM, then SIGKILL, each after ``timeout_s``.
 
-        With ``polite=False`` it starts with SIGTERM: every node of the suite stops on it as
-        cleanly as on SIGINT, and a child still importing its modules ends silently (SIGINT
-        would end it with a KeyboardInterrupt traceback, since Python's SIGINT handler is in
-        place long before rclpy's).
+        With ``polite=False`` it starts with SIGTERM: every executable of the suite stops on
+        it as cleanly as on SIGINT (one still importing its modules with one line,
+        ``couch_interfaces.entry``); a program that is not one of the suite's may not.
 
         After a SIGKILL the Fast DDS shared-memory segments it left are removed.
 
