@@ -140,6 +140,10 @@ def run(args: argparse.Namespace) -> int:
         cpus=() if args.cpu == -1 else (args.cpu,)))
     for problem in realtime.problems:
         print(f'couch_mock_device: {problem}', file=sys.stderr, flush=True)
+    # Before the line says the device is up: a stop right after it must end the loop.
+    stop: list[int] = []
+    signal.signal(signal.SIGTERM, lambda *_: stop.append(1))
+    signal.signal(signal.SIGINT, lambda *_: stop.append(1))
     line = PtyLine(Path(args.port_link) if args.port_link else None)
     log = open(args.log_commands, 'w', encoding='utf-8') if args.log_commands else None  # noqa: SIM115
     if log is not None:
@@ -149,9 +153,6 @@ def run(args: argparse.Namespace) -> int:
     from_host = Faults(args.ber, args.drop_rate, args.seed + 1)
     print(f'couch_mock_device: {args.model} couch on {line.path} ({line.slave_name}), '
           f'{args.baud} baud, {realtime.describe()}', flush=True)
-    stop = []
-    signal.signal(signal.SIGTERM, lambda *_: stop.append(1))
-    signal.signal(signal.SIGINT, lambda *_: stop.append(1))
     start = time.monotonic()
     step_s = params.step_s
     bytes_per_s = args.baud / 10.0
