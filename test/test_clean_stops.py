@@ -187,7 +187,8 @@ def test_sigusr1_prints_every_threads_stack_and_the_node_runs_on(
     assert node.wait_for_line(UP, timeout_s=UP_S), node.output()
     os.kill(node.pid, signal.SIGUSR1)
     assert node.wait_for_line('most recent call first', timeout_s=10), node.output()
-    assert 'spin_once' in node.output()  # the main thread, in the node's spin
+    # Its frames (where it is depends on the moment: building its executor, or the spin).
+    assert node.wait_for_line('couch_interfaces/node_support.py', timeout_s=10), node.output()
     assert node.returncode is None
     os.killpg(node.pid, signal.SIGINT)
     assert node.wait(timeout_s=STOP_S) == 0, node.output()
