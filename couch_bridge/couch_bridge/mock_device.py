@@ -125,6 +125,12 @@ class PtyLine:
 MAX_WAITING_FRAMES = 8
 
 
+def realtime_request(args: argparse.Namespace) -> RealtimeRequest:
+    """The scheduling ``--thread-priority``, ``--lock-memory`` and ``--cpu`` ask for."""
+    return RealtimeRequest(priority=args.thread_priority, lock_memory=args.lock_memory,
+                           cpus=() if args.cpu == -1 else (args.cpu,))
+
+
 def run(args: argparse.Namespace) -> int:
     params = PlantParameters.load(args.params, args.model) if args.params else \
         PlantParameters.load(None, args.model)
@@ -135,9 +141,7 @@ def run(args: argparse.Namespace) -> int:
     device = CouchDevice(plant, device_id=args.device_id or f'couch-mock-{os.getpid()}',
                          status_rate_hz=args.status_rate_hz, host_timeout_s=args.host_timeout_s)
     # The device's loop is its 1 kHz plant and its line: real time, ahead of other work.
-    realtime = make_process_realtime(RealtimeRequest(
-        priority=args.thread_priority, lock_memory=args.lock_memory,
-        cpus=() if args.cpu == -1 else (args.cpu,)))
+    realtime = make_process_realtime(realtime_request(args))
     for problem in realtime.problems:
         print(f'couch_mock_device: {problem}', file=sys.stderr, flush=True)
     # Before the line says the device is up: a stop right after it must end the loop.
@@ -307,8 +311,7 @@ def main(argv: Sequence[str] | None = None) -> int:
               f'{STATUS_RATE_MAX_HZ} (the protocol\'s STATUS_RATE), got {args.status_rate_hz}',
               file=sys.stderr)
         return 2
-    problem = RealtimeRequest(priority=args.thread_priority,
-                              cpus=() if args.cpu == -1 else (args.cpu,)).problem()
+    problem = realtime_request(args).problem()
     if problem is not None:
         print(f'couch_mock_device: {problem}', file=sys.stderr)
         return 2
