@@ -56,6 +56,7 @@ from couch_interfaces.conversions import (
     status_to_msg,
 )
 from couch_interfaces.conversions import Status as DiagStatus
+from couch_interfaces.drive_resets import ResetCount
 from couch_interfaces.errors import ContractError
 from couch_interfaces.estop import DEFAULT_HOLD_S, EstopLatch
 from couch_interfaces.node_support import (
@@ -128,9 +129,14 @@ class BridgeNode(CouchNode):
         self.last_refusal_s: float | None = None  # monotonic
         self.refusal_shown = False
         self.latch = EstopLatch(p['estop_reset_hold_s'])
-        # Device state changes, from the driver's thread to the node's (deque: thread-safe).
+        self.resets = ResetCount.start()  # reported beside the drive state
+        # A reset was taken: the count goes up with the device's next status, so that no
+        # report with the new count shows the device's state from before the reset.
+        self.reset_taken = False
+        # Device state changes, from the driver's thread to the node's (deque: thread-safe),
+        # with the reset count at each.
         self.seen_device: tuple[DeviceState, int] | None = None
-        self.device_changes: deque[tuple[DeviceState, int]] = deque()
+        self.device_changes: deque[tuple[DeviceState, int, ResetCount]] = deque()
         self.enabled = False
         self.state_pub = self.create_publisher(JointState, names.TOPIC_JOINT_STATES, qos.STATE)
         self.pose_pub = self.create_publisher(PoseStamped, names.TOPIC_TABLE_TOP_POSE, qos.STATE)
@@ -167,9 +173,11 @@ class BridgeNode(CouchNode):
         thread-safe), stamped when the device measured it; nothing once a stop signal has
         shut the context down."""
         stamp = self.device_clock.stamp_ns(status.time_us, self.get_clock().now().nanoseconds)
+        if self.reset_taken:
+            self.reset_taken, self.resets = False, self.resets.taken()
         if (status.state, status.faults) != self.seen_device:
             self.seen_device = (status.state, status.faults)
-            self.device_changes.append(self.seen_device)
+            self.device_changes.append((status.state, status.faults, self.resets))
         if status.positions.size != len(self.joint_names):
             return
         if not publish_unless_shut_down(self, self.state_pub, joint_state_to_msg(JointSample(
@@ -262,8 +270,10 @@ class BridgeNode(CouchNode):
         latest = self.driver.latest
         if latest is not None and latest.state is DeviceState.ENABLED:
             response.success, response.message = True, 'device enabled: nothing to reset'
-            return response
-        return self._call(T.RESET, response, T.ENABLE)
+        else:
+            self._call(T.RESET, response, T.ENABLE)
+        self.reset_taken = self.reset_taken or response.success
+        return response
 
     # -- link supervision
     def on_tick(self) -> None:
@@ -286,7 +296,7 @@ class BridgeNode(CouchNode):
                 self.enabled = False
             self.publish_diagnostics((state, reason))
         while self.device_changes:
-            device, faults = self.device_changes.popleft()
+            device, faults, resets = self.device_changes.popleft()
             if device is DeviceState.ESTOPPED and not self.latch.latched:
                 self.latch.estop(time.monotonic())  # an e-stop of the device's own
             text = f'device {device.name.lower()}, fault bits 0x{faults:04x}'
@@ -297,7 +307,7 @@ class BridgeNode(CouchNode):
                 self.get_logger().warning(text)
             else:
                 self.get_logger().info(text)
-            self.publish_diagnostics(device=(device, faults))
+            self.publish_diagnostics(device=(device, faults), resets=resets)
         if self.refusal_shown and self.last_refusal_s is not None and \
                 time.monotonic() - self.last_refusal_s >= self.refusal_report_s:
             self.publish_diagnostics()  # the refusal ages out of the level now, not in a second
@@ -310,9 +320,11 @@ class BridgeNode(CouchNode):
         self.pending = still[-200:]
 
     def publish_diagnostics(self, link: tuple[LinkState, str] | None = None,
-                            device: tuple[DeviceState, int] | None = None) -> None:
-        """Publish the bridge's status; ``link`` (state, reason) and ``device`` (state, fault
-        bits) are changes to report, the driver's present ones otherwise."""
+                            device: tuple[DeviceState, int] | None = None,
+                            resets: ResetCount | None = None) -> None:
+        """Publish the bridge's status; ``link`` (state, reason), ``device`` (state, fault
+        bits) and ``resets`` (the reset count when that device state came) are changes to
+        report, the driver's present ones otherwise."""
         d = self.driver
         state, reason = link if link is not None else (d.state, d.reason)
         latest = d.latest
@@ -334,7 +346,8 @@ class BridgeNode(CouchNode):
                   'estop_latched': str(self.latch.latched).lower(),
                   'realtime': d.realtime_policy.describe() if d.realtime_policy else 'starting',
                   names.DRIVE_STATE_KEY: drive_state(
-                      state, None if device is None else device[0]).value}
+                      state, None if device is None else device[0]).value,
+                  names.DRIVE_RESETS_KEY: str(resets or self.resets)}
         if device is not None:
             values['device_state'] = device[0].name.lower()
             values['device_faults'] = str(device[1])

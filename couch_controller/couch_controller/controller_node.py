@@ -38,6 +38,7 @@ from sensor_msgs.msg import JointState
 from std_srvs.srv import SetBool, Trigger
 
 from couch_controller.correction import CorrectionPlan, CorrectionPlanner, CorrectionRejected
+from couch_controller.drive_reports import DriveReport, DriveReports
 from couch_controller.motion import (
     KeepOutZone,
     MotionRefused,
@@ -62,10 +63,12 @@ from couch_interfaces.conversions import (
     point_from_msg,
     pose_from_msg,
     pose_to_msg,
+    status_from_msg,
     status_to_msg,
     transform_from_msg,
     vector3_to_msg,
 )
+from couch_interfaces.drive_resets import ResetCount
 from couch_interfaces.errors import ContractError
 from couch_interfaces.node_support import CouchNode, declare_parameters, run_node
 from couch_interfaces.params import NodeHelp, ParameterSpec
@@ -237,10 +240,9 @@ class ControllerNode(CouchNode):
         self.drive_in_flight: dict[int, tuple[str, float]] = {}
         self.drive_queue: deque[str] = deque()
         self.drive_calls = 0
-        # When the drive last answered a reset (ns, this node's clock): a drive report
-        # stamped before it may describe the drive before that reset (the drive's reports and
-        # its answers travel on different topics, and either can arrive first).
-        self.drive_reset_answered_ns = 0
+        # Which drive reports describe the drive after this node's resets.
+        self.drive_reports = DriveReports()
+        self.kept_reports: list[DriveReport] = []  # to follow once a reset is settled
         self.drive_state: str | None = None
         self.pending: tuple[StampedTransform, float] | None = None
         self.rejections = 0
@@ -369,9 +371,16 @@ class ControllerNode(CouchNode):
         while self.supervisor.drive_actions:
             action = self.supervisor.drive_actions.popleft()
             if action == 'estop':
+                if 'reset' in self.drive_queue and not self.reset_in_flight():
+                    self.reset_settled(taken=False)  # dropped: the drive was never asked
                 self.drive_queue.clear()
                 self.call_drive('estop')
             else:
+                if action == 'reset':
+                    # Queued counts too: an enable pressed while this node's own stop is on
+                    # its way queues a reset behind it, and the drive's report of that stop
+                    # must not stop the couch again.
+                    self.drive_reports.reset_sent()
                 self.drive_queue.append(action)
         self.send_queued_drive_action()
 
@@ -384,8 +393,12 @@ class ControllerNode(CouchNode):
                 del self.drive_in_flight[key]
                 if action == 'reset':
                     self.drive_ready = True
+                    self.reset_settled(taken=False)
         while self.drive_queue and not self.drive_in_flight:
             self.call_drive(self.drive_queue.popleft())
+
+    def reset_in_flight(self) -> bool:
+        return any(action == 'reset' for action, _ in self.drive_in_flight.values())
 
     def call_drive(self, action: str) -> None:
         client = self.drive[action]
@@ -393,50 +406,70 @@ class ControllerNode(CouchNode):
             self.get_logger().warning(f'drive {action} service not available')
             if action == 'reset':
                 self.drive_ready = True  # nothing to reset: the drive is not there yet
+                self.reset_settled(taken=False)
             return
         self.drive_calls += 1
         key = self.drive_calls
         self.drive_in_flight[key] = (action, self.now_s())
         if action == 'reset':
             self.drive_ready = False
+            self.drive_reports.reset_sent()
         future = client.call_async(Trigger.Request())
         future.add_done_callback(lambda f, k=key, a=action: self._drive_answered(k, a, f))
 
     def _drive_answered(self, key: int, action: str, future: Future) -> None:
-        self.drive_in_flight.pop(key, None)
-        if action == 'reset':
-            self.drive_ready = True
-            self.drive_reset_answered_ns = self.now_ns()
+        awaited = self.drive_in_flight.pop(key, None) is not None  # not given up on
         result = future.result() if future.done() and future.exception() is None else None
         if result is not None and not result.success:
             self.get_logger().warning(f'drive {action} refused: {result.message}')
+        if action == 'reset':
+            self.drive_ready = True
+            if awaited:
+                self.reset_settled(taken=result is not None and result.success)
         if action != 'estop' and self.supervisor.state is MotionState.ESTOP:
             self.call_drive('estop')  # the e-stop wins, whatever order the drive saw
         self.send_queued_drive_action()
+        self.follow_kept_reports()
 
     def on_diagnostics(self, msg: DiagnosticArray) -> None:
-        """Follow the drive's own state (its ``drive_state`` on /diagnostics)."""
-        stamp_ns = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
-        for status in msg.status:
-            for pair in status.values:
-                if pair.key == names.DRIVE_STATE_KEY:
-                    self.follow_drive(pair.value, status.name, stamp_ns)
+        """Follow the drive's own state (its ``drive_state`` on /diagnostics). A malformed
+        status (a level that is none, a repeated key, a reset count that is not one) is
+        not followed: logged, at most once a second."""
+        for raw in msg.status:
+            if not any(pair.key == names.DRIVE_STATE_KEY for pair in raw.values):
+                continue
+            try:
+                status = status_from_msg(raw)
+            except ContractError as err:
+                self.get_logger().warning(f'drive report ignored: {err}',
+                                          throttle_duration_sec=1.0)
+                continue
+            values = status.values
+            resets = values.get(names.DRIVE_RESETS_KEY)
+            report = DriveReport(status.name, values[names.DRIVE_STATE_KEY],
+                                 None if resets is None else ResetCount.parse(resets))
+            self.drive_state = report.state
+            if self.drive_reports.admit(report, self.now_s()):
+                self.follow_drive(report)
 
-    def follow_drive(self, state: str, drive: str, stamp_ns: int) -> None:
+    def reset_settled(self, taken: bool) -> None:
+        """This node's reset was answered (``taken`` by the drive or not), given up on or
+        dropped. The reports held back meanwhile are followed next, from a callback of its
+        own (this may run deep inside the handling of a drive action)."""
+        self.kept_reports.extend(self.drive_reports.reset_answered(taken, self.now_s()))
+
+    def follow_kept_reports(self) -> None:
+        """Follow the reports held back during a reset that was refused or not answered:
+        they are the drive's present state."""
+        while self.kept_reports:
+            self.follow_drive(self.kept_reports.pop(0))
+
+    def follow_drive(self, report: DriveReport) -> None:
         """The drive e-stopped, stopped or faulted on its own (a button on the couch, a
         direct call of its services): this node follows. A drive out of an e-stop that this
-        node holds is e-stopped again. Reports that may describe the drive before its last
-        reset are not acted on: those that come while a reset is on its way or waits behind
-        an earlier call, and those stamped before the reset's answer. A drive that changed
-        after the reset is still seen: it reports its state every second."""
-        self.drive_state = state
-        # A reset waiting its turn counts too: an enable pressed while this node's own stop
-        # is on its way queues a reset behind it, and the drive's report of that stop must
-        # not stop the couch again.
-        resetting = (any(action == 'reset' for action, _ in self.drive_in_flight.values())
-                     or 'reset' in self.drive_queue)
-        if resetting or stamp_ns < self.drive_reset_answered_ns:
-            return
+        node holds is e-stopped again. Which reports come here around this node's resets:
+        :mod:`couch_controller.drive_reports`."""
+        state, drive = report.state, report.drive
         sup, now_s = self.supervisor, self.now_s()
         if state == names.DriveState.ESTOP.value:
             if sup.state is not MotionState.ESTOP:
@@ -659,6 +692,7 @@ class ControllerNode(CouchNode):
             self.last_target = None
 
     def on_tick(self) -> None:
+        self.follow_kept_reports()
         now_s = self.now_s()
         previous_s, self.last_tick_s = self.last_tick_s, now_s
         judged_at_s = now_s

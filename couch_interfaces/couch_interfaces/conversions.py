@@ -33,13 +33,14 @@ from couch_interfaces.checks import (
     check_stamp,
     check_unit_quaternion,
 )
+from couch_interfaces.drive_resets import ResetCount
 from couch_interfaces.errors import (
     ArrayLengthError,
     ContractError,
     DiagnosticLevelError,
     NonFiniteError,
 )
-from couch_interfaces.names import FRAME_ROOM, FRAME_TABLE_TOP
+from couch_interfaces.names import DRIVE_RESETS_KEY, FRAME_ROOM, FRAME_TABLE_TOP
 
 _NS_PER_S = 1_000_000_000
 
@@ -483,13 +484,17 @@ def status_from_msg(msg: DiagnosticStatus) -> Status:
 
     Raises:
         DiagnosticLevelError: a level other than OK, WARN, ERROR, STALE.
-        ContractError: an empty name or key, or a repeated key.
+        ContractError: an empty name or key, a repeated key, or a drive's reset count
+            (:data:`~couch_interfaces.names.DRIVE_RESETS_KEY`) that is not ``<run>:<count>``.
     """
     keys = [kv.key for kv in msg.values]
     repeated = sorted({k for k in keys if keys.count(k) > 1})
     if repeated:
         text = f'diagnostic {msg.name!r}: repeated keys {repeated}'
         raise ContractError(text)
+    for kv in msg.values:
+        if kv.key == DRIVE_RESETS_KEY:
+            ResetCount.parse(kv.value)
     return Status(
         level=_level(msg.level),
         name=msg.name,

@@ -44,6 +44,13 @@ SERVICE_DRIVE_RESET = '/couch/drive/reset'
 #: drive that left an e-stop the controller still holds is e-stopped again.
 DRIVE_STATE_KEY = 'drive_state'
 
+#: The key of the same status that counts the resets the drive has taken, as
+#: ``<run>:<count>`` (``run`` names this run of the drive, so that a restarted drive is not
+#: read as an old one). A reset's answer and the drive's reports travel on different
+#: channels; the count lets the controller tell a report from before its reset (dropped)
+#: from one after it (followed at once).
+DRIVE_RESETS_KEY = 'drive_resets'
+
 #: The controller's /diagnostics statuses, by name: one per correction request and its
 #: outcome, the motion state (idle, moving, tracking, faulted, estop; with ``from`` and
 #: ``to`` on a change), and the tumour-position gate's refusals.

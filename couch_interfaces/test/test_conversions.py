@@ -402,6 +402,17 @@ def test_repeated_key_is_refused() -> None:
         cv.status_from_msg(msg)
 
 
+def test_a_drive_reset_count_that_is_not_one_is_refused() -> None:
+    good = cv.Status(level=cv.Level.OK, name='couch_plant',
+                     values={'drive_state': 'running', 'drive_resets': 'a1b2:3'})
+    assert cv.status_from_msg(cv.status_to_msg(good)) == good
+    for bad in ('', '3', 'a1b2:', 'a1b2:-3', 'a1b2:3.0'):
+        msg = cv.status_to_msg(good)
+        msg.values[1].value = bad
+        with pytest.raises(ContractError, match='drive_resets'):
+            cv.status_from_msg(msg)
+
+
 def test_empty_status_name_is_refused() -> None:
     with pytest.raises(ContractError, match='non-empty name'):
         cv.status_from_msg(DiagnosticStatus(level=b'\x00', name=''))

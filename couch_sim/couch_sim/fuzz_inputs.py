@@ -199,6 +199,9 @@ STOPPING_REPORTS = {'diagnostics.drive_estop': names.DriveState.ESTOP.value,
                     'diagnostics.drive_stopped': names.DriveState.STOPPED.value,
                     'diagnostics.drive_fault': names.DriveState.FAULT.value}
 #: drive_state values that are none of ``names.DriveState``.
+#: Reset counts that are not ``<run>:<count>``.
+MALFORMED_RESET_COUNTS = ('', ':', '7', 'run:', 'run:-1', 'run:1e9', 'run:' + '9' * 60,
+                          'run:\u0663', 'x' * 5000)
 UNKNOWN_DRIVE_STATES = ('', 'ESTOP', 'Running', 'moving', 'enabled', ' running', 'running\n',
                         'estop;running', 'x' * 300, 'ηλεκτρικό')
 #: Frame ids that are not ``iec_fixed`` (nor ``table_top`` where that is wanted).
@@ -915,10 +918,14 @@ class InputPlanner:
             return Diagnostics((StatusReport(0, name, ((key, names.DriveState.RUNNING.value),)),))
         if kind == 'diagnostics.unknown_state':
             return Diagnostics((StatusReport(0, name, ((key, str(rng.choice(UNKNOWN_DRIVE_STATES))),)),))
-        # Malformed: a level that is none, an empty name, a repeated key, or many statuses
-        # of which one is malformed; the drive state, where there is one, says running.
+        # Malformed: a level that is none, an empty name, a repeated key, many statuses of
+        # which one is malformed, or a reset count that is not one; the drive state, where
+        # there is one, says running.
         running = (key, names.DriveState.RUNNING.value)
-        choice = int(rng.integers(4))
+        choice = int(rng.integers(5))
+        if choice == 4:
+            count = str(rng.choice(MALFORMED_RESET_COUNTS))
+            return Diagnostics((StatusReport(0, name, (running, (names.DRIVE_RESETS_KEY, count))),))
         if choice == 0:
             return Diagnostics((StatusReport(int(rng.choice([4, 7, 128, 255])), name, (running,)),))
         if choice == 1:

@@ -44,6 +44,7 @@ from couch_interfaces.conversions import (
     status_to_msg,
     time_from_ns,
 )
+from couch_interfaces.drive_resets import ResetCount
 from couch_interfaces.errors import ContractError
 from couch_interfaces.estop import EstopLatch
 from couch_interfaces.node_support import CouchNode, declare_parameters, run_node
@@ -155,6 +156,7 @@ class PlantNode(CouchNode):
         self.publish_clock = p['publish_clock']
         self.max_age_s = p['max_command_age_s']
         self.latch = EstopLatch(p['estop_reset_hold_s'])
+        self.resets = ResetCount.start()  # reported beside the drive state
         try:
             params = PlantParameters.load(params_file or None, model)
         except PlantError as err:
@@ -344,9 +346,10 @@ class PlantNode(CouchNode):
             previous = self.plant.mode
             if previous is not PlantMode.RUNNING:
                 self.plant.reset_mode()
+            self.resets = self.resets.taken()
         response.success = True
         response.message = f'couch was {previous.value}, now {self.plant.mode.value}'
-        self.publish_diagnostics()
+        self.publish_diagnostics()  # with the new count, before the answer
         return response
 
     # ------------------------------------------------------------ diagnostics
@@ -373,6 +376,7 @@ class PlantNode(CouchNode):
             values={
                 'mode': mode.value,
                 names.DRIVE_STATE_KEY: DRIVE_STATES[mode].value,
+                names.DRIVE_RESETS_KEY: str(self.resets),
                 'last_refusal': self.last_refusal,
                 'steps': str(pacer.steps),
                 'sim_time_s': str(self.plant.time_s),
