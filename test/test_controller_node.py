@@ -183,11 +183,15 @@ def test_a_held_up_controller_holds_its_state_and_a_silent_couch_faults(
         room: Callable[..., Probe]) -> None:
     """A controller that the machine held up for longer than its watchdogs' timeouts does
     not blame the couch for the states and enables waiting in its queue; a couch that falls
-    silent for as long is a fault."""
-    probe = room('pps')
+    silent for as long is a fault.
+
+    The enable timeout is 1 s here, not 0.5 s: the probe's presses come from the test
+    process, which a busy machine holds up too, and after the hold-up they must come within
+    the timeout (in one loaded run one did not, and the dead man's switch rightly tripped)."""
+    probe = room('pps', 'enable_timeout_s:=1.0')
     probe.holding = True
     assert probe.spin(lambda: probe.motion_state() == 'idle', 10)
-    freeze(probe.processes['controller'], probe, 0.8)  # > enable and state timeouts (0.5 s)
+    freeze(probe.processes['controller'], probe, 1.3)  # > enable (1 s) and state (0.5 s) timeouts
     probe.spin(lambda: False, 1.0)
     motion = [s.message for s in probe.statuses if s.name == 'couch_controller/motion']
     assert probe.motion_state() == 'idle', motion

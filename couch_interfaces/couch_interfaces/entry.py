@@ -11,8 +11,9 @@ opened or started yet, and an exception raised into an import would be turned in
 ``ImportError`` by the extension module being loaded (numpy's does). From ``main`` on,
 the executable handles its signals itself (``node_support.run_node`` for the nodes).
 
-This module imports only the standard library, so that the handler is in place before
-anything heavy loads.
+This module imports only the standard library (and ``couch_interfaces.environment``, which
+is plain Python), so that the handler is in place before anything heavy loads, and so that
+the BLAS thread default (see ``environment``) is set before numpy loads.
 """
 
 from __future__ import annotations
@@ -23,6 +24,8 @@ import signal
 import sys
 from collections.abc import Callable
 from types import FrameType
+
+from couch_interfaces.environment import BLAS_THREADS_VAR, DEFAULT_BLAS_THREADS
 
 
 class EntryPoint:
@@ -39,6 +42,8 @@ class EntryPoint:
         """Import the module (a stop signal meanwhile ends the process, exit 0), then run
         its ``main``."""
         previous = {sig: signal.signal(sig, self._stop) for sig in (signal.SIGINT, signal.SIGTERM)}
+        if not os.environ.get(BLAS_THREADS_VAR):
+            os.environ[BLAS_THREADS_VAR] = DEFAULT_BLAS_THREADS
         try:
             main: Callable[[], int | None] = importlib.import_module(self.module).main
         finally:

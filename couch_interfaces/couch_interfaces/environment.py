@@ -6,6 +6,12 @@ for the current one (each node's ``main`` calls it before ``rclpy.init``):
 - ``ROS_AUTOMATIC_DISCOVERY_RANGE`` defaults to ``LOCALHOST``: ROS 2's default (SUBNET)
   multicasts on the network card, and the suite's traffic stays on this machine unless the
   user sets the variable.
+- ``OPENBLAS_NUM_THREADS`` defaults to 1: numpy's OpenBLAS starts a thread per core when
+  numpy is imported, and they spin for a while. That is 0.2 s of CPU for each process
+  (an executable takes 0.5–0.7 s to import), and the suite starts hundreds of processes on
+  a machine whose cores its nodes share; its linear algebra is on small matrices. It only
+  counts if set before numpy loads: for a child, and for an executable itself
+  (``couch_interfaces.entry`` sets it before importing the executable's module).
 - ``ROS_LOG_DIR`` defaults to ROS's own place (``$ROS_HOME/log`` or ``~/.ros/log``) when that
   is writable, else to a folder in the temporary directory: ``rclpy.init`` fails without a
   writable log directory.
@@ -21,6 +27,8 @@ from pathlib import Path
 DISCOVERY_RANGE_VAR = 'ROS_AUTOMATIC_DISCOVERY_RANGE'
 DEFAULT_DISCOVERY_RANGE = 'LOCALHOST'
 LOG_DIR_VAR = 'ROS_LOG_DIR'
+BLAS_THREADS_VAR = 'OPENBLAS_NUM_THREADS'
+DEFAULT_BLAS_THREADS = '1'
 
 
 def _writable_dir(path: Path) -> bool:
@@ -51,6 +59,8 @@ def _fill_defaults(env: MutableMapping[str, str]) -> None:
         env[DISCOVERY_RANGE_VAR] = DEFAULT_DISCOVERY_RANGE
     if not env.get(LOG_DIR_VAR):
         env[LOG_DIR_VAR] = default_log_dir(env)
+    if not env.get(BLAS_THREADS_VAR):
+        env[BLAS_THREADS_VAR] = DEFAULT_BLAS_THREADS
 
 
 def suite_environment(base: Mapping[str, str] | None = None) -> dict[str, str]:

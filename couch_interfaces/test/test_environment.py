@@ -7,6 +7,7 @@ from pathlib import Path
 
 import pytest
 
+from couch_interfaces.entry import EntryPoint
 from couch_interfaces.environment import apply_suite_defaults, default_log_dir, suite_environment
 
 
@@ -21,8 +22,29 @@ def test_empty_discovery_range_counts_as_unset() -> None:
 
 
 def test_user_choices_are_kept() -> None:
-    base = {'ROS_AUTOMATIC_DISCOVERY_RANGE': 'SUBNET', 'ROS_LOG_DIR': '/my/logs', 'A': 'b'}
+    base = {'ROS_AUTOMATIC_DISCOVERY_RANGE': 'SUBNET', 'ROS_LOG_DIR': '/my/logs',
+            'OPENBLAS_NUM_THREADS': '4', 'A': 'b'}
     assert suite_environment(base) == base
+
+
+def test_blas_runs_one_thread_unless_the_user_asks_for_more() -> None:
+    assert suite_environment({'HOME': '/nonexistent'})['OPENBLAS_NUM_THREADS'] == '1'
+    assert suite_environment({'OPENBLAS_NUM_THREADS': ''})['OPENBLAS_NUM_THREADS'] == '1'
+
+
+def test_an_executable_sets_the_blas_default_before_its_module_loads(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    # The executable's module sees the default as it is imported (numpy would read it then).
+    (tmp_path / 'couch_probe_entry.py').write_text(
+        'import os\nSEEN = os.environ.get("OPENBLAS_NUM_THREADS")\n'
+        'def main():\n    return 7 if SEEN == "1" else 3\n')
+    monkeypatch.syspath_prepend(str(tmp_path))
+    monkeypatch.delenv('OPENBLAS_NUM_THREADS', raising=False)
+    assert EntryPoint('couch_probe_entry', 'couch_probe')() == 7
+    assert os.environ['OPENBLAS_NUM_THREADS'] == '1'
+    monkeypatch.setenv('OPENBLAS_NUM_THREADS', '2')  # the user's choice is kept
+    assert EntryPoint('couch_probe_entry', 'couch_probe')() == 7  # (already imported)
+    assert os.environ['OPENBLAS_NUM_THREADS'] == '2'
 
 
 def test_base_is_not_modified() -> None:
