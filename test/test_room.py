@@ -137,11 +137,19 @@ def test_losing_the_device_mid_tracking_stops_the_couch_and_the_room(
 
     # Tracking runs: tracking errors arrive for a few seconds.
     assert spin_until(node, lambda: (hold_enable(), len(errors) >= 25)[1], 90), room.output()
-    device_pid = None
+    device_pid, link = None, None
     for line in room.output().splitlines():
         if 'started couch_mock_device (pid' in line:
             device_pid = int(line.rsplit('pid', 1)[1].strip(' )'))
-    assert device_pid, room.output()
+        if 'couch_mock_device' in line and ' couch on ' in line:
+            link = Path(line.split(' couch on ', 1)[1].split(' (', 1)[0])
+    assert device_pid and link is not None and link.is_symlink(), room.output()
+    # The port goes with the device, as a pulled cable's does (first: the bridge has it open
+    # already). Left behind, the link would point to a pseudo-terminal number the kernel
+    # gives the next one opened: another test's mock device, which this room's bridge,
+    # retrying the link, would then greet and leave faulted for host silence (a loaded
+    # run's bridge tests failed so).
+    link.unlink()
     killed_at = time.time_ns()
     os.kill(device_pid, signal.SIGKILL)
     # The bridge reports the loss and the controller stops the motion.
