@@ -55,7 +55,10 @@ def test_handshake_and_a_correction_through_the_bridge(
     # The device's loop runs under SCHED_FIFO as asked, where this machine allows it.
     expected = 'SCHED_FIFO 50' if may_use_fifo() else 'SCHED_OTHER'
     assert f'baud, {expected}, memory not locked' in device.output(), device.output()
-    bridge = suite_process('couch_bridge', 'couch_bridge', '--ros-args', '-p', f'port:={link}')
+    # The bridge's loop too, as in the room: at normal priority, a busy machine once held it
+    # up for the device's host timeout (0.5 s) during the move, and the device faulted.
+    bridge = suite_process('couch_bridge', 'couch_bridge', '--ros-args', '-p', f'port:={link}',
+                           '-p', 'thread_priority:=50')
     controller = suite_process('couch_controller', 'couch_controller')
     assert bridge.wait_for_line(f'link connected: hexapod;couch-mock-{device.pid};',
                                 timeout_s=30), bridge.output()

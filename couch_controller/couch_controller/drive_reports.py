@@ -53,7 +53,9 @@ class DriveReports:
     """Decides which reports to act on; see the module's text for the rule."""
 
     def __init__(self) -> None:
-        self.latest: dict[str, ResetCount] = {}  # the last count seen, per drive
+        # The highest count known per drive: seen in a report, or implied by a reset of this
+        # node's that the drive took (its report may not have come yet).
+        self.latest: dict[str, ResetCount] = {}
         # Reports below it come from before a reset: the count, and until when (s).
         self.floor: dict[str, tuple[ResetCount, float]] = {}
         self.sent: dict[str, ResetCount] | None = None  # the counts when the reset was sent
@@ -81,8 +83,15 @@ class DriveReports:
         if not taken:
             return kept
         for drive, count in sent.items():
-            self.floor[drive] = (count.taken(), now_s + FLOOR_S)
+            floor = count.taken()
+            self.floor[drive] = (floor, now_s + FLOOR_S)
+            self._know(drive, floor)
         return []
+
+    def _know(self, drive: str, count: ResetCount) -> None:
+        known = self.latest.get(drive)
+        if known is None or known.run != count.run or known.count < count.count:
+            self.latest[drive] = count
 
     def admit(self, report: DriveReport, now_s: float) -> bool:
         """Whether to act on ``report``, arrived at ``now_s``, now (a report held back may
@@ -92,7 +101,7 @@ class DriveReports:
             # A drive without a count: nothing orders its reports against the reset, so
             # none is acted on while the reset is on its way (the next one after is).
             return not self.resetting
-        self.latest[report.drive] = count
+        self._know(report.drive, count)
         if self.sent is not None:
             mark = self.sent.get(report.drive)
             if mark is None or count.run != mark.run or count.count > mark.count:

@@ -125,3 +125,28 @@ def test_the_floor_ends_at_the_first_report_after_the_reset() -> None:
     # One drive's reports keep their order: nothing from before the reset can follow that
     # one, so a low count now is not taken as late (it is followed like any report).
     assert f.admit(report('estop', 3), T + 0.2)
+
+
+def test_a_second_reset_counts_the_first_one_taken_before_its_report_came() -> None:
+    # Enable (reset 1, taken), release (this node's stop) and press again (reset 2) in quick
+    # succession: the drive's report of reset 1 (count 4) has not come yet when reset 2 is
+    # sent. Its report of the stop carries count 4; it comes from before reset 2, and must
+    # not stop the couch just pressed into motion (a loaded run's probe caught it).
+    f = DriveReports()
+    f.admit(report('running', 3), T)
+    f.reset_sent()
+    f.reset_answered(taken=True, now_s=T)
+    f.reset_sent()  # the second press, behind the stop
+    assert not f.admit(report('running', 4), T)  # reset 1's report, late
+    assert not f.admit(report('stopped', 4), T)  # the stop before reset 2
+    f.reset_answered(taken=True, now_s=T)
+    assert not f.admit(report('stopped', 4), T + 0.5)
+    assert f.admit(report('estop', 5), T + 0.6)  # after reset 2: followed
+
+
+def test_a_late_report_does_not_lower_the_known_count() -> None:
+    f = DriveReports()
+    f.admit(report('running', 6), T)
+    f.admit(report('running', 5), T)  # late, or forged: the drive took 6 resets already
+    f.reset_sent()
+    assert not f.admit(report('stopped', 6), T)  # from before the reset: kept
