@@ -40,3 +40,30 @@ def test_every_node_class_of_the_suite_is_a_couch_node() -> None:
                     found.append((path.name, node.name, 'CouchNode' in bases))
     assert len(found) >= 9, found
     assert all(ok for *_, ok in found), [f for f in found if not f[2]]
+
+
+def test_a_thread_that_publishes_while_the_node_is_destroyed_stops_quietly() -> None:
+    """A node's thread that did not stop within destroy_node()'s wait (a busy machine) finds
+    its publisher destroyed: publish_unless_shut_down says so (False) instead of raising
+    InvalidHandle, while a publish on a live node still goes out and a real failure still
+    raises."""
+    import os
+
+    import pytest
+    import rclpy
+
+    from couch_interfaces.node_support import publish_unless_shut_down
+
+    context = rclpy.Context()
+    rclpy.init(context=context, domain_id=int(os.environ['ROS_DOMAIN_ID']))
+    try:
+        node = CouchNode('couch_test_destroyed', context=context)
+        pub = node.create_publisher(String, 'couch_test/destroyed', 10)
+        assert publish_unless_shut_down(node, pub, String(data='up'))
+        with pytest.raises(TypeError):  # not a String: a failure of the caller's
+            publish_unless_shut_down(node, pub, 42)
+        node.destroy_node()
+        assert node.destroying
+        assert publish_unless_shut_down(node, pub, String(data='late')) is False
+    finally:
+        rclpy.try_shutdown(context=context)

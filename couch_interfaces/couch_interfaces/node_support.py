@@ -114,6 +114,7 @@ class CouchNode(Node):
 
     def __init__(self, *args: Any, **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
+        self.destroying = False  # set once destroy_node() destroys the node's entities
         for service in self.services:
             if service.srv_type in (SetParameters, SetParametersAtomically):
                 service.callback = _guard_parameter_values(service.callback,
@@ -142,6 +143,12 @@ class CouchNode(Node):
             event_callbacks=event_callbacks or SubscriptionEventCallbacks(
                 use_default_callbacks=False),
             qos_overriding_options=qos_overriding_options, raw=raw)
+
+    def destroy_node(self) -> None:
+        """Destroy the node's entities; threads that still publish through
+        ``publish_unless_shut_down`` stop quietly from here on."""
+        self.destroying = True
+        super().destroy_node()
 
 
 def _unreadable_value(request: Any) -> str | None:
@@ -204,20 +211,22 @@ class _StopRequest:
 
 
 def publish_unless_shut_down(node: Node, publisher: object, msg: object) -> bool:
-    """Publish ``msg`` from ``node``'s own thread; False once the context has shut down.
+    """Publish ``msg`` from a thread of ``node`` other than the executor's; False once the
+    node is being destroyed or the context has shut down.
 
-    rclpy's handler of SIGINT and SIGTERM shuts the context down from under any thread of
-    the node (a replay, a serial driver's status callback) before ``destroy_node()`` can stop
-    it, and ``publish`` then raises ``publisher's context is invalid``. That is the ordinary
-    end of the node, not a failure: the caller stops publishing. Any other failure, or one
-    while the context is still up, propagates.
+    A node's ``destroy_node()`` stops its threads, with a timeout, before it destroys its
+    publishers; a thread that a busy machine kept from stopping in time (a replay, a serial
+    driver's status callback) then publishes on a destroyed publisher (``InvalidHandle``),
+    and a context shut down from under it gives ``publisher's context is invalid``. That is
+    the ordinary end of the node, not a failure: the caller stops publishing. Any other
+    failure propagates.
     """
-    if not node.context.ok():
+    if not node.context.ok() or getattr(node, 'destroying', False):
         return False
     try:
         publisher.publish(msg)  # type: ignore[attr-defined]
-    except RuntimeError:  # rclpy's RCLError
-        if node.context.ok():
+    except RuntimeError:  # rclpy's RCLError, InvalidHandle
+        if node.context.ok() and not getattr(node, 'destroying', False):
             raise
         return False
     return True

@@ -232,9 +232,10 @@ class PlantNode(CouchNode):
             self.get_logger().fatal(f'plant fault, stepping stopped: {err}')
             self.last_refusal = f'plant fault: {err}'
         except Exception:
-            # A SIGINT shuts the context down before destroy_node() has stopped this thread;
-            # a publish then fails, and the node is going anyway.
-            if self.context.ok():
+            # The node is going: destroy_node() gave this thread 2 s to stop and then
+            # destroyed the publishers under it (a loaded run's SIGTERM: InvalidHandle), or
+            # the context was shut down. Any other failure is one.
+            if self.running and self.context.ok():
                 raise
 
     def publish_state(self) -> None:
