@@ -47,6 +47,11 @@ def drive_state(probe: Probe) -> str | None:
     return None if status is None else status.values.get(names.DRIVE_STATE_KEY)
 
 
+def agree(probe: Probe) -> bool:
+    """The controller is in estop exactly when the drive is."""
+    return (probe.motion_state() == 'estop') == (drive_state(probe) == 'estop')
+
+
 def test_the_estop_wins_random_races(room: Callable[..., Probe]) -> None:
     tries = int(os.environ.get('COUCH_RACE_TRIES', '8'))
     hold = f'estop_reset_hold_s:={HOLD_S}'
@@ -62,7 +67,8 @@ def test_the_estop_wins_random_races(room: Callable[..., Probe]) -> None:
     assert probe.spin(lambda: all(cl.service_is_ready() for c in clients for cl in c.values())
                       and drive_state(probe) is not None, 60)
     rng = random.Random(20261216)
-    summary = {'tries': tries, 'with_estop': 0, 'calls': 0, 'violations': []}
+    summary: dict = {'tries': tries, 'with_estop': 0, 'calls': 0, 'violations': [],
+                     'agreement_s': []}
 
     for k in range(tries):
         # Start from a running couch, motion enabled.
@@ -84,10 +90,15 @@ def test_the_estop_wins_random_races(room: Callable[..., Probe]) -> None:
             time.sleep(rng.uniform(0.0, 0.003))
         summary['calls'] += n
         assert probe.spin(lambda futures=futures: all(f.done() for f in futures), 10), calls
-        probe.spin(lambda: False, 0.3)  # the drive's report, and the controller's answer to it
+        # The drive's report, and the controller's answer to it: how long after the last
+        # answer the two agree (as this process sees them), then 0.3 s more for any change.
+        answered = time.monotonic()
+        if probe.spin(lambda: agree(probe), 0.3):
+            summary['agreement_s'].append(round(time.monotonic() - answered, 4))
+        probe.spin(lambda: False, 0.3)
         controller, drive = probe.motion_state(), drive_state(probe)
         problems = []
-        if controller == 'estop' and drive != 'estop' or drive == 'estop' and controller != 'estop':
+        if not agree(probe):
             problems.append(f'controller {controller}, drive {drive}')
         if any('estop' in c for c in calls):
             summary['with_estop'] += 1
@@ -116,6 +127,11 @@ def test_the_estop_wins_random_races(room: Callable[..., Probe]) -> None:
             probe.spin(lambda: False, 0.2)
         probe.press(False)
 
+    lags = sorted(summary.pop('agreement_s'))
+    if lags:
+        summary['agreement_after_last_answer_s'] = {
+            'tries': len(lags), 'median': lags[len(lags) // 2],
+            'p99': lags[min(len(lags) - 1, int(0.99 * len(lags)))], 'max': lags[-1]}
     report = os.environ.get('COUCH_RACE_REPORT')
     if report:
         with open(report, 'w', encoding='utf-8') as f:
