@@ -25,7 +25,7 @@ import sys
 from collections.abc import Callable
 from types import FrameType
 
-from couch_interfaces.environment import BLAS_THREADS_VAR, DEFAULT_BLAS_THREADS
+from couch_interfaces.environment import set_blas_default
 
 
 class EntryPoint:
@@ -42,8 +42,7 @@ class EntryPoint:
         """Import the module (a stop signal meanwhile ends the process, exit 0), then run
         its ``main``."""
         previous = {sig: signal.signal(sig, self._stop) for sig in (signal.SIGINT, signal.SIGTERM)}
-        if not os.environ.get(BLAS_THREADS_VAR):
-            os.environ[BLAS_THREADS_VAR] = DEFAULT_BLAS_THREADS
+        set_blas_default(os.environ)
         try:
             main: Callable[[], int | None] = importlib.import_module(self.module).main
         finally:

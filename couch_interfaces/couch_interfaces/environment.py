@@ -59,6 +59,12 @@ def _fill_defaults(env: MutableMapping[str, str]) -> None:
         env[DISCOVERY_RANGE_VAR] = DEFAULT_DISCOVERY_RANGE
     if not env.get(LOG_DIR_VAR):
         env[LOG_DIR_VAR] = default_log_dir(env)
+    set_blas_default(env)
+
+
+def set_blas_default(env: MutableMapping[str, str]) -> None:
+    """One BLAS thread unless ``env`` names a number (no other default: this runs before an
+    executable's imports, where creating a log folder would be a side effect of ``--help``)."""
     if not env.get(BLAS_THREADS_VAR):
         env[BLAS_THREADS_VAR] = DEFAULT_BLAS_THREADS
 
