@@ -67,3 +67,19 @@ def test_a_thread_that_publishes_while_the_node_is_destroyed_stops_quietly() -> 
         assert publish_unless_shut_down(node, pub, String(data='late')) is False
     finally:
         rclpy.try_shutdown(context=context)
+
+
+def test_a_report_goes_out_when_a_new_subscriber_matches(ros_node: CouchNode,
+                                                         spin_until: object) -> None:
+    """A drive's state report reaches a controller that starts after the drive at once
+    (the controller waits for it before resetting the drive), not at the next periodic
+    report; once per new subscriber, not on every poll."""
+    pub = ros_node.create_publisher(String, 'couch_test/reports', 10)
+    reports: list[int] = []
+    ros_node.report_to_new_subscribers(pub, lambda: reports.append(1), period_s=0.02)
+    assert not spin_until(ros_node, lambda: bool(reports), 0.2)  # nobody listens yet
+    ros_node.create_subscription(String, 'couch_test/reports', lambda m: None, 10)
+    assert spin_until(ros_node, lambda: len(reports) == 1, 5.0)
+    assert not spin_until(ros_node, lambda: len(reports) > 1, 0.3)  # the count stays
+    ros_node.create_subscription(String, 'couch_test/reports', lambda m: None, 10)
+    assert spin_until(ros_node, lambda: len(reports) == 2, 5.0)

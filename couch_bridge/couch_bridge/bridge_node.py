@@ -157,6 +157,7 @@ class BridgeNode(CouchNode):
         self.realtime_reported = False
         self.create_timer(0.02, self.on_tick)
         self.create_timer(1.0, self.publish_diagnostics)
+        self.report_to_new_subscribers(self.diag_pub, self.publish_diagnostics)
         self.driver.start()
         self.get_logger().info(f'bridge to {port} at {baud} baud, {self.model} joints')
 

@@ -38,7 +38,7 @@ from sensor_msgs.msg import JointState
 from std_srvs.srv import SetBool, Trigger
 
 from couch_controller.correction import CorrectionPlan, CorrectionPlanner, CorrectionRejected
-from couch_controller.drive_reports import DriveReport, DriveReports
+from couch_controller.drive_reports import HEAR_S, DriveReport, DriveReports
 from couch_controller.motion import (
     KeepOutZone,
     MotionRefused,
@@ -235,7 +235,7 @@ class ControllerNode(CouchNode):
         self.pose: np.ndarray | None = None
         self.pose_stamp_ns: int | None = None
         self.last_reference: np.ndarray | None = None
-        self.drive_ready = True
+        self.reset_sent_s = -math.inf  # when the last reset went to the drive
         # Drive calls not answered yet (by call number: action, sent at) and waiting ones.
         self.drive_in_flight: dict[int, tuple[str, float]] = {}
         self.drive_queue: deque[str] = deque()
@@ -371,16 +371,17 @@ class ControllerNode(CouchNode):
         while self.supervisor.drive_actions:
             action = self.supervisor.drive_actions.popleft()
             if action == 'estop':
-                if 'reset' in self.drive_queue and not self.reset_in_flight():
-                    self.reset_settled(taken=False)  # dropped: the drive was never asked
+                for _ in range(self.drive_queue.count('reset')):  # the drive was never asked
+                    self.kept_reports.extend(self.drive_reports.reset_dropped(self.now_s()))
                 self.drive_queue.clear()
                 self.call_drive('estop')
             else:
                 if action == 'reset':
                     # Queued counts too: an enable pressed while this node's own stop is on
                     # its way queues a reset behind it, and the drive's report of that stop
-                    # must not stop the couch again.
-                    self.drive_reports.reset_sent()
+                    # must not stop the couch again. Nor may a correction start before the
+                    # drive has taken it (drive_ready).
+                    self.drive_reports.reset_queued(self.now_s())
                 self.drive_queue.append(action)
         self.send_queued_drive_action()
 
@@ -392,28 +393,39 @@ class ControllerNode(CouchNode):
                                           f'{DRIVE_TIMEOUT_S:g} s')
                 del self.drive_in_flight[key]
                 if action == 'reset':
-                    self.drive_ready = True
                     self.reset_settled(taken=False)
         while self.drive_queue and not self.drive_in_flight:
+            if self.drive_queue[0] == 'reset' and not self.drive_reports.may_send_reset(now_s):
+                return  # until the drive has reported once: see drive_reports
             self.call_drive(self.drive_queue.popleft())
 
-    def reset_in_flight(self) -> bool:
-        return any(action == 'reset' for action, _ in self.drive_in_flight.values())
+    @property
+    def drive_ready(self) -> bool:
+        """No reset of this node's is queued or on its way: the drive runs as commanded."""
+        return not self.drive_reports.resetting
 
     def call_drive(self, action: str) -> None:
         client = self.drive[action]
         if not client.service_is_ready():
             self.get_logger().warning(f'drive {action} service not available')
             if action == 'reset':
-                self.drive_ready = True  # nothing to reset: the drive is not there yet
-                self.reset_settled(taken=False)
+                self.reset_settled(taken=False)  # nothing to reset: the drive is not there yet
             return
         self.drive_calls += 1
         key = self.drive_calls
         self.drive_in_flight[key] = (action, self.now_s())
         if action == 'reset':
-            self.drive_ready = False
-            self.drive_reports.reset_sent()
+            self.reset_sent_s = self.now_s()
+            reports = self.drive_reports
+            reports.reset_dispatched()
+            if not reports.heard:
+                self.get_logger().warning(
+                    f'no drive report within {HEAR_S:g} s: reset sent without the drive\'s '
+                    'reset count (its reports around this reset are not ordered)')
+            elif self.reset_sent_s - reports.queued_s > 0.05:
+                self.get_logger().info(
+                    f'reset sent after {self.reset_sent_s - reports.queued_s:.2f} s, when the '
+                    'drive first reported')
         future = client.call_async(Trigger.Request())
         future.add_done_callback(lambda f, k=key, a=action: self._drive_answered(k, a, f))
 
@@ -423,7 +435,6 @@ class ControllerNode(CouchNode):
         if result is not None and not result.success:
             self.get_logger().warning(f'drive {action} refused: {result.message}')
         if action == 'reset':
-            self.drive_ready = True
             if awaited:
                 self.reset_settled(taken=result is not None and result.success)
         if action != 'estop' and self.supervisor.state is MotionState.ESTOP:
@@ -451,6 +462,8 @@ class ControllerNode(CouchNode):
             self.drive_state = report.state
             if self.drive_reports.admit(report, self.now_s()):
                 self.follow_drive(report)
+        if self.drive_queue and not self.drive_in_flight:
+            self.send_queued_drive_action()  # a reset that waited to hear from the drive
 
     def reset_settled(self, taken: bool) -> None:
         """This node's reset was answered (``taken`` by the drive or not), given up on or
@@ -606,7 +619,7 @@ class ControllerNode(CouchNode):
         if self.drive_ready:
             self.pending = None
             self.start_correction(request)
-        elif now_s - since_s > DRIVE_TIMEOUT_S:
+        elif now_s - max(since_s, self.reset_sent_s) > DRIVE_TIMEOUT_S:
             self.pending = None
             self.reject(f'the drive did not answer its reset within {DRIVE_TIMEOUT_S:g} s',
                         request.stamp_ns, retry=True)

@@ -144,6 +144,27 @@ class CouchNode(Node):
                 use_default_callbacks=False),
             qos_overriding_options=qos_overriding_options, raw=raw)
 
+    def report_to_new_subscribers(self, publisher: Publisher, report: Callable[[], None],
+                                  period_s: float = 0.1) -> None:
+        """Call ``report`` (which publishes on ``publisher``) when more subscribers have
+        matched than before: a drive's state then reaches a controller that started after
+        the drive within ``period_s``, not at the drive's next periodic report (the
+        controller waits for it before it resets the drive, see
+        ``couch_controller.drive_reports``).
+
+        Polled by a timer, not a matched-event handler: an event handler is one more
+        waitable that the executor checks on every wake-up (see the class text); the timer
+        costs ten count lookups a second.
+        """
+        seen = [0]
+
+        def check() -> None:
+            count = publisher.get_subscription_count()
+            if count > seen[0]:
+                report()
+            seen[0] = count
+        self.create_timer(period_s, check)
+
     def destroy_node(self) -> None:
         """Destroy the node's entities; threads that still publish through
         ``publish_unless_shut_down`` stop quietly from here on."""

@@ -187,6 +187,7 @@ class PlantNode(CouchNode):
         self.create_service(Trigger, names.SERVICE_DRIVE_ESTOP, self.on_estop)
         self.create_service(Trigger, names.SERVICE_DRIVE_RESET, self.on_reset)
         self.create_timer(1.0, self.publish_diagnostics)
+        self.report_to_new_subscribers(self.diag_pub, self.publish_diagnostics)
         self.create_timer(REFUSAL_LOG_S, self.report_refusals)
 
         # The pacing thread must get the GIL back quickly when it wakes: with Python's default
