@@ -23,6 +23,7 @@ from sensor_msgs.msg import JointState
 from std_srvs.srv import Trigger
 
 from couch_bridge.driver import CouchDriver, LinkState
+from couch_bridge.framing import SEND_WINDOW
 from couch_bridge.messages import FAULT_HEARTBEAT, DeviceState, T, joints_payload
 from couch_interfaces import names, qos
 from couch_interfaces.conversions import (
@@ -103,6 +104,7 @@ def test_bit_errors_every_command_exactly_once(suite_process: Callable[..., Node
             time.sleep(max(0.0, start + k * 0.01 - time.monotonic()))
         assert all(c.wait(5) == 'ack' for c in commands), [c.outcome for c in commands if not c.ok][:5]
         statuses = driver.stats.statuses
+        assert driver.stats.max_in_flight <= SEND_WINDOW
         bad = driver.stats.bad_frames
     finally:
         driver.close()

@@ -20,7 +20,7 @@ from collections.abc import Callable
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from couch_bridge.framing import Decoder, Frame, encode
+from couch_bridge.framing import REMEMBERED_SEQS, Decoder, Frame, encode
 from couch_bridge.messages import (
     COMMANDS,
     FAULT_HEARTBEAT,
@@ -43,7 +43,6 @@ from couch_sim.plant import Plant, PlantMode
 
 HEARTBEAT_PERIOD_S = 0.1
 _URGENT = {int(T.ACK), int(T.NACK), int(T.HELLO_ACK)}  # the type byte of an encoded frame
-REMEMBERED = 64
 
 
 class CouchDevice:
@@ -61,7 +60,7 @@ class CouchDevice:
         self.greeted = False
         self.state = DeviceState.DISABLED
         self.faults = 0
-        self.executed: deque[int] = deque(maxlen=REMEMBERED)
+        self.executed: deque[int] = deque(maxlen=REMEMBERED_SEQS)
         self.executed_counts: dict[int, int] = {}  # per sequence number, for tests
         self.last_host_s: float | None = None
         self._next_status_s = 0.0

@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 
 import serial
 
-from couch_bridge.framing import Decoder, Frame, encode
+from couch_bridge.framing import SEND_WINDOW, Decoder, Frame, encode
 from couch_bridge.messages import (
     PROTOCOL_VERSION,
     HelloAck,
@@ -79,6 +79,8 @@ class DriverStats:
     bad_frames: int = 0
     wrong_devices: int = 0  # handshakes refused: another model or another device
     early_statuses: int = 0  # status frames before the handshake, not taken
+    max_in_flight: int = 0  # the most commands unanswered at once
+    window_waits: int = 0  # sends held back by the send window
 
 
 class CouchDriver:
@@ -233,20 +235,8 @@ class CouchDriver:
         ser = self._serial
         assert ser is not None
         now = time.monotonic()
-        # Send: queued commands (ESTOP first, three times), retries, heartbeat.
-        with self._lock:
-            queued = list(self._queue)
-            self._queue.clear()
-        for cmd in queued:
-            if cmd.frame.type != T.HELLO and self.identity is None:
-                with self._lock:  # no commands before the handshake: keep it for later
-                    self._queue.append(cmd)
-                continue
-            data = cmd.data
-            self._write(data * 3 if cmd.frame.type == T.ESTOP else data)
-            cmd.tries, cmd.sent_at = 1, now
-            self.stats.sent += 1
-            self._inflight[cmd.frame.seq] = cmd
+        # Send: retries (the oldest commands first), then queued commands (ESTOP first,
+        # three times) within the send window, then the heartbeat.
         for seq, cmd in list(self._inflight.items()):
             if now - cmd.sent_at >= self.ack_timeout_s:
                 if cmd.tries > self.retries:
@@ -260,6 +250,27 @@ class CouchDriver:
                 cmd.sent_at = now
                 self.stats.retries += 1
                 self._trouble.append(now)
+        with self._lock:
+            queued = list(self._queue)
+            self._queue.clear()
+        held = []
+        for cmd in queued:
+            if cmd.frame.type != T.HELLO and self.identity is None:
+                held.append(cmd)  # no commands before the handshake: keep it for later
+                continue
+            if cmd.frame.type != T.ESTOP and not self._in_window(cmd.frame.seq):
+                held.append(cmd)  # PROTOCOL.md, Sequence numbers: wait for older answers
+                self.stats.window_waits += 1
+                continue
+            data = cmd.data
+            self._write(data * 3 if cmd.frame.type == T.ESTOP else data)
+            cmd.tries, cmd.sent_at = 1, now
+            self.stats.sent += 1
+            self._inflight[cmd.frame.seq] = cmd
+            self.stats.max_in_flight = max(self.stats.max_in_flight, len(self._inflight))
+        if held:
+            with self._lock:  # ahead of what was queued meanwhile, in their order
+                self._queue.extendleft(reversed(held))
         if self.identity is not None and now - self._last_hb >= self.heartbeat_s:
             self._write(encode(Frame(int(T.HEARTBEAT), 0)))
             self._last_hb = now
@@ -294,6 +305,11 @@ class CouchDriver:
                 self._set_state(LinkState.DEGRADED, what)
             else:
                 self._set_state(LinkState.CONNECTED, f'{self.identity.identity} on {self.port}')
+
+    def _in_window(self, seq: int) -> bool:
+        """Whether a command numbered ``seq`` may go now: fewer than SEND_WINDOW numbers
+        beyond every unanswered command (modulo 2¹⁶)."""
+        return all(((seq - older) & 0xFFFF) < SEND_WINDOW for older in self._inflight)
 
     def _wrong_device(self, hello: HelloAck) -> str | None:
         """Why the device that answered the handshake is not this host's couch, or None."""

@@ -20,6 +20,13 @@ MAX_PAYLOAD = 512
 HEADER = struct.Struct('<BBHH')  # version, type, sequence, length
 HEADER_BYTES = len(SYNC) + HEADER.size
 CRC_BYTES = 2
+#: How many of the sequence numbers it executed last a device remembers (PROTOCOL.md,
+#: *Sequence numbers*): a repeat among them is acknowledged again, not executed.
+REMEMBERED_SEQS = 64
+#: How far ahead of its oldest unanswered command a host may send, in sequence numbers:
+#: half of what the device remembers, so that a retry always reaches a device that still
+#: remembers whether it executed it.
+SEND_WINDOW = REMEMBERED_SEQS // 2
 
 
 def crc16(data: bytes) -> int:

@@ -28,3 +28,68 @@ def test_the_driver_refuses_a_status_rate_the_protocol_cannot_carry(rate: int) -
     with pytest.raises(EncodeError, match=f'STATUS_RATE rate = {rate} Hz'):
         CouchDriver('loop://', status_rate_hz=rate)
 
+
+
+def test_the_host_sends_no_further_than_its_window_beyond_an_unanswered_command() -> None:
+    """PROTOCOL.md, Sequence numbers: the device remembers the last 64 numbers it executed.
+    A host that went on sending while one command's ACKs were lost could retry it at a
+    device that had forgotten it, and it would execute twice (the bit-error test caught 8
+    in 1 727 on a loaded run: after a pause of the driver, its queued commands went out
+    before its retries). Here the test is the device: it greets the driver, keeps the link
+    alive, and answers nothing else."""
+    import os
+    import threading
+    import time
+
+    from couch_bridge.framing import REMEMBERED_SEQS, SEND_WINDOW, Frame, encode
+    from couch_bridge.messages import HelloAck, ack, joints_payload
+
+    assert 2 * SEND_WINDOW <= REMEMBERED_SEQS
+    master, slave = os.openpty()
+    driver = CouchDriver(os.ttyname(slave), ack_timeout_s=0.05, retries=1000,
+                         link_timeout_s=5.0)
+    seen: list[Frame] = []
+    stop = threading.Event()
+
+    def device() -> None:
+        decoder, count = Decoder(), 0
+        os.set_blocking(master, False)
+        while not stop.is_set():
+            try:
+                data = os.read(master, 4096)
+            except BlockingIOError:
+                data = b''
+            for frame in decoder.feed(data):
+                seen.append(frame)
+                if frame.type == T.HELLO:
+                    hello = HelloAck(1, 6, 50, 'pps;window-test;by hand').pack()
+                    os.write(master, encode(Frame(int(T.HELLO_ACK), frame.seq, hello)))
+            count += 1
+            os.write(master, encode(Frame(int(T.DEVICE_HEARTBEAT), count & 0xFFFF)))
+            time.sleep(0.01)
+
+    thread = threading.Thread(target=device, daemon=True)
+    thread.start()
+    driver.start()
+    try:
+        assert driver.wait_connected(10), driver.reason
+        commands = [driver.command(T.SETPOINT, joints_payload([0.0] * 6)) for _ in range(100)]
+        time.sleep(0.5)  # ten ACK timeouts: every command in the window retried
+        sent = {f.seq for f in seen if f.type == T.SETPOINT}
+        first = commands[0].frame.seq
+        assert sent == {(first + k) & 0xFFFF for k in range(SEND_WINDOW)}
+        assert driver.stats.max_in_flight == SEND_WINDOW and driver.stats.window_waits > 0
+        os.write(master, encode(Frame(int(T.ACK), first, ack(first))))  # the oldest answered
+        time.sleep(0.3)
+        sent = {f.seq for f in seen if f.type == T.SETPOINT}
+        assert commands[0].wait(1) == 'ack'
+        assert sent == {(first + k) & 0xFFFF for k in range(SEND_WINDOW + 1)}
+        estop = driver.command(T.ESTOP)  # an e-stop never waits for the window
+        time.sleep(0.2)
+        assert estop.frame.seq in {f.seq for f in seen if f.type == T.ESTOP}
+    finally:
+        driver.close()
+        stop.set()
+        thread.join(2)
+        os.close(master)
+        os.close(slave)
