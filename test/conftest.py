@@ -124,8 +124,23 @@ class Probe:
                         and s.values.get('result') in results):
                     return s
             return None
-        assert self.spin(lambda: match() is not None, timeout_s), [s.message for s in self.statuses]
+        assert self.spin(lambda: match() is not None, timeout_s), self.story()
         return match()
+
+    def story(self, last: int = 20) -> str:
+        """The last statuses, each run of one repeated message (a flood's rejections, their
+        numbers aside) told once with its count: what an assertion message can show of a
+        long run."""
+        import re
+        runs: list[list] = []
+        for s in self.statuses:
+            shape = re.sub(r'[0-9.]+', '#', s.message)
+            if runs and runs[-1][0] == shape:
+                runs[-1][2] += 1
+            else:
+                runs.append([shape, s.message, 1])
+        return '\n'.join(m if n == 1 else f'{m} (and {n - 1} more like it)'
+                         for _, m, n in runs[-last:])
 
     def motion_state(self) -> str:
         motion = [s for s in self.statuses if s.name == 'couch_controller/motion']

@@ -48,6 +48,7 @@ from couch_controller.motion import (
     ZoneGuard,
 )
 from couch_controller.prediction import PREDICTOR_ALIASES, PREDICTORS, make_predictor, predictor_name
+from couch_controller.repeats import RepeatedRejections
 from couch_controller.tracking import AXES, LEAD_FRACTION, TrackingController
 from couch_controller.tumour_input import Refusal, TumourGate, TumourLimits
 from couch_interfaces import names, qos
@@ -246,6 +247,7 @@ class ControllerNode(CouchNode):
         self.drive_state: str | None = None
         self.pending: tuple[StampedTransform, float] | None = None
         self.rejections = 0
+        self.repeats = RepeatedRejections()  # which rejections are reported, see repeats.py
         self.accepted = 0
         # The stamp of the last request that began to execute: a request stamped at or
         # before it is a duplicate (repeated) or out of order, and is refused.
@@ -344,11 +346,16 @@ class ControllerNode(CouchNode):
         """Refuse a request. ``retry``: the request is sound, the couch could not take it
         now (motion not enabled, busy, one correction per press): send it again later."""
         self.rejections += 1
-        self.get_logger().warning(f'correction rejected: {reason}; the couch holds')
-        values = {'result': 'rejected', 'reason': reason, 'retry': str(retry).lower()}
+        held = self.repeats.report(stamp_ns, reason, self.now_s())
+        if held is None:
+            return  # the same request refused for the same reason within a second: counted
+        more = f' ({held} more like it since the last report)' if held else ''
+        self.get_logger().warning(f'correction rejected: {reason}; the couch holds{more}')
+        values = {'result': 'rejected', 'reason': reason, 'retry': str(retry).lower(),
+                  'repeats_held_back': str(held)}
         if stamp_ns is not None:
             values['request_stamp_ns'] = str(stamp_ns)
-        self.status(Level.ERROR, f'rejected: {reason}', values)
+        self.status(Level.ERROR, f'rejected: {reason}{more}', values)
 
     def flush_transitions(self) -> None:
         while self.supervisor.transitions:
