@@ -9,8 +9,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PointStamped, PoseStamped
+from rclpy.executors import SingleThreadedExecutor
 from rosbags.highlevel import AnyReader
 from sensor_msgs.msg import JointState
 from std_msgs.msg import String
@@ -127,28 +128,52 @@ def test_sigkill_loses_at_most_the_last_second(
                              '-p', 'discovery_period_s:=0.2')
     node = ros_node
     joints = node.create_publisher(JointState, names.TOPIC_JOINT_STATES, qos.STATE)
+    # The recorder's own counts (/diagnostics, every second): what it had received when.
+    # Its promise is about what it received, and on a busy machine it can receive later
+    # than this process sends (it once stood 0.45 s behind beside two CPU-bound processes).
+    reports: list[tuple[float, int]] = []
+
+    def on_diagnostics(msg: DiagnosticArray) -> None:
+        for status in msg.status:
+            if status.name == 'couch_record':
+                values = {kv.key: kv.value for kv in status.values}
+                count = values.get(f'count{names.TOPIC_JOINT_STATES}')
+                if count is not None:
+                    reports.append((time.monotonic(), int(count)))
+    node.create_subscription(DiagnosticArray, names.TOPIC_DIAGNOSTICS, on_diagnostics, qos.STATE)
     assert spin_until(node, lambda: joints.get_subscription_count() > 0, 30), recorder.output()
+    executor = SingleThreadedExecutor(context=node.context)
+    executor.add_node(node)
     sent_at: list[float] = []
     start = time.monotonic()
     k = 0
-    while time.monotonic() - start < 4.0:
-        q = np.full(6, 1e-5 * k)
-        joints.publish(joint_state_to_msg(JointSample(HEXAPOD, q, stamp_ns=node.get_clock().now().nanoseconds)))
-        sent_at.append(time.monotonic())
-        k += 1
-        time.sleep(0.004)
+    try:
+        while time.monotonic() - start < 4.0:
+            q = np.full(6, 1e-5 * k)
+            joints.publish(joint_state_to_msg(JointSample(
+                HEXAPOD, q, stamp_ns=node.get_clock().now().nanoseconds)))
+            sent_at.append(time.monotonic())
+            k += 1
+            executor.spin_once(timeout_sec=0.0)
+            time.sleep(0.004)
+    finally:
+        executor.remove_node(node)
+        executor.shutdown()
     killed_at = time.monotonic()
     import os
     os.killpg(recorder.pid, signal.SIGKILL)
     recorder.wait(timeout_s=10)
     everything = read_back(bag)
     back = everything[names.TOPIC_JOINT_STATES]
-    # What remains is a prefix of what was sent, and reaches to within a second of the kill.
+    # What remains is a prefix of what was sent, and holds everything the recorder had
+    # received more than a second before the kill (a report that arrived before then was
+    # published before then).
     assert [m.position[0] for m in back] == pytest.approx([1e-5 * i for i in range(len(back))])
-    before_last_second = sum(1 for t in sent_at if t < killed_at - 1.0)
-    assert len(back) >= before_last_second, (len(back), before_last_second, len(sent_at))
-    # A few hundred at about 250 Hz (fewer when this process shares a busy machine).
-    assert before_last_second > 100
+    held = [count for at, count in reports if at < killed_at - 1.0]
+    assert held, reports
+    assert len(back) >= max(held), (len(back), reports, killed_at - start, len(sent_at))
+    # A few hundred at about 250 Hz (fewer when the recorder shares a busy machine).
+    assert max(held) > 100
     assert mcap_count(bag) == sum(len(v) for v in everything.values())
     # The bag folder holds the bag only: the split that was being written lived beside it,
     # and the next recorder in that folder clears it away.

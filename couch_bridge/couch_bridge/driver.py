@@ -227,6 +227,9 @@ class CouchDriver:
                     reason, self._refused = self._refused, None
                     self._reopen_at = time.monotonic() + self.wrong_device_retry_s
                     self._close_port(reason)
+                    # Counted once the link says why: a caller that sees the count sees
+                    # the refusal's state too, not the handshake's.
+                    self.stats.wrong_devices += 1
             except (serial.SerialException, OSError) as err:
                 self._close_port(f'port error: {err}')
                 time.sleep(0.1)
@@ -363,7 +366,6 @@ class CouchDriver:
                         wrong = self._wrong_device(hello)
                         if wrong is not None:
                             cmd.outcome = f'refused: {wrong}'
-                            self.stats.wrong_devices += 1
                             self._refused = wrong
                         else:
                             self.identity = hello
