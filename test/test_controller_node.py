@@ -18,6 +18,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 import pytest
+from geometry_msgs.msg import TransformStamped
 
 from couch_controller.evaluate import evaluate, rms_3d_mm
 from couch_interfaces import names
@@ -85,15 +86,18 @@ def test_bad_requests_are_rejected_and_the_couch_holds(room: Callable[..., Probe
     expected = 'SCHED_FIFO 40' if may_use_fifo() else 'SCHED_OTHER'
     assert motion[-1].values['realtime'].startswith(f'{expected}, '), motion[-1].values
     ok = pose_from_correction([0.0, 0.0, 0.002], [0, 0, 0])
-    nan_request = transform_to_msg(StampedTransform.from_matrix(ok, probe.now_ns()))
-    nan_request.transform.translation.x = float('nan')
-    skewed = transform_to_msg(StampedTransform.from_matrix(ok, probe.now_ns()))
-    skewed.transform.rotation.w = 0.9  # not a unit quaternion: not a rigid motion
-    cases = [
-        (nan_request, 'not finite|NaN|non-finite'),
-        (skewed, 'quaternion'),
-    ]
-    for msg, match in cases:
+
+    def nan_request(msg: TransformStamped) -> None:
+        msg.transform.translation.x = float('nan')
+
+    def skewed(msg: TransformStamped) -> None:
+        msg.transform.rotation.w = 0.9  # not a unit quaternion: not a rigid motion
+
+    cases = [(nan_request, 'not finite|NaN|non-finite'), (skewed, 'quaternion')]
+    for spoil, match in cases:
+        # Stamped when sent: the case before may take longer than the 0.5 s age limit.
+        msg = transform_to_msg(StampedTransform.from_matrix(ok, probe.now_ns()))
+        spoil(msg)
         stamp = msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec
         probe.request_pub.publish(msg)
         status = probe.result(stamp, ('rejected',))

@@ -74,7 +74,10 @@ def test_bad_setpoints_are_refused_and_joints_hold(
     pub.publish(joint_state_to_msg(JointSample(names=HEXAPOD, position=GOOD, stamp_ns=now_ns)))
     assert spin_until(node, lambda: np.array_equal(states[-1], GOOD), 10)
 
-    for case, (bad, reason) in _bad_setpoints(node.get_clock().now().nanoseconds).items():
+    for case in _bad_setpoints(node.get_clock().now().nanoseconds):
+        # Stamped when it is sent: on a busy machine the cases before it can take longer
+        # than the plant's 0.5 s age limit, and it would be refused as stale instead.
+        bad, reason = _bad_setpoints(node.get_clock().now().nanoseconds)[case]
         pub.publish(bad)
         assert spin_until(node, lambda r=reason: any(r in x for x in reports), 10), \
             (case, reports, plant.output())
