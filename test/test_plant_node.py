@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import re
+import time
 from collections.abc import Callable
 from pathlib import Path
 
@@ -119,8 +120,9 @@ def test_a_flood_of_bad_setpoints_is_counted_and_summed_up_not_logged_line_by_li
     suite_process: Callable[..., NodeProcess], ros_node: object,
     spin_until: Callable[..., bool],
 ) -> None:
-    """500 setpoints with a NaN, as fast as this process sends them (the command QoS keeps
-    the newest few when the plant falls behind): every one it takes is counted on
+    """Setpoints with a NaN, as fast as this process sends them (500, or until the plant has
+    taken 50: the command QoS keeps the newest few when the plant falls behind): every one
+    it takes is counted on
     /diagnostics, the log says the first at once and then how many per second, and the
     couch holds."""
     plant = suite_process('couch_sim', 'couch_plant', '--ros-args', '-p', 'busy_wait_s:=0.0')
@@ -138,12 +140,23 @@ def test_a_flood_of_bad_setpoints_is_counted_and_summed_up_not_logged_line_by_li
     assert spin_until(ros_node, lambda: len(states) > 10 and pub.get_subscription_count() > 0,
                       60), plant.output()
     start = len(states)
-    for k in range(500):
+
+    def refused_so_far() -> int:
+        return int(reports[-1]['refused_commands']) if reports else 0
+
+    # A flood until the plant has taken 50 (how many of 500 it takes depends on its share of
+    # the machine: beside two CPU-bound processes it once took 41), 30 s at most.
+    flood_start = time.monotonic()
+    deadline = flood_start + 30.0
+    k = 0
+    while (k < 500 or refused_so_far() < 50) and time.monotonic() < deadline:
         msg = JointState(name=list(HEXAPOD), position=[float('nan')] + [0.0] * 5)
         msg.header.stamp = ros_node.get_clock().now().to_msg()
         pub.publish(msg)
         if k % 10 == 0:
             spin_until(ros_node, lambda: False, 0.002)
+        k += 1
+    flood_s = time.monotonic() - flood_start
 
     def summed() -> int:
         lines = [x for x in plant.lines if 'setpoint refused' in x]
@@ -158,5 +171,6 @@ def test_a_flood_of_bad_setpoints_is_counted_and_summed_up_not_logged_line_by_li
     # Real-time scheduling is off unless asked for (the room asks).
     assert reports[-1]['realtime'].startswith('SCHED_OTHER, '), reports[-1]['realtime']
     lines = [x for x in plant.lines if 'setpoint refused' in x]
-    assert refused >= 50 and 2 <= len(lines) <= 12, (refused, lines)
+    # The first at once, then at most one summary a second (of the flood, and one after).
+    assert refused >= 50 and 2 <= len(lines) <= 12 + int(flood_s), (refused, flood_s, lines)
     assert np.abs(np.array(states[start:]) - states[start]).max() < 1e-6
