@@ -160,7 +160,9 @@ def test_tracking_resumed_after_a_release_does_not_walk_the_couch_away(
     shifted by that displacement, and the displacement was subtracted once more. With the tumour held
     20 mm off, the couch belongs 20 mm off; every release and press of the enable walked it
     another 20 mm."""
-    probe = room('pps')
+    # A 2 s enable timeout: the presses come from this process, which also streams the
+    # tumour, and an idle suite's run once held it up past the default 0.5 s mid-tracking.
+    probe = room('pps', 'enable_timeout_s:=2.0')
     probe.holding = True
     assert probe.spin(lambda: probe.motion_state() == 'idle', 10)
     start = probe.joints[-1].copy()
