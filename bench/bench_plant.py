@@ -107,7 +107,9 @@ def bench_node(seconds: float, busy_wait_s: float | None = None,
     env = suite_environment()
     env.setdefault('ROS_DOMAIN_ID', str(90 + os.getpid() % 10))
     os.environ['ROS_DOMAIN_ID'] = env['ROS_DOMAIN_ID']
-    command = [find_executable('couch_sim', 'couch_plant'), '--ros-args']
+    # The target is about a 250 Hz stream (the plant's default is 100 Hz).
+    command = [find_executable('couch_sim', 'couch_plant'), '--ros-args',
+               '-p', 'publish_rate_hz:=250.0']
     if busy_wait_s is not None:
         command += ['-p', f'busy_wait_s:={busy_wait_s!r}']
     if thread_priority is not None:

@@ -111,7 +111,7 @@ def test_help_after_ros_args_is_the_help(tmp_path: Path) -> None:
                                 '--help', cwd=tmp_path))
     assert code == 0, err
     assert out.startswith('usage: couch_plant')
-    assert '  publish_rate_hz (float; Hz; default 250.0' in out
+    assert '  publish_rate_hz (float; Hz; default 100.0' in out
     assert list(tmp_path.iterdir()) == []
 
 

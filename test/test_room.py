@@ -81,7 +81,7 @@ def test_room_scenario_corrects_tracks_records_and_reports(tmp_path: Path, hardw
     counts, _ = bag_counts(Path(summary['bag']))
     duration_s = TRACE_S
     expected = {  # topic: fewest messages that are plausible for the scenario
-        '/couch/joint_states': 100 * duration_s,  # 250 Hz (plant) or the device's status
+        '/couch/joint_states': 100 * duration_s,  # 100 Hz (plant, device) over setup and trace
         '/couch/table_top_pose': 100 * duration_s,
         '/couch/reference_pose': 50 * duration_s,  # the controller's tracking references
         '/patient/tumor_position': 4.5 * duration_s,  # 5 Hz trace

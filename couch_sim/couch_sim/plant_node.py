@@ -121,7 +121,10 @@ PARAMETERS = (
     ParameterSpec('model', 'hexapod', 'couch model', choices=names.MODEL_NAMES),
     ParameterSpec('params_file', '', 'plant parameter YAML (empty: the packaged one of the '
                   'model)'),
-    ParameterSpec('publish_rate_hz', 250.0, 'joint state and table-top pose publishing rate',
+    # The controller's rate by default: it reads the state once per 10 ms tick, and each
+    # message costs every Python subscriber an executor wake-up (at 250 Hz an idle
+    # controller took 32 % of a core, at 100 Hz 18 %).
+    ParameterSpec('publish_rate_hz', 100.0, 'joint state and table-top pose publishing rate',
                   unit='Hz', exclusive_minimum=0.0, maximum=1000.0),
     ParameterSpec('publish_clock', False, 'publish the simulated time on /clock'),
     ParameterSpec('max_command_age_s', 0.5, 'oldest accepted setpoint or pose reference stamp',

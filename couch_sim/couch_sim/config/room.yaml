@@ -3,7 +3,7 @@
 # the ports are set on the command line by couch_room itself.
 couch_plant:
   ros__parameters:
-    publish_rate_hz: 250.0
+    publish_rate_hz: 100.0    # the controller reads the state at its 100 Hz
     busy_wait_s: 0.0         # sleep between steps: the room's processes share the cores
     thread_priority: 50      # SCHED_FIFO where allowed (off by default: 0)
 couch_bridge:
