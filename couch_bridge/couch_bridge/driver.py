@@ -17,6 +17,8 @@ and shakes hands again, by itself.
 from __future__ import annotations
 
 import enum
+import os
+import select
 import threading
 import time
 from collections import deque
@@ -81,6 +83,7 @@ class DriverStats:
     early_statuses: int = 0  # status frames before the handshake, not taken
     max_in_flight: int = 0  # the most commands unanswered at once
     window_waits: int = 0  # sends held back by the send window
+    passes: int = 0  # passes of the I/O loop (it waits for input between them)
 
 
 class CouchDriver:
@@ -129,6 +132,11 @@ class CouchDriver:
         self._last_hb = 0.0
         self._trouble: deque[float] = deque()  # times of retries and bad frames
         self._hello: Command | None = None
+        # The I/O thread blocks in select() on the port and on this pipe, which command()
+        # writes to: it wakes for bytes from the device or a queued command, not on a poll.
+        self._wake_r, self._wake_w = os.pipe()
+        os.set_blocking(self._wake_r, False)
+        os.set_blocking(self._wake_w, False)
         self.realtime_request = realtime
         self.realtime_policy: RealtimePolicy | None = None
 
@@ -143,6 +151,14 @@ class CouchDriver:
         if self._thread is not None:
             self._thread.join(timeout=2.0)
         self._close_port('closed')
+        if self._wake_w >= 0:
+            self._wake()
+            os.close(self._wake_w)
+            self._wake_w = -1
+        if self._thread is None or not self._thread.is_alive():
+            if self._wake_r >= 0:
+                os.close(self._wake_r)
+                self._wake_r = -1
 
     def command(self, ftype: T, payload: bytes = b'') -> Command:
         """Queue a command (ESTOP goes first); returns at once.
@@ -159,6 +175,7 @@ class CouchDriver:
                 self._queue.appendleft(cmd)
             else:
                 self._queue.append(cmd)
+        self._wake()
         return cmd
 
     def wait_connected(self, timeout_s: float) -> bool:
@@ -170,6 +187,31 @@ class CouchDriver:
         return False
 
     # -- internals
+    def _wake(self) -> None:
+        """Wake the I/O thread out of its wait (a byte on the wake pipe)."""
+        try:
+            os.write(self._wake_w, b'.')
+        except (BlockingIOError, OSError):
+            pass  # the pipe is full (the thread is awake anyway) or closed (driver closed)
+
+    def _wait_for_input(self, ser: serial.SerialBase, timeout_s: float) -> None:
+        """Block until the port has bytes, a command is queued or ``timeout_s`` passes.
+
+        Ports without a file descriptor (some pyserial URLs) are polled every 0.5 ms.
+        """
+        try:
+            fd = ser.fileno()
+        except (AttributeError, ValueError, OSError, serial.SerialException):
+            time.sleep(min(timeout_s, 0.0005))
+            return
+        ready, _, _ = select.select([fd, self._wake_r], [], [], timeout_s)
+        if self._wake_r in ready:
+            try:
+                while os.read(self._wake_r, 4096):
+                    pass
+            except BlockingIOError:
+                pass
+
     def _set_state(self, state: LinkState, reason: str) -> None:
         if state is not self.state or reason != self.reason:
             self.state, self.reason = state, reason
@@ -234,10 +276,22 @@ class CouchDriver:
                 self._close_port(f'port error: {err}')
                 time.sleep(0.1)
 
+    def _idle_wait_s(self, now: float) -> float:
+        """How long the I/O thread may wait for input: until the next retry or heartbeat
+        is due, at most 5 ms (the link-state checks below then run at least 200 times a
+        second)."""
+        wait = 0.005
+        if self.identity is not None:
+            wait = min(wait, self._last_hb + self.heartbeat_s - now)
+        for cmd in list(self._inflight.values()):
+            wait = min(wait, cmd.sent_at + self.ack_timeout_s - now)
+        return max(wait, 0.0)
+
     def _service(self) -> None:
         ser = self._serial
         assert ser is not None
         now = time.monotonic()
+        self.stats.passes += 1
         # Send: retries (the oldest commands first), then queued commands (ESTOP first,
         # three times) within the send window, then the heartbeat.
         for seq, cmd in list(self._inflight.items()):
@@ -291,7 +345,7 @@ class CouchDriver:
                 self.stats.bad_frames += bad
                 self._trouble.extend([now] * bad)
         else:
-            time.sleep(0.0005)
+            self._wait_for_input(ser, self._idle_wait_s(now))
         # Link state.
         while self._trouble and now - self._trouble[0] > 1.0:
             self._trouble.popleft()

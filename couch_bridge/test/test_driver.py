@@ -93,3 +93,55 @@ def test_the_host_sends_no_further_than_its_window_beyond_an_unanswered_command(
         thread.join(2)
         os.close(master)
         os.close(slave)
+
+
+def test_an_idle_driver_waits_for_input_and_a_command_wakes_it() -> None:
+    """The I/O thread blocks on the port and its wake pipe between passes: with a device
+    that sends a heartbeat every 10 ms, half a second takes a few dozen passes (at most one
+    per 5 ms, plus one per frame), not the thousand of a 0.5 ms poll; a command queued
+    meanwhile goes out and is answered."""
+    import os
+    import threading
+    import time
+
+    from couch_bridge.framing import Frame, encode
+    from couch_bridge.messages import HelloAck, ack
+
+    master, slave = os.openpty()
+    driver = CouchDriver(os.ttyname(slave), link_timeout_s=5.0)
+    stop = threading.Event()
+
+    def device() -> None:
+        decoder, count = Decoder(), 0
+        os.set_blocking(master, False)
+        while not stop.is_set():
+            try:
+                data = os.read(master, 4096)
+            except BlockingIOError:
+                data = b''
+            for frame in decoder.feed(data):
+                if frame.type == T.HELLO:
+                    hello = HelloAck(1, 6, 50, 'pps;idle-test;by hand').pack()
+                    os.write(master, encode(Frame(int(T.HELLO_ACK), frame.seq, hello)))
+                elif frame.type == T.STOP:
+                    os.write(master, encode(Frame(int(T.ACK), frame.seq, ack(frame.seq))))
+            count += 1
+            os.write(master, encode(Frame(int(T.DEVICE_HEARTBEAT), count & 0xFFFF)))
+            time.sleep(0.01)
+
+    thread = threading.Thread(target=device, daemon=True)
+    thread.start()
+    driver.start()
+    try:
+        assert driver.wait_connected(10), driver.reason
+        before = driver.stats.passes
+        time.sleep(0.5)
+        passes = driver.stats.passes - before
+        assert 0 < passes < 400, passes
+        assert driver.command(T.STOP).wait(2) == 'ack'
+    finally:
+        driver.close()
+        stop.set()
+        thread.join(2)
+        os.close(master)
+        os.close(slave)
