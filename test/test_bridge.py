@@ -139,13 +139,18 @@ def test_host_silence_stops_the_couch(suite_process: Callable[..., NodeProcess],
     again.start()
     try:
         assert again.wait_connected(10)
-        time.sleep(0.2)
+
+        def at_rest() -> bool:
+            status = again.latest
+            return status is not None and abs(status.velocities[0]) < 1e-4
+        # At rest within 3 s of the silence: 1 s on an idle machine; a loaded one holds the
+        # device's loop and the status stream up (once 1.2 s after: 0.12 mm/s, still braking).
+        while not at_rest() and time.monotonic() - silent_at < 3.0:
+            time.sleep(0.02)
         status = again.latest
-        assert status is not None
+        assert status is not None and at_rest(), status
         assert status.state is DeviceState.FAULT and status.faults & FAULT_HEARTBEAT
-        assert abs(status.velocities[0]) < 1e-4  # at rest
         assert status.positions[0] < 0.2 - 0.05  # stopped short of the target
-        assert time.monotonic() - silent_at < 3.0
         # Reset clears the fault and the couch accepts setpoints again.
         assert again.command(T.RESET).wait(5) == 'ack'
         assert again.command(T.ENABLE, b'\x01').wait(5) == 'ack'
