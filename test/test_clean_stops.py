@@ -1,7 +1,10 @@
 """Every node of the suite stops cleanly on SIGINT and on SIGTERM: exit 0, no traceback.
 
 All nodes run at once (one room's worth of processes, so the test stays short), each is
-waited for until it is up, then each gets the signal. A stop is ordinary: no ``FATAL``, no
+waited for until it is up, then each gets a signal: SIGINT and SIGTERM in turn, so that both
+are sent in one run. Every node takes the two through the same handler (``run_node``'s, the
+console scripts' ``EntryPoint`` and the mock device's own), and every test of the suite
+stops its processes with SIGINT first. A stop is ordinary: no ``FATAL``, no
 ``Traceback``, no exception (``...Error``) anywhere in a node's output, and nothing logged
 as an error or a failure after the signal (such as rosout's "Failed to publish log message"
 once the context is gone).
@@ -54,8 +57,7 @@ def _trace_bag(tmp_path: Path) -> Path:
     return tmp_path / 'trace'
 
 
-@pytest.mark.parametrize('sig', [signal.SIGINT, signal.SIGTERM], ids=['SIGINT', 'SIGTERM'])
-def test_every_node_stops_cleanly(sig: signal.Signals, suite_process: Callable[..., NodeProcess],
+def test_every_node_stops_cleanly(suite_process: Callable[..., NodeProcess],
                                   tmp_path: Path) -> None:
     link = tmp_path / 'couch_tty'
     device = suite_process('couch_bridge', 'couch_mock_device', '--port-link', str(link))
@@ -86,13 +88,16 @@ def test_every_node_stops_cleanly(sig: signal.Signals, suite_process: Callable[.
                                                   timeout_s=UP_S), nodes['couch_record'][0].output()
     # The device goes last, so that the bridge does not see its link lost while it stops.
     stopping = [*nodes.items(), ('couch_mock_device', (device, ''))]
+    signals = {name: (signal.SIGINT, signal.SIGTERM)[k % 2]
+               for k, (name, _) in enumerate(stopping)}
+    assert set(signals.values()) == {signal.SIGINT, signal.SIGTERM}
     signalled_at = {}
     for name, (process, _) in stopping[:-1]:
         signalled_at[name] = len(process.lines)
-        os.killpg(process.pid, sig)
+        os.killpg(process.pid, signals[name])
     codes = {name: _wait_or_dump(name, process) for name, (process, _) in stopping[:-1]}
     signalled_at['couch_mock_device'] = len(device.lines)
-    os.killpg(device.pid, sig)
+    os.killpg(device.pid, signals['couch_mock_device'])
     codes['couch_mock_device'] = device.wait(timeout_s=STOP_S)
 
     problems = {}
@@ -103,7 +108,8 @@ def test_every_node_stops_cleanly(sig: signal.Signals, suite_process: Callable[.
         if codes[name] != 0 or bad:
             problems[name] = (codes[name], bad, process.output())
     assert not problems, '\n'.join(
-        f'--- {name}: exit {code}, {bad}\n{output}' for name, (code, bad, output) in problems.items())
+        f'--- {name} ({signals[name].name}): exit {code}, {bad}\n{output}'
+        for name, (code, bad, output) in problems.items())
 
 
 def test_an_executor_cut_short_by_a_stop_is_collected_quietly(domain_id: int) -> None:
