@@ -78,11 +78,14 @@ def test_bit_errors_every_command_exactly_once(suite_process: Callable[..., Node
     1 500 setpoints at 10 Hz) in 15 s: status at 500 Hz and setpoints at 100 Hz on a 2 Mbaud
     line, bit error rate 1e-4 both ways (about one frame in twenty is corrupted)."""
     log = tmp_path / 'executed.txt'
-    device, link = mock(suite_process, tmp_path, '--model', 'pps', '--ber', '1e-4',
-                        '--baud', '2000000', '--status-rate-hz', '500', '--log-commands', str(log))
     # What this test is about is framing and exactly-once execution, not link loss (the
-    # disconnect test is): a generous link timeout keeps a busy machine's pause of either
-    # process from being taken for a lost device and failing every command in flight.
+    # disconnect test is) nor host silence (the host-silence test is): a generous link
+    # timeout on both sides keeps a busy machine's pause of either process from being taken
+    # for a lost device, failing every command in flight, or for a silent host, faulting the
+    # device (beside two CPU-bound processes it faulted once: every later command NACKed).
+    device, link = mock(suite_process, tmp_path, '--model', 'pps', '--ber', '1e-4',
+                        '--baud', '2000000', '--status-rate-hz', '500', '--log-commands', str(log),
+                        '--host-timeout-s', '3.0')
     driver = CouchDriver(str(link), 2_000_000, ack_timeout_s=0.05, retries=20,
                          link_timeout_s=3.0)
     driver.start()
@@ -102,7 +105,8 @@ def test_bit_errors_every_command_exactly_once(suite_process: Callable[..., Node
             commands.append(cmd)
             k += 1
             time.sleep(max(0.0, start + k * 0.01 - time.monotonic()))
-        assert all(c.wait(5) == 'ack' for c in commands), [c.outcome for c in commands if not c.ok][:5]
+        assert all(c.wait(5) == 'ack' for c in commands), (
+            [c.outcome for c in commands if not c.ok][:5], device.output()[-2000:])
         statuses = driver.stats.statuses
         assert driver.stats.max_in_flight <= SEND_WINDOW
         bad = driver.stats.bad_frames
