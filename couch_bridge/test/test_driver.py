@@ -30,6 +30,52 @@ def test_the_driver_refuses_a_status_rate_the_protocol_cannot_carry(rate: int) -
 
 
 
+def _hand_played_device(master: int, stop: object, name: str,
+                        on_frame: object = None) -> object:
+    """A device played by the test on the pty's master, in a thread: it greets the driver
+    (a PPS called ``name``), sends a heartbeat every 10 ms, and hands every frame it reads
+    to ``on_frame(frame)``."""
+    import os
+    import threading
+    import time
+
+    from couch_bridge.framing import Frame, encode
+    from couch_bridge.messages import HelloAck
+
+    def device() -> None:
+        decoder, count = Decoder(), 0
+        os.set_blocking(master, False)
+        while not stop.is_set():  # type: ignore[attr-defined]
+            try:
+                data = os.read(master, 4096)
+            except BlockingIOError:
+                data = b''
+            for frame in decoder.feed(data):
+                if on_frame is not None:
+                    on_frame(frame)  # type: ignore[operator]
+                if frame.type == T.HELLO:
+                    hello = HelloAck(1, 6, 50, f'pps;{name};by hand').pack()
+                    os.write(master, encode(Frame(int(T.HELLO_ACK), frame.seq, hello)))
+            count += 1
+            os.write(master, encode(Frame(int(T.DEVICE_HEARTBEAT), count & 0xFFFF)))
+            time.sleep(0.01)
+
+    thread = threading.Thread(target=device, daemon=True)
+    thread.start()
+    return thread
+
+
+def _close_all(driver: CouchDriver, stop: object, thread: object, *fds: int) -> None:
+    """Close the driver, stop the hand-played device and close the pty."""
+    import os
+
+    driver.close()
+    stop.set()  # type: ignore[attr-defined]
+    thread.join(2)  # type: ignore[attr-defined]
+    for fd in fds:
+        os.close(fd)
+
+
 def test_the_host_sends_no_further_than_its_window_beyond_an_unanswered_command() -> None:
     """PROTOCOL.md, Sequence numbers: the device remembers the last 64 numbers it executed.
     A host that went on sending while one command's ACKs were lost could retry it at a
@@ -42,7 +88,7 @@ def test_the_host_sends_no_further_than_its_window_beyond_an_unanswered_command(
     import time
 
     from couch_bridge.framing import REMEMBERED_SEQS, SEND_WINDOW, Frame, encode
-    from couch_bridge.messages import HelloAck, ack, joints_payload
+    from couch_bridge.messages import ack, joints_payload
 
     assert 2 * SEND_WINDOW <= REMEMBERED_SEQS
     master, slave = os.openpty()
@@ -50,26 +96,7 @@ def test_the_host_sends_no_further_than_its_window_beyond_an_unanswered_command(
                          link_timeout_s=5.0)
     seen: list[Frame] = []
     stop = threading.Event()
-
-    def device() -> None:
-        decoder, count = Decoder(), 0
-        os.set_blocking(master, False)
-        while not stop.is_set():
-            try:
-                data = os.read(master, 4096)
-            except BlockingIOError:
-                data = b''
-            for frame in decoder.feed(data):
-                seen.append(frame)
-                if frame.type == T.HELLO:
-                    hello = HelloAck(1, 6, 50, 'pps;window-test;by hand').pack()
-                    os.write(master, encode(Frame(int(T.HELLO_ACK), frame.seq, hello)))
-            count += 1
-            os.write(master, encode(Frame(int(T.DEVICE_HEARTBEAT), count & 0xFFFF)))
-            time.sleep(0.01)
-
-    thread = threading.Thread(target=device, daemon=True)
-    thread.start()
+    thread = _hand_played_device(master, stop, 'window-test', seen.append)
     driver.start()
     try:
         assert driver.wait_connected(10), driver.reason
@@ -88,11 +115,7 @@ def test_the_host_sends_no_further_than_its_window_beyond_an_unanswered_command(
         time.sleep(0.2)
         assert estop.frame.seq in {f.seq for f in seen if f.type == T.ESTOP}
     finally:
-        driver.close()
-        stop.set()
-        thread.join(2)
-        os.close(master)
-        os.close(slave)
+        _close_all(driver, stop, thread, master, slave)
 
 
 def test_an_idle_driver_waits_for_input_and_a_command_wakes_it() -> None:
@@ -105,32 +128,16 @@ def test_an_idle_driver_waits_for_input_and_a_command_wakes_it() -> None:
     import time
 
     from couch_bridge.framing import Frame, encode
-    from couch_bridge.messages import HelloAck, ack
+    from couch_bridge.messages import ack
 
     master, slave = os.openpty()
     driver = CouchDriver(os.ttyname(slave), link_timeout_s=5.0)
     stop = threading.Event()
 
-    def device() -> None:
-        decoder, count = Decoder(), 0
-        os.set_blocking(master, False)
-        while not stop.is_set():
-            try:
-                data = os.read(master, 4096)
-            except BlockingIOError:
-                data = b''
-            for frame in decoder.feed(data):
-                if frame.type == T.HELLO:
-                    hello = HelloAck(1, 6, 50, 'pps;idle-test;by hand').pack()
-                    os.write(master, encode(Frame(int(T.HELLO_ACK), frame.seq, hello)))
-                elif frame.type == T.STOP:
-                    os.write(master, encode(Frame(int(T.ACK), frame.seq, ack(frame.seq))))
-            count += 1
-            os.write(master, encode(Frame(int(T.DEVICE_HEARTBEAT), count & 0xFFFF)))
-            time.sleep(0.01)
-
-    thread = threading.Thread(target=device, daemon=True)
-    thread.start()
+    def answer(frame: Frame) -> None:
+        if frame.type == T.STOP:
+            os.write(master, encode(Frame(int(T.ACK), frame.seq, ack(frame.seq))))
+    thread = _hand_played_device(master, stop, 'idle-test', answer)
     driver.start()
     try:
         assert driver.wait_connected(10), driver.reason
@@ -140,8 +147,4 @@ def test_an_idle_driver_waits_for_input_and_a_command_wakes_it() -> None:
         assert 0 < passes < 400, passes
         assert driver.command(T.STOP).wait(2) == 'ack'
     finally:
-        driver.close()
-        stop.set()
-        thread.join(2)
-        os.close(master)
-        os.close(slave)
+        _close_all(driver, stop, thread, master, slave)
