@@ -31,6 +31,11 @@ $(STAMP): requirements.txt constraints.txt Makefile \
 		--no-build-isolation --no-deps -c constraints.txt \
 		--config-settings editable_mode=compat \
 		$(foreach p,$(PACKAGES),-e ./$(p))
+	# The plant's numba kernels compiled into their cache now (about 10 s), not by each of
+	# the first plants that a test run or the demo starts at once.
+	$(VENV)/bin/python -c "from couch_sim.plant import Plant; \
+		from couch_sim.plant_parameters import PlantParameters; \
+		[Plant(PlantParameters.load(model=m)).step() for m in ('tilt_roll', 'hexapod', 'pps')]"
 	touch $@
 
 demo: setup
