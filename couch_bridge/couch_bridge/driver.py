@@ -132,17 +132,19 @@ class CouchDriver:
         self._last_hb = 0.0
         self._trouble: deque[float] = deque()  # times of retries and bad frames
         self._hello: Command | None = None
-        # The I/O thread blocks in select() on the port and on this pipe, which command()
-        # writes to: it wakes for bytes from the device or a queued command, not on a poll.
-        self._wake_r, self._wake_w = os.pipe()
-        os.set_blocking(self._wake_r, False)
-        os.set_blocking(self._wake_w, False)
+        # The I/O thread blocks in select() on the port and on a pipe that command() writes
+        # to: it wakes for bytes from the device or a queued command, not on a poll. The
+        # pipe lives from start() to close().
+        self._wake_r = self._wake_w = -1
         self.realtime_request = realtime
         self.realtime_policy: RealtimePolicy | None = None
 
     # -- public
     def start(self) -> None:
         self._running = True
+        self._wake_r, self._wake_w = os.pipe()
+        os.set_blocking(self._wake_r, False)
+        os.set_blocking(self._wake_w, False)
         self._thread = threading.Thread(target=self._loop, name='couch-driver', daemon=True)
         self._thread.start()
 
@@ -151,14 +153,11 @@ class CouchDriver:
         if self._thread is not None:
             self._thread.join(timeout=2.0)
         self._close_port('closed')
-        if self._wake_w >= 0:
-            self._wake()
+        if self._wake_w >= 0 and (self._thread is None or not self._thread.is_alive()):
+            # (A thread that did not stop in time may still wait on the pipe: it stays.)
+            os.close(self._wake_r)
             os.close(self._wake_w)
-            self._wake_w = -1
-        if self._thread is None or not self._thread.is_alive():
-            if self._wake_r >= 0:
-                os.close(self._wake_r)
-                self._wake_r = -1
+            self._wake_r = self._wake_w = -1
 
     def command(self, ftype: T, payload: bytes = b'') -> Command:
         """Queue a command (ESTOP goes first); returns at once.
@@ -192,7 +191,7 @@ class CouchDriver:
         try:
             os.write(self._wake_w, b'.')
         except (BlockingIOError, OSError):
-            pass  # the pipe is full (the thread is awake anyway) or closed (driver closed)
+            pass  # the pipe is full (the thread is awake anyway), or not started or closed
 
     def _wait_for_input(self, ser: serial.SerialBase, timeout_s: float) -> None:
         """Block until the port has bytes, a command is queued or ``timeout_s`` passes.
