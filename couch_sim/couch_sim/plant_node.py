@@ -189,7 +189,7 @@ class PlantNode(CouchNode):
         self.create_service(Trigger, names.SERVICE_DRIVE_STOP, self.on_stop)
         self.create_service(Trigger, names.SERVICE_DRIVE_ESTOP, self.on_estop)
         self.create_service(Trigger, names.SERVICE_DRIVE_RESET, self.on_reset)
-        self.create_timer(1.0, self.publish_diagnostics)
+        self.create_timer(1.0, self.publish_periodic_report)
         self.report_to_new_subscribers(self.diag_pub, self.publish_diagnostics)
         self.create_timer(REFUSAL_LOG_S, self.report_refusals)
 
@@ -197,6 +197,7 @@ class PlantNode(CouchNode):
         # 5 ms switch interval another thread in the interpreter could hold it that long.
         sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
         self.pacer = Pacer(self.step_ns, busy_wait_ns=int(round(p['busy_wait_s'] * 1e9)))
+        self.lateness_us = self.pacer.percentiles_us()  # as of the last periodic report
         self.realtime_request = request_from_parameters(p)
         self.realtime: RealtimePolicy | None = None  # set by the stepping thread
         self.running = True
@@ -359,11 +360,20 @@ class PlantNode(CouchNode):
 
     # ------------------------------------------------------------ diagnostics
 
+    def publish_periodic_report(self) -> None:
+        """The report of every second, with the lateness percentiles computed afresh."""
+        self.lateness_us = self.pacer.percentiles_us()
+        self.publish_diagnostics()
+
     def publish_diagnostics(self) -> None:
-        """Step statistics, mode and the last refusal on /diagnostics."""
+        """Step statistics, mode and the last refusal on /diagnostics.
+
+        The lateness percentiles are those of the last periodic report: computing them over
+        the window takes about 3 ms, and a report of a new drive state (a stop, an e-stop,
+        published before the service answers) must not wait for that."""
         pacer = self.pacer
         elapsed_s = max((time.monotonic_ns() - pacer.start_ns) * 1e-9, 1e-9)
-        lateness = pacer.percentiles_us()
+        lateness = self.lateness_us
         mode = self.plant.mode
         # A refusal is news for REFUSAL_NEWS_S; then the level says the mode again (the
         # counts and the last refusal stay in the values).
