@@ -448,6 +448,13 @@ class ControllerNode(CouchNode):
             self.call_drive('estop')  # the e-stop wins, whatever order the drive saw
         self.send_queued_drive_action()
         self.follow_kept_reports()
+        if action == 'reset' and self.pending is not None and self.drive_ready \
+                and self.state_ok() and self.now_s() >= self.held_up_until_s:
+            # The request that waited for this reset starts now, not at the next tick (up
+            # to a control period later). After a hold-up, or with the couch state looking
+            # old, the next punctual tick decides, as in on_tick.
+            self.serve_pending(self.now_s())
+            self.flush_transitions()
 
     def on_diagnostics(self, msg: DiagnosticArray) -> None:
         """Follow the drive's own state (its ``drive_state`` on /diagnostics). A malformed
