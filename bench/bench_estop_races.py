@@ -6,7 +6,9 @@ Each try fires two to four random calls of the operator's and the drive's servic
 clients at once at the plant node and the controller, and checks that an e-stop in it is
 never lost (controller and drive in ``estop``, a direct setpoint does not move the couch)
 and that the controller is in ``estop`` exactly when the drive is. Prints one JSON object:
-tries, tries with an e-stop, calls, violations.
+tries, tries with an e-stop, calls, violations, and how long the controller and the drive
+were apart on the e-stop (the longest time per try, as a third process sees them; the
+promise is one control tick, 10 ms), with the timeline of each try above 10 ms.
 
     .venv/bin/python bench/bench_estop_races.py [--tries 1000]
 """

@@ -11,6 +11,12 @@ checks:
   move the couch (1 µm);
 - after every try, the controller is in ``estop`` exactly when the drive is.
 
+It also measures how long the two were apart on the e-stop during each try, as this
+process sees their reports (the controller's motion status and the drive's ``drive_state``
+arrive by the same middleware, so their transport delays largely cancel): the promise is
+one control tick (10 ms). That is a timing figure, reported and not asserted (the long
+form's report, ``bench/report_to_md``), with the timeline of every try above 10 ms.
+
 ``COUCH_RACE_TRIES`` sets the number of tries (default 8, the short form of ``make
 test``); ``COUCH_RACE_REPORT`` names a JSON file for the summary (``bench/bench_estop_races.py``
 runs the long form).
@@ -26,6 +32,7 @@ from collections.abc import Callable
 from typing import TYPE_CHECKING
 
 import numpy as np
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from sensor_msgs.msg import JointState
 from std_srvs.srv import SetBool, Trigger
 
@@ -52,6 +59,24 @@ def agree(probe: Probe) -> bool:
     return (probe.motion_state() == 'estop') == (drive_state(probe) == 'estop')
 
 
+def longest_disagreement_s(timeline: list[tuple[float, str, bool]], end_s: float) -> float:
+    """The longest time, in ``timeline`` (when each change of the controller's and the
+    drive's e-stop reached this process), that one was in estop and the other not, from a
+    start where neither was; a disagreement still open counts until ``end_s``."""
+    estop = {'controller': False, 'drive': False}
+    since_s: float | None = None
+    longest = 0.0
+    for t, who, e in timeline:
+        estop[who] = e
+        if estop['controller'] != estop['drive']:
+            since_s = t if since_s is None else since_s
+        elif since_s is not None:
+            longest, since_s = max(longest, t - since_s), None
+    if since_s is not None:
+        longest = max(longest, end_s - since_s)
+    return longest
+
+
 def test_the_estop_wins_random_races(room: Callable[..., Probe]) -> None:
     tries = int(os.environ.get('COUCH_RACE_TRIES', '8'))
     hold = f'estop_reset_hold_s:={HOLD_S}'
@@ -64,11 +89,24 @@ def test_the_estop_wins_random_races(room: Callable[..., Probe]) -> None:
         c['enable'] = node.create_client(SetBool, names.SERVICE_ENABLE)
         clients.append(c)
     setpoint_pub = node.create_publisher(JointState, names.TOPIC_SETPOINT, qos.COMMAND)
+    # When each state change reached this process (one executor: in arrival order).
+    timeline: list[tuple[float, str, bool]] = []
+    node.create_subscription(
+        DiagnosticStatus, names.TOPIC_CORRECTION_STATUS,
+        lambda m: timeline.extend((time.monotonic(), 'controller', v.value == 'estop')
+                                  for v in m.values if v.key == 'to'
+                                  and m.name == names.STATUS_MOTION), qos.LATCHED_STATUS)
+    node.create_subscription(
+        DiagnosticArray, names.TOPIC_DIAGNOSTICS,
+        lambda m: timeline.extend((time.monotonic(), 'drive', v.value == 'estop')
+                                  for s in m.status if s.name == 'couch_plant'
+                                  for v in s.values if v.key == names.DRIVE_STATE_KEY),
+        qos.STATE)
     assert probe.spin(lambda: all(cl.service_is_ready() for c in clients for cl in c.values())
                       and drive_state(probe) is not None, 60)
     rng = random.Random(20261216)
     summary: dict = {'tries': tries, 'with_estop': 0, 'calls': 0, 'violations': [],
-                     'agreement_s': []}
+                     'agreement_s': [], 'disagreement_s': [], 'apart_over_10_ms': []}
 
     for k in range(tries):
         # Start from a running couch, motion enabled.
@@ -80,6 +118,7 @@ def test_the_estop_wins_random_races(room: Callable[..., Probe]) -> None:
         if rng.random() < 0.7 and not any('estop' in c for c in calls):
             calls[rng.randrange(n)] = rng.choice(('estop', 'drive_estop'))
         probe.holding = False  # the calls decide
+        first_call_s, seen = time.monotonic(), len(timeline)
         futures = []
         for i, call in enumerate(calls):
             c = clients[i % CLIENTS]
@@ -97,6 +136,12 @@ def test_the_estop_wins_random_races(room: Callable[..., Probe]) -> None:
             summary['agreement_s'].append(round(time.monotonic() - answered, 4))
         probe.spin(lambda: False, 0.3)
         controller, drive = probe.motion_state(), drive_state(probe)
+        apart = longest_disagreement_s(timeline[seen:], time.monotonic())
+        summary['disagreement_s'].append(round(apart, 4))
+        if apart > 0.01:
+            summary['apart_over_10_ms'].append({'try': k, 'calls': calls, 'apart_s': round(apart, 4),
+                                    'timeline': [(round(t - first_call_s, 4), who, e)
+                                                 for t, who, e in timeline[seen:]]})
         problems = []
         if not agree(probe):
             problems.append(f'controller {controller}, drive {drive}')
@@ -132,6 +177,10 @@ def test_the_estop_wins_random_races(room: Callable[..., Probe]) -> None:
         summary['agreement_after_last_answer_s'] = {
             'tries': len(lags), 'median': lags[len(lags) // 2],
             'p99': lags[min(len(lags) - 1, int(0.99 * len(lags)))], 'max': lags[-1]}
+    apart = sorted(summary.pop('disagreement_s'))
+    summary['longest_disagreement_per_try_s'] = {
+        'median': apart[len(apart) // 2], 'p99': apart[min(len(apart) - 1, int(0.99 * len(apart)))],
+        'max': apart[-1], 'over_10_ms': sum(a > 0.01 for a in apart)}
     report = os.environ.get('COUCH_RACE_REPORT')
     if report:
         with open(report, 'w', encoding='utf-8') as f:
