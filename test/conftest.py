@@ -43,23 +43,38 @@ class Probe:
         self._last_press = -1e9
         self.processes: dict[str, NodeProcess] = {}
         node.create_subscription(JointState, names.TOPIC_JOINT_STATES, self._on_joints, qos.STATE)
+        # The newest motion status and /diagnostics status per name, kept as they arrive:
+        # the tests ask for them after every message they spin, and a search of the whole
+        # history grew with it (the 1 000-try race bench's probe fell tens of ms behind).
+        self._motion: str = 'disabled'
+        self._latest: dict[str, object] = {}
         node.create_subscription(DiagnosticStatus, names.TOPIC_CORRECTION_STATUS,
-                                 lambda m: self.statuses.append(status_from_msg(m)),
-                                 qos.LATCHED_STATUS)
+                                 self._on_status, qos.LATCHED_STATUS)
         node.create_subscription(
             Vector3Stamped, names.TOPIC_TRACKING_ERROR,
             lambda m: self.errors.append((m.header.stamp.sec * 10**9 + m.header.stamp.nanosec,
                                           np.array([m.vector.x, m.vector.y, m.vector.z]))),
             qos.STATE)
-        node.create_subscription(
-            DiagnosticArray, names.TOPIC_DIAGNOSTICS,
-            lambda m: self.diagnostics.extend(status_from_msg(x) for x in m.status), qos.STATE)
+        node.create_subscription(DiagnosticArray, names.TOPIC_DIAGNOSTICS, self._on_diagnostics,
+                                 qos.STATE)
         self.request_pub = node.create_publisher(TransformStamped, names.TOPIC_CORRECTION_REQUEST,
                                                  qos.COMMAND)
         self.tumour_pub = node.create_publisher(PointStamped, names.TOPIC_TUMOR_POSITION, qos.STATE)
         self.enable = node.create_client(SetBool, names.SERVICE_ENABLE)
         self.services = {s: node.create_client(Trigger, getattr(names, f'SERVICE_{s.upper()}'))
                          for s in ('stop', 'estop', 'reset')}
+
+    def _on_status(self, msg: DiagnosticStatus) -> None:
+        status = status_from_msg(msg)
+        self.statuses.append(status)
+        if status.name == names.STATUS_MOTION:
+            self._motion = status.values['to']
+
+    def _on_diagnostics(self, msg: DiagnosticArray) -> None:
+        for raw in msg.status:
+            status = status_from_msg(raw)
+            self.diagnostics.append(status)
+            self._latest[status.name] = status
 
     def _on_joints(self, msg: JointState) -> None:
         self.joints.append(joint_state_from_msg(msg, expected_names=self.joint_names,
@@ -84,8 +99,7 @@ class Probe:
 
     def diagnostic(self, name: str) -> object | None:
         """The latest /diagnostics status called ``name``."""
-        matching = [s for s in self.diagnostics if s.name == name]
-        return matching[-1] if matching else None
+        return self._latest.get(name)
 
     def repress(self) -> None:
         """Let go of the enable and press it again (one correction per press)."""
@@ -143,8 +157,7 @@ class Probe:
                          for _, m, n in runs[-last:])
 
     def motion_state(self) -> str:
-        motion = [s for s in self.statuses if s.name == 'couch_controller/motion']
-        return motion[-1].values['to'] if motion else 'disabled'
+        return self._motion
 
     def still(self, seconds: float) -> float:
         """How far any joint moved over ``seconds`` of spinning, m or rad."""
