@@ -143,8 +143,11 @@ class BridgeNode(CouchNode):
         self.diag_pub = self.create_publisher(DiagnosticArray, names.TOPIC_DIAGNOSTICS, qos.STATE)
         self.create_subscription(JointState, names.TOPIC_SETPOINT, self.on_setpoint, qos.COMMAND)
         self.create_subscription(PoseStamped, names.TOPIC_REFERENCE_POSE, self.on_pose, qos.COMMAND)
-        self.create_service(Trigger, names.SERVICE_DRIVE_STOP, self.on_stop)
+        # The e-stop first: rclpy's executor serves the services that are ready at once in
+        # the order they were created, so an e-stop never waits behind a stop or a reset
+        # that arrived with it (the race bench saw it wait behind two stops).
         self.create_service(Trigger, names.SERVICE_DRIVE_ESTOP, self.on_estop)
+        self.create_service(Trigger, names.SERVICE_DRIVE_STOP, self.on_stop)
         self.create_service(Trigger, names.SERVICE_DRIVE_RESET, self.on_reset)
         self.changes: list[tuple[LinkState, str]] = []
         # The device's time of each status, as host time (its arrival can be late).

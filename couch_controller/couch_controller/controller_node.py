@@ -272,9 +272,11 @@ class ControllerNode(CouchNode):
                                  qos.STATE)
         self.create_subscription(DiagnosticArray, names.TOPIC_DIAGNOSTICS, self.on_diagnostics,
                                  qos.STATE)
+        # The e-stop first: rclpy's executor serves the services that are ready at once in
+        # the order they were created.
+        self.create_service(Trigger, names.SERVICE_ESTOP, self.on_estop)
         self.create_service(SetBool, names.SERVICE_ENABLE, self.on_enable)
         self.create_service(Trigger, names.SERVICE_STOP, self.on_stop)
-        self.create_service(Trigger, names.SERVICE_ESTOP, self.on_estop)
         self.create_service(Trigger, names.SERVICE_RESET, self.on_reset)
         self.drive = {
             'stop': self.create_client(Trigger, names.SERVICE_DRIVE_STOP),

@@ -186,8 +186,11 @@ class PlantNode(CouchNode):
         self.create_subscription(JointState, names.TOPIC_SETPOINT, self.on_setpoint, qos.COMMAND)
         self.create_subscription(PoseStamped, names.TOPIC_REFERENCE_POSE, self.on_pose,
                                  qos.COMMAND)
-        self.create_service(Trigger, names.SERVICE_DRIVE_STOP, self.on_stop)
+        # The e-stop first: rclpy's executor serves the services that are ready at once in
+        # the order they were created, so an e-stop never waits behind a stop or a reset
+        # that arrived with it (the race bench saw it wait behind two stops).
         self.create_service(Trigger, names.SERVICE_DRIVE_ESTOP, self.on_estop)
+        self.create_service(Trigger, names.SERVICE_DRIVE_STOP, self.on_stop)
         self.create_service(Trigger, names.SERVICE_DRIVE_RESET, self.on_reset)
         self.create_timer(1.0, self.publish_periodic_report)
         self.report_to_new_subscribers(self.diag_pub, self.publish_diagnostics)
