@@ -21,6 +21,7 @@ from couch_interfaces import names, qos
 from couch_interfaces.conversions import (
     StampedTransform,
     StampedVector,
+    Status,
     joint_state_from_msg,
     point_to_msg,
     status_from_msg,
@@ -48,6 +49,8 @@ class Probe:
         # history grew with it (the 1 000-try race bench's probe fell tens of ms behind).
         self._motion: str = 'disabled'
         self._latest: dict[str, object] = {}
+        # Called with (arrival time, topic, status) for every status of both topics, in order.
+        self.listeners: list[Callable[[float, str, Status], None]] = []
         node.create_subscription(DiagnosticStatus, names.TOPIC_CORRECTION_STATUS,
                                  self._on_status, qos.LATCHED_STATUS)
         node.create_subscription(
@@ -69,12 +72,20 @@ class Probe:
         self.statuses.append(status)
         if status.name == names.STATUS_MOTION:
             self._motion = status.values['to']
+        self._tell(names.TOPIC_CORRECTION_STATUS, status)
+
+    def _tell(self, topic: str, status: Status) -> None:
+        if self.listeners:
+            now_s = time.monotonic()
+            for listener in self.listeners:
+                listener(now_s, topic, status)
 
     def _on_diagnostics(self, msg: DiagnosticArray) -> None:
         for raw in msg.status:
             status = status_from_msg(raw)
             self.diagnostics.append(status)
             self._latest[status.name] = status
+            self._tell(names.TOPIC_DIAGNOSTICS, status)
 
     def _on_joints(self, msg: JointState) -> None:
         self.joints.append(joint_state_from_msg(msg, expected_names=self.joint_names,

@@ -145,7 +145,7 @@ class BridgeNode(CouchNode):
         self.create_subscription(PoseStamped, names.TOPIC_REFERENCE_POSE, self.on_pose, qos.COMMAND)
         # The e-stop first: rclpy's executor serves the services that are ready at once in
         # the order they were created, so an e-stop never waits behind a stop or a reset
-        # that arrived with it (the race bench saw it wait behind two stops).
+        # that arrived with it (the race bench saw the plant node's wait behind two stops).
         self.create_service(Trigger, names.SERVICE_DRIVE_ESTOP, self.on_estop)
         self.create_service(Trigger, names.SERVICE_DRIVE_STOP, self.on_stop)
         self.create_service(Trigger, names.SERVICE_DRIVE_RESET, self.on_reset)

@@ -32,12 +32,11 @@ from collections.abc import Callable
 from typing import TYPE_CHECKING
 
 import numpy as np
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from sensor_msgs.msg import JointState
 from std_srvs.srv import SetBool, Trigger
 
 from couch_interfaces import names, qos
-from couch_interfaces.conversions import JointSample, joint_state_to_msg
+from couch_interfaces.conversions import JointSample, Status, joint_state_to_msg
 
 if TYPE_CHECKING:
     from conftest import Probe  # test/conftest.py
@@ -91,17 +90,14 @@ def test_the_estop_wins_random_races(room: Callable[..., Probe]) -> None:
     setpoint_pub = node.create_publisher(JointState, names.TOPIC_SETPOINT, qos.COMMAND)
     # When each state change reached this process (one executor: in arrival order).
     timeline: list[tuple[float, str, bool]] = []
-    node.create_subscription(
-        DiagnosticStatus, names.TOPIC_CORRECTION_STATUS,
-        lambda m: timeline.extend((time.monotonic(), 'controller', v.value == 'estop')
-                                  for v in m.values if v.key == 'to'
-                                  and m.name == names.STATUS_MOTION), qos.LATCHED_STATUS)
-    node.create_subscription(
-        DiagnosticArray, names.TOPIC_DIAGNOSTICS,
-        lambda m: timeline.extend((time.monotonic(), 'drive', v.value == 'estop')
-                                  for s in m.status if s.name == 'couch_plant'
-                                  for v in s.values if v.key == names.DRIVE_STATE_KEY),
-        qos.STATE)
+
+    def arrived(t: float, topic: str, status: Status) -> None:
+        name, values = status.name, status.values
+        if topic == names.TOPIC_CORRECTION_STATUS and name == names.STATUS_MOTION:
+            timeline.append((t, 'controller', values['to'] == 'estop'))
+        elif topic == names.TOPIC_DIAGNOSTICS and name == 'couch_plant':
+            timeline.append((t, 'drive', values.get(names.DRIVE_STATE_KEY) == 'estop'))
+    probe.listeners.append(arrived)
     assert probe.spin(lambda: all(cl.service_is_ready() for c in clients for cl in c.values())
                       and drive_state(probe) is not None, 60)
     rng = random.Random(20261216)
