@@ -81,8 +81,6 @@ from couch_interfaces.realtime import (
 from couch_kinematics.errors import KinematicsError
 from couch_kinematics.models import load_model
 from couch_kinematics.poses import pose_residual
-from couch_sim.errors import PlantError
-from couch_sim.plant_parameters import PlantParameters
 
 STATUS_CORRECTION = names.STATUS_CORRECTION
 STATUS_MOTION = names.STATUS_MOTION
@@ -95,9 +93,8 @@ GOAL_REPEAT_S = 0.25
 
 PARAMETERS = (
     ParameterSpec('model', 'hexapod', 'couch model', choices=names.MODEL_NAMES),
-    ParameterSpec('geometry_file', '', 'couch geometry YAML (empty: the packaged one)'),
-    ParameterSpec('plant_params_file', '', 'file with the joint speed/acceleration limits '
-                  '(empty: couch_sim\'s packaged parameters of the model)'),
+    ParameterSpec('geometry_file', '', 'couch geometry YAML, with the joints\' position, speed '
+                  'and acceleration limits (empty: the packaged one)'),
     ParameterSpec('control_rate_hz', 100.0, 'setpoint streaming and tracking rate', unit='Hz',
                   exclusive_minimum=0.0),
     ParameterSpec('enable_timeout_s', 0.5, 'hold-to-run: the enable must be refreshed this '
@@ -188,18 +185,18 @@ class ControllerNode(CouchNode):
         p = self._declare_parameters()
         try:
             self.kinematics = load_model(p['model'], p['geometry_file'] or None)
-            limits = PlantParameters.load(p['plant_params_file'] or None, p['model'])
             zones = [KeepOutZone.from_dict(z) for z in (yaml.safe_load(p['keep_out_zones']) or [])]
             if p['keep_out_zones_file']:
                 with open(p['keep_out_zones_file'], encoding='utf-8') as f:
                     zones += [KeepOutZone.from_dict(z) for z in (yaml.safe_load(f) or [])]
-        except (KinematicsError, PlantError, ValueError, OSError, yaml.YAMLError) as err:
+        except (KinematicsError, ValueError, OSError, yaml.YAMLError) as err:
             raise ContractError(f'couch_controller parameters: {err}') from err
         self.model = self.kinematics.model
         self.joint_names = names.joint_names(self.model)
         self.joint_units = self.kinematics.joint_units
         self.guard = ZoneGuard(zones, buffer_speed_scale=p['buffer_speed_scale'])
-        self.planner = CorrectionPlanner(self.kinematics, limits.speed_limit, limits.accel_limit,
+        self.planner = CorrectionPlanner(self.kinematics, self.kinematics.velocity_limits,
+                                         self.kinematics.acceleration_limits,
                                          self.guard, p['max_translation_m'],
                                          math.radians(p['max_rotation_deg']))
         following = np.array([p['following_error_m'] if u == 'm' else p['following_error_rad']

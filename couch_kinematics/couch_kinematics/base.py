@@ -18,12 +18,16 @@ LIMIT_ROUNDING = 1e-12
 
 @dataclass(frozen=True)
 class Limit:
-    """The closed range [low, high] of a joint or of a limited angle, in SI units."""
+    """The closed range [low, high] of a joint or of a limited angle, in SI units, and the
+    joint's speed and acceleration limits (like ros2_control's joint_limits), in ``unit``/s
+    and ``unit``/s²; infinite for a limited angle that is not a joint."""
 
     name: str
     low: float
     high: float
     unit: str
+    max_velocity: float = math.inf
+    max_acceleration: float = math.inf
 
     def check(self, value: float) -> float:
         """Return ``value`` if it lies in the range.
@@ -37,8 +41,13 @@ class Limit:
         return value
 
     def as_dict(self) -> dict[str, Any]:
-        """The limit for JSON output."""
-        return {'low': self.low, 'high': self.high, 'unit': self.unit}
+        """The limit for JSON output (motion limits only where the joint has them)."""
+        out: dict[str, Any] = {'low': self.low, 'high': self.high, 'unit': self.unit}
+        if math.isfinite(self.max_velocity):
+            out['max_velocity'] = self.max_velocity
+        if math.isfinite(self.max_acceleration):
+            out['max_acceleration'] = self.max_acceleration
+        return out
 
 
 class CouchKinematics(abc.ABC):
@@ -107,6 +116,16 @@ class CouchKinematics(abc.ABC):
             for limit, value in zip(self.joint_limits, q.tolist()):
                 limit.check(value)
         return q
+
+    @property
+    def velocity_limits(self) -> np.ndarray:
+        """Each joint's speed limit, (6,), in m/s or rad/s (``joint_units`` per s)."""
+        return np.array([lim.max_velocity for lim in self.joint_limits])
+
+    @property
+    def acceleration_limits(self) -> np.ndarray:
+        """Each joint's acceleration limit, (6,), in m/s² or rad/s²."""
+        return np.array([lim.max_acceleration for lim in self.joint_limits])
 
     def joint_dict(self, joints: npt.ArrayLike) -> dict[str, float]:
         """Return ``{name: value}`` for a joint vector."""

@@ -88,3 +88,31 @@ def limit_pair(data: dict[str, Any], key: str, origin: str, scale: float = 1.0) 
         msg = f'{origin}: limits.{key} must have finite low < high, got {limits[key]!r}'
         raise GeometryError(msg)
     return low, high
+
+
+def motion_limits(data: dict[str, Any], key: str, origin: str) -> tuple[float, float]:
+    """Return ``data['joint_limits'][key]``'s (``max_velocity``, ``max_acceleration``).
+
+    The names are ros2_control's (``joint_limits``); the values are SI in the joint's unit
+    (m/s and m/s², or rad/s and rad/s²).
+
+    Raises:
+        GeometryError: a missing joint or value, or one that is not finite and > 0.
+    """
+    limits = data.get('joint_limits')
+    if not isinstance(limits, dict) or not isinstance(limits.get(key), dict):
+        msg = f'{origin}: missing joint_limits.{key} (max_velocity, max_acceleration)'
+        raise GeometryError(msg)
+    out = []
+    for name in ('max_velocity', 'max_acceleration'):
+        raw = limits[key].get(name)
+        try:
+            value = float(raw)
+        except (TypeError, ValueError) as err:
+            msg = f'{origin}: joint_limits.{key}.{name} must be a number, got {raw!r}'
+            raise GeometryError(msg) from err
+        if not (math.isfinite(value) and value > 0.0):
+            msg = f'{origin}: joint_limits.{key}.{name} must be finite and > 0, got {raw!r}'
+            raise GeometryError(msg)
+        out.append(value)
+    return out[0], out[1]

@@ -40,7 +40,7 @@ from couch_kinematics.errors import (
     KinematicsError,
     WorkspaceError,
 )
-from couch_kinematics.geometry import array, limit_pair, load_geometry
+from couch_kinematics.geometry import array, limit_pair, load_geometry, motion_limits
 from couch_kinematics.poses import check_pose, check_poses, rigid_entries
 
 JOINT_NAMES = tuple(f'base_leg_{i}' for i in range(1, 7))
@@ -119,7 +119,8 @@ class Hexapod(CouchKinematics):
         self._sigma = np.sign(home_cosine)
         self._min_disc = ((self.min_leg_slide_cosine * self.leg_lengths_m) ** 2).tolist()
         low, high = limit_pair(data, 'base_leg_m', origin)
-        self.joint_limits = tuple(Limit(name, low, high, 'm') for name in JOINT_NAMES)
+        motion = motion_limits(data, 'base_leg', origin)
+        self.joint_limits = tuple(Limit(name, low, high, 'm', *motion) for name in JOINT_NAMES)
         self._low, self._high = low - LIMIT_ROUNDING, high + LIMIT_ROUNDING
         # Per-leg constants as floats for the single-pose path, transposed arrays for batches.
         self._legs = [

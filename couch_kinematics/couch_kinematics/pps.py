@@ -37,7 +37,7 @@ import numpy as np
 import numpy.typing as npt
 
 from couch_kinematics.base import CouchKinematics, Limit
-from couch_kinematics.geometry import array, limit_pair, load_geometry
+from couch_kinematics.geometry import array, limit_pair, load_geometry, motion_limits
 from couch_kinematics.poses import rigid_entries, rot_x, rot_y, rot_z
 
 JOINT_NAMES = ('lateral', 'longitudinal', 'vertical', 'rotation', 'pitch', 'roll')
@@ -76,12 +76,18 @@ class SerialPPS(CouchKinematics):
         deg = math.pi / 180.0
         rotary_key = 'rotation_handling_deg' if handling else 'rotation_treatment_deg'
         self.joint_limits = (
-            Limit('lateral', *limit_pair(data, 'lateral_m', origin), 'm'),
-            Limit('longitudinal', *limit_pair(data, 'longitudinal_m', origin), 'm'),
-            Limit('vertical', *limit_pair(data, 'vertical_m', origin), 'm'),
-            Limit('rotation', *limit_pair(data, rotary_key, origin, deg), 'rad'),
-            Limit('pitch', *limit_pair(data, 'pitch_deg', origin, deg), 'rad'),
-            Limit('roll', *limit_pair(data, 'roll_deg', origin, deg), 'rad'),
+            Limit('lateral', *limit_pair(data, 'lateral_m', origin), 'm',
+                  *motion_limits(data, 'lateral', origin)),
+            Limit('longitudinal', *limit_pair(data, 'longitudinal_m', origin), 'm',
+                  *motion_limits(data, 'longitudinal', origin)),
+            Limit('vertical', *limit_pair(data, 'vertical_m', origin), 'm',
+                  *motion_limits(data, 'vertical', origin)),
+            Limit('rotation', *limit_pair(data, rotary_key, origin, deg), 'rad',
+                  *motion_limits(data, 'rotation', origin)),
+            Limit('pitch', *limit_pair(data, 'pitch_deg', origin, deg), 'rad',
+                  *motion_limits(data, 'pitch', origin)),
+            Limit('roll', *limit_pair(data, 'roll_deg', origin, deg), 'rad',
+                  *motion_limits(data, 'roll', origin)),
         )
 
     def chain(self, joints: npt.ArrayLike) -> np.ndarray:

@@ -39,7 +39,7 @@ import numpy.typing as npt
 
 from couch_kinematics.base import CouchKinematics, Limit
 from couch_kinematics.errors import ConvergenceError, GeometryError, WorkspaceError
-from couch_kinematics.geometry import array, limit_pair, load_geometry
+from couch_kinematics.geometry import array, limit_pair, load_geometry, motion_limits
 from couch_kinematics.poses import check_pose, rot_x, rot_y, rot_z
 
 JOINT_NAMES = ('pedestal_x', 'pedestal_y', 'pedestal_z', 'turntable', 'actuator_1', 'actuator_2')
@@ -84,13 +84,18 @@ class TiltRollTable(CouchKinematics):
         self.tilt_limit = Limit('tilt', *limit_pair(data, 'tilt_deg', origin, deg), 'rad')
         self.roll_limit = Limit('roll', *limit_pair(data, 'roll_deg', origin, deg), 'rad')
         actuator = limit_pair(data, 'actuator_m', origin)
+        actuator_motion = motion_limits(data, 'actuator', origin)
         self.joint_limits = (
-            Limit('pedestal_x', *limit_pair(data, 'pedestal_x_m', origin), 'm'),
-            Limit('pedestal_y', *limit_pair(data, 'pedestal_y_m', origin), 'm'),
-            Limit('pedestal_z', *limit_pair(data, 'pedestal_z_m', origin), 'm'),
-            Limit('turntable', *limit_pair(data, 'turntable_deg', origin, deg), 'rad'),
-            Limit('actuator_1', *actuator, 'm'),
-            Limit('actuator_2', *actuator, 'm'),
+            Limit('pedestal_x', *limit_pair(data, 'pedestal_x_m', origin), 'm',
+                  *motion_limits(data, 'pedestal_x', origin)),
+            Limit('pedestal_y', *limit_pair(data, 'pedestal_y_m', origin), 'm',
+                  *motion_limits(data, 'pedestal_y', origin)),
+            Limit('pedestal_z', *limit_pair(data, 'pedestal_z_m', origin), 'm',
+                  *motion_limits(data, 'pedestal_z', origin)),
+            Limit('turntable', *limit_pair(data, 'turntable_deg', origin, deg), 'rad',
+                  *motion_limits(data, 'turntable', origin)),
+            Limit('actuator_1', *actuator, 'm', *actuator_motion),
+            Limit('actuator_2', *actuator, 'm', *actuator_motion),
         )
         jac = self._length_jacobian(0.0, 0.0)
         if abs(np.linalg.det(jac)) < 1e-9:

@@ -1,7 +1,10 @@
 """The parameters of a simulated couch (``couch_sim/params/*.yaml``), without the plant.
 
-Apart from ``couch_sim.plant`` so that a reader of the couch's limits (the controller plans
-with its speed and acceleration limits) does not load the compiled plant (numba).
+The joints' speed and acceleration limits are not plant parameters: they are the couch
+model's (``joint_limits`` in couch_kinematics' geometry files), read from the model of
+``model`` and ``geometry``, so that the planner and the couch's own trajectory generator
+cannot disagree. Apart from ``couch_sim.plant`` so that reading the parameters does not
+load the compiled plant (numba).
 """
 
 from __future__ import annotations
@@ -14,6 +17,8 @@ from typing import Any
 import numpy as np
 import yaml
 
+from couch_kinematics.errors import KinematicsError
+from couch_kinematics.models import load_model
 from couch_sim.errors import ParameterError
 
 
@@ -70,8 +75,15 @@ class PlantParameters:
         """Build from a mapping with the layout of the YAML files."""
         try:
             trajectory, pid = data['trajectory'], data['pid']
-            speed = trajectory.get('speed_limit', trajectory.get('speed_limit_m_s'))
-            accel = trajectory.get('accel_limit', trajectory.get('accel_limit_m_s2'))
+            moved = sorted(k for k in trajectory if k.startswith(('speed_limit', 'accel_limit')))
+            if moved:
+                msg = (f'{source or "plant parameters"}: trajectory.{moved[0]} is no longer read: '
+                       'the joints\' speed and acceleration limits are the couch model\'s, in '
+                       'its geometry file (joint_limits: max_velocity, max_acceleration)')
+                raise ParameterError(msg)
+            # One source of truth for the limits: the kinematics model the controller plans with.
+            kinematics = load_model(str(data['model']), data.get('geometry'))
+            speed, accel = kinematics.velocity_limits, kinematics.acceleration_limits
             vector = lambda v: np.broadcast_to(np.asarray(v, dtype=np.float64), (6,)).copy()  # noqa: E731
             params = cls(
                 model=str(data['model']),
@@ -94,6 +106,9 @@ class PlantParameters:
                 geometry=data.get('geometry'),
                 source=source,
             )
+        except KinematicsError as err:
+            msg = f'{source or "plant parameters"}: {err}'
+            raise ParameterError(msg) from err
         except (KeyError, TypeError, ValueError) as err:
             msg = f'{source or "plant parameters"}: missing or malformed {err}'
             raise ParameterError(msg) from err

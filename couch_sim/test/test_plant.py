@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import math
+from importlib import resources
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from couch_kinematics.hexapod import Hexapod
+from couch_kinematics.models import load_model
 from couch_kinematics.poses import pose_from_correction
 from couch_sim.errors import CommandError, ParameterError
 from couch_sim.kernels import _legs
@@ -191,6 +193,20 @@ def test_parameter_errors(tmp_path: Path) -> None:
         PARAMS.with_values(kp=np.full(6, -1.0))
     with pytest.raises(ParameterError, match='step_s = 0.5'):
         PARAMS.with_values(step_s=0.5)
+
+
+def test_the_speed_and_acceleration_limits_are_the_models_not_the_plant_files(tmp_path: Path) -> None:
+    """The plant's trajectory generator limits the joints with the kinematics model's
+    joint_limits (the ones the controller plans with); a plant file of the old layout, with
+    limits of its own, is refused rather than silently disagreeing with the planner."""
+    model = load_model('hexapod')
+    np.testing.assert_array_equal(PARAMS.speed_limit, model.velocity_limits)
+    np.testing.assert_array_equal(PARAMS.accel_limit, model.acceleration_limits)
+    old = tmp_path / 'old.yaml'
+    packaged = (resources.files('couch_sim') / 'params' / 'hexapod.yaml').read_text()
+    old.write_text(packaged.replace('trajectory:\n', 'trajectory:\n  speed_limit_m_s: 0.05\n'))
+    with pytest.raises(ParameterError, match=r'trajectory\.speed_limit_m_s is no longer read: .*joint_limits'):
+        PlantParameters.load(old)
 
 
 def test_parallel_batch_equals_single_plants() -> None:

@@ -36,3 +36,9 @@ slide_directions:
 min_leg_slide_cosine: 0.1
 limits:
   base_leg_m: [-0.25, 0.25]
+# Motion limits of each joint, named as in ros2_control's joint_limits, SI (m/s, m/s^2).
+# The planner and the couch's own trajectory generator (the simulated one too) use these.
+joint_limits:
+  base_leg:                  # all six base-leg joints
+    max_velocity: 0.02009    # Jöhl et al. 2016: base-leg speed limit, 20.09 mm/s
+    max_acceleration: 0.07293  # Jöhl et al. 2016: base-leg acceleration limit, 72.93 mm/s^2

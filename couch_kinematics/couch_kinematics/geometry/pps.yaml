@@ -23,3 +23,15 @@ limits:
   rotation_handling_deg: [-180.0, 180.0]
   pitch_deg: [-3.0, 3.0]
   roll_deg: [-3.0, 3.0]
+
+# Motion limits of each joint, named as in ros2_control's joint_limits, SI (m/s and m/s^2,
+# rad/s and rad/s^2 for the rotations). The paper gives no dynamics: these are assumed
+# plausible values for a large positioner. The planner and the couch's own trajectory
+# generator (the simulated one too) use these.
+joint_limits:
+  lateral: {max_velocity: 0.05, max_acceleration: 0.1}
+  longitudinal: {max_velocity: 0.05, max_acceleration: 0.1}
+  vertical: {max_velocity: 0.03, max_acceleration: 0.06}
+  rotation: {max_velocity: 0.05, max_acceleration: 0.1}
+  pitch: {max_velocity: 0.01, max_acceleration: 0.02}
+  roll: {max_velocity: 0.01, max_acceleration: 0.02}

@@ -29,3 +29,14 @@ limits:
   roll_deg: [-5.0, 5.0]
   # length change from the level table; +-5 degrees of tilt and roll together need < 0.072 m
   actuator_m: [-0.075, 0.075]
+
+# Motion limits of each joint, named as in ros2_control's joint_limits, SI (m/s and m/s^2,
+# rad/s and rad/s^2 for the turntable). The paper gives no dynamics: these are assumed
+# plausible values for a standard couch. The planner and the couch's own trajectory
+# generator (the simulated one too) use these.
+joint_limits:
+  pedestal_x: {max_velocity: 0.03, max_acceleration: 0.06}
+  pedestal_y: {max_velocity: 0.05, max_acceleration: 0.1}
+  pedestal_z: {max_velocity: 0.02, max_acceleration: 0.04}
+  turntable: {max_velocity: 0.05, max_acceleration: 0.1}
+  actuator: {max_velocity: 0.005, max_acceleration: 0.01}   # both actuators

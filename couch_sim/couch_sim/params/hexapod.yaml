@@ -8,8 +8,7 @@ command_delay_s: 0.005             # fit (scan): transport delay from command to
 refresh_steps: 4                   # kinematics and mass matrix refreshed every 4 ms
 
 trajectory:
-  speed_limit_m_s: 0.02009         # paper: base-leg speed limit, 20.09 mm/s
-  accel_limit_m_s2: 0.07293        # paper: base-leg acceleration limit, 72.93 mm/s^2
+  # speed and acceleration limits: the model's joint_limits (couch_kinematics/geometry/hexapod.yaml)
   synchronize: true                # joints of one couch keep their proportions when limited
 
 pid:

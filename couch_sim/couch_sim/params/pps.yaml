@@ -4,9 +4,8 @@ model: pps
 step_s: 0.001
 command_delay_s: 0.02
 trajectory:
-  # lateral, longitudinal, vertical (m/s, m/s^2); rotation, pitch, roll (rad/s, rad/s^2)
-  speed_limit: [0.05, 0.05, 0.03, 0.05, 0.01, 0.01]
-  accel_limit: [0.1, 0.1, 0.06, 0.1, 0.02, 0.02]
+  # speed and acceleration limits: the model's joint_limits (couch_kinematics/geometry/pps.yaml)
+  synchronize: true  # joints of one couch keep their proportions when limited
 pid:
   kp: [2.0e6, 2.0e6, 2.0e6, 2.0e6, 5.0e5, 5.0e5]
   ki: [1.0e6, 1.0e6, 1.0e6, 1.0e6, 2.5e5, 2.5e5]

@@ -4,9 +4,8 @@ model: tilt_roll
 step_s: 0.001
 command_delay_s: 0.02
 trajectory:
-  # pedestal x, y, z (m/s, m/s^2); turntable (rad/s, rad/s^2); actuators (m/s, m/s^2)
-  speed_limit: [0.03, 0.05, 0.02, 0.05, 0.005, 0.005]
-  accel_limit: [0.06, 0.1, 0.04, 0.1, 0.01, 0.01]
+  # speed and acceleration limits: the model's joint_limits (couch_kinematics/geometry/tilt_roll.yaml)
+  synchronize: true  # joints of one couch keep their proportions when limited
 pid:
   kp: [1.0e6, 1.0e6, 1.0e6, 8.0e5, 3.0e5, 3.0e5]
   ki: [5.0e5, 5.0e5, 5.0e5, 4.0e5, 1.5e5, 1.5e5]
