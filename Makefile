@@ -33,8 +33,8 @@ $(STAMP): requirements.txt constraints.txt Makefile \
 		$(foreach p,$(PACKAGES),-e ./$(p))
 	# The plant's numba kernels compiled into their cache now (about 10 s), not by each of
 	# the first plants that a test run or the demo starts at once.
-	$(VENV)/bin/python -c "from couch_sim.plant import Plant; \
-		from couch_sim.plant_parameters import PlantParameters; \
+	$(VENV)/bin/python -c "from couch_sim.plant.core import Plant; \
+		from couch_sim.plant.parameters import PlantParameters; \
 		[Plant(PlantParameters.load(model=m)).step() for m in ('tilt_roll', 'hexapod', 'pps')]"
 	touch $@
 

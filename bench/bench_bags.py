@@ -43,7 +43,7 @@ def soak(minutes: float, work: Path) -> dict:
     from rosbags.highlevel import AnyReader
 
     from couch_interfaces.processes import NodeProcess, find_executable
-    from couch_sim.bags import jazzy_typestore
+    from couch_sim.bags.storage import jazzy_typestore
 
     env = _env()
     bag = work / 'soak'
@@ -78,7 +78,7 @@ def soak(minutes: float, work: Path) -> dict:
 
 def replay(work: Path) -> dict:
     from couch_interfaces.processes import NodeProcess, find_executable
-    from couch_sim.trace_to_bag import main as trace_to_bag
+    from couch_sim.bags.trace_to_bag import main as trace_to_bag
 
     env = _env()
     bag = work / 'trace'

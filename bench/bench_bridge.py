@@ -29,7 +29,7 @@ def run(baud: int, commands: int, work: Path) -> dict:
     from couch_interfaces.processes import NodeProcess, find_executable
 
     link = work / f'tty_{baud}'
-    device = NodeProcess('mock', [find_executable('couch_bridge', 'couch_mock_device'),
+    device = NodeProcess('mock', [find_executable('couch_sim', 'couch_mock_device'),
                                   '--port-link', str(link), '--baud', str(baud)],
                          env=suite_environment(), echo=None)
     try:

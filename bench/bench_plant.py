@@ -30,8 +30,8 @@ from contextlib import contextmanager
 import numpy as np
 
 from couch_kinematics.poses import pose_from_correction
-from couch_sim.chirp import Chirp, run_chirp
-from couch_sim.plant import Plant, default_parameters
+from couch_sim.plant.chirp import Chirp, run_chirp
+from couch_sim.plant.core import Plant, default_parameters
 
 TARGETS = {'core_us_per_step': 50.0, 'chirp_real_time_factor': 20.0, 'batch_real_time_factor': 1000.0,
            'node_steps_per_s': 999.0, 'node_lateness_p99_us': 250.0, 'node_cpu_percent': 50.0,

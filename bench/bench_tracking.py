@@ -21,8 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
-from couch_controller.evaluate import evaluate
-from couch_sim.traces import load_trace
+from couch_sim.bags.traces import load_trace
+from couch_sim.evaluation.evaluate import evaluate
 
 ROOT = Path(__file__).resolve().parent.parent
 DEFAULT_TRACES = ROOT / 'data' / 'traces' / 'kim'

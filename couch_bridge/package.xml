@@ -3,17 +3,18 @@
 <package format="3">
   <name>couch_bridge</name>
   <version>0.1.0</version>
-  <description>Serial protocol, driver, mock couch device behind a pseudo-terminal, and bridge node for radiotherapy couch hardware.</description>
+  <description>Serial protocol, driver and bridge node for radiotherapy couch hardware.</description>
   <maintainer email="couch@example.org">couch developers</maintainer>
   <license>Apache-2.0</license>
 
   <exec_depend>couch_interfaces</exec_depend>
-  <exec_depend>couch_sim</exec_depend>
   <exec_depend>rclpy</exec_depend>
   <exec_depend>sensor_msgs</exec_depend>
   <exec_depend>geometry_msgs</exec_depend>
   <exec_depend>diagnostic_msgs</exec_depend>
   <exec_depend>python3-serial</exec_depend>
+  <exec_depend>python3-numpy</exec_depend>
+  <exec_depend>python3-scipy</exec_depend>
 
   <test_depend>python3-pytest</test_depend>
 

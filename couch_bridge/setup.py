@@ -15,14 +15,12 @@ setup(
     maintainer='couch developers',
     maintainer_email='couch@example.org',
     description=(
-        'Serial protocol, driver, mock couch device behind a pseudo-terminal, and bridge node '
-        'for radiotherapy couch hardware.'
+        'Serial protocol, driver and bridge node for radiotherapy couch hardware.'
     ),
     license='Apache-2.0',
     tests_require=['pytest'],
     entry_points={
         'console_scripts': [
-            'couch_mock_device = couch_bridge.entry:couch_mock_device',
             'couch_bridge = couch_bridge.entry:couch_bridge',
         ],
     },

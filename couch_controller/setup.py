@@ -20,7 +20,6 @@ setup(
     entry_points={
         'console_scripts': [
             'couch_send_setpoint = couch_controller.entry:couch_send_setpoint',
-            'couch_track = couch_controller.entry:couch_track',
             'couch_controller = couch_controller.entry:couch_controller',
             'couch_send_correction = couch_controller.entry:couch_send_correction',
         ],

@@ -6,20 +6,22 @@ setup(
     name=package_name,
     version='0.1.0',
     packages=find_packages(exclude=['test']),
-    package_data={package_name: ['params/*.yaml', 'config/*.yaml', 'traces/*', 'launch/*.py']},
+    package_data={package_name: ['plant/params/*.yaml', 'room/config/*.yaml', 'room/traces/*',
+                                'room/launch/*.py']},
     data_files=[
         ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
         ('share/' + package_name, ['package.xml']),
-        ('share/' + package_name + '/launch', ['couch_sim/launch/room.launch.py']),
-        ('share/' + package_name + '/config', ['couch_sim/config/room.yaml']),
+        ('share/' + package_name + '/launch', ['couch_sim/room/launch/room.launch.py']),
+        ('share/' + package_name + '/config', ['couch_sim/room/config/room.yaml']),
     ],
     install_requires=['setuptools'],
     zip_safe=True,
     maintainer='couch developers',
     maintainer_email='couch@example.org',
     description=(
-        'Simulated couch plant with its internal controller at 1 kHz, respiratory-trace replay, '
-        'recording and the treatment-room demo.'
+        'The simulated treatment room: the couch plant with its internal controller at 1 kHz, '
+        'the mock serial device, respiratory-trace replay and recording, offline tracking '
+        'evaluation, the room launcher and the demo.'
     ),
     license='Apache-2.0',
     tests_require=['pytest'],
@@ -37,6 +39,8 @@ setup(
             'couch_imaging = couch_sim.entry:couch_imaging',
             'couch_room = couch_sim.entry:couch_room',
             'couch_fuzz = couch_sim.entry:couch_fuzz',
+            'couch_mock_device = couch_sim.entry:couch_mock_device',
+            'couch_track = couch_sim.entry:couch_track',
         ],
     },
 )

@@ -45,7 +45,7 @@ SETTLED = re.compile(r'settled: residual ([\d.]+) mm, ([\d.]+)°')
 
 def mock(suite_process: Callable[..., NodeProcess], tmp_path: Path, *args: str) -> tuple[NodeProcess, Path]:
     link = tmp_path / 'couch_tty'
-    device = suite_process('couch_bridge', 'couch_mock_device', '--port-link', str(link), *args)
+    device = suite_process('couch_sim', 'couch_mock_device', '--port-link', str(link), *args)
     assert device.wait_for_line('couch on', timeout_s=30), device.output()
     return device, link
 

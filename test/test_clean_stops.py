@@ -48,7 +48,7 @@ def _wait_or_dump(name: str, process: NodeProcess) -> int:
 
 def _trace_bag(tmp_path: Path) -> Path:
     """A 60 s trace, longer than the test: the replay is mid-play when it is stopped."""
-    from couch_sim.trace_to_bag import main as trace_to_bag
+    from couch_sim.bags.trace_to_bag import main as trace_to_bag
 
     trace = tmp_path / 'trace.csv'
     trace.write_text('time_s,x_mm,y_mm,z_mm\n'
@@ -60,7 +60,7 @@ def _trace_bag(tmp_path: Path) -> Path:
 def test_every_node_stops_cleanly(suite_process: Callable[..., NodeProcess],
                                   tmp_path: Path) -> None:
     link = tmp_path / 'couch_tty'
-    device = suite_process('couch_bridge', 'couch_mock_device', '--port-link', str(link))
+    device = suite_process('couch_sim', 'couch_mock_device', '--port-link', str(link))
     assert device.wait_for_line('couch on', timeout_s=UP_S), device.output()
     trace = _trace_bag(tmp_path)
     # name: (process, the line that says it is up)

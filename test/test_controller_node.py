@@ -20,7 +20,6 @@ import numpy as np
 import pytest
 from geometry_msgs.msg import TransformStamped
 
-from couch_controller.evaluate import evaluate, rms_3d_mm
 from couch_interfaces import names
 from couch_interfaces.conversions import (
     StampedTransform,
@@ -31,7 +30,8 @@ from couch_interfaces.conversions import (
 from couch_interfaces.processes import NodeProcess
 from couch_interfaces.realtime import may_use_fifo
 from couch_kinematics.poses import pose_from_correction
-from couch_sim.traces import load_trace
+from couch_sim.bags.traces import load_trace
+from couch_sim.evaluation.evaluate import evaluate, rms_3d_mm
 
 if TYPE_CHECKING:
     from conftest import Probe  # test/conftest.py (pytest imports it; type checkers read it)

@@ -6,7 +6,7 @@ import pytest
 
 from couch_controller.send_setpoint import requested_positions
 from couch_interfaces.names import CouchModel, joint_names
-from couch_sim.demo import demo_arguments
+from couch_sim.room.demo import demo_arguments
 
 
 @pytest.mark.parametrize('model', list(CouchModel))

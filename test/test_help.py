@@ -95,7 +95,7 @@ def test_help_exits_0_before_starting_anything(package: str, executable: str,
 
 
 @pytest.mark.parametrize(('package', 'executable'), [('couch_sim', 'couch_plant'),
-                                                     ('couch_controller', 'couch_track')])
+                                                     ('couch_sim', 'couch_track')])
 def test_minus_h_is_the_same_help(package: str, executable: str, tmp_path: Path) -> None:
     """-h is --help, for a node (couch_interfaces.node_support) and for a command-line tool
     (argparse); every executable is one of the two."""

@@ -27,7 +27,7 @@ from couch_interfaces.conversions import (
 )
 from couch_interfaces.processes import NodeProcess
 from couch_kinematics.poses import pose_from_correction
-from couch_sim.bags import jazzy_typestore
+from couch_sim.bags.storage import jazzy_typestore
 
 FIXTURES = Path(__file__).resolve().parents[1] / 'data' / 'rosbag2_fixtures'
 HEXAPOD = names.joint_names('hexapod')
@@ -179,7 +179,7 @@ def test_sigkill_loses_at_most_the_last_second(
     # and the next recorder in that folder clears it away.
     assert sorted(p.name for p in bag.iterdir() if p.name.startswith('.')) == []
     assert len(list(bag.parent.glob(f'.{bag.name}.recording-*'))) == 1
-    from couch_sim.bags import SplitBagWriter
+    from couch_sim.bags.storage import SplitBagWriter
 
     SplitBagWriter(bag.parent / 'next').close()
     assert list(bag.parent.glob(f'.{bag.name}.recording-*')) == []
@@ -235,7 +235,7 @@ def test_replay_refuses_what_it_cannot_play(suite_process: Callable[..., NodePro
 def test_replay_restamps_a_trace_and_keeps_its_timing(
         suite_process: Callable[..., NodeProcess], ros_node: object,
         spin_until: Callable[..., bool], tmp_path: Path) -> None:
-    from couch_sim.trace_to_bag import main as trace_to_bag
+    from couch_sim.bags.trace_to_bag import main as trace_to_bag
     trace = tmp_path / 'trace.csv'
     trace.write_text('time_s,x_mm,y_mm,z_mm\n' + ''.join(
         f'{0.05 * k:.2f},0,{5 * np.sin(0.3 * k):.4f},0\n' for k in range(60)))
@@ -263,7 +263,7 @@ def test_replay_loops_skips_and_publishes_the_clock(
         spin_until: Callable[..., bool], tmp_path: Path) -> None:
     from rosgraph_msgs.msg import Clock
 
-    from couch_sim.trace_to_bag import main as trace_to_bag
+    from couch_sim.bags.trace_to_bag import main as trace_to_bag
     trace = tmp_path / 'trace.csv'
     trace.write_text('time_s,x_m,y_m,z_m\n' + ''.join(f'{0.1 * k:.1f},{k},0,0\n' for k in range(10)))
     assert trace_to_bag([str(trace), '--format', 'csv', str(tmp_path / 'bag'),
@@ -292,7 +292,7 @@ def test_recorder_gets_every_message_a_replay_plays(
     The recorder subscribes only once it has discovered the replay's publisher, so a replay
     that played at once lost its first message(s); by default it now waits for a subscriber.
     """
-    from couch_sim.trace_to_bag import main as trace_to_bag
+    from couch_sim.bags.trace_to_bag import main as trace_to_bag
     n = 40
     trace = tmp_path / 'trace.csv'
     trace.write_text('time_s,x_mm,y_mm,z_mm\n' + ''.join(

@@ -21,8 +21,8 @@ from rosbags.highlevel import AnyReader
 
 from couch_interfaces.environment import suite_environment
 from couch_interfaces.processes import NodeProcess, processes_with_environment
-from couch_sim.trace_to_bag import write_trace_bag
-from couch_sim.traces import load_trace
+from couch_sim.bags.trace_to_bag import write_trace_bag
+from couch_sim.bags.traces import load_trace
 
 SHIPPED_TRACE = (Path(__file__).resolve().parents[1] / 'couch_sim' / 'couch_sim' / 'traces'
                  / 'LiverTraj_RegularBreathing70s_robot.txt')

@@ -5,5 +5,4 @@ from __future__ import annotations
 
 from couch_interfaces.entry import entry_point
 
-couch_mock_device = entry_point('couch_bridge.mock_device', 'couch_mock_device')
 couch_bridge = entry_point('couch_bridge.bridge_node', 'couch_bridge')

@@ -6,6 +6,5 @@ from __future__ import annotations
 from couch_interfaces.entry import entry_point
 
 couch_send_setpoint = entry_point('couch_controller.send_setpoint', 'couch_send_setpoint')
-couch_track = entry_point('couch_controller.track_cli', 'couch_track')
 couch_controller = entry_point('couch_controller.controller_node', 'couch_controller')
 couch_send_correction = entry_point('couch_controller.send_correction', 'couch_send_correction')

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -16,9 +15,6 @@ from couch_controller.prediction import (
     make_predictor,
     predictor_name,
 )
-from couch_sim.traces import load_trace
-
-KIM = Path(__file__).resolve().parents[2] / 'data' / 'traces' / 'kim'
 
 
 def breathing(t: np.ndarray) -> np.ndarray:
@@ -83,21 +79,6 @@ def test_hold_is_an_alias_of_none() -> None:
     assert predictor_name('hold') == 'none'
     assert isinstance(make_predictor('hold'), HoldPredictor)
     assert isinstance(make_predictor('none'), HoldPredictor)
-
-
-def test_on_a_real_liver_trace_pattern_beats_ridge_beats_none() -> None:
-    trace = load_trace(KIM / 'LiverTraj_RegularBreathing70s_robot.txt', 'kim').head(120.0)
-    horizon = 0.35
-    scores = {}
-    for kind in ('none', 'ridge', 'pattern'):
-        p = make_predictor(kind)
-        errors = []
-        for t, x in zip(trace.t_s, trace.position_m):
-            p.update(float(t), x)
-            if 30.0 < t < trace.t_s[-1] - horizon:
-                errors.append(p.predict(t + horizon) - trace.position_at(t + horizon))
-        scores[kind] = float(np.sqrt((np.array(errors) ** 2).sum(axis=1).mean()))
-    assert scores['pattern'] < scores['ridge'] < 0.8 * scores['none']
 
 
 def test_ridge_refits_periodically() -> None:

@@ -1,19 +1,14 @@
-"""Tracking controller, latency estimation and the offline evaluator."""
+"""Tracking controller and latency estimation."""
 
 from __future__ import annotations
 
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
 
-from couch_controller.evaluate import evaluate, rms_3d_mm
 from couch_controller.prediction import HoldPredictor
 from couch_controller.tracking import LagEstimator, TrackingController, direction_axes
-from couch_sim.traces import Trace, load_trace
-
-KIM = Path(__file__).resolve().parents[2] / 'data' / 'traces' / 'kim'
 
 
 def test_directions() -> None:
@@ -59,39 +54,6 @@ def test_lag_estimator_holds_without_motion() -> None:
     assert est.estimate_s == 0.2 and est.updates == 0
     with pytest.raises(ValueError, match='initial lag'):
         LagEstimator(initial_s=float('nan'))
-
-
-def test_evaluator_on_a_sine_tracks_and_is_deterministic() -> None:
-    t = np.arange(0.0, 40.0, 0.2)
-    pos = np.column_stack([np.zeros_like(t), 0.005 * np.sin(2 * np.pi * 0.2 * t),
-                           0.002 * np.sin(2 * np.pi * 0.2 * t)])
-    trace = Trace('sine', t, pos)
-    a = evaluate(trace, predictor='ridge')
-    b = evaluate(trace, predictor='ridge')
-    assert a.e_rms_tracking_mm == b.e_rms_tracking_mm  # bit-identical
-    assert a.e_rms_static_mm == pytest.approx(rms_3d_mm(pos))
-    assert a.reduction > 0.7
-    assert 0.05 < a.lag_estimate_s < 0.4
-
-
-def test_evaluator_refuses_bad_settings() -> None:
-    trace = Trace('t', np.array([0.0, 1.0]), np.zeros((2, 3)))
-    with pytest.raises(ValueError, match='latency'):
-        evaluate(trace, latency_s=-0.1)
-    with pytest.raises(ValueError, match='imaging rate'):
-        evaluate(trace, imaging_rate_hz=0.0)
-
-
-def test_prediction_recovers_what_latency_loses_on_a_liver_trace() -> None:
-    trace = load_trace(KIM / 'LiverTraj_LargeSI70s_robot.txt', 'kim').head(70.0)
-    three = ('lateral', 'longitudinal', 'vertical')
-    held = evaluate(trace, latency_s=0.2, predict=False, directions=three)
-    predicted = evaluate(trace, latency_s=0.2, predictor='pattern', directions=three)
-    assert held.reduction < predicted.reduction
-    assert predicted.reduction > 0.6
-    summary = predicted.summary()
-    assert set(summary) >= {'e_rms_static_mm', 'e_rms_tracking_mm', 'reduction', 'latency_s',
-                            'predict'}
 
 
 class _Clock:

@@ -2,15 +2,10 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 import pytest
 
 from couch_controller.tumour_input import Refusal, TumourGate, TumourLimits
-from couch_sim.traces import load_trace
-
-DATA = Path(__file__).resolve().parents[2] / 'data' / 'traces'
 
 
 def mm(*xyz: float) -> np.ndarray:
@@ -107,15 +102,3 @@ def test_limits_refuse_nonsense(bad: dict) -> None:
         TumourLimits(**bad)
 
 
-def test_every_shared_trace_passes_the_gate() -> None:
-    """The defaults refuse nothing of real breathing: every sample of the shipped KIM and
-    external-marker traces is accepted (received 50 ms after it was true)."""
-    files = [(p, 'kim') for p in sorted((DATA / 'kim').rglob('*.txt'))] + \
-        [(p, 'extmarker') for p in sorted((DATA / 'extmarker').glob('*.csv'))]
-    assert len(files) > 20
-    for path, fmt in files:
-        trace = load_trace(path, fmt)
-        gate = TumourGate()
-        refusals = [r for t, p in zip(trace.t_s, trace.position_m)
-                    if (r := gate.check(float(t), p, now_s=float(t) + 0.05)) is not None]
-        assert refusals == [], (path.name, refusals[:3])

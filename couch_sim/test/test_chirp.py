@@ -9,8 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from couch_sim.chirp import Chirp, ChirpRun, bode, local_derivatives
-from couch_sim.chirp_cli import main as chirp_main
+from couch_sim.plant.chirp import Chirp, ChirpRun, bode, local_derivatives
+from couch_sim.plant.chirp_cli import main as chirp_main
 
 
 def _run_of(chirp: Chirp, output: np.ndarray, t: np.ndarray) -> ChirpRun:

@@ -7,7 +7,7 @@ import time
 
 import pytest
 
-from couch_sim.plant_node import BUSY_WAIT_S, Pacer
+from couch_sim.plant.node import BUSY_WAIT_S, Pacer
 
 
 @pytest.mark.parametrize('busy_wait_ns', [0, int(BUSY_WAIT_S * 1e9)])

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from couch_sim.pid import PID, filter_coefficient
+from couch_sim.plant.pid import PID, filter_coefficient
 
 
 def test_proportional_and_integral_action() -> None:

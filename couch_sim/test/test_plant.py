@@ -13,9 +13,9 @@ from couch_kinematics.hexapod import Hexapod
 from couch_kinematics.models import load_model
 from couch_kinematics.poses import pose_from_correction
 from couch_sim.errors import CommandError, ParameterError
-from couch_sim.kernels import _legs
-from couch_sim.mechanics import HexapodState
-from couch_sim.plant import Plant, PlantMode, PlantParameters, default_parameters
+from couch_sim.plant.core import Plant, PlantMode, PlantParameters, default_parameters
+from couch_sim.plant.kernels import _legs
+from couch_sim.plant.mechanics import HexapodState
 
 PARAMS = default_parameters()
 UP_10_MM = pose_from_correction([0.0, 0.0, 0.01], [0.0, 0.0, 0.0])
@@ -203,14 +203,14 @@ def test_the_speed_and_acceleration_limits_are_the_models_not_the_plant_files(tm
     np.testing.assert_array_equal(PARAMS.speed_limit, model.velocity_limits)
     np.testing.assert_array_equal(PARAMS.accel_limit, model.acceleration_limits)
     old = tmp_path / 'old.yaml'
-    packaged = (resources.files('couch_sim') / 'params' / 'hexapod.yaml').read_text()
+    packaged = (resources.files('couch_sim.plant') / 'params' / 'hexapod.yaml').read_text()
     old.write_text(packaged.replace('trajectory:\n', 'trajectory:\n  speed_limit_m_s: 0.05\n'))
     with pytest.raises(ParameterError, match=r'trajectory\.speed_limit_m_s is no longer read: .*joint_limits'):
         PlantParameters.load(old)
 
 
 def test_parallel_batch_equals_single_plants() -> None:
-    from couch_sim.plant import PARALLEL_FROM
+    from couch_sim.plant.core import PARALLEL_FROM
 
     n = PARALLEL_FROM + 2
     poses = np.stack([pose_from_correction([0.0, 0.0005 * k, 0.0], [0.0, 0.0, 0.0]) for k in range(n)])

@@ -11,15 +11,15 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from couch_sim.chirp import Chirp, analyse, run_chirp
-from couch_sim.fit_plant import (
+from couch_sim.plant.chirp import Chirp, analyse, run_chirp
+from couch_sim.plant.core import default_parameters
+from couch_sim.plant.fit import (
     PAPER_ACCEL_MM_S2,
     PAPER_PHASE_DEG,
     PAPER_SPEED_MM_S,
     direction_metrics,
     step_overshoot_m,
 )
-from couch_sim.plant import default_parameters
 
 PARAMS = default_parameters()
 

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from couch_sim.traces import TraceFormatError, load_trace
+from couch_sim.bags.traces import TraceFormatError, load_trace
 
 DATA = Path(__file__).resolve().parents[2] / 'data' / 'traces'
 KIM = DATA / 'kim' / 'LiverTraj_RegularBreathing70s_robot.txt'
@@ -102,7 +102,7 @@ def write_point_bag(path: Path, times_s, positions_m, topic: str = '/patient/tum
 
 
 def test_trace_from_a_bag(tmp_path: Path) -> None:
-    from couch_sim.traces import load_trace_bag
+    from couch_sim.bags.traces import load_trace_bag
 
     t = np.arange(0.0, 2.0, 0.2)
     pos = np.column_stack([t * 1e-3, 2 * t * 1e-3, -t * 1e-3])

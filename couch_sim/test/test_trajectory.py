@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from couch_sim.kernels import trajectory_synchronized
-from couch_sim.trajectory import TrajectoryGenerator
+from couch_sim.plant.kernels import trajectory_synchronized
+from couch_sim.plant.trajectory import TrajectoryGenerator
 
 T = 0.001
 V, U = 0.02009, 0.07293

@@ -160,7 +160,7 @@ def test_the_controller_lives_and_commands_nothing_while_disabled(
 
 @pytest.fixture(scope='module')
 def plant(default_context: None) -> Iterator[object]:
-    from couch_sim.plant_node import PlantNode
+    from couch_sim.plant.node import PlantNode
 
     node = PlantNode()
     try:

@@ -42,8 +42,10 @@ from couch_interfaces.params import check_value
 from couch_interfaces.processes import find_executable
 from couch_kinematics.errors import KinematicsError
 from couch_kinematics.models import load_model
-from couch_sim.fuzz import OutputScanner, PhaseWatch, main, to_message
-from couch_sim.fuzz_inputs import (
+from couch_sim.plant.core import PlantParameters
+from couch_sim.plant.node import PARAMETERS as PLANT_PARAMETERS
+from couch_sim.room.fuzz import OutputScanner, PhaseWatch, main, to_message
+from couch_sim.room.fuzz_inputs import (
     ALL_KINDS,
     BAD_MESSAGE_KINDS,
     KINDS,
@@ -63,8 +65,6 @@ from couch_sim.fuzz_inputs import (
     count_kinds,
     time_fields,
 )
-from couch_sim.plant import PlantParameters
-from couch_sim.plant_node import PARAMETERS as PLANT_PARAMETERS
 
 if TYPE_CHECKING:
     from conftest import Probe  # test/conftest.py
@@ -111,9 +111,9 @@ def test_the_inputs_that_once_killed_a_node_are_sent_by_default() -> None:
 
 
 def test_a_known_failure_is_left_out_unless_asked_for(monkeypatch: pytest.MonkeyPatch) -> None:
-    import couch_sim.fuzz_inputs
+    import couch_sim.room.fuzz_inputs
 
-    monkeypatch.setattr(couch_sim.fuzz_inputs, 'KNOWN_FAILURES',
+    monkeypatch.setattr(couch_sim.room.fuzz_inputs, 'KNOWN_FAILURES',
                         {'parameters.use_sim_time': 'a finding not fixed yet'})
     left_out = planner()
     assert 'parameters.use_sim_time' not in count_kinds(left_out.plan(Phase.ENABLED, 60.0))
@@ -519,7 +519,7 @@ def test_it_fails_when_the_couch_moves_while_disabled(room: Callable[..., Probe]
 
 
 def test_the_help_names_the_phases_and_the_exit_status() -> None:
-    done = subprocess.run([sys.executable, '-m', 'couch_sim.fuzz', '--help'],
+    done = subprocess.run([sys.executable, '-m', 'couch_sim.room.fuzz', '--help'],
                           capture_output=True, text=True, timeout=60, check=False)
     assert done.returncode == 0
     assert 'disabled' in done.stdout and 'enabled' in done.stdout

@@ -1,6 +1,6 @@
 """``couch_plant``: the simulated couch in real time, 1 kHz, behind the suite's topics.
 
-A dedicated thread steps the plant core (``couch_sim.plant``): it sleeps until shortly
+A dedicated thread steps the plant core (``couch_sim.plant.core``): it sleeps until shortly
 before each 1 ms deadline and then waits actively (the rclpy timer alone is not precise
 enough), so simulated time advances exactly 1 ms a step. Steps that come late (a stall of
 the virtual machine, a long callback) are caught up at once and counted; none is skipped,
@@ -56,7 +56,7 @@ from couch_interfaces.realtime import (
     request_from_parameters,
 )
 from couch_sim.errors import PlantError
-from couch_sim.plant import Plant, PlantMode, PlantParameters
+from couch_sim.plant.core import Plant, PlantMode, PlantParameters
 
 #: The pacing thread's default active wait before each deadline, s (see ``Pacer``).
 BUSY_WAIT_S = 380e-6
@@ -139,7 +139,7 @@ PARAMETERS = (
 
 HELP = NodeHelp(
     'couch_plant',
-    'The simulated couch (couch_sim.plant: drives, PID, mechanics) stepped in real time at '
+    'The simulated couch (couch_sim.plant.core: drives, PID, mechanics) stepped in real time at '
     '1 kHz behind the suite\'s topics: takes /couch/setpoint and /couch/reference_pose, '
     'publishes /couch/joint_states and /couch/table_top_pose, serves /couch/drive/stop, '
     '/couch/drive/estop and /couch/drive/reset, and reports step rate, lateness and refusals '

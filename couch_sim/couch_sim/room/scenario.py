@@ -7,7 +7,7 @@
    pressing it again after each correction: one correction per press), and shows progress.
 3. The imaging node finds the patient's setup error, asks for the correction, verifies it
    and corrects again while it is outside tolerance.
-4. Once verified, a real liver trace (shipped in ``couch_sim/traces``) is replayed as the
+4. Once verified, a real liver trace (shipped in ``couch_sim/room/traces``) is replayed as the
    tumour position with tracking on, for ``--trace-s`` seconds (60 by default).
 5. The room shuts down, ``couch_bag_report`` summarizes the bag, and the result is printed:
    setup residual, tracking e_RMS with and without tracking and the reduction, and where the
@@ -26,7 +26,7 @@ from pathlib import Path
 
 from couch_interfaces import names, qos
 from couch_interfaces.processes import NodeProcess, find_executable
-from couch_sim.room import DEFAULT_PARAMS, Room, replay_spec, room_nodes
+from couch_sim.room.launcher import DEFAULT_PARAMS, Room, replay_spec, room_nodes
 
 #: How long the operator lets go of the enable between two corrections, s.
 RELEASE_S = 0.3
@@ -45,8 +45,8 @@ def run_room_demo(model: str, hardware: str, out_dir: Path, trace_s: float,
 
     from couch_interfaces.conversions import status_from_msg
     from couch_interfaces.node_support import CouchNode, init_ros, spin_until
-    from couch_sim.trace_to_bag import write_trace_bag
-    from couch_sim.traces import load_trace
+    from couch_sim.bags.trace_to_bag import write_trace_bag
+    from couch_sim.bags.traces import load_trace
 
     started = time.monotonic()
     bag = out_dir / 'bag'

@@ -10,7 +10,7 @@ QoS its publishers offer in the metadata. Topics are looked up every
 ``discovery_period_s``, so topics that appear later are recorded from then on. By default it
 records every topic of the suite's contract; ``all_topics`` records every topic of the graph
 whose type rosbags knows. The bag is written in closed splits of ``split_duration_s``
-(``couch_sim.bags.SplitBagWriter``), closed by a check every 0.1 s when no message comes:
+(``couch_sim.bags.storage.SplitBagWriter``), closed by a check every 0.1 s when no message comes:
 a SIGKILL loses at most the last second. Counts, lost
 messages (the middleware's message-lost events) and file sizes go to ``/diagnostics``
 every second.
@@ -35,7 +35,7 @@ from couch_interfaces.conversions import Level, Status, status_to_msg
 from couch_interfaces.errors import ContractError
 from couch_interfaces.node_support import CouchNode, declare_parameters, run_node
 from couch_interfaces.params import NodeHelp, ParameterSpec
-from couch_sim.bags import STORAGES, BagError, SplitBagWriter
+from couch_sim.bags.storage import STORAGES, BagError, SplitBagWriter
 
 #: Subscription queue depth: at 1 kHz this is a second of slack for the executor.
 DEPTH = 1000

@@ -24,7 +24,7 @@ from typing import Any, Literal
 import numpy as np
 from scipy.signal import savgol_filter
 
-from couch_sim.plant import Plant, PlantParameters
+from couch_sim.plant.core import Plant, PlantParameters
 
 Direction = Literal['longitudinal', 'vertical', 'both']
 DIRECTIONS: tuple[Direction, ...] = ('longitudinal', 'vertical', 'both')

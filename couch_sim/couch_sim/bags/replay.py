@@ -5,7 +5,7 @@
                  [-p restamp:=false] [-p exit_when_done:=true] [-p wait_for_subscribers_s:=5.0]
                  [-p min_subscribers:=1]
 
-Reads the bag with ``couch_sim.bags.BagSource`` (split bags, metadata versions 4–9) and
+Reads the bag with ``couch_sim.bags.storage.BagSource`` (split bags, metadata versions 4–9) and
 publishes each message's CDR bytes as recorded, from a dedicated thread that sleeps until
 0.5 ms before each message's time and then waits actively. ``rate`` scales time,
 ``start_offset_s`` skips the bag's beginning, ``delay_s`` waits before playing, ``loop``
@@ -50,8 +50,8 @@ from couch_interfaces.realtime import (
     realtime_parameters,
     request_from_parameters,
 )
-from couch_sim.bags import BagError, BagSource, read_stamp_ns, restamp_cdr
-from couch_sim.recorder_node import message_class
+from couch_sim.bags.record import message_class
+from couch_sim.bags.storage import BagError, BagSource, read_stamp_ns, restamp_cdr
 
 #: Sleep until this long before a message is due, then wait actively, s.
 SPIN_BEFORE_S = 0.0005

@@ -38,10 +38,10 @@ from collections import deque
 from collections.abc import Sequence
 from pathlib import Path
 
-from couch_bridge.device import CouchDevice
 from couch_bridge.messages import STATUS_RATE_MAX_HZ, STATUS_RATE_MIN_HZ
 from couch_interfaces.realtime import RealtimeRequest, make_process_realtime
-from couch_sim.plant import Plant, PlantParameters
+from couch_sim.device.engine import CouchDevice
+from couch_sim.plant.core import Plant, PlantParameters
 
 #: What --help says it does, and its example command line.
 _SUMMARY = (

@@ -6,7 +6,7 @@
 
 Against the plant node and the controller on this ROS domain (started here with
 ``--start``, one process each, or already running), it plays a seeded plan of malformed
-and implausible input (``couch_sim.fuzz_inputs``) on every topic and service the two
+and implausible input (``couch_sim.room.fuzz_inputs``) on every topic and service the two
 serve or subscribe to, for ``--duration-s`` per phase, while it watches the couch:
 
 - **disabled**: the enable is never pressed. The couch (the plant's own joint states, not
@@ -75,7 +75,7 @@ from couch_interfaces.processes import NodeProcess, find_executable
 from couch_kinematics.base import CouchKinematics
 from couch_kinematics.models import load_model
 from couch_kinematics.poses import pose_residual
-from couch_sim.fuzz_inputs import (
+from couch_sim.room.fuzz_inputs import (
     PARAMETER_TARGETS,
     SERVICES,
     Channel,

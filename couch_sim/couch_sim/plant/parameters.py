@@ -1,9 +1,9 @@
-"""The parameters of a simulated couch (``couch_sim/params/*.yaml``), without the plant.
+"""The parameters of a simulated couch (``couch_sim/plant/params/*.yaml``), without the plant.
 
 The joints' speed and acceleration limits are not plant parameters: they are the couch
 model's (``joint_limits`` in couch_kinematics' geometry files), read from the model of
 ``model`` and ``geometry``, so that the planner and the couch's own trajectory generator
-cannot disagree. Apart from ``couch_sim.plant`` so that reading the parameters does not
+cannot disagree. Apart from ``couch_sim.plant.core`` so that reading the parameters does not
 load the compiled plant (numba).
 """
 
@@ -24,7 +24,7 @@ from couch_sim.errors import ParameterError
 
 @dataclass(frozen=True)
 class PlantParameters:
-    """Everything that defines a simulated couch; see ``couch_sim/params/*.yaml``."""
+    """Everything that defines a simulated couch; see ``couch_sim/plant/params/*.yaml``."""
 
     model: str
     step_s: float
@@ -54,8 +54,8 @@ class PlantParameters:
             ParameterError: a missing file or key, or an invalid value.
         """
         if path is None:
-            text = (resources.files('couch_sim') / 'params' / f'{model}.yaml').read_text()
-            source = f'couch_sim/params/{model}.yaml'
+            text = (resources.files('couch_sim.plant') / 'params' / f'{model}.yaml').read_text()
+            source = f'couch_sim/plant/params/{model}.yaml'
         else:
             try:
                 text = Path(path).read_text()

@@ -19,11 +19,11 @@ import sys
 import textwrap
 from collections.abc import Sequence
 
-from couch_controller.evaluate import TrackingResult, evaluate
 from couch_controller.prediction import PREDICTOR_ALIASES, PREDICTORS
 from couch_controller.tracking import AXES, DEFAULT_DIRECTIONS, direction_axes
-from couch_sim.plant import PlantParameters, default_parameters
-from couch_sim.traces import FORMATS, TraceFormatError, load_trace, load_trace_bag
+from couch_sim.bags.traces import FORMATS, TraceFormatError, load_trace, load_trace_bag
+from couch_sim.evaluation.evaluate import TrackingResult, evaluate
+from couch_sim.plant.core import PlantParameters, default_parameters
 
 #: What --help says it does, and its example command line.
 _SUMMARY = (

@@ -2,7 +2,7 @@
 
 The plant must step in well under 50 µs, and 100 plants at once in about 100 µs; in plain
 numpy the per-call cost on 6-element arrays alone exceeds that. These kernels loop over
-plants and joints in compiled code; ``couch_sim.plant`` owns the state arrays and calls them.
+plants and joints in compiled code; ``couch_sim.plant.core`` owns the state arrays and calls them.
 
 The hexapod's leg solution and Jacobian appear here a second time (``_legs``): the plant
 needs them inside the compiled loop, and ``couch_kinematics`` stays numpy/scipy only by
@@ -22,7 +22,7 @@ from numba import njit, prange
 @njit(cache=True)
 def trajectory_step(position: float, velocity: float, last_reference: float, reference: float,
                     speed_limit: float, accel_limit: float, step_s: float) -> tuple[float, float]:
-    """One step of the time-optimal speed/acceleration limiter (see ``couch_sim.trajectory``).
+    """One step of the time-optimal speed/acceleration limiter (see ``couch_sim.plant.trajectory``).
 
     Returns:
         (new position, new velocity).

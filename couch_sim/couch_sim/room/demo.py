@@ -1,7 +1,7 @@
 """``couch_demo``: the simulated treatment room (the README's main command).
 
 ``couch_demo`` (``--scenario room``, the default) runs the scenario of
-``couch_sim.room_demo``: the room with the Protura-type hexapod behind the serial bridge
+``couch_sim.room.scenario``: the room with the Protura-type hexapod behind the serial bridge
 (``--hardware plant`` for the plant node), setup correction with image verification, a real
 liver trace tracked for ``--trace-s`` seconds, everything recorded, then the bag report and
 the result. ``--scenario setpoint`` is the smallest run: the simulated couch
@@ -80,7 +80,7 @@ def _run(args: argparse.Namespace, model: names.CouchModel) -> int:
         import time
         from pathlib import Path
 
-        from couch_sim.room_demo import run_room_demo
+        from couch_sim.room.scenario import run_room_demo
         out = Path(args.out) if args.out else \
             Path(DEFAULT_OUT) / time.strftime('%Y%m%d_%H%M%S')
         return run_room_demo(model.value, args.hardware, out, args.trace_s, 90.0, args.verbose)

@@ -11,13 +11,13 @@ from __future__ import annotations
 import numpy as np
 import numpy.typing as npt
 
-from couch_sim.kernels import pid_array
+from couch_sim.plant.kernels import pid_array
 
 
 class PID:
     """PID controllers for arrays of signals of one shape.
 
-    The arithmetic is ``couch_sim.kernels.pid_step`` (which the plant calls inside its
+    The arithmetic is ``couch_sim.plant.kernels.pid_step`` (which the plant calls inside its
     compiled step); this class serves everything else and the tests.
 
     Args:

@@ -5,7 +5,7 @@ in time order: each :class:`FuzzInput` has its time from the start of the phase,
 (``'<channel>.<what>'``, for example ``'request.zero_quaternion'``), the message content as
 plain values and how to stamp it. Stamps are given relative to the moment of sending
 (:class:`Stamp`), so that the same seed gives the same plan on any clock; the ROS side
-(``couch_sim.fuzz``) resolves them and builds the messages.
+(``couch_sim.room.fuzz``) resolves them and builds the messages.
 
 Every input on a topic is bad in one way that the contract or the receiver refuses, and
 only in that way (the rest of it is sound, so that a missing check would show):

@@ -23,8 +23,8 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from couch_interfaces.names import FRAME_ROOM, TOPIC_TUMOR_POSITION
-from couch_sim.bags import BagError, SplitBagWriter, jazzy_typestore
-from couch_sim.traces import DEFAULT_AXES_MAP, FORMATS, Trace, TraceFormatError, load_trace
+from couch_sim.bags.storage import BagError, SplitBagWriter, jazzy_typestore
+from couch_sim.bags.traces import DEFAULT_AXES_MAP, FORMATS, Trace, TraceFormatError, load_trace
 
 #: What --help says it does, and its example command line.
 _SUMMARY = (

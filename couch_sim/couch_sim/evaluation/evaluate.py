@@ -27,8 +27,8 @@ import numpy as np
 
 from couch_controller.prediction import HoldPredictor, make_predictor, predictor_name
 from couch_controller.tracking import DEFAULT_DIRECTIONS, TrackingController
-from couch_sim.plant import CommandError, Plant, PlantParameters, default_parameters
-from couch_sim.traces import Trace, rms_3d_mm
+from couch_sim.bags.traces import Trace, rms_3d_mm
+from couch_sim.plant.core import CommandError, Plant, PlantParameters, default_parameters
 
 #: How often the tracking controller commands a new reference in the evaluation, s.
 CONTROL_PERIOD_S = 0.01

@@ -11,7 +11,6 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from couch_bridge.device import CouchDevice
 from couch_bridge.errors import EncodeError
 from couch_bridge.framing import Decoder, Frame, encode
 from couch_bridge.messages import (
@@ -25,7 +24,8 @@ from couch_bridge.messages import (
     status_rate_payload,
     unpack_nack,
 )
-from couch_sim.plant import Plant, PlantMode, default_parameters
+from couch_sim.device.engine import CouchDevice
+from couch_sim.plant.core import Plant, PlantMode, default_parameters
 
 
 def device() -> tuple[CouchDevice, Decoder]:
@@ -198,7 +198,7 @@ def test_any_frames_are_answered_and_never_kill_the_device(
 @pytest.mark.parametrize('device_id', ['a;b', 'x' * 600])
 def test_a_device_id_the_handshake_cannot_carry_is_refused_at_the_start(
         device_id: str, capsys: pytest.CaptureFixture[str]) -> None:
-    from couch_bridge.mock_device import main
+    from couch_sim.device.mock_device import main
 
     assert main(['--device-id', device_id]) == 2
     assert '--device-id must have no ";"' in capsys.readouterr().err
@@ -212,7 +212,7 @@ def test_a_device_id_the_handshake_cannot_carry_is_refused_at_the_start(
 ])
 def test_a_scheduling_request_the_system_cannot_take_is_refused_at_the_start(
         args: list[str], why: str, capsys: pytest.CaptureFixture[str]) -> None:
-    from couch_bridge.mock_device import main
+    from couch_sim.device.mock_device import main
 
     assert main(args) == 2
     assert why in capsys.readouterr().err

@@ -24,13 +24,13 @@ from __future__ import annotations
 import numpy as np
 import numpy.typing as npt
 
-from couch_sim.kernels import trajectory_array
+from couch_sim.plant.kernels import trajectory_array
 
 
 class TrajectoryGenerator:
     """Limits speed and acceleration of any number of signals, elementwise.
 
-    The arithmetic is ``couch_sim.kernels.trajectory_step``; the plant calls that directly
+    The arithmetic is ``couch_sim.plant.kernels.trajectory_step``; the plant calls that directly
     inside its compiled step, this class serves everything else (and the tests).
 
     Args:

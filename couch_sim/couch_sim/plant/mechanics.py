@@ -24,7 +24,7 @@ couch moves less than 0.1 mm and J changes by less than 1e-4 of itself.
 **Serial** (the PPS and the tilt-and-roll table): decoupled axes with their own mass or
 inertia, friction and static load: m_j·ü_j = F_j - f_j(u̇_j) - G_j.
 
-The step itself is compiled (``couch_sim.kernels``); this module holds what it works on.
+The step itself is compiled (``couch_sim.plant.kernels``); this module holds what it works on.
 """
 
 from __future__ import annotations
@@ -36,7 +36,7 @@ import numpy as np
 
 from couch_kinematics.hexapod import Hexapod
 from couch_sim.errors import PlantFault
-from couch_sim.kernels import hexapod_refresh
+from couch_sim.plant.kernels import hexapod_refresh
 
 #: The refresh's forward kinematics stops below this residual, m, and gives up (a fault)
 #: after this many Newton iterations.

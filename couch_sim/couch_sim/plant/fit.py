@@ -31,7 +31,7 @@ their short-experiment figures) came from successive runs: from hand-set values 
 0.09 s, kp 1.2e5, ki 1e5, kd 1.2e4, viscous 300 N·s/m, Coulomb 15 N) to a point that met
 everything but the longitudinal and combined accelerations; 80 evaluations with the band
 penalties from there. When the internal controller's gravity compensation moved from the
-trajectory generator's pose to the measured pose (see couch_sim.kernels.hexapod_refresh),
+trajectory generator's pose to the measured pose (see couch_sim.plant.kernels.hexapod_refresh),
 the phases came together, and a scan of kp, the side legs' velocity feedforward and the
 delay on the short experiments, checked on the full chirps, gave the packaged kp 44 000 N/m,
 no feedforward and 5 ms. The fit's weighted cost is not the acceptance test: a run from the
@@ -56,8 +56,8 @@ import yaml
 from scipy.optimize import least_squares
 
 from couch_kinematics.poses import pose_from_correction
-from couch_sim.chirp import DIRECTIONS, Chirp, ChirpRun, bode, local_derivatives, run_chirp
-from couch_sim.plant import Plant, PlantParameters, default_parameters
+from couch_sim.plant.chirp import DIRECTIONS, Chirp, ChirpRun, bode, local_derivatives, run_chirp
+from couch_sim.plant.core import Plant, PlantParameters, default_parameters
 
 #: What --help says it does, and its example command line.
 _SUMMARY = (

@@ -13,9 +13,9 @@ import sys
 import textwrap
 from collections.abc import Sequence
 
-from couch_sim.chirp import DIRECTIONS, Chirp, analyse, plot, run_chirp
 from couch_sim.errors import PlantError
-from couch_sim.plant import PlantParameters
+from couch_sim.plant.chirp import DIRECTIONS, Chirp, analyse, plot, run_chirp
+from couch_sim.plant.core import PlantParameters
 
 #: What --help says it does, and its example command line.
 _SUMMARY = (

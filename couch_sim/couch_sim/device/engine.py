@@ -39,7 +39,7 @@ from couch_bridge.messages import (
     status_rate_payload,
 )
 from couch_sim.errors import CommandError
-from couch_sim.plant import Plant, PlantMode
+from couch_sim.plant.core import Plant, PlantMode
 
 HEARTBEAT_PERIOD_S = 0.1
 _URGENT = {int(T.ACK), int(T.NACK), int(T.HELLO_ACK)}  # the type byte of an encoded frame

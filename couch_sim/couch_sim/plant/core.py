@@ -30,10 +30,10 @@ from couch_kinematics.errors import KinematicsError
 from couch_kinematics.hexapod import Hexapod
 from couch_kinematics.models import load_model
 from couch_sim.errors import CommandError, ParameterError
-from couch_sim.kernels import hexapod_step, hexapod_step_parallel, serial_step
-from couch_sim.mechanics import Extension, Friction, HexapodState, RigidBody
-from couch_sim.pid import filter_coefficient
-from couch_sim.plant_parameters import PlantParameters, default_parameters
+from couch_sim.plant.kernels import hexapod_step, hexapod_step_parallel, serial_step
+from couch_sim.plant.mechanics import Extension, Friction, HexapodState, RigidBody
+from couch_sim.plant.parameters import PlantParameters, default_parameters
+from couch_sim.plant.pid import filter_coefficient
 
 #: From this many couches on, the hexapod step runs on all cores.
 PARALLEL_FROM = 16
@@ -304,6 +304,6 @@ class Plant:
             self.step()
 
 
-#: PlantParameters and default_parameters live in couch_sim.plant_parameters (no numba).
+#: PlantParameters and default_parameters live in couch_sim.plant.parameters (no numba).
 __all__ = ['PARALLEL_FROM', 'CommandError', 'Plant', 'PlantMode', 'PlantParameters',
            'default_parameters']

@@ -10,8 +10,8 @@ line of their output prefixed with the node's name, a clear message and an order
 of everything when a node dies, SIGINT and SIGTERM handled, no orphans (each child leads its
 own process group and is stopped with SIGTERM, then SIGKILL). ``--hardware plant`` runs
 ``couch_plant``; ``--hardware bridge`` runs ``couch_mock_device`` behind a pty and
-``couch_bridge``. ``couch_sim/launch/room.launch.py`` mirrors it for a full Jazzy install.
-The packaged parameter file is ``couch_sim/config/room.yaml``.
+``couch_bridge``. ``couch_sim/room/launch/room.launch.py`` mirrors it for a full Jazzy install.
+The packaged parameter file is ``couch_sim/room/config/room.yaml``.
 
 Exit status: 0 after a requested shutdown (or ``--for-s``), 1 when a node died.
 """
@@ -86,7 +86,7 @@ def room_nodes(model: str, hardware: str, params: Path, work: Path, record: str 
         nodes.append(NodeSpec('couch_plant', 'couch_sim', 'couch_plant', ('-p', f'model:={model}')))
     else:
         link = work / 'couch_tty'
-        nodes.append(NodeSpec('couch_mock_device', 'couch_bridge', 'couch_mock_device',
+        nodes.append(NodeSpec('couch_mock_device', 'couch_sim', 'couch_mock_device',
                               ('--port-link', str(link), '--model', model,
                                '--baud', str(bridge_baud(params)),
                                '--thread-priority', str(bridge_priority(params))), ros=False))
