@@ -32,7 +32,7 @@ def test_endpoints_have_no_event_handlers_unless_asked_for(ros_node: CouchNode) 
 
 def test_every_node_class_of_the_suite_is_a_couch_node() -> None:
     found = []
-    for path in ROOT.glob('couch_*/couch_*/*.py'):
+    for path in ROOT.glob('couch_*/couch_*/**/*.py'):
         for node in ast.walk(ast.parse(path.read_text(encoding='utf-8'))):
             if isinstance(node, ast.ClassDef) and node.name != 'CouchNode':
                 bases = {b.id for b in node.bases if isinstance(b, ast.Name)}

@@ -161,9 +161,8 @@ def test_the_room_starts_only_executables_of_packages_it_depends_on() -> None:
     """couch_room and the launch file start executables by package name: each such package
     is couch_sim itself or one of its exec_depends, so an install without it fails at once
     (rosdep, colcon) rather than when the room starts."""
-    sources = [*_sources('couch_sim'), *(ROOT / 'couch_sim' / 'couch_sim').rglob('*.launch.py')]
     started = set()
-    for path in sources:
+    for path in _sources('couch_sim'):  # the launch file among them
         tree = ast.parse(path.read_text(), filename=str(path))
         for node in ast.walk(tree):
             if isinstance(node, ast.Constant) and node.value in OURS:

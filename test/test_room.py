@@ -24,7 +24,7 @@ from couch_interfaces.processes import NodeProcess, processes_with_environment
 from couch_sim.bags.trace_to_bag import write_trace_bag
 from couch_sim.bags.traces import load_trace
 
-SHIPPED_TRACE = (Path(__file__).resolve().parents[1] / 'couch_sim' / 'couch_sim' / 'traces'
+SHIPPED_TRACE = (Path(__file__).resolve().parents[1] / 'couch_sim' / 'couch_sim' / 'room' / 'traces'
                  / 'LiverTraj_RegularBreathing70s_robot.txt')
 TRACE_S = 15.0
 
