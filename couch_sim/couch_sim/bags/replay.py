@@ -43,6 +43,7 @@ from couch_interfaces.node_support import (
     publish_unless_shut_down,
     run_node,
 )
+from couch_interfaces.pacing import Pacer
 from couch_interfaces.params import NodeHelp, ParameterSpec
 from couch_interfaces.realtime import (
     RealtimePolicy,
@@ -56,6 +57,8 @@ from couch_sim.bags.storage import BagError, BagSource, read_stamp_ns, restamp_c
 #: Sleep until this long before a message is due, then wait actively, s.
 SPIN_BEFORE_S = 0.0005
 CLOCK_PERIOD_S = 0.025
+#: The pacer's grid period; unused, the replay waits for each message's own time, ns.
+PACER_PERIOD_NS = 1_000_000
 #: At the end, wait at most this long for reliable subscribers to acknowledge every message.
 ACK_TIMEOUT_S = 5.0
 
@@ -116,6 +119,7 @@ class ReplayNode(CouchNode):
         self.min_subscribers = int(p['min_subscribers'])
         self.realtime_request = request_from_parameters(p)
         self.realtime: RealtimePolicy | None = None  # set by the playing thread
+        self.pacer = Pacer(PACER_PERIOD_NS)  # replaced by the playing thread's
         try:
             self.source = BagSource(bag, topics)
             self.publishers_by_topic = {}
@@ -163,20 +167,18 @@ class ReplayNode(CouchNode):
             raise _ShutDown
 
     def _wait_until(self, due: float, bag_ns_at: Callable[[float], int]) -> None:
-        while self.running:
-            remaining = due - time.monotonic()
-            if remaining <= 0.0:
-                return
-            if self.clock_pub is not None and remaining > CLOCK_PERIOD_S:
+        """Wait for ``due`` (monotonic s) with the pacer, publishing /clock meanwhile if asked."""
+
+        def idle(seconds: float) -> bool:
+            if self.clock_pub is not None and seconds > CLOCK_PERIOD_S:
                 time.sleep(CLOCK_PERIOD_S)
                 self._publish(self.clock_pub,
                               Clock(clock=time_from_ns(bag_ns_at(time.monotonic()))))
-                continue
-            # Under SCHED_FIFO the sleep ends on time: an active wait there would take the
-            # core from every other process, and did (a replay at 1.3 cores).
-            spin_s = 0.0 if self.realtime is not None and self.realtime.priority else SPIN_BEFORE_S
-            if remaining > spin_s:
-                time.sleep(remaining - spin_s)
+            elif self.running:
+                time.sleep(seconds)
+            return self.running
+
+        self.pacer.wait_until(int(due * 1e9), idle)
 
     def _wait_for_subscribers(self) -> None:
         """Return once every topic has ``min_subscribers``, or after ``wait_for_subscribers_s``."""
@@ -198,6 +200,10 @@ class ReplayNode(CouchNode):
         self.realtime = make_process_realtime(self.realtime_request)
         for problem in self.realtime.problems:
             self.get_logger().warning(f'playing thread: {problem}')
+        # Under SCHED_FIFO the sleep ends on time: an active wait there would take the core
+        # from every other process, and did (a replay at 1.3 cores).
+        spin_ns = 0 if self.realtime.priority else int(SPIN_BEFORE_S * 1e9)
+        self.pacer = Pacer(PACER_PERIOD_NS, busy_wait_ns=spin_ns)
         try:
             self._wait_for_subscribers()
             first_ns = self.source.start_ns + int(self.offset_s * 1e9)

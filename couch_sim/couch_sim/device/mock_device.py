@@ -39,6 +39,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from couch_bridge.messages import STATUS_RATE_MAX_HZ, STATUS_RATE_MIN_HZ
+from couch_interfaces.pacing import Pacer
 from couch_interfaces.realtime import RealtimeRequest, make_process_realtime
 from couch_sim.device.engine import CouchDevice
 from couch_sim.plant.core import Plant, PlantParameters
@@ -171,6 +172,32 @@ def run(args: argparse.Namespace) -> int:
     reported = 0.0
     reported_errors = 0
     greeted_at: float | None = None  # t of the first handshake: the faults count from it
+    silent = False
+    pacer = Pacer(int(round(step_s * 1e9)))
+
+    def wait_on_line(seconds: float) -> bool:
+        """The pacer's idle wait: the host's input (or a sleep while the line is closed or
+        silent); False, to run a pass now, when input came or on a stop."""
+        if stop:
+            return False
+        if line.master < 0 or silent:
+            time.sleep(min(seconds, POLL_S))
+            return not stop
+        ready, _, _ = select.select([line.master], [], [], min(seconds, POLL_S))
+        if not ready:
+            return not stop
+        try:
+            data = os.read(line.master, 4096)
+        except OSError:
+            # Nobody on the other end (yet): the master is "ready" with EIO at once, and
+            # without this wait the loop took a whole core.
+            time.sleep(POLL_S)
+            return not stop
+        if data:
+            device.receive(from_host.apply(data), time.monotonic() - start)
+            return False
+        return not stop
+
     while not stop:
         now = time.monotonic()
         t = now - start
@@ -193,29 +220,15 @@ def run(args: argparse.Namespace) -> int:
             urgent.clear()
             bulk.clear()
             print(f'couch_mock_device: back on {line.path}', flush=True)
-        # The plant, in real time.
-        while plant.time_s + step_s <= t:
+        # The plant in real time, on the pacer's grid of its steps (caught up when late);
+        # the wait reads the line, and a pass runs as soon as the host's input arrives.
+        for _ in range(pacer.wait(wait_on_line)):
             plant.step()
-        # Catching up can take a while on a busy machine: what is read next, and the
-        # host-silence watchdog, go by the time after it (with the time from before, host
-        # frames read now would count as that much older, and the watchdog would trip).
+        # Catching up can take a while on a busy machine: the host-silence watchdog and
+        # what goes out go by the time after it.
         now = time.monotonic()
         t = now - start
         connected = line.master >= 0
-        if connected and not silent:
-            ready, _, _ = select.select([line.master], [], [], POLL_S)
-            if ready:
-                try:
-                    data = os.read(line.master, 4096)
-                except OSError:
-                    # Nobody on the other end (yet): the master is "ready" with EIO at once,
-                    # and without this wait the loop took a whole core.
-                    data = b''
-                    time.sleep(POLL_S)
-                if data:
-                    device.receive(from_host.apply(data), t)
-        else:
-            time.sleep(POLL_S)
         device.tick(t)
         produced = device.outgoing_frames()
         if not (silent or not connected):

@@ -16,7 +16,6 @@ clears either; while stopped or e-stopped, references are refused.
 
 from __future__ import annotations
 
-import collections
 import math
 import sys
 import threading
@@ -48,6 +47,7 @@ from couch_interfaces.drive_resets import ResetCount
 from couch_interfaces.errors import ContractError
 from couch_interfaces.estop import EstopLatch
 from couch_interfaces.node_support import CouchNode, declare_parameters, run_node
+from couch_interfaces.pacing import Pacer
 from couch_interfaces.params import NodeHelp, ParameterSpec
 from couch_interfaces.realtime import (
     RealtimePolicy,
@@ -58,7 +58,8 @@ from couch_interfaces.realtime import (
 from couch_sim.errors import PlantError
 from couch_sim.plant.core import Plant, PlantMode, PlantParameters
 
-#: The pacing thread's default active wait before each deadline, s (see ``Pacer``).
+#: The pacing thread's default active wait before each deadline, s (see
+#: ``couch_interfaces.pacing.Pacer``).
 BUSY_WAIT_S = 380e-6
 #: Python's thread switch interval in the node, s (default 5 ms).
 GIL_SWITCH_INTERVAL_S = 0.0001
@@ -70,51 +71,6 @@ REFUSAL_LOG_S = 1.0
 DRIVE_STATES = {PlantMode.RUNNING: names.DriveState.RUNNING,
                 PlantMode.STOPPED: names.DriveState.STOPPED,
                 PlantMode.ESTOPPED: names.DriveState.ESTOP}
-
-
-class Pacer:
-    """Fixed-rate stepping on the monotonic clock, with catch-up and lateness statistics.
-
-    Each wait sleeps until ``busy_wait_ns`` before the deadline and then waits actively.
-    The active wait makes wake-ups punctual on a core the process has to itself, at the cost
-    of that share of the core; on a shared machine it takes the core from the other work.
-
-    Args:
-        period_ns: step period.
-        window: how many recent wake-up latenesses to keep for percentiles.
-        busy_wait_ns: the active wait before each deadline, 0 to sleep only.
-    """
-
-    def __init__(self, period_ns: int, window: int = 60_000,
-                 busy_wait_ns: int = int(BUSY_WAIT_S * 1e9)) -> None:
-        self.period_ns = period_ns
-        self.busy_wait_ns = busy_wait_ns
-        self.start_ns = time.monotonic_ns()
-        self.steps = 0
-        self.late_steps = 0  # steps that started more than one period after their deadline
-        self.lateness_ns: collections.deque[int] = collections.deque(maxlen=window)
-
-    def wait(self) -> int:
-        """Block until the next step is due; return how many steps are due now (>= 1)."""
-        deadline = self.start_ns + (self.steps + 1) * self.period_ns
-        now = time.monotonic_ns()
-        if deadline - now > self.busy_wait_ns:
-            time.sleep((deadline - now - self.busy_wait_ns) * 1e-9)
-        while (now := time.monotonic_ns()) < deadline:
-            pass
-        self.lateness_ns.append(now - deadline)
-        due = (now - self.start_ns) // self.period_ns - self.steps
-        if due > 1:
-            self.late_steps += int(due) - 1
-        return max(int(due), 1)
-
-    def percentiles_us(self) -> dict[str, float]:
-        """Wake-up lateness p50, p99, p99.9 and max over the window, µs."""
-        if not self.lateness_ns:
-            return {'p50': 0.0, 'p99': 0.0, 'p999': 0.0, 'max': 0.0}
-        values = np.fromiter(self.lateness_ns, dtype=np.int64) * 1e-3
-        p50, p99, p999 = np.percentile(values, [50, 99, 99.9])
-        return {'p50': float(p50), 'p99': float(p99), 'p999': float(p999), 'max': float(values.max())}
 
 
 PARAMETERS = (
@@ -233,7 +189,6 @@ class PlantNode(CouchNode):
                 for _ in range(due):
                     with self.lock:
                         self.plant.step()
-                    self.pacer.steps += 1
                     if self.plant.steps % self.publish_every == 0:
                         self.publish_state()
         except PlantError as err:
