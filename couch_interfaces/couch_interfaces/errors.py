@@ -1,4 +1,4 @@
-"""Errors raised when a message or value breaks the contract.
+"""Errors raised when a message or value breaks the contract: couch_interfaces' one root.
 
 Every error is a ``ContractError`` (itself a ``ValueError``), so a node can refuse any bad
 input with one ``except`` and still report the specific reason.
@@ -59,3 +59,7 @@ class ParameterTypeError(ParameterError):
 
 class ParameterValueError(ParameterError):
     """A node parameter has a value outside what it allows (range, choices, finiteness)."""
+
+
+class ExecutableNotFoundError(ContractError, FileNotFoundError):
+    """A suite executable is neither beside the interpreter, on PATH, nor in the ament index."""

@@ -21,10 +21,8 @@ from pathlib import Path
 from typing import TextIO
 
 from couch_interfaces.environment import suite_environment
-
-
-class ExecutableNotFoundError(FileNotFoundError):
-    """A suite executable is neither beside the interpreter, on PATH, nor in the ament index."""
+# Re-exported: callers of find_executable catch it from here.
+from couch_interfaces.errors import ExecutableNotFoundError as ExecutableNotFoundError
 
 
 def find_executable(package: str, executable: str) -> str:

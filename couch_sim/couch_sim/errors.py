@@ -1,7 +1,21 @@
-"""Errors of the simulated couch."""
+"""Errors of the simulated room: one root, ``SimError``.
+
+Each is also the built-in error it has always been (a ``ValueError`` for a refused value, a
+``RuntimeError`` for a bag that cannot be written or read), so that callers catching those
+keep working, and a caller of the simulator can catch everything it raises with one
+``except SimError``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
 
 
-class PlantError(ValueError):
+class SimError(Exception):
+    """Any error of couch_sim."""
+
+
+class PlantError(SimError, ValueError):
     """A plant parameter, command or state that the plant refuses."""
 
 
@@ -15,3 +29,22 @@ class CommandError(PlantError):
 
 class PlantFault(PlantError):
     """The simulation left its valid range (kinematics diverged); the plant stops."""
+
+
+class BagError(SimError, RuntimeError):
+    """A bag that cannot be written or read; the message names the bag, topic and reason."""
+
+
+class TraceFormatError(SimError, ValueError):
+    """A trace file that cannot be read; the message names the file and line."""
+
+    def __init__(self, path: str | Path, line: int | None, reason: str) -> None:
+        self.path = str(path)
+        self.line = line
+        self.reason = reason
+        where = f'{self.path}:{line}' if line is not None else self.path
+        super().__init__(f'{where}: {reason}')
+
+    def __reduce__(self) -> tuple[type[TraceFormatError], tuple[str, int | None, str]]:
+        # Picklable across a multiprocessing pool (the benchmarks use one).
+        return type(self), (self.path, self.line, self.reason)

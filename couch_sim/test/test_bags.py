@@ -9,8 +9,9 @@ import pytest
 from rosbags.highlevel import AnyReader
 
 from couch_sim.bags.report import main as report_main
-from couch_sim.bags.storage import BagError, BagSource, SplitBagWriter, jazzy_typestore, read_stamp_ns, restamp_cdr
+from couch_sim.bags.storage import BagSource, SplitBagWriter, jazzy_typestore, read_stamp_ns, restamp_cdr
 from couch_sim.bags.trace_to_bag import main as trace_to_bag
+from couch_sim.errors import BagError
 
 DATA = Path(__file__).resolve().parents[2] / 'data'
 FIXTURES = DATA / 'rosbag2_fixtures'

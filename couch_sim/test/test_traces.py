@@ -7,7 +7,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from couch_sim.bags.traces import TraceFormatError, load_trace
+from couch_sim.bags.traces import load_trace
+from couch_sim.errors import TraceFormatError
 
 DATA = Path(__file__).resolve().parents[2] / 'data' / 'traces'
 KIM = DATA / 'kim' / 'LiverTraj_RegularBreathing70s_robot.txt'

@@ -35,7 +35,8 @@ from couch_interfaces.conversions import Level, Status, status_to_msg
 from couch_interfaces.errors import ContractError
 from couch_interfaces.node_support import CouchNode, declare_parameters, run_node
 from couch_interfaces.params import NodeHelp, ParameterSpec
-from couch_sim.bags.storage import STORAGES, BagError, SplitBagWriter
+from couch_sim.bags.storage import STORAGES, SplitBagWriter
+from couch_sim.errors import BagError
 
 #: Subscription queue depth: at 1 kHz this is a second of slack for the executor.
 DEPTH = 1000

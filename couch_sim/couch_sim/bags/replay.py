@@ -52,7 +52,8 @@ from couch_interfaces.realtime import (
     request_from_parameters,
 )
 from couch_sim.bags.record import message_class
-from couch_sim.bags.storage import BagError, BagSource, read_stamp_ns, restamp_cdr
+from couch_sim.bags.storage import BagSource, read_stamp_ns, restamp_cdr
+from couch_sim.errors import BagError
 
 #: Sleep until this long before a message is due, then wait actively, s.
 SPIN_BEFORE_S = 0.0005

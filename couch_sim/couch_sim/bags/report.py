@@ -27,8 +27,9 @@ from rosbags.highlevel import AnyReader
 from scipy.spatial.transform import Rotation
 
 from couch_interfaces import names
-from couch_sim.bags.storage import BagError, jazzy_typestore
+from couch_sim.bags.storage import jazzy_typestore
 from couch_sim.bags.traces import rms_3d_mm
+from couch_sim.errors import BagError
 
 #: What --help says it does, and its example command line.
 _SUMMARY = (

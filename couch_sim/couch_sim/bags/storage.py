@@ -31,11 +31,9 @@ from rosbags.rosbag2 import Reader, StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
 from rosbags.typesys.msg import get_types_from_msg
 
+from couch_sim.errors import BagError
+
 STORAGES = {'mcap': (StoragePlugin.MCAP, '.mcap'), 'sqlite3': (StoragePlugin.SQLITE3, '.db3')}
-
-
-class BagError(RuntimeError):
-    """A bag that cannot be written or read; the message names the bag, topic and reason."""
 
 
 def jazzy_typestore() -> Any:

@@ -23,8 +23,9 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from couch_interfaces.names import FRAME_ROOM, TOPIC_TUMOR_POSITION
-from couch_sim.bags.storage import BagError, SplitBagWriter, jazzy_typestore
-from couch_sim.bags.traces import DEFAULT_AXES_MAP, FORMATS, Trace, TraceFormatError, load_trace
+from couch_sim.bags.storage import SplitBagWriter, jazzy_typestore
+from couch_sim.bags.traces import DEFAULT_AXES_MAP, FORMATS, Trace, load_trace
+from couch_sim.errors import BagError, TraceFormatError
 
 #: What --help says it does, and its example command line.
 _SUMMARY = (

@@ -34,6 +34,8 @@ from typing import Any, Literal
 
 import numpy as np
 
+from couch_sim.errors import TraceFormatError
+
 TraceFormat = Literal['kim', 'extmarker', 'csv']
 FORMATS: tuple[TraceFormat, ...] = ('kim', 'extmarker', 'csv')
 
@@ -45,20 +47,6 @@ EXTMARKER_FRAME_RATE_HZ = 60.0
 DEFAULT_AXES_MAP = ('x', 'y', 'z')
 
 _DECIMAL_COMMA = re.compile(r'^[+-]?\d+,\d+$')
-
-
-class TraceFormatError(ValueError):
-    """A trace file that cannot be read; the message names the file and line."""
-
-    def __init__(self, path: str | Path, line: int | None, reason: str):
-        self.path = str(path)
-        self.line = line
-        self.reason = reason
-        where = f'{self.path}:{line}' if line is not None else self.path
-        super().__init__(f'{where}: {reason}')
-
-    def __reduce__(self):  # picklable across a multiprocessing pool (the benchmarks use one)
-        return type(self), (self.path, self.line, self.reason)
 
 
 @dataclass(frozen=True)

@@ -21,7 +21,8 @@ from collections.abc import Sequence
 
 from couch_controller.prediction import PREDICTOR_ALIASES, PREDICTORS
 from couch_controller.tracking import AXES, DEFAULT_DIRECTIONS, direction_axes
-from couch_sim.bags.traces import FORMATS, TraceFormatError, load_trace, load_trace_bag
+from couch_sim.bags.traces import FORMATS, load_trace, load_trace_bag
+from couch_sim.errors import TraceFormatError
 from couch_sim.evaluation.evaluate import TrackingResult, evaluate
 from couch_sim.plant.core import PlantParameters, default_parameters
 
