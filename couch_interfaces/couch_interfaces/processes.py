@@ -21,8 +21,7 @@ from pathlib import Path
 from typing import TextIO
 
 from couch_interfaces.environment import suite_environment
-# Re-exported: callers of find_executable catch it from here.
-from couch_interfaces.errors import ExecutableNotFoundError as ExecutableNotFoundError
+from couch_interfaces.errors import ExecutableNotFoundError as ExecutableNotFoundError  # re-exported
 
 
 def find_executable(package: str, executable: str) -> str:
