@@ -16,6 +16,7 @@ import shutil
 import tempfile
 from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -133,13 +134,13 @@ def ros_node() -> Iterator[object]:
         context.try_shutdown()
 
 
-def _spin_until(node: object, condition: Callable[[], bool], timeout_s: float) -> bool:
+def _spin_until(node: Any, condition: Callable[[], bool], timeout_s: float) -> bool:
     """Spin ``node`` until ``condition()`` holds; False after ``timeout_s``."""
     import time
 
     from rclpy.executors import SingleThreadedExecutor
 
-    executor = SingleThreadedExecutor(context=node.context)  # type: ignore[attr-defined]
+    executor = SingleThreadedExecutor(context=node.context)
     executor.add_node(node)
     try:
         deadline = time.monotonic() + timeout_s

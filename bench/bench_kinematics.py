@@ -17,6 +17,7 @@ import time
 
 import numpy as np
 
+from couch_kinematics.hexapod import Hexapod
 from couch_kinematics.models import load_model
 from couch_kinematics.poses import pose_from_correction
 
@@ -53,28 +54,30 @@ def main() -> None:
     parser.add_argument('--repeats', type=int, default=5)
     args = parser.parse_args()
 
+    models: dict[str, dict[str, float]] = {}
     report: dict[str, object] = {'machine': platform.processor() or platform.machine(),
-                                 'numpy': np.__version__, 'models': {}}
+                                 'numpy': np.__version__, 'models': models}
     for name in BOXES:
         model = load_model(name)
         poses = _poses(name, args.poses)
         joints = [model.inverse(p) for p in poses]
-        report['models'][name] = {  # type: ignore[index]
+        models[name] = {
             'ik_us': _per_call_us(model.inverse, poses, args.repeats),
             'fk_us': _per_call_us(model.forward, joints, args.repeats),
         }
-    hexapod = load_model('hexapod')
+    hexapod = Hexapod()
     batch = np.stack(_poses('hexapod', args.batch, seed=1))
     rates = []
     for _ in range(args.repeats):
         start = time.perf_counter()
-        hexapod.inverse_batch(batch)  # type: ignore[attr-defined]
+        hexapod.inverse_batch(batch)
         rates.append(len(batch) / (time.perf_counter() - start))
-    report['hexapod_batch'] = {'poses': len(batch), 'poses_per_s': statistics.median(rates)}
+    poses_per_s = statistics.median(rates)
+    report['hexapod_batch'] = {'poses': len(batch), 'poses_per_s': poses_per_s}
     measured = {
-        'hexapod_ik_us': report['models']['hexapod']['ik_us'],  # type: ignore[index]
-        'hexapod_fk_us': report['models']['hexapod']['fk_us'],  # type: ignore[index]
-        'hexapod_batch_poses_per_s': report['hexapod_batch']['poses_per_s'],  # type: ignore[index]
+        'hexapod_ik_us': models['hexapod']['ik_us'],
+        'hexapod_fk_us': models['hexapod']['fk_us'],
+        'hexapod_batch_poses_per_s': poses_per_s,
     }
     report['targets'] = {
         key: {'target': target, 'measured': measured[key],

@@ -26,6 +26,7 @@ import sys
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
+from typing import Any
 
 import numpy as np
 
@@ -146,10 +147,10 @@ def bench_node(seconds: float, busy_wait_s: float | None = None,
         node_process.stop()
 
 
-def _measure(executor: object, pid: int, received: list[float], stats: dict[str, float],
+def _measure(executor: Any, pid: int, received: list[float], stats: dict[str, float],
              words: dict[str, str], seconds: float, load: int) -> dict[str, object]:
     """Spin ``executor`` for ``seconds`` once the first joint state came; the figures."""
-    spin_once = executor.spin_once  # type: ignore[attr-defined]
+    spin_once = executor.spin_once
     deadline = time.monotonic() + 30.0
     while not received and time.monotonic() < deadline:
         spin_once(timeout_sec=0.1)
@@ -192,7 +193,7 @@ def main() -> None:
                         help='also measure the node beside N CPU-bound processes')
     parser.add_argument('--chirp-seconds', type=float, default=200.0)
     args = parser.parse_args()
-    report: dict[str, object] = {}
+    report: dict[str, Any] = {}
     report['core_us_per_step'] = bench_core()
     run = run_chirp(default_parameters(), 'longitudinal', Chirp(duration_s=args.chirp_seconds))
     report['chirp_real_time_factor'] = run.real_time_factor

@@ -234,12 +234,13 @@ class StampedTransform:
         return m
 
 
-def _quaternion_of(orientation: object) -> list[float]:
-    return [orientation.x, orientation.y, orientation.z, orientation.w]  # type: ignore[attr-defined]
+# The message arguments are Any: the generated message classes carry no type information.
+def _quaternion_of(orientation: Any) -> list[float]:
+    return [orientation.x, orientation.y, orientation.z, orientation.w]
 
 
-def _set_quaternion(orientation: object, q: np.ndarray) -> None:
-    orientation.x, orientation.y, orientation.z, orientation.w = (float(v) for v in q)  # type: ignore[attr-defined]
+def _set_quaternion(orientation: Any, q: np.ndarray) -> None:
+    orientation.x, orientation.y, orientation.z, orientation.w = (float(v) for v in q)
 
 
 def transform_to_msg(transform: StampedTransform) -> TransformStamped:
@@ -393,12 +394,12 @@ def vector3_from_msg(
 
 
 def _vector_from(
-    header: object, xyz: object, now_ns: int | None, max_age_s: float, frame_id: str
+    header: Any, xyz: Any, now_ns: int | None, max_age_s: float, frame_id: str
 ) -> StampedVector:
-    check_frame_id(header.frame_id, frame_id)  # type: ignore[attr-defined]
-    stamp_ns = check_stamp(ns_from_time(header.stamp), now_ns=now_ns, max_age_s=max_age_s)  # type: ignore[attr-defined]
+    check_frame_id(header.frame_id, frame_id)
+    stamp_ns = check_stamp(ns_from_time(header.stamp), now_ns=now_ns, max_age_s=max_age_s)
     return StampedVector(
-        vector_m=np.array([xyz.x, xyz.y, xyz.z]),  # type: ignore[attr-defined]
+        vector_m=np.array([xyz.x, xyz.y, xyz.z]),
         stamp_ns=stamp_ns,
         frame_id=frame_id,
     )

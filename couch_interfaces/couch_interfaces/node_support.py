@@ -231,7 +231,7 @@ class _StopRequest:
         self.requested.set()
 
 
-def publish_unless_shut_down(node: Node, publisher: object, msg: object) -> bool:
+def publish_unless_shut_down(node: Node, publisher: Publisher, msg: object) -> bool:
     """Publish ``msg`` from a thread of ``node`` other than the executor's; False once the
     node is being destroyed or the context has shut down.
 
@@ -245,7 +245,7 @@ def publish_unless_shut_down(node: Node, publisher: object, msg: object) -> bool
     if not node.context.ok() or getattr(node, 'destroying', False):
         return False
     try:
-        publisher.publish(msg)  # type: ignore[attr-defined]
+        publisher.publish(msg)
     except RuntimeError:  # rclpy's RCLError, InvalidHandle
         if node.context.ok() and not getattr(node, 'destroying', False):
             raise

@@ -31,6 +31,7 @@ from collections.abc import Callable, Sequence
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.duration import Duration
+from rclpy.publisher import Publisher
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock
 
@@ -163,7 +164,7 @@ class ReplayNode(CouchNode):
     def _on_context_shutdown(self) -> None:
         self.running = False
 
-    def _publish(self, publisher: object, msg: object) -> None:
+    def _publish(self, publisher: Publisher, msg: object) -> None:
         if not publish_unless_shut_down(self, publisher, msg):
             raise _ShutDown
 
