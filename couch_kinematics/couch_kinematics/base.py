@@ -5,7 +5,8 @@ from __future__ import annotations
 import abc
 import math
 from dataclasses import dataclass
-from typing import Any
+from pathlib import Path
+from typing import Any, Self
 
 import numpy as np
 import numpy.typing as npt
@@ -67,6 +68,12 @@ class CouchKinematics(abc.ABC):
     joint_limits: tuple[Limit, ...]
 
     @abc.abstractmethod
+    def __init__(self, geometry: str | Path | None = None,
+                 overrides: dict[str, Any] | None = None, **kwargs: Any) -> None:
+        """Read the geometry file (None: the packaged one of the model), with ``overrides``
+        replacing some of its values (for calibration and tests)."""
+
+    @abc.abstractmethod
     def inverse(self, table_top2room: npt.ArrayLike) -> np.ndarray:
         """Return the joints, shape (6,), that put the table top at ``table_top2room``.
 
@@ -89,12 +96,12 @@ class CouchKinematics(abc.ABC):
     def geometry(self) -> dict[str, Any]:
         """The parameters in use, JSON-serializable, SI units."""
 
-    def with_overrides(self, overrides: dict[str, Any]) -> CouchKinematics:
+    def with_overrides(self, overrides: dict[str, Any]) -> Self:
         """The same model from the same geometry file, with some values replaced."""
         path, previous, kwargs = self._init_args
-        return type(self)(path, {**previous, **overrides}, **kwargs)  # type: ignore[call-arg]
+        return type(self)(path, {**previous, **overrides}, **kwargs)
 
-    def _remember(self, path: object, overrides: dict[str, Any] | None, **kwargs: Any) -> None:
+    def _remember(self, path: str | Path | None, overrides: dict[str, Any] | None, **kwargs: Any) -> None:
         self._init_args = (path, dict(overrides or {}), kwargs)
 
     def check_joints(self, joints: npt.ArrayLike, *, limits: bool = True) -> np.ndarray:

@@ -57,7 +57,7 @@ def calibrate_top_mounts(
     measured = np.asarray(measured_angles_rad, dtype=np.float64)
 
     def table_with(x: np.ndarray) -> TiltRollTable:
-        return nominal.with_overrides({'top_mounts_m': x.reshape(2, 3)})  # type: ignore[return-value]
+        return nominal.with_overrides({'top_mounts_m': x.reshape(2, 3)})
 
     def residuals(x: np.ndarray) -> np.ndarray:
         table = table_with(x)
@@ -100,7 +100,7 @@ def mount_sensitivity(
         changes = table.inverse(pose_from_correction([0.0, 0.0, 0.0], angles))[4:6]
         for signs in itertools.product((-1.0, 1.0), repeat=6):
             perturbed = table.top_mounts_m + mount_error_m * np.reshape(signs, (2, 3))
-            true_table: TiltRollTable = table.with_overrides({'top_mounts_m': perturbed})  # type: ignore[assignment]
+            true_table = table.with_overrides({'top_mounts_m': perturbed})
             reached = true_table.tilt_roll_from_lengths(changes)
             error = abs(reached[axis] - angles[axis + 1])
             if axis == 0:

@@ -29,4 +29,4 @@ def load_model(name: str, geometry: str | Path | None = None) -> CouchKinematics
     except KeyError as err:
         msg = f'unknown couch model {name!r}; expected one of {", ".join(MODELS)}'
         raise KinematicsError(msg) from err
-    return cls(geometry)  # type: ignore[call-arg]
+    return cls(geometry)
