@@ -277,7 +277,7 @@ def coerce_value(spec: ParameterSpec, value: object) -> ParameterValue:
         if not isinstance(value, str | bytes) and hasattr(value, '__iter__'):
             items = [_coerce_scalar(element, v) for v in value]
             if all(item is not None for item in items):
-                return tuple(items)  # type: ignore[return-value]
+                return tuple(items)  # type: ignore[return-value]  # no None left: checked above
     else:
         scalar = _coerce_scalar(element, value)
         if scalar is not None:

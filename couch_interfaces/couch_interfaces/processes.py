@@ -18,10 +18,18 @@ import sys
 import threading
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import TextIO
+from typing import Protocol
 
 from couch_interfaces.environment import suite_environment
 from couch_interfaces.errors import ExecutableNotFoundError as ExecutableNotFoundError  # re-exported
+
+
+class TextSink(Protocol):
+    """Where a process's output lines are echoed: a text stream, or anything that writes."""
+
+    def write(self, text: str, /) -> object: ...
+
+    def flush(self) -> object: ...
 
 
 def find_executable(package: str, executable: str) -> str:
@@ -118,7 +126,7 @@ class NodeProcess:
         argv: Sequence[str],
         *,
         env: Mapping[str, str] | None = None,
-        echo: TextIO | None = sys.stdout,
+        echo: TextSink | None = sys.stdout,
         keep_lines: int = 10_000,
     ) -> None:
         self.name = name

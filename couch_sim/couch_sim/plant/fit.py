@@ -56,7 +56,15 @@ import yaml
 from scipy.optimize import least_squares
 
 from couch_kinematics.poses import pose_from_correction
-from couch_sim.plant.chirp import DIRECTIONS, Chirp, ChirpRun, bode, local_derivatives, run_chirp
+from couch_sim.plant.chirp import (
+    DIRECTIONS,
+    Chirp,
+    ChirpRun,
+    Direction,
+    bode,
+    local_derivatives,
+    run_chirp,
+)
 from couch_sim.plant.core import Plant, PlantParameters, default_parameters
 
 #: What --help says it does, and its example command line.
@@ -103,12 +111,12 @@ def with_values(params: PlantParameters, values: Sequence[float]) -> PlantParame
                               kv=kv, mechanics=mech)
 
 
-def direction_metrics(params: PlantParameters, direction: str,
+def direction_metrics(params: PlantParameters, direction: Direction,
                       amplitude_m: float = 0.01) -> dict[str, float]:
     """Phase at 0.10 Hz and base-leg speed/acceleration maxima of one direction."""
     # A 0.10 Hz sine for 20 s; the phase from its last 10 s (the first 10 s settle).
     sine = Chirp(amplitude_m=amplitude_m, f0_hz=0.1, f1_hz=0.1 + 1e-12, duration_s=20.0)
-    run = run_chirp(params, direction, sine)  # type: ignore[arg-type]
+    run = run_chirp(params, direction, sine)
     late = run.t_s > 10.0 - 1e-9
     trimmed = ChirpRun(run.direction, run.chirp, run.t_s[late], run.reference_m[late],
                        run.platform_m[late], run.joints_m[late], run.extension_rad[late],
@@ -118,7 +126,7 @@ def direction_metrics(params: PlantParameters, direction: str,
                     centre_s=15.0)
     # A 0.30 Hz sine: the magnitude must stay within ±1 dB there (single directions).
     sine3 = Chirp(amplitude_m=amplitude_m, f0_hz=0.3, f1_hz=0.3 + 1e-12, duration_s=12.0)
-    run3 = run_chirp(params, direction, sine3)  # type: ignore[arg-type]
+    run3 = run_chirp(params, direction, sine3)
     mag3, _ = bode(run3, run3.platform_m[:, axis], np.array([0.3]), min_window_s=5.99,
                    centre_s=9.0)
     # The end of the chirp, where the maxima are: 0.4 -> 1 Hz at the full chirp's sweep rate
@@ -126,7 +134,7 @@ def direction_metrics(params: PlantParameters, direction: str,
     full = Chirp(amplitude_m=amplitude_m)
     tail = Chirp(amplitude_m=amplitude_m, f0_hz=0.4, f1_hz=1.0,
                  duration_s=full.time_of(1.0) - full.time_of(0.4))
-    run = run_chirp(params, direction, tail)  # type: ignore[arg-type]
+    run = run_chirp(params, direction, tail)
     sample_s = float(run.t_s[1] - run.t_s[0])
     speed, accel = local_derivatives(run.joints_m, sample_s)
     edge = int(round(2.0 / sample_s))

@@ -711,7 +711,7 @@ def _start_stack(model: str, verbose: bool) -> dict[str, tuple[NodeProcess, Outp
         scanner = OutputScanner(echo=sys.stderr if verbose else None)
         process = NodeProcess(executable, [find_executable(package, executable), '--ros-args',
                                            '-p', f'model:={model}', *extra], env=env,
-                              echo=scanner)  # type: ignore[arg-type]
+                              echo=scanner)
         stack[name] = (process, scanner)
     return stack
 
