@@ -56,7 +56,7 @@ def time_from_ns(stamp_ns: int) -> Time:
 
 def ns_from_time(stamp: Time) -> int:
     """Return a ``builtin_interfaces/Time`` as ns."""
-    return stamp.sec * _NS_PER_S + stamp.nanosec
+    return int(stamp.sec) * _NS_PER_S + int(stamp.nanosec)
 
 
 # --------------------------------------------------------------------------- joints

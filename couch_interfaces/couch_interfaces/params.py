@@ -151,7 +151,7 @@ class ParameterSpec:
         return f'{article} {self.type_name}' + (f' ({self.unit})' if self.unit else '')
 
     @property
-    def ros_default(self) -> bool | int | float | str | list:
+    def ros_default(self) -> bool | int | float | str | list[Any]:
         """The default as ``declare_parameter`` takes it (lists as lists)."""
         return list(self.default) if isinstance(self.default, tuple) else self.default
 

@@ -116,7 +116,8 @@ def pose_with_errors(pps: SerialPPS, joints: npt.ArrayLike, errors: npt.ArrayLik
     pose = frames[:, 0] @ e[:, 0]
     for i in range(1, 6):
         pose = pose @ frames[:, i] @ e[:, i]
-    return pose @ frames[:, 6]
+    end: np.ndarray = pose @ frames[:, 6]
+    return end
 
 
 @dataclass(frozen=True)
@@ -265,7 +266,8 @@ class IdentifiedErrors:
         """The fitted generalized errors at joints (m, 6), shape (m, 6, 6)."""
         q = np.atleast_2d(np.asarray(joints, dtype=np.float64))
         powers = q[:, :, None] ** np.arange(self.coefficients.shape[2])  # (m, 6, d+1)
-        return np.einsum('fcd,mfd->mfc', self.coefficients, powers)
+        values: np.ndarray = np.einsum('fcd,mfd->mfc', self.coefficients, powers)
+        return values
 
 
 #: Orientation residuals are weighted as displacements at this distance (m per rad).

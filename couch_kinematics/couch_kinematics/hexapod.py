@@ -232,7 +232,8 @@ class Hexapod(CouchKinematics):
         r = np.einsum('nab,ib->nia', rotation, self.platform_joints_m)  # J_i - t
         v = r + translation[:, None, :] - self.base_joints_m - joints[..., None] * self.slide_directions
         vd = (v * self.slide_directions).sum(axis=-1)
-        return np.concatenate([v, np.cross(r, v)], axis=-1) / vd[..., None]
+        jacobians: np.ndarray = np.concatenate([v, np.cross(r, v)], axis=-1) / vd[..., None]
+        return jacobians
 
     def forward_batch(
         self, joints: np.ndarray, rotation: np.ndarray, translation: np.ndarray, iterations: int = 3
@@ -293,7 +294,8 @@ class Hexapod(CouchKinematics):
         pose = check_pose(table_top2room)
         platform = self.platform_joints_m @ pose[:3, :3].T + pose[:3, 3]
         u = np.asarray(joints, dtype=np.float64)
-        return platform - self.base_joints_m - u[:, None] * self.slide_directions
+        legs: np.ndarray = platform - self.base_joints_m - u[:, None] * self.slide_directions
+        return legs
 
     # ---------------------------------------------------------------- forward
 

@@ -74,7 +74,10 @@ class Layout:
         ]
         platform = [centre + np.array([jx, jy, 0.0]) for (jx, jy), _, _ in legs]
         base = [p - np.array(v) for p, (_, v, _) in zip(platform, legs)]
-        rnd = lambda arrays: [[round(float(v), 6) + 0.0 for v in a] for a in arrays]  # noqa: E731
+
+        def rnd(arrays: list[np.ndarray]) -> list[list[float]]:
+            return [[round(float(v), 6) + 0.0 for v in a] for a in arrays]
+
         return {
             'platform_joints_m': rnd(platform),
             'base_joints_m': rnd(base),

@@ -55,7 +55,8 @@ def angles_from_rotation(rotation: npt.ArrayLike) -> np.ndarray:
 
     Pitch is returned in [-pi/2, pi/2]; the decomposition is unique away from |pitch| = 90°.
     """
-    return Rotation.from_matrix(np.asarray(rotation, dtype=np.float64)).as_euler(EULER_SEQUENCE)
+    angles: np.ndarray = Rotation.from_matrix(np.asarray(rotation, dtype=np.float64)).as_euler(EULER_SEQUENCE)
+    return angles
 
 
 def check_vector(values: npt.ArrayLike, length: int, what: str, unit: str) -> np.ndarray:

@@ -124,7 +124,8 @@ class TiltRollTable(CouchKinematics):
         return joints
 
     def _lengths(self, tilt_roll: np.ndarray) -> np.ndarray:
-        return np.linalg.norm(self.top_mounts_m @ tilt_roll.T - self.bottom_mounts_m, axis=1)
+        lengths: np.ndarray = np.linalg.norm(self.top_mounts_m @ tilt_roll.T - self.bottom_mounts_m, axis=1)
+        return lengths
 
     # ---------------------------------------------------------------- forward
 
