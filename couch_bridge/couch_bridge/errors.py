@@ -1,11 +1,16 @@
-"""Errors of the couch serial protocol: one small hierarchy, every one a ``ValueError``.
+"""Errors of couch_bridge: one root, :class:`BridgeError`, and every one a ``ValueError``.
 
 A caller that sends or receives protocol bytes can refuse anything the protocol cannot carry
-with one ``except ProtocolError`` and still report the specific reason.
+with one ``except ProtocolError`` and still report the specific reason; ``except
+BridgeError`` catches whatever the package raises.
 """
 
 
-class ProtocolError(ValueError):
+class BridgeError(Exception):
+    """The root of every error couch_bridge raises."""
+
+
+class ProtocolError(BridgeError, ValueError):
     """A value or byte string that the couch serial protocol cannot carry."""
 
 
@@ -20,3 +25,8 @@ class EncodeError(ProtocolError):
 
 class PayloadError(ProtocolError):
     """A payload that does not decode."""
+
+
+class SettingError(BridgeError, ValueError):
+    """A setting of the link or the driver out of its range (a timeout, a retry count; the
+    message names the setting, the value and the allowed range)."""

@@ -43,10 +43,10 @@ class Frame:
 
 def _header_field(value: object, what: str, largest: int) -> int:
     try:
-        number = operator.index(value)  # type: ignore[arg-type]
-    except TypeError:
+        number = operator.index(value)  # type: ignore[arg-type]  # any object: TypeError is the refusal
+    except TypeError as err:
         msg = f'{what} {value!r} is not an integer (0..{largest})'
-        raise FrameError(msg) from None
+        raise FrameError(msg) from err
     if not 0 <= number <= largest:
         msg = f'{what} {number} outside 0..{largest}'
         raise FrameError(msg)

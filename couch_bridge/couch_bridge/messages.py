@@ -116,10 +116,10 @@ def check_uint(value: object, bits: int, field: str) -> int:
     """
     largest = (1 << bits) - 1
     try:
-        number = operator.index(value)  # type: ignore[arg-type]
-    except TypeError:
+        number = operator.index(value)  # type: ignore[arg-type]  # any object: TypeError is the refusal
+    except TypeError as err:
         msg = f'{field} = {value!r} is not an integer (allowed 0..{largest}, uint{bits})'
-        raise EncodeError(msg) from None
+        raise EncodeError(msg) from err
     if not 0 <= number <= largest:
         msg = f'{field} = {number} is outside 0..{largest} (uint{bits})'
         raise EncodeError(msg)
@@ -131,7 +131,7 @@ def _vector(values: npt.ArrayLike, field: str, length: int | None = None) -> np.
         array = np.asarray(values, dtype=np.float64)
     except (TypeError, ValueError, OverflowError) as err:
         msg = f'{field}: expected numbers, got {reprlib.repr(values)} ({err})'
-        raise EncodeError(msg) from None
+        raise EncodeError(msg) from err
     if array.ndim != 1:
         msg = f'{field}: expected a 1-D sequence of numbers, got shape {array.shape}'
         raise EncodeError(msg)
@@ -220,10 +220,10 @@ def status_rate_payload(rate_hz: int) -> bytes:
     """
     try:
         rate = operator.index(rate_hz)
-    except TypeError:
+    except TypeError as err:
         msg = (f'STATUS_RATE rate = {rate_hz!r} is not an integer (allowed '
                f'{STATUS_RATE_MIN_HZ}..{STATUS_RATE_MAX_HZ} Hz)')
-        raise EncodeError(msg) from None
+        raise EncodeError(msg) from err
     if not STATUS_RATE_MIN_HZ <= rate <= STATUS_RATE_MAX_HZ:
         msg = (f'STATUS_RATE rate = {rate} Hz is outside {STATUS_RATE_MIN_HZ}..'
                f'{STATUS_RATE_MAX_HZ} Hz')
@@ -257,7 +257,7 @@ class HelloAck:
             identity = self.identity.encode()
         except (AttributeError, UnicodeEncodeError) as err:
             msg = f'HELLO_ACK identity {self.identity!r} is not UTF-8 text ({err})'
-            raise EncodeError(msg) from None
+            raise EncodeError(msg) from err
         if len(identity) > IDENTITY_BYTES:
             msg = (f'HELLO_ACK identity of {len(identity)} bytes: at most {IDENTITY_BYTES} '
                    f'fit a frame')
@@ -300,9 +300,9 @@ class Status:
         faults = check_uint(self.faults, 16, 'STATUS fault bits')
         try:
             state = DeviceState(self.state)
-        except ValueError:
+        except ValueError as err:
             msg = f'STATUS state = {self.state!r} is not a device state (0..{int(max(DeviceState))})'
-            raise EncodeError(msg) from None
+            raise EncodeError(msg) from err
         positions = _vector(self.positions, 'STATUS positions')
         velocities = _vector(self.velocities, 'STATUS velocities')
         n = positions.size
@@ -332,8 +332,8 @@ class Status:
         values = np.array(struct.unpack_from(f'<{2 * n + 6}i', payload, head.size), float) / MICRO
         try:
             device_state = DeviceState(state)
-        except ValueError:
-            raise PayloadError(f'unknown device state {state}') from None
+        except ValueError as err:
+            raise PayloadError(f'unknown device state {state}') from err
         return cls(time_us, device_state, faults, values[:n], values[n:2 * n],
                    values[2 * n:2 * n + 3], values[2 * n + 3:])
 
@@ -353,9 +353,9 @@ def nack(seq: int, reason: Nack, text: str) -> bytes:
     number = check_uint(seq, 16, 'NACK sequence number')
     try:
         code = Nack(reason)
-    except ValueError:
+    except ValueError as err:
         msg = f'NACK reason = {reason!r} is not a NACK reason code (1..{int(max(Nack))})'
-        raise EncodeError(msg) from None
+        raise EncodeError(msg) from err
     data = str(text).encode(errors='replace')[:NACK_TEXT_BYTES]
     return struct.pack('<HB', number, int(code)) + data.decode(errors='ignore').encode()
 
@@ -366,6 +366,6 @@ def unpack_nack(payload: bytes) -> tuple[int, Nack, str]:
     seq, reason = struct.unpack_from('<HB', payload)
     try:
         code = Nack(reason)
-    except ValueError:
-        raise PayloadError(f'unknown NACK reason {reason}') from None
+    except ValueError as err:
+        raise PayloadError(f'unknown NACK reason {reason}') from err
     return seq, code, bytes(payload[3:]).decode(errors='replace')

@@ -15,7 +15,14 @@ import pytest
 from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 
-from couch_bridge.errors import EncodeError, FrameError, PayloadError, ProtocolError
+from couch_bridge.errors import (
+    BridgeError,
+    EncodeError,
+    FrameError,
+    PayloadError,
+    ProtocolError,
+    SettingError,
+)
 from couch_bridge.framing import MAX_PAYLOAD, Decoder, Frame, encode
 from couch_bridge.messages import (
     IDENTITY_BYTES,
@@ -404,3 +411,16 @@ def test_decoders_say_what_is_wrong(decoder, payload: bytes, match: str) -> None
 def test_the_errors_are_one_family() -> None:
     for error in (EncodeError, FrameError, PayloadError):
         assert issubclass(error, ProtocolError) and issubclass(error, ValueError)
+    for error in (ProtocolError, SettingError):
+        assert issubclass(error, BridgeError) and issubclass(error, ValueError)
+    assert not issubclass(SettingError, ProtocolError)
+
+
+def test_a_refusal_says_what_it_caught() -> None:
+    """``raise ... from err``: the error that caused a refusal stays attached to it."""
+    with pytest.raises(EncodeError) as caught:
+        joints_payload(['a', 'b'])
+    assert isinstance(caught.value.__cause__, ValueError)
+    with pytest.raises(FrameError) as framed:
+        encode(Frame(1.5, 0))  # type: ignore[arg-type]  # a float type: what encode refuses
+    assert isinstance(framed.value.__cause__, TypeError)
