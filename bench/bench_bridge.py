@@ -23,7 +23,7 @@ import numpy as np
 
 
 def run(baud: int, commands: int, work: Path) -> dict:
-    from couch_bridge.driver import CouchDriver
+    from couch_bridge.driver import CouchDriver, Outcome
     from couch_bridge.messages import T, joints_payload
     from couch_interfaces.environment import suite_environment
     from couch_interfaces.processes import NodeProcess, find_executable
@@ -38,15 +38,16 @@ def run(baud: int, commands: int, work: Path) -> dict:
         driver.start()
         try:
             assert driver.wait_connected(10), driver.reason
-            assert driver.command(T.ENABLE, b'\x01').wait(5) == 'ack'
+            assert driver.command(T.ENABLE, b'\x01').wait(5) is Outcome.ACK
             time.sleep(0.5)
             s0, t0 = driver.stats.statuses, time.monotonic()
             rtt = []
             for _ in range(commands):
                 q = driver.latest.positions.copy()
                 cmd = driver.command(T.SETPOINT, joints_payload(q))
-                if cmd.wait(2.0) == 'ack' and cmd.answered_at is not None:
-                    rtt.append(cmd.answered_at - cmd.sent_at)
+                if cmd.wait(2.0) is Outcome.ACK and cmd.answered_at_s is not None \
+                        and cmd.sent_at_s is not None:
+                    rtt.append(cmd.answered_at_s - cmd.sent_at_s)
             wall = time.monotonic() - t0
             rate = (driver.stats.statuses - s0) / wall
             stats = driver.stats

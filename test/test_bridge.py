@@ -22,7 +22,7 @@ from geometry_msgs.msg import PoseStamped
 from sensor_msgs.msg import JointState
 from std_srvs.srv import Trigger
 
-from couch_bridge.driver import CouchDriver, LinkState
+from couch_bridge.driver import CouchDriver, LinkState, Outcome
 from couch_bridge.framing import SEND_WINDOW
 from couch_bridge.messages import FAULT_HEARTBEAT, DeviceState, T, joints_payload
 from couch_interfaces import names, qos
@@ -91,7 +91,7 @@ def test_bit_errors_every_command_exactly_once(suite_process: Callable[..., Node
     driver.start()
     try:
         assert driver.wait_connected(10), driver.reason
-        assert driver.command(T.ENABLE, b'\x01').wait(5) == 'ack'
+        assert driver.command(T.ENABLE, b'\x01').wait(5) is Outcome.ACK
         sent: dict[int, bytes] = {}
         commands = []
         start = time.monotonic()
@@ -105,7 +105,7 @@ def test_bit_errors_every_command_exactly_once(suite_process: Callable[..., Node
             commands.append(cmd)
             k += 1
             time.sleep(max(0.0, start + k * 0.01 - time.monotonic()))
-        assert all(c.wait(5) == 'ack' for c in commands), (
+        assert all(c.wait(5) is Outcome.ACK for c in commands), (
             [c.outcome for c in commands if not c.ok][:5], device.output()[-2000:])
         statuses = driver.stats.statuses
         assert driver.stats.max_in_flight <= SEND_WINDOW
@@ -131,8 +131,8 @@ def test_host_silence_stops_the_couch(suite_process: Callable[..., NodeProcess],
     driver = CouchDriver(str(link))
     driver.start()
     assert driver.wait_connected(10)
-    assert driver.command(T.ENABLE, b'\x01').wait(5) == 'ack'
-    assert driver.command(T.SETPOINT, joints_payload(np.array([0.2, 0, 0, 0, 0, 0]))).wait(5) == 'ack'
+    assert driver.command(T.ENABLE, b'\x01').wait(5) is Outcome.ACK
+    assert driver.command(T.SETPOINT, joints_payload(np.array([0.2, 0, 0, 0, 0, 0]))).wait(5) is Outcome.ACK
     time.sleep(1.0)  # moving at the speed limit
     moving = driver.latest
     assert moving is not None and abs(moving.velocities[0]) > 0.03
@@ -156,9 +156,9 @@ def test_host_silence_stops_the_couch(suite_process: Callable[..., NodeProcess],
         assert status.state is DeviceState.FAULT and status.faults & FAULT_HEARTBEAT
         assert status.positions[0] < 0.2 - 0.05  # stopped short of the target
         # Reset clears the fault and the couch accepts setpoints again.
-        assert again.command(T.RESET).wait(5) == 'ack'
-        assert again.command(T.ENABLE, b'\x01').wait(5) == 'ack'
-        assert again.command(T.SETPOINT, joints_payload(np.zeros(6))).wait(5) == 'ack'
+        assert again.command(T.RESET).wait(5) is Outcome.ACK
+        assert again.command(T.ENABLE, b'\x01').wait(5) is Outcome.ACK
+        assert again.command(T.SETPOINT, joints_payload(np.zeros(6))).wait(5) is Outcome.ACK
     finally:
         again.close()
 

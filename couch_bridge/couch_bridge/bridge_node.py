@@ -32,7 +32,7 @@ from sensor_msgs.msg import JointState
 from std_srvs.srv import Trigger
 
 from couch_bridge.device_clock import DeviceClock
-from couch_bridge.driver import CouchDriver, LinkState
+from couch_bridge.driver import Command, CouchDriver, LinkState, Outcome
 from couch_bridge.errors import ProtocolError
 from couch_bridge.health import DEVICE_LEVELS, bridge_health, drive_state
 from couch_bridge.messages import (
@@ -156,7 +156,7 @@ class BridgeNode(CouchNode):
                                   on_status=self.on_status, on_state=self.on_link_change,
                                   model=self.model, device_id=p['device_id'] or None,
                                   realtime=request_from_parameters(p))
-        self.pending: list = []
+        self.pending: list[tuple[str, Command]] = []
         self.realtime_reported = False
         self.create_timer(0.02, self.on_tick)
         self.create_timer(1.0, self.publish_diagnostics)
@@ -246,12 +246,15 @@ class BridgeNode(CouchNode):
 
     def _call(self, ftype: T, response: Trigger.Response, *then: T) -> Trigger.Response:
         cmd = self.driver.command(ftype)
-        outcome = cmd.wait(1.0)
+        cmd.wait(1.0)
+        result = cmd.result
         for more in then:
-            if outcome == 'ack':
-                outcome = self.driver.command(more, b'\x01' if more is T.ENABLE else b'').wait(1.0)
-        response.success = outcome == 'ack'
-        response.message = f'{ftype.name.lower()}: {outcome or "no answer"} (link {self.driver.state.value})'
+            if result is not None and result.outcome is Outcome.ACK:
+                cmd = self.driver.command(more, b'\x01' if more is T.ENABLE else b'')
+                cmd.wait(1.0)
+                result = cmd.result
+        response.success = result is not None and result.ok
+        response.message = f'{ftype.name.lower()}: {result or "no answer"} (link {self.driver.state.value})'
         return response
 
     def on_stop(self, _req: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
@@ -317,10 +320,10 @@ class BridgeNode(CouchNode):
             self.publish_diagnostics()  # the refusal ages out of the level now, not in a second
         still = []
         for what, cmd in self.pending:
-            if not cmd.done.is_set():
+            if not cmd.done:
                 still.append((what, cmd))
-            elif cmd.outcome != 'ack':
-                self.refuse(what, f'device: {cmd.outcome}')
+            elif not cmd.ok:
+                self.refuse(what, f'device: {cmd.result}')
         self.pending = still[-200:]
 
     def publish_diagnostics(self, link: tuple[LinkState, str] | None = None,

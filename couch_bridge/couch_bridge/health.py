@@ -13,7 +13,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from couch_bridge.driver import LinkState
+from couch_bridge.link import LinkState
 from couch_bridge.messages import DeviceState, fault_names
 from couch_interfaces.conversions import Level
 from couch_interfaces.names import DriveState

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from couch_bridge.driver import CouchDriver
+from couch_bridge.driver import CouchDriver, Outcome
 from couch_bridge.errors import EncodeError, FrameError
 from couch_bridge.framing import MAX_PAYLOAD, Decoder
 from couch_bridge.messages import T
@@ -17,7 +17,7 @@ def test_a_command_that_does_not_fit_a_frame_is_refused_at_once() -> None:
         driver.command(T.SETPOINT, b'\x00' * (MAX_PAYLOAD + 1))
     estop = driver.command(T.ESTOP)
     # Nothing of the refused command is queued, and it took no sequence number.
-    assert [c.frame.type for c in driver._queue] == [T.ESTOP, T.STOP]
+    assert [c.frame.type for c in driver.link.queued] == [T.ESTOP, T.STOP]
     assert estop.frame.seq == (first.frame.seq + 1) & 0xFFFF
     # The bytes on the line are made when the command is queued.
     assert Decoder().feed(estop.data) == [estop.frame]
@@ -109,7 +109,7 @@ def test_the_host_sends_no_further_than_its_window_beyond_an_unanswered_command(
         os.write(master, encode(Frame(int(T.ACK), first, ack(first))))  # the oldest answered
         time.sleep(0.3)
         sent = {f.seq for f in seen if f.type == T.SETPOINT}
-        assert commands[0].wait(1) == 'ack'
+        assert commands[0].wait(1) is Outcome.ACK
         assert sent == {(first + k) & 0xFFFF for k in range(SEND_WINDOW + 1)}
         estop = driver.command(T.ESTOP)  # an e-stop never waits for the window
         time.sleep(0.2)
@@ -145,6 +145,6 @@ def test_an_idle_driver_waits_for_input_and_a_command_wakes_it() -> None:
         time.sleep(0.5)
         passes = driver.stats.passes - before
         assert 0 < passes < 400, passes
-        assert driver.command(T.STOP).wait(2) == 'ack'
+        assert driver.command(T.STOP).wait(2) is Outcome.ACK
     finally:
         _close_all(driver, stop, thread, master, slave)

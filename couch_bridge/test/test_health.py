@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import pytest
 
-from couch_bridge.driver import LinkState
 from couch_bridge.health import bridge_health
+from couch_bridge.link import LinkState
 from couch_bridge.messages import FAULT_HEARTBEAT, DeviceState
 from couch_interfaces.conversions import Level
 
