@@ -148,3 +148,110 @@ def test_an_idle_driver_waits_for_input_and_a_command_wakes_it() -> None:
         assert driver.command(T.STOP).wait(2) is Outcome.ACK
     finally:
         _close_all(driver, stop, thread, master, slave)
+
+
+class FakePort:
+    """A device in memory behind the Transport interface (no file descriptor: the driver
+    polls it): it answers HELLO with a hexapod's HELLO_ACK, every other command with ACK
+    (or nothing, for the types in ``silent``), and sends a status every 20 ms."""
+
+    def __init__(self, silent: tuple[T, ...] = ()) -> None:
+        import threading
+
+        self.silent = silent
+        self.lock = threading.Lock()
+        self.to_host = bytearray()
+        self.written = bytearray()
+        self.decoder = Decoder()
+        self.last_status_s = 0.0
+        self.fail_reads = False
+        self.closed = False
+
+    @property
+    def in_waiting(self) -> int:
+        return len(self.to_host)
+
+    def read(self, size: int = 1, /) -> bytes:
+        import time
+
+        import numpy as np
+
+        from couch_bridge.framing import Frame, encode
+        from couch_bridge.messages import DeviceState, Status
+
+        if self.fail_reads:
+            raise OSError('read failed: [Errno 5] Input/output error')
+        with self.lock:
+            if time.monotonic() - self.last_status_s > 0.02:
+                self.last_status_s = time.monotonic()
+                zeros = np.zeros(6)
+                status = Status(0, DeviceState.ENABLED, 0, zeros, zeros, np.zeros(3), np.zeros(3))
+                self.to_host += encode(Frame(int(T.STATUS), 0, status.pack()))
+            data, self.to_host = bytes(self.to_host[:size]), self.to_host[size:]
+        return data
+
+    def write(self, data: bytes, /) -> int:
+        from couch_bridge.framing import Frame, encode
+        from couch_bridge.messages import HelloAck, ack
+
+        with self.lock:
+            self.written += data
+            for frame in self.decoder.feed(data):
+                if frame.type == T.HELLO:
+                    payload = HelloAck(1, 6, 50, 'hexapod;fake-1;in memory').pack()
+                    self.to_host += encode(Frame(int(T.HELLO_ACK), frame.seq, payload))
+                elif frame.type != T.HEARTBEAT and T(frame.type) not in self.silent:
+                    self.to_host += encode(Frame(int(T.ACK), frame.seq, ack(frame.seq)))
+        return len(data)
+
+    def fileno(self) -> int:
+        raise OSError('no file descriptor')
+
+    def close(self) -> None:
+        self.closed = True
+
+
+def test_the_driver_runs_over_any_transport_and_reopens_it() -> None:
+    """No port, no pty: the Transport interface is all the driver needs. A port that fails to
+    open is tried again 0.2 s later; one whose reads fail is lost, closed and opened anew;
+    a command the device never answers times out after its retries."""
+    import time
+
+    from couch_bridge.link import LinkState
+
+    ports: list[FakePort] = []
+    attempts: list[float] = []
+    changes: list[tuple[LinkState, str]] = []
+
+    def open_transport() -> FakePort:
+        attempts.append(time.monotonic())
+        if len(attempts) == 1:
+            raise OSError('[Errno 2] No such file or directory')
+        ports.append(FakePort(silent=(T.RESET,)))
+        return ports[-1]
+
+    driver = CouchDriver('fake', ack_timeout_s=0.02, retries=2, open_transport=open_transport,
+                         on_state=lambda state, reason: changes.append((state, reason)))
+    driver.start()
+    try:
+        assert driver.wait_connected(5), driver.reason
+        assert changes[0] == (LinkState.LOST, 'cannot open fake: [Errno 2] No such file or directory')
+        assert attempts[1] - attempts[0] >= 0.19
+        assert driver.identity is not None and driver.device_id == 'fake-1'
+        stop = driver.command(T.STOP)
+        assert stop.wait(2) is Outcome.ACK and stop.answered_at_s is not None
+        reset = driver.command(T.RESET)
+        assert reset.wait(2) is Outcome.TIMEOUT and reset.tries == 3
+        assert Decoder().feed(bytes(ports[0].written)).count(reset.frame) == 3
+        ports[0].fail_reads = True
+        deadline = time.monotonic() + 5
+        while len(ports) < 2 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert ports[0].closed and len(ports) == 2
+        assert (LinkState.LOST, 'port error: read failed: [Errno 5] Input/output error') in changes
+        assert driver.wait_connected(5)
+        assert driver.command(T.STOP).wait(2) is Outcome.ACK
+    finally:
+        driver.close()
+    assert ports[1].closed
+    assert driver.command(T.STOP).wait(0.1) is None  # a closed driver sends nothing
