@@ -434,6 +434,49 @@ def test_diagnostics_tell_the_device_state_and_a_reset_waits_out_the_estop_hold(
     assert bridge.returncode is None and device.returncode is None
 
 
+def test_topics_are_served_while_a_drive_service_waits_for_the_device(
+        suite_process: Callable[..., NodeProcess], ros_node: object,
+        spin_until: Callable[..., bool], tmp_path: Path) -> None:
+    """With every answer of the device 0.3 s late, a setpoint published while a stop waits
+    for its ACK is taken at once (here refused, as beyond an int32 of µm, on /diagnostics),
+    long before the stop is answered; the stop then succeeds. (The stop's callback used to
+    wait for the ACK inside the executor, and the setpoint behind it.)"""
+    device, link = mock(suite_process, tmp_path, '--latency-s', '0.3')
+    bridge = suite_process('couch_bridge', 'couch_bridge', '--ros-args', '-p', f'port:={link}')
+    probe = BridgeProbe(ros_node, spin_until)
+    probe.wait_ready(bridge)
+    mark = len(probe.diags)
+    stop = probe.services['stop'].call_async(Trigger.Request())
+    probe.setpoint_pub.publish(joint_state_to_msg(JointSample(HEXAPOD, np.full(6, -3000.0),
+                                                              stamp_ns=probe.now_ns())))
+    assert probe.spin(lambda: probe.find(mark, refused='1') is not None or stop.done(), 10), \
+        bridge.output()
+    assert not stop.done(), 'the stop was answered before the setpoint was taken'
+    refused_ns = probe.diags[probe.find(mark, refused='1')][0]  # type: ignore[index]
+    assert probe.spin(stop.done, 10), bridge.output()
+    answered_ns = probe.now_ns()
+    response = stop.result()
+    assert response.success and response.message.startswith('stop: ack'), response.message
+    assert answered_ns - refused_ns > 0.15e9, (answered_ns - refused_ns) / 1e9
+    # An e-stop while a reset waits for its ACK goes at once, and the reset then does not
+    # enable the drives (it used to wait for the reset's two answers, and go after them).
+    assert probe.spin(lambda: probe.find(mark, device_state='stopped') is not None, 5)
+    before_reset = len(probe.diags)
+    reset = probe.services['reset'].call_async(Trigger.Request())
+    probe.spin(lambda: False, 0.1)  # the bridge has taken the reset; its ACK is 0.3 s away
+    estop = probe.services['estop'].call_async(Trigger.Request())
+    assert probe.spin(lambda: reset.done() and estop.done(), 10), bridge.output()
+    assert estop.result().success, estop.result().message
+    assert not reset.result().success
+    assert reset.result().message.startswith(
+        'reset: ack; no enable: a stop or an e-stop came meanwhile'), reset.result().message
+    assert probe.spin(lambda: probe.find(before_reset, device_state='estopped') is not None, 5)
+    probe.spin(lambda: False, 0.5)
+    states = [d.values.get('device_state') for _, d in probe.diags[before_reset:]]
+    assert 'enabled' not in states and states[-1] == 'estopped', states
+    assert bridge.returncode is None and device.returncode is None
+
+
 @pytest.mark.parametrize(('parameter', 'said'), [
     ('estop_reset_hold_s:=-1.0', 'parameter estop_reset_hold_s must be >= 0 s, got -1.0'),
     ('refusal_report_s:=0.0', 'parameter refusal_report_s must be > 0 s, got 0.0'),

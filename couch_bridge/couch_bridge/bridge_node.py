@@ -7,7 +7,8 @@ Speaks exactly what the plant node speaks, so that the controller cannot tell th
 takes ``/couch/setpoint`` and ``/couch/reference_pose`` and sends SETPOINT and POSE commands
 (the device converts poses itself, as the couch's internal controller does); publishes ``/couch/joint_states`` and
 ``/couch/table_top_pose`` from the device's status stream; serves ``/couch/drive/stop``,
-``/couch/drive/estop`` and ``/couch/drive/reset`` (reset also re-enables the drives). Input is
+``/couch/drive/estop`` and ``/couch/drive/reset`` (reset also re-enables the drives; each waits
+for the device's answer without holding the executor up). Input is
 validated by couch_interfaces first, then range-checked as it is encoded (a value beyond an
 int32 of µm or µrad, say); a refusal (here or a NACK from the device) is counted, logged
 and reported on ``/diagnostics``, nothing is sent, and the couch holds. A reset within
@@ -27,12 +28,15 @@ from collections.abc import Sequence
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped
+from rclpy.callback_groups import ReentrantCallbackGroup
+from rclpy.exceptions import InvalidHandle
+from rclpy.task import Future
 from scipy.spatial.transform import Rotation
 from sensor_msgs.msg import JointState
 from std_srvs.srv import Trigger
 
 from couch_bridge.device_clock import DeviceClock
-from couch_bridge.driver import Command, CouchDriver, LinkState, Outcome
+from couch_bridge.driver import Command, CouchDriver, LinkState, Result
 from couch_bridge.errors import ProtocolError
 from couch_bridge.health import DEVICE_LEVELS, bridge_health, drive_state
 from couch_bridge.messages import (
@@ -67,6 +71,10 @@ from couch_interfaces.node_support import (
 )
 from couch_interfaces.params import NodeHelp, ParameterSpec
 from couch_interfaces.realtime import realtime_parameters, request_from_parameters
+
+#: How long a drive service waits for each answer of the device, s (the driver gives up on a
+#: command after its retries, 1.35 s).
+ANSWER_WAIT_S = 1.0
 
 
 def _status_rate_problem(rate_hz: int) -> str | None:
@@ -143,12 +151,26 @@ class BridgeNode(CouchNode):
         self.diag_pub = self.create_publisher(DiagnosticArray, names.TOPIC_DIAGNOSTICS, qos.STATE)
         self.create_subscription(JointState, names.TOPIC_SETPOINT, self.on_setpoint, qos.COMMAND)
         self.create_subscription(PoseStamped, names.TOPIC_REFERENCE_POSE, self.on_pose, qos.COMMAND)
+        # The drive services are coroutines that await the device's answer (rclpy runs each
+        # as a task): the executor serves topics, timers and the other services meanwhile.
+        # Their group lets them overlap each other and what is in the default group; a task
+        # in a mutually exclusive group would hold that group until its answer came. The
+        # driver's I/O thread wakes the executor for an answer through ``answered``; the
+        # futures are completed here, in the executor's thread (``deliver_results``).
+        drive_services = ReentrantCallbackGroup()
         # The e-stop first: rclpy's executor serves the services that are ready at once in
         # the order they were created, so an e-stop never waits behind a stop or a reset
-        # that arrived with it (the race bench saw the plant node's wait behind two stops).
-        self.create_service(Trigger, names.SERVICE_DRIVE_ESTOP, self.on_estop)
-        self.create_service(Trigger, names.SERVICE_DRIVE_STOP, self.on_stop)
-        self.create_service(Trigger, names.SERVICE_DRIVE_RESET, self.on_reset)
+        # that arrived with it (the race bench saw the plant node's wait behind two stops);
+        # it no longer waits behind one that waits for its answer either.
+        self.create_service(Trigger, names.SERVICE_DRIVE_ESTOP, self.on_estop,
+                            callback_group=drive_services)
+        self.create_service(Trigger, names.SERVICE_DRIVE_STOP, self.on_stop,
+                            callback_group=drive_services)
+        self.create_service(Trigger, names.SERVICE_DRIVE_RESET, self.on_reset,
+                            callback_group=drive_services)
+        self.waits: list[tuple[Command, float, Future]] = []  # (command, deadline, result)
+        self.answered = self.create_guard_condition(self.deliver_results)
+        self.halts = 0  # stops and e-stops asked for (a reset does not enable after one)
         self.changes: list[tuple[LinkState, str]] = []
         # The device's time of each status, as host time (its arrival can be late).
         self.device_clock = DeviceClock()
@@ -244,28 +266,68 @@ class BridgeNode(CouchNode):
         # conversion, Jöhl et al. Fig. 4): the device answers NACK 4 for an unreachable pose.
         self.send(T.POSE, payload, 'pose reference')
 
-    def _call(self, ftype: T, response: Trigger.Response, *then: T) -> Trigger.Response:
-        cmd = self.driver.command(ftype)
-        cmd.wait(1.0)
-        result = cmd.result
+    # -- drive services: coroutines, completed from the driver's thread through a guard
+    def _wake_for_result(self, _command: Command) -> None:
+        """From the driver's I/O thread: a command ended; the executor delivers its result."""
+        try:
+            self.answered.trigger()
+        except InvalidHandle:
+            pass  # the node is being destroyed: nobody waits any more
+
+    def deliver_results(self) -> None:
+        """In the executor's thread (the guard condition, and each tick for the deadlines):
+        complete the waits whose command ended, and those past their deadline with None."""
+        now_s = time.monotonic()
+        waiting = []
+        for command, deadline_s, future in self.waits:
+            if command.done:
+                future.set_result(command.result)
+            elif now_s >= deadline_s:
+                future.set_result(None)
+            else:
+                waiting.append((command, deadline_s, future))
+        self.waits = waiting
+
+    async def result_of(self, command: Command, timeout_s: float = ANSWER_WAIT_S) -> Result | None:
+        """The command's result, None if it has none within ``timeout_s`` (within a tick);
+        the executor serves other callbacks meanwhile."""
+        if command.done:
+            return command.result
+        future = Future()
+        self.waits.append((command, time.monotonic() + timeout_s, future))
+        command.add_done_callback(self._wake_for_result)
+        result: Result | None = await future
+        return result
+
+    async def _call(self, ftype: T, response: Trigger.Response, *then: T) -> Trigger.Response:
+        """Send ``ftype`` (queued before the first wait), then each of ``then`` while the
+        answers are ACKs; a stop or an e-stop asked for meanwhile ends the chain."""
+        halts = self.halts
+        result = await self.result_of(self.driver.command(ftype))
         for more in then:
-            if result is not None and result.outcome is Outcome.ACK:
-                cmd = self.driver.command(more, b'\x01' if more is T.ENABLE else b'')
-                cmd.wait(1.0)
-                result = cmd.result
+            if result is None or not result.ok:
+                break
+            if self.halts != halts:
+                response.success = False
+                response.message = (f'{ftype.name.lower()}: {result}; no {more.name.lower()}: '
+                                    f'a stop or an e-stop came meanwhile (link {self.driver.state.value})')
+                return response
+            result = await self.result_of(self.driver.command(more, b'\x01' if more is T.ENABLE else b''))
         response.success = result is not None and result.ok
         response.message = f'{ftype.name.lower()}: {result or "no answer"} (link {self.driver.state.value})'
         return response
 
-    def on_stop(self, _req: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
-        return self._call(T.STOP, response)
+    async def on_stop(self, _req: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
+        self.halts += 1
+        return await self._call(T.STOP, response)
 
-    def on_estop(self, _req: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
+    async def on_estop(self, _req: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
         # No check stands in an e-stop's way: the latch only notes the time.
+        self.halts += 1
         self.latch.estop(time.monotonic())
-        return self._call(T.ESTOP, response)
+        return await self._call(T.ESTOP, response)
 
-    def on_reset(self, _req: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
+    async def on_reset(self, _req: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
         was_latched = self.latch.latched
         ok, why = self.latch.reset(time.monotonic())
         if not ok:
@@ -278,7 +340,7 @@ class BridgeNode(CouchNode):
         if latest is not None and latest.state is DeviceState.ENABLED:
             response.success, response.message = True, 'device enabled: nothing to reset'
         else:
-            self._call(T.RESET, response, T.ENABLE)
+            await self._call(T.RESET, response, T.ENABLE)
         self.reset_taken = self.reset_taken or response.success
         return response
 
@@ -325,6 +387,7 @@ class BridgeNode(CouchNode):
             elif not cmd.ok:
                 self.refuse(what, f'device: {cmd.result}')
         self.pending = still[-200:]
+        self.deliver_results()  # the deadlines of the drive services' waits
 
     def publish_diagnostics(self, link: tuple[LinkState, str] | None = None,
                             device: tuple[DeviceState, int] | None = None,
