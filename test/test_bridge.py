@@ -452,7 +452,9 @@ def test_topics_are_served_while_a_drive_service_waits_for_the_device(
     assert probe.spin(lambda: probe.find(mark, refused='1') is not None or stop.done(), 10), \
         bridge.output()
     assert not stop.done(), 'the stop was answered before the setpoint was taken'
-    refused_ns = probe.diags[probe.find(mark, refused='1')][0]  # type: ignore[index]
+    refusal = probe.find(mark, refused='1')
+    assert refusal is not None
+    refused_ns = probe.diags[refusal][0]
     assert probe.spin(stop.done, 10), bridge.output()
     answered_ns = probe.now_ns()
     response = stop.result()
