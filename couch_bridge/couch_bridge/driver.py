@@ -182,8 +182,10 @@ class CouchDriver:
                  realtime: RealtimeRequest | None = None, *,
                  open_transport: Callable[[], Transport] | None = None) -> None:
         self.port, self.baud = port, baud
-        self.settings = LinkSettings(port, ack_timeout_s, retries, heartbeat_s, link_timeout_s,
-                                     status_rate_hz, model, device_id, wrong_device_retry_s)
+        self.settings = LinkSettings(
+            port=port, ack_timeout_s=ack_timeout_s, retries=retries, heartbeat_s=heartbeat_s,
+            link_timeout_s=link_timeout_s, status_rate_hz=status_rate_hz, model=model,
+            device_id=device_id, wrong_device_retry_s=wrong_device_retry_s)
         self.on_status, self.on_state = on_status, on_state
         self.realtime_request = realtime
         self.realtime_policy: RealtimePolicy | None = None
