@@ -22,7 +22,7 @@ from geometry_msgs.msg import PoseStamped
 from sensor_msgs.msg import JointState
 from std_srvs.srv import Trigger
 
-from couch_bridge.driver import CouchDriver, LinkState
+from couch_bridge.driver import CouchDriver, LinkState, Outcome
 from couch_bridge.framing import SEND_WINDOW
 from couch_bridge.messages import FAULT_HEARTBEAT, DeviceState, T, joints_payload
 from couch_interfaces import names, qos
@@ -91,7 +91,7 @@ def test_bit_errors_every_command_exactly_once(suite_process: Callable[..., Node
     driver.start()
     try:
         assert driver.wait_connected(10), driver.reason
-        assert driver.command(T.ENABLE, b'\x01').wait(5) == 'ack'
+        assert driver.command(T.ENABLE, b'\x01').wait(5) is Outcome.ACK
         sent: dict[int, bytes] = {}
         commands = []
         start = time.monotonic()
@@ -105,7 +105,7 @@ def test_bit_errors_every_command_exactly_once(suite_process: Callable[..., Node
             commands.append(cmd)
             k += 1
             time.sleep(max(0.0, start + k * 0.01 - time.monotonic()))
-        assert all(c.wait(5) == 'ack' for c in commands), (
+        assert all(c.wait(5) is Outcome.ACK for c in commands), (
             [c.outcome for c in commands if not c.ok][:5], device.output()[-2000:])
         statuses = driver.stats.statuses
         assert driver.stats.max_in_flight <= SEND_WINDOW
@@ -131,8 +131,8 @@ def test_host_silence_stops_the_couch(suite_process: Callable[..., NodeProcess],
     driver = CouchDriver(str(link))
     driver.start()
     assert driver.wait_connected(10)
-    assert driver.command(T.ENABLE, b'\x01').wait(5) == 'ack'
-    assert driver.command(T.SETPOINT, joints_payload(np.array([0.2, 0, 0, 0, 0, 0]))).wait(5) == 'ack'
+    assert driver.command(T.ENABLE, b'\x01').wait(5) is Outcome.ACK
+    assert driver.command(T.SETPOINT, joints_payload(np.array([0.2, 0, 0, 0, 0, 0]))).wait(5) is Outcome.ACK
     time.sleep(1.0)  # moving at the speed limit
     moving = driver.latest
     assert moving is not None and abs(moving.velocities[0]) > 0.03
@@ -156,9 +156,9 @@ def test_host_silence_stops_the_couch(suite_process: Callable[..., NodeProcess],
         assert status.state is DeviceState.FAULT and status.faults & FAULT_HEARTBEAT
         assert status.positions[0] < 0.2 - 0.05  # stopped short of the target
         # Reset clears the fault and the couch accepts setpoints again.
-        assert again.command(T.RESET).wait(5) == 'ack'
-        assert again.command(T.ENABLE, b'\x01').wait(5) == 'ack'
-        assert again.command(T.SETPOINT, joints_payload(np.zeros(6))).wait(5) == 'ack'
+        assert again.command(T.RESET).wait(5) is Outcome.ACK
+        assert again.command(T.ENABLE, b'\x01').wait(5) is Outcome.ACK
+        assert again.command(T.SETPOINT, joints_payload(np.zeros(6))).wait(5) is Outcome.ACK
     finally:
         again.close()
 
@@ -431,6 +431,51 @@ def test_diagnostics_tell_the_device_state_and_a_reset_waits_out_the_estop_hold(
     assert 'device enabled' in again.message and again.values['estop_latched'] == 'false', again
     assert stamp - reset_ns < 0.3e9
     assert again.values['refused'] == '2'
+    assert bridge.returncode is None and device.returncode is None
+
+
+def test_topics_are_served_while_a_drive_service_waits_for_the_device(
+        suite_process: Callable[..., NodeProcess], ros_node: object,
+        spin_until: Callable[..., bool], tmp_path: Path) -> None:
+    """With every answer of the device 0.3 s late, a setpoint published while a stop waits
+    for its ACK is taken at once (here refused, as beyond an int32 of µm, on /diagnostics),
+    long before the stop is answered; the stop then succeeds. (The stop's callback used to
+    wait for the ACK inside the executor, and the setpoint behind it.)"""
+    device, link = mock(suite_process, tmp_path, '--latency-s', '0.3')
+    bridge = suite_process('couch_bridge', 'couch_bridge', '--ros-args', '-p', f'port:={link}')
+    probe = BridgeProbe(ros_node, spin_until)
+    probe.wait_ready(bridge)
+    mark = len(probe.diags)
+    stop = probe.services['stop'].call_async(Trigger.Request())
+    probe.setpoint_pub.publish(joint_state_to_msg(JointSample(HEXAPOD, np.full(6, -3000.0),
+                                                              stamp_ns=probe.now_ns())))
+    assert probe.spin(lambda: probe.find(mark, refused='1') is not None or stop.done(), 10), \
+        bridge.output()
+    assert not stop.done(), 'the stop was answered before the setpoint was taken'
+    refusal = probe.find(mark, refused='1')
+    assert refusal is not None
+    refused_ns = probe.diags[refusal][0]
+    assert probe.spin(stop.done, 10), bridge.output()
+    answered_ns = probe.now_ns()
+    response = stop.result()
+    assert response.success and response.message.startswith('stop: ack'), response.message
+    assert answered_ns - refused_ns > 0.15e9, (answered_ns - refused_ns) / 1e9
+    # An e-stop while a reset waits for its ACK goes at once, and the reset then does not
+    # enable the drives (it used to wait for the reset's two answers, and go after them).
+    assert probe.spin(lambda: probe.find(mark, device_state='stopped') is not None, 5)
+    before_reset = len(probe.diags)
+    reset = probe.services['reset'].call_async(Trigger.Request())
+    probe.spin(lambda: False, 0.1)  # the bridge has taken the reset; its ACK is 0.3 s away
+    estop = probe.services['estop'].call_async(Trigger.Request())
+    assert probe.spin(lambda: reset.done() and estop.done(), 10), bridge.output()
+    assert estop.result().success, estop.result().message
+    assert not reset.result().success
+    assert reset.result().message.startswith(
+        'reset: ack; no enable: a stop or an e-stop came meanwhile'), reset.result().message
+    assert probe.spin(lambda: probe.find(before_reset, device_state='estopped') is not None, 5)
+    probe.spin(lambda: False, 0.5)
+    states = [d.values.get('device_state') for _, d in probe.diags[before_reset:]]
+    assert 'enabled' not in states and states[-1] == 'estopped', states
     assert bridge.returncode is None and device.returncode is None
 
 

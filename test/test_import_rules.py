@@ -62,9 +62,10 @@ PURE_MODULES = [
     'couch_controller/couch_controller/tumour_input.py',
     'couch_controller/couch_controller/drive_reports.py',
     'couch_controller/couch_controller/repeats.py',
-    # framing, messages, link health, device clock
+    # framing, messages, link protocol, link health, device clock
     'couch_bridge/couch_bridge/errors.py',
     'couch_bridge/couch_bridge/framing.py',
+    'couch_bridge/couch_bridge/link.py',
     'couch_bridge/couch_bridge/messages.py',
     'couch_bridge/couch_bridge/health.py',
     'couch_bridge/couch_bridge/device_clock.py',
@@ -92,6 +93,7 @@ CLOCK_FREE_MODULES = [
     'couch_bridge/couch_bridge/messages.py',
     'couch_bridge/couch_bridge/health.py',
     'couch_bridge/couch_bridge/device_clock.py',
+    'couch_bridge/couch_bridge/link.py',
     'couch_sim/couch_sim/plant/core.py',
     'couch_sim/couch_sim/device/engine.py',
     'couch_sim/couch_sim/room/fuzz_inputs.py',
