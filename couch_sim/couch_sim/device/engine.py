@@ -38,7 +38,7 @@ from couch_bridge.messages import (
     status_rate_from,
     status_rate_payload,
 )
-from couch_sim.errors import CommandError
+from couch_sim.errors import CommandError, SimError
 from couch_sim.plant.core import Plant, PlantMode
 
 HEARTBEAT_PERIOD_S = 0.1
@@ -170,32 +170,32 @@ class CouchDevice:
             try:
                 q = joints_from(payload)
             except PayloadError as err:
-                raise _Refused(Nack.BAD_PAYLOAD, str(err)) from None
+                raise _Refused(Nack.BAD_PAYLOAD, str(err)) from err
             if q.size != 6:
                 raise _Refused(Nack.BAD_PAYLOAD, f'{q.size} joints; this couch has 6')
             try:
                 plant.set_joint_reference(q)
             except CommandError as err:
-                raise _Refused(Nack.OUT_OF_LIMITS, str(err)) from None
+                raise _Refused(Nack.OUT_OF_LIMITS, str(err)) from err
         elif ftype is T.POSE:
             if self.state is not DeviceState.ENABLED:
                 raise _Refused(Nack.NOT_ALLOWED, f'device {self.state.name.lower()}, not enabled')
             try:
                 translation, rotvec = pose_from(payload)
             except PayloadError as err:
-                raise _Refused(Nack.BAD_PAYLOAD, str(err)) from None
+                raise _Refused(Nack.BAD_PAYLOAD, str(err)) from err
             pose = np.eye(4)
             pose[:3, :3] = Rotation.from_rotvec(rotvec).as_matrix()
             pose[:3, 3] = translation
             try:
                 plant.set_pose_reference(pose)  # the couch's own reference conversion (IK)
             except CommandError as err:
-                raise _Refused(Nack.OUT_OF_LIMITS, str(err)) from None
+                raise _Refused(Nack.OUT_OF_LIMITS, str(err)) from err
         elif ftype is T.STATUS_RATE:
             try:
                 self.status_rate_hz = status_rate_from(payload)
             except PayloadError as err:
-                raise _Refused(Nack.BAD_PAYLOAD, str(err)) from None
+                raise _Refused(Nack.BAD_PAYLOAD, str(err)) from err
 
     def _hello_ack(self) -> bytes:
         identity = f'{self.plant.params.model};{self.device_id};couch_sim mock 1'
@@ -237,7 +237,10 @@ class CouchDevice:
                       Rotation.from_matrix(pose[:3, :3]).as_rotvec())
 
 
-class _Refused(Exception):
+class _Refused(SimError):
+    """A command the device answers with NACK ``reason`` (internal: it never leaves
+    ``receive``)."""
+
     def __init__(self, reason: Nack, text: str) -> None:
         super().__init__(text)
         self.reason = reason
