@@ -67,8 +67,8 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split('\n')[0])
     parser.add_argument('--commands', type=int, default=1000)
     args = parser.parse_args()
-    work = Path(tempfile.mkdtemp(prefix='couch-bench-bridge-'))
-    report = {'lines': [run(b, args.commands, work) for b in (115200, 2_000_000)]}
+    with tempfile.TemporaryDirectory(prefix='couch-bench-bridge-') as folder:
+        report = {'lines': [run(b, args.commands, Path(folder)) for b in (115200, 2_000_000)]}
     print(json.dumps(report, indent=2))
     return 0
 
