@@ -23,7 +23,6 @@ Pure code, no ROS; times are arguments.
 
 from __future__ import annotations
 
-import enum
 import math
 from collections import deque
 from collections.abc import Callable, Sequence
@@ -33,6 +32,7 @@ import numpy as np
 import numpy.typing as npt
 
 from couch_interfaces.estop import DEFAULT_HOLD_S, EstopLatch
+from couch_interfaces.statuses import MotionState as MotionState  # its names are the contract's
 
 # ---------------------------------------------------------------- joint moves
 
@@ -260,16 +260,6 @@ class ZoneGuard:
 
 
 # ---------------------------------------------------------------- the state machine
-
-
-class MotionState(enum.Enum):
-    DISABLED = 'disabled'
-    IDLE = 'idle'
-    MOVING = 'moving'
-    TRACKING = 'tracking'
-    STOPPED = 'stopped'
-    FAULT = 'fault'
-    ESTOP = 'estop'
 
 
 #: States in which motion may be commanded.

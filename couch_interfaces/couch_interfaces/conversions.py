@@ -10,7 +10,6 @@ Stamps are integers in ns (as ``rclpy.time.Time.nanoseconds``), so round trips a
 
 from __future__ import annotations
 
-import enum
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -41,6 +40,7 @@ from couch_interfaces.errors import (
     NonFiniteError,
 )
 from couch_interfaces.names import DRIVE_RESETS_KEY, FRAME_ROOM, FRAME_TABLE_TOP
+from couch_interfaces.statuses import Level as Level  # here too, where it always was
 
 _NS_PER_S = 1_000_000_000
 
@@ -407,15 +407,6 @@ def _vector_from(
 # ----------------------------------------------------------------------- diagnostics
 
 
-class Level(enum.IntEnum):
-    """``diagnostic_msgs/DiagnosticStatus`` levels."""
-
-    OK = 0
-    WARN = 1
-    ERROR = 2
-    STALE = 3
-
-
 Value = str | float | int | bool
 
 
@@ -438,12 +429,14 @@ class Status:
             msg = 'a diagnostic status needs a non-empty name'
             raise ContractError(msg)
         object.__setattr__(self, 'level', _level(self.level))
+        # Plain strings, as on the wire: a name or key may be a StrEnum member.
+        object.__setattr__(self, 'name', str(self.name))
         values = {}
         for key, value in self.values.items():
             if not key:
                 msg = f'diagnostic {self.name!r}: empty key for value {value!r}'
                 raise ContractError(msg)
-            values[key] = _value_text(value)
+            values[str(key)] = _value_text(value)
         object.__setattr__(self, 'values', values)
 
     def float_value(self, key: str) -> float:

@@ -10,6 +10,7 @@ import enum
 from dataclasses import dataclass
 
 from couch_interfaces.errors import UnknownModelError
+from couch_interfaces.statuses import StatusName
 
 # Frames (IEC 61217). ``table_top`` coincides with ``iec_fixed`` at the zero position.
 FRAME_ROOM = 'iec_fixed'
@@ -53,10 +54,11 @@ DRIVE_RESETS_KEY = 'drive_resets'
 
 #: The controller's /diagnostics statuses, by name: one per correction request and its
 #: outcome, the motion state (idle, moving, tracking, faulted, estop; with ``from`` and
-#: ``to`` on a change), and the tumour-position gate's refusals.
-STATUS_CORRECTION = 'couch_controller/correction'
-STATUS_MOTION = 'couch_controller/motion'
-STATUS_TUMOUR_INPUT = 'couch_controller/tumour_input'
+#: ``to`` on a change), and the tumour-position gate's refusals. The members of
+#: :class:`~couch_interfaces.statuses.StatusName`, where the status protocol lives.
+STATUS_CORRECTION = StatusName.CORRECTION
+STATUS_MOTION = StatusName.MOTION
+STATUS_TUMOUR_INPUT = StatusName.TUMOUR_INPUT
 
 
 class DriveState(enum.Enum):
