@@ -17,14 +17,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from couch_controller.errors import CorrectionRejected as CorrectionRejected  # where it was
 from couch_controller.motion import JointMove, ZoneGuard
 from couch_kinematics.base import CouchKinematics
 from couch_kinematics.errors import KinematicsError
 from couch_kinematics.poses import check_pose, pose_residual
-
-
-class CorrectionRejected(ValueError):
-    """A correction that will not be carried out; the message says why."""
 
 
 @dataclass(frozen=True)
@@ -69,7 +66,7 @@ class CorrectionPlanner:
         try:
             correction = check_pose(correction)
         except KinematicsError as err:
-            raise CorrectionRejected(f'malformed correction: {err}') from None
+            raise CorrectionRejected(f'malformed correction: {err}') from err
         shift_m = float(np.linalg.norm(correction[:3, 3]))
         if shift_m > self.max_translation_m:
             raise CorrectionRejected(f'correction translation {1e3 * shift_m:.1f} mm exceeds the '
@@ -83,7 +80,7 @@ class CorrectionPlanner:
             goal = self.kinematics.inverse(target)
         except KinematicsError as err:
             raise CorrectionRejected(f'out of reach for the {self.kinematics.model} couch: {err}') \
-                from None
+                from err
         start = np.asarray(current_joints, dtype=float).reshape(6)
         move = JointMove(start, goal, self.speed_limit, self.accel_limit, now_s)
         violation, in_buffer = self.guard.check_path(

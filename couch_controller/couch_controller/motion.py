@@ -31,6 +31,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import numpy.typing as npt
 
+from couch_controller.errors import MotionRefused as MotionRefused  # where it was defined
+from couch_controller.errors import SettingsError
 from couch_interfaces.estop import DEFAULT_HOLD_S, EstopLatch
 from couch_interfaces.statuses import MotionState as MotionState  # its names are the contract's
 
@@ -58,12 +60,12 @@ class JointMove:
         for name in ('start', 'goal', 'speed_limit', 'accel_limit'):
             value = np.asarray(getattr(self, name), dtype=float).reshape(-1)
             if not np.all(np.isfinite(value)):
-                raise ValueError(f'move {name} has non-finite entries: {value}')
+                raise SettingsError(f'move {name} has non-finite entries: {value}')
             object.__setattr__(self, name, value)
         if np.any(self.speed_limit <= 0.0) or np.any(self.accel_limit <= 0.0):
-            raise ValueError('speed and acceleration limits must be positive')
+            raise SettingsError('speed and acceleration limits must be positive')
         if not 0.0 < self.speed_scale <= 1.0:
-            raise ValueError(f'speed scale must be in (0, 1], got {self.speed_scale}')
+            raise SettingsError(f'speed scale must be in (0, 1], got {self.speed_scale}')
         distance = np.abs(self.goal - self.start)
         moving = distance > 0.0
         if not np.any(moving):
@@ -164,10 +166,10 @@ class KeepOutZone:
         low = np.asarray(self.low_m, dtype=float).reshape(3)
         high = np.asarray(self.high_m, dtype=float).reshape(3)
         if not (np.all(np.isfinite(low)) and np.all(np.isfinite(high)) and np.all(low < high)):
-            raise ValueError(f'keep-out zone {self.name!r}: need finite low < high, got '
+            raise SettingsError(f'keep-out zone {self.name!r}: need finite low < high, got '
                              f'{low} and {high}')
         if not (math.isfinite(self.buffer_m) and self.buffer_m >= 0.0):
-            raise ValueError(f'keep-out zone {self.name!r}: buffer must be >= 0 m')
+            raise SettingsError(f'keep-out zone {self.name!r}: buffer must be >= 0 m')
         object.__setattr__(self, 'low_m', low)
         object.__setattr__(self, 'high_m', high)
 
@@ -183,7 +185,7 @@ class KeepOutZone:
             return cls(str(data['name']), np.asarray(data['low_m'], dtype=float),
                        np.asarray(data['high_m'], dtype=float), float(data.get('buffer_m', 0.05)))
         except (KeyError, TypeError, ValueError) as err:
-            raise ValueError(f'keep-out zone {data!r}: {err}') from None
+            raise SettingsError(f'keep-out zone {data!r}: {err}') from err
 
 
 #: Points of the table top guarded against keep-out zones, table_top coordinates (m): the
@@ -264,10 +266,6 @@ class ZoneGuard:
 
 #: States in which motion may be commanded.
 ACTIVE = (MotionState.IDLE, MotionState.MOVING, MotionState.TRACKING)
-
-
-class MotionRefused(Exception):
-    """A motion the supervisor does not allow now; the message says why."""
 
 
 @dataclass(frozen=True)
@@ -390,7 +388,7 @@ class Supervisor:
     def begin(self, now_s: float, mode: MotionState) -> None:
         """Start a correction (MOVING) or tracking (TRACKING); raises MotionRefused."""
         if mode not in (MotionState.MOVING, MotionState.TRACKING):
-            raise ValueError(f'not a motion mode: {mode}')
+            raise SettingsError(f'not a motion mode: {mode}')
         if not self.may_move:
             raise MotionRefused(f'motion not allowed: couch {self.state.value} ({self.reason})')
         if self.state is not MotionState.IDLE and self.state is not mode:

@@ -31,6 +31,8 @@ from typing import Protocol
 
 import numpy as np
 
+from couch_controller.errors import MeasurementError, SettingsError
+
 
 class Predictor(Protocol):
     """What the tracking controller needs of a predictor."""
@@ -57,9 +59,9 @@ class _History:
     def add(self, t_s: float, position_m: np.ndarray) -> None:
         p = np.asarray(position_m, dtype=float).reshape(3)
         if not (math.isfinite(t_s) and np.all(np.isfinite(p))):
-            raise ValueError(f'measurement at t={t_s!r}: non-finite time or position {p}')
+            raise MeasurementError(f'measurement at t={t_s!r}: non-finite time or position {p}')
         if self.t and t_s <= self.t[-1]:
-            raise ValueError(f'measurement at {t_s:.6f} s is not after the last one '
+            raise MeasurementError(f'measurement at {t_s:.6f} s is not after the last one '
                              f'({self.t[-1]:.6f} s)')
         self.t.append(float(t_s))
         self.x.append(p)
@@ -84,7 +86,7 @@ class HoldPredictor:
     def update(self, t_s: float, position_m: np.ndarray) -> None:
         p = np.asarray(position_m, dtype=float).reshape(3)
         if not (math.isfinite(t_s) and np.all(np.isfinite(p))):
-            raise ValueError(f'measurement at t={t_s!r}: non-finite time or position {p}')
+            raise MeasurementError(f'measurement at t={t_s!r}: non-finite time or position {p}')
         self._time, self._last = float(t_s), p.copy()
 
     def predict(self, t_s: float) -> np.ndarray:
@@ -314,10 +316,14 @@ PREDICTOR_ALIASES = {'hold': 'none'}
 
 
 def predictor_name(kind: str) -> str:
-    """The name in ``PREDICTORS`` of ``kind`` (a name or an alias); ValueError if unknown."""
+    """The name in ``PREDICTORS`` of ``kind`` (a name or an alias).
+
+    Raises:
+        SettingsError: (a ValueError) for an unknown name.
+    """
     kind = PREDICTOR_ALIASES.get(kind, kind)
     if kind not in PREDICTORS:
-        raise ValueError(f'unknown predictor {kind!r}; known: {", ".join(PREDICTORS)}')
+        raise SettingsError(f'unknown predictor {kind!r}; known: {", ".join(PREDICTORS)}')
     return kind
 
 

@@ -23,6 +23,7 @@ import numpy as np
 import rclpy
 from sensor_msgs.msg import JointState
 
+from couch_controller.errors import SetpointError as SetpointError  # where it was defined
 from couch_interfaces import names, qos
 from couch_interfaces.conversions import JointSample, joint_state_from_msg, joint_state_to_msg
 from couch_interfaces.errors import ContractError
@@ -43,10 +44,6 @@ _EXAMPLE = ('couch_send_setpoint --model pps --joint-mm vertical=-12.5 --joint-d
 EXIT_OK = 0
 EXIT_TIMEOUT = 1
 EXIT_INVALID = 2
-
-
-class SetpointError(ContractError):
-    """A joint assignment on the command line that cannot be sent."""
 
 
 def parse_assignment(text: str, scale: float) -> tuple[str, float]:

@@ -21,6 +21,7 @@ from collections.abc import Iterable, Sequence
 
 import numpy as np
 
+from couch_controller.errors import SettingsError
 from couch_controller.prediction import Predictor
 
 #: Direction names and their iec_fixed axes.
@@ -35,15 +36,15 @@ DEFAULT_DIRECTIONS = ('longitudinal', 'vertical')
 
 
 def direction_axes(directions: Iterable[str]) -> tuple[int, ...]:
-    """Axes of the named directions; raises ValueError for an unknown or repeated name."""
+    """Axes of the named directions; raises SettingsError for an unknown or repeated name."""
     names = list(directions)
     if not names:
-        raise ValueError('at least one tracking direction is needed')
+        raise SettingsError('at least one tracking direction is needed')
     unknown = [d for d in names if d not in AXES]
     if unknown:
-        raise ValueError(f'unknown tracking direction(s) {unknown}; known: {", ".join(AXES)}')
+        raise SettingsError(f'unknown tracking direction(s) {unknown}; known: {", ".join(AXES)}')
     if len(set(names)) != len(names):
-        raise ValueError(f'repeated tracking direction in {names}')
+        raise SettingsError(f'repeated tracking direction in {names}')
     return tuple(sorted(AXES[d] for d in names))
 
 
@@ -60,7 +61,7 @@ class LagEstimator:
     def __init__(self, initial_s: float, window_s: float = 20.0, max_lag_s: float = 0.6,
                  resolution_s: float = 0.01, every_s: float = 2.0, min_motion_m: float = 5e-4):
         if not (math.isfinite(initial_s) and 0.0 <= initial_s <= max_lag_s):
-            raise ValueError(f'initial lag {initial_s!r} s outside [0, {max_lag_s}] s')
+            raise SettingsError(f'initial lag {initial_s!r} s outside [0, {max_lag_s}] s')
         self.estimate_s = float(initial_s)
         self.window_s, self.max_lag_s = window_s, max_lag_s
         self.resolution_s, self.every_s, self.min_motion_m = resolution_s, every_s, min_motion_m
@@ -115,7 +116,7 @@ class TrackingController:
                  lag_s: float = 0.2, estimate_lag: bool = True, baseline: np.ndarray | None = None,
                  stale_after_s: float = 1.0, lead_fraction: float = LEAD_FRACTION):
         if not (math.isfinite(lead_fraction) and 0.0 <= lead_fraction <= 1.5):
-            raise ValueError(f'lead fraction {lead_fraction!r} outside [0, 1.5]')
+            raise SettingsError(f'lead fraction {lead_fraction!r} outside [0, 1.5]')
         self.lead_fraction = float(lead_fraction)
         self.predictor = predictor
         self.axes = direction_axes(directions)

@@ -39,6 +39,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from couch_controller.errors import SettingsError
+
 
 class Refusal(enum.Enum):
     """Why a tumour position (or the reference made from it) was refused."""
@@ -71,11 +73,11 @@ class TumourLimits:
                      'noise_m', 'speed_window_s', 'max_excursion_m'):
             value = getattr(self, name)
             if not (isinstance(value, int | float) and math.isfinite(value) and value >= 0.0):
-                raise ValueError(f'tumour limit {name} must be a finite number >= 0, '
+                raise SettingsError(f'tumour limit {name} must be a finite number >= 0, '
                                  f'got {value!r}')
         if not (isinstance(self.max_consecutive_refusals, int)
                 and self.max_consecutive_refusals >= 1):
-            raise ValueError('tumour limit max_consecutive_refusals must be an integer >= 1, '
+            raise SettingsError('tumour limit max_consecutive_refusals must be an integer >= 1, '
                              f'got {self.max_consecutive_refusals!r}')
 
 
