@@ -15,14 +15,15 @@ and shared by setup correction and tumour tracking:
   ``tracking``, ``stopped`` (a soft stop: cleared by releasing and pressing enable again, or
   by reset), ``fault`` (a watchdog tripped: soft stop, cleared by reset once the cause is
   gone), ``estop`` (latched until reset). Every transition is recorded with its reason, and
-  the drive actions the node must carry out (``stop``, ``estop``, ``reset`` of the plant or
-  bridge) are queued.
+  the drive actions the node must carry out (:class:`DriveAction`: ``stop``, ``estop``,
+  ``reset`` of the plant or bridge) are queued.
 
 Pure code, no ROS; times are arguments.
 """
 
 from __future__ import annotations
 
+import enum
 import math
 from collections import deque
 from collections.abc import Callable, Sequence
@@ -264,6 +265,15 @@ class ZoneGuard:
 # ---------------------------------------------------------------- the state machine
 
 
+class DriveAction(enum.StrEnum):
+    """What the drive (the plant node, the serial bridge) is asked to do, one service each
+    (``/couch/drive/<action>``)."""
+
+    STOP = 'stop'  # decelerate at the acceleration limit and hold
+    ESTOP = 'estop'  # brake at once, latched until reset
+    RESET = 'reset'  # leave a stop, e-stop or fault: follow setpoints again
+
+
 #: States in which motion may be commanded.
 ACTIVE = (MotionState.IDLE, MotionState.MOVING, MotionState.TRACKING)
 
@@ -299,7 +309,7 @@ class Supervisor:
         self.enabled_until_s = -math.inf
         self.enable_held = False
         self.transitions: deque[Transition] = deque(maxlen=1000)
-        self.drive_actions: deque[str] = deque()
+        self.drive_actions: deque[DriveAction] = deque()
         self._fault_cause: str | None = None
         # Corrections begun since the enable was last pressed: one per press, as the
         # motion-enable and move buttons of clinical couches require.
@@ -315,7 +325,7 @@ class Supervisor:
 
     def _soft_stop(self, now_s: float, new: MotionState, reason: str) -> None:
         if self.state in (MotionState.MOVING, MotionState.TRACKING, MotionState.IDLE):
-            self.drive_actions.append('stop')
+            self.drive_actions.append(DriveAction.STOP)
         self._go(now_s, new, reason)
 
     @property
@@ -346,7 +356,7 @@ class Supervisor:
         self.enabled_until_s = now_s + self.settings.enable_timeout_s
         self.enable_held = True
         if self.state in (MotionState.DISABLED, MotionState.STOPPED):
-            self.drive_actions.append('reset')
+            self.drive_actions.append(DriveAction.RESET)
             self.corrections_this_press = 0
             self._go(now_s, MotionState.IDLE, 'enabled')
         return True, f'enabled until {self.enabled_until_s:.3f} s ({self.state.value})'
@@ -358,12 +368,12 @@ class Supervisor:
         if self.state in ACTIVE:
             self._soft_stop(now_s, MotionState.STOPPED, reason)
         else:
-            self.drive_actions.append('stop')
+            self.drive_actions.append(DriveAction.STOP)
         return True, f'stopped ({self.state.value})'
 
     def estop(self, now_s: float, reason: str = 'e-stop requested') -> tuple[bool, str]:
         """Emergency stop (/couch/estop): stop commanding at once, latched until reset."""
-        self.drive_actions.append('estop')
+        self.drive_actions.append(DriveAction.ESTOP)
         self.latch.estop(now_s)
         self._go(now_s, MotionState.ESTOP, reason)
         return True, 'e-stop latched until reset'
@@ -377,7 +387,7 @@ class Supervisor:
             if not released:
                 return False, f'cannot reset: {why}'
         if self.state in (MotionState.ESTOP, MotionState.FAULT, MotionState.STOPPED):
-            self.drive_actions.append('reset')
+            self.drive_actions.append(DriveAction.RESET)
             self._fault_cause = None
             self.enable_held = False
             self._go(now_s, MotionState.DISABLED, 'reset')
