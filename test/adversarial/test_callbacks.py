@@ -153,8 +153,9 @@ def test_the_controller_lives_and_commands_nothing_while_disabled(
     else:
         getattr(node, f'on_{service}')(Trigger.Request(), Trigger.Response())
     node.on_tick()
-    assert node.plan is None and node.last_reference is None
-    assert node.supervisor.state in (MotionState.DISABLED, MotionState.STOPPED,
+    core = node.core  # the pure executor that decides
+    assert core.plan is None and core.last_reference is None
+    assert core.supervisor.state in (MotionState.DISABLED, MotionState.STOPPED,
                                      MotionState.ESTOP)
 
 
