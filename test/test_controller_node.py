@@ -30,6 +30,7 @@ from couch_interfaces.conversions import (
 )
 from couch_interfaces.processes import NodeProcess
 from couch_interfaces.realtime import may_use_fifo
+from couch_interfaces.statuses import CorrectionResult, StatusName
 from couch_kinematics.poses import pose_from_correction
 from couch_sim.traces import load_trace
 
@@ -100,20 +101,20 @@ def test_bad_requests_are_rejected_and_the_couch_holds(room: Callable[..., Probe
         spoil(msg)
         stamp = msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec
         probe.request_pub.publish(msg)
-        status = probe.result(stamp, ('rejected',))
+        status = probe.result(stamp, (CorrectionResult.REJECTED,))
         assert re.search(match, status.message, re.IGNORECASE), status.message
     stamp = probe.request(ok, frame_id='table_top')
-    assert 'frame' in probe.result(stamp, ('rejected',)).message
+    assert 'frame' in probe.result(stamp, (CorrectionResult.REJECTED,)).message
     stamp = probe.request(ok, stamp_ns=probe.now_ns() - 2 * 10**9)
-    assert 'old' in probe.result(stamp, ('rejected',)).message
+    assert 'old' in probe.result(stamp, (CorrectionResult.REJECTED,)).message
     stamp = probe.request(pose_from_correction([0.0, 0.0, 0.2], [0, 0, 0]))
-    assert 'exceeds the configured maximum' in probe.result(stamp, ('rejected',)).message
+    assert 'exceeds the configured maximum' in probe.result(stamp, (CorrectionResult.REJECTED,)).message
     stamp = probe.request(pose_from_correction([0.0, 0.04, 0.0], [0, 0, 0]))
-    assert "keep-out zone 'nozzle'" in probe.result(stamp, ('rejected',)).message
+    assert "keep-out zone 'nozzle'" in probe.result(stamp, (CorrectionResult.REJECTED,)).message
     assert probe.still(1.0) < 1e-6
     # And a good one after all that moves the couch.
     stamp = probe.request(ok)
-    assert probe.result(stamp, ('settled',), 30).values['result'] == 'settled'
+    assert probe.result(stamp, (CorrectionResult.SETTLED,), 30).values['result'] == CorrectionResult.SETTLED
 
 
 def test_enable_timeout_stop_estop_and_reset(room: Callable[..., Probe]) -> None:
@@ -123,14 +124,14 @@ def test_enable_timeout_stop_estop_and_reset(room: Callable[..., Probe]) -> None
     big = pose_from_correction([0.0, 0.08, 0.0], [0, 0, 0])  # 80 mm: about 1.8 s of motion
     # Not enabled: refused.
     stamp = probe.request(big)
-    assert 'motion not allowed' in probe.result(stamp, ('rejected',)).message
+    assert 'motion not allowed' in probe.result(stamp, (CorrectionResult.REJECTED,)).message
     # Enabled, then released by not refreshing it: soft stop, aborted, the couch holds.
     probe.holding = True
     assert probe.spin(lambda: probe.motion_state() == 'idle', 10)
     stamp = probe.request(big)
-    probe.result(stamp, ('accepted',))
+    probe.result(stamp, (CorrectionResult.ACCEPTED,))
     probe.holding = False
-    aborted = probe.result(stamp, ('aborted',), 5)
+    aborted = probe.result(stamp, (CorrectionResult.ABORTED,), 5)
     assert 'enable not refreshed' in aborted.message
     probe.spin(lambda: False, 1.5)  # decelerating at the limit
     moved = probe.still(1.0)
@@ -141,14 +142,14 @@ def test_enable_timeout_stop_estop_and_reset(room: Callable[..., Probe]) -> None
     probe.holding = True
     assert probe.spin(lambda: probe.motion_state() == 'idle', 5)
     stamp = probe.request(pose_from_correction([0.0, -0.08, 0.0], [0, 0, 0]))
-    probe.result(stamp, ('accepted',))
+    probe.result(stamp, (CorrectionResult.ACCEPTED,))
     probe.spin(lambda: False, 0.5)
     assert probe.call('stop').success
-    assert 'stop requested' in probe.result(stamp, ('aborted',)).message
+    assert 'stop requested' in probe.result(stamp, (CorrectionResult.ABORTED,)).message
     probe.spin(lambda: False, 1.5)
     assert probe.still(0.5) < 1e-5 and probe.motion_state() == 'stopped'
     stamp = probe.request(big)
-    assert 'motion not allowed' in probe.result(stamp, ('rejected',)).message
+    assert 'motion not allowed' in probe.result(stamp, (CorrectionResult.REJECTED,)).message
     probe.holding = False
     probe.press(False)
     assert probe.press(True).success
@@ -161,7 +162,7 @@ def test_enable_timeout_stop_estop_and_reset(room: Callable[..., Probe]) -> None
     estopped_at = time.monotonic()
     assert probe.spin(lambda: probe.motion_state() == 'estop', 5)
     stamp = probe.request(big)
-    assert 'estop' in probe.result(stamp, ('rejected',)).message
+    assert 'estop' in probe.result(stamp, (CorrectionResult.REJECTED,)).message
     assert not probe.press(True).success
     # The brakes hold every joint exactly once the plant has the e-stop (states already in
     # flight from before it may still show the servo's last nanometres).
@@ -171,7 +172,7 @@ def test_enable_timeout_stop_estop_and_reset(room: Callable[..., Probe]) -> None
     assert probe.call('reset').success
     assert probe.spin(lambda: probe.motion_state() == 'idle', 5)  # held enable re-arms it
     stamp = probe.request(pose_from_correction([0.0, 0.0, 0.003], [0, 0, 0]))
-    assert probe.result(stamp, ('settled',), 30).values['result'] == 'settled'
+    assert probe.result(stamp, (CorrectionResult.SETTLED,), 30).values['result'] == CorrectionResult.SETTLED
 
 
 def freeze(process: NodeProcess, probe: Probe, seconds: float) -> None:
@@ -197,14 +198,14 @@ def test_a_held_up_controller_holds_its_state_and_a_silent_couch_faults(
     assert probe.spin(lambda: probe.motion_state() == 'idle', 10)
     freeze(probe.processes['controller'], probe, 1.3)  # > enable (1 s) and state (0.5 s) timeouts
     probe.spin(lambda: False, 1.0)
-    motion = [s.message for s in probe.statuses if s.name == 'couch_controller/motion']
+    motion = [s.message for s in probe.statuses if s.name == StatusName.MOTION]
     assert probe.motion_state() == 'idle', motion
     # Silent for three times the state timeout: a busy machine can hold the controller's own
     # ticks up too, and those judge the world as at the last punctual tick.
     freeze(probe.processes['plant'], probe, 1.5)
-    motion = [s.message for s in probe.statuses if s.name == 'couch_controller/motion']
+    motion = [s.message for s in probe.statuses if s.name == StatusName.MOTION]
     assert probe.spin(lambda: probe.motion_state() == 'fault', 5), motion
-    motion = [s.message for s in probe.statuses if s.name == 'couch_controller/motion']
+    motion = [s.message for s in probe.statuses if s.name == StatusName.MOTION]
     assert 'couch state not arriving' in motion[-1], motion
 
 
@@ -225,7 +226,7 @@ def test_a_controller_held_up_again_and_again_still_finds_a_silent_couch(
             probe.spin(lambda: probe.motion_state() == 'fault', 0.05)
     finally:
         os.killpg(plant.pid, signal.SIGCONT)
-    motion = [s.message for s in probe.statuses if s.name == 'couch_controller/motion']
+    motion = [s.message for s in probe.statuses if s.name == StatusName.MOTION]
     assert probe.spin(lambda: probe.motion_state() == 'fault', 2), motion
     assert 'couch state not arriving' in motion[-1], motion
 
@@ -254,7 +255,7 @@ def test_tracking_a_replayed_trace_matches_the_offline_evaluator(room: Callable[
     assert probe.spin(publish_due, trace.duration_s + 10)
     assert probe.motion_state() == 'tracking', [
         (s.message, s.values.get('to')) for s in probe.statuses
-        if s.name == 'couch_controller/motion']
+        if s.name == StatusName.MOTION]
     probe.spin(lambda: False, 0.3)  # the last tracking errors
     errors = {stamp: e for stamp, e in probe.errors if stamp in sent}
     assert len(errors) > 0.95 * len(sent)

@@ -21,6 +21,7 @@ from rosbags.highlevel import AnyReader
 
 from couch_interfaces.environment import suite_environment
 from couch_interfaces.processes import NodeProcess, processes_with_environment
+from couch_interfaces.statuses import StatusName
 from couch_sim.trace_to_bag import write_trace_bag
 from couch_sim.traces import load_trace
 
@@ -186,7 +187,7 @@ def test_losing_the_device_mid_tracking_stops_the_couch_and_the_room(
     # came before it declared the link lost (on wall time, the device's last status frames
     # can still be in the line's buffers when the kill lands).
     assert max(joint_stamps) <= min(lost_at), 'joint states after the link was lost'
-    motion = [values for name, _, values in after if name == 'couch_controller/motion']
+    motion = [values for name, _, values in after if name == StatusName.MOTION]
     assert motion and motion[-1].get('state') in ('fault', 'stopped', 'disabled'), motion
 
 

@@ -40,6 +40,7 @@ from couch_interfaces.conversions import (
 )
 from couch_interfaces.errors import ContractError
 from couch_interfaces.node_support import CouchNode, init_ros, log_environment, spin_until
+from couch_interfaces.statuses import ANSWERS, OUTCOMES, CorrectionResult, StatusKey, StatusName
 from couch_kinematics.poses import pose_from_correction
 
 #: What --help says it does, and its example command line.
@@ -96,9 +97,9 @@ class CorrectionClient(CouchNode):
 
     def status_for(self, stamp_ns: int, results: Sequence[str]):  # noqa: ANN201
         for status in self.statuses:
-            if (status.name == names.STATUS_CORRECTION
-                    and status.values.get('request_stamp_ns') == str(stamp_ns)
-                    and status.values.get('result') in results):
+            if (status.name == StatusName.CORRECTION
+                    and status.values.get(StatusKey.REQUEST_STAMP_NS) == str(stamp_ns)
+                    and status.values.get(StatusKey.RESULT) in results):
                 return status
         return None
 
@@ -160,26 +161,25 @@ def main(argv: Sequence[str] | None = None) -> int:
         stamp_ns = node.get_clock().now().nanoseconds
         node.publisher.publish(transform_to_msg(StampedTransform.from_matrix(correction, stamp_ns)))
         found = node.spin_until(
-            lambda: node.status_for(stamp_ns, ('accepted', 'rejected')) is not None, 5.0)
+            lambda: node.status_for(stamp_ns, ANSWERS) is not None, 5.0)
         if not found:
             print('couch_send_correction: no answer from the controller within 5 s',
                   file=sys.stderr)
             return EXIT_FAILED
-        answer = node.status_for(stamp_ns, ('accepted', 'rejected'))
+        answer = node.status_for(stamp_ns, ANSWERS)
         print(answer.message)
-        if answer.values['result'] == 'rejected':
+        if answer.values[StatusKey.RESULT] == CorrectionResult.REJECTED:
             return EXIT_FAILED
         if not args.wait:
             return EXIT_OK
-        done = ('settled', 'not_settled', 'aborted')
-        if not node.spin_until(lambda: node.status_for(stamp_ns, done) is not None,
+        if not node.spin_until(lambda: node.status_for(stamp_ns, OUTCOMES) is not None,
                                args.timeout_s):
             print(f'couch_send_correction: not settled within {args.timeout_s:g} s',
                   file=sys.stderr)
             return EXIT_FAILED
-        final = node.status_for(stamp_ns, done)
+        final = node.status_for(stamp_ns, OUTCOMES)
         print(final.message)
-        if final.values['result'] != 'settled':
+        if final.values[StatusKey.RESULT] != CorrectionResult.SETTLED:
             return EXIT_FAILED
         residual_mm = float(final.values['residual_mm'])
         residual_deg = float(final.values['residual_deg'])

@@ -43,6 +43,7 @@ from couch_interfaces.conversions import (
 from couch_interfaces.errors import ContractError
 from couch_interfaces.node_support import CouchNode, declare_parameters, run_node
 from couch_interfaces.params import NodeHelp, ParameterSpec
+from couch_interfaces.statuses import CorrectionResult, ImagingState, MotionState, StatusKey, StatusName
 from couch_kinematics.poses import pose_from_correction, pose_residual
 
 
@@ -107,8 +108,8 @@ class ImagingNode(CouchNode):
         self.p = p
         self.pose: np.ndarray | None = None
         self.first_pose_s: float | None = None
-        self.state = 'waiting'
-        self.motion_state = 'disabled'
+        self.state = ImagingState.WAITING
+        self.motion_state: str = MotionState.DISABLED
         # A request refused for the couch's state (not enabled, busy, one correction per
         # press) is asked again once motion is enabled anew: after a new press.
         self.await_press = False
@@ -145,27 +146,29 @@ class ImagingNode(CouchNode):
             status = status_from_msg(msg)
         except ContractError:
             return
-        if status.name == names.STATUS_MOTION and 'to' in status.values:
-            self.motion_state = status.values['to']
-            if self.motion_state == 'idle' and status.values.get('from') in ('disabled',
-                                                                              'stopped'):
+        values = status.values
+        if status.name == StatusName.MOTION and StatusKey.TO in values:
+            self.motion_state = values[StatusKey.TO]
+            if self.motion_state == MotionState.IDLE and values.get(StatusKey.FROM) in (
+                    MotionState.DISABLED, MotionState.STOPPED):
                 self.await_press = False
             return
-        if self.request_stamp is None or status.values.get('request_stamp_ns') != str(self.request_stamp):
+        if self.request_stamp is None or values.get(StatusKey.REQUEST_STAMP_NS) != str(self.request_stamp):
             return
-        result = status.values.get('result')
-        if result == 'rejected' and status.values.get('retry') == 'true' and \
-                self.state == 'correcting':
+        result = values.get(StatusKey.RESULT)
+        if result == CorrectionResult.REJECTED and values.get(StatusKey.RETRY) == 'true' and \
+                self.state == ImagingState.CORRECTING:
             # Not the correction's fault: wait until motion is enabled anew, and ask again.
             self.attempt -= 1
-            self.state = 'waiting'
+            self.state = ImagingState.WAITING
             self.await_press = True
             return
-        if result == 'settled' and self.state == 'correcting':
-            self.state, self.settled_at = 'verifying', self.now_s()
-        elif result in ('rejected', 'aborted', 'not_settled') and self.state == 'correcting':
+        if result == CorrectionResult.SETTLED and self.state == ImagingState.CORRECTING:
+            self.state, self.settled_at = ImagingState.VERIFYING, self.now_s()
+        elif result in (CorrectionResult.REJECTED, CorrectionResult.ABORTED,
+                        CorrectionResult.NOT_SETTLED) and self.state == ImagingState.CORRECTING:
             self.get_logger().warning(f'correction {result}: {status.message}; imaging again')
-            self.state, self.settled_at = 'verifying', self.now_s()
+            self.state, self.settled_at = ImagingState.VERIFYING, self.now_s()
 
     def image(self) -> tuple[np.ndarray, np.ndarray]:
         """(measured patient pose, true patient pose) in the room."""
@@ -181,28 +184,28 @@ class ImagingNode(CouchNode):
         self.request_pub.publish(transform_to_msg(StampedTransform.from_matrix(correction,
                                                                                self.request_stamp)))
         self.attempt += 1
-        self.state = 'correcting'
+        self.state = ImagingState.CORRECTING
         self.get_logger().info(f'correction {self.attempt} requested')
 
     def on_tick(self) -> None:
         now = self.now_s()
-        if self.state == 'waiting':
+        if self.state == ImagingState.WAITING:
             if (self.first_pose_s is not None and now - self.first_pose_s >= self.p['start_delay_s']
                     and self.request_pub.get_subscription_count() >= self.p['min_subscribers']
-                    and self.motion_state == 'idle' and not self.await_press):
+                    and self.motion_state == MotionState.IDLE and not self.await_press):
                 measured, true = self.image()
                 self.record(measured, true)
                 self.request(measured)
-        elif self.state == 'verifying' and self.settled_at is not None \
+        elif self.state == ImagingState.VERIFYING and self.settled_at is not None \
                 and now - self.settled_at >= self.p['settle_s']:
             measured, true = self.image()
             self.record(measured, true)
             within = (self.last['residual_mm'] <= self.p['tolerance_mm']
                       and self.last['residual_deg'] <= self.p['tolerance_deg'])
             if within:
-                self.state = 'verified'
+                self.state = ImagingState.VERIFIED
             elif self.attempt >= self.p['max_attempts']:
-                self.state = 'failed'
+                self.state = ImagingState.FAILED
             else:
                 self.request(measured)
                 return
@@ -219,14 +222,14 @@ class ImagingNode(CouchNode):
                      'true_residual_mm': t_t * 1e3, 'true_residual_deg': math.degrees(t_r)}
 
     def report(self) -> None:
-        values = {'state': self.state, 'attempt': str(self.attempt),
+        values = {'state': self.state.value, 'attempt': str(self.attempt),
                   'setup_error_mm': ' '.join(f'{v:.3f}' for v in self.error_mm),
                   'setup_error_deg': ' '.join(f'{v:.3f}' for v in self.error_deg),
                   **{k: f'{v:.4f}' for k, v in self.last.items()}}
-        level = Level.ERROR if self.state == 'failed' else Level.OK
+        level = Level.ERROR if self.state is ImagingState.FAILED else Level.OK
         array = DiagnosticArray()
         array.header.stamp = self.get_clock().now().to_msg()
-        array.status = [status_to_msg(Status(level, 'couch_imaging', f'setup {self.state}',
+        array.status = [status_to_msg(Status(level, StatusName.IMAGING, f'setup {self.state}',
                                              'imaging', values))]
         self.diag_pub.publish(array)
 

@@ -26,6 +26,7 @@ from pathlib import Path
 
 from couch_interfaces import names, qos
 from couch_interfaces.processes import NodeProcess, find_executable
+from couch_interfaces.statuses import OUTCOMES, CorrectionResult, StatusKey, StatusName
 from couch_sim.room import DEFAULT_PARAMS, Room, replay_spec, room_nodes
 
 #: How long the operator lets go of the enable between two corrections, s.
@@ -68,9 +69,9 @@ def run_room_demo(model: str, hardware: str, out_dir: Path, trace_s: float,
     def on_diag(msg: DiagnosticArray) -> None:
         for raw in msg.status:
             s = status_from_msg(raw)
-            if s.name == 'couch_imaging':
+            if s.name == StatusName.IMAGING:
                 imaging.update(s.values)
-            elif s.name == names.STATUS_MOTION:
+            elif s.name == StatusName.MOTION:
                 controller.update(s.values)
 
     node.create_subscription(DiagnosticArray, names.TOPIC_DIAGNOSTICS, on_diag, qos.STATE)
@@ -86,8 +87,9 @@ def run_room_demo(model: str, hardware: str, out_dir: Path, trace_s: float,
         # A request refused for the couch's state (retry: true, e.g. no couch state yet) is
         # asked again by the imaging node once the enable is pressed anew: without the
         # release, the room waited for that press until the setup timed out.
-        if values.get('result') in ('settled', 'not_settled', 'aborted') or (
-                values.get('result') == 'rejected' and values.get('retry') == 'true'):
+        result = values.get(StatusKey.RESULT)
+        if result in OUTCOMES or (
+                result == CorrectionResult.REJECTED and values.get(StatusKey.RETRY) == 'true'):
             release_until[0] = time.monotonic() + RELEASE_S
             if enable.service_is_ready():
                 enable.call_async(SetBool.Request(data=False))

@@ -19,6 +19,7 @@ from std_srvs.srv import SetBool
 
 from couch_interfaces import names, qos
 from couch_interfaces.conversions import StampedTransform, pose_to_msg
+from couch_interfaces.statuses import CorrectionResult, StatusName
 from couch_kinematics.poses import pose_from_correction
 
 if TYPE_CHECKING:
@@ -43,11 +44,11 @@ def tracking(probe: Probe, seconds: float, position_m: object = (0.0, 0.0, 0.0),
 
 
 def transitions(probe: Probe) -> list[str]:
-    return [s.message for s in probe.statuses if s.name == 'couch_controller/motion']
+    return [s.message for s in probe.statuses if s.name == StatusName.MOTION]
 
 
 def refused(probe: Probe, kind: str) -> int:
-    status = probe.diagnostic('couch_controller/tumour_input')
+    status = probe.diagnostic(StatusName.TUMOUR_INPUT)
     return 0 if status is None else int(status.values.get(f'refused.{kind}', '0'))
 
 
@@ -77,13 +78,13 @@ def test_tracking_after_an_aborted_correction_stays_where_the_couch_stopped(
     probe.holding = True
     assert probe.spin(lambda: probe.motion_state() == 'idle', 10)
     first = probe.request(pose_from_correction([0.0, 0.0, 0.003], [0, 0, 0]))
-    probe.result(first, ('settled',), 30)
+    probe.result(first, (CorrectionResult.SETTLED,), 30)
     probe.repress()
     second = probe.request(pose_from_correction([0.0, 0.08, 0.0], [0, 0, 0]))
-    probe.result(second, ('accepted',))
+    probe.result(second, (CorrectionResult.ACCEPTED,))
     probe.spin(lambda: False, 0.6)
     assert probe.call('stop').success
-    probe.result(second, ('aborted',))
+    probe.result(second, (CorrectionResult.ABORTED,))
     assert probe.brakes_on(5.0) or probe.still(0.5) < HOLD
     probe.spin(lambda: False, 1.0)
     probe.repress()
@@ -134,11 +135,11 @@ def test_a_repeated_request_executes_once_and_a_flood_moves_one_correction(
     while time.monotonic() < end:  # the same request at 200 Hz
         probe.request(one_mm, stamp_ns=stamp)
         probe.spin(lambda: False, 0.005)
-    probe.result(stamp, ('settled',), 30)
+    probe.result(stamp, (CorrectionResult.SETTLED,), 30)
     duplicates = [s for s in probe.statuses if s.values.get('request_stamp_ns') == str(stamp)
                   and 'duplicate' in s.message]
     assert duplicates
-    accepted = [s for s in probe.statuses if s.values.get('result') == 'accepted']
+    accepted = [s for s in probe.statuses if s.values.get('result') == CorrectionResult.ACCEPTED]
     assert len(accepted) == 1
     # Distinct requests at 200 Hz while the enable stays held: none of them executes.
     end = time.monotonic() + 2.0
@@ -146,7 +147,7 @@ def test_a_repeated_request_executes_once_and_a_flood_moves_one_correction(
         probe.request(one_mm)
         probe.spin(lambda: False, 0.005)
     probe.spin(lambda: False, 1.0)
-    accepted = [s for s in probe.statuses if s.values.get('result') == 'accepted']
+    accepted = [s for s in probe.statuses if s.values.get('result') == CorrectionResult.ACCEPTED]
     assert len(accepted) == 1
     assert any('one correction per press' in s.message for s in probe.statuses)
     assert abs(probe.joints[-1][2] - z0 - 0.001) < 2e-4
@@ -273,7 +274,7 @@ def test_use_sim_time_is_not_changed_at_run_time(room: Callable[..., Probe]) -> 
                            ParameterValue(type=ParameterType.PARAMETER_BOOL, bool_value=True))
     seen = len(probe.diagnostics)
     probe.spin(lambda: False, 2.5)
-    reports = [s for s in probe.diagnostics[seen:] if s.name == 'couch_controller/motion']
+    reports = [s for s in probe.diagnostics[seen:] if s.name == StatusName.MOTION]
     assert reports, 'the controller stopped reporting (its timers stopped)'
     assert result is not None and not result.successful
     alive(probe)
