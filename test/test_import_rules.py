@@ -30,6 +30,9 @@ PURE_MODULES = [
     'couch_interfaces/couch_interfaces/conversions.py',
     'couch_interfaces/couch_interfaces/params.py',
     'couch_interfaces/couch_interfaces/estop.py',
+    'couch_interfaces/couch_interfaces/statuses.py',
+    'couch_controller/couch_controller/executor.py',
+    'couch_controller/couch_controller/errors.py',
     'couch_bridge/couch_bridge/errors.py',
     'couch_bridge/couch_bridge/framing.py',
     'couch_bridge/couch_bridge/messages.py',
@@ -40,6 +43,8 @@ PURE_MODULES = [
 #: Cores that take every time as an argument: they import no clock.
 CLOCK_FREE_MODULES = [
     'couch_interfaces/couch_interfaces/estop.py',
+    'couch_interfaces/couch_interfaces/statuses.py',
+    'couch_controller/couch_controller/executor.py',
     'couch_sim/couch_sim/fuzz_inputs.py',
     'couch_bridge/couch_bridge/framing.py',
     'couch_bridge/couch_bridge/messages.py',
