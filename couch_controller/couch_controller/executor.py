@@ -9,9 +9,10 @@ correction request and its result, as ``motion.Supervisor`` holds the motion sta
 
 - A request stamped at or before the last one that began to execute is refused (a duplicate,
   or out of order). One that arrives while the drive takes the reset sent by the press of the
-  enable waits for the reset's answer and starts with it (:meth:`CorrectionExecutor.
-  drive_answered` returns its plan's first setpoint), or is refused if the drive does not
-  answer within :data:`DRIVE_TIMEOUT_S`; a second request is refused while one waits.
+  enable waits for the reset's answer and starts with it (the actions of
+  :meth:`CorrectionExecutor.drive_answered` hold its first setpoint), or is refused if the
+  drive does not answer within :data:`DRIVE_TIMEOUT_S`; a second request is refused while
+  one waits (retry), and does not replace it.
 - An accepted request is planned (:class:`~couch_controller.correction.CorrectionPlanner`)
   and streamed: the goal at once and every :data:`GOAL_REPEAT_S`, or, through a keep-out
   buffer, the slower profile every tick. It has *settled* when the pose of the measured joints

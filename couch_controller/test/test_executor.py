@@ -53,19 +53,19 @@ TICK_S = 0.01
 UP_2MM = pose_from_correction([0.0, 0.0, 0.002], [0.0, 0.0, 0.0])
 
 
-def make_executor(zones: Sequence[KeepOutZone] = (), predictor: str = 'none',
+def make_executor(zones: Sequence[KeepOutZone] = (),
+                  settings: ExecutorSettings | None = None,
                   drive_available: Callable[[DriveAction], bool] = lambda _a: True,
-                  **settings: float | bool) -> CorrectionExecutor:
+                  ) -> CorrectionExecutor:
     """The controller node's executor with its default parameters, for the PPS."""
     following = tuple(0.01 if u == 'm' else 0.05 for u in KIN.joint_units)
     planner = CorrectionPlanner(KIN, KIN.velocity_limits, KIN.acceleration_limits,
                                 ZoneGuard(zones), 0.1, math.radians(10.0))
     supervisor = Supervisor(SupervisorSettings(0.5, 0.5, following, estop_reset_hold_s=1.0))
-    tracking = TrackingController(make_predictor(predictor), ('longitudinal', 'vertical'),
+    tracking = TrackingController(make_predictor('none'), ('longitudinal', 'vertical'),
                                   lag_s=0.2, estimate_lag=False, stale_after_s=0.5)
     return CorrectionExecutor(planner, supervisor, tracking, TumourGate(TumourLimits()),
-                              ExecutorSettings(**settings),  # type: ignore[arg-type]  # by name
-                              drive_available=drive_available)
+                              settings or ExecutorSettings(), drive_available=drive_available)
 
 
 class Room:
@@ -263,7 +263,7 @@ def test_one_correction_per_press_of_the_enable() -> None:
 
 
 def test_a_couch_that_stops_short_is_not_settled_after_the_timeout() -> None:
-    room = Room(make_executor(settle_timeout_s=0.5))
+    room = Room(make_executor(settings=ExecutorSettings(settle_timeout_s=0.5)))
     room.offset[2] = -0.001  # 1 mm short: outside the 0.1 mm tolerance, within following
     room.ready()
     room.request()
@@ -717,7 +717,7 @@ def test_tracking_waits_for_the_drive_reset_and_for_tracking_enabled() -> None:
     tumour(room, [0.0, 0.002, 0.0])
     assert transitions(room.step()) == [('idle', 'tracking')]
 
-    off = Room(make_executor(tracking_enabled=False))
+    off = Room(make_executor(settings=ExecutorSettings(tracking_enabled=False)))
     off.ready()
     tumour(off, [0.0, 0.002, 0.0])
     assert off.ex.supervisor.state is MotionState.IDLE and transitions(off.run(0.2)) == []
