@@ -54,7 +54,10 @@ PURE_MODULES = [
     'couch_interfaces/couch_interfaces/conversions.py',
     'couch_interfaces/couch_interfaces/params.py',
     'couch_interfaces/couch_interfaces/estop.py',
-    # correction executor, motion supervisor, tracking, prediction
+    # status enums; correction executor and planner, motion supervisor, tracking, prediction
+    'couch_interfaces/couch_interfaces/statuses.py',
+    'couch_controller/couch_controller/executor.py',
+    'couch_controller/couch_controller/errors.py',
     'couch_controller/couch_controller/correction.py',
     'couch_controller/couch_controller/motion.py',
     'couch_controller/couch_controller/tracking.py',
@@ -89,6 +92,8 @@ CLOCK_FREE_MODULES = [
     'couch_interfaces/couch_interfaces/estop.py',
     'couch_controller/couch_controller/motion.py',
     'couch_controller/couch_controller/tumour_input.py',
+    'couch_interfaces/couch_interfaces/statuses.py',
+    'couch_controller/couch_controller/executor.py',
     'couch_bridge/couch_bridge/framing.py',
     'couch_bridge/couch_bridge/messages.py',
     'couch_bridge/couch_bridge/health.py',

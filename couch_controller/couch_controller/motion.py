@@ -15,8 +15,8 @@ and shared by setup correction and tumour tracking:
   ``tracking``, ``stopped`` (a soft stop: cleared by releasing and pressing enable again, or
   by reset), ``fault`` (a watchdog tripped: soft stop, cleared by reset once the cause is
   gone), ``estop`` (latched until reset). Every transition is recorded with its reason, and
-  the drive actions the node must carry out (``stop``, ``estop``, ``reset`` of the plant or
-  bridge) are queued.
+  the drive actions the node must carry out (:class:`DriveAction`: ``stop``, ``estop``,
+  ``reset`` of the plant or bridge) are queued.
 
 Pure code, no ROS; times are arguments.
 """
@@ -32,7 +32,10 @@ from dataclasses import dataclass, field
 import numpy as np
 import numpy.typing as npt
 
+from couch_controller.errors import MotionRefused as MotionRefused  # where it was defined
+from couch_controller.errors import SettingsError
 from couch_interfaces.estop import DEFAULT_HOLD_S, EstopLatch
+from couch_interfaces.statuses import MotionState as MotionState  # its names are the contract's
 
 # ---------------------------------------------------------------- joint moves
 
@@ -58,12 +61,12 @@ class JointMove:
         for name in ('start', 'goal', 'speed_limit', 'accel_limit'):
             value = np.asarray(getattr(self, name), dtype=float).reshape(-1)
             if not np.all(np.isfinite(value)):
-                raise ValueError(f'move {name} has non-finite entries: {value}')
+                raise SettingsError(f'move {name} has non-finite entries: {value}')
             object.__setattr__(self, name, value)
         if np.any(self.speed_limit <= 0.0) or np.any(self.accel_limit <= 0.0):
-            raise ValueError('speed and acceleration limits must be positive')
+            raise SettingsError('speed and acceleration limits must be positive')
         if not 0.0 < self.speed_scale <= 1.0:
-            raise ValueError(f'speed scale must be in (0, 1], got {self.speed_scale}')
+            raise SettingsError(f'speed scale must be in (0, 1], got {self.speed_scale}')
         distance = np.abs(self.goal - self.start)
         moving = distance > 0.0
         if not np.any(moving):
@@ -164,10 +167,10 @@ class KeepOutZone:
         low = np.asarray(self.low_m, dtype=float).reshape(3)
         high = np.asarray(self.high_m, dtype=float).reshape(3)
         if not (np.all(np.isfinite(low)) and np.all(np.isfinite(high)) and np.all(low < high)):
-            raise ValueError(f'keep-out zone {self.name!r}: need finite low < high, got '
+            raise SettingsError(f'keep-out zone {self.name!r}: need finite low < high, got '
                              f'{low} and {high}')
         if not (math.isfinite(self.buffer_m) and self.buffer_m >= 0.0):
-            raise ValueError(f'keep-out zone {self.name!r}: buffer must be >= 0 m')
+            raise SettingsError(f'keep-out zone {self.name!r}: buffer must be >= 0 m')
         object.__setattr__(self, 'low_m', low)
         object.__setattr__(self, 'high_m', high)
 
@@ -183,7 +186,7 @@ class KeepOutZone:
             return cls(str(data['name']), np.asarray(data['low_m'], dtype=float),
                        np.asarray(data['high_m'], dtype=float), float(data.get('buffer_m', 0.05)))
         except (KeyError, TypeError, ValueError) as err:
-            raise ValueError(f'keep-out zone {data!r}: {err}') from None
+            raise SettingsError(f'keep-out zone {data!r}: {err}') from err
 
 
 #: Points of the table top guarded against keep-out zones, table_top coordinates (m): the
@@ -262,22 +265,17 @@ class ZoneGuard:
 # ---------------------------------------------------------------- the state machine
 
 
-class MotionState(enum.Enum):
-    DISABLED = 'disabled'
-    IDLE = 'idle'
-    MOVING = 'moving'
-    TRACKING = 'tracking'
-    STOPPED = 'stopped'
-    FAULT = 'fault'
-    ESTOP = 'estop'
+class DriveAction(enum.StrEnum):
+    """What the drive (the plant node, the serial bridge) is asked to do, one service each
+    (``/couch/drive/<action>``)."""
+
+    STOP = 'stop'  # decelerate at the acceleration limit and hold
+    ESTOP = 'estop'  # brake at once, latched until reset
+    RESET = 'reset'  # leave a stop, e-stop or fault: follow setpoints again
 
 
 #: States in which motion may be commanded.
 ACTIVE = (MotionState.IDLE, MotionState.MOVING, MotionState.TRACKING)
-
-
-class MotionRefused(Exception):
-    """A motion the supervisor does not allow now; the message says why."""
 
 
 @dataclass(frozen=True)
@@ -311,7 +309,7 @@ class Supervisor:
         self.enabled_until_s = -math.inf
         self.enable_held = False
         self.transitions: deque[Transition] = deque(maxlen=1000)
-        self.drive_actions: deque[str] = deque()
+        self.drive_actions: deque[DriveAction] = deque()
         self._fault_cause: str | None = None
         # Corrections begun since the enable was last pressed: one per press, as the
         # motion-enable and move buttons of clinical couches require.
@@ -327,7 +325,7 @@ class Supervisor:
 
     def _soft_stop(self, now_s: float, new: MotionState, reason: str) -> None:
         if self.state in (MotionState.MOVING, MotionState.TRACKING, MotionState.IDLE):
-            self.drive_actions.append('stop')
+            self.drive_actions.append(DriveAction.STOP)
         self._go(now_s, new, reason)
 
     @property
@@ -358,7 +356,7 @@ class Supervisor:
         self.enabled_until_s = now_s + self.settings.enable_timeout_s
         self.enable_held = True
         if self.state in (MotionState.DISABLED, MotionState.STOPPED):
-            self.drive_actions.append('reset')
+            self.drive_actions.append(DriveAction.RESET)
             self.corrections_this_press = 0
             self._go(now_s, MotionState.IDLE, 'enabled')
         return True, f'enabled until {self.enabled_until_s:.3f} s ({self.state.value})'
@@ -370,12 +368,12 @@ class Supervisor:
         if self.state in ACTIVE:
             self._soft_stop(now_s, MotionState.STOPPED, reason)
         else:
-            self.drive_actions.append('stop')
+            self.drive_actions.append(DriveAction.STOP)
         return True, f'stopped ({self.state.value})'
 
     def estop(self, now_s: float, reason: str = 'e-stop requested') -> tuple[bool, str]:
         """Emergency stop (/couch/estop): stop commanding at once, latched until reset."""
-        self.drive_actions.append('estop')
+        self.drive_actions.append(DriveAction.ESTOP)
         self.latch.estop(now_s)
         self._go(now_s, MotionState.ESTOP, reason)
         return True, 'e-stop latched until reset'
@@ -389,7 +387,7 @@ class Supervisor:
             if not released:
                 return False, f'cannot reset: {why}'
         if self.state in (MotionState.ESTOP, MotionState.FAULT, MotionState.STOPPED):
-            self.drive_actions.append('reset')
+            self.drive_actions.append(DriveAction.RESET)
             self._fault_cause = None
             self.enable_held = False
             self._go(now_s, MotionState.DISABLED, 'reset')
@@ -400,7 +398,7 @@ class Supervisor:
     def begin(self, now_s: float, mode: MotionState) -> None:
         """Start a correction (MOVING) or tracking (TRACKING); raises MotionRefused."""
         if mode not in (MotionState.MOVING, MotionState.TRACKING):
-            raise ValueError(f'not a motion mode: {mode}')
+            raise SettingsError(f'not a motion mode: {mode}')
         if not self.may_move:
             raise MotionRefused(f'motion not allowed: couch {self.state.value} ({self.reason})')
         if self.state is not MotionState.IDLE and self.state is not mode:
