@@ -15,8 +15,8 @@ from dataclasses import dataclass
 
 from couch_bridge.link import LinkState
 from couch_bridge.messages import DeviceState, fault_names
-from couch_interfaces.conversions import Level
 from couch_interfaces.names import DriveState
+from couch_interfaces.statuses import Level
 
 LINK_LEVELS = {LinkState.CONNECTED: Level.OK, LinkState.CONNECTING: Level.WARN,
                LinkState.DEGRADED: Level.WARN, LinkState.LOST: Level.ERROR}

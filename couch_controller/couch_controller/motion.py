@@ -28,6 +28,7 @@ import math
 from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -106,7 +107,8 @@ class JointMove:
 
     def position(self, t_s: float) -> np.ndarray:
         """Joint positions at ``t_s``."""
-        return self.start + self.fraction(t_s) * (self.goal - self.start)
+        out: np.ndarray = self.start + self.fraction(t_s) * (self.goal - self.start)
+        return out
 
     def done(self, t_s: float) -> bool:
         return t_s >= self.t0_s + self.duration_s
@@ -134,7 +136,7 @@ class JointMove:
         """
         measured = np.asarray(position, dtype=float)
         scale = np.ones_like(measured) if limit is None else np.asarray(limit, dtype=float)
-        best = self.position(t_s) - measured
+        best: np.ndarray = self.position(t_s) - measured
         if lag_s <= 0.0:
             return best
         best_norm = float(np.max(np.abs(best) / scale))
@@ -148,7 +150,8 @@ class JointMove:
     def path(self, samples: int) -> np.ndarray:
         """``samples`` joint vectors evenly spaced along the path (both ends included)."""
         s = np.linspace(0.0, 1.0, max(samples, 2))
-        return self.start[None, :] + s[:, None] * (self.goal - self.start)[None, :]
+        out: np.ndarray = self.start[None, :] + s[:, None] * (self.goal - self.start)[None, :]
+        return out
 
 
 # ---------------------------------------------------------------- keep-out zones
@@ -177,10 +180,11 @@ class KeepOutZone:
     def distance_m(self, points: np.ndarray) -> np.ndarray:
         """Distance of each point (k, 3) from the box (0 inside)."""
         gap = np.maximum(np.maximum(self.low_m - points, points - self.high_m), 0.0)
-        return np.sqrt((gap**2).sum(axis=1))
+        out: np.ndarray = np.sqrt((gap**2).sum(axis=1))
+        return out
 
     @classmethod
-    def from_dict(cls, data: dict) -> KeepOutZone:
+    def from_dict(cls, data: dict[str, Any]) -> KeepOutZone:
         """From ``{name, low_m: [x, y, z], high_m: [x, y, z], buffer_m}``."""
         try:
             return cls(str(data['name']), np.asarray(data['low_m'], dtype=float),
@@ -224,7 +228,8 @@ class ZoneGuard:
         self.samples_per_m = samples_per_m
 
     def _room_points(self, pose: np.ndarray) -> np.ndarray:
-        return self.points_m @ pose[:3, :3].T + pose[:3, 3]
+        out: np.ndarray = self.points_m @ pose[:3, :3].T + pose[:3, 3]
+        return out
 
     def check_pose(self, pose: np.ndarray) -> tuple[str | None, bool]:
         """(zone entered or None, whether a buffer is entered) for one table-top pose."""

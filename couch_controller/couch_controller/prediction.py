@@ -27,7 +27,7 @@ from __future__ import annotations
 import math
 from collections import deque
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -116,12 +116,14 @@ class VelocityPredictor:
             return np.zeros(3)
         t, x = self._history.arrays()
         if t.size < 2:
-            return x[-1].copy()
+            newest: np.ndarray = x[-1].copy()
+            return newest
         dt = t - t[-1]
         slope = (dt - dt.mean()) @ (x - x.mean(axis=0)) / max(float(((dt - dt.mean()) ** 2).sum()), 1e-12)
         intercept = x.mean(axis=0) - slope * dt.mean()
         horizon = min(max(t_s - t[-1], 0.0), self.max_horizon_s)
-        return intercept + slope * horizon
+        out: np.ndarray = intercept + slope * horizon
+        return out
 
     @property
     def last_time_s(self) -> float | None:
@@ -155,7 +157,7 @@ class RidgePredictor:
         self.horizons_s = np.arange(0.0, s.max_horizon_s + 1e-9, s.horizon_step_s)
         self._weights: np.ndarray | None = None  # (taps, horizons)
         self._fitted_at = -math.inf
-        self._cache: tuple | None = None
+        self._cache: tuple[Any, ...] | None = None
         self.fits = 0
 
     @property
@@ -179,7 +181,8 @@ class RidgePredictor:
         s = self.settings
         lags = anchors[:, None] - s.grid_s * np.arange(s.taps)[None, :]  # (a, taps)
         values = np.stack([np.interp(lags, t, x[:, k]) for k in range(3)], axis=1)  # (a, 3, taps)
-        return values - values[:, :, :1]
+        out: np.ndarray = values - values[:, :, :1]
+        return out
 
     def _training_set(self, anchor_step_s: float) -> tuple[np.ndarray, np.ndarray] | None:
         """Features (a, 3, taps-1) and future displacements (a, 3, horizons) of past anchors
@@ -239,11 +242,13 @@ class RidgePredictor:
             self._cache = (key, newest, self._ahead(feats))
         _, newest, ahead = self._cache
         horizon = self._horizon(t_s)
-        return newest + np.array([np.interp(horizon, self.horizons_s, row) for row in ahead])
+        out: np.ndarray = newest + np.array([np.interp(horizon, self.horizons_s, row) for row in ahead])
+        return out
 
     def _ahead(self, feats: np.ndarray) -> np.ndarray:
         """Displacements (3, horizons) forecast from the newest features (3, taps-1)."""
-        return np.column_stack([feats, np.ones(3)]) @ self._weights
+        out: np.ndarray = np.column_stack([feats, np.ones(3)]) @ self._weights
+        return out
 
 
 @dataclass(frozen=True)
@@ -274,13 +279,15 @@ class PatternPredictor(RidgePredictor):
     approximates.
     """
 
-    def __init__(self, settings: PatternSettings = PatternSettings()):
+    settings: PatternSettings
+
+    def __init__(self, settings: PatternSettings = PatternSettings()) -> None:
         super().__init__(settings)
         self._patterns: np.ndarray | None = None
         self._futures: np.ndarray | None = None
 
     def _fit(self) -> None:
-        data = self._training_set(self.settings.anchor_step_s)  # type: ignore[attr-defined]
+        data = self._training_set(self.settings.anchor_step_s)
         if data is None:
             return
         feats, targets = data
@@ -294,7 +301,7 @@ class PatternPredictor(RidgePredictor):
         s = self.settings
         query = feats.reshape(-1)
         distance = ((self._patterns - query) ** 2).sum(axis=1)
-        k = min(int(s.neighbours), distance.size)  # type: ignore[attr-defined]
+        k = min(int(s.neighbours), distance.size)
         nearest = np.argpartition(distance, k - 1)[:k]
         weights = 1.0 / (distance[nearest] + distance[nearest].min() + 1e-18)
         # A weighted local linear fit around the query (a ridge on the slopes), whose value
@@ -304,9 +311,10 @@ class PatternPredictor(RidgePredictor):
         targets = self._futures[nearest].reshape(k, -1)
         gram = design.T @ (design * weights[:, None])
         scale = float(np.diag(gram)[1:].mean()) + 1e-18
-        gram[1:, 1:] += s.local_ridge * scale * np.eye(design.shape[1] - 1)  # type: ignore[attr-defined]
+        gram[1:, 1:] += s.local_ridge * scale * np.eye(design.shape[1] - 1)
         coef = np.linalg.solve(gram, (design * weights[:, None]).T @ targets)
-        return coef[0].reshape(3, -1)
+        out: np.ndarray = coef[0].reshape(3, -1)
+        return out
 
 
 PREDICTORS = {'none': HoldPredictor, 'velocity': VelocityPredictor, 'ridge': RidgePredictor,
@@ -329,4 +337,5 @@ def predictor_name(kind: str) -> str:
 
 def make_predictor(kind: str) -> Predictor:
     """A fresh predictor by name: ``none``, ``velocity``, ``ridge`` or ``pattern``."""
-    return PREDICTORS[predictor_name(kind)]()
+    predictor: Predictor = PREDICTORS[predictor_name(kind)]()
+    return predictor

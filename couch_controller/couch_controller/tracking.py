@@ -169,4 +169,5 @@ class TrackingController:
 
     def tracking_error_m(self, tumour_m: np.ndarray, measured: np.ndarray) -> np.ndarray:
         """The tumour relative to the beam (3,): its displacement plus the couch's."""
-        return np.asarray(tumour_m, dtype=float) + (measured[:3, 3] - self.baseline[:3, 3])
+        reference: np.ndarray = np.asarray(tumour_m, dtype=float) + (measured[:3, 3] - self.baseline[:3, 3])
+        return reference

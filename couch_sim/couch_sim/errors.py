@@ -31,6 +31,10 @@ class PlantFault(PlantError):
     """The simulation left its valid range (kinematics diverged); the plant stops."""
 
 
+class EvaluationError(SimError, ValueError):
+    """A setting the offline evaluation cannot run with (latency, imaging rate)."""
+
+
 class BagError(SimError, RuntimeError):
     """A bag that cannot be written or read; the message names the bag, topic and reason."""
 

@@ -20,6 +20,7 @@ from collections.abc import Callable
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from couch_bridge.errors import PayloadError
 from couch_bridge.framing import REMEMBERED_SEQS, Decoder, Frame, encode
 from couch_bridge.messages import (
     COMMANDS,
@@ -28,7 +29,6 @@ from couch_bridge.messages import (
     DeviceState,
     HelloAck,
     Nack,
-    PayloadError,
     Status,
     T,
     ack,

@@ -28,6 +28,7 @@ import numpy as np
 from couch_controller.prediction import HoldPredictor, make_predictor, predictor_name
 from couch_controller.tracking import DEFAULT_DIRECTIONS, TrackingController
 from couch_sim.bags.traces import Trace, rms_3d_mm
+from couch_sim.errors import EvaluationError
 from couch_sim.plant.core import CommandError, Plant, PlantParameters, default_parameters
 
 #: How often the tracking controller commands a new reference in the evaluation, s.
@@ -87,10 +88,10 @@ def evaluate(trace: Trace, params: PlantParameters | None = None, latency_s: flo
              imaging_rate_hz: float | None = None) -> TrackingResult:
     """Close the loop between ``trace``, the tracking controller and a plant."""
     if not (math.isfinite(latency_s) and latency_s >= 0.0):
-        raise ValueError(f'latency must be a finite number of seconds >= 0, got {latency_s!r}')
+        raise EvaluationError(f'latency must be a finite number of seconds >= 0, got {latency_s!r}')
     if imaging_rate_hz is not None:
         if not (math.isfinite(imaging_rate_hz) and imaging_rate_hz > 0.0):
-            raise ValueError(f'imaging rate must be > 0 Hz, got {imaging_rate_hz!r}')
+            raise EvaluationError(f'imaging rate must be > 0 Hz, got {imaging_rate_hz!r}')
         times = np.arange(trace.t_s[0], trace.t_s[-1] + 1e-12, 1.0 / imaging_rate_hz)
         imaged = Trace(trace.name, times, trace.position_at(times))
     else:

@@ -22,7 +22,7 @@ from collections.abc import Sequence
 from couch_controller.prediction import PREDICTOR_ALIASES, PREDICTORS
 from couch_controller.tracking import AXES, DEFAULT_DIRECTIONS, direction_axes
 from couch_sim.bags.traces import FORMATS, load_trace, load_trace_bag
-from couch_sim.errors import TraceFormatError
+from couch_sim.errors import EvaluationError, SimError
 from couch_sim.evaluation.evaluate import TrackingResult, evaluate
 from couch_sim.plant.core import PlantParameters, default_parameters
 
@@ -94,7 +94,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         direction_axes(args.directions)
         if not args.latency_s >= 0.0:
-            raise ValueError(f'--latency-s must be >= 0, got {args.latency_s}')
+            raise EvaluationError(f'--latency-s must be >= 0, got {args.latency_s}')
         trace = (load_trace_bag(args.trace) if args.format == 'bag'
                  else load_trace(args.trace, args.format))
         if args.duration_s is not None:
@@ -103,7 +103,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         result = evaluate(trace, params, latency_s=args.latency_s, predict=not args.no_predict,
                           directions=tuple(args.directions), predictor=args.predictor,
                           imaging_rate_hz=args.imaging_rate_hz)
-    except (TraceFormatError, ValueError) as err:
+    except (SimError, ValueError) as err:  # ValueError: the controller's direction check
         print(f'couch_track: {err}', file=sys.stderr)
         return 2
     summary = result.summary()
