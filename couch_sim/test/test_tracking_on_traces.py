@@ -13,6 +13,7 @@ import pytest
 from couch_controller.prediction import make_predictor
 from couch_controller.tumour_input import TumourGate
 from couch_sim.bags.traces import Trace, load_trace
+from couch_sim.errors import EvaluationError
 from couch_sim.evaluation.evaluate import evaluate, rms_3d_mm
 
 DATA = Path(__file__).resolve().parents[2] / 'data' / 'traces'
@@ -34,9 +35,9 @@ def test_evaluator_on_a_sine_tracks_and_is_deterministic() -> None:
 
 def test_evaluator_refuses_bad_settings() -> None:
     trace = Trace('t', np.array([0.0, 1.0]), np.zeros((2, 3)))
-    with pytest.raises(ValueError, match='latency'):
+    with pytest.raises(EvaluationError, match='latency'):
         evaluate(trace, latency_s=-0.1)
-    with pytest.raises(ValueError, match='imaging rate'):
+    with pytest.raises(EvaluationError, match='imaging rate'):
         evaluate(trace, imaging_rate_hz=0.0)
 
 
