@@ -45,7 +45,8 @@ from couch_kinematics.poses import check_pose, check_poses, rigid_entries
 
 JOINT_NAMES = tuple(f'base_leg_{i}' for i in range(1, 7))
 
-#: Newton's method of the forward kinematics: stop when max |u(x) - u| is below this (m).
+#: Newton's method of the forward kinematics: stop when max |u(x) - u| is below this (m),
+#: once the correction from that residual is applied too.
 FK_TOLERANCE_M = 1e-12
 FK_MAX_ITERATIONS = 30
 
@@ -328,14 +329,16 @@ class Hexapod(CouchKinematics):
                 raise WorkspaceError(msg)
             residual = [ui - ti for ui, ti in zip(u, target)]
             error = max(map(abs, residual))
+            step = np.linalg.solve(self._jacobian(e, u), residual).tolist()
+            t = [t[0] - step[0], t[1] - step[1], t[2] - step[2]]
+            rotation = _rotate([-w for w in step[3:]], rotation)
             if error < FK_TOLERANCE_M:
+                # The correction of the converged iterate is applied too: it takes the pose
+                # from within J^-1·tolerance (up to 4e-12 m and rad here) to rounding.
                 out = np.eye(4)
                 out[:3, :3] = rotation
                 out[:3, 3] = t
                 return out
-            step = np.linalg.solve(self._jacobian(e, u), residual).tolist()
-            t = [t[0] - step[0], t[1] - step[1], t[2] - step[2]]
-            rotation = _rotate([-w for w in step[3:]], rotation)
         msg = (
             f'forward kinematics of {target} m did not converge in '
             f'{FK_MAX_ITERATIONS} iterations (residual {error:.3g} m)'
