@@ -9,13 +9,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from couch_kinematics.hexapod import Hexapod
 from couch_kinematics.models import load_model
 from couch_kinematics.poses import pose_from_correction
 from couch_sim.errors import CommandError, ParameterError
 from couch_sim.plant.core import Plant, PlantMode, PlantParameters, default_parameters
-from couch_sim.plant.kernels import _legs
-from couch_sim.plant.mechanics import HexapodState
 
 PARAMS = default_parameters()
 UP_10_MM = pose_from_correction([0.0, 0.0, 0.01], [0.0, 0.0, 0.0])
@@ -168,18 +165,6 @@ def test_serial_plants_follow_joint_setpoints(model: str) -> None:
     plant.run(6000)
     np.testing.assert_allclose(plant.joints[0], target, atol=1e-5)
     assert plant.platform_poses().shape == (1, 4, 4)
-
-
-def test_kernel_legs_match_the_kinematics() -> None:
-    hexapod = Hexapod()
-    state = HexapodState.__new__(HexapodState)
-    HexapodState.__init__(state, hexapod, 1, Plant(PARAMS).hexapod.body, 6.0, 9.81,
-                          Plant(PARAMS).extension)
-    pose = pose_from_correction([0.01, -0.02, 0.03], np.radians([1.0, 2.0, -1.5]))
-    u, jac = np.empty(6), np.empty((6, 6))
-    _legs(pose[:3, :3].copy(), pose[:3, 3].copy(), *state._legs, u, jac)
-    np.testing.assert_allclose(u, hexapod.inverse(pose), atol=1e-15)
-    np.testing.assert_allclose(jac, hexapod.jacobian(pose), atol=1e-13)
 
 
 def test_parameter_errors(tmp_path: Path) -> None:

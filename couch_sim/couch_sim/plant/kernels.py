@@ -4,9 +4,11 @@ The plant must step in well under 50 µs, and 100 plants at once in about 100 µ
 numpy the per-call cost on 6-element arrays alone exceeds that. These kernels loop over
 plants and joints in compiled code; ``couch_sim.plant.core`` owns the state arrays and calls them.
 
-The hexapod's leg solution and Jacobian appear here a second time (``_legs``): the plant
-needs them inside the compiled loop, and ``couch_kinematics`` stays numpy/scipy only by
-design. ``test_kernels.py`` checks that both give the same numbers.
+The hexapod's leg solution and Jacobian (``_legs``), rotation update (``_rotate``) and Newton
+forward kinematics (``hexapod_refresh``) appear here a second time: the plant needs them
+inside the compiled loop, and ``couch_kinematics`` stays numpy/scipy only by design.
+``couch_sim/test/test_hexapod_paths.py`` checks that every path gives the same numbers over
+the workspace.
 """
 
 from __future__ import annotations
@@ -249,7 +251,9 @@ def hexapod_refresh(joints: np.ndarray, rotation: np.ndarray, translation: np.nd
 
     Newton starts from the last pose moved on by the platform twist (n, 6) over
     ``elapsed_s``, which is within a micrometre of the answer, so one iteration usually
-    reaches ``tolerance``.
+    reaches ``tolerance``; the correction from the residual below ``tolerance`` is applied
+    too, which takes the pose from within J⁻¹·tolerance to rounding (as
+    ``Hexapod.forward``).
 
     It also computes the internal controller's gravity compensation at that pose: the
     slider forces ``feedforward`` (n, 6) that hold the couch at rest there, Jᵀ·F = -W_g
@@ -257,7 +261,8 @@ def hexapod_refresh(joints: np.ndarray, rotation: np.ndarray, translation: np.nd
     stable for any positive gains).
 
     Returns:
-        The largest |u(x) - joints| left, m (inf if a leg has no solution).
+        The largest max |u(x) - joints| of the last iterates checked, m (inf if a leg has no
+        solution); the poses kept are those iterates corrected once more.
     """
     n = joints.shape[0]
     wrench = np.empty(6)
@@ -286,13 +291,13 @@ def hexapod_refresh(joints: np.ndarray, rotation: np.ndarray, translation: np.nd
             if smallest < 0.0:
                 residual = np.inf
                 break
-            if residual < tolerance:
-                break
             _solve6(jac, u, step, work)
             translation[p, 0] -= step[0]
             translation[p, 1] -= step[1]
             translation[p, 2] -= step[2]
             _rotate(rotation[p], -step[3], -step[4], -step[5])
+            if residual < tolerance:
+                break  # with the correction applied: within rounding, not J⁻¹·tolerance
         worst = max(worst, residual)
         _legs(rotation[p], translation[p], platform, base, slides, lengths_sq, sigma, u, jacobian[p])
         # Spatial inertia about the platform origin (no temporaries: this runs for every
