@@ -9,9 +9,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from couch_kinematics.hexapod import Hexapod
 from couch_kinematics.models import load_model
-from couch_kinematics.poses import pose_from_correction
-from couch_sim.errors import CommandError, ParameterError
+from couch_kinematics.poses import pose_from_correction, pose_residual
+from couch_sim.errors import CommandError, ParameterError, PlantFault
 from couch_sim.plant.core import Plant, PlantMode, PlantParameters, default_parameters
 
 PARAMS = default_parameters()
@@ -165,6 +166,39 @@ def test_serial_plants_follow_joint_setpoints(model: str) -> None:
     plant.run(6000)
     np.testing.assert_allclose(plant.joints[0], target, atol=1e-5)
     assert plant.platform_poses().shape == (1, 4, 4)
+
+
+def test_a_pose_read_between_refreshes_is_the_pose_of_the_joints_now() -> None:
+    plant = Plant(PARAMS)
+    plant.set_pose_reference(pose_from_correction([0.0, 0.02, 0.01], np.radians([1.0, 0.0, -1.0])))
+    plant.run(600)  # moving, just refreshed
+    hexapod = Hexapod()
+    for _ in range(PARAMS.refresh_steps - 1):
+        plant.step()
+        expected = hexapod.forward(plant.joints[0])
+        translation_m, rotation_rad = pose_residual(plant.platform_poses()[0], expected)
+        assert translation_m < 1e-9 and rotation_rad < 1e-9
+        on_extension = plant.on_extension(expected, float(plant.extension_angle_rad[0]))
+        np.testing.assert_allclose(plant.table_top_poses()[0], on_extension, rtol=0, atol=1e-9)
+    # The last refresh's pose, 3 ms old, is not the couch's.
+    assert np.abs(plant.hexapod.translation[0] - expected[:3, 3]).max() > 1e-5
+
+
+@pytest.mark.parametrize('joints', [[0.9, 0.0, 0.0, 0.0, 0.0, 0.0], [math.nan, 0.0, 0.0, 0.0, 0.0, 0.0]],
+                         ids=['out of reach', 'nan'])
+def test_joints_without_a_pose_are_a_plant_fault(joints: list[float]) -> None:
+    plant = Plant(PARAMS)
+    plant.joints[0] = joints
+    with pytest.raises(PlantFault, match=r'forward kinematics of the measured joints did not converge '
+                                         r'\(residual (inf|nan) m, tolerance 1e-12 m\)'):
+        plant.platform_poses()
+    with pytest.raises(PlantFault, match='forward kinematics of the measured joints diverged'):
+        plant.run(PARAMS.refresh_steps)  # the refresh: a fault, not a ZeroDivisionError
+    serial = Plant(default_parameters('tilt_roll'))
+    serial.joints[0] = [0.0, 0.0, 0.0, 0.0, 1.0, -1.0]  # actuators a metre apart
+    with pytest.raises(PlantFault, match='forward kinematics of the measured joints failed: '
+                                         'tilt/roll .* did not converge'):
+        serial.table_top_poses()
 
 
 def test_parameter_errors(tmp_path: Path) -> None:

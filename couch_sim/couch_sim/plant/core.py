@@ -29,7 +29,7 @@ from couch_kinematics.base import CouchKinematics
 from couch_kinematics.errors import KinematicsError
 from couch_kinematics.hexapod import Hexapod
 from couch_kinematics.models import load_model
-from couch_sim.errors import CommandError, ParameterError
+from couch_sim.errors import CommandError, ParameterError, PlantFault
 from couch_sim.plant.kernels import hexapod_step, hexapod_step_parallel, serial_step
 from couch_sim.plant.mechanics import Extension, Friction, HexapodState, RigidBody
 from couch_sim.plant.parameters import PlantParameters, default_parameters
@@ -139,24 +139,35 @@ class Plant:
         return self.steps * self.params.step_s
 
     def platform_poses(self) -> np.ndarray:
-        """The platforms' poses (n, 4, 4): forward kinematics of the measured joints."""
-        poses = np.tile(np.eye(4), (self.n, 1, 1))
+        """The platforms' poses (n, 4, 4): forward kinematics of the measured joints.
+
+        The pose of the joints as they are now, also between the hexapod's refreshes.
+
+        Raises:
+            PlantFault: the measured joints have no pose (the forward kinematics did not
+                converge: the couch left its workspace), as a step would raise.
+        """
         if self.is_hexapod:
-            # Forward kinematics from the last refresh's pose, which the plant keeps.
-            hx = self.hexapod
-            rotation, translation, _ = self.kinematics.forward_batch(  # type: ignore[attr-defined]
-                self.joints, hx.rotation, hx.translation)
+            rotation, translation = self.hexapod.forward(self.joints)
+            poses = np.zeros((self.n, 4, 4))
             poses[:, :3, :3] = rotation
             poses[:, :3, 3] = translation
-            poses[:, :3, 3] = self.hexapod.translation
+            poses[:, 3, 3] = 1.0
             return poses
-        return np.stack([self.kinematics.forward(q) for q in self.joints])
+        try:
+            return np.stack([self.kinematics.forward(q) for q in self.joints])
+        except KinematicsError as err:
+            msg = f'forward kinematics of the measured joints failed: {err}'
+            raise PlantFault(msg) from err
 
     def table_top_poses(self) -> np.ndarray:
         """Poses (n, 4, 4) of the table top where the patient lies.
 
         For the hexapod this is the extension: the platform's pose turned by φ about the
         lateral axis through the hinge E. For the other couches it is the platform's.
+
+        Raises:
+            PlantFault: as ``platform_poses``.
         """
         poses = self.platform_poses()
         if self.is_hexapod:

@@ -149,7 +149,11 @@ def _legs(rotation: np.ndarray, translation: np.ndarray, platform: np.ndarray,
         v0 = w0 - u * slides[i, 0]
         v1 = w1 - u * slides[i, 1]
         v2 = w2 - u * slides[i, 2]
-        s = 1.0 / (v0 * slides[i, 0] + v1 * slides[i, 1] + v2 * slides[i, 2])
+        vd = v0 * slides[i, 0] + v1 * slides[i, 1] + v2 * slides[i, 2]
+        # Out of reach (disc < 0) the leg is perpendicular to its slide and the row has no
+        # meaning; the caller sees the negative discriminant (numba would raise
+        # ZeroDivisionError, which is no PlantFault).
+        s = 1.0 / vd if vd != 0.0 else math.inf
         jacobian_out[i, 0] = v0 * s
         jacobian_out[i, 1] = v1 * s
         jacobian_out[i, 2] = v2 * s
@@ -240,6 +244,71 @@ def _spd_inverse6(a: np.ndarray, out: np.ndarray, chol: np.ndarray) -> None:
 
 
 @njit(cache=True)
+def _larger(a: float, b: float) -> float:
+    """max(a, b), but NaN if either is (max(0.0, nan) is 0.0): a NaN never converges."""
+    if a != a or b != b:
+        return math.nan
+    return a if a >= b else b
+
+
+@njit(cache=True)
+def _newton(joints: np.ndarray, rotation: np.ndarray, translation: np.ndarray,
+            platform: np.ndarray, base: np.ndarray, slides: np.ndarray, lengths_sq: np.ndarray,
+            sigma: np.ndarray, tolerance: float, max_iterations: int, u: np.ndarray,
+            jac: np.ndarray, step: np.ndarray, work: np.ndarray) -> float:
+    """Newton's forward kinematics of one couch from the pose (rotation, translation), in place.
+
+    It stops once max |u(x) - joints| < ``tolerance`` and applies the correction from that
+    residual too, which takes the pose from within J⁻¹·tolerance to rounding (as
+    ``Hexapod.forward``). ``u``, ``jac``, ``step`` and ``work`` are working memory.
+
+    Returns:
+        The residual of the last iterate checked, m (inf if a leg has no solution).
+    """
+    residual = np.inf
+    for _ in range(max_iterations):
+        smallest = _legs(rotation, translation, platform, base, slides, lengths_sq, sigma, u, jac)
+        residual = 0.0
+        for i in range(6):
+            u[i] -= joints[i]
+            residual = _larger(residual, abs(u[i]))
+        if smallest < 0.0:
+            return np.inf
+        _solve6(jac, u, step, work)
+        translation[0] -= step[0]
+        translation[1] -= step[1]
+        translation[2] -= step[2]
+        _rotate(rotation, -step[3], -step[4], -step[5])
+        if residual < tolerance:
+            break
+    return residual
+
+
+@njit(cache=True)
+def hexapod_forward(joints: np.ndarray, rotation: np.ndarray, translation: np.ndarray,
+                    platform: np.ndarray, base: np.ndarray, slides: np.ndarray,
+                    lengths_sq: np.ndarray, sigma: np.ndarray, tolerance: float,
+                    max_iterations: int) -> float:
+    """The poses of n couches' joints (n, 6) by Newton from the seeds (rotation, translation).
+
+    The seeds (n, 3, 3) and (n, 3) become the poses, in place.
+
+    Returns:
+        The largest residual of the couches' last iterates, m (inf if a leg has no solution).
+    """
+    u = np.empty(6)
+    jac = np.empty((6, 6))
+    step = np.empty(6)
+    work = np.empty((6, 7))
+    worst = 0.0
+    for p in range(joints.shape[0]):
+        worst = _larger(worst, _newton(joints[p], rotation[p], translation[p], platform, base,
+                                       slides, lengths_sq, sigma, tolerance, max_iterations, u,
+                                       jac, step, work))
+    return worst
+
+
+@njit(cache=True)
 def hexapod_refresh(joints: np.ndarray, rotation: np.ndarray, translation: np.ndarray,
                     jacobian: np.ndarray, mass_inverse: np.ndarray, gravity_wrench: np.ndarray,
                     hinge: np.ndarray, platform: np.ndarray, base: np.ndarray, slides: np.ndarray,
@@ -249,11 +318,9 @@ def hexapod_refresh(joints: np.ndarray, rotation: np.ndarray, translation: np.nd
                     tolerance: float, max_iterations: int, feedforward: np.ndarray) -> float:
     """Pose by Newton, then J, (M_p + ms·JᵀJ)⁻¹, W_g and the hinge, for all plants.
 
-    Newton starts from the last pose moved on by the platform twist (n, 6) over
-    ``elapsed_s``, which is within a micrometre of the answer, so one iteration usually
-    reaches ``tolerance``; the correction from the residual below ``tolerance`` is applied
-    too, which takes the pose from within J⁻¹·tolerance to rounding (as
-    ``Hexapod.forward``).
+    Newton (``_newton``) starts from the last pose moved on by the platform twist (n, 6)
+    over ``elapsed_s``, which is within a micrometre of the answer, so one iteration usually
+    reaches ``tolerance``.
 
     It also computes the internal controller's gravity compensation at that pose: the
     slider forces ``feedforward`` (n, 6) that hold the couch at rest there, Jᵀ·F = -W_g
@@ -261,8 +328,7 @@ def hexapod_refresh(joints: np.ndarray, rotation: np.ndarray, translation: np.nd
     stable for any positive gains).
 
     Returns:
-        The largest max |u(x) - joints| of the last iterates checked, m (inf if a leg has no
-        solution); the poses kept are those iterates corrected once more.
+        The largest residual of the couches' last iterates, m (inf if a leg has no solution).
     """
     n = joints.shape[0]
     wrench = np.empty(6)
@@ -280,25 +346,9 @@ def hexapod_refresh(joints: np.ndarray, rotation: np.ndarray, translation: np.nd
         translation[p, 1] += twist[p, 1] * elapsed_s
         translation[p, 2] += twist[p, 2] * elapsed_s
         _rotate(rotation[p], twist[p, 3] * elapsed_s, twist[p, 4] * elapsed_s, twist[p, 5] * elapsed_s)
-        residual = np.inf
-        for _ in range(max_iterations):
-            smallest = _legs(rotation[p], translation[p], platform, base, slides, lengths_sq,
-                             sigma, u, jac)
-            residual = 0.0
-            for i in range(6):
-                u[i] -= joints[p, i]
-                residual = max(residual, abs(u[i]))
-            if smallest < 0.0:
-                residual = np.inf
-                break
-            _solve6(jac, u, step, work)
-            translation[p, 0] -= step[0]
-            translation[p, 1] -= step[1]
-            translation[p, 2] -= step[2]
-            _rotate(rotation[p], -step[3], -step[4], -step[5])
-            if residual < tolerance:
-                break  # with the correction applied: within rounding, not J⁻¹·tolerance
-        worst = max(worst, residual)
+        residual = _newton(joints[p], rotation[p], translation[p], platform, base, slides,
+                           lengths_sq, sigma, tolerance, max_iterations, u, jac, step, work)
+        worst = _larger(worst, residual)
         _legs(rotation[p], translation[p], platform, base, slides, lengths_sq, sigma, u, jacobian[p])
         # Spatial inertia about the platform origin (no temporaries: this runs for every
         # plant at every refresh): M = [[m I, -m[c]x], [m[c]x, R I_cg Rᵀ - m[c]x[c]x]].

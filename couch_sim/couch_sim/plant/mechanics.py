@@ -36,10 +36,10 @@ import numpy as np
 
 from couch_kinematics.hexapod import Hexapod
 from couch_sim.errors import PlantFault
-from couch_sim.plant.kernels import hexapod_refresh
+from couch_sim.plant.kernels import hexapod_forward, hexapod_refresh
 
-#: The refresh's forward kinematics stops below this residual, m, and gives up (a fault)
-#: after this many Newton iterations.
+#: The forward kinematics of the refresh and of a pose read stops below this residual, m, and
+#: gives up (a fault) after this many Newton iterations.
 REFRESH_TOLERANCE_M = 1e-12
 REFRESH_MAX_ITERATIONS = 8
 
@@ -157,3 +157,27 @@ class HexapodState:
         if not worst <= REFRESH_TOLERANCE_M:
             msg = f'forward kinematics of the measured joints diverged (residual {worst:.3g} m)'
             raise PlantFault(msg)
+
+    def forward(self, joints: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The platform poses of ``joints`` (n, 6), by Newton from the last refresh's poses.
+
+        The joints move less than 0.1 mm between refreshes, so this takes one or two
+        iterations; the state is left as it is.
+
+        Returns:
+            Rotations (n, 3, 3) and translations (n, 3), m.
+
+        Raises:
+            PlantFault: a residual still above ``REFRESH_TOLERANCE_M`` after
+                ``REFRESH_MAX_ITERATIONS`` (the joints have no pose: the couch left its
+                workspace), as the refresh would raise.
+        """
+        rotation, translation = self.rotation.copy(), self.translation.copy()
+        worst = hexapod_forward(np.ascontiguousarray(joints, dtype=np.float64), rotation,
+                                translation, *self._legs, REFRESH_TOLERANCE_M,
+                                REFRESH_MAX_ITERATIONS)
+        if not worst <= REFRESH_TOLERANCE_M:
+            msg = (f'forward kinematics of the measured joints did not converge (residual '
+                   f'{worst:.3g} m, tolerance {REFRESH_TOLERANCE_M:g} m)')
+            raise PlantFault(msg)
+        return rotation, translation
