@@ -107,7 +107,7 @@ class Hexapod(CouchKinematics):
         self.slide_directions = directions
         legs = self.platform_joints_m - self.base_joints_m
         self.leg_lengths_m = np.linalg.norm(legs, axis=1)
-        self._l2 = self.leg_lengths_m**2
+        self.leg_lengths_sq_m2 = self.leg_lengths_m**2
         home_cosine = np.einsum('ij,ij->i', legs, directions) / self.leg_lengths_m
         self.min_leg_slide_cosine = float(data.get('min_leg_slide_cosine', 0.1))
         if (np.abs(home_cosine) < self.min_leg_slide_cosine).any():
@@ -116,8 +116,8 @@ class Hexapod(CouchKinematics):
                 f'min_leg_slide_cosine = {self.min_leg_slide_cosine:g} (cosines {home_cosine.tolist()})'
             )
             raise GeometryError(msg)
-        # Home branch: u = w·d - sigma·sqrt(disc), sigma = sign(v·d) at home.
-        self._sigma = np.sign(home_cosine)
+        #: The home branch of each leg: u = w·d - sigma·sqrt(disc), sigma = sign(v·d) at home.
+        self.branch_signs = np.sign(home_cosine)
         self._min_disc = ((self.min_leg_slide_cosine * self.leg_lengths_m) ** 2).tolist()
         low, high = limit_pair(data, 'base_leg_m', origin)
         motion = motion_limits(data, 'base_leg', origin)
@@ -128,7 +128,7 @@ class Hexapod(CouchKinematics):
             (*j, *b, *dd, l2, sg)
             for j, b, dd, l2, sg in zip(
                 self.platform_joints_m.tolist(), self.base_joints_m.tolist(),
-                directions.tolist(), self._l2.tolist(), self._sigma.tolist())
+                directions.tolist(), self.leg_lengths_sq_m2.tolist(), self.branch_signs.tolist())
         ]
         j0, b0 = self.platform_joints_m, self.base_joints_m
         self._j0_t = np.ascontiguousarray(j0.T)
@@ -219,8 +219,8 @@ class Hexapod(CouchKinematics):
         ww = (self._jj + (translation * translation).sum(axis=1)[:, None]
               + 2.0 * (rt_t @ self._j0_t) - 2.0 * (r9 @ self._bj)
               - 2.0 * (translation @ self._b0_t) + self._bb)
-        disc = wd * wd - ww + self._l2
-        return wd - self._sigma * np.sqrt(np.maximum(disc, 0.0)), disc
+        disc = wd * wd - ww + self.leg_lengths_sq_m2
+        return wd - self.branch_signs * np.sqrt(np.maximum(disc, 0.0)), disc
 
     def jacobian_batch(
         self, rotation: np.ndarray, translation: np.ndarray, joints: np.ndarray

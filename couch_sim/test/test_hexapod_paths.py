@@ -68,10 +68,10 @@ def workspace() -> Workspace:
 
 def compiled_legs(rotation: np.ndarray, translation: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The plant's compiled leg solution and Jacobian at n poses."""
-    legs = Plant(default_parameters()).hexapod._legs
+    legs = Plant(default_parameters()).hexapod.legs
     u, jacobian = np.empty((len(rotation), 6)), np.empty((len(rotation), 6, 6))
     for k in range(len(rotation)):
-        _legs(rotation[k], translation[k], *legs, u[k], jacobian[k])
+        _legs(rotation[k], translation[k], legs, u[k], jacobian[k])
     return u, jacobian
 
 

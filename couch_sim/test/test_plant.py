@@ -240,3 +240,8 @@ def test_parallel_batch_equals_single_plants() -> None:
     single.set_pose_reference(poses[-1])
     single.run(300)
     np.testing.assert_allclose(batch.joints[-1], single.joints[0], rtol=0, atol=1e-15)
+    # Every state the step writes, the extension's too (numba's parallel loop has lost writes
+    # to arrays unpacked from a record).
+    assert abs(single.extension_angle_rad[0]) > 0.0
+    np.testing.assert_array_equal(batch.extension_angle_rad[-1], single.extension_angle_rad[0])
+    np.testing.assert_array_equal(batch.hexapod.twist[-1], single.hexapod.twist[0])

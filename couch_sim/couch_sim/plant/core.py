@@ -21,6 +21,7 @@ from the oscillating modes as explicit or implicit Euler would.
 from __future__ import annotations
 
 import enum
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -30,7 +31,16 @@ from couch_kinematics.errors import KinematicsError
 from couch_kinematics.hexapod import Hexapod
 from couch_kinematics.models import load_model
 from couch_sim.errors import CommandError, ParameterError, PlantFault
-from couch_sim.plant.kernels import hexapod_step, hexapod_step_parallel, serial_step
+from couch_sim.plant.kernels import (
+    ControllerParameters,
+    ControllerState,
+    JointArrays,
+    SerialBody,
+    hexapod_step,
+    hexapod_step_parallel,
+    serial_step,
+    specialize,
+)
 from couch_sim.plant.mechanics import Extension, Friction, HexapodState, RigidBody
 from couch_sim.plant.parameters import PlantParameters, default_parameters
 from couch_sim.plant.pid import filter_coefficient
@@ -61,8 +71,18 @@ class Plant:
         self.kinematics: CouchKinematics = load_model(params.model, params.geometry)
         self.joint_names = self.kinematics.joint_names
         self.is_hexapod = isinstance(self.kinematics, Hexapod)
-        self._alpha = filter_coefficient(params.derivative_filter_s, params.step_s)
-        mech = params.mechanics
+        p, mech = params, params.mechanics
+        shape = (n, 6)
+        self.joint_arrays = JointArrays(np.zeros(shape), np.zeros(shape), np.zeros(shape),
+                                        np.zeros(shape))
+        self.joints, self.joint_velocities, self.joint_accelerations, self.force = self.joint_arrays
+        self.control = ControllerState(np.zeros(shape), np.zeros(shape), np.zeros(shape),
+                                       np.zeros((n, 6, 3)))
+        self.trajectory_position, self.trajectory_velocity = self.control[:2]
+        self.controller = ControllerParameters(
+            p.speed_limit, p.accel_limit, p.kp, p.ki, p.kd, p.kv, p.ka, p.force_limit,
+            filter_coefficient(p.derivative_filter_s, p.step_s), p.step_s, p.synchronize,
+            not p.integrate_while_moving)
         try:
             if self.is_hexapod:
                 # One value for all legs, or one per leg (legs 1 and 4 at the ends slide
@@ -74,10 +94,13 @@ class Plant:
                     float(mech['coulomb_velocity_m_s']),
                 )
                 self.extension = Extension.from_dict(params.extension)
-                self._extension_array = self.extension.as_array()
                 self.hexapod = HexapodState(
                     self.kinematics, n, RigidBody.from_dict(mech),  # type: ignore[arg-type]
                     float(mech['slider_mass_kg']), float(mech['gravity_m_s2']), self.extension)
+                platform = self.hexapod.platform
+                self.extension_angle_rad, self.extension_rate_rad_s = platform.phi, platform.phi_dot
+                self.platform_acceleration = platform.acceleration
+                self.extension_parameters = self.extension.as_record()
             else:
                 self.friction = Friction(
                     np.asarray(mech['viscous_friction'], dtype=np.float64),
@@ -86,25 +109,28 @@ class Plant:
                 )
                 self.joint_mass = np.asarray(mech['mass'], dtype=np.float64)
                 self.static_load = np.asarray(mech['static_load'], dtype=np.float64)
-                self._static_load_n = np.tile(self.static_load, (n, 1))
+                self.body = SerialBody(self.joint_mass, self.static_load,
+                                       np.tile(self.static_load, (n, 1)))
+                self.extension_angle_rad, self.extension_rate_rad_s = np.zeros(n), np.zeros(n)
+                self.platform_acceleration = np.zeros(shape)
         except (KeyError, TypeError, ValueError) as err:
             msg = f'{params.source or "plant parameters"}: missing or malformed mechanics {err}'
             raise ParameterError(msg) from err
-        shape = (n, 6)
-        self.joints = np.zeros(shape)
-        self.joint_velocities = np.zeros(shape)
-        self.joint_accelerations = np.zeros(shape)
-        self.force = np.zeros(shape)
-        self.trajectory_position = np.zeros(shape)
-        self.trajectory_velocity = np.zeros(shape)
-        self._trajectory_last = np.zeros(shape)
-        self._pid_state = np.zeros((n, 6, 3))
-        self.extension_angle_rad = np.zeros(n)
-        self.extension_rate_rad_s = np.zeros(n)
-        self.platform_acceleration = np.zeros(shape)
         self._scratch = np.zeros((n, 4, 6))
         self._delay = max(params.delay_steps, 0)
         self.reset()
+        references = self._queue[0]
+        step: Any
+        if self.is_hexapod:
+            step = hexapod_step_parallel if self.n >= PARALLEL_FROM else hexapod_step
+            self._step_args: tuple[object, ...] = (
+                self.joint_arrays, self.control, self.hexapod.platform, self.controller,
+                self.friction, self.extension_parameters, self._scratch)
+        else:
+            step = serial_step
+            self._step_args = (self.joint_arrays, self.control, self.controller, self.friction,
+                               self.body)
+        self._step = specialize(step, references, *self._step_args)
 
     # ------------------------------------------------------------------ state
 
@@ -113,12 +139,12 @@ class Plant:
         q = np.zeros((self.n, 6)) if joints is None else np.broadcast_to(
             np.asarray(joints, dtype=np.float64), (self.n, 6)).copy()
         for array in (self.joint_velocities, self.joint_accelerations, self.force,
-                      self.trajectory_velocity, self._pid_state, self.extension_angle_rad,
+                      self.trajectory_velocity, self.control.pid, self.extension_angle_rad,
                       self.extension_rate_rad_s, self.platform_acceleration):
             array[...] = 0.0
         self.joints[...] = q
         self.trajectory_position[...] = q
-        self._trajectory_last[...] = q
+        self.control.last_reference[...] = q
         if self.is_hexapod:
             self.hexapod.home()
             self.hexapod.refresh(self.joints)
@@ -261,8 +287,8 @@ class Plant:
     def _freeze_at(self, here: np.ndarray) -> None:
         self.trajectory_position[...] = here
         self.trajectory_velocity[...] = 0.0
-        self._trajectory_last[...] = here
-        self._pid_state[...] = 0.0
+        self.control.last_reference[...] = here
+        self.control.pid[...] = 0.0
         self._hold(here)
 
     # ------------------------------------------------------------------ stepping
@@ -279,34 +305,14 @@ class Plant:
         p = self.params
         if self.mode is PlantMode.ESTOPPED:
             self.force[...] = 0.0  # brakes hold the couch
-        elif self.is_hexapod:
-            # Gravity compensation at the measured pose, kept current by the refresh.
-            hx, fr = self.hexapod, self.friction
-            step = hexapod_step_parallel if self.n >= PARALLEL_FROM else hexapod_step
-            step(
-                delayed, hx.feedforward, self.joints, self.joint_velocities,
-                self.joint_accelerations, self.force, self.trajectory_position,
-                self.trajectory_velocity, self._trajectory_last, self._pid_state,
-                self.extension_angle_rad, self.extension_rate_rad_s, self.platform_acceleration,
-                hx.twist, hx.jacobian, hx.mass_inverse, hx.gravity_wrench, hx.hinge,
-                p.speed_limit, p.accel_limit, p.kp, p.ki, p.kd, p.kv, p.ka, self._alpha,
-                p.force_limit, fr.viscous,
-                fr.coulomb, fr.coulomb_velocity, self._extension_array, p.step_s,
-                p.synchronize, self._scratch)
-            self._countdown -= 1
-            if self._countdown <= 0:
-                hx.refresh(self.joints, p.refresh_steps * p.step_s)
-                self._countdown = p.refresh_steps
         else:
-            fr = self.friction
-            serial_step(
-                delayed, self._static_load_n, self.joints, self.joint_velocities,
-                self.joint_accelerations, self.force, self.trajectory_position,
-                self.trajectory_velocity, self._trajectory_last, self._pid_state,
-                p.speed_limit, p.accel_limit, p.kp, p.ki, p.kd, p.kv, p.ka, self._alpha,
-                p.force_limit,
-                fr.viscous, fr.coulomb, fr.coulomb_velocity, self.joint_mass,
-                self.static_load, p.step_s, p.synchronize, not p.integrate_while_moving)
+            self._step(delayed, *self._step_args)
+            if self.is_hexapod:
+                # Gravity compensation at the measured pose, kept current by the refresh.
+                self._countdown -= 1
+                if self._countdown <= 0:
+                    self.hexapod.refresh(self.joints, p.refresh_steps * p.step_s)
+                    self._countdown = p.refresh_steps
         self.steps += 1
 
     def run(self, steps: int) -> None:

@@ -9,12 +9,20 @@ forward kinematics (``hexapod_refresh``) appear here a second time: the plant ne
 inside the compiled loop, and ``couch_kinematics`` stays numpy/scipy only by design.
 ``couch_sim/test/test_hexapod_paths.py`` checks that every path gives the same numbers over
 the workspace.
+
+The kernels take their parameters and state as a few records, ``NamedTuple``s of arrays and
+numbers (below; defined here, with the kernels, because numba's cache tracks this file
+only). Numba types a record in Python at every call, about 3 µs each, more than a hexapod's
+step; the plant therefore calls ``specialize``'s compiled function, which skips the typing.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
+from typing import Any, NamedTuple
 
+import numba
 import numpy as np
 from numba import njit, prange
 
@@ -125,14 +133,120 @@ def pid_array(error: np.ndarray, feedforward: np.ndarray, state: np.ndarray, kp:
                           limit[k], step_s)
 
 
+# ---------------------------------------------------------------- records
+
+
+class ControllerParameters(NamedTuple):
+    """The internal controller of a couch model: trajectory limits, PID gains, feedforward.
+
+    The arrays are per joint, (6,), in the joints' units (m or rad): N or N·m for forces.
+    """
+
+    speed_limit: np.ndarray  # per s
+    accel_limit: np.ndarray  # per s²
+    kp: np.ndarray  # force per unit error
+    ki: np.ndarray  # force per unit error·s
+    kd: np.ndarray  # force per unit error/s
+    kv: np.ndarray  # velocity feedforward, force per unit/s
+    ka: np.ndarray  # acceleration feedforward, force per unit/s²
+    force_limit: np.ndarray
+    alpha: float  # coefficient of the derivative filter (``pid.filter_coefficient``)
+    step_s: float
+    synchronize: bool  # the joints of a couch keep their proportions when limited
+    hold_while_moving: bool  # integrators hold while their joint's trajectory moves
+
+
+class ControllerState(NamedTuple):
+    """The trajectory generators' and PIDs' state of n couches."""
+
+    position: np.ndarray  # (n, 6) the trajectory generator's output
+    velocity: np.ndarray  # (n, 6)
+    last_reference: np.ndarray  # (n, 6)
+    pid: np.ndarray  # (n, 6, 3): [integral of ki·e, filtered de/dt, last error]
+
+
+class JointArrays(NamedTuple):
+    """The measured joints of n couches and their drive forces, (n, 6) each."""
+
+    position: np.ndarray  # m or rad
+    velocity: np.ndarray
+    acceleration: np.ndarray
+    force: np.ndarray  # N or N·m
+
+
+class Friction(NamedTuple):
+    """Viscous and (tanh-smoothed) Coulomb friction per joint."""
+
+    viscous: np.ndarray  # (6,) N·s/m or N·m·s/rad
+    coulomb: np.ndarray  # (6,) N or N·m
+    coulomb_velocity: float  # velocity scale of the smoothing, m/s or rad/s
+
+
+class SerialBody(NamedTuple):
+    """The decoupled axes of a serial couch, and their feedforward."""
+
+    mass: np.ndarray  # (6,) kg or kg·m²
+    static_load: np.ndarray  # (6,) N or N·m
+    feedforward: np.ndarray  # (n, 6) the static load, fed forward by each couch's PID
+
+
+class HexapodLegs(NamedTuple):
+    """The hexapod's legs (``couch_kinematics.hexapod.Hexapod``'s geometry)."""
+
+    platform: np.ndarray  # (6, 3) platform joints at the zero pose, m
+    base: np.ndarray  # (6, 3) base joints at u = 0, m
+    slides: np.ndarray  # (6, 3) unit slide directions
+    lengths_sq: np.ndarray  # (6,) squared leg lengths, m²
+    sigma: np.ndarray  # (6,) the home branch's sign of each root
+
+
+class HexapodBody(NamedTuple):
+    """Platform plus patient as one rigid body, the sliders and gravity (table-top frame)."""
+
+    mass: float  # kg
+    cg: np.ndarray  # (3,) m
+    inertia: np.ndarray  # (3, 3) about the CG, kg·m²
+    slider_mass: float  # kg, each
+    gravity: float  # m/s²
+    hinge: np.ndarray  # (3,) the extension's hinge E, m
+
+
+class ExtensionParameters(NamedTuple):
+    """The platform–extension joint with play, and the extension."""
+
+    mass: float  # kg
+    cg_distance: float  # from the hinge toward +Y, m
+    inertia: float  # about the hinge axis, kg·m²
+    stiffness: float  # N·m/rad, beyond the play
+    residual_stiffness: float  # N·m/rad, throughout
+    damping: float  # N·m·s/rad
+    play: float  # rad, full width of the dead zone
+
+
+class PlatformArrays(NamedTuple):
+    """The platforms of n hexapods: pose, velocity and what the refresh keeps current."""
+
+    rotation: np.ndarray  # (n, 3, 3)
+    translation: np.ndarray  # (n, 3) m
+    twist: np.ndarray  # (n, 6) (ṫ, ω), integrated by the step
+    acceleration: np.ndarray  # (n, 6) (ẗ, ω̇) of the last step
+    jacobian: np.ndarray  # (n, 6, 6) du/dx
+    mass_inverse: np.ndarray  # (n, 6, 6) (M_p + ms·JᵀJ)⁻¹
+    gravity_wrench: np.ndarray  # (n, 6)
+    hinge: np.ndarray  # (n, 3) the hinge E in iec_fixed, relative to the platform origin, m
+    feedforward: np.ndarray  # (n, 6) gravity compensation at the measured pose, N
+    phi: np.ndarray  # (n,) extension angle φ, rad
+    phi_dot: np.ndarray  # (n,) rad/s
+
+
 # ---------------------------------------------------------------- hexapod legs
 
 
 @njit(cache=True)
-def _legs(rotation: np.ndarray, translation: np.ndarray, platform: np.ndarray,
-          base: np.ndarray, slides: np.ndarray, lengths_sq: np.ndarray, sigma: np.ndarray,
+def _legs(rotation: np.ndarray, translation: np.ndarray, legs: HexapodLegs,
           joints_out: np.ndarray, jacobian_out: np.ndarray) -> float:
     """Slider positions and du/dx at a pose; returns the smallest discriminant."""
+    platform, base, slides, lengths_sq, sigma = legs
     smallest = np.inf
     for i in range(6):
         r0 = rotation[0, 0] * platform[i, 0] + rotation[0, 1] * platform[i, 1] + rotation[0, 2] * platform[i, 2]
@@ -252,10 +366,9 @@ def _larger(a: float, b: float) -> float:
 
 
 @njit(cache=True)
-def _newton(joints: np.ndarray, rotation: np.ndarray, translation: np.ndarray,
-            platform: np.ndarray, base: np.ndarray, slides: np.ndarray, lengths_sq: np.ndarray,
-            sigma: np.ndarray, tolerance: float, max_iterations: int, u: np.ndarray,
-            jac: np.ndarray, step: np.ndarray, work: np.ndarray) -> float:
+def _newton(joints: np.ndarray, rotation: np.ndarray, translation: np.ndarray, legs: HexapodLegs,
+            tolerance: float, max_iterations: int, u: np.ndarray, jac: np.ndarray,
+            step: np.ndarray, work: np.ndarray) -> float:
     """Newton's forward kinematics of one couch from the pose (rotation, translation), in place.
 
     It stops once max |u(x) - joints| < ``tolerance`` and applies the correction from that
@@ -267,7 +380,7 @@ def _newton(joints: np.ndarray, rotation: np.ndarray, translation: np.ndarray,
     """
     residual = np.inf
     for _ in range(max_iterations):
-        smallest = _legs(rotation, translation, platform, base, slides, lengths_sq, sigma, u, jac)
+        smallest = _legs(rotation, translation, legs, u, jac)
         residual = 0.0
         for i in range(6):
             u[i] -= joints[i]
@@ -286,9 +399,7 @@ def _newton(joints: np.ndarray, rotation: np.ndarray, translation: np.ndarray,
 
 @njit(cache=True)
 def hexapod_forward(joints: np.ndarray, rotation: np.ndarray, translation: np.ndarray,
-                    platform: np.ndarray, base: np.ndarray, slides: np.ndarray,
-                    lengths_sq: np.ndarray, sigma: np.ndarray, tolerance: float,
-                    max_iterations: int) -> float:
+                    legs: HexapodLegs, tolerance: float, max_iterations: int) -> float:
     """The poses of n couches' joints (n, 6) by Newton from the seeds (rotation, translation).
 
     The seeds (n, 3, 3) and (n, 3) become the poses, in place.
@@ -302,34 +413,36 @@ def hexapod_forward(joints: np.ndarray, rotation: np.ndarray, translation: np.nd
     work = np.empty((6, 7))
     worst = 0.0
     for p in range(joints.shape[0]):
-        worst = _larger(worst, _newton(joints[p], rotation[p], translation[p], platform, base,
-                                       slides, lengths_sq, sigma, tolerance, max_iterations, u,
-                                       jac, step, work))
+        worst = _larger(worst, _newton(joints[p], rotation[p], translation[p], legs, tolerance,
+                                       max_iterations, u, jac, step, work))
     return worst
 
 
 @njit(cache=True)
-def hexapod_refresh(joints: np.ndarray, rotation: np.ndarray, translation: np.ndarray,
-                    jacobian: np.ndarray, mass_inverse: np.ndarray, gravity_wrench: np.ndarray,
-                    hinge: np.ndarray, platform: np.ndarray, base: np.ndarray, slides: np.ndarray,
-                    lengths_sq: np.ndarray, sigma: np.ndarray, mass: float, cg: np.ndarray,
-                    inertia: np.ndarray, slider_mass: float, gravity: float,
-                    hinge_local: np.ndarray, twist: np.ndarray, elapsed_s: float,
-                    tolerance: float, max_iterations: int, feedforward: np.ndarray) -> float:
+def hexapod_refresh(joints: np.ndarray, platform: PlatformArrays, legs: HexapodLegs,
+                    body: HexapodBody, elapsed_s: float, tolerance: float,
+                    max_iterations: int) -> float:
     """Pose by Newton, then J, (M_p + ms·JᵀJ)⁻¹, W_g and the hinge, for all plants.
 
-    Newton (``_newton``) starts from the last pose moved on by the platform twist (n, 6)
-    over ``elapsed_s``, which is within a micrometre of the answer, so one iteration usually
+    Newton (``_newton``) starts from the last pose moved on by the platform twist over
+    ``elapsed_s``, which is within a micrometre of the answer, so one iteration usually
     reaches ``tolerance``.
 
     It also computes the internal controller's gravity compensation at that pose: the
-    slider forces ``feedforward`` (n, 6) that hold the couch at rest there, Jᵀ·F = -W_g
+    slider forces ``platform.feedforward`` that hold the couch at rest there, Jᵀ·F = -W_g
     (PD plus gravity compensation at the measured configuration, the classic scheme that is
     stable for any positive gains).
+
+    Args:
+        joints: the measured joints (n, 6), m.
 
     Returns:
         The largest residual of the couches' last iterates, m (inf if a leg has no solution).
     """
+    rotation, translation, twist = platform.rotation, platform.translation, platform.twist
+    jacobian, mass_inverse, gravity_wrench = platform.jacobian, platform.mass_inverse, platform.gravity_wrench
+    hinge, feedforward = platform.hinge, platform.feedforward
+    mass, cg, inertia, slider_mass, gravity, hinge_local = body
     n = joints.shape[0]
     wrench = np.empty(6)
     jac_t = np.empty((6, 6))
@@ -346,10 +459,10 @@ def hexapod_refresh(joints: np.ndarray, rotation: np.ndarray, translation: np.nd
         translation[p, 1] += twist[p, 1] * elapsed_s
         translation[p, 2] += twist[p, 2] * elapsed_s
         _rotate(rotation[p], twist[p, 3] * elapsed_s, twist[p, 4] * elapsed_s, twist[p, 5] * elapsed_s)
-        residual = _newton(joints[p], rotation[p], translation[p], platform, base, slides,
-                           lengths_sq, sigma, tolerance, max_iterations, u, jac, step, work)
+        residual = _newton(joints[p], rotation[p], translation[p], legs, tolerance,
+                           max_iterations, u, jac, step, work)
         worst = _larger(worst, residual)
-        _legs(rotation[p], translation[p], platform, base, slides, lengths_sq, sigma, u, jacobian[p])
+        _legs(rotation[p], translation[p], legs, u, jacobian[p])
         # Spatial inertia about the platform origin (no temporaries: this runs for every
         # plant at every refresh): M = [[m I, -m[c]x], [m[c]x, R I_cg Rᵀ - m[c]x[c]x]].
         r = rotation[p]
@@ -400,58 +513,77 @@ def hexapod_refresh(joints: np.ndarray, rotation: np.ndarray, translation: np.nd
     return worst
 
 
-@njit(cache=True)
-def _internal_controller(p: int, references: np.ndarray, feedforward: np.ndarray,
-                         joints: np.ndarray, force: np.ndarray, tg_position: np.ndarray,
-                         tg_velocity: np.ndarray, tg_last: np.ndarray, pid_state: np.ndarray,
-                         speed_limit: np.ndarray, accel_limit: np.ndarray, kp: np.ndarray,
-                         ki: np.ndarray, kd: np.ndarray, kv: np.ndarray, ka: np.ndarray,
-                         alpha: float, force_limit: np.ndarray, step_s: float,
-                         synchronize: bool, hold_while_moving: bool,
-                         previous_velocity: np.ndarray) -> None:
-    """Couch p's trajectory generator and PID + feedforward: fills force[p]."""
+# Inlined into the step loops: a call would count references to every record array it gets
+# (about 8 % of a hexapod's step).
+@njit(cache=True, inline='always')
+def _internal_controller(p: int, references: np.ndarray, joints: JointArrays,
+                         control: ControllerState, controller: ControllerParameters,
+                         feedforward: np.ndarray, previous_velocity: np.ndarray) -> None:
+    """Couch p's trajectory generator and PID + feedforward: fills joints.force[p].
+
+    The feedforward is ``feedforward`` (n, 6), the couch's static load, plus kv·v and ka·a of
+    the trajectory generator's output.
+    """
+    # Fields taken out once (numba counts a reference for each access inside a loop).
+    tg_position = control.position
+    tg_velocity = control.velocity
+    pid = control.pid
+    position = joints.position
+    force = joints.force
+    kp, ki, kd = controller.kp, controller.ki, controller.kd
+    kv, ka, force_limit = controller.kv, controller.ka, controller.force_limit
+    alpha, step_s, hold = controller.alpha, controller.step_s, controller.hold_while_moving
     for j in range(6):
         previous_velocity[j] = tg_velocity[p, j]
-    trajectory_synchronized(tg_position[p], tg_velocity[p], tg_last[p], references[p],
-                            speed_limit, accel_limit, step_s, synchronize)
+    trajectory_synchronized(tg_position[p], tg_velocity[p], control.last_reference[p],
+                            references[p], controller.speed_limit, controller.accel_limit,
+                            step_s, controller.synchronize)
     for j in range(6):
         ff = (feedforward[p, j] + kv[j] * tg_velocity[p, j]
               + ka[j] * (tg_velocity[p, j] - previous_velocity[j]) / step_s)
-        force[p, j] = pid_step(tg_position[p, j] - joints[p, j], ff, pid_state[p, j], kp[j],
-                               ki[j], kd[j], alpha, force_limit[j], step_s,
-                               hold_while_moving and tg_velocity[p, j] != 0.0)
+        force[p, j] = pid_step(tg_position[p, j] - position[p, j], ff, pid[p, j], kp[j], ki[j],
+                               kd[j], alpha, force_limit[j], step_s,
+                               hold and tg_velocity[p, j] != 0.0)
 
 
-def _hexapod_step(references: np.ndarray, feedforward: np.ndarray, joints: np.ndarray,
-                 velocity: np.ndarray, acceleration: np.ndarray, force: np.ndarray,
-                 tg_position: np.ndarray, tg_velocity: np.ndarray, tg_last: np.ndarray,
-                 pid_state: np.ndarray, phi: np.ndarray, phi_dot: np.ndarray,
-                 platform_acceleration: np.ndarray, twist: np.ndarray, jacobian: np.ndarray,
-                 mass_inverse: np.ndarray, gravity_wrench: np.ndarray, hinge: np.ndarray,
-                 speed_limit: np.ndarray, accel_limit: np.ndarray, kp: np.ndarray,
-                 ki: np.ndarray, kd: np.ndarray, kv: np.ndarray, ka: np.ndarray, alpha: float,
-                 force_limit: np.ndarray, viscous: np.ndarray, coulomb: np.ndarray,
-                 coulomb_velocity: float, ext: np.ndarray, step_s: float,
-                 synchronize: bool, scratch: np.ndarray) -> None:
+def _hexapod_step(references: np.ndarray, joints: JointArrays, control: ControllerState,
+                  platform: PlatformArrays, controller: ControllerParameters, friction: Friction,
+                  extension: ExtensionParameters, scratch: np.ndarray) -> None:
     """One step of n hexapods: trajectory generator, PID + feedforward, mechanics.
 
-    The feedforward is the static load (``feedforward``) plus kv·v and ka·a of the
-    trajectory generator's output (the packaged Protura fit uses kv on the side legs only).
-
-    ``ext`` = [mass, cg distance, inertia, stiffness, residual stiffness, damping, play];
-    ``scratch`` (n, 4, 6) is working memory, one slice per couch so that couches can be
-    stepped in parallel.
+    The feedforward is the gravity compensation at the measured pose
+    (``platform.feedforward``, kept current by ``hexapod_refresh``) plus kv·v and ka·a of
+    the trajectory generator's output (the packaged Protura fit uses kv on the side legs
+    only). ``scratch`` (n, 4, 6) is working memory, one slice per couch so that couches can
+    be stepped in parallel.
     """
-    n = joints.shape[0]
-    e_mass, e_dist, e_inertia, e_k, e_k0, e_c, e_play = ext[0], ext[1], ext[2], ext[3], ext[4], ext[5], ext[6]
-    for p in prange(n):
+    # The arrays are taken out of the records before the loop and one by one: numba's
+    # parallel loop (0.68) loses writes through a record's fields, and to arrays taken out
+    # by unpacking (``phi, phi_dot, ... = ...``; test_parallel_batch_equals_single_plants).
+    position = joints.position
+    velocity = joints.velocity
+    acceleration = joints.acceleration
+    force = joints.force
+    phi = platform.phi
+    phi_dot = platform.phi_dot
+    twist = platform.twist
+    hinge = platform.hinge
+    jacobian = platform.jacobian
+    mass_inverse = platform.mass_inverse
+    gravity_wrench = platform.gravity_wrench
+    platform_acceleration = platform.acceleration
+    feedforward = platform.feedforward
+    viscous, coulomb, coulomb_velocity = friction.viscous, friction.coulomb, friction.coulomb_velocity
+    e_mass, e_dist, e_inertia = extension.mass, extension.cg_distance, extension.inertia
+    e_k, e_k0, e_c = extension.stiffness, extension.residual_stiffness, extension.damping
+    e_play = extension.play
+    step_s = controller.step_s
+    for p in prange(position.shape[0]):
         net = scratch[p, 0]
         rhs = scratch[p, 1]
         xdd = scratch[p, 2]
         previous_velocity = scratch[p, 3]
-        _internal_controller(p, references, feedforward, joints, force, tg_position,
-                             tg_velocity, tg_last, pid_state, speed_limit, accel_limit, kp, ki,
-                             kd, kv, ka, alpha, force_limit, step_s, synchronize, False,
+        _internal_controller(p, references, joints, control, controller, feedforward,
                              previous_velocity)
         for j in range(6):
             v = velocity[p, j]
@@ -480,7 +612,7 @@ def _hexapod_step(references: np.ndarray, feedforward: np.ndarray, joints: np.nd
                 total += jacobian[p, j, a] * xdd[a]
             acceleration[p, j] = total
             velocity[p, j] += total * step_s
-            joints[p, j] += velocity[p, j] * step_s
+            position[p, j] += velocity[p, j] * step_s
         phi_dot[p] += phi_dd * step_s
         phi[p] += phi_dot[p] * step_s
 
@@ -492,33 +624,42 @@ hexapod_step_parallel = njit(parallel=True)(_hexapod_step)
 
 
 @njit(cache=True)
-def serial_step(references: np.ndarray, feedforward: np.ndarray, joints: np.ndarray,
-                velocity: np.ndarray, acceleration: np.ndarray, force: np.ndarray,
-                tg_position: np.ndarray, tg_velocity: np.ndarray, tg_last: np.ndarray,
-                pid_state: np.ndarray, speed_limit: np.ndarray, accel_limit: np.ndarray,
-                kp: np.ndarray, ki: np.ndarray, kd: np.ndarray, kv: np.ndarray,
-                ka: np.ndarray, alpha: float, force_limit: np.ndarray, viscous: np.ndarray,
-                coulomb: np.ndarray,
-                coulomb_velocity: float, joint_mass: np.ndarray, static_load: np.ndarray,
-                step_s: float, synchronize: bool, hold_while_moving: bool) -> None:
+def serial_step(references: np.ndarray, joints: JointArrays, control: ControllerState,
+                controller: ControllerParameters, friction: Friction, body: SerialBody) -> None:
     """One step of n serial couches (decoupled axes).
 
-    With ``hold_while_moving`` the integrators hold while their joint's trajectory moves:
-    the feedforward (static load, kv·v, ka·a) carries the motion, and the integrator only
-    removes what is left at rest, so a move ends without the overshoot that the tracking
-    lag would otherwise wind into it.
+    With ``controller.hold_while_moving`` the integrators hold while their joint's
+    trajectory moves: the feedforward (static load, kv·v, ka·a) carries the motion, and the
+    integrator only removes what is left at rest, so a move ends without the overshoot that
+    the tracking lag would otherwise wind into it.
     """
-    n = joints.shape[0]
+    viscous, coulomb, coulomb_velocity = friction
+    joint_mass, static_load, feedforward = body
+    position, velocity, acceleration, force = joints
+    step_s = controller.step_s
+    n = position.shape[0]
     previous_velocity = np.empty(6)
     for p in range(n):
-        _internal_controller(p, references, feedforward, joints, force, tg_position,
-                             tg_velocity, tg_last, pid_state, speed_limit, accel_limit, kp, ki,
-                             kd, kv, ka, alpha, force_limit, step_s, synchronize,
-                             hold_while_moving, previous_velocity)
+        _internal_controller(p, references, joints, control, controller, feedforward,
+                             previous_velocity)
         for j in range(6):
             v = velocity[p, j]
             acc = (force[p, j] - viscous[j] * v - coulomb[j] * math.tanh(v / coulomb_velocity)
                    - static_load[j]) / joint_mass[j]
             acceleration[p, j] = acc
             velocity[p, j] = v + acc * step_s
-            joints[p, j] += velocity[p, j] * step_s
+            position[p, j] += velocity[p, j] * step_s
+
+
+def specialize(kernel: Any, *args: Any) -> Callable[..., Any]:
+    """``kernel`` compiled (or loaded from numba's cache) for the types of ``args``, to be
+    called without numba's dispatch.
+
+    The dispatcher types every argument at every call, which for a record costs more than
+    the arithmetic of a hexapod's step. Call the result only with arguments of the types
+    of ``args`` (the same records, arrays of the same dtype, dimensions and layout): it
+    does not check them.
+    """
+    signature = tuple(numba.typeof(arg) for arg in args)
+    kernel.compile(signature)
+    return kernel.get_overload(signature)

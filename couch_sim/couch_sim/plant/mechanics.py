@@ -36,21 +36,24 @@ import numpy as np
 
 from couch_kinematics.hexapod import Hexapod
 from couch_sim.errors import PlantFault
-from couch_sim.plant.kernels import hexapod_forward, hexapod_refresh
+from couch_sim.plant.kernels import (
+    ExtensionParameters,
+    Friction,
+    HexapodBody,
+    HexapodLegs,
+    PlatformArrays,
+    hexapod_forward,
+    hexapod_refresh,
+    specialize,
+)
 
 #: The forward kinematics of the refresh and of a pose read stops below this residual, m, and
 #: gives up (a fault) after this many Newton iterations.
 REFRESH_TOLERANCE_M = 1e-12
 REFRESH_MAX_ITERATIONS = 8
 
-
-@dataclass(frozen=True)
-class Friction:
-    """Viscous and (tanh-smoothed) Coulomb friction per joint."""
-
-    viscous: np.ndarray  # N·s/m or N·m·s/rad, (6,)
-    coulomb: np.ndarray  # N or N·m, (6,)
-    coulomb_velocity: float  # velocity scale of the smoothing, m/s or rad/s
+__all__ = ['REFRESH_MAX_ITERATIONS', 'REFRESH_TOLERANCE_M', 'Extension', 'Friction',
+           'HexapodState', 'RigidBody']
 
 
 @dataclass(frozen=True)
@@ -76,11 +79,11 @@ class Extension:
                 'residual_stiffness_n_m_rad', 'damping_n_m_s_rad', 'play_rad')},
         )
 
-    def as_array(self) -> np.ndarray:
-        """The kernel's layout: [mass, cg distance, inertia, k, k0, c, play]."""
-        return np.array([self.mass_kg, self.cg_distance_m, self.inertia_kg_m2,
-                         self.stiffness_n_m_rad, self.residual_stiffness_n_m_rad,
-                         self.damping_n_m_s_rad, self.play_rad])
+    def as_record(self) -> ExtensionParameters:
+        """The kernels' record."""
+        return ExtensionParameters(self.mass_kg, self.cg_distance_m, self.inertia_kg_m2,
+                                   self.stiffness_n_m_rad, self.residual_stiffness_n_m_rad,
+                                   self.damping_n_m_s_rad, self.play_rad)
 
 
 @dataclass(frozen=True)
@@ -107,28 +110,36 @@ class RigidBody:
 
 
 class HexapodState:
-    """Pose, Jacobian, inverse mass matrix, gravity wrench and hinge of n hexapods."""
+    """Pose, Jacobian, inverse mass matrix, gravity wrench and hinge of n hexapods.
+
+    The arrays are those of the kernels' records: ``platform`` (``PlatformArrays``),
+    ``legs`` (``HexapodLegs``, the kinematics' geometry) and ``body`` (``HexapodBody``).
+    """
 
     def __init__(self, kinematics: Hexapod, n: int, body: RigidBody, slider_mass_kg: float,
                  gravity_m_s2: float, extension: Extension) -> None:
         self.kinematics = kinematics
-        self.body = body
-        self.slider_mass_kg = slider_mass_kg
-        self.gravity_m_s2 = gravity_m_s2
         self.extension = extension
-        self.rotation = np.tile(np.eye(3), (n, 1, 1))
-        self.translation = np.zeros((n, 3))
-        self.jacobian = np.zeros((n, 6, 6))
-        self.mass_inverse = np.zeros((n, 6, 6))
-        self.gravity_wrench = np.zeros((n, 6))
-        self.hinge = np.zeros((n, 3))
-        self.twist = np.zeros((n, 6))  # platform velocity (ṫ, ω), integrated by the step
-        self.feedforward = np.zeros((n, 6))  # gravity compensation at the measured pose
-        k = kinematics
-        self._legs = (np.ascontiguousarray(k.platform_joints_m), np.ascontiguousarray(k.base_joints_m),
-                      np.ascontiguousarray(k.slide_directions), k.leg_lengths_m**2,
-                      np.sign(np.einsum('ij,ij->i', k.platform_joints_m - k.base_joints_m,
-                                        k.slide_directions)))
+        self.platform = PlatformArrays(
+            rotation=np.tile(np.eye(3), (n, 1, 1)), translation=np.zeros((n, 3)),
+            twist=np.zeros((n, 6)), acceleration=np.zeros((n, 6)),
+            jacobian=np.zeros((n, 6, 6)), mass_inverse=np.zeros((n, 6, 6)),
+            gravity_wrench=np.zeros((n, 6)), hinge=np.zeros((n, 3)),
+            feedforward=np.zeros((n, 6)), phi=np.zeros(n), phi_dot=np.zeros(n))
+        self.legs = HexapodLegs(*(np.ascontiguousarray(a, dtype=np.float64) for a in (
+            kinematics.platform_joints_m, kinematics.base_joints_m, kinematics.slide_directions,
+            kinematics.leg_lengths_sq_m2, kinematics.branch_signs)))
+        self.body = HexapodBody(body.mass_kg, np.ascontiguousarray(body.cg_m),
+                                np.ascontiguousarray(body.inertia_kg_m2), slider_mass_kg,
+                                gravity_m_s2, np.ascontiguousarray(extension.joint_m))
+        self.rotation, self.translation = self.platform.rotation, self.platform.translation
+        self.twist = self.platform.twist  # platform velocity (ṫ, ω), integrated by the step
+        self.n = n
+        self._refresh = specialize(hexapod_refresh, np.zeros((n, 6)), self.platform, self.legs,
+                                   self.body, 0.0, REFRESH_TOLERANCE_M, REFRESH_MAX_ITERATIONS)
+        self._forward = specialize(hexapod_forward, np.zeros((n, 6)), self.rotation.copy(),
+                                   self.translation.copy(), self.legs, REFRESH_TOLERANCE_M,
+                                   REFRESH_MAX_ITERATIONS)
 
     def home(self) -> None:
         """Back to the zero pose (before a refresh from home joints)."""
@@ -147,13 +158,8 @@ class HexapodState:
             PlantFault: the forward kinematics did not converge (the couch left its
                 workspace).
         """
-        body = self.body
-        worst = hexapod_refresh(
-            joints, self.rotation, self.translation, self.jacobian, self.mass_inverse,
-            self.gravity_wrench, self.hinge, *self._legs, body.mass_kg, body.cg_m,
-            body.inertia_kg_m2, self.slider_mass_kg, self.gravity_m_s2,
-            self.extension.joint_m, self.twist, elapsed_s, REFRESH_TOLERANCE_M,
-            REFRESH_MAX_ITERATIONS, self.feedforward)
+        worst = self._refresh(_joints(joints, self.n), self.platform, self.legs, self.body,
+                              float(elapsed_s), REFRESH_TOLERANCE_M, REFRESH_MAX_ITERATIONS)
         if not worst <= REFRESH_TOLERANCE_M:
             msg = f'forward kinematics of the measured joints diverged (residual {worst:.3g} m)'
             raise PlantFault(msg)
@@ -173,11 +179,15 @@ class HexapodState:
                 workspace), as the refresh would raise.
         """
         rotation, translation = self.rotation.copy(), self.translation.copy()
-        worst = hexapod_forward(np.ascontiguousarray(joints, dtype=np.float64), rotation,
-                                translation, *self._legs, REFRESH_TOLERANCE_M,
-                                REFRESH_MAX_ITERATIONS)
+        worst = self._forward(_joints(joints, self.n), rotation, translation, self.legs,
+                              REFRESH_TOLERANCE_M, REFRESH_MAX_ITERATIONS)
         if not worst <= REFRESH_TOLERANCE_M:
             msg = (f'forward kinematics of the measured joints did not converge (residual '
                    f'{worst:.3g} m, tolerance {REFRESH_TOLERANCE_M:g} m)')
             raise PlantFault(msg)
         return rotation, translation
+
+
+def _joints(joints: np.ndarray, n: int) -> np.ndarray:
+    """``joints`` as the (n, 6) C-contiguous float64 array that the specialized kernels take."""
+    return np.ascontiguousarray(joints, dtype=np.float64).reshape(n, 6)
