@@ -68,7 +68,7 @@ def main() -> None:
     rates = []
     for _ in range(args.repeats):
         start = time.perf_counter()
-        hexapod.inverse_batch(batch)  # type: ignore[attr-defined]
+        hexapod.inverse_batch(batch)
         rates.append(len(batch) / (time.perf_counter() - start))
     report['hexapod_batch'] = {'poses': len(batch), 'poses_per_s': statistics.median(rates)}
     measured = {

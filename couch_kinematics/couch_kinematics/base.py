@@ -10,7 +10,8 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from couch_kinematics.errors import InvalidPoseError, JointLimitError
+from couch_kinematics.errors import InvalidPoseError, JointLimitError, KinematicsError
+from couch_kinematics.poses import check_poses
 
 #: Slack of limit checks for floating-point rounding, in the limit's unit (m or rad).
 LIMIT_ROUNDING = 1e-12
@@ -75,6 +76,25 @@ class CouchKinematics(abc.ABC):
             JointLimitError: a joint or limited angle out of range (never clipped).
             WorkspaceError: a pose with no solution.
         """
+
+    def inverse_batch(self, table_top2room: npt.ArrayLike) -> np.ndarray:
+        """Return the joints for n poses (n, 4, 4) at once, shape (n, 6); refuses if any
+        pose fails.
+
+        One ``inverse`` per pose; a model with a vectorized solution overrides it.
+
+        Raises:
+            InvalidPoseError, JointLimitError, WorkspaceError: naming the first bad pose.
+        """
+        poses = check_poses(table_top2room)
+        joints = np.empty((len(poses), len(self.joint_names)))
+        for index, pose in enumerate(poses):
+            try:
+                joints[index] = self.inverse(pose)
+            except KinematicsError as err:
+                err.args = (f'poses[{index}]: {err}',)
+                raise
+        return joints
 
     @abc.abstractmethod
     def forward(self, joints: npt.ArrayLike) -> np.ndarray:

@@ -34,6 +34,7 @@ from couch_kinematics.poses import pose_from_correction
 from couch_sim.plant.core import Plant
 from couch_sim.plant.kernels import _legs
 from couch_sim.plant.kernels import _rotate as rotate_compiled
+from couch_sim.plant.mechanics import HexapodMechanics
 from couch_sim.plant.parameters import default_parameters
 
 SEED = 15
@@ -66,9 +67,14 @@ def workspace() -> Workspace:
     return Workspace(poses, poses[:, :3, :3].copy(), poses[:, :3, 3].copy(), joints)
 
 
+def hexapod_mechanics(plant: Plant) -> HexapodMechanics:
+    assert isinstance(plant.mechanics, HexapodMechanics)
+    return plant.mechanics
+
+
 def compiled_legs(rotation: np.ndarray, translation: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The plant's compiled leg solution and Jacobian at n poses."""
-    legs = Plant(default_parameters()).hexapod.legs
+    legs = hexapod_mechanics(Plant(default_parameters())).legs
     u, jacobian = np.empty((len(rotation), 6)), np.empty((len(rotation), 6, 6))
     for k in range(len(rotation)):
         _legs(rotation[k], translation[k], legs, u[k], jacobian[k])
@@ -79,12 +85,13 @@ def compiled_forward(joints: np.ndarray, rotation: np.ndarray, translation: np.n
                      ) -> tuple[np.ndarray, np.ndarray]:
     """The plant's refresh (compiled Newton) from seed poses, at rest."""
     plant = Plant(default_parameters(), n=len(joints))
-    state = plant.hexapod
-    state.rotation[...] = rotation
-    state.translation[...] = translation
-    state.twist[...] = 0.0
-    state.refresh(np.ascontiguousarray(joints))
-    return state.rotation.copy(), state.translation.copy()
+    plant.joints[...] = joints
+    platform = hexapod_mechanics(plant).platform
+    platform.rotation[...] = rotation
+    platform.translation[...] = translation
+    platform.twist[...] = 0.0
+    hexapod_mechanics(plant).refresh()
+    return platform.rotation.copy(), platform.translation.copy()
 
 
 def rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -176,10 +183,10 @@ def test_the_refresh_of_a_moving_plant_agrees_with_forward() -> None:
     worst_m = worst_rad = 0.0
     for _ in range(1000):
         plant.run(plant.params.refresh_steps)
-        state = plant.hexapod
+        platform = hexapod_mechanics(plant).platform
         expected = HEXAPOD.forward(plant.joints[0])
-        worst_m = max(worst_m, float(np.abs(state.translation[0] - expected[:3, 3]).max()))
-        worst_rad = max(worst_rad, float(rotation_between(state.rotation, expected[None, :3, :3])[0]))
+        worst_m = max(worst_m, float(np.abs(platform.translation[0] - expected[:3, 3]).max()))
+        worst_rad = max(worst_rad, float(rotation_between(platform.rotation, expected[None, :3, :3])[0]))
     assert np.abs(plant.joint_velocities).max() > 0.0
     assert worst_m <= TOLERANCE and worst_rad <= TOLERANCE, (worst_m, worst_rad)
 

@@ -14,16 +14,22 @@ from couch_kinematics.models import load_model
 from couch_kinematics.poses import pose_from_correction, pose_residual
 from couch_sim.errors import CommandError, ParameterError, PlantFault
 from couch_sim.plant.core import Plant, PlantMode, PlantParameters, default_parameters
+from couch_sim.plant.mechanics import HexapodMechanics
 
 PARAMS = default_parameters()
 UP_10_MM = pose_from_correction([0.0, 0.0, 0.01], [0.0, 0.0, 0.0])
+
+
+def hexapod_mechanics(plant: Plant) -> HexapodMechanics:
+    assert isinstance(plant.mechanics, HexapodMechanics)
+    return plant.mechanics
 
 
 def _step_log(plant: Plant, steps: int) -> tuple[np.ndarray, np.ndarray]:
     z, phi = [], []
     for _ in range(steps):
         plant.step()
-        z.append(plant.hexapod.translation[0, 2])
+        z.append(plant.platform_poses()[0, 2, 3])
         phi.append(plant.extension_angle_rad[0])
     return np.array(z), np.array(phi)
 
@@ -178,10 +184,10 @@ def test_a_pose_read_between_refreshes_is_the_pose_of_the_joints_now() -> None:
         expected = hexapod.forward(plant.joints[0])
         translation_m, rotation_rad = pose_residual(plant.platform_poses()[0], expected)
         assert translation_m < 1e-9 and rotation_rad < 1e-9
-        on_extension = plant.on_extension(expected, float(plant.extension_angle_rad[0]))
+        on_extension = hexapod_mechanics(plant).on_extension(expected, float(plant.extension_angle_rad[0]))
         np.testing.assert_allclose(plant.table_top_poses()[0], on_extension, rtol=0, atol=1e-9)
     # The last refresh's pose, 3 ms old, is not the couch's.
-    assert np.abs(plant.hexapod.translation[0] - expected[:3, 3]).max() > 1e-5
+    assert np.abs(hexapod_mechanics(plant).platform.translation[0] - expected[:3, 3]).max() > 1e-5
 
 
 @pytest.mark.parametrize('joints', [[0.9, 0.0, 0.0, 0.0, 0.0, 0.0], [math.nan, 0.0, 0.0, 0.0, 0.0, 0.0]],
@@ -244,4 +250,5 @@ def test_parallel_batch_equals_single_plants() -> None:
     # to arrays unpacked from a record).
     assert abs(single.extension_angle_rad[0]) > 0.0
     np.testing.assert_array_equal(batch.extension_angle_rad[-1], single.extension_angle_rad[0])
-    np.testing.assert_array_equal(batch.hexapod.twist[-1], single.hexapod.twist[0])
+    np.testing.assert_array_equal(hexapod_mechanics(batch).platform.twist[-1],
+                                  hexapod_mechanics(single).platform.twist[0])

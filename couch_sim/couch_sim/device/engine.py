@@ -218,7 +218,7 @@ class CouchDevice:
             self._next_status_s = max(self._next_status_s + 1.0 / self.status_rate_hz, now_s - 0.05)
             try:
                 payload = self.status(now_s).pack()
-            except ValueError as err:  # EncodeError, or scipy refusing a NaN rotation
+            except ValueError as err:  # EncodeError, scipy refusing a NaN rotation, PlantFault
                 # Nothing is sent rather than a state that is not the couch's.
                 self.encode_errors += 1
                 self.last_encode_error = str(err)
@@ -230,8 +230,7 @@ class CouchDevice:
 
     def status(self, now_s: float) -> Status:
         plant = self.plant
-        pose = plant.table_top_poses()[0] if plant.is_hexapod else \
-            plant.kinematics.forward(plant.joints[0])
+        pose = plant.table_top_poses()[0]
         return Status(int(now_s * 1e6), self.state, self.faults, plant.joints[0].copy(),
                       plant.joint_velocities[0].copy(), pose[:3, 3].copy(),
                       Rotation.from_matrix(pose[:3, :3]).as_rotvec())

@@ -116,8 +116,7 @@ def evaluate(trace: Trace, params: PlantParameters | None = None, latency_s: flo
             controller.measurement(float(imaged.t_s[nxt] - t0), imaged.position_m[nxt])
             nxt += 1
         measured = home.copy()
-        measured[:3, 3] = plant.hexapod.translation[0] if plant.is_hexapod else \
-            plant.platform_poses()[0, :3, 3]
+        measured[:3, 3] = plant.platform_poses()[0, :3, 3]
         couch_t[k], couch_m[k] = now, measured[:3, 3]
         if controller.last_measurement_s is not None:
             reference = controller.reference(now)

@@ -101,10 +101,7 @@ def run_chirp(params: PlantParameters, direction: Direction, chirp: Chirp = Chir
         if (i + 1) % RECORD_EVERY_STEPS == 0 and k < records:
             out_t[k] = plant.time_s
             out_ref[k] = signal[i]
-            if plant.is_hexapod:
-                out_platform[k] = plant.hexapod.translation[0]
-            else:
-                out_platform[k] = plant.platform_poses()[0, :3, 3]
+            out_platform[k] = plant.platform_poses()[0, :3, 3]
             out_joints[k] = plant.joints[0]
             out_ext[k] = plant.extension_angle_rad[0]
             k += 1

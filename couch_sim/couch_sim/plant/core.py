@@ -8,6 +8,10 @@ hexapod: gravity compensation at the measured pose; the serial couches: their st
 angle φ. n independent couches are stepped at once (arrays of shape (n, 6)), so one
 implementation serves the real-time node (n = 1) and vectorized batches.
 
+What differs between couch kinds (their state, step, refresh, poses, static load) is their
+mechanics (``couch_sim.plant.mechanics``): ``Plant`` keeps what every couch has (the
+joints, the internal controller, the command delay, stop and e-stop) and delegates the rest.
+
 Time is the step count: ``time_s`` = steps × ``step_s``, exactly; nothing reads a clock
 and nothing is random, so the same commands give bit-identical outputs.
 
@@ -21,32 +25,18 @@ from the oscillating modes as explicit or implicit Euler would.
 from __future__ import annotations
 
 import enum
-from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 
 from couch_kinematics.base import CouchKinematics
 from couch_kinematics.errors import KinematicsError
-from couch_kinematics.hexapod import Hexapod
 from couch_kinematics.models import load_model
-from couch_sim.errors import CommandError, ParameterError, PlantFault
-from couch_sim.plant.kernels import (
-    ControllerParameters,
-    ControllerState,
-    JointArrays,
-    SerialBody,
-    hexapod_step,
-    hexapod_step_parallel,
-    serial_step,
-    specialize,
-)
-from couch_sim.plant.mechanics import Extension, Friction, HexapodState, RigidBody
+from couch_sim.errors import CommandError
+from couch_sim.plant.kernels import ControllerParameters, ControllerState, JointArrays
+from couch_sim.plant.mechanics import PARALLEL_FROM, Mechanics, make_mechanics
 from couch_sim.plant.parameters import PlantParameters, default_parameters
 from couch_sim.plant.pid import filter_coefficient
-
-#: From this many couches on, the hexapod step runs on all cores.
-PARALLEL_FROM = 16
 
 
 class PlantMode(enum.Enum):
@@ -70,85 +60,42 @@ class Plant:
         self.n = n
         self.kinematics: CouchKinematics = load_model(params.model, params.geometry)
         self.joint_names = self.kinematics.joint_names
-        self.is_hexapod = isinstance(self.kinematics, Hexapod)
-        p, mech = params, params.mechanics
-        shape = (n, 6)
+        p, shape = params, (n, 6)
+        #: The measured joints and drive forces (``joints`` … ``force`` are its arrays).
         self.joint_arrays = JointArrays(np.zeros(shape), np.zeros(shape), np.zeros(shape),
                                         np.zeros(shape))
         self.joints, self.joint_velocities, self.joint_accelerations, self.force = self.joint_arrays
+        #: The trajectory generators' and PIDs' state.
         self.control = ControllerState(np.zeros(shape), np.zeros(shape), np.zeros(shape),
                                        np.zeros((n, 6, 3)))
-        self.trajectory_position, self.trajectory_velocity = self.control[:2]
+        self.trajectory_position, self.trajectory_velocity = self.control.position, self.control.velocity
         self.controller = ControllerParameters(
             p.speed_limit, p.accel_limit, p.kp, p.ki, p.kd, p.kv, p.ka, p.force_limit,
             filter_coefficient(p.derivative_filter_s, p.step_s), p.step_s, p.synchronize,
             not p.integrate_while_moving)
-        try:
-            if self.is_hexapod:
-                # One value for all legs, or one per leg (legs 1 and 4 at the ends slide
-                # laterally on their own guides and may differ from the others).
-                per_leg = lambda v: np.broadcast_to(np.asarray(v, dtype=np.float64), (6,)).copy()  # noqa: E731
-                self.friction = Friction(
-                    per_leg(mech['viscous_friction_n_s_m']),
-                    per_leg(mech['coulomb_friction_n']),
-                    float(mech['coulomb_velocity_m_s']),
-                )
-                self.extension = Extension.from_dict(params.extension)
-                self.hexapod = HexapodState(
-                    self.kinematics, n, RigidBody.from_dict(mech),  # type: ignore[arg-type]
-                    float(mech['slider_mass_kg']), float(mech['gravity_m_s2']), self.extension)
-                platform = self.hexapod.platform
-                self.extension_angle_rad, self.extension_rate_rad_s = platform.phi, platform.phi_dot
-                self.platform_acceleration = platform.acceleration
-                self.extension_parameters = self.extension.as_record()
-            else:
-                self.friction = Friction(
-                    np.asarray(mech['viscous_friction'], dtype=np.float64),
-                    np.asarray(mech['coulomb_friction'], dtype=np.float64),
-                    float(mech['coulomb_velocity']),
-                )
-                self.joint_mass = np.asarray(mech['mass'], dtype=np.float64)
-                self.static_load = np.asarray(mech['static_load'], dtype=np.float64)
-                self.body = SerialBody(self.joint_mass, self.static_load,
-                                       np.tile(self.static_load, (n, 1)))
-                self.extension_angle_rad, self.extension_rate_rad_s = np.zeros(n), np.zeros(n)
-                self.platform_acceleration = np.zeros(shape)
-        except (KeyError, TypeError, ValueError) as err:
-            msg = f'{params.source or "plant parameters"}: missing or malformed mechanics {err}'
-            raise ParameterError(msg) from err
-        self._scratch = np.zeros((n, 4, 6))
+        #: The couch kind's mechanics.
+        self.mechanics: Mechanics = make_mechanics(self.kinematics, params, self.joint_arrays,
+                                                   self.control, self.controller)
         self._delay = max(params.delay_steps, 0)
         self.reset()
-        references = self._queue[0]
-        step: Any
-        if self.is_hexapod:
-            step = hexapod_step_parallel if self.n >= PARALLEL_FROM else hexapod_step
-            self._step_args: tuple[object, ...] = (
-                self.joint_arrays, self.control, self.hexapod.platform, self.controller,
-                self.friction, self.extension_parameters, self._scratch)
-        else:
-            step = serial_step
-            self._step_args = (self.joint_arrays, self.control, self.controller, self.friction,
-                               self.body)
-        self._step = specialize(step, references, *self._step_args)
 
     # ------------------------------------------------------------------ state
 
     def reset(self, joints: npt.ArrayLike | None = None) -> None:
-        """Back to rest at ``joints`` (default home), time zero, mode RUNNING."""
+        """Back to rest at ``joints`` (default home), time zero, mode RUNNING.
+
+        Raises:
+            PlantFault: the joints have no pose (the hexapod's refresh).
+        """
         q = np.zeros((self.n, 6)) if joints is None else np.broadcast_to(
             np.asarray(joints, dtype=np.float64), (self.n, 6)).copy()
         for array in (self.joint_velocities, self.joint_accelerations, self.force,
-                      self.trajectory_velocity, self.control.pid, self.extension_angle_rad,
-                      self.extension_rate_rad_s, self.platform_acceleration):
+                      self.trajectory_velocity, self.control.pid):
             array[...] = 0.0
         self.joints[...] = q
         self.trajectory_position[...] = q
         self.control.last_reference[...] = q
-        if self.is_hexapod:
-            self.hexapod.home()
-            self.hexapod.refresh(self.joints)
-            self._countdown = self.params.refresh_steps
+        self.mechanics.reset()
         self.steps = 0
         self.mode = PlantMode.RUNNING
         self._hold(q)
@@ -164,6 +111,16 @@ class Plant:
         """Simulated time, s (steps × step_s)."""
         return self.steps * self.params.step_s
 
+    @property
+    def extension_angle_rad(self) -> np.ndarray:
+        """The extension angle φ (n,), rad; zero for couches without an extension."""
+        return self.mechanics.extension_angle_rad
+
+    @property
+    def extension_rate_rad_s(self) -> np.ndarray:
+        """dφ/dt (n,), rad/s."""
+        return self.mechanics.extension_rate_rad_s
+
     def platform_poses(self) -> np.ndarray:
         """The platforms' poses (n, 4, 4): forward kinematics of the measured joints.
 
@@ -173,18 +130,7 @@ class Plant:
             PlantFault: the measured joints have no pose (the forward kinematics did not
                 converge: the couch left its workspace), as a step would raise.
         """
-        if self.is_hexapod:
-            rotation, translation = self.hexapod.forward(self.joints)
-            poses = np.zeros((self.n, 4, 4))
-            poses[:, :3, :3] = rotation
-            poses[:, :3, 3] = translation
-            poses[:, 3, 3] = 1.0
-            return poses
-        try:
-            return np.stack([self.kinematics.forward(q) for q in self.joints])
-        except KinematicsError as err:
-            msg = f'forward kinematics of the measured joints failed: {err}'
-            raise PlantFault(msg) from err
+        return self.mechanics.platform_poses()
 
     def table_top_poses(self) -> np.ndarray:
         """Poses (n, 4, 4) of the table top where the patient lies.
@@ -195,20 +141,7 @@ class Plant:
         Raises:
             PlantFault: as ``platform_poses``.
         """
-        poses = self.platform_poses()
-        if self.is_hexapod:
-            for i in range(self.n):
-                poses[i] = self.on_extension(poses[i], float(self.extension_angle_rad[i]))
-        return poses
-
-    def on_extension(self, platform2room: np.ndarray, phi_rad: float) -> np.ndarray:
-        """The extension's pose for a platform pose and extension angle φ (hexapod)."""
-        c, s = np.cos(phi_rad), np.sin(phi_rad)
-        tilt = np.eye(4)
-        tilt[1:3, 1:3] = [[c, -s], [s, c]]
-        hinge = self.extension.joint_m
-        tilt[:3, 3] = hinge - tilt[:3, :3] @ hinge
-        return platform2room @ tilt
+        return self.mechanics.table_top_poses()
 
     # ------------------------------------------------------------------ commands
 
@@ -231,10 +164,8 @@ class Plant:
         try:
             if self.n == 1:
                 joints = self.kinematics.inverse(poses[0])[None]
-            elif self.is_hexapod:
-                joints = self.kinematics.inverse_batch(poses)  # type: ignore[attr-defined]
             else:
-                joints = np.stack([self.kinematics.inverse(p) for p in poses])
+                joints = self.kinematics.inverse_batch(poses)
         except KinematicsError as err:
             raise CommandError(str(err)) from err
         self.reference = joints
@@ -275,7 +206,7 @@ class Plant:
     def estop(self) -> None:
         """Emergency stop: brakes on (all velocities zero now), hold; refuse references."""
         self.joint_velocities[...] = 0.0
-        self.extension_rate_rad_s[...] = 0.0
+        self.mechanics.brake()
         self._freeze_at(self.joints.copy())
         self.mode = PlantMode.ESTOPPED
 
@@ -294,7 +225,11 @@ class Plant:
     # ------------------------------------------------------------------ stepping
 
     def step(self) -> None:
-        """Advance all couches by exactly one step."""
+        """Advance all couches by exactly one step.
+
+        Raises:
+            PlantFault: the simulation left its valid range (the hexapod's refresh).
+        """
         # Command delay: a ring of delay+1 slots; the slot after the one written is the
         # reference written delay steps ago.
         slot = self._queue_index
@@ -302,17 +237,10 @@ class Plant:
         slot = (slot + 1) % len(self._queue)
         self._queue_index = slot
         delayed = self._queue[slot]
-        p = self.params
         if self.mode is PlantMode.ESTOPPED:
             self.force[...] = 0.0  # brakes hold the couch
         else:
-            self._step(delayed, *self._step_args)
-            if self.is_hexapod:
-                # Gravity compensation at the measured pose, kept current by the refresh.
-                self._countdown -= 1
-                if self._countdown <= 0:
-                    self.hexapod.refresh(self.joints, p.refresh_steps * p.step_s)
-                    self._countdown = p.refresh_steps
+            self.mechanics.step(delayed)
         self.steps += 1
 
     def run(self, steps: int) -> None:

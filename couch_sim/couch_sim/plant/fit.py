@@ -145,7 +145,7 @@ def step_overshoot_m(params: PlantParameters, height_m: float = 0.01) -> float:
     highest = 0.0
     for _ in range(4000):
         plant.step()
-        highest = max(highest, float(plant.hexapod.translation[0, 2]))
+        highest = max(highest, float(plant.platform_poses()[0, 2, 3]))
     return max(highest - height_m, 0.0)
 
 

@@ -1,4 +1,4 @@
-"""Couch mechanics in joint space: the model, its parameters, and the hexapod's refresh.
+"""Couch mechanics per couch kind, behind one interface (``Mechanics``).
 
 **Hexapod** (Jöhl et al., Fig. 2–3): a rigid platform (with the patient) on six massless
 legs, driven by forces F along the sliding base joints. By virtual work the legs pass the
@@ -24,36 +24,51 @@ couch moves less than 0.1 mm and J changes by less than 1e-4 of itself.
 **Serial** (the PPS and the tilt-and-roll table): decoupled axes with their own mass or
 inertia, friction and static load: m_j·ü_j = F_j - f_j(u̇_j) - G_j.
 
-The step itself is compiled (``couch_sim.plant.kernels``); this module holds what it works on.
+``HexapodMechanics`` and ``SerialMechanics`` (the PPS and the tilt-and-roll table) each own
+their kind's state and parameters (as the kernels' records), step it, refresh it, and give
+the platform and table-top poses of the measured joints; ``MECHANICS`` maps each couch
+model to its kind, and ``make_mechanics`` builds one. The plant owns what every couch has
+(the joints, the internal controller's state, the commands and the mode) and delegates the
+rest. The steps themselves are compiled (``couch_sim.plant.kernels``).
 """
 
 from __future__ import annotations
 
+import abc
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
+from couch_kinematics.base import CouchKinematics
+from couch_kinematics.errors import KinematicsError
 from couch_kinematics.hexapod import Hexapod
-from couch_sim.errors import PlantFault
+from couch_sim.errors import ParameterError, PlantFault
 from couch_sim.plant.kernels import (
+    ControllerParameters,
+    ControllerState,
     ExtensionParameters,
     Friction,
     HexapodBody,
     HexapodLegs,
+    JointArrays,
     PlatformArrays,
+    SerialBody,
     hexapod_forward,
     hexapod_refresh,
+    hexapod_step,
+    hexapod_step_parallel,
+    serial_step,
     specialize,
 )
+from couch_sim.plant.parameters import PlantParameters
 
 #: The forward kinematics of the refresh and of a pose read stops below this residual, m, and
 #: gives up (a fault) after this many Newton iterations.
 REFRESH_TOLERANCE_M = 1e-12
 REFRESH_MAX_ITERATIONS = 8
-
-__all__ = ['REFRESH_MAX_ITERATIONS', 'REFRESH_TOLERANCE_M', 'Extension', 'Friction',
-           'HexapodState', 'RigidBody']
+#: From this many couches on, the hexapod step runs on all cores.
+PARALLEL_FROM = 16
 
 
 @dataclass(frozen=True)
@@ -109,56 +124,187 @@ class RigidBody:
         return cls(mass, cg, inertia)
 
 
-class HexapodState:
-    """Pose, Jacobian, inverse mass matrix, gravity wrench and hinge of n hexapods.
+class Mechanics(abc.ABC):
+    """The mechanics of one couch kind for n couches: its state, its step and its poses.
 
-    The arrays are those of the kernels' records: ``platform`` (``PlatformArrays``),
-    ``legs`` (``HexapodLegs``, the kinematics' geometry) and ``body`` (``HexapodBody``).
+    It shares the plant's records (the joints, the internal controller's state and
+    parameters) and adds its kind's own state.
+
+    Args:
+        kinematics: the couch model.
+        params: the plant's parameters (its ``mechanics`` section is the kind's).
+        joints: the plant's measured joints and forces.
+        control: the plant's trajectory generator and PID state.
+        controller: the plant's controller parameters.
+
+    Raises:
+        KeyError, TypeError, ValueError: a missing or malformed parameter
+            (``make_mechanics`` makes them a ParameterError).
     """
 
-    def __init__(self, kinematics: Hexapod, n: int, body: RigidBody, slider_mass_kg: float,
-                 gravity_m_s2: float, extension: Extension) -> None:
+    def __init__(self, kinematics: CouchKinematics, params: PlantParameters, joints: JointArrays,
+                 control: ControllerState, controller: ControllerParameters) -> None:
         self.kinematics = kinematics
-        self.extension = extension
+        self.params = params
+        self.joints = joints
+        self.control = control
+        self.controller = controller
+        self.n = len(joints.position)
+        #: The extension angle φ (n,), rad, and its rate, rad/s; zero without an extension.
+        self.extension_angle_rad = np.zeros(self.n)
+        self.extension_rate_rad_s = np.zeros(self.n)
+
+    @abc.abstractmethod
+    def reset(self) -> None:
+        """At rest where the joints are (the plant has just put them there)."""
+
+    @abc.abstractmethod
+    def step(self, references: np.ndarray) -> None:
+        """One step: the internal controller toward ``references`` (n, 6), then the
+        mechanics (the joints' motion and the kind's own)."""
+
+    def brake(self) -> None:
+        """E-stop: the brakes hold the kind's own motion too (the plant stops the joints)."""
+        self.extension_rate_rad_s[...] = 0.0
+
+    @abc.abstractmethod
+    def platform_poses(self) -> np.ndarray:
+        """The platforms' poses (n, 4, 4): the forward kinematics of the joints as they are.
+
+        Raises:
+            PlantFault: the joints have no pose (the couch left its workspace).
+        """
+
+    def table_top_poses(self) -> np.ndarray:
+        """Poses (n, 4, 4) of the table tops where the patient lies: the platforms', unless
+        the kind carries the patient on something else.
+
+        Raises:
+            PlantFault: as ``platform_poses``.
+        """
+        return self.platform_poses()
+
+
+class SerialMechanics(Mechanics):
+    """Decoupled axes with their own mass or inertia, friction and static load (the PPS and
+    the tilt-and-roll table); the static load is fed forward, and without
+    ``integrate_while_moving`` the integrators hold while their joint moves."""
+
+    def __init__(self, kinematics: CouchKinematics, params: PlantParameters, joints: JointArrays,
+                 control: ControllerState, controller: ControllerParameters) -> None:
+        super().__init__(kinematics, params, joints, control, controller)
+        mech = params.mechanics
+        self.friction = Friction(
+            np.asarray(mech['viscous_friction'], dtype=np.float64),
+            np.asarray(mech['coulomb_friction'], dtype=np.float64),
+            float(mech['coulomb_velocity']),
+        )
+        static_load = np.asarray(mech['static_load'], dtype=np.float64)
+        self.body = SerialBody(np.asarray(mech['mass'], dtype=np.float64), static_load,
+                               np.tile(static_load, (self.n, 1)))
+        self._step_args = (joints, control, controller, self.friction, self.body)
+        self._step = specialize(serial_step, np.zeros((self.n, 6)), *self._step_args)
+
+    def reset(self) -> None:
+        """Nothing of its own to reset."""
+
+    def step(self, references: np.ndarray) -> None:
+        self._step(references, *self._step_args)
+
+    def platform_poses(self) -> np.ndarray:
+        try:
+            return np.stack([self.kinematics.forward(q) for q in self.joints.position])
+        except KinematicsError as err:
+            msg = f'forward kinematics of the measured joints failed: {err}'
+            raise PlantFault(msg) from err
+
+
+class HexapodMechanics(Mechanics):
+    """The rigid platform on six legs, with sliders, friction, gravity and the extension on
+    its joint with play; gravity is compensated at the measured pose.
+
+    Every ``refresh_steps`` steps the refresh updates the pose, Jacobian, inverse mass
+    matrix, gravity wrench, hinge and gravity compensation from the joints. Its arrays are
+    the kernels' records: ``platform`` (``PlatformArrays``), ``legs`` (``HexapodLegs``, the
+    kinematics' geometry), ``body`` (``HexapodBody``) and ``extension_parameters``.
+    """
+
+    def __init__(self, kinematics: CouchKinematics, params: PlantParameters, joints: JointArrays,
+                 control: ControllerState, controller: ControllerParameters) -> None:
+        super().__init__(kinematics, params, joints, control, controller)
+        if not isinstance(kinematics, Hexapod):
+            msg = f'hexapod mechanics need the hexapod kinematics, got {kinematics.model}'
+            raise TypeError(msg)
+        n, mech = self.n, params.mechanics
+        # One value for all legs, or one per leg (legs 1 and 4 at the ends slide laterally
+        # on their own guides and may differ from the others).
+        per_leg = lambda v: np.broadcast_to(np.asarray(v, dtype=np.float64), (6,)).copy()  # noqa: E731
+        self.friction = Friction(per_leg(mech['viscous_friction_n_s_m']),
+                                 per_leg(mech['coulomb_friction_n']),
+                                 float(mech['coulomb_velocity_m_s']))
+        self.extension = Extension.from_dict(params.extension)
+        self.extension_parameters = self.extension.as_record()
+        body = RigidBody.from_dict(mech)
         self.platform = PlatformArrays(
             rotation=np.tile(np.eye(3), (n, 1, 1)), translation=np.zeros((n, 3)),
             twist=np.zeros((n, 6)), acceleration=np.zeros((n, 6)),
             jacobian=np.zeros((n, 6, 6)), mass_inverse=np.zeros((n, 6, 6)),
             gravity_wrench=np.zeros((n, 6)), hinge=np.zeros((n, 3)),
-            feedforward=np.zeros((n, 6)), phi=np.zeros(n), phi_dot=np.zeros(n))
+            feedforward=np.zeros((n, 6)), phi=self.extension_angle_rad,
+            phi_dot=self.extension_rate_rad_s)
         self.legs = HexapodLegs(*(np.ascontiguousarray(a, dtype=np.float64) for a in (
             kinematics.platform_joints_m, kinematics.base_joints_m, kinematics.slide_directions,
             kinematics.leg_lengths_sq_m2, kinematics.branch_signs)))
         self.body = HexapodBody(body.mass_kg, np.ascontiguousarray(body.cg_m),
-                                np.ascontiguousarray(body.inertia_kg_m2), slider_mass_kg,
-                                gravity_m_s2, np.ascontiguousarray(extension.joint_m))
-        self.rotation, self.translation = self.platform.rotation, self.platform.translation
-        self.twist = self.platform.twist  # platform velocity (ṫ, ω), integrated by the step
-        self.n = n
+                                np.ascontiguousarray(body.inertia_kg_m2),
+                                float(mech['slider_mass_kg']), float(mech['gravity_m_s2']),
+                                np.ascontiguousarray(self.extension.joint_m))
+        # Working memory of the step, one slice per couch (couches may step in parallel).
+        self._scratch = np.zeros((n, 4, 6))
+        self._step_args = (joints, control, self.platform, controller, self.friction,
+                           self.extension_parameters, self._scratch)
+        kernel = hexapod_step_parallel if n >= PARALLEL_FROM else hexapod_step
+        self._step = specialize(kernel, np.zeros((n, 6)), *self._step_args)
         self._refresh = specialize(hexapod_refresh, np.zeros((n, 6)), self.platform, self.legs,
                                    self.body, 0.0, REFRESH_TOLERANCE_M, REFRESH_MAX_ITERATIONS)
-        self._forward = specialize(hexapod_forward, np.zeros((n, 6)), self.rotation.copy(),
-                                   self.translation.copy(), self.legs, REFRESH_TOLERANCE_M,
+        self._forward = specialize(hexapod_forward, np.zeros((n, 6)), np.zeros((n, 3, 3)),
+                                   np.zeros((n, 3)), self.legs, REFRESH_TOLERANCE_M,
                                    REFRESH_MAX_ITERATIONS)
+        self._countdown = params.refresh_steps
 
-    def home(self) -> None:
-        """Back to the zero pose (before a refresh from home joints)."""
-        self.rotation[...] = np.eye(3)
-        self.translation[...] = 0.0
-        self.twist[...] = 0.0
+    def reset(self) -> None:
+        """At rest at the joints: the platform still, its pose refreshed from home."""
+        platform = self.platform
+        for array in (platform.twist, platform.acceleration, platform.phi, platform.phi_dot):
+            array[...] = 0.0
+        platform.rotation[...] = np.eye(3)
+        platform.translation[...] = 0.0
+        self.refresh()
+        self._countdown = self.params.refresh_steps
 
-    def refresh(self, joints: np.ndarray, elapsed_s: float = 0.0) -> None:
-        """Update everything from the joints, by Newton from the predicted pose.
+    def step(self, references: np.ndarray) -> None:
+        """One step; every ``refresh_steps`` steps, the refresh (gravity compensation at the
+        measured pose).
 
-        Args:
-            joints: the measured joints (n, 6).
-            elapsed_s: time since the last refresh, to predict the pose from the twist.
+        Raises:
+            PlantFault: as ``refresh``.
+        """
+        self._step(references, *self._step_args)
+        self._countdown -= 1
+        if self._countdown <= 0:
+            p = self.params
+            self.refresh(p.refresh_steps * p.step_s)
+            self._countdown = p.refresh_steps
+
+    def refresh(self, elapsed_s: float = 0.0) -> None:
+        """Update pose, Jacobian, mass matrix, gravity wrench, hinge and gravity compensation
+        from the joints, by Newton from the last pose moved on by the twist over ``elapsed_s``.
 
         Raises:
             PlantFault: the forward kinematics did not converge (the couch left its
                 workspace).
         """
-        worst = self._refresh(_joints(joints, self.n), self.platform, self.legs, self.body,
+        worst = self._refresh(self.joints.position, self.platform, self.legs, self.body,
                               float(elapsed_s), REFRESH_TOLERANCE_M, REFRESH_MAX_ITERATIONS)
         if not worst <= REFRESH_TOLERANCE_M:
             msg = f'forward kinematics of the measured joints diverged (residual {worst:.3g} m)'
@@ -178,16 +324,80 @@ class HexapodState:
                 ``REFRESH_MAX_ITERATIONS`` (the joints have no pose: the couch left its
                 workspace), as the refresh would raise.
         """
-        rotation, translation = self.rotation.copy(), self.translation.copy()
-        worst = self._forward(_joints(joints, self.n), rotation, translation, self.legs,
-                              REFRESH_TOLERANCE_M, REFRESH_MAX_ITERATIONS)
+        rotation, translation = self.platform.rotation.copy(), self.platform.translation.copy()
+        # The specialized kernel takes exactly (n, 6) C-contiguous float64 joints.
+        q = np.ascontiguousarray(joints, dtype=np.float64).reshape(self.n, 6)
+        worst = self._forward(q, rotation, translation, self.legs, REFRESH_TOLERANCE_M,
+                              REFRESH_MAX_ITERATIONS)
         if not worst <= REFRESH_TOLERANCE_M:
             msg = (f'forward kinematics of the measured joints did not converge (residual '
                    f'{worst:.3g} m, tolerance {REFRESH_TOLERANCE_M:g} m)')
             raise PlantFault(msg)
         return rotation, translation
 
+    def platform_poses(self) -> np.ndarray:
+        """The platforms' poses (n, 4, 4) of the joints as they are, also between refreshes.
 
-def _joints(joints: np.ndarray, n: int) -> np.ndarray:
-    """``joints`` as the (n, 6) C-contiguous float64 array that the specialized kernels take."""
-    return np.ascontiguousarray(joints, dtype=np.float64).reshape(n, 6)
+        Raises:
+            PlantFault: as ``forward``.
+        """
+        rotation, translation = self.forward(self.joints.position)
+        poses = np.zeros((self.n, 4, 4))
+        poses[:, :3, :3] = rotation
+        poses[:, :3, 3] = translation
+        poses[:, 3, 3] = 1.0
+        return poses
+
+    def table_top_poses(self) -> np.ndarray:
+        """The extensions' poses (n, 4, 4): each platform's turned by φ about the lateral
+        axis through the hinge E.
+
+        Raises:
+            PlantFault: as ``forward``.
+        """
+        poses = self.platform_poses()
+        for i in range(self.n):
+            poses[i] = self.on_extension(poses[i], float(self.extension_angle_rad[i]))
+        return poses
+
+    def on_extension(self, platform2room: np.ndarray, phi_rad: float) -> np.ndarray:
+        """The extension's pose for a platform pose and extension angle φ."""
+        c, s = np.cos(phi_rad), np.sin(phi_rad)
+        tilt = np.eye(4)
+        tilt[1:3, 1:3] = [[c, -s], [s, c]]
+        hinge = self.extension.joint_m
+        tilt[:3, 3] = hinge - tilt[:3, :3] @ hinge
+        return platform2room @ tilt
+
+
+#: The mechanics of each couch model (tilt-and-roll table and PPS share the serial one).
+MECHANICS: dict[str, type[Mechanics]] = {
+    'hexapod': HexapodMechanics,
+    'pps': SerialMechanics,
+    'tilt_roll': SerialMechanics,
+}
+
+
+def make_mechanics(kinematics: CouchKinematics, params: PlantParameters, joints: JointArrays,
+                   control: ControllerState, controller: ControllerParameters) -> Mechanics:
+    """The mechanics of ``params.model`` (see ``Mechanics`` for the arguments).
+
+    Raises:
+        ParameterError: a model without mechanics, or a missing or malformed parameter.
+    """
+    origin = params.source or 'plant parameters'
+    try:
+        kind = MECHANICS[params.model]
+    except KeyError as err:
+        msg = f'{origin}: no mechanics for model {params.model!r} (known: {", ".join(MECHANICS)})'
+        raise ParameterError(msg) from err
+    try:
+        return kind(kinematics, params, joints, control, controller)
+    except (KeyError, TypeError, ValueError) as err:
+        msg = f'{origin}: missing or malformed mechanics {err}'
+        raise ParameterError(msg) from err
+
+
+__all__ = ['MECHANICS', 'PARALLEL_FROM', 'REFRESH_MAX_ITERATIONS', 'REFRESH_TOLERANCE_M',
+           'Extension', 'HexapodMechanics', 'Mechanics', 'RigidBody', 'SerialMechanics',
+           'make_mechanics']

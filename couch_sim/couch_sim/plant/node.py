@@ -264,14 +264,12 @@ class PlantNode(CouchNode):
             self.clock_pub.publish(Clock(clock=time_from_ns(stamp_ns)))
 
     def current_table_top_pose(self) -> np.ndarray:
-        """Table-top pose; for the hexapod from the last refresh (at most a few ms old)."""
-        plant = self.plant
-        if not plant.is_hexapod:
-            return plant.kinematics.forward(plant.joints[0])
-        platform = np.eye(4)
-        platform[:3, :3] = plant.hexapod.rotation[0]
-        platform[:3, 3] = plant.hexapod.translation[0]
-        return plant.on_extension(platform, float(plant.extension_angle_rad[0]))
+        """The table-top pose of the measured joints (for the hexapod, its extension).
+
+        Raises:
+            PlantFault: the joints have no pose (``loop`` stops stepping).
+        """
+        return self.plant.table_top_poses()[0]
 
     # ------------------------------------------------------------ commands
 
