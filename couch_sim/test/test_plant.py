@@ -14,7 +14,7 @@ from couch_kinematics.models import load_model
 from couch_kinematics.poses import pose_from_correction, pose_residual
 from couch_sim.errors import CommandError, ParameterError, PlantFault
 from couch_sim.plant.core import Plant, PlantMode, PlantParameters, default_parameters
-from couch_sim.plant.mechanics import HexapodMechanics
+from couch_sim.plant.mechanics import MECHANICS, HexapodMechanics, SerialMechanics
 
 PARAMS = default_parameters()
 UP_10_MM = pose_from_correction([0.0, 0.0, 0.01], [0.0, 0.0, 0.0])
@@ -205,6 +205,17 @@ def test_joints_without_a_pose_are_a_plant_fault(joints: list[float]) -> None:
     with pytest.raises(PlantFault, match='forward kinematics of the measured joints failed: '
                                          'tilt/roll .* did not converge'):
         serial.table_top_poses()
+
+
+def test_each_model_has_its_mechanics_and_refuses_a_malformed_section(monkeypatch: pytest.MonkeyPatch) -> None:
+    for model, kind in (('hexapod', HexapodMechanics), ('pps', SerialMechanics), ('tilt_roll', SerialMechanics)):
+        assert type(Plant(default_parameters(model)).mechanics) is kind
+    mechanics = {k: v for k, v in PARAMS.mechanics.items() if k != 'slider_mass_kg'}
+    with pytest.raises(ParameterError, match=r"hexapod.yaml: missing or malformed mechanics 'slider_mass_kg'"):
+        Plant(PARAMS.with_values(mechanics=mechanics))
+    monkeypatch.delitem(MECHANICS, 'pps')
+    with pytest.raises(ParameterError, match=r"no mechanics for model 'pps' \(known: hexapod, tilt_roll\)"):
+        Plant(default_parameters('pps'))
 
 
 def test_parameter_errors(tmp_path: Path) -> None:
