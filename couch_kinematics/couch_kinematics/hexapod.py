@@ -62,20 +62,26 @@ def _rotate(rotvec: list[float], rotation: list[list[float]]) -> list[list[float
 
     Hand-written Rodrigues' formula rather than scipy's ``Rotation.from_rotvec``: the
     Newton loop of the forward kinematics applies it every iteration, and building a scipy
-    object costs more than the whole 3x3 product on floats.
+    object costs more than the whole 3x3 product on floats. The product is written out
+    (a ``sum`` over a generator took four times as long), in the order of the plant's
+    compiled ``_rotate``, which gives the same bits.
     """
     x, y, z = rotvec
     angle = math.sqrt(x * x + y * y + z * z)
     if angle < 1e-300:
         return rotation
     s, c1 = math.sin(angle) / angle, (1.0 - math.cos(angle)) / (angle * angle)
+    a2 = angle * angle
     # exp([w]x) = I + s·[w]x + c1·[w]x², with [w]x² = w wᵀ - |w|² I
-    m = [
-        [1.0 + c1 * (x * x - angle * angle), -s * z + c1 * x * y, s * y + c1 * x * z],
-        [s * z + c1 * x * y, 1.0 + c1 * (y * y - angle * angle), -s * x + c1 * y * z],
-        [-s * y + c1 * x * z, s * x + c1 * y * z, 1.0 + c1 * (z * z - angle * angle)],
+    m00, m01, m02 = 1.0 + c1 * (x * x - a2), -s * z + c1 * x * y, s * y + c1 * x * z
+    m10, m11, m12 = s * z + c1 * x * y, 1.0 + c1 * (y * y - a2), -s * x + c1 * y * z
+    m20, m21, m22 = -s * y + c1 * x * z, s * x + c1 * y * z, 1.0 + c1 * (z * z - a2)
+    (a, b, c), (d, e, f), (g, h, i) = rotation
+    return [
+        [m00 * a + m01 * d + m02 * g, m00 * b + m01 * e + m02 * h, m00 * c + m01 * f + m02 * i],
+        [m10 * a + m11 * d + m12 * g, m10 * b + m11 * e + m12 * h, m10 * c + m11 * f + m12 * i],
+        [m20 * a + m21 * d + m22 * g, m20 * b + m21 * e + m22 * h, m20 * c + m21 * f + m22 * i],
     ]
-    return [[sum(m[i][k] * rotation[k][j] for k in range(3)) for j in range(3)] for i in range(3)]
 
 
 class Hexapod(CouchKinematics):
@@ -321,6 +327,7 @@ class Hexapod(CouchKinematics):
             pose = check_pose(seed)
             rotation, t = pose[:3, :3].tolist(), pose[:3, 3].tolist()
         error = math.inf
+        jacobian_inverse: np.ndarray | None = None
         for _ in range(FK_MAX_ITERATIONS):
             e = (*rotation[0], t[0], *rotation[1], t[1], *rotation[2], t[2])
             u, disc = self._solve(e)
@@ -329,12 +336,17 @@ class Hexapod(CouchKinematics):
                 raise WorkspaceError(msg)
             residual = [ui - ti for ui, ti in zip(u, target)]
             error = max(map(abs, residual))
-            step = np.linalg.solve(self._jacobian(e, u), residual).tolist()
+            converged = error < FK_TOLERANCE_M
+            # The converged iterate is corrected once more, which takes the pose from within
+            # J^-1·tolerance (up to 4e-12 m and rad here) to rounding. That step may use the
+            # last iterate's J^-1: the pose has moved less than a micrometre since, and the
+            # correction is below 1e-11 (a new factorization would cost a fifth of the FK).
+            if not converged or jacobian_inverse is None:
+                jacobian_inverse = np.linalg.inv(self._jacobian(e, u))
+            step = jacobian_inverse.dot(residual).tolist()
             t = [t[0] - step[0], t[1] - step[1], t[2] - step[2]]
             rotation = _rotate([-w for w in step[3:]], rotation)
-            if error < FK_TOLERANCE_M:
-                # The correction of the converged iterate is applied too: it takes the pose
-                # from within J^-1·tolerance (up to 4e-12 m and rad here) to rounding.
+            if converged:
                 out = np.eye(4)
                 out[:3, :3] = rotation
                 out[:3, 3] = t
