@@ -3,8 +3,9 @@
 The leg solution (IK), the Jacobian du/dx, the rotation update and Newton's forward
 kinematics exist on Python floats (``Hexapod.inverse``, ``jacobian``, ``forward``), batched
 in numpy (``solve_batch``, ``jacobian_batch``, ``forward_batch``) and compiled for the plant
-(``couch_sim.plant.kernels``: ``_legs``, ``_rotate``, ``hexapod_refresh``), because
-couch_kinematics stays numpy/scipy only and the plant needs them inside its compiled loop.
+(``couch_sim.plant.kernels``: ``_legs``, ``_rotate``, ``hexapod_refresh``,
+``hexapod_forward``), because couch_kinematics stays numpy/scipy only and the plant needs
+them inside its compiled loop.
 This is the proof that they are one function: over 500 seeded random poses in the box of
 ±50 mm and ±3° and its 64 corners, every path agrees with the others, and with the pose the
 joints were computed from, to ``TOLERANCE`` (m for slider positions and translations, rad
@@ -12,8 +13,9 @@ for rotations, and each Jacobian entry's own unit, m/m or m/rad).
 
 Worst disagreements measured (seed 15, x86_64): IK 1.0e-15 m (batch against floats;
 compiled and floats are bit-identical), Jacobian 3.1e-16 (batch against floats), rotation
-update 2.2e-16 (scipy against the hand-written Rodrigues), FK 2.5e-15 m and 2.8e-15 rad (the
-batch against Hexapod.forward), the refresh of a moving plant 7.4e-15 m and 2.2e-15 rad.
+update 2.2e-16 (scipy against the hand-written Rodrigues; floats and compiled bit-identical),
+FK 2.5e-15 m and 3.7e-15 rad (the batch against Hexapod.forward), the refresh of a moving
+plant 7.4e-15 m and 2.2e-15 rad.
 Newton's forward kinematics stops once max |u(x) - u| < 1e-12 m; until every path also
 applied the correction from that last residual, the poses were only within J⁻¹·1e-12 of the
 answer and of each other: up to 2.1e-12 m and 4.1e-12 rad, and 1.9e-12 rad in the plant.
@@ -94,6 +96,13 @@ def compiled_forward(joints: np.ndarray, rotation: np.ndarray, translation: np.n
     return platform.rotation.copy(), platform.translation.copy()
 
 
+def compiled_pose_read(joints: np.ndarray) -> np.ndarray:
+    """``Plant.platform_poses`` (compiled Newton from the last refresh's pose, home here)."""
+    plant = Plant(default_parameters(), n=len(joints))
+    plant.joints[...] = joints
+    return plant.platform_poses()
+
+
 def rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Angle of the rotation from each a to each b (n, 3, 3), rad."""
     return Rotation.from_matrix(np.einsum('nji,njk->nik', a, b)).magnitude()
@@ -149,7 +158,8 @@ def test_rotation_updates_agree(workspace: Workspace) -> None:
 def test_forward_kinematics_agree(workspace: Workspace) -> None:
     """Every FK path finds the pose the joints came from: floats from the home estimate and
     from a seed, the batch from seeds a few mm away (its use: tracking a moving couch), the
-    plant's compiled refresh from home and from seeds 0.1 mm away (its 4 ms move)."""
+    plant's compiled refresh from home and from seeds 0.1 mm away (its 4 ms move), and the
+    plant's pose read (``platform_poses``)."""
     u = workspace.joints
     rotation_2mm, translation_2mm = seeds_near(workspace, 0.002, SEED + 2)
     rotation_near, translation_near = seeds_near(workspace, 1e-4, SEED + 3)
@@ -164,6 +174,7 @@ def test_forward_kinematics_agree(workspace: Workspace) -> None:
         'batch from 2 mm': pose_of(batch_rotation, batch_translation),
         'compiled from home': pose_of(*compiled_forward(u, *home)),
         'compiled from 0.1 mm': pose_of(*compiled_forward(u, rotation_near, translation_near)),
+        'compiled pose read from home': compiled_pose_read(u),
     }
     for name, poses in results.items():
         assert_agree(f'FK {name} and the pose (m)', poses[:, :3, 3], workspace.translation)
