@@ -2,13 +2,14 @@
 
 The plant must step in well under 50 µs, and 100 plants at once in about 100 µs; in plain
 numpy the per-call cost on 6-element arrays alone exceeds that. These kernels loop over
-plants and joints in compiled code; ``couch_sim.plant.core`` owns the state arrays and calls them.
+plants and joints in compiled code; ``couch_sim.plant.core`` and ``couch_sim.plant.mechanics``
+own the state (as the records below) and call them.
 
 The hexapod's leg solution and Jacobian (``_legs``), rotation update (``_rotate``) and Newton
-forward kinematics (``hexapod_refresh``) appear here a second time: the plant needs them
-inside the compiled loop, and ``couch_kinematics`` stays numpy/scipy only by design.
-``couch_sim/test/test_hexapod_paths.py`` checks that every path gives the same numbers over
-the workspace.
+forward kinematics (``_newton``, in ``hexapod_refresh`` and ``hexapod_forward``) appear here a
+second time: the plant needs them inside the compiled loop, and ``couch_kinematics`` stays
+numpy/scipy only by design. ``couch_sim/test/test_hexapod_paths.py`` checks that every path
+gives the same numbers over the workspace.
 
 The kernels take their parameters and state as a few records, ``NamedTuple``s of arrays and
 numbers (below; defined here, with the kernels, because numba's cache tracks this file
