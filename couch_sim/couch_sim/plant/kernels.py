@@ -287,35 +287,41 @@ def _rotate(rotation: np.ndarray, w0: float, w1: float, w2: float) -> None:
     s = math.sin(angle) / angle
     c1 = (1.0 - math.cos(angle)) / (angle * angle)
     a2 = angle * angle
-    m = np.empty((3, 3))
-    m[0, 0] = 1.0 + c1 * (w0 * w0 - a2)
-    m[0, 1] = -s * w2 + c1 * w0 * w1
-    m[0, 2] = s * w1 + c1 * w0 * w2
-    m[1, 0] = s * w2 + c1 * w0 * w1
-    m[1, 1] = 1.0 + c1 * (w1 * w1 - a2)
-    m[1, 2] = -s * w0 + c1 * w1 * w2
-    m[2, 0] = -s * w1 + c1 * w0 * w2
-    m[2, 1] = s * w0 + c1 * w1 * w2
-    m[2, 2] = 1.0 + c1 * (w2 * w2 - a2)
+    # exp([w]x) = I + s·[w]x + c1·[w]x², with [w]x² = w wᵀ - |w|² I (locals: no allocation)
+    m00, m01, m02 = 1.0 + c1 * (w0 * w0 - a2), -s * w2 + c1 * w0 * w1, s * w1 + c1 * w0 * w2
+    m10, m11, m12 = s * w2 + c1 * w0 * w1, 1.0 + c1 * (w1 * w1 - a2), -s * w0 + c1 * w1 * w2
+    m20, m21, m22 = -s * w1 + c1 * w0 * w2, s * w0 + c1 * w1 * w2, 1.0 + c1 * (w2 * w2 - a2)
     for j in range(3):
         x0, x1, x2 = rotation[0, j], rotation[1, j], rotation[2, j]
-        for i in range(3):
-            rotation[i, j] = m[i, 0] * x0 + m[i, 1] * x1 + m[i, 2] * x2
+        rotation[0, j] = m00 * x0 + m01 * x1 + m02 * x2
+        rotation[1, j] = m10 * x0 + m11 * x1 + m12 * x2
+        rotation[2, j] = m20 * x0 + m21 * x1 + m22 * x2
 
 
 @njit(cache=True)
 def _solve6(a: np.ndarray, b: np.ndarray, out: np.ndarray, work: np.ndarray) -> None:
-    """Solve a·x = b for 6x6 a by Gaussian elimination with partial pivoting (no allocation)."""
-    work[:, :6] = a
-    work[:, 6] = b
+    """Solve a·x = b for 6x6 a by Gaussian elimination with partial pivoting (no allocation).
+
+    Written out as loops (slice copies cost a third of it); a row swap leaves the columns
+    already eliminated, which are not read again.
+    """
+    for i in range(6):
+        for k in range(6):
+            work[i, k] = a[i, k]
+        work[i, 6] = b[i]
     for col in range(6):
         pivot = col
+        largest = abs(work[col, col])
         for row in range(col + 1, 6):
-            if abs(work[row, col]) > abs(work[pivot, col]):
+            candidate = abs(work[row, col])
+            if candidate > largest:
                 pivot = row
+                largest = candidate
         if pivot != col:
-            for k in range(7):
-                work[col, k], work[pivot, k] = work[pivot, k], work[col, k]
+            for k in range(col, 7):
+                swapped = work[col, k]
+                work[col, k] = work[pivot, k]
+                work[pivot, k] = swapped
         inv = 1.0 / work[col, col]
         for row in range(col + 1, 6):
             factor = work[row, col] * inv
@@ -330,8 +336,11 @@ def _solve6(a: np.ndarray, b: np.ndarray, out: np.ndarray, work: np.ndarray) -> 
 
 
 @njit(cache=True)
-def _spd_inverse6(a: np.ndarray, out: np.ndarray, chol: np.ndarray) -> None:
-    """Inverse of a symmetric positive definite 6x6 matrix through its Cholesky factor."""
+def _spd_inverse6(a: np.ndarray, out: np.ndarray, chol: np.ndarray, y: np.ndarray) -> None:
+    """Inverse of a symmetric positive definite 6x6 matrix through its Cholesky factor.
+
+    ``chol`` (6, 6) and ``y`` (6,) are working memory.
+    """
     for i in range(6):
         for j in range(i + 1):
             total = a[i, j]
@@ -344,7 +353,6 @@ def _spd_inverse6(a: np.ndarray, out: np.ndarray, chol: np.ndarray) -> None:
         for j in range(i + 1, 6):
             chol[i, j] = 0.0
     # out = L^-T L^-1, column by column: solve L y = e_c, then L^T x = y.
-    y = np.empty(6)
     for c in range(6):
         for i in range(6):
             total = 1.0 if i == c else 0.0
@@ -366,7 +374,9 @@ def _larger(a: float, b: float) -> float:
     return a if a >= b else b
 
 
-@njit(cache=True)
+# Inlined into its callers' loops over couches: a call counts references to the legs record's
+# arrays (a tenth of a refresh).
+@njit(cache=True, inline='always')
 def _newton(joints: np.ndarray, rotation: np.ndarray, translation: np.ndarray, legs: HexapodLegs,
             tolerance: float, max_iterations: int, u: np.ndarray, jac: np.ndarray,
             step: np.ndarray, work: np.ndarray) -> float:
@@ -493,7 +503,7 @@ def hexapod_refresh(joints: np.ndarray, platform: PlatformArrays, legs: HexapodL
                 for k in range(6):
                     total += j[k, a] * j[k, b]
                 work6[a, b] += slider_mass * total
-        _spd_inverse6(work6, mass_inverse[p], work[:, :6])
+        _spd_inverse6(work6, mass_inverse[p], work[:, :6], work[:, 6])
         weight_z = -mass * gravity
         gravity_wrench[p, 0] = 0.0
         gravity_wrench[p, 1] = 0.0
