@@ -15,7 +15,7 @@ Worst disagreements measured (seed 15, x86_64): IK 1.0e-15 m (batch against floa
 compiled and floats are bit-identical), Jacobian 3.1e-16 (batch against floats), rotation
 update 2.2e-16 (scipy against the hand-written Rodrigues; floats and compiled bit-identical),
 FK 2.5e-15 m and 3.7e-15 rad (the batch against Hexapod.forward), the refresh of a moving
-plant 7.4e-15 m and 2.2e-15 rad.
+plant 7.5e-15 m and 2.2e-15 rad, the compiled linear solves 1.3e-15 of the solution.
 Newton's forward kinematics stops once max |u(x) - u| < 1e-12 m; until every path also
 applied the correction from that last residual, the poses were only within J⁻¹·1e-12 of the
 answer and of each other: up to 2.1e-12 m and 4.1e-12 rad, and 1.9e-12 rad in the plant.
@@ -34,7 +34,7 @@ from couch_kinematics.hexapod import Hexapod
 from couch_kinematics.hexapod import _rotate as rotate_floats
 from couch_kinematics.poses import pose_from_correction
 from couch_sim.plant.core import Plant
-from couch_sim.plant.kernels import _legs
+from couch_sim.plant.kernels import _legs, _resolve6, _solve6
 from couch_sim.plant.kernels import _rotate as rotate_compiled
 from couch_sim.plant.mechanics import HexapodMechanics
 from couch_sim.plant.parameters import default_parameters
@@ -137,6 +137,23 @@ def test_jacobians_agree(workspace: Workspace) -> None:
     for columns, unit in ((slice(0, 3), 'm/m'), (slice(3, 6), 'm/rad')):
         assert_agree(f'du/dx, floats and batch ({unit})', floats[..., columns], batch[..., columns])
         assert_agree(f'du/dx, floats and compiled ({unit})', floats[..., columns], compiled[..., columns])
+
+
+def test_the_compiled_linear_solves_agree_with_numpy(workspace: Workspace) -> None:
+    """Newton's step J⁻¹·r and the gravity compensation's (Jᵀ)⁻¹·w, by the compiled
+    elimination and by re-solving with its factors (the refresh's last correction)."""
+    _, jacobians = compiled_legs(workspace.rotation, workspace.translation)
+    rng = np.random.default_rng(SEED + 4)
+    work, pivots, solved, resolved = np.empty((6, 7)), np.empty(6, dtype=np.int64), np.empty(6), np.empty(6)
+    worst = 0.0
+    for jacobian in (*jacobians, *np.ascontiguousarray(jacobians.transpose(0, 2, 1))):
+        b = rng.uniform(-1e-3, 1e-3, 6)
+        expected = np.linalg.solve(jacobian, b)
+        _solve6(jacobian, b, solved, work, pivots)
+        _resolve6(work, pivots, b, resolved)
+        scale = np.abs(expected).max()
+        worst = max(worst, np.abs(solved - expected).max() / scale, np.abs(resolved - expected).max() / scale)
+    assert worst <= 1e-12, f'the compiled solves differ from numpy by up to {worst:.3g} of the solution'
 
 
 def test_rotation_updates_agree(workspace: Workspace) -> None:

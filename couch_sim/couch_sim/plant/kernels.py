@@ -299,11 +299,13 @@ def _rotate(rotation: np.ndarray, w0: float, w1: float, w2: float) -> None:
 
 
 @njit(cache=True)
-def _solve6(a: np.ndarray, b: np.ndarray, out: np.ndarray, work: np.ndarray) -> None:
+def _solve6(a: np.ndarray, b: np.ndarray, out: np.ndarray, work: np.ndarray,
+            pivots: np.ndarray) -> None:
     """Solve a·x = b for 6x6 a by Gaussian elimination with partial pivoting (no allocation).
 
-    Written out as loops (slice copies cost a third of it); a row swap leaves the columns
-    already eliminated, which are not read again.
+    It keeps the factors for ``_resolve6``: U on and above the diagonal of ``work`` (6, 7),
+    the multipliers below it, the row swaps in ``pivots`` (6,). Written out as loops (slice
+    copies cost a third of it).
     """
     for i in range(6):
         for k in range(6):
@@ -317,8 +319,9 @@ def _solve6(a: np.ndarray, b: np.ndarray, out: np.ndarray, work: np.ndarray) -> 
             if candidate > largest:
                 pivot = row
                 largest = candidate
+        pivots[col] = pivot
         if pivot != col:
-            for k in range(col, 7):
+            for k in range(7):
                 swapped = work[col, k]
                 work[col, k] = work[pivot, k]
                 work[pivot, k] = swapped
@@ -326,10 +329,36 @@ def _solve6(a: np.ndarray, b: np.ndarray, out: np.ndarray, work: np.ndarray) -> 
         for row in range(col + 1, 6):
             factor = work[row, col] * inv
             if factor != 0.0:
-                for k in range(col, 7):
+                for k in range(col + 1, 7):
                     work[row, k] -= factor * work[col, k]
+            work[row, col] = factor
     for row in range(5, -1, -1):
         total = work[row, 6]
+        for k in range(row + 1, 6):
+            total -= work[row, k] * out[k]
+        out[row] = total / work[row, row]
+
+
+@njit(cache=True)
+def _resolve6(work: np.ndarray, pivots: np.ndarray, b: np.ndarray, out: np.ndarray) -> None:
+    """Solve a·x = b with the factors of a that ``_solve6`` left (no elimination)."""
+    for i in range(6):
+        out[i] = b[i]
+    # The row swaps first: the multipliers were swapped along with their rows by every later
+    # swap (P·a = L·U).
+    for col in range(6):
+        pivot = pivots[col]
+        if pivot != col:
+            swapped = out[col]
+            out[col] = out[pivot]
+            out[pivot] = swapped
+    for col in range(6):
+        for row in range(col + 1, 6):
+            factor = work[row, col]
+            if factor != 0.0:
+                out[row] -= factor * out[col]
+    for row in range(5, -1, -1):
+        total = out[row]
         for k in range(row + 1, 6):
             total -= work[row, k] * out[k]
         out[row] = total / work[row, row]
@@ -379,17 +408,19 @@ def _larger(a: float, b: float) -> float:
 @njit(cache=True, inline='always')
 def _newton(joints: np.ndarray, rotation: np.ndarray, translation: np.ndarray, legs: HexapodLegs,
             tolerance: float, max_iterations: int, u: np.ndarray, jac: np.ndarray,
-            step: np.ndarray, work: np.ndarray) -> float:
+            step: np.ndarray, work: np.ndarray, pivots: np.ndarray) -> float:
     """Newton's forward kinematics of one couch from the pose (rotation, translation), in place.
 
     It stops once max |u(x) - joints| < ``tolerance`` and applies the correction from that
     residual too, which takes the pose from within J⁻¹·tolerance to rounding (as
-    ``Hexapod.forward``). ``u``, ``jac``, ``step`` and ``work`` are working memory.
+    ``Hexapod.forward``). ``u``, ``jac``, ``step``, ``work`` and ``pivots`` are working
+    memory; ``jac`` is left with du/dx at the last iterate checked.
 
     Returns:
         The residual of the last iterate checked, m (inf if a leg has no solution).
     """
     residual = np.inf
+    factored = False
     for _ in range(max_iterations):
         smallest = _legs(rotation, translation, legs, u, jac)
         residual = 0.0
@@ -398,12 +429,19 @@ def _newton(joints: np.ndarray, rotation: np.ndarray, translation: np.ndarray, l
             residual = _larger(residual, abs(u[i]))
         if smallest < 0.0:
             return np.inf
-        _solve6(jac, u, step, work)
+        converged = residual < tolerance
+        if converged and factored:
+            # The last iterate's factors: the pose has moved less than a micrometre since,
+            # and the correction is below 1e-11 m (as Hexapod.forward).
+            _resolve6(work, pivots, u, step)
+        else:
+            _solve6(jac, u, step, work, pivots)
+            factored = True
         translation[0] -= step[0]
         translation[1] -= step[1]
         translation[2] -= step[2]
         _rotate(rotation, -step[3], -step[4], -step[5])
-        if residual < tolerance:
+        if converged:
             break
     return residual
 
@@ -422,10 +460,11 @@ def hexapod_forward(joints: np.ndarray, rotation: np.ndarray, translation: np.nd
     jac = np.empty((6, 6))
     step = np.empty(6)
     work = np.empty((6, 7))
+    pivots = np.empty(6, dtype=np.int64)
     worst = 0.0
     for p in range(joints.shape[0]):
         worst = _larger(worst, _newton(joints[p], rotation[p], translation[p], legs, tolerance,
-                                       max_iterations, u, jac, step, work))
+                                       max_iterations, u, jac, step, work, pivots))
     return worst
 
 
@@ -458,9 +497,9 @@ def hexapod_refresh(joints: np.ndarray, platform: PlatformArrays, legs: HexapodL
     wrench = np.empty(6)
     jac_t = np.empty((6, 6))
     u = np.empty(6)
-    jac = np.empty((6, 6))
     step = np.empty(6)
     work = np.empty((6, 7))
+    pivots = np.empty(6, dtype=np.int64)
     work6 = np.empty((6, 6))
     c = np.empty(3)
     worst = 0.0
@@ -470,10 +509,11 @@ def hexapod_refresh(joints: np.ndarray, platform: PlatformArrays, legs: HexapodL
         translation[p, 1] += twist[p, 1] * elapsed_s
         translation[p, 2] += twist[p, 2] * elapsed_s
         _rotate(rotation[p], twist[p, 3] * elapsed_s, twist[p, 4] * elapsed_s, twist[p, 5] * elapsed_s)
+        # du/dx at the last iterate checked, which the last correction moved by less than
+        # 1e-11 m and rad: it is J at the pose to about 1e-11 of itself.
         residual = _newton(joints[p], rotation[p], translation[p], legs, tolerance,
-                           max_iterations, u, jac, step, work)
+                           max_iterations, u, jacobian[p], step, work, pivots)
         worst = _larger(worst, residual)
-        _legs(rotation[p], translation[p], legs, u, jacobian[p])
         # Spatial inertia about the platform origin (no temporaries: this runs for every
         # plant at every refresh): M = [[m I, -m[c]x], [m[c]x, R I_cg Rᵀ - m[c]x[c]x]].
         r = rotation[p]
@@ -520,7 +560,7 @@ def hexapod_refresh(joints: np.ndarray, platform: PlatformArrays, legs: HexapodL
             wrench[a] = -gravity_wrench[p, a]
             for b in range(6):
                 jac_t[a, b] = j[b, a]
-        _solve6(jac_t, wrench, feedforward[p], work)
+        _solve6(jac_t, wrench, feedforward[p], work, pivots)
     return worst
 
 
