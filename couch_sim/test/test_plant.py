@@ -11,21 +11,25 @@ import pytest
 
 from couch_kinematics.hexapod import Hexapod
 from couch_kinematics.models import load_model
-from couch_kinematics.poses import pose_from_correction
-from couch_sim.errors import CommandError, ParameterError
+from couch_kinematics.poses import pose_from_correction, pose_residual
+from couch_sim.errors import CommandError, ParameterError, PlantFault
 from couch_sim.plant.core import Plant, PlantMode, PlantParameters, default_parameters
-from couch_sim.plant.kernels import _legs
-from couch_sim.plant.mechanics import HexapodState
+from couch_sim.plant.mechanics import MECHANICS, HexapodMechanics, SerialMechanics
 
 PARAMS = default_parameters()
 UP_10_MM = pose_from_correction([0.0, 0.0, 0.01], [0.0, 0.0, 0.0])
+
+
+def hexapod_mechanics(plant: Plant) -> HexapodMechanics:
+    assert isinstance(plant.mechanics, HexapodMechanics)
+    return plant.mechanics
 
 
 def _step_log(plant: Plant, steps: int) -> tuple[np.ndarray, np.ndarray]:
     z, phi = [], []
     for _ in range(steps):
         plant.step()
-        z.append(plant.hexapod.translation[0, 2])
+        z.append(plant.platform_poses()[0, 2, 3])
         phi.append(plant.extension_angle_rad[0])
     return np.array(z), np.array(phi)
 
@@ -170,16 +174,48 @@ def test_serial_plants_follow_joint_setpoints(model: str) -> None:
     assert plant.platform_poses().shape == (1, 4, 4)
 
 
-def test_kernel_legs_match_the_kinematics() -> None:
+def test_a_pose_read_between_refreshes_is_the_pose_of_the_joints_now() -> None:
+    plant = Plant(PARAMS)
+    plant.set_pose_reference(pose_from_correction([0.0, 0.02, 0.01], np.radians([1.0, 0.0, -1.0])))
+    plant.run(600)  # moving, just refreshed
     hexapod = Hexapod()
-    state = HexapodState.__new__(HexapodState)
-    HexapodState.__init__(state, hexapod, 1, Plant(PARAMS).hexapod.body, 6.0, 9.81,
-                          Plant(PARAMS).extension)
-    pose = pose_from_correction([0.01, -0.02, 0.03], np.radians([1.0, 2.0, -1.5]))
-    u, jac = np.empty(6), np.empty((6, 6))
-    _legs(pose[:3, :3].copy(), pose[:3, 3].copy(), *state._legs, u, jac)
-    np.testing.assert_allclose(u, hexapod.inverse(pose), atol=1e-15)
-    np.testing.assert_allclose(jac, hexapod.jacobian(pose), atol=1e-13)
+    for _ in range(PARAMS.refresh_steps - 1):
+        plant.step()
+        expected = hexapod.forward(plant.joints[0])
+        translation_m, rotation_rad = pose_residual(plant.platform_poses()[0], expected)
+        assert translation_m < 1e-9 and rotation_rad < 1e-9
+        on_extension = hexapod_mechanics(plant).on_extension(expected, float(plant.extension_angle_rad[0]))
+        np.testing.assert_allclose(plant.table_top_poses()[0], on_extension, rtol=0, atol=1e-9)
+    # The last refresh's pose, 3 ms old, is not the couch's.
+    assert np.abs(hexapod_mechanics(plant).platform.translation[0] - expected[:3, 3]).max() > 1e-5
+
+
+@pytest.mark.parametrize('joints', [[0.9, 0.0, 0.0, 0.0, 0.0, 0.0], [math.nan, 0.0, 0.0, 0.0, 0.0, 0.0]],
+                         ids=['out of reach', 'nan'])
+def test_joints_without_a_pose_are_a_plant_fault(joints: list[float]) -> None:
+    plant = Plant(PARAMS)
+    plant.joints[0] = joints
+    with pytest.raises(PlantFault, match=r'forward kinematics of the measured joints did not converge '
+                                         r'\(residual (inf|nan) m, tolerance 1e-12 m\)'):
+        plant.platform_poses()
+    with pytest.raises(PlantFault, match='forward kinematics of the measured joints diverged'):
+        plant.run(PARAMS.refresh_steps)  # the refresh: a fault, not a ZeroDivisionError
+    serial = Plant(default_parameters('tilt_roll'))
+    serial.joints[0] = [0.0, 0.0, 0.0, 0.0, 1.0, -1.0]  # actuators a metre apart
+    with pytest.raises(PlantFault, match='forward kinematics of the measured joints failed: '
+                                         'tilt/roll .* did not converge'):
+        serial.table_top_poses()
+
+
+def test_each_model_has_its_mechanics_and_refuses_a_malformed_section(monkeypatch: pytest.MonkeyPatch) -> None:
+    for model, kind in (('hexapod', HexapodMechanics), ('pps', SerialMechanics), ('tilt_roll', SerialMechanics)):
+        assert type(Plant(default_parameters(model)).mechanics) is kind
+    mechanics = {k: v for k, v in PARAMS.mechanics.items() if k != 'slider_mass_kg'}
+    with pytest.raises(ParameterError, match=r"hexapod.yaml: missing or malformed mechanics 'slider_mass_kg'"):
+        Plant(PARAMS.with_values(mechanics=mechanics))
+    monkeypatch.delitem(MECHANICS, 'pps')
+    with pytest.raises(ParameterError, match=r"no mechanics for model 'pps' \(known: hexapod, tilt_roll\)"):
+        Plant(default_parameters('pps'))
 
 
 def test_parameter_errors(tmp_path: Path) -> None:
@@ -221,3 +257,9 @@ def test_parallel_batch_equals_single_plants() -> None:
     single.set_pose_reference(poses[-1])
     single.run(300)
     np.testing.assert_allclose(batch.joints[-1], single.joints[0], rtol=0, atol=1e-15)
+    # Every state the step writes, the extension's too (numba's parallel loop has lost writes
+    # to arrays unpacked from a record).
+    assert abs(single.extension_angle_rad[0]) > 0.0
+    np.testing.assert_array_equal(batch.extension_angle_rad[-1], single.extension_angle_rad[0])
+    np.testing.assert_array_equal(hexapod_mechanics(batch).platform.twist[-1],
+                                  hexapod_mechanics(single).platform.twist[0])

@@ -47,7 +47,8 @@ class Chirp:
     def phase(self, t_s: np.ndarray) -> np.ndarray:
         """θ(t), rad."""
         rate = (self.f1_hz - self.f0_hz) / self.duration_s
-        return 2.0 * math.pi * (self.f0_hz * t_s + 0.5 * rate * t_s * t_s)
+        theta: np.ndarray = 2.0 * math.pi * (self.f0_hz * t_s + 0.5 * rate * t_s * t_s)
+        return theta
 
     def frequency(self, t_s: np.ndarray | float) -> np.ndarray | float:
         """Instantaneous frequency, Hz."""
@@ -101,10 +102,7 @@ def run_chirp(params: PlantParameters, direction: Direction, chirp: Chirp = Chir
         if (i + 1) % RECORD_EVERY_STEPS == 0 and k < records:
             out_t[k] = plant.time_s
             out_ref[k] = signal[i]
-            if plant.is_hexapod:
-                out_platform[k] = plant.hexapod.translation[0]
-            else:
-                out_platform[k] = plant.platform_poses()[0, :3, 3]
+            out_platform[k] = plant.platform_poses()[0, :3, 3]
             out_joints[k] = plant.joints[0]
             out_ext[k] = plant.extension_angle_rad[0]
             k += 1

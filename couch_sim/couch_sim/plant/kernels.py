@@ -2,17 +2,28 @@
 
 The plant must step in well under 50 µs, and 100 plants at once in about 100 µs; in plain
 numpy the per-call cost on 6-element arrays alone exceeds that. These kernels loop over
-plants and joints in compiled code; ``couch_sim.plant.core`` owns the state arrays and calls them.
+plants and joints in compiled code; ``couch_sim.plant.core`` and ``couch_sim.plant.mechanics``
+own the state (as the records below) and call them.
 
-The hexapod's leg solution and Jacobian appear here a second time (``_legs``): the plant
-needs them inside the compiled loop, and ``couch_kinematics`` stays numpy/scipy only by
-design. ``test_kernels.py`` checks that both give the same numbers.
+The hexapod's leg solution and Jacobian (``_legs``), rotation update (``_rotate``) and Newton
+forward kinematics (``_newton``, in ``hexapod_refresh`` and ``hexapod_forward``) appear here a
+second time: the plant needs them inside the compiled loop, and ``couch_kinematics`` stays
+numpy/scipy only by design. ``couch_sim/test/test_hexapod_paths.py`` checks that every path
+gives the same numbers over the workspace.
+
+The kernels take their parameters and state as a few records, ``NamedTuple``s of arrays and
+numbers (below; defined here, with the kernels, because numba's cache tracks this file
+only). Numba types a record in Python at every call, about 3 µs each, more than a hexapod's
+step; the plant therefore calls ``specialize``'s compiled function, which skips the typing.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
+from typing import Any, NamedTuple
 
+import numba
 import numpy as np
 from numba import njit, prange
 
@@ -123,14 +134,120 @@ def pid_array(error: np.ndarray, feedforward: np.ndarray, state: np.ndarray, kp:
                           limit[k], step_s)
 
 
+# ---------------------------------------------------------------- records
+
+
+class ControllerParameters(NamedTuple):
+    """The internal controller of a couch model: trajectory limits, PID gains, feedforward.
+
+    The arrays are per joint, (6,), in the joints' units (m or rad): N or N·m for forces.
+    """
+
+    speed_limit: np.ndarray  # per s
+    accel_limit: np.ndarray  # per s²
+    kp: np.ndarray  # force per unit error
+    ki: np.ndarray  # force per unit error·s
+    kd: np.ndarray  # force per unit error/s
+    kv: np.ndarray  # velocity feedforward, force per unit/s
+    ka: np.ndarray  # acceleration feedforward, force per unit/s²
+    force_limit: np.ndarray
+    alpha: float  # coefficient of the derivative filter (``pid.filter_coefficient``)
+    step_s: float
+    synchronize: bool  # the joints of a couch keep their proportions when limited
+    hold_while_moving: bool  # integrators hold while their joint's trajectory moves
+
+
+class ControllerState(NamedTuple):
+    """The trajectory generators' and PIDs' state of n couches."""
+
+    position: np.ndarray  # (n, 6) the trajectory generator's output
+    velocity: np.ndarray  # (n, 6)
+    last_reference: np.ndarray  # (n, 6)
+    pid: np.ndarray  # (n, 6, 3): [integral of ki·e, filtered de/dt, last error]
+
+
+class JointArrays(NamedTuple):
+    """The measured joints of n couches and their drive forces, (n, 6) each."""
+
+    position: np.ndarray  # m or rad
+    velocity: np.ndarray
+    acceleration: np.ndarray
+    force: np.ndarray  # N or N·m
+
+
+class Friction(NamedTuple):
+    """Viscous and (tanh-smoothed) Coulomb friction per joint."""
+
+    viscous: np.ndarray  # (6,) N·s/m or N·m·s/rad
+    coulomb: np.ndarray  # (6,) N or N·m
+    coulomb_velocity: float  # velocity scale of the smoothing, m/s or rad/s
+
+
+class SerialBody(NamedTuple):
+    """The decoupled axes of a serial couch, and their feedforward."""
+
+    mass: np.ndarray  # (6,) kg or kg·m²
+    static_load: np.ndarray  # (6,) N or N·m
+    feedforward: np.ndarray  # (n, 6) the static load, fed forward by each couch's PID
+
+
+class HexapodLegs(NamedTuple):
+    """The hexapod's legs (``couch_kinematics.hexapod.Hexapod``'s geometry)."""
+
+    platform: np.ndarray  # (6, 3) platform joints at the zero pose, m
+    base: np.ndarray  # (6, 3) base joints at u = 0, m
+    slides: np.ndarray  # (6, 3) unit slide directions
+    lengths_sq: np.ndarray  # (6,) squared leg lengths, m²
+    sigma: np.ndarray  # (6,) the home branch's sign of each root
+
+
+class HexapodBody(NamedTuple):
+    """Platform plus patient as one rigid body, the sliders and gravity (table-top frame)."""
+
+    mass: float  # kg
+    cg: np.ndarray  # (3,) m
+    inertia: np.ndarray  # (3, 3) about the CG, kg·m²
+    slider_mass: float  # kg, each
+    gravity: float  # m/s²
+    hinge: np.ndarray  # (3,) the extension's hinge E, m
+
+
+class ExtensionParameters(NamedTuple):
+    """The platform–extension joint with play, and the extension."""
+
+    mass: float  # kg
+    cg_distance: float  # from the hinge toward +Y, m
+    inertia: float  # about the hinge axis, kg·m²
+    stiffness: float  # N·m/rad, beyond the play
+    residual_stiffness: float  # N·m/rad, throughout
+    damping: float  # N·m·s/rad
+    play: float  # rad, full width of the dead zone
+
+
+class PlatformArrays(NamedTuple):
+    """The platforms of n hexapods: pose, velocity and what the refresh keeps current."""
+
+    rotation: np.ndarray  # (n, 3, 3)
+    translation: np.ndarray  # (n, 3) m
+    twist: np.ndarray  # (n, 6) (ṫ, ω), integrated by the step
+    acceleration: np.ndarray  # (n, 6) (ẗ, ω̇) of the last step
+    jacobian: np.ndarray  # (n, 6, 6) du/dx
+    mass_inverse: np.ndarray  # (n, 6, 6) (M_p + ms·JᵀJ)⁻¹
+    gravity_wrench: np.ndarray  # (n, 6)
+    hinge: np.ndarray  # (n, 3) the hinge E in iec_fixed, relative to the platform origin, m
+    feedforward: np.ndarray  # (n, 6) gravity compensation at the measured pose, N
+    phi: np.ndarray  # (n,) extension angle φ, rad
+    phi_dot: np.ndarray  # (n,) rad/s
+
+
 # ---------------------------------------------------------------- hexapod legs
 
 
 @njit(cache=True)
-def _legs(rotation: np.ndarray, translation: np.ndarray, platform: np.ndarray,
-          base: np.ndarray, slides: np.ndarray, lengths_sq: np.ndarray, sigma: np.ndarray,
+def _legs(rotation: np.ndarray, translation: np.ndarray, legs: HexapodLegs,
           joints_out: np.ndarray, jacobian_out: np.ndarray) -> float:
     """Slider positions and du/dx at a pose; returns the smallest discriminant."""
+    platform, base, slides, lengths_sq, sigma = legs
     smallest = np.inf
     for i in range(6):
         r0 = rotation[0, 0] * platform[i, 0] + rotation[0, 1] * platform[i, 1] + rotation[0, 2] * platform[i, 2]
@@ -147,7 +264,11 @@ def _legs(rotation: np.ndarray, translation: np.ndarray, platform: np.ndarray,
         v0 = w0 - u * slides[i, 0]
         v1 = w1 - u * slides[i, 1]
         v2 = w2 - u * slides[i, 2]
-        s = 1.0 / (v0 * slides[i, 0] + v1 * slides[i, 1] + v2 * slides[i, 2])
+        vd = v0 * slides[i, 0] + v1 * slides[i, 1] + v2 * slides[i, 2]
+        # Out of reach (disc < 0) the leg is perpendicular to its slide and the row has no
+        # meaning; the caller sees the negative discriminant (numba would raise
+        # ZeroDivisionError, which is no PlantFault).
+        s = 1.0 / vd if vd != 0.0 else math.inf
         jacobian_out[i, 0] = v0 * s
         jacobian_out[i, 1] = v1 * s
         jacobian_out[i, 2] = v2 * s
@@ -166,41 +287,51 @@ def _rotate(rotation: np.ndarray, w0: float, w1: float, w2: float) -> None:
     s = math.sin(angle) / angle
     c1 = (1.0 - math.cos(angle)) / (angle * angle)
     a2 = angle * angle
-    m = np.empty((3, 3))
-    m[0, 0] = 1.0 + c1 * (w0 * w0 - a2)
-    m[0, 1] = -s * w2 + c1 * w0 * w1
-    m[0, 2] = s * w1 + c1 * w0 * w2
-    m[1, 0] = s * w2 + c1 * w0 * w1
-    m[1, 1] = 1.0 + c1 * (w1 * w1 - a2)
-    m[1, 2] = -s * w0 + c1 * w1 * w2
-    m[2, 0] = -s * w1 + c1 * w0 * w2
-    m[2, 1] = s * w0 + c1 * w1 * w2
-    m[2, 2] = 1.0 + c1 * (w2 * w2 - a2)
+    # exp([w]x) = I + s·[w]x + c1·[w]x², with [w]x² = w wᵀ - |w|² I (locals: no allocation)
+    m00, m01, m02 = 1.0 + c1 * (w0 * w0 - a2), -s * w2 + c1 * w0 * w1, s * w1 + c1 * w0 * w2
+    m10, m11, m12 = s * w2 + c1 * w0 * w1, 1.0 + c1 * (w1 * w1 - a2), -s * w0 + c1 * w1 * w2
+    m20, m21, m22 = -s * w1 + c1 * w0 * w2, s * w0 + c1 * w1 * w2, 1.0 + c1 * (w2 * w2 - a2)
     for j in range(3):
         x0, x1, x2 = rotation[0, j], rotation[1, j], rotation[2, j]
-        for i in range(3):
-            rotation[i, j] = m[i, 0] * x0 + m[i, 1] * x1 + m[i, 2] * x2
+        rotation[0, j] = m00 * x0 + m01 * x1 + m02 * x2
+        rotation[1, j] = m10 * x0 + m11 * x1 + m12 * x2
+        rotation[2, j] = m20 * x0 + m21 * x1 + m22 * x2
 
 
 @njit(cache=True)
-def _solve6(a: np.ndarray, b: np.ndarray, out: np.ndarray, work: np.ndarray) -> None:
-    """Solve a·x = b for 6x6 a by Gaussian elimination with partial pivoting (no allocation)."""
-    work[:, :6] = a
-    work[:, 6] = b
+def _solve6(a: np.ndarray, b: np.ndarray, out: np.ndarray, work: np.ndarray,
+            pivots: np.ndarray) -> None:
+    """Solve a·x = b for 6x6 a by Gaussian elimination with partial pivoting (no allocation).
+
+    It keeps the factors for ``_resolve6``: U on and above the diagonal of ``work`` (6, 7),
+    the multipliers below it, the row swaps in ``pivots`` (6,). Written out as loops (slice
+    copies cost a third of it).
+    """
+    for i in range(6):
+        for k in range(6):
+            work[i, k] = a[i, k]
+        work[i, 6] = b[i]
     for col in range(6):
         pivot = col
+        largest = abs(work[col, col])
         for row in range(col + 1, 6):
-            if abs(work[row, col]) > abs(work[pivot, col]):
+            candidate = abs(work[row, col])
+            if candidate > largest:
                 pivot = row
+                largest = candidate
+        pivots[col] = pivot
         if pivot != col:
             for k in range(7):
-                work[col, k], work[pivot, k] = work[pivot, k], work[col, k]
+                swapped = work[col, k]
+                work[col, k] = work[pivot, k]
+                work[pivot, k] = swapped
         inv = 1.0 / work[col, col]
         for row in range(col + 1, 6):
             factor = work[row, col] * inv
             if factor != 0.0:
-                for k in range(col, 7):
+                for k in range(col + 1, 7):
                     work[row, k] -= factor * work[col, k]
+            work[row, col] = factor
     for row in range(5, -1, -1):
         total = work[row, 6]
         for k in range(row + 1, 6):
@@ -209,8 +340,36 @@ def _solve6(a: np.ndarray, b: np.ndarray, out: np.ndarray, work: np.ndarray) -> 
 
 
 @njit(cache=True)
-def _spd_inverse6(a: np.ndarray, out: np.ndarray, chol: np.ndarray) -> None:
-    """Inverse of a symmetric positive definite 6x6 matrix through its Cholesky factor."""
+def _resolve6(work: np.ndarray, pivots: np.ndarray, b: np.ndarray, out: np.ndarray) -> None:
+    """Solve a·x = b with the factors of a that ``_solve6`` left (no elimination)."""
+    for i in range(6):
+        out[i] = b[i]
+    # The row swaps first: the multipliers were swapped along with their rows by every later
+    # swap (P·a = L·U).
+    for col in range(6):
+        pivot = pivots[col]
+        if pivot != col:
+            swapped = out[col]
+            out[col] = out[pivot]
+            out[pivot] = swapped
+    for col in range(6):
+        for row in range(col + 1, 6):
+            factor = work[row, col]
+            if factor != 0.0:
+                out[row] -= factor * out[col]
+    for row in range(5, -1, -1):
+        total = out[row]
+        for k in range(row + 1, 6):
+            total -= work[row, k] * out[k]
+        out[row] = total / work[row, row]
+
+
+@njit(cache=True)
+def _spd_inverse6(a: np.ndarray, out: np.ndarray, chol: np.ndarray, y: np.ndarray) -> None:
+    """Inverse of a symmetric positive definite 6x6 matrix through its Cholesky factor.
+
+    ``chol`` (6, 6) and ``y`` (6,) are working memory.
+    """
     for i in range(6):
         for j in range(i + 1):
             total = a[i, j]
@@ -223,7 +382,6 @@ def _spd_inverse6(a: np.ndarray, out: np.ndarray, chol: np.ndarray) -> None:
         for j in range(i + 1, 6):
             chol[i, j] = 0.0
     # out = L^-T L^-1, column by column: solve L y = e_c, then L^T x = y.
-    y = np.empty(6)
     for c in range(6):
         for i in range(6):
             total = 1.0 if i == c else 0.0
@@ -238,34 +396,110 @@ def _spd_inverse6(a: np.ndarray, out: np.ndarray, chol: np.ndarray) -> None:
 
 
 @njit(cache=True)
-def hexapod_refresh(joints: np.ndarray, rotation: np.ndarray, translation: np.ndarray,
-                    jacobian: np.ndarray, mass_inverse: np.ndarray, gravity_wrench: np.ndarray,
-                    hinge: np.ndarray, platform: np.ndarray, base: np.ndarray, slides: np.ndarray,
-                    lengths_sq: np.ndarray, sigma: np.ndarray, mass: float, cg: np.ndarray,
-                    inertia: np.ndarray, slider_mass: float, gravity: float,
-                    hinge_local: np.ndarray, twist: np.ndarray, elapsed_s: float,
-                    tolerance: float, max_iterations: int, feedforward: np.ndarray) -> float:
-    """Pose by Newton, then J, (M_p + ms·JᵀJ)⁻¹, W_g and the hinge, for all plants.
+def _larger(a: float, b: float) -> float:
+    """max(a, b), but NaN if either is (max(0.0, nan) is 0.0): a NaN never converges."""
+    if a != a or b != b:
+        return math.nan
+    return a if a >= b else b
 
-    Newton starts from the last pose moved on by the platform twist (n, 6) over
-    ``elapsed_s``, which is within a micrometre of the answer, so one iteration usually
-    reaches ``tolerance``.
 
-    It also computes the internal controller's gravity compensation at that pose: the
-    slider forces ``feedforward`` (n, 6) that hold the couch at rest there, Jᵀ·F = -W_g
-    (PD plus gravity compensation at the measured configuration, the classic scheme that is
-    stable for any positive gains).
+# Inlined into its callers' loops over couches: a call counts references to the legs record's
+# arrays (a tenth of a refresh).
+@njit(cache=True, inline='always')
+def _newton(joints: np.ndarray, rotation: np.ndarray, translation: np.ndarray, legs: HexapodLegs,
+            tolerance: float, max_iterations: int, u: np.ndarray, jac: np.ndarray,
+            step: np.ndarray, work: np.ndarray, pivots: np.ndarray) -> float:
+    """Newton's forward kinematics of one couch from the pose (rotation, translation), in place.
+
+    It stops once max |u(x) - joints| < ``tolerance`` and applies the correction from that
+    residual too, which takes the pose from within J⁻¹·tolerance to rounding (as
+    ``Hexapod.forward``). ``u``, ``jac``, ``step``, ``work`` and ``pivots`` are working
+    memory; ``jac`` is left with du/dx at the last iterate checked.
 
     Returns:
-        The largest |u(x) - joints| left, m (inf if a leg has no solution).
+        The residual of the last iterate checked, m (inf if a leg has no solution).
     """
-    n = joints.shape[0]
-    wrench = np.empty(6)
-    jac_t = np.empty((6, 6))
+    residual = np.inf
+    factored = False
+    for _ in range(max_iterations):
+        smallest = _legs(rotation, translation, legs, u, jac)
+        residual = 0.0
+        for i in range(6):
+            u[i] -= joints[i]
+            residual = _larger(residual, abs(u[i]))
+        if smallest < 0.0:
+            return np.inf
+        converged = residual < tolerance
+        if converged and factored:
+            # The last iterate's factors: the pose has moved less than a micrometre since,
+            # and the correction is below 1e-11 m (as Hexapod.forward).
+            _resolve6(work, pivots, u, step)
+        else:
+            _solve6(jac, u, step, work, pivots)
+            factored = True
+        translation[0] -= step[0]
+        translation[1] -= step[1]
+        translation[2] -= step[2]
+        _rotate(rotation, -step[3], -step[4], -step[5])
+        if converged:
+            break
+    return residual
+
+
+@njit(cache=True)
+def hexapod_forward(joints: np.ndarray, rotation: np.ndarray, translation: np.ndarray,
+                    legs: HexapodLegs, tolerance: float, max_iterations: int) -> float:
+    """The poses of n couches' joints (n, 6) by Newton from the seeds (rotation, translation).
+
+    The seeds (n, 3, 3) and (n, 3) become the poses, in place.
+
+    Returns:
+        The largest residual of the couches' last iterates, m (inf if a leg has no solution).
+    """
     u = np.empty(6)
     jac = np.empty((6, 6))
     step = np.empty(6)
     work = np.empty((6, 7))
+    pivots = np.empty(6, dtype=np.int64)
+    worst = 0.0
+    for p in range(joints.shape[0]):
+        worst = _larger(worst, _newton(joints[p], rotation[p], translation[p], legs, tolerance,
+                                       max_iterations, u, jac, step, work, pivots))
+    return worst
+
+
+@njit(cache=True)
+def hexapod_refresh(joints: np.ndarray, platform: PlatformArrays, legs: HexapodLegs,
+                    body: HexapodBody, elapsed_s: float, tolerance: float,
+                    max_iterations: int) -> float:
+    """Pose by Newton, then J, (M_p + ms·JᵀJ)⁻¹, W_g and the hinge, for all plants.
+
+    Newton (``_newton``) starts from the last pose moved on by the platform twist over
+    ``elapsed_s``, which is within a micrometre of the answer, so one iteration usually
+    reaches ``tolerance``.
+
+    It also computes the internal controller's gravity compensation at that pose: the
+    slider forces ``platform.feedforward`` that hold the couch at rest there, Jᵀ·F = -W_g
+    (PD plus gravity compensation at the measured configuration, the classic scheme that is
+    stable for any positive gains).
+
+    Args:
+        joints: the measured joints (n, 6), m.
+
+    Returns:
+        The largest residual of the couches' last iterates, m (inf if a leg has no solution).
+    """
+    rotation, translation, twist = platform.rotation, platform.translation, platform.twist
+    jacobian, mass_inverse, gravity_wrench = platform.jacobian, platform.mass_inverse, platform.gravity_wrench
+    hinge, feedforward = platform.hinge, platform.feedforward
+    mass, cg, inertia, slider_mass, gravity, hinge_local = body
+    n = joints.shape[0]
+    wrench = np.empty(6)
+    jac_t = np.empty((6, 6))
+    u = np.empty(6)
+    step = np.empty(6)
+    work = np.empty((6, 7))
+    pivots = np.empty(6, dtype=np.int64)
     work6 = np.empty((6, 6))
     c = np.empty(3)
     worst = 0.0
@@ -275,26 +509,11 @@ def hexapod_refresh(joints: np.ndarray, rotation: np.ndarray, translation: np.nd
         translation[p, 1] += twist[p, 1] * elapsed_s
         translation[p, 2] += twist[p, 2] * elapsed_s
         _rotate(rotation[p], twist[p, 3] * elapsed_s, twist[p, 4] * elapsed_s, twist[p, 5] * elapsed_s)
-        residual = np.inf
-        for _ in range(max_iterations):
-            smallest = _legs(rotation[p], translation[p], platform, base, slides, lengths_sq,
-                             sigma, u, jac)
-            residual = 0.0
-            for i in range(6):
-                u[i] -= joints[p, i]
-                residual = max(residual, abs(u[i]))
-            if smallest < 0.0:
-                residual = np.inf
-                break
-            if residual < tolerance:
-                break
-            _solve6(jac, u, step, work)
-            translation[p, 0] -= step[0]
-            translation[p, 1] -= step[1]
-            translation[p, 2] -= step[2]
-            _rotate(rotation[p], -step[3], -step[4], -step[5])
-        worst = max(worst, residual)
-        _legs(rotation[p], translation[p], platform, base, slides, lengths_sq, sigma, u, jacobian[p])
+        # du/dx at the last iterate checked, which the last correction moved by less than
+        # 1e-11 m and rad: it is J at the pose to about 1e-11 of itself.
+        residual = _newton(joints[p], rotation[p], translation[p], legs, tolerance,
+                           max_iterations, u, jacobian[p], step, work, pivots)
+        worst = _larger(worst, residual)
         # Spatial inertia about the platform origin (no temporaries: this runs for every
         # plant at every refresh): M = [[m I, -m[c]x], [m[c]x, R I_cg Rᵀ - m[c]x[c]x]].
         r = rotation[p]
@@ -324,7 +543,7 @@ def hexapod_refresh(joints: np.ndarray, rotation: np.ndarray, translation: np.nd
                 for k in range(6):
                     total += j[k, a] * j[k, b]
                 work6[a, b] += slider_mass * total
-        _spd_inverse6(work6, mass_inverse[p], work[:, :6])
+        _spd_inverse6(work6, mass_inverse[p], work[:, :6], work[:, 6])
         weight_z = -mass * gravity
         gravity_wrench[p, 0] = 0.0
         gravity_wrench[p, 1] = 0.0
@@ -341,62 +560,81 @@ def hexapod_refresh(joints: np.ndarray, rotation: np.ndarray, translation: np.nd
             wrench[a] = -gravity_wrench[p, a]
             for b in range(6):
                 jac_t[a, b] = j[b, a]
-        _solve6(jac_t, wrench, feedforward[p], work)
+        _solve6(jac_t, wrench, feedforward[p], work, pivots)
     return worst
 
 
-@njit(cache=True)
-def _internal_controller(p: int, references: np.ndarray, feedforward: np.ndarray,
-                         joints: np.ndarray, force: np.ndarray, tg_position: np.ndarray,
-                         tg_velocity: np.ndarray, tg_last: np.ndarray, pid_state: np.ndarray,
-                         speed_limit: np.ndarray, accel_limit: np.ndarray, kp: np.ndarray,
-                         ki: np.ndarray, kd: np.ndarray, kv: np.ndarray, ka: np.ndarray,
-                         alpha: float, force_limit: np.ndarray, step_s: float,
-                         synchronize: bool, hold_while_moving: bool,
-                         previous_velocity: np.ndarray) -> None:
-    """Couch p's trajectory generator and PID + feedforward: fills force[p]."""
+# Inlined into the step loops: a call would count references to every record array it gets
+# (about 8 % of a hexapod's step).
+@njit(cache=True, inline='always')
+def _internal_controller(p: int, references: np.ndarray, joints: JointArrays,
+                         control: ControllerState, controller: ControllerParameters,
+                         feedforward: np.ndarray, previous_velocity: np.ndarray) -> None:
+    """Couch p's trajectory generator and PID + feedforward: fills joints.force[p].
+
+    The feedforward is ``feedforward`` (n, 6), the couch's static load, plus kv·v and ka·a of
+    the trajectory generator's output.
+    """
+    # Fields taken out once (numba counts a reference for each access inside a loop).
+    tg_position = control.position
+    tg_velocity = control.velocity
+    pid = control.pid
+    position = joints.position
+    force = joints.force
+    kp, ki, kd = controller.kp, controller.ki, controller.kd
+    kv, ka, force_limit = controller.kv, controller.ka, controller.force_limit
+    alpha, step_s, hold = controller.alpha, controller.step_s, controller.hold_while_moving
     for j in range(6):
         previous_velocity[j] = tg_velocity[p, j]
-    trajectory_synchronized(tg_position[p], tg_velocity[p], tg_last[p], references[p],
-                            speed_limit, accel_limit, step_s, synchronize)
+    trajectory_synchronized(tg_position[p], tg_velocity[p], control.last_reference[p],
+                            references[p], controller.speed_limit, controller.accel_limit,
+                            step_s, controller.synchronize)
     for j in range(6):
         ff = (feedforward[p, j] + kv[j] * tg_velocity[p, j]
               + ka[j] * (tg_velocity[p, j] - previous_velocity[j]) / step_s)
-        force[p, j] = pid_step(tg_position[p, j] - joints[p, j], ff, pid_state[p, j], kp[j],
-                               ki[j], kd[j], alpha, force_limit[j], step_s,
-                               hold_while_moving and tg_velocity[p, j] != 0.0)
+        force[p, j] = pid_step(tg_position[p, j] - position[p, j], ff, pid[p, j], kp[j], ki[j],
+                               kd[j], alpha, force_limit[j], step_s,
+                               hold and tg_velocity[p, j] != 0.0)
 
 
-def _hexapod_step(references: np.ndarray, feedforward: np.ndarray, joints: np.ndarray,
-                 velocity: np.ndarray, acceleration: np.ndarray, force: np.ndarray,
-                 tg_position: np.ndarray, tg_velocity: np.ndarray, tg_last: np.ndarray,
-                 pid_state: np.ndarray, phi: np.ndarray, phi_dot: np.ndarray,
-                 platform_acceleration: np.ndarray, twist: np.ndarray, jacobian: np.ndarray,
-                 mass_inverse: np.ndarray, gravity_wrench: np.ndarray, hinge: np.ndarray,
-                 speed_limit: np.ndarray, accel_limit: np.ndarray, kp: np.ndarray,
-                 ki: np.ndarray, kd: np.ndarray, kv: np.ndarray, ka: np.ndarray, alpha: float,
-                 force_limit: np.ndarray, viscous: np.ndarray, coulomb: np.ndarray,
-                 coulomb_velocity: float, ext: np.ndarray, step_s: float,
-                 synchronize: bool, scratch: np.ndarray) -> None:
+def _hexapod_step(references: np.ndarray, joints: JointArrays, control: ControllerState,
+                  platform: PlatformArrays, controller: ControllerParameters, friction: Friction,
+                  extension: ExtensionParameters, scratch: np.ndarray) -> None:
     """One step of n hexapods: trajectory generator, PID + feedforward, mechanics.
 
-    The feedforward is the static load (``feedforward``) plus kv·v and ka·a of the
-    trajectory generator's output (the packaged Protura fit uses kv on the side legs only).
-
-    ``ext`` = [mass, cg distance, inertia, stiffness, residual stiffness, damping, play];
-    ``scratch`` (n, 4, 6) is working memory, one slice per couch so that couches can be
-    stepped in parallel.
+    The feedforward is the gravity compensation at the measured pose
+    (``platform.feedforward``, kept current by ``hexapod_refresh``) plus kv·v and ka·a of
+    the trajectory generator's output (the packaged Protura fit uses kv on the side legs
+    only). ``scratch`` (n, 4, 6) is working memory, one slice per couch so that couches can
+    be stepped in parallel.
     """
-    n = joints.shape[0]
-    e_mass, e_dist, e_inertia, e_k, e_k0, e_c, e_play = ext[0], ext[1], ext[2], ext[3], ext[4], ext[5], ext[6]
-    for p in prange(n):
+    # The arrays are taken out of the records before the loop and one by one: numba's
+    # parallel loop (0.68) loses writes through a record's fields, and to arrays taken out
+    # by unpacking (``phi, phi_dot, ... = ...``; test_parallel_batch_equals_single_plants).
+    position = joints.position
+    velocity = joints.velocity
+    acceleration = joints.acceleration
+    force = joints.force
+    phi = platform.phi
+    phi_dot = platform.phi_dot
+    twist = platform.twist
+    hinge = platform.hinge
+    jacobian = platform.jacobian
+    mass_inverse = platform.mass_inverse
+    gravity_wrench = platform.gravity_wrench
+    platform_acceleration = platform.acceleration
+    feedforward = platform.feedforward
+    viscous, coulomb, coulomb_velocity = friction.viscous, friction.coulomb, friction.coulomb_velocity
+    e_mass, e_dist, e_inertia = extension.mass, extension.cg_distance, extension.inertia
+    e_k, e_k0, e_c = extension.stiffness, extension.residual_stiffness, extension.damping
+    e_play = extension.play
+    step_s = controller.step_s
+    for p in prange(position.shape[0]):
         net = scratch[p, 0]
         rhs = scratch[p, 1]
         xdd = scratch[p, 2]
         previous_velocity = scratch[p, 3]
-        _internal_controller(p, references, feedforward, joints, force, tg_position,
-                             tg_velocity, tg_last, pid_state, speed_limit, accel_limit, kp, ki,
-                             kd, kv, ka, alpha, force_limit, step_s, synchronize, False,
+        _internal_controller(p, references, joints, control, controller, feedforward,
                              previous_velocity)
         for j in range(6):
             v = velocity[p, j]
@@ -425,7 +663,7 @@ def _hexapod_step(references: np.ndarray, feedforward: np.ndarray, joints: np.nd
                 total += jacobian[p, j, a] * xdd[a]
             acceleration[p, j] = total
             velocity[p, j] += total * step_s
-            joints[p, j] += velocity[p, j] * step_s
+            position[p, j] += velocity[p, j] * step_s
         phi_dot[p] += phi_dd * step_s
         phi[p] += phi_dot[p] * step_s
 
@@ -437,33 +675,42 @@ hexapod_step_parallel = njit(parallel=True)(_hexapod_step)
 
 
 @njit(cache=True)
-def serial_step(references: np.ndarray, feedforward: np.ndarray, joints: np.ndarray,
-                velocity: np.ndarray, acceleration: np.ndarray, force: np.ndarray,
-                tg_position: np.ndarray, tg_velocity: np.ndarray, tg_last: np.ndarray,
-                pid_state: np.ndarray, speed_limit: np.ndarray, accel_limit: np.ndarray,
-                kp: np.ndarray, ki: np.ndarray, kd: np.ndarray, kv: np.ndarray,
-                ka: np.ndarray, alpha: float, force_limit: np.ndarray, viscous: np.ndarray,
-                coulomb: np.ndarray,
-                coulomb_velocity: float, joint_mass: np.ndarray, static_load: np.ndarray,
-                step_s: float, synchronize: bool, hold_while_moving: bool) -> None:
+def serial_step(references: np.ndarray, joints: JointArrays, control: ControllerState,
+                controller: ControllerParameters, friction: Friction, body: SerialBody) -> None:
     """One step of n serial couches (decoupled axes).
 
-    With ``hold_while_moving`` the integrators hold while their joint's trajectory moves:
-    the feedforward (static load, kv·v, ka·a) carries the motion, and the integrator only
-    removes what is left at rest, so a move ends without the overshoot that the tracking
-    lag would otherwise wind into it.
+    With ``controller.hold_while_moving`` the integrators hold while their joint's
+    trajectory moves: the feedforward (static load, kv·v, ka·a) carries the motion, and the
+    integrator only removes what is left at rest, so a move ends without the overshoot that
+    the tracking lag would otherwise wind into it.
     """
-    n = joints.shape[0]
+    viscous, coulomb, coulomb_velocity = friction
+    joint_mass, static_load, feedforward = body
+    position, velocity, acceleration, force = joints
+    step_s = controller.step_s
+    n = position.shape[0]
     previous_velocity = np.empty(6)
     for p in range(n):
-        _internal_controller(p, references, feedforward, joints, force, tg_position,
-                             tg_velocity, tg_last, pid_state, speed_limit, accel_limit, kp, ki,
-                             kd, kv, ka, alpha, force_limit, step_s, synchronize,
-                             hold_while_moving, previous_velocity)
+        _internal_controller(p, references, joints, control, controller, feedforward,
+                             previous_velocity)
         for j in range(6):
             v = velocity[p, j]
             acc = (force[p, j] - viscous[j] * v - coulomb[j] * math.tanh(v / coulomb_velocity)
                    - static_load[j]) / joint_mass[j]
             acceleration[p, j] = acc
             velocity[p, j] = v + acc * step_s
-            joints[p, j] += velocity[p, j] * step_s
+            position[p, j] += velocity[p, j] * step_s
+
+
+def specialize(kernel: Any, *args: Any) -> Callable[..., Any]:
+    """``kernel`` compiled (or loaded from numba's cache) for the types of ``args``, to be
+    called without numba's dispatch.
+
+    The dispatcher types every argument at every call, which for a record costs more than
+    the arithmetic of a hexapod's step. Call the result only with arguments of the types
+    of ``args`` (the same records, arrays of the same dtype, dimensions and layout): it
+    does not check them.
+    """
+    signature = tuple(numba.typeof(arg) for arg in args)
+    kernel.compile(signature)
+    return kernel.get_overload(signature)

@@ -84,7 +84,9 @@ class PlantParameters:
             # One source of truth for the limits: the kinematics model the controller plans with.
             kinematics = load_model(str(data['model']), data.get('geometry'))
             speed, accel = kinematics.velocity_limits, kinematics.acceleration_limits
-            vector = lambda v: np.broadcast_to(np.asarray(v, dtype=np.float64), (6,)).copy()  # noqa: E731
+            def vector(v: Any) -> np.ndarray:
+                return np.broadcast_to(np.asarray(v, dtype=np.float64), (6,)).copy()
+
             params = cls(
                 model=str(data['model']),
                 step_s=float(data['step_s']),

@@ -33,7 +33,9 @@ class PID:
         derivative_filter_s: float, output_limit: npt.ArrayLike, step_s: float,
         shape: tuple[int, ...],
     ) -> None:
-        full = lambda v: np.broadcast_to(np.asarray(v, dtype=np.float64), shape).reshape(-1).copy()  # noqa: E731
+        def full(v: npt.ArrayLike) -> np.ndarray:
+            return np.broadcast_to(np.asarray(v, dtype=np.float64), shape).reshape(-1).copy()
+
         self.kp, self.ki, self.kd = full(kp), full(ki), full(kd)
         self.output_limit = full(output_limit)
         self.step_s = float(step_s)
