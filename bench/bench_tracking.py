@@ -2,7 +2,7 @@
 """Tracking benchmark: e_RMS reduction over the KIM liver traces, offline (couch_track's loop).
 
 For each setting (predictor or none, tracked directions, imaging latency, imaging rate) and
-each liver trace of ``data/traces/kim/`` it runs the evaluator of couch_controller
+each liver trace of ``data/traces/kim/`` it runs the offline evaluator (couch_sim.evaluation)
 (trace → tracking controller → simulated Protura-type hexapod) and prints one JSON object:
 per setting the per-trace e_RMS static and tracked (mm), the reductions, their median and
 the target where one is set.
