@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import os
 import re
+import signal
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -121,6 +122,34 @@ def test_bit_errors_every_command_exactly_once(suite_process: Callable[..., Node
     assert statuses >= 7500 and bad > 100  # the errors were there, and were caught
     assert 'more than once' in device.output() and ', 0 more than once' in device.output()
     assert driver.stats.retries > 0
+
+
+def test_a_device_held_up_while_the_host_talks_is_not_a_silent_host(
+        suite_process: Callable[..., NodeProcess], tmp_path: Path) -> None:
+    """A device process held up for longer than its host timeout (a busy machine) reads what
+    the host sent meanwhile before its watchdog judges the host: no heartbeat fault. (A
+    stopped process is nearly always stopped inside its wait on the line, so this does not
+    reach the order of a pass held up while stepping, which the loop keeps by reading the
+    line once more before the watchdog.)"""
+    # Held up 0.6 s: twice the device's host timeout (0.3 s here), well within the host's
+    # link timeout (3 s here), so that the host keeps sending heartbeats all along.
+    device, link = mock(suite_process, tmp_path, '--host-timeout-s', '0.3')
+    driver = CouchDriver(str(link), link_timeout_s=3.0)
+    driver.start()
+    try:
+        assert driver.wait_connected(10)
+        assert driver.command(T.ENABLE, b'\x01').wait(5) is Outcome.ACK
+        for _ in range(3):
+            os.kill(device.pid, signal.SIGSTOP)  # the host's heartbeats wait in the pty
+            time.sleep(0.6)
+            os.kill(device.pid, signal.SIGCONT)
+            time.sleep(0.5)
+        assert driver.command(T.HEARTBEAT).wait(5) is not None
+        status = driver.latest
+        assert status is not None and not status.faults & FAULT_HEARTBEAT, status
+        assert status.state is DeviceState.ENABLED, status
+    finally:
+        driver.close()
 
 
 def test_host_silence_stops_the_couch(suite_process: Callable[..., NodeProcess],

@@ -175,28 +175,30 @@ def run(args: argparse.Namespace) -> int:
     silent = False
     pacer = Pacer(int(round(step_s * 1e9)))
 
-    def wait_on_line(seconds: float) -> bool:
-        """The pacer's idle wait: the host's input (or a sleep while the line is closed or
-        silent); False, to run a pass now, when input came or on a stop."""
-        if stop:
-            return False
+    def read_line(timeout_s: float) -> bool:
+        """Take the host's input, waiting at most ``timeout_s`` for it (or sleep that long
+        while the line is closed or silent); True if input came."""
         if line.master < 0 or silent:
-            time.sleep(min(seconds, POLL_S))
-            return not stop
-        ready, _, _ = select.select([line.master], [], [], min(seconds, POLL_S))
+            time.sleep(timeout_s)
+            return False
+        ready, _, _ = select.select([line.master], [], [], timeout_s)
         if not ready:
-            return not stop
+            return False
         try:
             data = os.read(line.master, 4096)
         except OSError:
             # Nobody on the other end (yet): the master is "ready" with EIO at once, and
             # without this wait the loop took a whole core.
             time.sleep(POLL_S)
-            return not stop
+            return False
         if data:
             device.receive(from_host.apply(data), time.monotonic() - start)
-            return False
-        return not stop
+        return bool(data)
+
+    def wait_on_line(seconds: float) -> bool:
+        """The pacer's idle wait: the line; False, to run a pass now, when input came or
+        on a stop."""
+        return not stop and not read_line(min(seconds, POLL_S)) and not stop
 
     while not stop:
         now = time.monotonic()
@@ -225,7 +227,10 @@ def run(args: argparse.Namespace) -> int:
         for _ in range(pacer.wait(wait_on_line)):
             plant.step()
         # Catching up can take a while on a busy machine: the host-silence watchdog and
-        # what goes out go by the time after it.
+        # what goes out go by the time after it, and what the host sent meanwhile is read
+        # first (a pass that found its deadline passed did not wait on the line, and the
+        # watchdog would count frames waiting in the pty as never sent).
+        read_line(0.0)
         now = time.monotonic()
         t = now - start
         connected = line.master >= 0
