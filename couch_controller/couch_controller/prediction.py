@@ -335,7 +335,24 @@ def predictor_name(kind: str) -> str:
     return kind
 
 
-def make_predictor(kind: str) -> Predictor:
-    """A fresh predictor by name: ``none``, ``velocity``, ``ridge`` or ``pattern``."""
-    predictor: Predictor = PREDICTORS[predictor_name(kind)]()
+def make_predictor(kind: str, **options: Any) -> Predictor:
+    """A fresh predictor by name: ``none``, ``velocity``, ``ridge`` or ``pattern``.
+
+    ``options`` set the predictor's settings by name (the fields of its settings class, or
+    the velocity predictor's arguments); an unknown or ill-typed option raises SettingsError.
+    """
+    name = predictor_name(kind)
+    cls = PREDICTORS[name]
+    try:
+        if cls is HoldPredictor:
+            if options:
+                raise TypeError(f'takes no options, got {sorted(options)}')
+            predictor: Predictor = HoldPredictor()
+        elif cls is VelocityPredictor:
+            predictor = VelocityPredictor(**{k: float(v) for k, v in options.items()})
+        else:
+            settings_cls = PatternSettings if cls is PatternPredictor else RidgeSettings
+            predictor = cls(settings_cls(**options))  # type: ignore[arg-type]  # cls matches
+    except TypeError as err:
+        raise SettingsError(f'predictor {name!r}: {err}') from err
     return predictor

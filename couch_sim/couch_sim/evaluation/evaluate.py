@@ -25,8 +25,8 @@ from typing import Any
 
 import numpy as np
 
-from couch_controller.prediction import HoldPredictor, make_predictor, predictor_name
-from couch_controller.tracking import DEFAULT_DIRECTIONS, TrackingController
+from couch_controller.prediction import HoldPredictor, Predictor, make_predictor, predictor_name
+from couch_controller.tracking import DEFAULT_DIRECTIONS, LEAD_FRACTION, TrackingController
 from couch_sim.bags.traces import Trace, rms_3d_mm
 from couch_sim.errors import EvaluationError
 from couch_sim.plant.core import CommandError, Plant, PlantParameters, default_parameters
@@ -85,8 +85,16 @@ def evaluate(trace: Trace, params: PlantParameters | None = None, latency_s: flo
              predict: bool = True, directions: tuple[str, ...] = DEFAULT_DIRECTIONS,
              predictor: str = 'ridge', control_period_s: float = CONTROL_PERIOD_S,
              initial_lag_s: float = INITIAL_LAG_S,
-             imaging_rate_hz: float | None = None) -> TrackingResult:
-    """Close the loop between ``trace``, the tracking controller and a plant."""
+             imaging_rate_hz: float | None = None,
+             predictor_options: dict[str, Any] | None = None,
+             lead_fraction: float = LEAD_FRACTION,
+             model: Predictor | None = None) -> TrackingResult:
+    """Close the loop between ``trace``, the tracking controller and a plant.
+
+    ``predictor_options`` set the predictor's settings by name; ``model``, when given, is
+    the predictor itself (for example an oracle that knows the trace) and ``predictor``
+    only names it in the result.
+    """
     if not (math.isfinite(latency_s) and latency_s >= 0.0):
         raise EvaluationError(f'latency must be a finite number of seconds >= 0, got {latency_s!r}')
     if imaging_rate_hz is not None:
@@ -98,8 +106,12 @@ def evaluate(trace: Trace, params: PlantParameters | None = None, latency_s: flo
         imaged = trace
     params = params or default_parameters('hexapod')
     plant = Plant(params)
-    model = make_predictor(predictor) if predict else HoldPredictor()
-    controller = TrackingController(model, directions, lag_s=initial_lag_s, estimate_lag=predict)
+    forecaster = model
+    if forecaster is None:
+        forecaster = (make_predictor(predictor, **(predictor_options or {})) if predict
+                      else HoldPredictor())
+    controller = TrackingController(forecaster, directions, lag_s=initial_lag_s, estimate_lag=predict,
+                                    lead_fraction=lead_fraction)
     steps_per_tick = max(int(round(control_period_s / params.step_s)), 1)
     tick_s = steps_per_tick * params.step_s
     t0 = float(trace.t_s[0])
@@ -133,7 +145,8 @@ def evaluate(trace: Trace, params: PlantParameters | None = None, latency_s: flo
     error = trace.position_m + couch_at
     return TrackingResult(
         trace=trace.name, latency_s=latency_s, predict=predict,
-        predictor=predictor_name(predictor) if predict else 'none',
+        predictor=(predictor if model is not None else predictor_name(predictor))
+        if predict else 'none',
         directions=tuple(directions),
         e_rms_static_mm=rms_3d_mm(trace.position_m), e_rms_tracking_mm=rms_3d_mm(error),
         lag_estimate_s=controller.lag_s, real_time_factor=end_s / max(wall, 1e-9),
