@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -27,6 +28,7 @@ import numpy as np
 
 from couch_controller.prediction import HoldPredictor, Predictor, make_predictor, predictor_name
 from couch_controller.tracking import DEFAULT_DIRECTIONS, LEAD_FRACTION, TrackingController
+from couch_kinematics.errors import KinematicsError
 from couch_sim.bags.traces import Trace, rms_3d_mm
 from couch_sim.errors import EvaluationError
 from couch_sim.plant.core import CommandError, Plant, PlantParameters, default_parameters
@@ -81,74 +83,168 @@ class TrackingResult:
         }
 
 
+@dataclass(frozen=True)
+class TrackingSetting:
+    """One setting of the tracking loop: what ``evaluate`` and ``evaluate_many`` take.
+
+    ``predict`` False is the same loop without prediction (the newest measured position,
+    no lag estimate). ``model`` replaces the predictor by an instance (an oracle, say);
+    ``predictor`` then only names it.
+    """
+
+    latency_s: float = 0.0
+    predict: bool = True
+    predictor: str = 'ridge'
+    predictor_options: Mapping[str, Any] = field(default_factory=dict)
+    directions: tuple[str, ...] = DEFAULT_DIRECTIONS
+    imaging_rate_hz: float | None = None
+    lead_fraction: float = LEAD_FRACTION
+    initial_lag_s: float = INITIAL_LAG_S
+    model: Predictor | None = None
+
+    def check(self) -> None:
+        """Raises EvaluationError for a setting the loop cannot run."""
+        if not (math.isfinite(self.latency_s) and self.latency_s >= 0.0):
+            raise EvaluationError(f'latency must be a finite number of seconds >= 0, '
+                                  f'got {self.latency_s!r}')
+        rate = self.imaging_rate_hz
+        if rate is not None and not (math.isfinite(rate) and rate > 0.0):
+            raise EvaluationError(f'imaging rate must be > 0 Hz, got {rate!r}')
+
+    def controller(self) -> TrackingController:
+        """A fresh tracking controller with this setting's predictor."""
+        forecaster = self.model
+        if forecaster is None:
+            forecaster = (make_predictor(self.predictor, **dict(self.predictor_options))
+                          if self.predict else HoldPredictor())
+        return TrackingController(forecaster, self.directions, lag_s=self.initial_lag_s,
+                                  estimate_lag=self.predict, lead_fraction=self.lead_fraction)
+
+    def predictor_label(self) -> str:
+        if not self.predict:
+            return 'none'
+        return self.predictor if self.model is not None else predictor_name(self.predictor)
+
+
 def evaluate(trace: Trace, params: PlantParameters | None = None, latency_s: float = 0.0,
              predict: bool = True, directions: tuple[str, ...] = DEFAULT_DIRECTIONS,
              predictor: str = 'ridge', control_period_s: float = CONTROL_PERIOD_S,
              initial_lag_s: float = INITIAL_LAG_S,
              imaging_rate_hz: float | None = None,
-             predictor_options: dict[str, Any] | None = None,
+             predictor_options: Mapping[str, Any] | None = None,
              lead_fraction: float = LEAD_FRACTION,
              model: Predictor | None = None) -> TrackingResult:
     """Close the loop between ``trace``, the tracking controller and a plant.
 
-    ``predictor_options`` set the predictor's settings by name; ``model``, when given, is
-    the predictor itself (for example an oracle that knows the trace) and ``predictor``
-    only names it in the result.
+    The arguments are those of :class:`TrackingSetting`, with the plant's parameters and
+    the control period.
     """
-    if not (math.isfinite(latency_s) and latency_s >= 0.0):
-        raise EvaluationError(f'latency must be a finite number of seconds >= 0, got {latency_s!r}')
-    if imaging_rate_hz is not None:
-        if not (math.isfinite(imaging_rate_hz) and imaging_rate_hz > 0.0):
-            raise EvaluationError(f'imaging rate must be > 0 Hz, got {imaging_rate_hz!r}')
-        times = np.arange(trace.t_s[0], trace.t_s[-1] + 1e-12, 1.0 / imaging_rate_hz)
-        imaged = Trace(trace.name, times, trace.position_at(times))
-    else:
-        imaged = trace
+    setting = TrackingSetting(
+        latency_s=latency_s, predict=predict, predictor=predictor,
+        predictor_options=dict(predictor_options or {}), directions=tuple(directions),
+        imaging_rate_hz=imaging_rate_hz, lead_fraction=lead_fraction,
+        initial_lag_s=initial_lag_s, model=model)
+    return evaluate_many(trace, [setting], params, control_period_s)[0]
+
+
+class _Loop:
+    """One setting's imaging stream and controller inside ``evaluate_many``."""
+
+    def __init__(self, trace: Trace, setting: TrackingSetting, t0: float):
+        self.setting = setting
+        if setting.imaging_rate_hz is not None:
+            times = np.arange(trace.t_s[0], trace.t_s[-1] + 1e-12, 1.0 / setting.imaging_rate_hz)
+            self.imaged = Trace(trace.name, times, trace.position_at(times))
+        else:
+            self.imaged = trace
+        self.stamps = self.imaged.t_s - t0
+        self.arrival = self.stamps + setting.latency_s
+        self.next = 0
+        self.controller = setting.controller()
+
+    def feed(self, now_s: float) -> None:
+        """Give the controller every sample that has arrived by ``now_s``."""
+        arrival, n = self.arrival, self.arrival.size
+        while self.next < n and arrival[self.next] <= now_s + 1e-12:
+            self.controller.measurement(float(self.stamps[self.next]),
+                                        self.imaged.position_m[self.next])
+            self.next += 1
+
+
+def evaluate_many(trace: Trace, settings: Sequence[TrackingSetting],
+                  params: PlantParameters | None = None,
+                  control_period_s: float = CONTROL_PERIOD_S) -> list[TrackingResult]:
+    """``evaluate`` for several settings on one trace at once, in one batch of plants.
+
+    Each setting has its own imaging stream, controller and couch; the couches step
+    together (one compiled batch), which is what makes a study of many settings cheap.
+    The results are those ``evaluate`` gives for each setting alone.
+    """
+    if not settings:
+        return []
+    for setting in settings:
+        setting.check()
     params = params or default_parameters('hexapod')
-    plant = Plant(params)
-    forecaster = model
-    if forecaster is None:
-        forecaster = (make_predictor(predictor, **(predictor_options or {})) if predict
-                      else HoldPredictor())
-    controller = TrackingController(forecaster, directions, lag_s=initial_lag_s, estimate_lag=predict,
-                                    lead_fraction=lead_fraction)
+    plant = Plant(params, n=len(settings))
+    t0 = float(trace.t_s[0])
+    loops = [_Loop(trace, setting, t0) for setting in settings]
     steps_per_tick = max(int(round(control_period_s / params.step_s)), 1)
     tick_s = steps_per_tick * params.step_s
-    t0 = float(trace.t_s[0])
-    arrival = imaged.t_s - t0 + latency_s
     end_s = float(trace.t_s[-1] - t0)
     ticks = int(math.ceil(end_s / tick_s)) + 1
     couch_t = np.empty(ticks)
-    couch_m = np.empty((ticks, 3))
-    home = np.eye(4)
-    nxt = 0
+    couch_m = np.empty((ticks, len(loops), 3))
+    references = np.repeat(np.eye(4)[None], len(loops), axis=0)
+    measured = np.repeat(np.eye(4)[None], len(loops), axis=0)
     started = time.perf_counter()
     for k in range(ticks):
         now = plant.time_s
-        while nxt < arrival.size and arrival[nxt] <= now + 1e-12:
-            controller.measurement(float(imaged.t_s[nxt] - t0), imaged.position_m[nxt])
-            nxt += 1
-        measured = home.copy()
-        measured[:3, 3] = plant.platform_poses()[0, :3, 3]
-        couch_t[k], couch_m[k] = now, measured[:3, 3]
-        if controller.last_measurement_s is not None:
+        measured[:, :3, 3] = plant.platform_poses()[:, :3, 3]
+        couch_t[k], couch_m[k] = now, measured[:, :3, 3]
+        commanded = False
+        for i, loop in enumerate(loops):
+            loop.feed(now)
+            controller = loop.controller
+            if controller.last_measurement_s is None:
+                continue
             reference = controller.reference(now)
-            controller.observe(now, reference, measured)
-            try:
-                plant.set_pose_reference(reference)
-            except CommandError:
-                pass  # out of reach: the reference holds, as on the real couch
+            controller.observe(now, reference, measured[i])
+            references[i] = reference
+            commanded = True
+        if commanded:
+            _command(plant, references)
         plant.run(steps_per_tick)
     wall = time.perf_counter() - started
     times = trace.t_s - t0
-    couch_at = np.column_stack([np.interp(times, couch_t, couch_m[:, k]) for k in range(3)])
-    error = trace.position_m + couch_at
-    return TrackingResult(
-        trace=trace.name, latency_s=latency_s, predict=predict,
-        predictor=(predictor if model is not None else predictor_name(predictor))
-        if predict else 'none',
-        directions=tuple(directions),
-        e_rms_static_mm=rms_3d_mm(trace.position_m), e_rms_tracking_mm=rms_3d_mm(error),
-        lag_estimate_s=controller.lag_s, real_time_factor=end_s / max(wall, 1e-9),
-        imaging_rate_hz=imaging_rate_hz,
-        t_s=times, tumour_m=trace.position_m, error_m=error, couch_m=couch_at)
+    results = []
+    for i, loop in enumerate(loops):
+        couch_at = np.column_stack([np.interp(times, couch_t, couch_m[:, i, k]) for k in range(3)])
+        error = trace.position_m + couch_at
+        setting = loop.setting
+        results.append(TrackingResult(
+            trace=trace.name, latency_s=setting.latency_s, predict=setting.predict,
+            predictor=setting.predictor_label(), directions=tuple(setting.directions),
+            e_rms_static_mm=rms_3d_mm(trace.position_m), e_rms_tracking_mm=rms_3d_mm(error),
+            lag_estimate_s=loop.controller.lag_s,
+            real_time_factor=len(loops) * end_s / max(wall, 1e-9),
+            imaging_rate_hz=setting.imaging_rate_hz,
+            t_s=times, tumour_m=trace.position_m, error_m=error, couch_m=couch_at))
+    return results
+
+
+def _command(plant: Plant, references: np.ndarray) -> None:
+    """Command every couch its reference; a couch whose pose is out of reach keeps its last
+    reference, as on the real couch (the batch is refused as a whole, so it is retried
+    without the refused ones)."""
+    try:
+        plant.set_pose_reference(references)
+        return
+    except CommandError:
+        pass
+    held = plant.reference.copy()
+    for i in range(plant.n):
+        try:
+            held[i] = plant.kinematics.inverse(references[i])
+        except KinematicsError:
+            pass  # out of reach: this couch's reference holds
+    plant.set_joint_reference(held)
