@@ -43,6 +43,9 @@ class Predictor(Protocol):
     def predict(self, t_s: float) -> np.ndarray:
         """The forecast position (3,) at ``t_s`` (at or after the last measurement)."""
 
+    def trajectory(self, horizons_s: np.ndarray) -> np.ndarray:
+        """Forecasts (3, m) at the newest measurement's time plus each of ``horizons_s``."""
+
     @property
     def last_time_s(self) -> float | None:
         """Time of the newest measurement, None before the first."""
@@ -94,6 +97,11 @@ class HoldPredictor:
             return np.zeros(3)
         return self._last.copy()
 
+    def trajectory(self, horizons_s: np.ndarray) -> np.ndarray:
+        """Forecasts (3, m) at the newest measurement's time plus each horizon."""
+        last = np.zeros(3) if self._last is None else self._last
+        return np.repeat(last[:, None], len(horizons_s), axis=1)
+
     @property
     def last_time_s(self) -> float | None:
         return self._time
@@ -107,22 +115,42 @@ class VelocityPredictor:
         self.window_s = window_s
         self.max_horizon_s = max_horizon_s
         self._history = _History(window_s)
+        self._cache: tuple[Any, np.ndarray, np.ndarray] | None = None
 
     def update(self, t_s: float, position_m: np.ndarray) -> None:
         self._history.add(t_s, position_m)
 
+    def _line(self) -> tuple[np.ndarray, np.ndarray]:
+        """(position at the newest time, velocity) of the straight-line fit."""
+        key = (len(self._history), self._history.t[-1])
+        if self._cache is not None and self._cache[0] == key:
+            return self._cache[1], self._cache[2]
+        t, x = self._history.arrays()
+        if t.size < 2:
+            line = x[-1].copy(), np.zeros(3)
+        else:
+            dt = t - t[-1]
+            centred = dt - dt.mean()
+            slope = centred @ (x - x.mean(axis=0)) / max(float(centred @ centred), 1e-12)
+            line = x.mean(axis=0) - slope * dt.mean(), slope
+        self._cache = (key, *line)
+        return line
+
     def predict(self, t_s: float) -> np.ndarray:
         if not len(self._history):
             return np.zeros(3)
-        t, x = self._history.arrays()
-        if t.size < 2:
-            newest: np.ndarray = x[-1].copy()
-            return newest
-        dt = t - t[-1]
-        slope = (dt - dt.mean()) @ (x - x.mean(axis=0)) / max(float(((dt - dt.mean()) ** 2).sum()), 1e-12)
-        intercept = x.mean(axis=0) - slope * dt.mean()
-        horizon = min(max(t_s - t[-1], 0.0), self.max_horizon_s)
+        intercept, slope = self._line()
+        horizon = min(max(t_s - self._history.t[-1], 0.0), self.max_horizon_s)
         out: np.ndarray = intercept + slope * horizon
+        return out
+
+    def trajectory(self, horizons_s: np.ndarray) -> np.ndarray:
+        """Forecasts (3, m) at the newest measurement's time plus each horizon."""
+        if not len(self._history):
+            return np.zeros((3, len(horizons_s)))
+        intercept, slope = self._line()
+        h = np.clip(horizons_s, 0.0, self.max_horizon_s)
+        out: np.ndarray = intercept[:, None] + slope[:, None] * h[None, :]
         return out
 
     @property
@@ -229,6 +257,25 @@ class RidgePredictor:
         newest = self._history.t[-1]
         return min(max(t_s - newest, 0.0), self.settings.max_horizon_s)
 
+    def trajectory(self, horizons_s: np.ndarray) -> np.ndarray:
+        """Forecasts (3, m) at the newest measurement's time plus each horizon."""
+        if not len(self._history):
+            return np.zeros((3, len(horizons_s)))
+        if self._weights is None:
+            return self._fallback.trajectory(horizons_s)
+        newest, ahead = self._forecasts()
+        h = np.clip(horizons_s, 0.0, self.settings.max_horizon_s)
+        out: np.ndarray = newest[:, None] + np.stack([np.interp(h, self.horizons_s, row)
+                                                      for row in ahead])
+        return out
+
+    def _forecasts(self) -> tuple[np.ndarray, np.ndarray]:
+        key = (len(self._history), self._history.t[-1], self.fits)
+        if self._cache is None or self._cache[0] != key:
+            feats, newest = self._newest_features()
+            self._cache = (key, newest, self._ahead(feats))
+        return self._cache[1], self._cache[2]
+
     def predict(self, t_s: float) -> np.ndarray:
         if not len(self._history):
             return np.zeros(3)
@@ -317,8 +364,169 @@ class PatternPredictor(RidgePredictor):
         return out
 
 
-PREDICTORS = {'none': HoldPredictor, 'velocity': VelocityPredictor, 'ridge': RidgePredictor,
-              'pattern': PatternPredictor}
+@dataclass(frozen=True)
+class AdaptiveSettings:
+    """Settings of :class:`AdaptivePredictor`."""
+
+    experts: tuple[str, ...] = ('none', 'velocity', 'ridge', 'pattern')
+    memory_s: float = 10.0  # time constant of the experts' running error
+    power: float = 2.0  # weight ∝ (running mean square error) ** -power
+    max_horizon_s: float = 1.0  # farthest horizon forecast; beyond it the forecast holds
+    horizon_step_s: float = 0.05
+    # A sample whose innovation (against the forecast for its time) exceeds both
+    # glitch_ratio × the running innovation RMS and glitch_floor_m is not extrapolated:
+    # the forecast holds it until the next sample shows whether the motion goes on.
+    glitch_ratio: float = 4.0
+    glitch_floor_m: float = 1.5e-3
+
+
+class AdaptivePredictor:
+    """Competing predictors weighted online by their recent error at the horizon asked.
+
+    Every expert sees every measurement. After each one the predictor stores each expert's
+    forecast over the horizons ``0 … max_horizon_s``; when later measurements cover the time
+    an earlier forecast was for (the newest measurement's time plus the horizon the
+    controller has been asking for), its squared error enters the expert's running mean
+    (time constant ``memory_s``), and the forecast is the experts' mean weighted by that
+    error to the power ``-power``. The no-prediction expert (``none``) is always one of them:
+    where forecasting does not pay (a breath hold, erratic breathing) its weight takes over,
+    so the forecast is not much worse than holding the newest position (after Ernst et al.'s
+    Fast-Lane idea of running competing predictors and choosing per signal, and weighting
+    by recent error as online learning does).
+
+    A glitch guard: a measurement far off the forecast for its own time (see
+    :class:`AdaptiveSettings`) is followed but not extrapolated: until the next measurement
+    the forecast is that position held, so a single wild sample cannot throw the couch
+    beyond it.
+    """
+
+    def __init__(self, settings: AdaptiveSettings = AdaptiveSettings()) -> None:
+        self.settings = s = settings
+        names = [predictor_name(e) for e in s.experts]
+        if 'none' not in names:
+            names.insert(0, 'none')
+        if len(set(names)) != len(names) or 'adaptive' in names:
+            raise SettingsError(f'adaptive predictor: experts {list(s.experts)} repeat or nest')
+        if not (s.memory_s > 0.0 and s.power >= 0.0 and s.max_horizon_s > 0.0
+                and 0.0 < s.horizon_step_s <= s.max_horizon_s):
+            raise SettingsError(f'adaptive predictor: invalid settings {s}')
+        self.names = tuple(names)
+        self.experts: list[Predictor] = [make_predictor(n) for n in names]
+        self.horizons_s = np.arange(0.0, s.max_horizon_s + 1e-9, s.horizon_step_s)
+        n = len(names)
+        self.mse = np.full(n, np.nan)  # running mean square error per expert, m²
+        self.weights = np.zeros(n)
+        self.weights[0] = 1.0
+        self._grid = np.zeros((3, self.horizons_s.size))  # blended forecast at horizons
+        self._pending: deque[tuple[float, np.ndarray]] = deque()  # (target time, (n, 3))
+        self._t: deque[float] = deque(maxlen=64)
+        self._x: deque[np.ndarray] = deque(maxlen=64)
+        self._asked_s = 0.25  # running mean of the horizon the controller asks for, s
+        self._innovation_ms = np.nan
+        self.glitches = 0
+        self.guarded = False
+
+    @property
+    def last_time_s(self) -> float | None:
+        return self._t[-1] if self._t else None
+
+    def update(self, t_s: float, position_m: np.ndarray) -> None:
+        p = np.asarray(position_m, dtype=float).reshape(3)
+        if not (math.isfinite(t_s) and np.all(np.isfinite(p))):
+            raise MeasurementError(f'measurement at t={t_s!r}: non-finite time or position {p}')
+        if self._t and t_s <= self._t[-1]:
+            raise MeasurementError(f'measurement at {t_s:.6f} s is not after the last one '
+                                   f'({self._t[-1]:.6f} s)')
+        s = self.settings
+        guard = False
+        if self._t:
+            dt = t_s - self._t[-1]
+            expected = self._blended(dt)
+            innovation = float(((p - expected) ** 2).sum())
+            if math.isfinite(self._innovation_ms):
+                limit = max(s.glitch_ratio ** 2 * self._innovation_ms, s.glitch_floor_m ** 2)
+                guard = innovation > limit and not self.guarded
+                self._innovation_ms += min(dt / s.memory_s, 1.0) * (
+                    min(innovation, limit) - self._innovation_ms)
+            else:
+                self._innovation_ms = innovation
+        for expert in self.experts:
+            expert.update(t_s, p)
+        self._t.append(float(t_s))
+        self._x.append(p)
+        self._score()
+        forecasts = np.stack([e.trajectory(self.horizons_s) for e in self.experts])  # (n, 3, h)
+        at = self._asked_s
+        if at <= s.max_horizon_s:
+            self._pending.append((t_s + at, self._interp(forecasts, at)))
+        self._reweight()
+        self.guarded = guard
+        if guard:
+            self.glitches += 1
+            self._grid = np.repeat(p[:, None], self.horizons_s.size, axis=1)
+        else:
+            self._grid = np.tensordot(self.weights, forecasts, axes=1)
+
+    def _interp(self, grid: np.ndarray, horizon_s: float) -> np.ndarray:
+        """Rows of ``grid`` (…, horizons) at ``horizon_s`` (linear; the grid is uniform)."""
+        s = self.settings
+        where = min(max(horizon_s, 0.0), s.max_horizon_s) / s.horizon_step_s
+        i = min(int(where), self.horizons_s.size - 2)
+        f = where - i
+        out: np.ndarray = grid[..., i] * (1.0 - f) + grid[..., i + 1] * f
+        return out
+
+    def _blended(self, horizon_s: float) -> np.ndarray:
+        return self._interp(self._grid, horizon_s)
+
+    def trajectory(self, horizons_s: np.ndarray) -> np.ndarray:
+        """Forecasts (3, m) at the newest measurement's time plus each horizon."""
+        h = np.clip(horizons_s, 0.0, self.settings.max_horizon_s)
+        out: np.ndarray = np.stack([np.interp(h, self.horizons_s, row) for row in self._grid])
+        return out
+
+    def _score(self) -> None:
+        """Score the stored forecasts whose time the measurements now cover."""
+        newest = self._t[-1]
+        t = np.fromiter(self._t, float, len(self._t))
+        x = np.array(self._x)
+        while self._pending and self._pending[0][0] <= newest:
+            target, forecasts = self._pending.popleft()
+            if target < t[0]:
+                continue
+            truth = np.array([np.interp(target, t, x[:, k]) for k in range(3)])
+            error = ((forecasts - truth) ** 2).sum(axis=1)
+            gain = min(self._sample_s() / self.settings.memory_s, 1.0)
+            fresh = np.isnan(self.mse)
+            self.mse[fresh] = error[fresh]
+            self.mse[~fresh] += gain * (error[~fresh] - self.mse[~fresh])
+
+    def _sample_s(self) -> float:
+        if len(self._t) < 2:
+            return 0.2
+        return (self._t[-1] - self._t[0]) / (len(self._t) - 1)
+
+    def _reweight(self) -> None:
+        if np.all(np.isnan(self.mse)):
+            return
+        mse = np.where(np.isnan(self.mse), np.nanmax(self.mse), self.mse)
+        floor = max(float(mse.min()), 1e-12)
+        w = (mse / floor) ** -self.settings.power
+        self.weights = w / w.sum()
+
+    def predict(self, t_s: float) -> np.ndarray:
+        if not self._t:
+            return np.zeros(3)
+        horizon = t_s - self._t[-1]
+        # The horizon the controller asks for, to score the experts at it.
+        self._asked_s += 0.01 * (min(max(horizon, 0.0), self.settings.max_horizon_s)
+                                 - self._asked_s)
+        return self._blended(horizon)
+
+
+PREDICTORS: dict[str, type[Any]] = {
+    'none': HoldPredictor, 'velocity': VelocityPredictor, 'ridge': RidgePredictor,
+    'pattern': PatternPredictor, 'adaptive': AdaptivePredictor}
 #: Former names, still accepted.
 PREDICTOR_ALIASES = {'hold': 'none'}
 
@@ -351,8 +559,11 @@ def make_predictor(kind: str, **options: Any) -> Predictor:
         elif cls is VelocityPredictor:
             predictor = VelocityPredictor(**{k: float(v) for k, v in options.items()})
         else:
-            settings_cls = PatternSettings if cls is PatternPredictor else RidgeSettings
-            predictor = cls(settings_cls(**options))  # type: ignore[arg-type]  # cls matches
+            settings_cls = {PatternPredictor: PatternSettings, RidgePredictor: RidgeSettings,
+                            AdaptivePredictor: AdaptiveSettings}[cls]
+            if 'experts' in options:
+                options = {**options, 'experts': tuple(options['experts'])}
+            predictor = cls(settings_cls(**options))
     except TypeError as err:
         raise SettingsError(f'predictor {name!r}: {err}') from err
     return predictor

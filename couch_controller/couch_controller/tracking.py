@@ -20,6 +20,7 @@ from collections import deque
 from collections.abc import Iterable, Sequence
 
 import numpy as np
+from scipy.signal import lfilter
 
 from couch_controller.errors import SettingsError
 from couch_controller.prediction import Predictor
@@ -33,6 +34,8 @@ AXES = {'lateral': 0, 'longitudinal': 1, 'vertical': 2}
 LEAD_FRACTION = 0.85
 #: The paper's tracked directions (Jöhl et al. tracked longitudinal and vertical motion).
 DEFAULT_DIRECTIONS = ('longitudinal', 'vertical')
+#: Half the span of the central difference that gives the forecast's rate, s.
+_RATE_STEP_S = 0.02
 
 
 def direction_axes(directions: Iterable[str]) -> tuple[int, ...]:
@@ -92,7 +95,8 @@ class LagEstimator:
         ref, meas = np.array(self._ref), np.array(self._meas)
         if float(np.sqrt(((ref - ref.mean(axis=0)) ** 2).sum(axis=1).mean())) < self.min_motion_m:
             return
-        valid = t >= t[0] + self.max_lag_s
+        # Every fourth sample is enough for the cost (the signals are smooth at 100 Hz).
+        valid = np.flatnonzero(t >= t[0] + self.max_lag_s)[::4]
         lags = np.arange(0.0, self.max_lag_s + 1e-12, self.resolution_s)
         costs = np.empty(lags.size)
         for i, d in enumerate(lags):
@@ -109,12 +113,134 @@ class LagEstimator:
         self.updates += 1
 
 
+class ResponseInverse:
+    """The couch's identified response, inverted: references that make it arrive on time.
+
+    The couch answers a translation reference r with its own internal controller; per axis
+    its response y is close to a first-order lag with a zero (a PD position loop against
+    viscous friction: Jöhl et al.'s model, whose base-leg joints give T1 = (c + kd)/kp and
+    T2 = kd/kp)::
+
+        T1·ẏ + y = T2·ṙ + r
+
+    Commanding r with T2·ṙ + r = T1·ḋ + d makes y follow the desired trajectory d without
+    that lag, as long as r keeps within the couch's speed and acceleration limits. So the
+    forecast is needed only as far ahead as the imaging latency and the small delay left
+    (see TrackingController), not also over the couch's own lag.
+
+    T1 and T2 are identified online from the commanded and measured translations, per axis,
+    by least squares on the integrated equation (no derivatives of noisy signals): over
+    segments of ``segment_s``, ∫(y − r)dt = T2·Δr − T1·Δy. They are refitted every
+    ``every_s`` from the last ``window_s`` while the axis moves more than ``min_motion_m``
+    (RMS), and kept within [0, ``max_s``] with T2 <= T1; until then the initial values hold.
+    """
+
+    def __init__(self, t1_s: float = 0.3, t2_s: float = 0.15, window_s: float = 30.0,
+                 segment_s: float = 1.0, every_s: float = 5.0, max_s: float = 1.0,
+                 min_motion_m: float = 3e-4, identify: bool = True):
+        if not (math.isfinite(t1_s) and math.isfinite(t2_s) and 0.0 <= t2_s <= t1_s <= max_s):
+            raise SettingsError(f'response time constants T1={t1_s!r} s, T2={t2_s!r} s: '
+                                f'0 <= T2 <= T1 <= {max_s} s expected')
+        self.t1_s = np.full(3, float(t1_s))
+        self.t2_s = np.full(3, float(t2_s))
+        self.window_s, self.segment_s, self.every_s = window_s, segment_s, every_s
+        self.max_s, self.min_motion_m, self.identify = max_s, min_motion_m, identify
+        self._t: deque[float] = deque()
+        self._r: deque[np.ndarray] = deque()
+        self._y: deque[np.ndarray] = deque()
+        self._last_fit = -math.inf
+        self._state: np.ndarray | None = None  # the filter's last output r, m
+        self._state_t = 0.0
+        self.fits = 0
+
+    def reset(self) -> None:
+        """Forget the filter's state (a new tracking run); the identified model stays."""
+        self._state = None
+
+    def reference(self, t_s: float, desired_m: np.ndarray, desired_rate_m_s: np.ndarray) -> np.ndarray:
+        """The reference (3,) to command at ``t_s`` for the desired position and rate."""
+        target = np.asarray(desired_m, dtype=float) + self.t1_s * np.asarray(desired_rate_m_s)
+        if self._state is None or t_s <= self._state_t:
+            # The first reference: start the filter on its steady state for this target.
+            out = target if self._state is None else self._state
+        else:
+            dt = t_s - self._state_t
+            gain = np.array([-math.expm1(-dt / t2) if t2 > 1e-6 else 1.0 for t2 in self.t2_s])
+            out = self._state + gain * (target - self._state)
+        self._state, self._state_t = out.copy(), float(t_s)
+        result: np.ndarray = out
+        return result
+
+    def observe(self, t_s: float, commanded_m: np.ndarray, measured_m: np.ndarray) -> None:
+        """The commanded and the measured translation (3,) at ``t_s``."""
+        if not self.identify or (self._t and t_s <= self._t[-1]):
+            return
+        self._t.append(float(t_s))
+        self._r.append(np.asarray(commanded_m, dtype=float).reshape(3))
+        self._y.append(np.asarray(measured_m, dtype=float).reshape(3))
+        while self._t[-1] - self._t[0] > self.window_s:
+            self._t.popleft()
+            self._r.popleft()
+            self._y.popleft()
+        if t_s - self._last_fit >= self.every_s and self._t[-1] - self._t[0] >= 4 * self.segment_s:
+            self._last_fit = t_s
+            self._fit()
+
+    def _fit(self) -> None:
+        t = np.fromiter(self._t, float, len(self._t))
+        r, y = np.array(self._r), np.array(self._y)
+        # Resampled at the fit's step: the responses are smooth at breathing frequencies.
+        grid = np.arange(t[0], t[-1], _FIT_STEP_S)
+        for k in range(3):
+            rk, yk = np.interp(grid, t, r[:, k]), np.interp(grid, t, y[:, k])
+            if float(np.sqrt(((yk - yk.mean()) ** 2).mean())) < self.min_motion_m:
+                continue
+            self.t1_s[k], self.t2_s[k] = self._best_model(rk, yk)
+        self.fits += 1
+
+    def _best_model(self, r: np.ndarray, y: np.ndarray) -> tuple[float, float]:
+        """(T1, T2) of the candidate model whose simulated response to r is nearest y.
+
+        An output-error fit: the equation-error least squares (regressing on Δr and Δy)
+        cannot tell T1 from T2 here, because r and y move almost together; simulating the
+        candidates can. The model's response is y = ρ·r + (1 − ρ)·L(r), with L the
+        first-order lag of time constant T1 and ρ = T2/T1; for each T1 of a grid (and each
+        transport delay tried) the best ρ is a least-squares fit in closed form.
+        """
+        best_cost, best = math.inf, (float(self.t1_s[0]), float(self.t2_s[0]))
+        # The response also has a transport delay (commands, filters), which the remaining-
+        # lag estimate covers; fitted without it, T1 would stand in for it.
+        for shift in range(_MAX_SHIFT + 1):
+            rs, ys = r[:r.size - shift], y[shift:]
+            for t1 in _T1_CANDIDATES_S:
+                a = math.exp(-_FIT_STEP_S / t1)
+                lagged, _ = lfilter([1.0 - a], [1.0, -a], rs, zi=[a * ys[0]])
+                lagged = np.concatenate([[ys[0]], lagged[:-1]])  # r held over each step
+                u, v = rs - lagged, ys - lagged
+                ratio = min(max(float(u @ v) / max(float(u @ u), 1e-30), 0.0), _MAX_RATIO)
+                cost = float(((v - ratio * u) ** 2).mean())
+                if cost < best_cost:
+                    best_cost, best = cost, (float(t1), ratio * float(t1))
+        first = min(best[0], self.max_s)
+        return first, min(best[1], first)
+
+
+#: Step of the response identification's resampled signals, s.
+_FIT_STEP_S = 0.05
+#: Transport delays tried by the identification, in fit steps (0 to 0.1 s).
+_MAX_SHIFT = 2
+#: Candidate time constants T1 of the identification, s, and the largest T2/T1.
+_T1_CANDIDATES_S = np.arange(0.02, 0.601, 0.02)
+_MAX_RATIO = 0.9
+
+
 class TrackingController:
     """Table-top pose references against the tumour motion, in the selected directions."""
 
     def __init__(self, predictor: Predictor, directions: Sequence[str] = DEFAULT_DIRECTIONS,
                  lag_s: float = 0.2, estimate_lag: bool = True, baseline: np.ndarray | None = None,
-                 stale_after_s: float = 1.0, lead_fraction: float = LEAD_FRACTION):
+                 stale_after_s: float = 1.0, lead_fraction: float = LEAD_FRACTION,
+                 compensation: ResponseInverse | None = None):
         if not (math.isfinite(lead_fraction) and 0.0 <= lead_fraction <= 1.5):
             raise SettingsError(f'lead fraction {lead_fraction!r} outside [0, 1.5]')
         self.lead_fraction = float(lead_fraction)
@@ -127,6 +253,10 @@ class TrackingController:
         self.stale_after_s = stale_after_s
         self.last_measurement_s: float | None = None
         self.last_position_m = np.zeros(3)
+        #: With a response inverse the lag is what remains after it (the desired offset
+        #: against the measured one), and the forecast covers only that and the latency.
+        self.compensation = compensation
+        self._desired_m = np.zeros(3)
 
     @property
     def lag_s(self) -> float:
@@ -136,6 +266,8 @@ class TrackingController:
     def set_baseline(self, table_top2room: np.ndarray) -> None:
         """The pose the tracking moves about (where the setup correction left the couch)."""
         self.baseline = np.array(table_top2room, dtype=float)
+        if self.compensation is not None:
+            self.compensation.reset()
 
     def measurement(self, t_s: float, position_m: np.ndarray) -> None:
         """A tumour displacement true at ``t_s`` (its stamp)."""
@@ -147,13 +279,29 @@ class TrackingController:
         """True when no measurement is younger than ``stale_after_s``."""
         return self.last_measurement_s is None or now_s - self.last_measurement_s > self.stale_after_s
 
-    def offset_m(self, now_s: float) -> np.ndarray:
-        """The table-top translation from the baseline to command at ``now_s`` (3,)."""
-        forecast = self.predictor.predict(now_s + self.lead_fraction * self.lag_s)
+    def _tracked(self, forecast: np.ndarray) -> np.ndarray:
         offset = np.zeros(3)
         for axis in self.axes:
             offset[axis] = -forecast[axis]
         return offset
+
+    def desired_offset_m(self, now_s: float) -> np.ndarray:
+        """Where the table top should be now, from the baseline (3,): minus the forecast."""
+        return self._tracked(self.predictor.predict(now_s + self.lead_fraction * self.lag_s))
+
+    def offset_m(self, now_s: float) -> np.ndarray:
+        """The table-top translation from the baseline to command at ``now_s`` (3,)."""
+        ahead = now_s + self.lead_fraction * self.lag_s
+        desired = self._tracked(self.predictor.predict(ahead))
+        self._desired_m = desired
+        if self.compensation is None:
+            return desired
+        # The forecast's own rate at that time (a central difference on the forecast, not
+        # on successive forecasts, which jump with each new measurement).
+        step = _RATE_STEP_S
+        rate = (self._tracked(self.predictor.predict(ahead + step))
+                - self._tracked(self.predictor.predict(ahead - step))) / (2.0 * step)
+        return self.compensation.reference(now_s, desired, rate)
 
     def reference(self, now_s: float) -> np.ndarray:
         """The table-top pose reference (4, 4) at ``now_s``."""
@@ -162,10 +310,15 @@ class TrackingController:
         return pose
 
     def observe(self, now_s: float, reference: np.ndarray, measured: np.ndarray) -> None:
-        """Feed the lag estimator with the commanded and the measured pose (4, 4) at now_s."""
+        """Feed the lag estimator (and the response identification) with the commanded and
+        the measured pose (4, 4) at now_s."""
+        commanded = reference[:3, 3] - self.baseline[:3, 3]
+        moved = measured[:3, 3] - self.baseline[:3, 3]
+        if self.compensation is not None:
+            self.compensation.observe(now_s, commanded, moved)
+            commanded = self._desired_m
         if self.lag is not None:
-            self.lag.observe(now_s, reference[:3, 3] - self.baseline[:3, 3],
-                             measured[:3, 3] - self.baseline[:3, 3])
+            self.lag.observe(now_s, commanded, moved)
 
     def tracking_error_m(self, tumour_m: np.ndarray, measured: np.ndarray) -> np.ndarray:
         """The tumour relative to the beam (3,): its displacement plus the couch's."""

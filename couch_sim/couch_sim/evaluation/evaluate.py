@@ -27,7 +27,12 @@ from typing import Any
 import numpy as np
 
 from couch_controller.prediction import HoldPredictor, Predictor, make_predictor, predictor_name
-from couch_controller.tracking import DEFAULT_DIRECTIONS, LEAD_FRACTION, TrackingController
+from couch_controller.tracking import (
+    DEFAULT_DIRECTIONS,
+    LEAD_FRACTION,
+    ResponseInverse,
+    TrackingController,
+)
 from couch_kinematics.errors import KinematicsError
 from couch_sim.bags.traces import Trace, rms_3d_mm
 from couch_sim.errors import EvaluationError
@@ -101,6 +106,9 @@ class TrackingSetting:
     lead_fraction: float = LEAD_FRACTION
     initial_lag_s: float = INITIAL_LAG_S
     model: Predictor | None = None
+    compensate: bool = False
+    response_s: tuple[float, float] = (0.3, 0.15)
+    residual_lag_s: float = 0.02
 
     def check(self) -> None:
         """Raises EvaluationError for a setting the loop cannot run."""
@@ -117,6 +125,10 @@ class TrackingSetting:
         if forecaster is None:
             forecaster = (make_predictor(self.predictor, **dict(self.predictor_options))
                           if self.predict else HoldPredictor())
+        if self.compensate:
+            return TrackingController(forecaster, self.directions, lag_s=self.residual_lag_s,
+                                      estimate_lag=True, lead_fraction=self.lead_fraction,
+                                      compensation=ResponseInverse(*self.response_s))
         return TrackingController(forecaster, self.directions, lag_s=self.initial_lag_s,
                                   estimate_lag=self.predict, lead_fraction=self.lead_fraction)
 
@@ -126,25 +138,20 @@ class TrackingSetting:
         return self.predictor if self.model is not None else predictor_name(self.predictor)
 
 
-def evaluate(trace: Trace, params: PlantParameters | None = None, latency_s: float = 0.0,
-             predict: bool = True, directions: tuple[str, ...] = DEFAULT_DIRECTIONS,
-             predictor: str = 'ridge', control_period_s: float = CONTROL_PERIOD_S,
-             initial_lag_s: float = INITIAL_LAG_S,
-             imaging_rate_hz: float | None = None,
-             predictor_options: Mapping[str, Any] | None = None,
-             lead_fraction: float = LEAD_FRACTION,
-             model: Predictor | None = None) -> TrackingResult:
+def evaluate(trace: Trace, params: PlantParameters | None = None,
+             control_period_s: float = CONTROL_PERIOD_S, **setting: Any) -> TrackingResult:
     """Close the loop between ``trace``, the tracking controller and a plant.
 
-    The arguments are those of :class:`TrackingSetting`, with the plant's parameters and
-    the control period.
+    ``setting`` are the fields of :class:`TrackingSetting` (an unknown one raises
+    EvaluationError).
     """
-    setting = TrackingSetting(
-        latency_s=latency_s, predict=predict, predictor=predictor,
-        predictor_options=dict(predictor_options or {}), directions=tuple(directions),
-        imaging_rate_hz=imaging_rate_hz, lead_fraction=lead_fraction,
-        initial_lag_s=initial_lag_s, model=model)
-    return evaluate_many(trace, [setting], params, control_period_s)[0]
+    if 'directions' in setting:
+        setting['directions'] = tuple(setting['directions'])
+    try:
+        one = TrackingSetting(**setting)
+    except TypeError as err:
+        raise EvaluationError(f'tracking setting: {err}') from err
+    return evaluate_many(trace, [one], params, control_period_s)[0]
 
 
 class _Loop:
