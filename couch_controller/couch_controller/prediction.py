@@ -223,6 +223,11 @@ class RidgePredictor:
         if last - first < 5.0 * s.grid_s:
             return None
         anchors = np.arange(last, first, -anchor_step_s)[::-1]
+        return self._examples(t, x, anchors)
+
+    def _examples(self, t: np.ndarray, x: np.ndarray,
+                  anchors: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Features (a, 3, taps-1) and future displacements (a, 3, horizons) at anchors."""
         feats = self._features(t, x, anchors)[:, :, 1:]  # the anchor's own entry is zero
         future = anchors[:, None] + self.horizons_s[None, :]
         targets = np.stack([np.interp(future, t, x[:, k]) for k in range(3)], axis=1)
@@ -330,24 +335,72 @@ class PatternPredictor(RidgePredictor):
 
     def __init__(self, settings: PatternSettings = PatternSettings()) -> None:
         super().__init__(settings)
+        s = settings
+        # The library, kept incrementally: windows are added as their futures become known
+        # and dropped when older than train_s (a window, once complete, never changes), so
+        # a refit costs only the new windows, whatever the history. Rows [_head, _tail) of
+        # arrays with room for twice the library; compacted when the end is reached.
+        capacity = 2 * (int(s.train_s / s.anchor_step_s) + 2)
+        width = 3 * (s.taps - 1)
+        self._lib_anchor = np.empty(capacity)
+        self._lib_patterns = np.empty((capacity, width))
+        self._lib_norms = np.empty(capacity)
+        self._lib_futures = np.empty((capacity, 3, self.horizons_s.size))
+        self._head = self._tail = 0
+        self._next_anchor = -math.inf  # index (in anchor steps) of the next window to add
         self._patterns: np.ndarray | None = None
         self._futures: np.ndarray | None = None
+        self._norms: np.ndarray | None = None
 
     def _fit(self) -> None:
-        data = self._training_set(self.settings.anchor_step_s)
-        if data is None:
+        s = self.settings
+        t, x = self._history.arrays()
+        newest = t[-1]
+        first = max(t[0] + (s.taps - 1) * s.grid_s, newest - s.train_s)
+        last = newest - s.max_horizon_s
+        start = max(math.ceil(first / s.anchor_step_s - 1e-9), self._next_anchor)
+        stop = math.floor(last / s.anchor_step_s + 1e-9)
+        if stop >= start:
+            anchors = np.arange(start, stop + 1) * s.anchor_step_s
+            feats, targets = self._examples(t, x, anchors)
+            self._append(anchors, feats.reshape(len(anchors), -1), targets)
+            self._next_anchor = stop + 1
+        while self._head < self._tail and self._lib_anchor[self._head] < first - 1e-9:
+            self._head += 1
+        if self._tail - self._head < 5:
             return
-        feats, targets = data
-        self._patterns = feats.reshape(len(feats), -1)
-        self._futures = targets
+        rows = slice(self._head, self._tail)
+        self._patterns, self._futures = self._lib_patterns[rows], self._lib_futures[rows]
+        self._norms = self._lib_norms[rows]
         self._weights = self._patterns  # marks the predictor trained
         self.fits += 1
 
+    def _append(self, anchors: np.ndarray, patterns: np.ndarray, futures: np.ndarray) -> None:
+        n = len(anchors)
+        if self._tail + n > len(self._lib_anchor):
+            kept = slice(self._head, self._tail)
+            size = self._tail - self._head
+            for array in (self._lib_anchor, self._lib_patterns, self._lib_norms,
+                          self._lib_futures):
+                array[:size] = array[kept].copy()
+            self._head, self._tail = 0, size
+            if size + n > len(self._lib_anchor):  # more new windows than the room: keep the newest
+                anchors, patterns, futures = anchors[-(len(self._lib_anchor) - size):], \
+                    patterns[-(len(self._lib_anchor) - size):], futures[-(len(self._lib_anchor) - size):]
+                n = len(anchors)
+        rows = slice(self._tail, self._tail + n)
+        self._lib_anchor[rows] = anchors
+        self._lib_patterns[rows] = patterns
+        self._lib_norms[rows] = (patterns ** 2).sum(axis=1)
+        self._lib_futures[rows] = futures
+        self._tail += n
+
     def _ahead(self, feats: np.ndarray) -> np.ndarray:
-        assert self._patterns is not None and self._futures is not None
+        assert self._patterns is not None and self._futures is not None and self._norms is not None
         s = self.settings
         query = feats.reshape(-1)
-        distance = ((self._patterns - query) ** 2).sum(axis=1)
+        # |p − q|² = |p|² − 2 p·q + |q|², with |p|² kept: one product with the library.
+        distance = np.maximum(self._norms - 2.0 * (self._patterns @ query) + query @ query, 0.0)
         k = min(int(s.neighbours), distance.size)
         nearest = np.argpartition(distance, k - 1)[:k]
         weights = 1.0 / (distance[nearest] + distance[nearest].min() + 1e-18)
