@@ -65,8 +65,19 @@ from couch_controller.motion import (
     SupervisorSettings,
     ZoneGuard,
 )
-from couch_controller.prediction import PREDICTOR_ALIASES, PREDICTORS, make_predictor, predictor_name
-from couch_controller.tracking import AXES, LEAD_FRACTION, TrackingController
+from couch_controller.prediction import PREDICTOR_ALIASES, PREDICTORS, predictor_name
+from couch_controller.tracking import (
+    AXES,
+    DEFAULT_PREDICTOR,
+    LEAD_FRACTION,
+    RESIDUAL_LAG_S,
+    RESIDUAL_LEAD_FRACTION,
+    RESPONSE_T1_S,
+    RESPONSE_T2_S,
+    UNCOMPENSATED_LAG_S,
+    TrackingOptions,
+    make_tracking,
+)
 from couch_controller.tumour_input import TumourGate, TumourLimits
 from couch_interfaces import names, qos
 from couch_interfaces.conversions import (
@@ -139,13 +150,25 @@ PARAMETERS = (
     ParameterSpec('tracking_enabled', True, 'track when tumour positions arrive'),
     ParameterSpec('directions', ('longitudinal', 'vertical'), 'tracked directions',
                   choices=tuple(AXES), min_items=1, unique=True),
-    ParameterSpec('predictor', 'pattern', 'forecast of the tumour position',
+    ParameterSpec('predictor', DEFAULT_PREDICTOR, 'forecast of the tumour position',
                   choices=(*PREDICTORS, *PREDICTOR_ALIASES)),
+    ParameterSpec('compensate', True, 'invert the couch\'s identified response, so that the '
+                  'forecast covers only the latency and the delay left'),
+    ParameterSpec('response_t1_s', RESPONSE_T1_S, 'the couch response\'s lag time constant '
+                  '(initial, until identified)', unit='s', minimum=0.0, maximum=1.0),
+    ParameterSpec('response_t2_s', RESPONSE_T2_S, 'the couch response\'s zero time constant '
+                  '(initial, until identified; at most response_t1_s)', unit='s',
+                  minimum=0.0, maximum=1.0),
+    ParameterSpec('identify_response', True, 'identify the couch response online'),
     # At most the lag estimator's largest lag (tracking.LagEstimator's max_lag_s).
-    ParameterSpec('lag_s', 0.2, 'system latency the forecast covers (initial)', unit='s',
-                  minimum=0.0, maximum=0.6),
-    ParameterSpec('lead_fraction', LEAD_FRACTION, 'forecast this fraction of the lag ahead',
-                  minimum=0.0, maximum=1.5),
+    ParameterSpec('lag_s', UNCOMPENSATED_LAG_S, 'system latency the forecast covers without '
+                  'the response inverse (initial)', unit='s', minimum=0.0, maximum=0.6),
+    ParameterSpec('residual_lag_s', RESIDUAL_LAG_S, 'latency left after the response inverse '
+                  '(initial)', unit='s', minimum=0.0, maximum=0.6),
+    ParameterSpec('lead_fraction', LEAD_FRACTION, 'forecast this fraction of the lag ahead '
+                  '(without the response inverse)', minimum=0.0, maximum=1.5),
+    ParameterSpec('residual_lead_fraction', RESIDUAL_LEAD_FRACTION, 'forecast this fraction '
+                  'of the lag left ahead (with the response inverse)', minimum=0.0, maximum=1.5),
     ParameterSpec('estimate_lag', True, 're-estimate the latency from the couch response'),
     ParameterSpec('estop_reset_hold_s', 1.0, 'a reset sooner than this after an e-stop is '
                   'refused (a released-button check)', unit='s', minimum=0.0),
@@ -219,11 +242,19 @@ class ControllerNode(CouchNode):
             p['predictor'] = predictor_name(p['predictor'])
         except ValueError as err:
             raise ContractError(f'couch_controller parameters: {err}') from err
-        tracking = TrackingController(make_predictor(p['predictor']), p['directions'],
-                                      lag_s=p['lag_s'],
-                                      estimate_lag=p['estimate_lag'] and p['predictor'] != 'none',
-                                      stale_after_s=p['tracking_timeout_s'],
-                                      lead_fraction=p['lead_fraction'])
+        predict = p['predictor'] != 'none'
+        compensating = predict and p['compensate']
+        try:
+            tracking = make_tracking(TrackingOptions(
+                predict=predict, predictor=p['predictor'], directions=tuple(p['directions']),
+                compensate=p['compensate'], response_t1_s=p['response_t1_s'],
+                response_t2_s=p['response_t2_s'], identify_response=p['identify_response'],
+                lag_s=p['residual_lag_s'] if compensating else p['lag_s'],
+                lead_fraction=(p['residual_lead_fraction'] if compensating
+                               else p['lead_fraction']),
+                estimate_lag=p['estimate_lag'], stale_after_s=p['tracking_timeout_s']))
+        except SettingsError as err:
+            raise ContractError(f'couch_controller parameters: {err}') from err
         try:
             settings = ExecutorSettings(
                 tolerance_m=p['tolerance_m'], tolerance_rad=p['tolerance_rad'],

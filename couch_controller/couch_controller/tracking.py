@@ -6,9 +6,15 @@ the table-top pose reference: the baseline pose (where the setup correction left
 couch) shifted by minus the tumour displacement in the tracked directions, forecast by a
 predictor to about the time at which the couch will have got there (now plus
 ``lead_fraction`` of the couch's response lag). The lag is a parameter and is re-estimated
-online from the measured couch pose against the reference (:class:`LagEstimator`). The
-tracking error is the tumour position relative to the beam: its displacement plus the
-couch's displacement from the baseline.
+online from the measured couch pose against the reference (:class:`LagEstimator`). With a
+:class:`ResponseInverse` (the default of :func:`make_tracking`) the couch's own response is
+identified and inverted, so that the lag left to forecast over is only the imaging latency
+and a small transport delay. The tracking error is the tumour position relative to the
+beam: its displacement plus the couch's displacement from the baseline.
+
+:func:`make_tracking` builds the controller from :class:`TrackingOptions`; the controller
+node and the offline evaluator both use it, so the live loop and the offline one are the
+same.
 
 Pure numpy, no ROS; times are arguments.
 """
@@ -17,13 +23,15 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from scipy.signal import lfilter
 
 from couch_controller.errors import SettingsError
-from couch_controller.prediction import Predictor
+from couch_controller.prediction import Predictor, make_predictor
 
 #: Direction names and their iec_fixed axes.
 AXES = {'lateral': 0, 'longitudinal': 1, 'vertical': 2}
@@ -32,6 +40,20 @@ AXES = {'lateral': 0, 'longitudinal': 1, 'vertical': 2}
 #: forecast error (on the liver traces at 0.2 s latency: 0.85 → +0.3 points of median
 #: reduction against 1.0; 0.7 and 1.15 were worse).
 LEAD_FRACTION = 0.85
+#: The predictor tracking uses unless told.
+DEFAULT_PREDICTOR = 'adaptive'
+#: With the response inverse: the lag it leaves (initial value of its estimate), s, and how
+#: far ahead of it the forecast is asked for (chosen by leave-one-trace-out
+#: cross-validation on the liver traces, see the README).
+RESIDUAL_LAG_S = 0.02
+RESIDUAL_LEAD_FRACTION = 1.0
+#: Without it: the couch's response lag at breathing frequencies (the hexapod's is about
+#: 0.2 s; the online estimate takes over after a few seconds), s.
+UNCOMPENSATED_LAG_S = 0.2
+#: Initial time constants of the response inverse, s, until identified: the Protura model's
+#: longitudinal legs (T1 = (c + kd)/kp, T2 = kd/kp with Jöhl et al.'s fitted gains).
+RESPONSE_T1_S = 0.29
+RESPONSE_T2_S = 0.15
 #: The paper's tracked directions (Jöhl et al. tracked longitudinal and vertical motion).
 DEFAULT_DIRECTIONS = ('longitudinal', 'vertical')
 #: Half the span of the central difference that gives the forecast's rate, s.
@@ -135,7 +157,7 @@ class ResponseInverse:
     (RMS), and kept within [0, ``max_s``] with T2 <= T1; until then the initial values hold.
     """
 
-    def __init__(self, t1_s: float = 0.3, t2_s: float = 0.15, window_s: float = 30.0,
+    def __init__(self, t1_s: float = RESPONSE_T1_S, t2_s: float = RESPONSE_T2_S, window_s: float = 30.0,
                  segment_s: float = 1.0, every_s: float = 5.0, max_s: float = 1.0,
                  min_motion_m: float = 3e-4, identify: bool = True):
         if not (math.isfinite(t1_s) and math.isfinite(t2_s) and 0.0 <= t2_s <= t1_s <= max_s):
@@ -324,3 +346,59 @@ class TrackingController:
         """The tumour relative to the beam (3,): its displacement plus the couch's."""
         reference: np.ndarray = np.asarray(tumour_m, dtype=float) + (measured[:3, 3] - self.baseline[:3, 3])
         return reference
+
+
+@dataclass(frozen=True)
+class TrackingOptions:
+    """Everything that makes a tracking controller: the node's parameters and the offline
+    evaluator's settings both become these.
+
+    ``predict`` False is the loop without prediction: the newest measured position, no
+    lag estimate and no response inverse. ``lag_s`` and ``lead_fraction`` default to the
+    values for the loop with or without the response inverse.
+    """
+
+    predict: bool = True
+    predictor: str = DEFAULT_PREDICTOR
+    predictor_options: Mapping[str, Any] = field(default_factory=dict)
+    directions: tuple[str, ...] = DEFAULT_DIRECTIONS
+    compensate: bool = True
+    response_t1_s: float = RESPONSE_T1_S
+    response_t2_s: float = RESPONSE_T2_S
+    identify_response: bool = True
+    lag_s: float | None = None
+    lead_fraction: float | None = None
+    estimate_lag: bool = True
+    stale_after_s: float = 1.0
+
+    @property
+    def compensating(self) -> bool:
+        return self.predict and self.compensate
+
+    def initial_lag_s(self) -> float:
+        if self.lag_s is not None:
+            return self.lag_s
+        return RESIDUAL_LAG_S if self.compensating else UNCOMPENSATED_LAG_S
+
+    def lead(self) -> float:
+        if self.lead_fraction is not None:
+            return self.lead_fraction
+        return RESIDUAL_LEAD_FRACTION if self.compensating else LEAD_FRACTION
+
+
+def make_tracking(options: TrackingOptions) -> TrackingController:
+    """The tracking controller of ``options``.
+
+    Raises:
+        SettingsError: an unknown predictor or option, a direction, a lag or lead out of
+            range.
+    """
+    o = options
+    predictor = (make_predictor(o.predictor, **dict(o.predictor_options)) if o.predict
+                 else make_predictor('none'))
+    compensation = (ResponseInverse(o.response_t1_s, o.response_t2_s, identify=o.identify_response)
+                    if o.compensating else None)
+    return TrackingController(predictor, o.directions, lag_s=o.initial_lag_s(),
+                              estimate_lag=o.estimate_lag and o.predict,
+                              stale_after_s=o.stale_after_s, lead_fraction=o.lead(),
+                              compensation=compensation)

@@ -20,19 +20,14 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
-from couch_controller.prediction import HoldPredictor, Predictor, make_predictor, predictor_name
-from couch_controller.tracking import (
-    DEFAULT_DIRECTIONS,
-    LEAD_FRACTION,
-    ResponseInverse,
-    TrackingController,
-)
+from couch_controller.prediction import Predictor, predictor_name
+from couch_controller.tracking import TrackingController, TrackingOptions, make_tracking
 from couch_kinematics.errors import KinematicsError
 from couch_sim.bags.traces import Trace, rms_3d_mm
 from couch_sim.errors import EvaluationError
@@ -40,9 +35,6 @@ from couch_sim.plant.core import CommandError, Plant, PlantParameters, default_p
 
 #: How often the tracking controller commands a new reference in the evaluation, s.
 CONTROL_PERIOD_S = 0.01
-#: The initial couch lag the forecast covers (the hexapod's measured response lag is
-#: about 0.2 s at breathing frequencies; the online estimate takes over after a few s).
-INITIAL_LAG_S = 0.2
 
 
 @dataclass
@@ -89,26 +81,18 @@ class TrackingResult:
 
 
 @dataclass(frozen=True)
-class TrackingSetting:
+class TrackingSetting(TrackingOptions):
     """One setting of the tracking loop: what ``evaluate`` and ``evaluate_many`` take.
 
-    ``predict`` False is the same loop without prediction (the newest measured position,
-    no lag estimate). ``model`` replaces the predictor by an instance (an oracle, say);
-    ``predictor`` then only names it.
+    The tracking controller's options (the controller node's, by default) and the imaging
+    system's: its latency and its rate (None: the trace's own samples). ``model``, when
+    given, replaces the predictor by an instance (an oracle, say); ``predictor`` then only
+    names it.
     """
 
     latency_s: float = 0.0
-    predict: bool = True
-    predictor: str = 'ridge'
-    predictor_options: Mapping[str, Any] = field(default_factory=dict)
-    directions: tuple[str, ...] = DEFAULT_DIRECTIONS
     imaging_rate_hz: float | None = None
-    lead_fraction: float = LEAD_FRACTION
-    initial_lag_s: float = INITIAL_LAG_S
     model: Predictor | None = None
-    compensate: bool = False
-    response_s: tuple[float, float] = (0.3, 0.15)
-    residual_lag_s: float = 0.02
 
     def check(self) -> None:
         """Raises EvaluationError for a setting the loop cannot run."""
@@ -120,17 +104,11 @@ class TrackingSetting:
             raise EvaluationError(f'imaging rate must be > 0 Hz, got {rate!r}')
 
     def controller(self) -> TrackingController:
-        """A fresh tracking controller with this setting's predictor."""
-        forecaster = self.model
-        if forecaster is None:
-            forecaster = (make_predictor(self.predictor, **dict(self.predictor_options))
-                          if self.predict else HoldPredictor())
-        if self.compensate:
-            return TrackingController(forecaster, self.directions, lag_s=self.residual_lag_s,
-                                      estimate_lag=True, lead_fraction=self.lead_fraction,
-                                      compensation=ResponseInverse(*self.response_s))
-        return TrackingController(forecaster, self.directions, lag_s=self.initial_lag_s,
-                                  estimate_lag=self.predict, lead_fraction=self.lead_fraction)
+        """A fresh tracking controller: the one the controller node would make."""
+        controller = make_tracking(self)
+        if self.model is not None:
+            controller.predictor = self.model
+        return controller
 
     def predictor_label(self) -> str:
         if not self.predict:

@@ -24,14 +24,28 @@ import tempfile
 import time
 from pathlib import Path
 
+import yaml
+
 from couch_interfaces import names, qos
 from couch_interfaces.processes import NodeProcess, find_executable
 from couch_interfaces.statuses import OUTCOMES, CorrectionResult, StatusKey, StatusName
+from couch_sim.bags.traces import Trace
 from couch_sim.room.launcher import DEFAULT_PARAMS, Room, replay_spec, room_nodes
 
 #: How long the operator lets go of the enable between two corrections, s.
 RELEASE_S = 0.3
 TRACE = Path(__file__).resolve().parent / 'traces' / 'LiverTraj_RegularBreathing70s_robot.txt'
+
+
+def offline_reduction(trace: Trace, model: str) -> float:
+    """The reduction the offline evaluator gives for ``trace`` with the room's controller
+    settings (its tracked directions and predictor): the live figure's counterpart."""
+    from couch_sim.evaluation.evaluate import evaluate
+    from couch_sim.plant.parameters import default_parameters
+
+    room = yaml.safe_load(DEFAULT_PARAMS.read_text())['couch_controller']['ros__parameters']
+    return evaluate(trace, default_parameters(model), directions=tuple(room['directions']),
+                    predictor=room['predictor']).reduction
 
 
 def say(text: str) -> None:
@@ -188,6 +202,7 @@ def run_room_demo(model: str, hardware: str, out_dir: Path, trace_s: float,
         'e_rms_static_mm': tracking.get('e_rms_static_mm', float('nan')),
         'e_rms_tracking_mm': tracking.get('e_rms_tracking_mm', float('nan')),
         'reduction': tracking.get('reduction', float('nan')),
+        'offline_reduction': offline_reduction(trace, model),
         'bag': str(bag), 'plots': [str(report_dir / p) for p in summary.get('plots', [])],
         'wall_s': time.monotonic() - started,
     }
@@ -199,6 +214,8 @@ def run_room_demo(model: str, hardware: str, out_dir: Path, trace_s: float,
           f'(true: {results["setup_true_residual_mm"]:.3f} mm, {results["setup_true_residual_deg"]:.3f} deg)')
     print(f'  tracking e_RMS: {results["e_rms_static_mm"]:.2f} mm without tracking, '
           f'{results["e_rms_tracking_mm"]:.2f} mm with it: reduction {100 * results["reduction"]:.1f} %')
+    print(f'  the same trace offline (couch_track\'s loop, the room\'s controller settings): '
+          f'reduction {100 * results["offline_reduction"]:.1f} %')
     print(f'  bag: {bag}')
     print(f'  report and plots: {report_dir}')
     print(f'  ({results["wall_s"]:.0f} s)', flush=True)

@@ -17,7 +17,7 @@ couch_controller:
     enable_timeout_s: 0.5
     state_timeout_s: 0.5     # seven processes share the machine's cores in the room
     directions: [lateral, longitudinal, vertical]
-    predictor: pattern
+    predictor: adaptive      # competing predictors weighted by their recent error
     lag_s: 0.2
 couch_imaging:
   ros__parameters:

@@ -1,0 +1,214 @@
+"""The adaptive predictor, the glitch guard, the response inverse and make_tracking."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from couch_controller.errors import MeasurementError, SettingsError
+from couch_controller.prediction import (
+    AdaptivePredictor,
+    AdaptiveSettings,
+    HoldPredictor,
+    PatternPredictor,
+    PatternSettings,
+    make_predictor,
+)
+from couch_controller.tracking import ResponseInverse, TrackingOptions, make_tracking
+
+
+def breathing(t: np.ndarray) -> np.ndarray:
+    s = np.sin(2 * math.pi * 0.25 * t) + 0.3 * np.sin(2 * math.pi * 0.5 * t + 0.4)
+    return np.column_stack([0.001 * s, 0.005 * s, 0.002 * s])
+
+
+def errors_at(predictor, t: np.ndarray, x: np.ndarray, horizon_s: float, truth) -> np.ndarray:
+    out = []
+    for ti, xi in zip(t, x):
+        predictor.update(float(ti), xi)
+        predictor.predict(ti + horizon_s)  # the horizon the controller asks for
+        out.append(predictor.predict(ti + horizon_s) - truth(ti + horizon_s))
+    return np.array(out)
+
+
+def test_on_breathing_the_learned_experts_take_over_from_holding() -> None:
+    t = np.arange(0.0, 120.0, 0.2)
+    x = breathing(t)
+    adaptive = AdaptivePredictor()
+    err = errors_at(adaptive, t, x, 0.3, lambda s: breathing(np.array([s]))[0])
+    hold = errors_at(HoldPredictor(), t, x, 0.3, lambda s: breathing(np.array([s]))[0])
+    late = t > 60.0
+    rms = float(np.sqrt((err[late] ** 2).sum(axis=1).mean()))
+    rms_hold = float(np.sqrt((hold[late] ** 2).sum(axis=1).mean()))
+    assert rms < 0.2 * rms_hold
+    assert adaptive.weights[adaptive.names.index('none')] < 0.05
+    assert adaptive.weights.sum() == pytest.approx(1.0)
+
+
+def test_on_noise_holding_keeps_its_weight_and_the_forecast_is_not_worse() -> None:
+    """White noise about a fixed position: nothing forecasts it, and extrapolating it only
+    adds error; the blend stays near holding (within 10 % of its error)."""
+    rng = np.random.default_rng(5)
+    t = np.arange(0.0, 120.0, 0.2)
+    x = rng.normal(0.0, 3e-4, (t.size, 3))
+    times = t[:-2]
+    adaptive, hold = AdaptivePredictor(), HoldPredictor()
+    e_a, e_h = [], []
+    for i, ti in enumerate(times):
+        for p in (adaptive, hold):
+            p.update(float(ti), x[i])
+        adaptive.predict(ti + 0.4)
+        e_a.append(adaptive.predict(ti + 0.4) - x[i + 2])
+        e_h.append(hold.predict(ti + 0.4) - x[i + 2])
+    late = times > 30.0
+    rms_a = float(np.sqrt((np.array(e_a)[late] ** 2).sum(axis=1).mean()))
+    rms_h = float(np.sqrt((np.array(e_h)[late] ** 2).sum(axis=1).mean()))
+    assert rms_a < 1.1 * rms_h
+
+
+def test_a_single_wild_sample_is_followed_but_not_extrapolated() -> None:
+    t = np.arange(0.0, 60.0, 0.2)
+    x = breathing(t)
+    adaptive = AdaptivePredictor()
+    for ti, xi in zip(t, x):
+        adaptive.update(float(ti), xi)
+        adaptive.predict(ti + 0.3)
+    glitch_t = t[-1] + 0.2
+    wild = breathing(np.array([glitch_t]))[0] + np.array([0.0, -0.0054, 0.0])
+    adaptive.update(float(glitch_t), wild)
+    assert adaptive.guarded and adaptive.glitches == 1
+    # Held at the wild sample, whatever the horizon: not thrown beyond it.
+    for h in (0.0, 0.2, 0.5, 1.0):
+        assert np.allclose(adaptive.predict(glitch_t + h), wild)
+    # The next sample back on the breathing: forecasting resumes.
+    back_t = glitch_t + 0.2
+    adaptive.update(float(back_t), breathing(np.array([back_t]))[0])
+    assert not adaptive.guarded
+    ahead = adaptive.predict(back_t + 0.3)
+    assert np.linalg.norm(ahead - breathing(np.array([back_t + 0.3]))[0]) < 1.5e-3
+
+
+def test_a_lasting_step_is_followed_after_one_sample() -> None:
+    """A real transient (a step that stays) is guarded for one sample only."""
+    adaptive = AdaptivePredictor()
+    t = np.arange(0.0, 40.0, 0.2)
+    x = breathing(t)
+    for ti, xi in zip(t, x):
+        adaptive.update(float(ti), xi)
+    step = np.array([0.0, 0.008, 0.0])
+    for k in range(1, 6):
+        tk = t[-1] + 0.2 * k
+        adaptive.update(float(tk), breathing(np.array([tk]))[0] + step)
+        if k == 1:
+            assert adaptive.guarded
+        else:
+            assert not adaptive.guarded
+    assert adaptive.glitches == 1
+
+
+@pytest.mark.parametrize('bad', [(float('nan'), [0, 0, 0]), (1.0, [0, float('inf'), 0]),
+                                 (0.5, [0, 0, 0]), (0.4, [0, 0, 0])])
+def test_bad_measurements_are_refused_and_change_nothing(bad) -> None:
+    adaptive = AdaptivePredictor()
+    for ti in np.arange(0.0, 0.6, 0.1):
+        adaptive.update(float(ti), breathing(np.array([ti]))[0])
+    before = adaptive.predict(0.8).copy()
+    weights = adaptive.weights.copy()
+    with pytest.raises(MeasurementError):
+        adaptive.update(bad[0], np.array(bad[1], dtype=float))
+    assert np.array_equal(adaptive.predict(0.8), before)
+    assert np.array_equal(adaptive.weights, weights)
+
+
+@pytest.mark.parametrize('options', [dict(experts=('adaptive',)), dict(experts=('none', 'none')),
+                                     dict(experts=('nonsense',)), dict(memory_s=0.0),
+                                     dict(horizon_step_s=2.0), dict(bogus=1)])
+def test_invalid_adaptive_settings_are_refused(options) -> None:
+    with pytest.raises(SettingsError):
+        make_predictor('adaptive', **options)
+
+
+def test_holding_is_always_an_expert() -> None:
+    adaptive = AdaptivePredictor(AdaptiveSettings(experts=('velocity',)))
+    assert adaptive.names == ('none', 'velocity')
+
+
+def test_the_pattern_library_grown_incrementally_is_the_library_built_at_once() -> None:
+    rng = np.random.default_rng(2)
+    t = np.cumsum(rng.uniform(0.15, 0.25, 700))
+    x = breathing(t) + rng.normal(0.0, 1e-4, (t.size, 3))
+    settings = PatternSettings(train_s=40.0)  # the library wraps several times
+    p = PatternPredictor(settings)
+    for ti, xi in zip(t, x):
+        p.update(float(ti), xi)
+    assert p._patterns is not None and p._futures is not None
+    ht, hx = p._history.arrays()
+    anchors = p._lib_anchor[p._head:p._tail]
+    assert anchors[0] >= ht[-1] - 40.0 - 1.0 - 1e-9
+    assert np.allclose(np.diff(anchors), settings.anchor_step_s)
+    feats, targets = p._examples(ht, hx, anchors)
+    assert np.allclose(p._patterns, feats.reshape(len(anchors), -1), atol=1e-15)
+    assert np.allclose(p._futures, targets, atol=1e-15)
+    assert np.allclose(p._norms, (p._patterns ** 2).sum(axis=1))
+
+
+def simulate(t1: float, t2: float, delay_s: float, r: np.ndarray, dt: float) -> np.ndarray:
+    """T1·ẏ + y = T2·ṙ + r, with r delayed by delay_s (fine Euler steps)."""
+    shift = int(round(delay_s / dt))
+    rd = np.concatenate([np.full(shift, r[0]), r[:r.size - shift]])
+    y = np.empty_like(rd)
+    w = rd[0] * (1 - t2 / t1)
+    for i, ri in enumerate(rd):
+        y[i] = w + (t2 / t1) * ri
+        w += dt / t1 * ((1 - t2 / t1) * ri - w)
+    return y
+
+
+def test_the_response_is_identified_from_commanded_and_measured_motion() -> None:
+    dt = 0.01
+    t = np.arange(0.0, 40.0, dt)
+    r = 0.005 * (np.sin(2 * math.pi * 0.25 * t) + 0.4 * np.sin(2 * math.pi * 0.61 * t + 1.0))
+    y = simulate(0.26, 0.12, 0.05, r, dt)
+    inverse = ResponseInverse(0.5, 0.0)
+    for ti, ri, yi in zip(t, r, y):
+        inverse.observe(float(ti), np.array([0.0, ri, 0.0]), np.array([0.0, yi, 0.0]))
+    assert inverse.fits > 0
+    assert inverse.t1_s[1] == pytest.approx(0.26, abs=0.03)
+    assert inverse.t2_s[1] == pytest.approx(0.12, abs=0.04)
+    # Axes that did not move keep their initial model.
+    assert inverse.t1_s[0] == 0.5 and inverse.t2_s[0] == 0.0
+
+
+def test_the_inverse_makes_the_modelled_couch_follow_the_desired_motion() -> None:
+    dt = 0.01
+    t = np.arange(0.0, 30.0, dt)
+    d = 0.005 * np.sin(2 * math.pi * 0.3 * t)
+    rate = 0.005 * 2 * math.pi * 0.3 * np.cos(2 * math.pi * 0.3 * t)
+    inverse = ResponseInverse(0.29, 0.15, identify=False)
+    r = np.array([inverse.reference(float(ti), np.array([0, di, 0]), np.array([0, vi, 0]))[1]
+                  for ti, di, vi in zip(t, d, rate)])
+    compensated = simulate(0.29, 0.15, 0.0, r, dt)
+    plain = simulate(0.29, 0.15, 0.0, d, dt)
+    late = t > 5.0
+    assert np.abs(compensated - d)[late].max() < 0.1 * np.abs(plain - d)[late].max()
+
+
+@pytest.mark.parametrize(('t1', 't2'), [(0.1, 0.2), (-0.1, 0.0), (float('nan'), 0.0), (2.0, 0.0)])
+def test_invalid_response_models_are_refused(t1: float, t2: float) -> None:
+    with pytest.raises(SettingsError):
+        ResponseInverse(t1, t2)
+
+
+def test_make_tracking_builds_the_loop_with_and_without_prediction() -> None:
+    on = make_tracking(TrackingOptions(directions=('lateral', 'longitudinal', 'vertical')))
+    assert isinstance(on.predictor, AdaptivePredictor)
+    assert on.compensation is not None and on.lag is not None
+    assert on.lag_s == pytest.approx(0.02)
+    off = make_tracking(TrackingOptions(predict=False))
+    assert isinstance(off.predictor, HoldPredictor)
+    assert off.compensation is None and off.lag is None
+    assert off.lag_s == pytest.approx(0.2)
+    with pytest.raises(SettingsError):
+        make_tracking(TrackingOptions(predictor='crystal_ball'))
