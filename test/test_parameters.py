@@ -45,7 +45,7 @@ HEXAPOD = names.joint_names('hexapod')
 #: (package, executable, other arguments, bad value, the error after "<executable>: ").
 BAD_VALUES = [
     ('couch_controller', 'couch_controller', (), 'predictor:=nope',
-     "parameter predictor must be one of none, velocity, ridge, pattern, hold, got 'nope'"),
+     "parameter predictor must be one of none, velocity, ridge, pattern, adaptive, hold, got 'nope'"),
     ('couch_controller', 'couch_controller', (), 'lag_s:=nan',
      'parameter lag_s must be a finite number >= 0 and <= 0.6 s, got nan'),
     ('couch_controller', 'couch_controller', (), 'lag_s:=-1.0',

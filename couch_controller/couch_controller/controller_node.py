@@ -65,7 +65,12 @@ from couch_controller.motion import (
     SupervisorSettings,
     ZoneGuard,
 )
-from couch_controller.prediction import PREDICTOR_ALIASES, PREDICTORS, predictor_name
+from couch_controller.prediction import (
+    PREDICTOR_ALIASES,
+    PREDICTORS,
+    AdaptivePredictor,
+    predictor_name,
+)
 from couch_controller.tracking import (
     AXES,
     DEFAULT_PREDICTOR,
@@ -494,6 +499,16 @@ class ControllerNode(CouchNode):
                   'drive_ready': str(ex.drive_ready).lower(),
                   'drive_reports': str(ex.drive_state),
                   'realtime': self.realtime.describe()}
+        response = ex.tracking.compensation
+        if response is not None:
+            # The identified couch response, per axis (lateral, longitudinal, vertical).
+            values['tracking_response_t1_s'] = ' '.join(f'{v:.3f}' for v in response.t1_s)
+            values['tracking_response_t2_s'] = ' '.join(f'{v:.3f}' for v in response.t2_s)
+        predictor = ex.tracking.predictor
+        if isinstance(predictor, AdaptivePredictor):
+            values['tracking_weights'] = ' '.join(
+                f'{n}={w:.2f}' for n, w in zip(predictor.names, predictor.weights))
+            values['tracking_glitches'] = str(predictor.glitches)
         level = Level.ERROR if sup.state in (MotionState.FAULT, MotionState.ESTOP) else Level.OK
         array = DiagnosticArray()
         array.header.stamp = self.get_clock().now().to_msg()

@@ -422,7 +422,7 @@ class AdaptiveSettings:
     """Settings of :class:`AdaptivePredictor`."""
 
     experts: tuple[str, ...] = ('none', 'velocity', 'ridge', 'pattern')
-    memory_s: float = 10.0  # time constant of the experts' running error
+    memory_s: float = 20.0  # time constant of the experts' running error (chosen by LOTO CV)
     power: float = 2.0  # weight ∝ (running mean square error) ** -power
     max_horizon_s: float = 1.0  # farthest horizon forecast; beyond it the forecast holds
     horizon_step_s: float = 0.05
@@ -448,9 +448,11 @@ class AdaptivePredictor:
     by recent error as online learning does).
 
     A glitch guard: a measurement far off the forecast for its own time (see
-    :class:`AdaptiveSettings`) is followed but not extrapolated: until the next measurement
-    the forecast is that position held, so a single wild sample cannot throw the couch
-    beyond it.
+    :class:`AdaptiveSettings`) is followed but not extrapolated, and not yet learnt from:
+    until the next measurement the forecast is that position held, so a single wild sample
+    cannot throw the couch beyond it. The next measurement decides: nearer the suspect than
+    the forecast made before it, the motion went on and both are taken (a real transient,
+    learnt one sample late); otherwise the suspect was an isolated glitch and is forgotten.
     """
 
     def __init__(self, settings: AdaptiveSettings = AdaptiveSettings()) -> None:
@@ -476,33 +478,64 @@ class AdaptivePredictor:
         self._x: deque[np.ndarray] = deque(maxlen=64)
         self._asked_s = 0.25  # running mean of the horizon the controller asks for, s
         self._innovation_ms = np.nan
-        self.glitches = 0
-        self.guarded = False
+        self._suspect: tuple[float, np.ndarray] | None = None
+        self.glitches = 0  # samples held as suspect
+        self.dropped = 0  # of those, found to be isolated glitches and forgotten
 
     @property
     def last_time_s(self) -> float | None:
+        if self._suspect is not None:
+            return self._suspect[0]
         return self._t[-1] if self._t else None
 
     def update(self, t_s: float, position_m: np.ndarray) -> None:
         p = np.asarray(position_m, dtype=float).reshape(3)
         if not (math.isfinite(t_s) and np.all(np.isfinite(p))):
             raise MeasurementError(f'measurement at t={t_s!r}: non-finite time or position {p}')
-        if self._t and t_s <= self._t[-1]:
+        newest = self.last_time_s
+        if newest is not None and t_s <= newest:
             raise MeasurementError(f'measurement at {t_s:.6f} s is not after the last one '
-                                   f'({self._t[-1]:.6f} s)')
-        s = self.settings
-        guard = False
-        if self._t:
-            dt = t_s - self._t[-1]
-            expected = self._blended(dt)
-            innovation = float(((p - expected) ** 2).sum())
-            if math.isfinite(self._innovation_ms):
-                limit = max(s.glitch_ratio ** 2 * self._innovation_ms, s.glitch_floor_m ** 2)
-                guard = innovation > limit and not self.guarded
-                self._innovation_ms += min(dt / s.memory_s, 1.0) * (
-                    min(innovation, limit) - self._innovation_ms)
+                                   f'({newest:.6f} s)')
+        if self._suspect is not None:
+            # The sample after a suspect one tells: nearer the suspect than the forecast
+            # made before it, the motion went on (a real transient, one sample late);
+            # otherwise the suspect was an isolated glitch and is forgotten.
+            suspect_t, suspect = self._suspect
+            self._suspect = None
+            expected = self._blended(t_s - self._t[-1])
+            if float(((p - suspect) ** 2).sum()) <= float(((p - expected) ** 2).sum()):
+                self._feed(suspect_t, suspect)
             else:
-                self._innovation_ms = innovation
+                self.dropped += 1
+            self._feed(t_s, p)
+            return
+        if self._t and self._is_glitch(t_s, p):
+            self._suspect = (float(t_s), p.copy())
+            self.glitches += 1
+            return
+        self._feed(t_s, p)
+
+    def _is_glitch(self, t_s: float, p: np.ndarray) -> bool:
+        """Is ``p`` far off the forecast for its time (and the running innovation RMS)?"""
+        s = self.settings
+        dt = t_s - self._t[-1]
+        innovation = float(((p - self._blended(dt)) ** 2).sum())
+        if not math.isfinite(self._innovation_ms):
+            self._innovation_ms = innovation
+            return False
+        limit = max(s.glitch_ratio ** 2 * self._innovation_ms, s.glitch_floor_m ** 2)
+        self._innovation_ms += min(dt / s.memory_s, 1.0) * (min(innovation, limit)
+                                                            - self._innovation_ms)
+        return innovation > limit
+
+    @property
+    def guarded(self) -> bool:
+        """True while a suspect sample waits for the next one (the forecast holds it)."""
+        return self._suspect is not None
+
+    def _feed(self, t_s: float, p: np.ndarray) -> None:
+        """A measurement taken: to every expert, the scores and the blended forecast."""
+        s = self.settings
         for expert in self.experts:
             expert.update(t_s, p)
         self._t.append(float(t_s))
@@ -513,12 +546,7 @@ class AdaptivePredictor:
         if at <= s.max_horizon_s:
             self._pending.append((t_s + at, self._interp(forecasts, at)))
         self._reweight()
-        self.guarded = guard
-        if guard:
-            self.glitches += 1
-            self._grid = np.repeat(p[:, None], self.horizons_s.size, axis=1)
-        else:
-            self._grid = np.tensordot(self.weights, forecasts, axes=1)
+        self._grid = np.tensordot(self.weights, forecasts, axes=1)
 
     def _interp(self, grid: np.ndarray, horizon_s: float) -> np.ndarray:
         """Rows of ``grid`` (…, horizons) at ``horizon_s`` (linear; the grid is uniform)."""
@@ -534,6 +562,8 @@ class AdaptivePredictor:
 
     def trajectory(self, horizons_s: np.ndarray) -> np.ndarray:
         """Forecasts (3, m) at the newest measurement's time plus each horizon."""
+        if self._suspect is not None:
+            return np.repeat(self._suspect[1][:, None], len(horizons_s), axis=1)
         h = np.clip(horizons_s, 0.0, self.settings.max_horizon_s)
         out: np.ndarray = np.stack([np.interp(h, self.horizons_s, row) for row in self._grid])
         return out
@@ -569,11 +599,13 @@ class AdaptivePredictor:
 
     def predict(self, t_s: float) -> np.ndarray:
         if not self._t:
-            return np.zeros(3)
+            return np.zeros(3) if self._suspect is None else self._suspect[1].copy()
         horizon = t_s - self._t[-1]
         # The horizon the controller asks for, to score the experts at it.
         self._asked_s += 0.01 * (min(max(horizon, 0.0), self.settings.max_horizon_s)
                                  - self._asked_s)
+        if self._suspect is not None:
+            return self._suspect[1].copy()
         return self._blended(horizon)
 
 

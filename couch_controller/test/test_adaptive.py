@@ -85,9 +85,9 @@ def test_a_single_wild_sample_is_followed_but_not_extrapolated() -> None:
     # The next sample back on the breathing: forecasting resumes.
     back_t = glitch_t + 0.2
     adaptive.update(float(back_t), breathing(np.array([back_t]))[0])
-    assert not adaptive.guarded
+    assert not adaptive.guarded and adaptive.dropped == 1
     ahead = adaptive.predict(back_t + 0.3)
-    assert np.linalg.norm(ahead - breathing(np.array([back_t + 0.3]))[0]) < 1.5e-3
+    assert np.linalg.norm(ahead - breathing(np.array([back_t + 0.3]))[0]) < 0.3e-3
 
 
 def test_a_lasting_step_is_followed_after_one_sample() -> None:
@@ -105,7 +105,9 @@ def test_a_lasting_step_is_followed_after_one_sample() -> None:
             assert adaptive.guarded
         else:
             assert not adaptive.guarded
-    assert adaptive.glitches == 1
+    assert adaptive.glitches == 1 and adaptive.dropped == 0
+    assert adaptive.predict(t[-1] + 1.0)[1] == pytest.approx(
+        breathing(np.array([t[-1] + 1.0]))[0][1] + 0.008, abs=1.5e-3)
 
 
 @pytest.mark.parametrize('bad', [(float('nan'), [0, 0, 0]), (1.0, [0, float('inf'), 0]),

@@ -51,6 +51,7 @@ class TrackingResult:
     lag_estimate_s: float
     real_time_factor: float
     imaging_rate_hz: float | None
+    compensate: bool
     t_s: np.ndarray = field(repr=False)
     tumour_m: np.ndarray = field(repr=False)
     error_m: np.ndarray = field(repr=False)
@@ -75,6 +76,7 @@ class TrackingResult:
             'directions': list(self.directions),
             'lag_estimate_s': self.lag_estimate_s,
             'imaging_rate_hz': self.imaging_rate_hz,
+            'compensate': self.compensate,
             'duration_s': float(self.t_s[-1] - self.t_s[0]),
             'real_time_factor': self.real_time_factor,
         }
@@ -212,7 +214,7 @@ def evaluate_many(trace: Trace, settings: Sequence[TrackingSetting],
             e_rms_static_mm=rms_3d_mm(trace.position_m), e_rms_tracking_mm=rms_3d_mm(error),
             lag_estimate_s=loop.controller.lag_s,
             real_time_factor=len(loops) * end_s / max(wall, 1e-9),
-            imaging_rate_hz=setting.imaging_rate_hz,
+            imaging_rate_hz=setting.imaging_rate_hz, compensate=setting.compensating,
             t_s=times, tumour_m=trace.position_m, error_m=error, couch_m=couch_at))
     return results
 

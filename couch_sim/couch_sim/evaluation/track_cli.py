@@ -1,7 +1,8 @@
 """``couch_track``: evaluate tumour tracking on a respiratory trace, offline, without ROS.
 
     couch_track --trace FILE [--format kim|extmarker|csv|bag] [--latency-s L] [--no-predict]
-                [--predictor none|velocity|ridge|pattern] [--directions D [D ...]]
+                [--predictor none|velocity|ridge|pattern|adaptive] [--no-compensate]
+                [--directions D [D ...]]
                 [--imaging-rate-hz R] [--duration-s S] --json OUT.json [--plot OUT.png]
 
 Closes the loop between the trace (delivered ``--latency-s`` after each sample was true),
@@ -20,7 +21,7 @@ import textwrap
 from collections.abc import Sequence
 
 from couch_controller.prediction import PREDICTOR_ALIASES, PREDICTORS
-from couch_controller.tracking import AXES, DEFAULT_DIRECTIONS, direction_axes
+from couch_controller.tracking import AXES, DEFAULT_DIRECTIONS, DEFAULT_PREDICTOR, direction_axes
 from couch_sim.bags.traces import FORMATS, load_trace, load_trace_bag
 from couch_sim.errors import EvaluationError, SimError
 from couch_sim.evaluation.evaluate import TrackingResult, evaluate
@@ -38,8 +39,6 @@ _EXAMPLE = ('couch_track --trace data/traces/kim/LiverTraj_LargeSI70s_robot.txt'
             ' --latency-s 0.2 --directions lateral longitudinal vertical --json out.json'
             ' --plot out.png')
 
-#: The predictor couch_track uses unless told (the best of the comparison in the README).
-DEFAULT_PREDICTOR = 'pattern'
 
 
 def plot(result: TrackingResult, path: str) -> None:
@@ -81,6 +80,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                         default=DEFAULT_PREDICTOR,
                         help='forecast of the tumour position (none: the newest measured '
                         'position; hold is an alias of none; default: %(default)s)')
+    parser.add_argument('--no-compensate', action='store_true',
+                        help='do not invert the couch\'s identified response (the forecast '
+                        'then covers the couch\'s lag too)')
     parser.add_argument('--directions', nargs='+', default=list(DEFAULT_DIRECTIONS),
                         choices=list(AXES), help='tracked directions (default: the paper\'s)')
     parser.add_argument('--imaging-rate-hz', type=float,
@@ -102,7 +104,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         params = PlantParameters.load(args.params) if args.params else default_parameters('hexapod')
         result = evaluate(trace, params, latency_s=args.latency_s, predict=not args.no_predict,
                           directions=tuple(args.directions), predictor=args.predictor,
-                          imaging_rate_hz=args.imaging_rate_hz)
+                          imaging_rate_hz=args.imaging_rate_hz,
+                          compensate=not args.no_compensate)
     except (SimError, ValueError) as err:  # ValueError: the controller's direction check
         print(f'couch_track: {err}', file=sys.stderr)
         return 2
