@@ -25,12 +25,16 @@ def test_evaluator_on_a_sine_tracks_and_is_deterministic() -> None:
     pos = np.column_stack([np.zeros_like(t), 0.005 * np.sin(2 * np.pi * 0.2 * t),
                            0.002 * np.sin(2 * np.pi * 0.2 * t)])
     trace = Trace('sine', t, pos)
-    a = evaluate(trace, predictor='ridge')
-    b = evaluate(trace, predictor='ridge')
+    a = evaluate(trace, predictor='ridge', compensate=False)
+    b = evaluate(trace, predictor='ridge', compensate=False)
     assert a.e_rms_tracking_mm == b.e_rms_tracking_mm  # bit-identical
     assert a.e_rms_static_mm == pytest.approx(rms_3d_mm(pos))
     assert a.reduction > 0.7
-    assert 0.05 < a.lag_estimate_s < 0.4
+    assert 0.05 < a.lag_estimate_s < 0.4  # the couch's own lag
+    # With the couch's response inverted, what lag is left is the transport delay.
+    c = evaluate(trace, predictor='ridge')
+    assert c.compensate and c.reduction > 0.7
+    assert 0.0 <= c.lag_estimate_s < 0.1
 
 
 def test_evaluator_refuses_bad_settings() -> None:
