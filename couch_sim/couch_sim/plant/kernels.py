@@ -3,7 +3,10 @@
 The plant must step in well under 50 µs, and 100 plants at once in about 100 µs; in plain
 numpy the per-call cost on 6-element arrays alone exceeds that. These kernels loop over
 plants and joints in compiled code; ``couch_sim.plant.core`` and ``couch_sim.plant.mechanics``
-own the state (as the records below) and call them.
+own the state (as the records below) and call them. The run kernels (``hexapod_run``,
+``serial_run``) take any number of steps in one call, the command delay, the e-stop and the
+hexapod's refresh included: offline, ten steps per control tick, the Python around a
+one-step call cost more than the step.
 
 The hexapod's leg solution and Jacobian (``_legs``), rotation update (``_rotate``) and Newton
 forward kinematics (``_newton``, in ``hexapod_refresh`` and ``hexapod_forward``) appear here a
@@ -238,6 +241,15 @@ class PlatformArrays(NamedTuple):
     feedforward: np.ndarray  # (n, 6) gravity compensation at the measured pose, N
     phi: np.ndarray  # (n,) extension angle φ, rad
     phi_dot: np.ndarray  # (n,) rad/s
+
+
+class RefreshSchedule(NamedTuple):
+    """When and how the hexapod's run refreshes the kinematics (``hexapod_refresh``)."""
+
+    every: int  # steps from one refresh to the next
+    elapsed_s: float  # every × step_s, the interval the refresh's seed moves on by
+    tolerance: float  # the forward kinematics' residual, m
+    max_iterations: int  # Newton iterations before the forward kinematics give up
 
 
 # ---------------------------------------------------------------- hexapod legs
@@ -564,7 +576,7 @@ def hexapod_refresh(joints: np.ndarray, platform: PlatformArrays, legs: HexapodL
     return worst
 
 
-# Inlined into the step loops: a call would count references to every record array it gets
+# Inlined into the run loops: a call would count references to every record array it gets
 # (about 8 % of a hexapod's step).
 @njit(cache=True, inline='always')
 def _internal_controller(p: int, references: np.ndarray, joints: JointArrays,
@@ -597,16 +609,43 @@ def _internal_controller(p: int, references: np.ndarray, joints: JointArrays,
                                hold and tg_velocity[p, j] != 0.0)
 
 
-def _hexapod_step(references: np.ndarray, joints: JointArrays, control: ControllerState,
-                  platform: PlatformArrays, controller: ControllerParameters, friction: Friction,
-                  extension: ExtensionParameters, scratch: np.ndarray) -> None:
-    """One step of n hexapods: trajectory generator, PID + feedforward, mechanics.
+# Inlined into the run loops, outside their loops over couches.
+@njit(cache=True, inline='always')
+def _delay(queue: np.ndarray, slot: int, reference: np.ndarray) -> int:
+    """One step of the command delay: ``reference`` (n, 6) written to the ring ``queue``
+    (delay + 1, n, 6) at ``slot``; returns the next slot, whose reference was written delay
+    steps ago (with no delay, the one just written)."""
+    for p in range(reference.shape[0]):
+        for j in range(6):
+            queue[slot, p, j] = reference[p, j]
+    slot += 1
+    if slot == queue.shape[0]:
+        slot = 0
+    return slot
 
-    The feedforward is the gravity compensation at the measured pose
-    (``platform.feedforward``, kept current by ``hexapod_refresh``) plus kv·v and ka·a of
-    the trajectory generator's output (the packaged Protura fit uses kv on the side legs
-    only). ``scratch`` (n, 4, 6) is working memory, one slice per couch so that couches can
-    be stepped in parallel.
+
+def _hexapod_run(queue: np.ndarray, slot: int, reference: np.ndarray, steps: int,
+                 braked: bool, countdown: int, joints: JointArrays, control: ControllerState,
+                 platform: PlatformArrays, controller: ControllerParameters, friction: Friction,
+                 extension: ExtensionParameters, scratch: np.ndarray, legs: HexapodLegs,
+                 body: HexapodBody, refresh: RefreshSchedule) -> tuple[int, int, int, float]:
+    """``steps`` steps of n hexapods: command delay, trajectory generator, PID + feedforward,
+    mechanics and, when ``countdown`` runs out, the refresh (``hexapod_refresh``).
+
+    Each step writes ``reference`` (n, 6) into the delay ring ``queue`` at ``slot`` and
+    follows the reference the ring's next slot holds (see ``_delay``). ``braked`` (the
+    e-stop): the steps only zero the forces and move the ring on; the mechanics and their
+    countdown stand still. The feedforward is the gravity compensation at the measured pose
+    (``platform.feedforward``, kept current by the refresh) plus kv·v and ka·a of the
+    trajectory generator's output (the packaged Protura fit uses kv on the side legs only).
+    ``scratch`` (n, 4, 6) is working memory, one slice per couch so that couches can be
+    stepped in parallel.
+
+    Returns:
+        (steps done, next slot, countdown, residual): all ``steps`` and a residual of 0.0,
+        or, when a refresh's residual is not below ``refresh.tolerance`` (the couch left
+        its workspace), the steps done before that one (the state is that step's, refresh
+        included), the countdown as that step left it and the refresh's residual, m.
     """
     # The arrays are taken out of the records before the loop and one by one: numba's
     # parallel loop (0.68) loses writes through a record's fields, and to arrays taken out
@@ -629,55 +668,75 @@ def _hexapod_step(references: np.ndarray, joints: JointArrays, control: Controll
     e_k, e_k0, e_c = extension.stiffness, extension.residual_stiffness, extension.damping
     e_play = extension.play
     step_s = controller.step_s
-    for p in prange(position.shape[0]):
-        net = scratch[p, 0]
-        rhs = scratch[p, 1]
-        xdd = scratch[p, 2]
-        previous_velocity = scratch[p, 3]
-        _internal_controller(p, references, joints, control, controller, feedforward,
-                             previous_velocity)
-        for j in range(6):
-            v = velocity[p, j]
-            net[j] = force[p, j] - viscous[j] * v - coulomb[j] * math.tanh(v / coulomb_velocity)
-        f = phi[p]
-        dead = math.copysign(max(abs(f) - 0.5 * e_play, 0.0), f)
-        tau = e_k * dead + e_k0 * f + e_c * phi_dot[p]
-        for a in range(6):
-            total = gravity_wrench[p, a]
+    n = position.shape[0]
+    for done in range(steps):
+        slot = _delay(queue, slot, reference)
+        if braked:
+            for p in range(n):
+                for j in range(6):
+                    force[p, j] = 0.0  # the brakes hold the couch
+            continue
+        references = queue[slot]
+        for p in prange(n):
+            net = scratch[p, 0]
+            rhs = scratch[p, 1]
+            xdd = scratch[p, 2]
+            previous_velocity = scratch[p, 3]
+            _internal_controller(p, references, joints, control, controller, feedforward,
+                                 previous_velocity)
             for j in range(6):
-                total += jacobian[p, j, a] * net[j]
-            rhs[a] = total
-        rhs[3] += tau
-        for a in range(6):
-            total = 0.0
-            for b in range(6):
-                total += mass_inverse[p, a, b] * rhs[b]
-            xdd[a] = total
-            platform_acceleration[p, a] = total
-            twist[p, a] += total * step_s
-        a_hinge_z = xdd[2] + xdd[3] * hinge[p, 1] - xdd[4] * hinge[p, 0]
-        phi_dd = (-tau - e_mass * e_dist * a_hinge_z) / e_inertia - xdd[3]
-        for j in range(6):
-            total = 0.0
+                v = velocity[p, j]
+                net[j] = force[p, j] - viscous[j] * v - coulomb[j] * math.tanh(v / coulomb_velocity)
+            f = phi[p]
+            dead = math.copysign(max(abs(f) - 0.5 * e_play, 0.0), f)
+            tau = e_k * dead + e_k0 * f + e_c * phi_dot[p]
             for a in range(6):
-                total += jacobian[p, j, a] * xdd[a]
-            acceleration[p, j] = total
-            velocity[p, j] += total * step_s
-            position[p, j] += velocity[p, j] * step_s
-        phi_dot[p] += phi_dd * step_s
-        phi[p] += phi_dot[p] * step_s
+                total = gravity_wrench[p, a]
+                for j in range(6):
+                    total += jacobian[p, j, a] * net[j]
+                rhs[a] = total
+            rhs[3] += tau
+            for a in range(6):
+                total = 0.0
+                for b in range(6):
+                    total += mass_inverse[p, a, b] * rhs[b]
+                xdd[a] = total
+                platform_acceleration[p, a] = total
+                twist[p, a] += total * step_s
+            a_hinge_z = xdd[2] + xdd[3] * hinge[p, 1] - xdd[4] * hinge[p, 0]
+            phi_dd = (-tau - e_mass * e_dist * a_hinge_z) / e_inertia - xdd[3]
+            for j in range(6):
+                total = 0.0
+                for a in range(6):
+                    total += jacobian[p, j, a] * xdd[a]
+                acceleration[p, j] = total
+                velocity[p, j] += total * step_s
+                position[p, j] += velocity[p, j] * step_s
+            phi_dot[p] += phi_dd * step_s
+            phi[p] += phi_dot[p] * step_s
+        countdown -= 1
+        if countdown <= 0:
+            residual = hexapod_refresh(position, platform, legs, body, refresh.elapsed_s,
+                                       refresh.tolerance, refresh.max_iterations)
+            if not residual <= refresh.tolerance:  # NaN too
+                return done, slot, countdown, residual
+            countdown = refresh.every
+    return max(steps, 0), slot, countdown, 0.0
 
 
-#: One couch or a few: a plain loop. Many: the same loop across the cores (numba prange;
-#: not cached, since numba keys its cache by function, not by the parallel option).
-hexapod_step = njit(cache=True)(_hexapod_step)
-hexapod_step_parallel = njit(parallel=True)(_hexapod_step)
+#: One couch or a few: plain loops. Many: each step's loop over the couches across the cores
+#: (numba prange; not cached, since numba keys its cache by function, not by the parallel
+#: option).
+hexapod_run = njit(cache=True)(_hexapod_run)
+hexapod_run_parallel = njit(parallel=True)(_hexapod_run)
 
 
 @njit(cache=True)
-def serial_step(references: np.ndarray, joints: JointArrays, control: ControllerState,
-                controller: ControllerParameters, friction: Friction, body: SerialBody) -> None:
-    """One step of n serial couches (decoupled axes).
+def serial_run(queue: np.ndarray, slot: int, reference: np.ndarray, steps: int, braked: bool,
+               joints: JointArrays, control: ControllerState, controller: ControllerParameters,
+               friction: Friction, body: SerialBody) -> int:
+    """``steps`` steps of n serial couches (decoupled axes), command delay and e-stop as
+    ``hexapod_run``'s; returns the ring's next slot.
 
     With ``controller.hold_while_moving`` the integrators hold while their joint's
     trajectory moves: the feedforward (static load, kv·v, ka·a) carries the motion, and the
@@ -690,16 +749,25 @@ def serial_step(references: np.ndarray, joints: JointArrays, control: Controller
     step_s = controller.step_s
     n = position.shape[0]
     previous_velocity = np.empty(6)
-    for p in range(n):
-        _internal_controller(p, references, joints, control, controller, feedforward,
-                             previous_velocity)
-        for j in range(6):
-            v = velocity[p, j]
-            acc = (force[p, j] - viscous[j] * v - coulomb[j] * math.tanh(v / coulomb_velocity)
-                   - static_load[j]) / joint_mass[j]
-            acceleration[p, j] = acc
-            velocity[p, j] = v + acc * step_s
-            position[p, j] += velocity[p, j] * step_s
+    for _ in range(steps):
+        slot = _delay(queue, slot, reference)
+        if braked:
+            for p in range(n):
+                for j in range(6):
+                    force[p, j] = 0.0  # the brakes hold the couch
+            continue
+        references = queue[slot]
+        for p in range(n):
+            _internal_controller(p, references, joints, control, controller, feedforward,
+                                 previous_velocity)
+            for j in range(6):
+                v = velocity[p, j]
+                acc = (force[p, j] - viscous[j] * v - coulomb[j] * math.tanh(v / coulomb_velocity)
+                       - static_load[j]) / joint_mass[j]
+                acceleration[p, j] = acc
+                velocity[p, j] = v + acc * step_s
+                position[p, j] += velocity[p, j] * step_s
+    return slot
 
 
 def specialize(kernel: Any, *args: Any) -> Callable[..., Any]:

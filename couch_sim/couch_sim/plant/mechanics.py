@@ -29,14 +29,15 @@ their kind's state and parameters (as the kernels' records), step it, refresh it
 the platform and table-top poses of the measured joints; ``MECHANICS`` maps each couch
 model to its kind, and ``make_mechanics`` builds one. The plant owns what every couch has
 (the joints, the internal controller's state, the commands and the mode) and delegates the
-rest. The steps themselves are compiled (``couch_sim.plant.kernels``).
+rest. The steps themselves are compiled (``couch_sim.plant.kernels``): ``run`` takes any
+number of them in one call, with the plant's command delay and e-stop.
 """
 
 from __future__ import annotations
 
 import abc
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import numpy.typing as npt
@@ -54,12 +55,13 @@ from couch_sim.plant.kernels import (
     HexapodLegs,
     JointArrays,
     PlatformArrays,
+    RefreshSchedule,
     SerialBody,
     hexapod_forward,
     hexapod_refresh,
-    hexapod_step,
-    hexapod_step_parallel,
-    serial_step,
+    hexapod_run,
+    hexapod_run_parallel,
+    serial_run,
     specialize,
 )
 from couch_sim.plant.parameters import PlantParameters
@@ -70,6 +72,14 @@ REFRESH_TOLERANCE_M = 1e-12
 REFRESH_MAX_ITERATIONS = 8
 #: From this many couches on, the hexapod step runs on all cores.
 PARALLEL_FROM = 16
+
+
+class RunResult(NamedTuple):
+    """What a mechanics ``run`` did."""
+
+    steps: int  # the steps completed (a faulting step is not)
+    slot: int  # the command delay's next slot
+    fault: str  # why the faulting step failed, or '' (all steps completed)
 
 
 @dataclass(frozen=True)
@@ -160,9 +170,34 @@ class Mechanics(abc.ABC):
         """At rest where the joints are (the plant has just put them there)."""
 
     @abc.abstractmethod
+    def run(self, queue: np.ndarray, slot: int, reference: np.ndarray, steps: int,
+            braked: bool = False) -> RunResult:
+        """``steps`` steps in one compiled call, each with the plant's command delay.
+
+        Each step writes ``reference`` (n, 6) into the ring ``queue`` (delay + 1, n, 6) at
+        ``slot``, moves on to the next slot, and runs the internal controller toward the
+        reference found there (written delay steps ago), then the mechanics (the joints'
+        motion and the kind's own). ``braked`` (the e-stop): the steps zero the forces and
+        move the ring on, nothing else. ``queue`` and ``reference`` are C-contiguous float64
+        (the compiled call does not check them).
+
+        Returns:
+            The steps completed, the next slot and, if a step failed (the couch left its
+            workspace), why: the state is then as that step left it, and the steps after it
+            were not taken.
+        """
+
     def step(self, references: np.ndarray) -> None:
         """One step: the internal controller toward ``references`` (n, 6), then the
-        mechanics (the joints' motion and the kind's own)."""
+        mechanics (the joints' motion and the kind's own), without a command delay.
+
+        Raises:
+            PlantFault: the couch left its workspace (as the step left it).
+        """
+        queue = np.ascontiguousarray(references, dtype=np.float64).reshape(1, self.n, 6)
+        result = self.run(queue, 0, queue[0], 1)
+        if result.fault:
+            raise PlantFault(result.fault)
 
     def brake(self) -> None:
         """E-stop: the brakes hold the kind's own motion too (the plant stops the joints)."""
@@ -203,14 +238,17 @@ class SerialMechanics(Mechanics):
         static_load = np.asarray(mech['static_load'], dtype=np.float64)
         self.body = SerialBody(np.asarray(mech['mass'], dtype=np.float64), static_load,
                                np.tile(static_load, (self.n, 1)))
-        self._step_args = (joints, control, controller, self.friction, self.body)
-        self._step = specialize(serial_step, np.zeros((self.n, 6)), *self._step_args)
+        self._run_args = (joints, control, controller, self.friction, self.body)
+        self._run = specialize(serial_run, np.zeros((1, self.n, 6)), 0, np.zeros((self.n, 6)),
+                               0, False, *self._run_args)
 
     def reset(self) -> None:
         """Nothing of its own to reset."""
 
-    def step(self, references: np.ndarray) -> None:
-        self._step(references, *self._step_args)
+    def run(self, queue: np.ndarray, slot: int, reference: np.ndarray, steps: int,
+            braked: bool = False) -> RunResult:
+        slot = self._run(queue, slot, reference, steps, braked, *self._run_args)
+        return RunResult(max(steps, 0), slot, '')
 
     def platform_poses(self) -> np.ndarray:
         try:
@@ -264,10 +302,14 @@ class HexapodMechanics(Mechanics):
                                 np.ascontiguousarray(self.extension.joint_m))
         # Working memory of the step, one slice per couch (couches may step in parallel).
         self._scratch = np.zeros((n, 4, 6))
-        self._step_args = (joints, control, self.platform, controller, self.friction,
-                           self.extension_parameters, self._scratch)
-        kernel = hexapod_step_parallel if n >= PARALLEL_FROM else hexapod_step
-        self._step = specialize(kernel, np.zeros((n, 6)), *self._step_args)
+        schedule = RefreshSchedule(params.refresh_steps, params.refresh_steps * params.step_s,
+                                   REFRESH_TOLERANCE_M, REFRESH_MAX_ITERATIONS)
+        self._run_args = (joints, control, self.platform, controller, self.friction,
+                          self.extension_parameters, self._scratch, self.legs, self.body,
+                          schedule)
+        kernel = hexapod_run_parallel if n >= PARALLEL_FROM else hexapod_run
+        self._run = specialize(kernel, np.zeros((1, n, 6)), 0, np.zeros((n, 6)), 0, False, 0,
+                               *self._run_args)
         self._refresh = specialize(hexapod_refresh, np.zeros((n, 6)), self.platform, self.legs,
                                    self.body, 0.0, REFRESH_TOLERANCE_M, REFRESH_MAX_ITERATIONS)
         self._forward = specialize(hexapod_forward, np.zeros((n, 6)), np.zeros((n, 3, 3)),
@@ -285,19 +327,14 @@ class HexapodMechanics(Mechanics):
         self.refresh()
         self._countdown = self.params.refresh_steps
 
-    def step(self, references: np.ndarray) -> None:
-        """One step; every ``refresh_steps`` steps, the refresh (gravity compensation at the
-        measured pose).
-
-        Raises:
-            PlantFault: as ``refresh``.
-        """
-        self._step(references, *self._step_args)
-        self._countdown -= 1
-        if self._countdown <= 0:
-            p = self.params
-            self.refresh(p.refresh_steps * p.step_s)
-            self._countdown = p.refresh_steps
+    def run(self, queue: np.ndarray, slot: int, reference: np.ndarray, steps: int,
+            braked: bool = False) -> RunResult:
+        """As ``Mechanics.run``; every ``refresh_steps`` steps (not counting braked ones), the
+        refresh (gravity compensation at the measured pose), which fails as ``refresh``."""
+        done, slot, self._countdown, worst = self._run(queue, slot, reference, steps, braked,
+                                                       self._countdown, *self._run_args)
+        fault = '' if done >= steps else self._diverged(worst)
+        return RunResult(done, slot, fault)
 
     def refresh(self, elapsed_s: float = 0.0) -> None:
         """Update pose, Jacobian, mass matrix, gravity wrench, hinge and gravity compensation
@@ -310,8 +347,11 @@ class HexapodMechanics(Mechanics):
         worst = self._refresh(self.joints.position, self.platform, self.legs, self.body,
                               float(elapsed_s), REFRESH_TOLERANCE_M, REFRESH_MAX_ITERATIONS)
         if not worst <= REFRESH_TOLERANCE_M:
-            msg = f'forward kinematics of the measured joints diverged (residual {worst:.3g} m)'
-            raise PlantFault(msg)
+            raise PlantFault(self._diverged(worst))
+
+    @staticmethod
+    def _diverged(worst: float) -> str:
+        return f'forward kinematics of the measured joints diverged (residual {worst:.3g} m)'
 
     def forward(self, joints: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The platform poses of ``joints`` (n, 6), by Newton from the last refresh's poses.
@@ -402,5 +442,5 @@ def make_mechanics(kinematics: CouchKinematics, params: PlantParameters, joints:
 
 
 __all__ = ['MECHANICS', 'PARALLEL_FROM', 'REFRESH_MAX_ITERATIONS', 'REFRESH_TOLERANCE_M',
-           'Extension', 'HexapodMechanics', 'Mechanics', 'RigidBody', 'SerialMechanics',
-           'make_mechanics']
+           'Extension', 'HexapodMechanics', 'Mechanics', 'RigidBody', 'RunResult',
+           'SerialMechanics', 'make_mechanics']
