@@ -32,7 +32,7 @@ import numpy.typing as npt
 from couch_kinematics.base import CouchKinematics
 from couch_kinematics.errors import KinematicsError
 from couch_kinematics.models import load_model
-from couch_sim.errors import CommandError
+from couch_sim.errors import CommandError, PlantFault
 from couch_sim.plant.kernels import ControllerParameters, ControllerState, JointArrays
 from couch_sim.plant.mechanics import PARALLEL_FROM, Mechanics, make_mechanics
 from couch_sim.plant.parameters import PlantParameters, default_parameters
@@ -230,23 +230,31 @@ class Plant:
         Raises:
             PlantFault: the simulation left its valid range (the hexapod's refresh).
         """
-        # Command delay: a ring of delay+1 slots; the slot after the one written is the
-        # reference written delay steps ago.
-        slot = self._queue_index
-        self._queue[slot] = self.reference
-        slot = (slot + 1) % len(self._queue)
-        self._queue_index = slot
-        delayed = self._queue[slot]
-        if self.mode is PlantMode.ESTOPPED:
-            self.force[...] = 0.0  # brakes hold the couch
-        else:
-            self.mechanics.step(delayed)
-        self.steps += 1
+        self.run(1)
 
     def run(self, steps: int) -> None:
-        """Advance by ``steps`` steps."""
-        for _ in range(steps):
-            self.step()
+        """Advance all couches by ``steps`` steps, in one compiled call.
+
+        The same as ``steps`` calls of ``step``, to the bit: the reference does not change
+        in between, and a fault stops the run at the faulting step.
+
+        Raises:
+            PlantFault: the simulation left its valid range (the hexapod's refresh); the
+                plant is as the faulting step left it, as after ``step``: the ``steps``
+                attribute counts the steps before that one.
+        """
+        if steps <= 0:
+            return
+        # Command delay: a ring of delay+1 slots; the slot after the one written is the
+        # reference written delay steps ago. The compiled call takes the reference as it is
+        # (C-contiguous float64), and the e-stop's brakes hold the couch (zero forces).
+        reference = np.ascontiguousarray(self.reference, dtype=np.float64)
+        result = self.mechanics.run(self._queue, self._queue_index, reference, steps,
+                                    braked=self.mode is PlantMode.ESTOPPED)
+        self._queue_index = result.slot
+        self.steps += result.steps
+        if result.fault:
+            raise PlantFault(result.fault)
 
 
 #: PlantParameters and default_parameters live in couch_sim.plant.parameters (no numba).
