@@ -67,6 +67,25 @@ def trajectory_array(position: np.ndarray, velocity: np.ndarray, last_reference:
 
 
 @njit(cache=True)
+def trajectory_follow(position: np.ndarray, velocity: np.ndarray, last_reference: np.ndarray,
+                      references: np.ndarray, speed_limit: np.ndarray, accel_limit: np.ndarray,
+                      step_s: float, out: np.ndarray) -> None:
+    """``trajectory_array`` once per row of ``references`` (steps, m): ``out[k]`` (steps, m)
+    is the output after step k; the state arrays (m,) end in the last step's state.
+
+    Here rather than with its user (the study's ideal couch) because numba's cache is
+    invalidated by a change of this file only, and this inlines ``trajectory_step``.
+    """
+    for k in range(references.shape[0]):
+        for j in range(references.shape[1]):
+            position[j], velocity[j] = trajectory_step(
+                position[j], velocity[j], last_reference[j], references[k, j],
+                speed_limit[j], accel_limit[j], step_s)
+            last_reference[j] = references[k, j]
+            out[k, j] = position[j]
+
+
+@njit(cache=True)
 def trajectory_synchronized(position: np.ndarray, velocity: np.ndarray,
                             last_reference: np.ndarray, reference: np.ndarray,
                             speed_limit: np.ndarray, accel_limit: np.ndarray,

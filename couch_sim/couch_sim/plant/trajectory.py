@@ -24,7 +24,7 @@ from __future__ import annotations
 import numpy as np
 import numpy.typing as npt
 
-from couch_sim.plant.kernels import trajectory_array
+from couch_sim.plant.kernels import trajectory_array, trajectory_follow
 
 
 class TrajectoryGenerator:
@@ -68,3 +68,23 @@ class TrajectoryGenerator:
                          self.last_reference.reshape(-1), r.reshape(-1),
                          self.speed_limit.reshape(-1), self.accel_limit.reshape(-1), self.step_s)
         return self.position
+
+    def follow(self, references: npt.ArrayLike) -> np.ndarray:
+        """``step`` through each of ``references`` (steps, *shape) in one compiled loop.
+
+        Returns:
+            The output after each step, (steps, *shape); the generator ends in the last
+            step's state, as after as many calls of ``step``.
+        """
+        shape = self.position.shape
+        r = np.ascontiguousarray(np.asarray(references, dtype=np.float64))
+        if r.shape[1:] != shape:
+            msg = f'references of shape (steps, {", ".join(map(str, shape))}) expected, got {r.shape}'
+            raise ValueError(msg)
+        out = np.empty(r.shape)
+        m = self.position.size
+        trajectory_follow(self.position.reshape(-1), self.velocity.reshape(-1),
+                          self.last_reference.reshape(-1), r.reshape(-1, m),
+                          self.speed_limit.reshape(-1), self.accel_limit.reshape(-1),
+                          self.step_s, out.reshape(-1, m))
+        return out
