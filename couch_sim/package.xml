@@ -24,6 +24,7 @@
   <exec_depend>python3-numba</exec_depend>
   <exec_depend>python3-scipy</exec_depend>
   <exec_depend>python3-matplotlib</exec_depend>
+  <exec_depend>python3-tqdm</exec_depend>
   <exec_depend>rosgraph_msgs</exec_depend>
   <exec_depend>std_srvs</exec_depend>
   <exec_depend>builtin_interfaces</exec_depend>
@@ -32,7 +33,9 @@
   <exec_depend>launch_ros</exec_depend>
 
   <!-- pip only, no rosdep key: rosbags (bags are written and read with it, not rosbag2_py);
-       pip install rosbags, at the version of the checkout's constraints.txt. -->
+       distributed (of dask[distributed]: couch_study on a Dask cluster);
+       pip install rosbags 'dask[distributed]', at the versions of the checkout's
+       constraints.txt. -->
 
   <test_depend>python3-pytest</test_depend>
 

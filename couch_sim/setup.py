@@ -41,6 +41,7 @@ setup(
             'couch_fuzz = couch_sim.entry:couch_fuzz',
             'couch_mock_device = couch_sim.entry:couch_mock_device',
             'couch_track = couch_sim.entry:couch_track',
+            'couch_study = couch_sim.entry:couch_study',
         ],
     },
 )

@@ -38,11 +38,12 @@ ROSDEP_KEYS = {
     'numba': 'python3-numba',
     'matplotlib': 'python3-matplotlib',
     'serial': 'python3-serial',
+    'tqdm': 'python3-tqdm',
     'launch': 'launch',
     'launch_ros': 'launch_ros',
 }
 #: Imports with no rosdep key (pip only), which package.xml must name in a comment.
-PIP_ONLY = {'rosbags'}
+PIP_ONLY = {'rosbags', 'distributed'}
 
 #: The pure cores: no rclpy, testable with plain pytest (conversions may build messages).
 PURE_MODULES = [
@@ -72,7 +73,7 @@ PURE_MODULES = [
     'couch_bridge/couch_bridge/messages.py',
     'couch_bridge/couch_bridge/health.py',
     'couch_bridge/couch_bridge/device_clock.py',
-    # plant core, device engine, trace formats, offline evaluation, fuzz plans
+    # plant core, device engine, trace formats, offline evaluation and studies, fuzz plans
     'couch_sim/couch_sim/errors.py',
     'couch_sim/couch_sim/plant/core.py',
     'couch_sim/couch_sim/plant/kernels.py',
@@ -84,6 +85,10 @@ PURE_MODULES = [
     'couch_sim/couch_sim/device/engine.py',
     'couch_sim/couch_sim/bags/traces.py',
     'couch_sim/couch_sim/evaluation/evaluate.py',
+    'couch_sim/couch_sim/evaluation/references.py',
+    'couch_sim/couch_sim/evaluation/study.py',
+    'couch_sim/couch_sim/evaluation/study_executors.py',
+    'couch_sim/couch_sim/evaluation/study_report.py',
     'couch_sim/couch_sim/room/fuzz_inputs.py',
 ]
 
@@ -101,6 +106,7 @@ CLOCK_FREE_MODULES = [
     'couch_bridge/couch_bridge/link.py',
     'couch_sim/couch_sim/plant/core.py',
     'couch_sim/couch_sim/device/engine.py',
+    'couch_sim/couch_sim/evaluation/references.py',
     'couch_sim/couch_sim/room/fuzz_inputs.py',
 ]
 CLOCKS = {'time', 'datetime'}

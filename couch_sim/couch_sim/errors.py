@@ -35,6 +35,11 @@ class EvaluationError(SimError, ValueError):
     """A setting the offline evaluation cannot run with (latency, imaging rate)."""
 
 
+class StudyError(SimError, ValueError):
+    """A study file, or a study run, that cannot be carried out; the message names the study
+    file and the key (``settings.pattern.latency_s``) or the trace."""
+
+
 class BagError(SimError, RuntimeError):
     """A bag that cannot be written or read; the message names the bag, topic and reason."""
 
