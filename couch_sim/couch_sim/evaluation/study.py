@@ -689,8 +689,9 @@ def run_task(task: Task) -> list[dict[str, Any]]:
 
 
 #: The cost of a batch of plants beyond its loops, in loops: what one more task of the
-#: same trace costs (the plant's stepping, the imaging stream) beside its settings.
-BATCH_OVERHEAD_LOOPS = 1.0
+#: same trace costs beside its settings (measured: ten settings of the liver study on a
+#: 60 s trace took 18.8 s of CPU in one batch, 26.1 s one at a time).
+BATCH_OVERHEAD_LOOPS = 0.3
 
 
 def _split(items: Sequence[Any], parts: int) -> list[list[Any]]:
