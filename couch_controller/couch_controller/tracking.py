@@ -386,16 +386,19 @@ class TrackingOptions:
         return RESIDUAL_LEAD_FRACTION if self.compensating else LEAD_FRACTION
 
 
-def make_tracking(options: TrackingOptions) -> TrackingController:
-    """The tracking controller of ``options``.
+def make_tracking(options: TrackingOptions, model: Predictor | None = None) -> TrackingController:
+    """The tracking controller of ``options`` (with ``model`` as its predictor, if given).
 
     Raises:
         SettingsError: an unknown predictor or option, a direction, a lag or lead out of
             range.
     """
     o = options
-    predictor = (make_predictor(o.predictor, **dict(o.predictor_options)) if o.predict
-                 else make_predictor('none'))
+    if model is not None:
+        predictor = model
+    else:
+        predictor = (make_predictor(o.predictor, **dict(o.predictor_options)) if o.predict
+                     else make_predictor('none'))
     compensation = (ResponseInverse(o.response_t1_s, o.response_t2_s, identify=o.identify_response)
                     if o.compensating else None)
     return TrackingController(predictor, o.directions, lag_s=o.initial_lag_s(),

@@ -107,10 +107,7 @@ class TrackingSetting(TrackingOptions):
 
     def controller(self) -> TrackingController:
         """A fresh tracking controller: the one the controller node would make."""
-        controller = make_tracking(self)
-        if self.model is not None:
-            controller.predictor = self.model
-        return controller
+        return make_tracking(self, self.model)
 
     def predictor_label(self) -> str:
         if not self.predict:
