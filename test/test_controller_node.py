@@ -234,7 +234,7 @@ def test_a_controller_held_up_again_and_again_still_finds_a_silent_couch(
 @pytest.mark.long
 def test_tracking_a_replayed_trace_matches_the_offline_evaluator(room: Callable[..., Probe]) -> None:
     trace = load_trace(KIM / 'LiverTraj_LargeSI70s_robot.txt', 'kim').head(20.0)
-    probe = room('hexapod', 'predictor:=pattern')
+    probe = room('hexapod')  # the node's defaults: the adaptive predictor, the response inverse
     probe.holding = True
     assert probe.spin(lambda: probe.motion_state() == 'idle', 10)
     # Replay the trace in real time as the imaging system would, stamped when true.
@@ -263,8 +263,10 @@ def test_tracking_a_replayed_trace_matches_the_offline_evaluator(room: Callable[
     live_static = rms_3d_mm(np.array([sent[s] for s in stamps]))
     live_tracking = rms_3d_mm(np.array([errors[s] for s in stamps]))
     live = 1.0 - live_tracking / live_static
-    offline = evaluate(trace, predictor='pattern').reduction
-    assert live == pytest.approx(offline, rel=0.2), (live, offline)
+    offline = evaluate(trace).reduction  # the same loop, offline
+    # The same loop: within 5 points on 20 s (the demo's 60 s agree within 2; a busy machine
+    # delays the live one's ticks).
+    assert live == pytest.approx(offline, abs=0.05), (live, offline)
     # The stream stops: tracking holds and ends.
     assert probe.spin(lambda: probe.motion_state() == 'idle', 5)
     assert any('tracking input stale' in s.message for s in probe.statuses)

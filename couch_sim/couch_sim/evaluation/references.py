@@ -55,6 +55,12 @@ class OraclePredictor:
         t = t_s + self._t0
         return np.array([float(np.interp(t, self._t, x)) for x in self._x])
 
+    def trajectory(self, horizons_s: np.ndarray) -> np.ndarray:
+        """The true positions (3, m) at the newest measurement's time plus each horizon."""
+        t = (self._last or 0.0) + self._t0 + np.asarray(horizons_s, dtype=float)
+        out: np.ndarray = np.stack([np.interp(t, self._t, x) for x in self._x])
+        return out
+
     @property
     def last_time_s(self) -> float | None:
         return self._last
