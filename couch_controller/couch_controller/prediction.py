@@ -433,6 +433,10 @@ class AdaptiveSettings:
     glitch_floor_m: float = 1.5e-3
 
 
+#: Added to the experts' mean square errors before they are compared, m².
+_MSE_FLOOR_M2 = 1e-12
+
+
 class AdaptivePredictor:
     """Competing predictors weighted online by their recent error at the horizon asked.
 
@@ -593,8 +597,10 @@ class AdaptivePredictor:
         if np.all(np.isnan(self.mse)):
             return
         mse = np.where(np.isnan(self.mse), np.nanmax(self.mse), self.mse)
-        floor = max(float(mse.min()), 1e-12)
-        w = (mse / floor) ** -self.settings.power
+        # Relative to the best, with a floor of (1 µm)²: experts that all forecast a still
+        # target exactly weigh alike instead of dividing zero by zero.
+        mse = mse + _MSE_FLOOR_M2
+        w = (mse / float(mse.min())) ** -self.settings.power
         self.weights = w / w.sum()
 
     def predict(self, t_s: float) -> np.ndarray:

@@ -214,3 +214,23 @@ def test_make_tracking_builds_the_loop_with_and_without_prediction() -> None:
     assert off.lag_s == pytest.approx(0.2)
     with pytest.raises(SettingsError):
         make_tracking(TrackingOptions(predictor='crystal_ball'))
+
+
+def test_a_target_that_does_not_move_gives_a_finite_forecast() -> None:
+    """Every expert forecasts a still target exactly: their errors are all zero, and the
+    weights must not become 0/0 (a NaN reference, refused by the node, stopped tracking)."""
+    adaptive = AdaptivePredictor()
+    still = np.array([0.001, -0.002, 0.0005])
+    for ti in np.arange(0.0, 30.0, 0.2):
+        adaptive.update(float(ti), still)
+        adaptive.predict(ti + 0.3)
+    assert np.all(np.isfinite(adaptive.weights))
+    assert np.allclose(adaptive.predict(30.5), still, atol=1e-12)
+    controller = make_tracking(TrackingOptions(directions=('lateral', 'longitudinal', 'vertical')))
+    for ti in np.arange(0.0, 30.0, 0.2):
+        controller.measurement(float(ti), still)
+        for k in range(20):
+            now = ti + 0.01 * k
+            reference = controller.reference(now)
+            assert np.all(np.isfinite(reference))
+            controller.observe(now, reference, reference)

@@ -152,7 +152,7 @@ BAD_STUDIES = {
                             f'format: kim}}, {{path: {KIM / "LiverTraj_LargeSI70s_robot.txt"}, '
                             'format: csv}]\n' + GOOD_SETTINGS, ''),  # the same file: kept once
     'unknown setting key': (GOOD_TRACES + 'settings: {a: {latency: 0.2}}\n',
-                            r'settings.a.latency: unknown key; known: latency_s'),
+                            r'settings.a.latency: unknown key; known: .*latency_s'),
     'unknown predictor': (GOOD_TRACES + 'settings: {a: {predictor: crystal_ball}}\n',
                           "settings.a.predictor: unknown predictor 'crystal_ball'"),
     'unknown predictor option': (GOOD_TRACES + 'settings: {a: {predictor: ridge, '
