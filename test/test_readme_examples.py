@@ -2,7 +2,7 @@
 
 Each ``sh`` block of the user's guide runs as one bash script with job control on (as in a
 terminal: ``&`` starts a job in its own process group that Ctrl-C, SIGINT, reaches), in a
-scratch folder that has the checkout's ``data/`` and ``.venv/`` (so ``out/`` lands there, not
+scratch folder that has the checkout's ``data/``, ``bench/`` and ``.venv/`` (so ``out/`` lands there, not
 in the checkout). A line marked ``# Ctrl-C stops it`` runs until the test sends it SIGINT; the
 jobs a block leaves in the background get SIGINT at its end, as a user closing the terminal
 would. Every block must exit 0, every job must end on SIGINT with exit 0, and nothing may
@@ -85,6 +85,7 @@ def test_the_readme_has_runnable_examples() -> None:
 @pytest.mark.parametrize(('line', 'block'), runnable(), ids=lambda v: f'line{v}' if isinstance(v, int) else '')
 def test_readme_example_runs_as_written(line: int, block: str, tmp_path: Path) -> None:
     (tmp_path / 'data').symlink_to(ROOT / 'data')
+    (tmp_path / 'bench').symlink_to(ROOT / 'bench')  # the study files
     (tmp_path / '.venv').symlink_to(Path(sys.executable).parent.parent)
     try:
         result = subprocess.run(['bash', '-c', script(block)], cwd=tmp_path,

@@ -32,6 +32,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from couch_controller.errors import MeasurementError, SettingsError
+from couch_controller.window import SampleWindow
 
 
 class Predictor(Protocol):
@@ -51,32 +52,48 @@ class Predictor(Protocol):
         """Time of the newest measurement, None before the first."""
 
 
+def resampling_matrix(source_s: np.ndarray, target_s: np.ndarray) -> np.ndarray:
+    """M (len(source_s), len(target_s)) such that ``values @ M`` interpolates rows of
+    values given at ``source_s`` (increasing) linearly at ``target_s``, holding the end
+    values beyond the ends (as ``np.interp``): one product instead of an interp per row."""
+    source = np.asarray(source_s, dtype=float)
+    target = np.clip(np.asarray(target_s, dtype=float), source[0], source[-1])
+    i = np.clip(np.searchsorted(source, target, side='right') - 1, 0, source.size - 2)
+    f = (target - source[i]) / (source[i + 1] - source[i])
+    matrix = np.zeros((source.size, target.size))
+    columns = np.arange(target.size)
+    np.add.at(matrix, (i, columns), 1.0 - f)
+    np.add.at(matrix, (i + 1, columns), f)
+    return matrix
+
+
 class _History:
-    """Measurements kept for ``keep_s`` seconds behind the newest one."""
+    """Measurements kept for ``keep_s`` seconds behind the newest one (at least two)."""
 
     def __init__(self, keep_s: float):
         self.keep_s = keep_s
-        self.t: deque[float] = deque()
-        self.x: deque[np.ndarray] = deque()
+        self._window = SampleWindow(keep_s, 3, min_count=2)
 
     def add(self, t_s: float, position_m: np.ndarray) -> None:
         p = np.asarray(position_m, dtype=float).reshape(3)
         if not (math.isfinite(t_s) and np.all(np.isfinite(p))):
             raise MeasurementError(f'measurement at t={t_s!r}: non-finite time or position {p}')
-        if self.t and t_s <= self.t[-1]:
+        if len(self._window) and t_s <= self._window.newest_t:
             raise MeasurementError(f'measurement at {t_s:.6f} s is not after the last one '
-                             f'({self.t[-1]:.6f} s)')
-        self.t.append(float(t_s))
-        self.x.append(p)
-        while self.t[-1] - self.t[0] > self.keep_s and len(self.t) > 2:
-            self.t.popleft()
-            self.x.popleft()
+                                   f'({self._window.newest_t:.6f} s)')
+        self._window.append(float(t_s), p)
+
+    @property
+    def t(self) -> np.ndarray:
+        """Times (n,): a view, valid until the next measurement."""
+        return self._window.t
 
     def arrays(self) -> tuple[np.ndarray, np.ndarray]:
-        return np.fromiter(self.t, float, len(self.t)), np.array(self.x).reshape(-1, 3)
+        """Times (n,) and positions (n, 3): views, valid until the next measurement."""
+        return self._window.t, self._window.values
 
     def __len__(self) -> int:
-        return len(self.t)
+        return len(self._window)
 
 
 class HoldPredictor:
@@ -155,7 +172,7 @@ class VelocityPredictor:
 
     @property
     def last_time_s(self) -> float | None:
-        return self._history.t[-1] if len(self._history) else None
+        return float(self._history.t[-1]) if len(self._history) else None
 
 
 @dataclass(frozen=True)
@@ -186,6 +203,7 @@ class RidgePredictor:
         self._weights: np.ndarray | None = None  # (taps, horizons)
         self._fitted_at = -math.inf
         self._cache: tuple[Any, ...] | None = None
+        self._resamplers: dict[bytes, np.ndarray] = {}
         self.fits = 0
 
     @property
@@ -194,7 +212,7 @@ class RidgePredictor:
 
     @property
     def last_time_s(self) -> float | None:
-        return self._history.t[-1] if len(self._history) else None
+        return float(self._history.t[-1]) if len(self._history) else None
 
     def update(self, t_s: float, position_m: np.ndarray) -> None:
         self._history.add(t_s, position_m)
@@ -256,10 +274,10 @@ class RidgePredictor:
 
     def _newest_features(self) -> tuple[np.ndarray, np.ndarray]:
         t, x = self._history.arrays()
-        return self._features(t, x, np.array([t[-1]]))[0, :, 1:], x[-1]
+        return self._features(t, x, t[-1:])[0, :, 1:], x[-1].copy()
 
     def _horizon(self, t_s: float) -> float:
-        newest = self._history.t[-1]
+        newest = float(self._history.t[-1])
         return min(max(t_s - newest, 0.0), self.settings.max_horizon_s)
 
     def trajectory(self, horizons_s: np.ndarray) -> np.ndarray:
@@ -269,10 +287,19 @@ class RidgePredictor:
         if self._weights is None:
             return self._fallback.trajectory(horizons_s)
         newest, ahead = self._forecasts()
-        h = np.clip(horizons_s, 0.0, self.settings.max_horizon_s)
-        out: np.ndarray = newest[:, None] + np.stack([np.interp(h, self.horizons_s, row)
-                                                      for row in ahead])
+        out: np.ndarray = newest[:, None] + ahead @ self._resampler(horizons_s)
         return out
+
+    def _resampler(self, horizons_s: np.ndarray) -> np.ndarray:
+        """The matrix that takes forecasts at the trained horizons to ``horizons_s``
+        (cached: the adaptive predictor asks for the same horizons after every sample)."""
+        key = np.asarray(horizons_s, dtype=float).tobytes()
+        matrix = self._resamplers.get(key)
+        if matrix is None:
+            if len(self._resamplers) > 8:
+                self._resamplers.clear()
+            matrix = self._resamplers[key] = resampling_matrix(self.horizons_s, horizons_s)
+        return matrix
 
     def _forecasts(self) -> tuple[np.ndarray, np.ndarray]:
         key = (len(self._history), self._history.t[-1], self.fits)
@@ -344,13 +371,16 @@ class PatternPredictor(RidgePredictor):
         width = 3 * (s.taps - 1)
         self._lib_anchor = np.empty(capacity)
         self._lib_patterns = np.empty((capacity, width))
-        self._lib_norms = np.empty(capacity)
+        # Single-precision copies for choosing the candidates (see _ahead).
+        self._lib_patterns32 = np.empty((capacity, width), dtype=np.float32)
+        self._lib_norms32 = np.empty(capacity, dtype=np.float32)
         self._lib_futures = np.empty((capacity, 3, self.horizons_s.size))
         self._head = self._tail = 0
         self._next_anchor = -math.inf  # index (in anchor steps) of the next window to add
         self._patterns: np.ndarray | None = None
         self._futures: np.ndarray | None = None
-        self._norms: np.ndarray | None = None
+        self._patterns32: np.ndarray | None = None
+        self._norms32: np.ndarray | None = None
 
     def _fit(self) -> None:
         s = self.settings
@@ -371,7 +401,7 @@ class PatternPredictor(RidgePredictor):
             return
         rows = slice(self._head, self._tail)
         self._patterns, self._futures = self._lib_patterns[rows], self._lib_futures[rows]
-        self._norms = self._lib_norms[rows]
+        self._patterns32, self._norms32 = self._lib_patterns32[rows], self._lib_norms32[rows]
         self._weights = self._patterns  # marks the predictor trained
         self.fits += 1
 
@@ -380,8 +410,8 @@ class PatternPredictor(RidgePredictor):
         if self._tail + n > len(self._lib_anchor):
             kept = slice(self._head, self._tail)
             size = self._tail - self._head
-            for array in (self._lib_anchor, self._lib_patterns, self._lib_norms,
-                          self._lib_futures):
+            for array in (self._lib_anchor, self._lib_patterns, self._lib_futures,
+                          self._lib_patterns32, self._lib_norms32):
                 array[:size] = array[kept].copy()
             self._head, self._tail = 0, size
             if size + n > len(self._lib_anchor):  # more new windows than the room: keep the newest
@@ -391,23 +421,32 @@ class PatternPredictor(RidgePredictor):
         rows = slice(self._tail, self._tail + n)
         self._lib_anchor[rows] = anchors
         self._lib_patterns[rows] = patterns
-        self._lib_norms[rows] = (patterns ** 2).sum(axis=1)
+        self._lib_patterns32[rows] = patterns
+        self._lib_norms32[rows] = (patterns ** 2).sum(axis=1)
         self._lib_futures[rows] = futures
         self._tail += n
 
     def _ahead(self, feats: np.ndarray) -> np.ndarray:
-        assert self._patterns is not None and self._futures is not None and self._norms is not None
+        assert self._patterns is not None and self._futures is not None
+        assert self._patterns32 is not None and self._norms32 is not None
         s = self.settings
         query = feats.reshape(-1)
-        # |p − q|² = |p|² − 2 p·q + |q|², with |p|² kept: one product with the library.
-        distance = np.maximum(self._norms - 2.0 * (self._patterns @ query) + query @ query, 0.0)
-        k = min(int(s.neighbours), distance.size)
-        nearest = np.argpartition(distance, k - 1)[:k]
-        weights = 1.0 / (distance[nearest] + distance[nearest].min() + 1e-18)
+        # The neighbours by |p − q|² = |p|² − 2 p·q + |q|², with |p|² kept: one product
+        # with the library, in single precision (half the memory traffic; the candidates'
+        # order needs no more: a near neighbour's distance is about 1e-3 of |p|², single
+        # precision's error 1e-7 of it). |q|² is the same for all, so it is left out.
+        score = self._patterns32 @ query.astype(np.float32)
+        score *= -2.0
+        score += self._norms32
+        k = min(int(s.neighbours), score.size)
+        nearest = np.argpartition(score, k - 1)[:k]
+        offsets = self._patterns[nearest] - query  # in double precision from here on
+        distance = (offsets ** 2).sum(axis=1)
+        weights = 1.0 / (distance + distance.min() + 1e-18)
         # A weighted local linear fit around the query (a ridge on the slopes), whose value
         # at the query is the forecast: less biased than the neighbours' mean where the
         # query lies off-centre among them.
-        design = np.column_stack([np.ones(k), self._patterns[nearest] - query])
+        design = np.column_stack([np.ones(k), offsets])
         targets = self._futures[nearest].reshape(k, -1)
         gram = design.T @ (design * weights[:, None])
         scale = float(np.diag(gram)[1:].mean()) + 1e-18
@@ -478,8 +517,7 @@ class AdaptivePredictor:
         self.weights[0] = 1.0
         self._grid = np.zeros((3, self.horizons_s.size))  # blended forecast at horizons
         self._pending: deque[tuple[float, np.ndarray]] = deque()  # (target time, (n, 3))
-        self._t: deque[float] = deque(maxlen=64)
-        self._x: deque[np.ndarray] = deque(maxlen=64)
+        self._recent = SampleWindow(math.inf, 3, max_count=64)  # the newest measurements
         self._asked_s = 0.25  # running mean of the horizon the controller asks for, s
         self._innovation_ms = np.nan
         self._suspect: tuple[float, np.ndarray] | None = None
@@ -490,7 +528,7 @@ class AdaptivePredictor:
     def last_time_s(self) -> float | None:
         if self._suspect is not None:
             return self._suspect[0]
-        return self._t[-1] if self._t else None
+        return self._recent.newest_t if len(self._recent) else None
 
     def update(self, t_s: float, position_m: np.ndarray) -> None:
         p = np.asarray(position_m, dtype=float).reshape(3)
@@ -506,14 +544,14 @@ class AdaptivePredictor:
             # otherwise the suspect was an isolated glitch and is forgotten.
             suspect_t, suspect = self._suspect
             self._suspect = None
-            expected = self._blended(t_s - self._t[-1])
+            expected = self._blended(t_s - self._recent.newest_t)
             if float(((p - suspect) ** 2).sum()) <= float(((p - expected) ** 2).sum()):
                 self._feed(suspect_t, suspect)
             else:
                 self.dropped += 1
             self._feed(t_s, p)
             return
-        if self._t and self._is_glitch(t_s, p):
+        if len(self._recent) and self._is_glitch(t_s, p):
             self._suspect = (float(t_s), p.copy())
             self.glitches += 1
             return
@@ -522,7 +560,7 @@ class AdaptivePredictor:
     def _is_glitch(self, t_s: float, p: np.ndarray) -> bool:
         """Is ``p`` far off the forecast for its time (and the running innovation RMS)?"""
         s = self.settings
-        dt = t_s - self._t[-1]
+        dt = t_s - self._recent.newest_t
         innovation = float(((p - self._blended(dt)) ** 2).sum())
         if not math.isfinite(self._innovation_ms):
             self._innovation_ms = innovation
@@ -542,8 +580,7 @@ class AdaptivePredictor:
         s = self.settings
         for expert in self.experts:
             expert.update(t_s, p)
-        self._t.append(float(t_s))
-        self._x.append(p)
+        self._recent.append(float(t_s), p)
         self._score()
         forecasts = np.stack([e.trajectory(self.horizons_s) for e in self.experts])  # (n, 3, h)
         at = self._asked_s
@@ -574,9 +611,8 @@ class AdaptivePredictor:
 
     def _score(self) -> None:
         """Score the stored forecasts whose time the measurements now cover."""
-        newest = self._t[-1]
-        t = np.fromiter(self._t, float, len(self._t))
-        x = np.array(self._x)
+        t, x = self._recent.t, self._recent.values
+        newest = float(t[-1])
         while self._pending and self._pending[0][0] <= newest:
             target, forecasts = self._pending.popleft()
             if target < t[0]:
@@ -589,9 +625,10 @@ class AdaptivePredictor:
             self.mse[~fresh] += gain * (error[~fresh] - self.mse[~fresh])
 
     def _sample_s(self) -> float:
-        if len(self._t) < 2:
+        n = len(self._recent)
+        if n < 2:
             return 0.2
-        return (self._t[-1] - self._t[0]) / (len(self._t) - 1)
+        return (self._recent.newest_t - self._recent.oldest_t) / (n - 1)
 
     def _reweight(self) -> None:
         if np.all(np.isnan(self.mse)):
@@ -604,9 +641,9 @@ class AdaptivePredictor:
         self.weights = w / w.sum()
 
     def predict(self, t_s: float) -> np.ndarray:
-        if not self._t:
+        if not len(self._recent):
             return np.zeros(3) if self._suspect is None else self._suspect[1].copy()
-        horizon = t_s - self._t[-1]
+        horizon = t_s - self._recent.newest_t
         # The horizon the controller asks for, to score the experts at it.
         self._asked_s += 0.01 * (min(max(horizon, 0.0), self.settings.max_horizon_s)
                                  - self._asked_s)

@@ -22,16 +22,15 @@ Pure numpy, no ROS; times are arguments.
 from __future__ import annotations
 
 import math
-from collections import deque
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from scipy.signal import lfilter
 
 from couch_controller.errors import SettingsError
 from couch_controller.prediction import Predictor, make_predictor
+from couch_controller.window import SampleWindow
 
 #: Direction names and their iec_fixed axes.
 AXES = {'lateral': 0, 'longitudinal': 1, 'vertical': 2}
@@ -90,40 +89,33 @@ class LagEstimator:
         self.estimate_s = float(initial_s)
         self.window_s, self.max_lag_s = window_s, max_lag_s
         self.resolution_s, self.every_s, self.min_motion_m = resolution_s, every_s, min_motion_m
-        self._t: deque[float] = deque()
-        self._ref: deque[np.ndarray] = deque()
-        self._meas: deque[np.ndarray] = deque()
+        self._samples = SampleWindow(window_s, 6)  # (reference, measured) translations
         self._last_fit = -math.inf
         self.updates = 0
 
     def observe(self, t_s: float, reference_m: np.ndarray, measured_m: np.ndarray) -> float:
         """Add one sample; returns the current estimate, s."""
-        if self._t and t_s <= self._t[-1]:
+        samples = self._samples
+        if len(samples) and t_s <= samples.newest_t:
             return self.estimate_s
-        self._t.append(float(t_s))
-        self._ref.append(np.asarray(reference_m, dtype=float).reshape(3))
-        self._meas.append(np.asarray(measured_m, dtype=float).reshape(3))
-        while self._t[-1] - self._t[0] > self.window_s:
-            self._t.popleft()
-            self._ref.popleft()
-            self._meas.popleft()
-        if t_s - self._last_fit >= self.every_s and self._t[-1] - self._t[0] > 2 * self.max_lag_s:
+        samples.append(float(t_s), np.concatenate([np.ravel(reference_m), np.ravel(measured_m)]))
+        if (t_s - self._last_fit >= self.every_s
+                and samples.newest_t - samples.oldest_t > 2 * self.max_lag_s):
             self._last_fit = t_s
             self._fit()
         return self.estimate_s
 
     def _fit(self) -> None:
-        t = np.fromiter(self._t, float, len(self._t))
-        ref, meas = np.array(self._ref), np.array(self._meas)
+        t, values = self._samples.t, self._samples.values
+        ref, meas = values[:, :3], values[:, 3:]
         if float(np.sqrt(((ref - ref.mean(axis=0)) ** 2).sum(axis=1).mean())) < self.min_motion_m:
             return
         # Every fourth sample is enough for the cost (the signals are smooth at 100 Hz).
         valid = np.flatnonzero(t >= t[0] + self.max_lag_s)[::4]
         lags = np.arange(0.0, self.max_lag_s + 1e-12, self.resolution_s)
-        costs = np.empty(lags.size)
-        for i, d in enumerate(lags):
-            shifted = np.column_stack([np.interp(t[valid] - d, t, ref[:, k]) for k in range(3)])
-            costs[i] = float(((meas[valid] - shifted) ** 2).sum(axis=1).mean())
+        at = t[valid][None, :] - lags[:, None]  # (lags, samples): every delay at once
+        costs = sum(((meas[valid, k][None, :] - np.interp(at, t, ref[:, k])) ** 2).mean(axis=1)
+                    for k in range(3))
         best = int(np.argmin(costs))
         estimate = lags[best]
         if 0 < best < lags.size - 1:
@@ -151,10 +143,10 @@ class ResponseInverse:
     (see TrackingController), not also over the couch's own lag.
 
     T1 and T2 are identified online from the commanded and measured translations, per axis,
-    by least squares on the integrated equation (no derivatives of noisy signals): over
-    segments of ``segment_s``, ∫(y − r)dt = T2·Δr − T1·Δy. They are refitted every
-    ``every_s`` from the last ``window_s`` while the axis moves more than ``min_motion_m``
-    (RMS), and kept within [0, ``max_s``] with T2 <= T1; until then the initial values hold.
+    by an output-error fit (see :meth:`_best_models`). They are refitted every ``every_s``
+    from the last ``window_s`` (once it spans ``4 × segment_s``) while the axis moves more
+    than ``min_motion_m`` (RMS), and kept within [0, ``max_s``] with T2 <= T1; until then
+    the initial values hold.
     """
 
     def __init__(self, t1_s: float = RESPONSE_T1_S, t2_s: float = RESPONSE_T2_S, window_s: float = 30.0,
@@ -167,10 +159,9 @@ class ResponseInverse:
         self.t2_s = np.full(3, float(t2_s))
         self.window_s, self.segment_s, self.every_s = window_s, segment_s, every_s
         self.max_s, self.min_motion_m, self.identify = max_s, min_motion_m, identify
-        self._t: deque[float] = deque()
-        self._r: deque[np.ndarray] = deque()
-        self._y: deque[np.ndarray] = deque()
+        self._samples = SampleWindow(window_s, 6)  # (commanded, measured) translations
         self._last_fit = -math.inf
+        self._lag_cache: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # see _lags
         self._state: np.ndarray | None = None  # the filter's last output r, m
         self._state_t = 0.0
         self.fits = 0
@@ -195,30 +186,37 @@ class ResponseInverse:
 
     def observe(self, t_s: float, commanded_m: np.ndarray, measured_m: np.ndarray) -> None:
         """The commanded and the measured translation (3,) at ``t_s``."""
-        if not self.identify or (self._t and t_s <= self._t[-1]):
+        samples = self._samples
+        if not self.identify or (len(samples) and t_s <= samples.newest_t):
             return
-        self._t.append(float(t_s))
-        self._r.append(np.asarray(commanded_m, dtype=float).reshape(3))
-        self._y.append(np.asarray(measured_m, dtype=float).reshape(3))
-        while self._t[-1] - self._t[0] > self.window_s:
-            self._t.popleft()
-            self._r.popleft()
-            self._y.popleft()
-        if t_s - self._last_fit >= self.every_s and self._t[-1] - self._t[0] >= 4 * self.segment_s:
+        samples.append(float(t_s), np.concatenate([np.ravel(commanded_m), np.ravel(measured_m)]))
+        if (t_s - self._last_fit >= self.every_s
+                and samples.newest_t - samples.oldest_t >= 4 * self.segment_s):
             self._last_fit = t_s
             self._fit()
 
     def _fit(self) -> None:
-        t = np.fromiter(self._t, float, len(self._t))
-        r, y = np.array(self._r), np.array(self._y)
+        t, values = self._samples.t, self._samples.values
         # Resampled at the fit's step: the responses are smooth at breathing frequencies.
         grid = np.arange(t[0], t[-1], _FIT_STEP_S)
         for k in range(3):
-            rk, yk = np.interp(grid, t, r[:, k]), np.interp(grid, t, y[:, k])
+            rk, yk = np.interp(grid, t, values[:, k]), np.interp(grid, t, values[:, 3 + k])
             if float(np.sqrt(((yk - yk.mean()) ** 2).mean())) < self.min_motion_m:
                 continue
             self.t1_s[k], self.t2_s[k] = self._best_model(rk, yk)
         self.fits += 1
+
+    def _lags(self, n: int) -> tuple[np.ndarray, np.ndarray]:
+        """For signals of n samples: the spectra (candidates, n + 1) of the candidate lags'
+        impulse responses (1 − a)·aᵏ, k < n, a = exp(−step / T1), zero-padded to 2n; and
+        the powers aᵏ⁺¹ (candidates, n)."""
+        cached = self._lag_cache.get(n)
+        if cached is None:
+            a = np.exp(-_FIT_STEP_S / _T1_CANDIDATES_S)[:, None]
+            powers = a ** np.arange(n + 1)[None, :]
+            cached = np.fft.rfft((1.0 - a) * powers[:, :n], n=2 * n, axis=1), powers[:, 1:]
+            self._lag_cache = {n: cached}  # the window's length changes rarely once full
+        return cached
 
     def _best_model(self, r: np.ndarray, y: np.ndarray) -> tuple[float, float]:
         """(T1, T2) of the candidate model whose simulated response to r is nearest y.
@@ -226,23 +224,34 @@ class ResponseInverse:
         An output-error fit: the equation-error least squares (regressing on Δr and Δy)
         cannot tell T1 from T2 here, because r and y move almost together; simulating the
         candidates can. The model's response is y = ρ·r + (1 − ρ)·L(r), with L the
-        first-order lag of time constant T1 and ρ = T2/T1; for each T1 of a grid (and each
-        transport delay tried) the best ρ is a least-squares fit in closed form.
+        first-order lag of time constant T1 (r held over each step, started at y's first
+        value) and ρ = T2/T1; for each T1 of a grid and each transport delay tried, the best
+        ρ is a least-squares fit in closed form.
+
+        All candidate lags at once: L(r) is a causal convolution of r, computed by FFT for
+        the whole grid (numpy's; scipy.signal's lfilter, one candidate at a time, cost
+        270 calls per fit, and importing scipy.signal a second per process), plus the
+        decaying start value aⁿ⁺¹·y₀. A delayed fit uses a prefix of the same convolution.
         """
+        n = r.size
+        spectra, powers = self._lags(n)
+        filtered = np.fft.irfft(spectra * np.fft.rfft(r, n=2 * n)[None, :], n=2 * n, axis=1)[:, :n]
         best_cost, best = math.inf, (float(self.t1_s[0]), float(self.t2_s[0]))
         # The response also has a transport delay (commands, filters), which the remaining-
         # lag estimate covers; fitted without it, T1 would stand in for it.
         for shift in range(_MAX_SHIFT + 1):
-            rs, ys = r[:r.size - shift], y[shift:]
-            for t1 in _T1_CANDIDATES_S:
-                a = math.exp(-_FIT_STEP_S / t1)
-                lagged, _ = lfilter([1.0 - a], [1.0, -a], rs, zi=[a * ys[0]])
-                lagged = np.concatenate([[ys[0]], lagged[:-1]])  # r held over each step
-                u, v = rs - lagged, ys - lagged
-                ratio = min(max(float(u @ v) / max(float(u @ u), 1e-30), 0.0), _MAX_RATIO)
-                cost = float(((v - ratio * u) ** 2).mean())
-                if cost < best_cost:
-                    best_cost, best = cost, (float(t1), ratio * float(t1))
+            m = n - shift
+            rs, ys = r[:m], y[shift:]
+            out = filtered[:, :m] + powers[:, :m] * ys[0]
+            lagged = np.concatenate([np.full((out.shape[0], 1), ys[0]), out[:, :-1]], axis=1)
+            u, v = rs[None, :] - lagged, ys[None, :] - lagged
+            ratio = np.clip((u * v).sum(axis=1) / np.maximum((u * u).sum(axis=1), 1e-30),
+                            0.0, _MAX_RATIO)
+            costs = ((v - ratio[:, None] * u) ** 2).mean(axis=1)
+            i = int(np.argmin(costs))
+            if costs[i] < best_cost:
+                best_cost = float(costs[i])
+                best = (float(_T1_CANDIDATES_S[i]), float(ratio[i] * _T1_CANDIDATES_S[i]))
         first = min(best[0], self.max_s)
         return first, min(best[1], first)
 

@@ -153,7 +153,9 @@ def test_the_pattern_library_grown_incrementally_is_the_library_built_at_once() 
     feats, targets = p._examples(ht, hx, anchors)
     assert np.allclose(p._patterns, feats.reshape(len(anchors), -1), atol=1e-15)
     assert np.allclose(p._futures, targets, atol=1e-15)
-    assert np.allclose(p._norms, (p._patterns ** 2).sum(axis=1))
+    assert p._patterns32 is not None and p._norms32 is not None
+    assert np.allclose(p._patterns32, p._patterns, rtol=1e-6, atol=0.0)
+    assert np.allclose(p._norms32, (p._patterns ** 2).sum(axis=1), rtol=1e-6, atol=0.0)
 
 
 def simulate(t1: float, t2: float, delay_s: float, r: np.ndarray, dt: float) -> np.ndarray:
