@@ -205,6 +205,26 @@ class RidgePredictor:
         self._cache: tuple[Any, ...] | None = None
         self._resamplers: dict[bytes, np.ndarray] = {}
         self.fits = 0
+        # The training windows, kept incrementally: windows (anchored on a fixed grid of
+        # _anchor_step_s) are added as their futures become known and dropped when older
+        # than train_s (a window, once complete, never changes), so a refit costs only the
+        # new windows, whatever the history. Rows [_head, _tail) of arrays with room for
+        # twice the library; compacted when the end is reached.
+        self._anchor_step_s = self._library_step_s()
+        capacity = 2 * (int(s.train_s / self._anchor_step_s) + 2)
+        width = 3 * (s.taps - 1)
+        self._lib_anchor = np.empty(capacity)
+        self._lib_patterns = np.empty((capacity, width))  # features, (axis, lag) flattened
+        # Single-precision copies, for the pattern predictor's choice of neighbours.
+        self._lib_patterns32 = np.empty((capacity, width), dtype=np.float32)
+        self._lib_norms32 = np.empty(capacity, dtype=np.float32)
+        self._lib_futures = np.empty((capacity, 3, self.horizons_s.size))
+        self._head = self._tail = 0
+        self._next_anchor = -math.inf  # index (in anchor steps) of the next window to add
+
+    def _library_step_s(self) -> float:
+        """Spacing of the training windows: the grid's."""
+        return self.settings.grid_s
 
     @property
     def trained(self) -> bool:
@@ -230,19 +250,6 @@ class RidgePredictor:
         out: np.ndarray = values - values[:, :, :1]
         return out
 
-    def _training_set(self, anchor_step_s: float) -> tuple[np.ndarray, np.ndarray] | None:
-        """Features (a, 3, taps-1) and future displacements (a, 3, horizons) of past anchors
-        whose futures up to the longest horizon are already measured."""
-        s = self.settings
-        t, x = self._history.arrays()
-        newest = t[-1]
-        first = max(t[0] + (s.taps - 1) * s.grid_s, newest - s.train_s)
-        last = newest - s.max_horizon_s
-        if last - first < 5.0 * s.grid_s:
-            return None
-        anchors = np.arange(last, first, -anchor_step_s)[::-1]
-        return self._examples(t, x, anchors)
-
     def _examples(self, t: np.ndarray, x: np.ndarray,
                   anchors: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Features (a, 3, taps-1) and future displacements (a, 3, horizons) at anchors."""
@@ -254,15 +261,14 @@ class RidgePredictor:
 
     def _fit(self) -> None:
         s = self.settings
-        data = self._training_set(s.grid_s)
-        if data is None:
+        rows = self._grow_library()
+        if rows is None:
             return
-        feats, targets = data
         # One model for the three axes (pooled rows): breathing has one shape in every
         # direction, and pooling triples the data the weights are fitted on.
-        design = feats.reshape(-1, s.taps - 1)
+        design = self._lib_patterns[rows].reshape(-1, s.taps - 1)
         design = np.column_stack([design, np.ones(len(design))])
-        y = targets.reshape(-1, self.horizons_s.size)
+        y = self._lib_futures[rows].reshape(-1, self.horizons_s.size)
         gram = design.T @ design
         # Shrink the lag weights relative to their features' mean square; not the bias.
         scale = max(float(np.diag(gram)[:-1].mean()), 1e-18)
@@ -271,6 +277,49 @@ class RidgePredictor:
         gram[np.diag_indices_from(gram)] += shrink
         self._weights = np.linalg.solve(gram, design.T @ y)
         self.fits += 1
+
+    def _grow_library(self) -> slice | None:
+        """Add the windows whose futures are now measured, drop those older than
+        train_s; the rows of the library (None while it has fewer than 5)."""
+        s = self.settings
+        step = self._anchor_step_s
+        t, x = self._history.arrays()
+        newest = t[-1]
+        first = max(t[0] + (s.taps - 1) * s.grid_s, newest - s.train_s)
+        last = newest - s.max_horizon_s
+        start = max(math.ceil(first / step - 1e-9), self._next_anchor)
+        stop = math.floor(last / step + 1e-9)
+        if stop >= start:
+            anchors = np.arange(start, stop + 1) * step
+            feats, targets = self._examples(t, x, anchors)
+            self._append(anchors, feats.reshape(len(anchors), -1), targets)
+            self._next_anchor = stop + 1
+        while self._head < self._tail and self._lib_anchor[self._head] < first - 1e-9:
+            self._head += 1
+        if self._tail - self._head < 5:
+            return None
+        return slice(self._head, self._tail)
+
+    def _append(self, anchors: np.ndarray, patterns: np.ndarray, futures: np.ndarray) -> None:
+        n = len(anchors)
+        if self._tail + n > len(self._lib_anchor):
+            kept = slice(self._head, self._tail)
+            size = self._tail - self._head
+            for array in (self._lib_anchor, self._lib_patterns, self._lib_futures,
+                          self._lib_patterns32, self._lib_norms32):
+                array[:size] = array[kept].copy()
+            self._head, self._tail = 0, size
+            if size + n > len(self._lib_anchor):  # more new windows than the room: keep the newest
+                anchors, patterns, futures = anchors[-(len(self._lib_anchor) - size):], \
+                    patterns[-(len(self._lib_anchor) - size):], futures[-(len(self._lib_anchor) - size):]
+                n = len(anchors)
+        rows = slice(self._tail, self._tail + n)
+        self._lib_anchor[rows] = anchors
+        self._lib_patterns[rows] = patterns
+        self._lib_patterns32[rows] = patterns
+        self._lib_norms32[rows] = (patterns ** 2).sum(axis=1)
+        self._lib_futures[rows] = futures
+        self._tail += n
 
     def _newest_features(self) -> tuple[np.ndarray, np.ndarray]:
         t, x = self._history.arrays()
@@ -362,69 +411,42 @@ class PatternPredictor(RidgePredictor):
 
     def __init__(self, settings: PatternSettings = PatternSettings()) -> None:
         super().__init__(settings)
-        s = settings
-        # The library, kept incrementally: windows are added as their futures become known
-        # and dropped when older than train_s (a window, once complete, never changes), so
-        # a refit costs only the new windows, whatever the history. Rows [_head, _tail) of
-        # arrays with room for twice the library; compacted when the end is reached.
-        capacity = 2 * (int(s.train_s / s.anchor_step_s) + 2)
-        width = 3 * (s.taps - 1)
-        self._lib_anchor = np.empty(capacity)
-        self._lib_patterns = np.empty((capacity, width))
-        # Single-precision copies for choosing the candidates (see _ahead).
-        self._lib_patterns32 = np.empty((capacity, width), dtype=np.float32)
-        self._lib_norms32 = np.empty(capacity, dtype=np.float32)
-        self._lib_futures = np.empty((capacity, 3, self.horizons_s.size))
-        self._head = self._tail = 0
-        self._next_anchor = -math.inf  # index (in anchor steps) of the next window to add
         self._patterns: np.ndarray | None = None
         self._futures: np.ndarray | None = None
         self._patterns32: np.ndarray | None = None
         self._norms32: np.ndarray | None = None
+        self._kth_distance = math.inf  # the last query's k-th nearest distance (see _smallest)
+
+    def _library_step_s(self) -> float:
+        """Spacing of the library's windows: finer than the grid (see PatternSettings)."""
+        return self.settings.anchor_step_s
 
     def _fit(self) -> None:
-        s = self.settings
-        t, x = self._history.arrays()
-        newest = t[-1]
-        first = max(t[0] + (s.taps - 1) * s.grid_s, newest - s.train_s)
-        last = newest - s.max_horizon_s
-        start = max(math.ceil(first / s.anchor_step_s - 1e-9), self._next_anchor)
-        stop = math.floor(last / s.anchor_step_s + 1e-9)
-        if stop >= start:
-            anchors = np.arange(start, stop + 1) * s.anchor_step_s
-            feats, targets = self._examples(t, x, anchors)
-            self._append(anchors, feats.reshape(len(anchors), -1), targets)
-            self._next_anchor = stop + 1
-        while self._head < self._tail and self._lib_anchor[self._head] < first - 1e-9:
-            self._head += 1
-        if self._tail - self._head < 5:
+        rows = self._grow_library()
+        if rows is None:
             return
-        rows = slice(self._head, self._tail)
         self._patterns, self._futures = self._lib_patterns[rows], self._lib_futures[rows]
         self._patterns32, self._norms32 = self._lib_patterns32[rows], self._lib_norms32[rows]
         self._weights = self._patterns  # marks the predictor trained
         self.fits += 1
 
-    def _append(self, anchors: np.ndarray, patterns: np.ndarray, futures: np.ndarray) -> None:
-        n = len(anchors)
-        if self._tail + n > len(self._lib_anchor):
-            kept = slice(self._head, self._tail)
-            size = self._tail - self._head
-            for array in (self._lib_anchor, self._lib_patterns, self._lib_futures,
-                          self._lib_patterns32, self._lib_norms32):
-                array[:size] = array[kept].copy()
-            self._head, self._tail = 0, size
-            if size + n > len(self._lib_anchor):  # more new windows than the room: keep the newest
-                anchors, patterns, futures = anchors[-(len(self._lib_anchor) - size):], \
-                    patterns[-(len(self._lib_anchor) - size):], futures[-(len(self._lib_anchor) - size):]
-                n = len(anchors)
-        rows = slice(self._tail, self._tail + n)
-        self._lib_anchor[rows] = anchors
-        self._lib_patterns[rows] = patterns
-        self._lib_patterns32[rows] = patterns
-        self._lib_norms32[rows] = (patterns ** 2).sum(axis=1)
-        self._lib_futures[rows] = futures
-        self._tail += n
+    def _smallest(self, score: np.ndarray, k: int, query_norm: float) -> np.ndarray:
+        """Indices of the k smallest scores (|p|² − 2 p·q, so distance − |q|²).
+
+        Successive queries have neighbours at similar distances: the entries within a few
+        times the last query's k-th distance are chosen first (one comparison per entry)
+        and partitioned alone, which is several times cheaper than partitioning the whole
+        library. The result is exact: when at least k entries are within the bound, the k
+        smallest all are; otherwise the whole library is partitioned.
+        """
+        if math.isfinite(self._kth_distance):
+            bound = _NEIGHBOUR_BOUND_FACTOR * self._kth_distance - query_norm
+            candidates = np.flatnonzero(score <= bound)
+            if candidates.size >= k:
+                chosen: np.ndarray = candidates[np.argpartition(score[candidates], k - 1)[:k]]
+                return chosen
+        everything: np.ndarray = np.argpartition(score, k - 1)[:k]
+        return everything
 
     def _ahead(self, feats: np.ndarray) -> np.ndarray:
         assert self._patterns is not None and self._futures is not None
@@ -439,9 +461,10 @@ class PatternPredictor(RidgePredictor):
         score *= -2.0
         score += self._norms32
         k = min(int(s.neighbours), score.size)
-        nearest = np.argpartition(score, k - 1)[:k]
+        nearest = self._smallest(score, k, float(query @ query))
         offsets = self._patterns[nearest] - query  # in double precision from here on
         distance = (offsets ** 2).sum(axis=1)
+        self._kth_distance = float(distance.max())
         weights = 1.0 / (distance + distance.min() + 1e-18)
         # A weighted local linear fit around the query (a ridge on the slopes), whose value
         # at the query is the forecast: less biased than the neighbours' mean where the
@@ -454,6 +477,10 @@ class PatternPredictor(RidgePredictor):
         coef = np.linalg.solve(gram, (design * weights[:, None]).T @ targets)
         out: np.ndarray = coef[0].reshape(3, -1)
         return out
+
+
+#: The pattern search looks first within this many times the last query's k-th distance.
+_NEIGHBOUR_BOUND_FACTOR = 3.0
 
 
 @dataclass(frozen=True)

@@ -98,7 +98,7 @@ class LagEstimator:
         samples = self._samples
         if len(samples) and t_s <= samples.newest_t:
             return self.estimate_s
-        samples.append(float(t_s), np.concatenate([np.ravel(reference_m), np.ravel(measured_m)]))
+        samples.append(float(t_s), reference_m, measured_m)
         if (t_s - self._last_fit >= self.every_s
                 and samples.newest_t - samples.oldest_t > 2 * self.max_lag_s):
             self._last_fit = t_s
@@ -162,6 +162,7 @@ class ResponseInverse:
         self._samples = SampleWindow(window_s, 6)  # (commanded, measured) translations
         self._last_fit = -math.inf
         self._lag_cache: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # see _lags
+        self._gain_cache: tuple[tuple[float, bytes], np.ndarray] | None = None
         self._state: np.ndarray | None = None  # the filter's last output r, m
         self._state_t = 0.0
         self.fits = 0
@@ -177,19 +178,25 @@ class ResponseInverse:
             # The first reference: start the filter on its steady state for this target.
             out = target if self._state is None else self._state
         else:
-            dt = t_s - self._state_t
-            gain = np.array([-math.expm1(-dt / t2) if t2 > 1e-6 else 1.0 for t2 in self.t2_s])
-            out = self._state + gain * (target - self._state)
+            out = self._state + self._gain(t_s - self._state_t) * (target - self._state)
         self._state, self._state_t = out.copy(), float(t_s)
         result: np.ndarray = out
         return result
+
+    def _gain(self, dt: float) -> np.ndarray:
+        """The filter's gain per axis over ``dt`` (cached: the control period is fixed)."""
+        key = (dt, self.t2_s.tobytes())
+        if self._gain_cache is None or self._gain_cache[0] != key:
+            gain = np.array([-math.expm1(-dt / t2) if t2 > 1e-6 else 1.0 for t2 in self.t2_s])
+            self._gain_cache = (key, gain)
+        return self._gain_cache[1]
 
     def observe(self, t_s: float, commanded_m: np.ndarray, measured_m: np.ndarray) -> None:
         """The commanded and the measured translation (3,) at ``t_s``."""
         samples = self._samples
         if not self.identify or (len(samples) and t_s <= samples.newest_t):
             return
-        samples.append(float(t_s), np.concatenate([np.ravel(commanded_m), np.ravel(measured_m)]))
+        samples.append(float(t_s), commanded_m, measured_m)
         if (t_s - self._last_fit >= self.every_s
                 and samples.newest_t - samples.oldest_t >= 4 * self.segment_s):
             self._last_fit = t_s
@@ -284,6 +291,8 @@ class TrackingController:
         self.stale_after_s = stale_after_s
         self.last_measurement_s: float | None = None
         self.last_position_m = np.zeros(3)
+        self._mask = np.zeros(3)  # −1 on the tracked axes
+        self._mask[list(self.axes)] = -1.0
         #: With a response inverse the lag is what remains after it (the desired offset
         #: against the measured one), and the forecast covers only that and the latency.
         self.compensation = compensation
@@ -311,9 +320,8 @@ class TrackingController:
         return self.last_measurement_s is None or now_s - self.last_measurement_s > self.stale_after_s
 
     def _tracked(self, forecast: np.ndarray) -> np.ndarray:
-        offset = np.zeros(3)
-        for axis in self.axes:
-            offset[axis] = -forecast[axis]
+        """Minus the forecast on the tracked axes, zero on the others."""
+        offset: np.ndarray = self._mask * forecast
         return offset
 
     def desired_offset_m(self, now_s: float) -> np.ndarray:

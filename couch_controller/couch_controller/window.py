@@ -57,11 +57,20 @@ class SampleWindow:
     def clear(self) -> None:
         self._head = self._tail = 0
 
-    def append(self, t_s: float, values: np.ndarray) -> None:
+    def append(self, t_s: float, *parts: np.ndarray) -> None:
+        """Add a sample at ``t_s``: its values, or consecutive parts of them (no
+        concatenation needed)."""
         if self._tail == self._t.size:
             self._make_room()
         self._t[self._tail] = t_s
-        self._v[self._tail] = values
+        if len(parts) == 1:
+            self._v[self._tail] = parts[0]
+        else:
+            row, start = self._v[self._tail], 0
+            for part in parts:
+                stop = start + np.size(part)
+                row[start:stop] = np.ravel(part)
+                start = stop
         self._tail += 1
         t, head, keep = self._t, self._head, self.min_count
         while self._tail - head > keep and t_s - t[head] > self.keep_s:

@@ -236,3 +236,47 @@ def test_a_target_that_does_not_move_gives_a_finite_forecast() -> None:
             reference = controller.reference(now)
             assert np.all(np.isfinite(reference))
             controller.observe(now, reference, reference)
+
+
+def test_the_bounded_neighbour_search_finds_the_same_neighbours_as_a_full_search() -> None:
+    rng = np.random.default_rng(5)
+    t = np.cumsum(rng.uniform(0.15, 0.25, 900))
+    x = breathing(t) * (1.0 + 0.3 * np.sin(0.05 * t))[:, None] + rng.normal(0.0, 2e-4, (t.size, 3))
+    p = PatternPredictor(PatternSettings(train_s=120.0))
+    bounded = 0
+    for ti, xi in zip(t, x):
+        p.update(float(ti), xi)
+        if p._patterns32 is None:
+            continue
+        feats, _ = p._newest_features()
+        query = feats.reshape(-1)
+        score = p._patterns32 @ query.astype(np.float32) * -2.0 + p._norms32
+        k = min(p.settings.neighbours, score.size)
+        before = p._kth_distance
+        chosen = p._smallest(score, k, float(query @ query))
+        full = np.argpartition(score, k - 1)[:k]
+        assert sorted(score[chosen]) == sorted(score[full])  # the same k (ties aside)
+        bounded += math.isfinite(before) and bool(np.all(
+            score[chosen] <= 3.0 * before - query @ query))
+        p.predict(float(ti) + 0.2)  # sets the k-th distance the next query starts from
+    assert bounded > 500  # the bound did the work most of the time
+
+
+def test_the_response_fit_filters_the_candidates_as_the_recursion_does() -> None:
+    """The FFT filtering of every candidate lag at once equals the first-order recursion
+    it stands for, started at the measured value and with r held over each step."""
+    from couch_controller import tracking
+    rng = np.random.default_rng(3)
+    n = 257
+    r = np.cumsum(rng.normal(0.0, 1e-4, n))
+    inverse = ResponseInverse()
+    spectra, powers = inverse._lags(n)
+    filtered = np.fft.irfft(spectra * np.fft.rfft(r, n=2 * n)[None, :], n=2 * n, axis=1)[:, :n]
+    y0 = 0.003
+    for c, t1 in enumerate(tracking._T1_CANDIDATES_S):
+        a = math.exp(-tracking._FIT_STEP_S / t1)
+        out, state = np.empty(n), y0
+        for i in range(n):
+            state = a * state + (1.0 - a) * r[i]
+            out[i] = state
+        assert np.allclose(filtered[c] + powers[c] * y0, out, rtol=0.0, atol=1e-15)

@@ -35,6 +35,7 @@ from couch_interfaces.conversions import Level, Status, status_to_msg
 from couch_interfaces.errors import ContractError
 from couch_interfaces.node_support import CouchNode, declare_parameters, run_node
 from couch_interfaces.params import NodeHelp, ParameterSpec
+from couch_interfaces.realtime import make_process_realtime, realtime_parameters, request_from_parameters
 from couch_sim.bags.storage import STORAGES, SplitBagWriter
 from couch_sim.errors import BagError
 
@@ -82,6 +83,9 @@ PARAMETERS = (
                   minimum=0.0),
     ParameterSpec('discovery_period_s', 0.5, 'look for new topics this often', unit='s',
                   exclusive_minimum=0.0),
+    # A recorder that a busy machine preempts loses messages: best-effort samples that
+    # arrive while it waits for a core are dropped by the middleware, whatever the queue.
+    *realtime_parameters('recorder (the executor and the middleware\'s threads)'),
 )
 
 HELP = NodeHelp(
@@ -123,6 +127,9 @@ class RecorderNode(CouchNode):
         self.create_timer(period, self.discover)
         self.create_timer(0.1, lambda: self.writer.maybe_split(self.get_clock().now().nanoseconds))
         self.create_timer(1.0, self.publish_diagnostics)
+        self.realtime = make_process_realtime(request_from_parameters(p))
+        for problem in self.realtime.problems:
+            self.get_logger().warning(f'recorder: {problem}')
         self.discover()
         self.get_logger().info(f'recording to {self.output} ({storage}, splits of {split_s:g} s)')
 
@@ -175,7 +182,7 @@ class RecorderNode(CouchNode):
         lost = sum(self.lost.values())
         values = {'bag': str(self.output), 'files': str(len(stats.files)),
                   'bytes_on_disk': str(self.file_bytes()), 'lost': str(lost),
-                  'write_errors': str(self.write_errors)}
+                  'write_errors': str(self.write_errors), 'realtime': self.realtime.describe()}
         for topic, count in stats.messages.items():
             values[f'count{topic}'] = str(count)
         for topic, count in self.lost.items():

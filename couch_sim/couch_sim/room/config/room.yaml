@@ -33,6 +33,7 @@ couch_record:
   ros__parameters:
     storage: mcap
     split_duration_s: 0.9
+    thread_priority: 30      # below the controller: preempted, it loses messages
 couch_replay:
   ros__parameters:
     thread_priority: 50
