@@ -143,10 +143,10 @@ class ResponseInverse:
     (see TrackingController), not also over the couch's own lag.
 
     T1 and T2 are identified online from the commanded and measured translations, per axis,
-    by an output-error fit (see :meth:`_best_models`). They are refitted every ``every_s``
-    from the last ``window_s`` (once it spans ``4 × segment_s``) while the axis moves more
-    than ``min_motion_m`` (RMS), and kept within [0, ``max_s``] with T2 <= T1; until then
-    the initial values hold.
+    by an output-error fit (see :meth:`_best_model`), one axis per observation. They are
+    refitted every ``every_s`` from the last ``window_s`` (once it spans ``4 × segment_s``)
+    while the axis moves more than ``min_motion_m`` (RMS), and kept within [0, ``max_s``]
+    with T2 <= T1; until then the initial values hold.
     """
 
     def __init__(self, t1_s: float = RESPONSE_T1_S, t2_s: float = RESPONSE_T2_S, window_s: float = 30.0,
@@ -161,6 +161,7 @@ class ResponseInverse:
         self.max_s, self.min_motion_m, self.identify = max_s, min_motion_m, identify
         self._samples = SampleWindow(window_s, 6)  # (commanded, measured) translations
         self._last_fit = -math.inf
+        self._axes_due: list[int] = []  # the axes of a refit still to do (see observe)
         self._lag_cache: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # see _lags
         self._gain_cache: tuple[tuple[float, bytes], np.ndarray] | None = None
         self._state: np.ndarray | None = None  # the filter's last output r, m
@@ -197,21 +198,24 @@ class ResponseInverse:
         if not self.identify or (len(samples) and t_s <= samples.newest_t):
             return
         samples.append(float(t_s), commanded_m, measured_m)
-        if (t_s - self._last_fit >= self.every_s
+        if self._axes_due:
+            # One axis per observation: a refit holds the control loop a third as long.
+            self._fit_axis(self._axes_due.pop(0))
+            if not self._axes_due:
+                self.fits += 1
+        elif (t_s - self._last_fit >= self.every_s
                 and samples.newest_t - samples.oldest_t >= 4 * self.segment_s):
             self._last_fit = t_s
-            self._fit()
+            self._axes_due = [1, 2]
+            self._fit_axis(0)
 
-    def _fit(self) -> None:
+    def _fit_axis(self, k: int) -> None:
         t, values = self._samples.t, self._samples.values
         # Resampled at the fit's step: the responses are smooth at breathing frequencies.
         grid = np.arange(t[0], t[-1], _FIT_STEP_S)
-        for k in range(3):
-            rk, yk = np.interp(grid, t, values[:, k]), np.interp(grid, t, values[:, 3 + k])
-            if float(np.sqrt(((yk - yk.mean()) ** 2).mean())) < self.min_motion_m:
-                continue
+        rk, yk = np.interp(grid, t, values[:, k]), np.interp(grid, t, values[:, 3 + k])
+        if float(np.sqrt(((yk - yk.mean()) ** 2).mean())) >= self.min_motion_m:
             self.t1_s[k], self.t2_s[k] = self._best_model(rk, yk)
-        self.fits += 1
 
     def _lags(self, n: int) -> tuple[np.ndarray, np.ndarray]:
         """For signals of n samples: the spectra (candidates, n + 1) of the candidate lags'

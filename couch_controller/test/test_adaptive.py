@@ -280,3 +280,20 @@ def test_the_response_fit_filters_the_candidates_as_the_recursion_does() -> None
             state = a * state + (1.0 - a) * r[i]
             out[i] = state
         assert np.allclose(filtered[c] + powers[c] * y0, out, rtol=0.0, atol=1e-15)
+
+
+def test_a_refit_is_spread_over_three_observations_one_axis_each() -> None:
+    dt = 0.01
+    t = np.arange(0.0, 12.0, dt)
+    r = 0.005 * np.sin(2 * math.pi * 0.25 * t)
+    y = simulate(0.26, 0.12, 0.0, r, dt)
+    inverse = ResponseInverse(0.5, 0.0)
+    models = []
+    for ti, ri, yi in zip(t, r, y):
+        inverse.observe(float(ti), np.array([ri, ri, ri]), np.array([yi, yi, yi]))
+        models.append((inverse.fits, inverse.t1_s.copy()))
+    first = next(i for i, (_, t1) in enumerate(models) if np.any(t1 != 0.5))
+    # The first axis is fitted alone, the next two on the two observations after it.
+    assert list(models[first][1] != 0.5) == [True, False, False] and models[first][0] == 0
+    assert list(models[first + 1][1] != 0.5) == [True, True, False]
+    assert np.all(models[first + 2][1] != 0.5) and models[first + 2][0] == 1
