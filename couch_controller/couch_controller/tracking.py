@@ -46,6 +46,13 @@ DEFAULT_PREDICTOR = 'adaptive'
 #: cross-validation on the liver traces, see the README).
 RESIDUAL_LAG_S = 0.02
 RESIDUAL_LEAD_FRACTION = 1.0
+#: Largest lag the estimate may reach, s, with the response inverse and without it. Where
+#: the couch runs into its speed or acceleration limits it falls behind the reference by
+#: more than its lag; an estimate that follows makes the forecast look farther ahead, which
+#: asks for faster motion still (seen on external-marker traces of fast breathing: the
+#: residual estimate ran to 0.6 s and tracking fell 3 points below holding).
+RESIDUAL_MAX_LAG_S = 0.15
+UNCOMPENSATED_MAX_LAG_S = 0.6
 #: Without it: the couch's response lag at breathing frequencies (the hexapod's is about
 #: 0.2 s; the online estimate takes over after a few seconds), s.
 UNCOMPENSATED_LAG_S = 0.2
@@ -84,6 +91,8 @@ class LagEstimator:
 
     def __init__(self, initial_s: float, window_s: float = 20.0, max_lag_s: float = 0.6,
                  resolution_s: float = 0.01, every_s: float = 2.0, min_motion_m: float = 5e-4):
+        if not (math.isfinite(max_lag_s) and max_lag_s > 0.0):
+            raise SettingsError(f'largest lag {max_lag_s!r} s: a positive number expected')
         if not (math.isfinite(initial_s) and 0.0 <= initial_s <= max_lag_s):
             raise SettingsError(f'initial lag {initial_s!r} s outside [0, {max_lag_s}] s')
         self.estimate_s = float(initial_s)
@@ -282,14 +291,15 @@ class TrackingController:
     def __init__(self, predictor: Predictor, directions: Sequence[str] = DEFAULT_DIRECTIONS,
                  lag_s: float = 0.2, estimate_lag: bool = True, baseline: np.ndarray | None = None,
                  stale_after_s: float = 1.0, lead_fraction: float = LEAD_FRACTION,
-                 compensation: ResponseInverse | None = None):
+                 compensation: ResponseInverse | None = None,
+                 max_lag_s: float = UNCOMPENSATED_MAX_LAG_S):
         if not (math.isfinite(lead_fraction) and 0.0 <= lead_fraction <= 1.5):
             raise SettingsError(f'lead fraction {lead_fraction!r} outside [0, 1.5]')
         self.lead_fraction = float(lead_fraction)
         self.predictor = predictor
         self.axes = direction_axes(directions)
         self.directions = tuple(directions)
-        self.lag = LagEstimator(lag_s) if estimate_lag else None
+        self.lag = LagEstimator(lag_s, max_lag_s=max_lag_s) if estimate_lag else None
         self.fixed_lag_s = float(lag_s)
         self.baseline = np.eye(4) if baseline is None else np.array(baseline, dtype=float)
         self.stale_after_s = stale_after_s
@@ -375,8 +385,9 @@ class TrackingOptions:
     evaluator's settings both become these.
 
     ``predict`` False is the loop without prediction: the newest measured position, no
-    lag estimate and no response inverse. ``lag_s`` and ``lead_fraction`` default to the
-    values for the loop with or without the response inverse.
+    lag estimate and no response inverse. ``lag_s``, ``lead_fraction`` and ``max_lag_s``
+    (the largest lag estimate) default to the values for the loop with or without the
+    response inverse.
     """
 
     predict: bool = True
@@ -389,6 +400,7 @@ class TrackingOptions:
     identify_response: bool = True
     lag_s: float | None = None
     lead_fraction: float | None = None
+    max_lag_s: float | None = None
     estimate_lag: bool = True
     stale_after_s: float = 1.0
 
@@ -400,6 +412,11 @@ class TrackingOptions:
         if self.lag_s is not None:
             return self.lag_s
         return RESIDUAL_LAG_S if self.compensating else UNCOMPENSATED_LAG_S
+
+    def largest_lag_s(self) -> float:
+        if self.max_lag_s is not None:
+            return self.max_lag_s
+        return RESIDUAL_MAX_LAG_S if self.compensating else UNCOMPENSATED_MAX_LAG_S
 
     def lead(self) -> float:
         if self.lead_fraction is not None:
@@ -425,4 +442,4 @@ def make_tracking(options: TrackingOptions, model: Predictor | None = None) -> T
     return TrackingController(predictor, o.directions, lag_s=o.initial_lag_s(),
                               estimate_lag=o.estimate_lag and o.predict,
                               stale_after_s=o.stale_after_s, lead_fraction=o.lead(),
-                              compensation=compensation)
+                              compensation=compensation, max_lag_s=o.largest_lag_s())
