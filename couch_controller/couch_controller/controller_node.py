@@ -75,6 +75,7 @@ from couch_controller.tracking import (
     AXES,
     DEFAULT_PREDICTOR,
     LEAD_FRACTION,
+    MAX_LAG_S,
     RESIDUAL_LAG_S,
     RESIDUAL_LEAD_FRACTION,
     RESPONSE_T1_S,
@@ -170,12 +171,9 @@ PARAMETERS = (
                   'the response inverse (initial)', unit='s', minimum=0.0, maximum=0.6),
     ParameterSpec('residual_lag_s', RESIDUAL_LAG_S, 'latency left after the response inverse '
                   '(initial)', unit='s', minimum=0.0, maximum=0.6),
-    ParameterSpec('max_lag_s', UNCOMPENSATED_MAX_LAG_S, 'largest latency estimate without the '
-                  'response inverse (at least lag_s)', unit='s', exclusive_minimum=0.0,
-                  maximum=0.6),
-    ParameterSpec('residual_max_lag_s', RESIDUAL_MAX_LAG_S, 'largest estimate of the latency '
-                  'left after the response inverse (at least residual_lag_s)', unit='s',
-                  exclusive_minimum=0.0, maximum=0.6),
+    ParameterSpec('max_lag_s', MAX_LAG_S, 'largest latency estimate (at least lag_s, or '
+                  'residual_lag_s with the response inverse)', unit='s',
+                  exclusive_minimum=0.0, maximum=1.0),
     ParameterSpec('lead_fraction', LEAD_FRACTION, 'forecast this fraction of the lag ahead '
                   '(without the response inverse)', minimum=0.0, maximum=1.5),
     ParameterSpec('residual_lead_fraction', RESIDUAL_LEAD_FRACTION, 'forecast this fraction '
@@ -261,7 +259,7 @@ class ControllerNode(CouchNode):
                 compensate=p['compensate'], response_t1_s=p['response_t1_s'],
                 response_t2_s=p['response_t2_s'], identify_response=p['identify_response'],
                 lag_s=p['residual_lag_s'] if compensating else p['lag_s'],
-                max_lag_s=p['residual_max_lag_s'] if compensating else p['max_lag_s'],
+                max_lag_s=p['max_lag_s'],
                 lead_fraction=(p['residual_lead_fraction'] if compensating
                                else p['lead_fraction']),
                 estimate_lag=p['estimate_lag'], stale_after_s=p['tracking_timeout_s']))

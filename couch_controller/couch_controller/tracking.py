@@ -46,13 +46,14 @@ DEFAULT_PREDICTOR = 'adaptive'
 #: cross-validation on the liver traces, see the README).
 RESIDUAL_LAG_S = 0.02
 RESIDUAL_LEAD_FRACTION = 1.0
-#: Largest lag the estimate may reach, s, with the response inverse and without it. Where
-#: the couch runs into its speed or acceleration limits it falls behind the reference by
-#: more than its lag; an estimate that follows makes the forecast look farther ahead, which
-#: asks for faster motion still (seen on external-marker traces of fast breathing: the
-#: residual estimate ran to 0.6 s and tracking fell 3 points below holding).
-RESIDUAL_MAX_LAG_S = 0.15
-UNCOMPENSATED_MAX_LAG_S = 0.6
+#: Largest lag the estimate may reach, s. Where the couch runs into its speed or
+#: acceleration limits it falls behind the reference by more than its lag, and an estimate
+#: that follows makes the forecast look farther ahead (on two external-marker traces of
+#: fast breathing the estimate after the inverse ran to 0.6 s, and tracking fell 1.5 and 3.9
+#: points below holding). A bound of 0.15 s after the inverse halved those losses but cost
+#: the 0.2 s latency's median 0.2 points; leave-one-trace-out over the 24 shared traces
+#: chose 0.6 s (bench/tracking_cv_max_lag.yaml, doc/tracking.md).
+MAX_LAG_S = 0.6
 #: Without it: the couch's response lag at breathing frequencies (the hexapod's is about
 #: 0.2 s; the online estimate takes over after a few seconds), s.
 UNCOMPENSATED_LAG_S = 0.2
@@ -292,7 +293,7 @@ class TrackingController:
                  lag_s: float = 0.2, estimate_lag: bool = True, baseline: np.ndarray | None = None,
                  stale_after_s: float = 1.0, lead_fraction: float = LEAD_FRACTION,
                  compensation: ResponseInverse | None = None,
-                 max_lag_s: float = UNCOMPENSATED_MAX_LAG_S):
+                 max_lag_s: float = MAX_LAG_S):
         if not (math.isfinite(lead_fraction) and 0.0 <= lead_fraction <= 1.5):
             raise SettingsError(f'lead fraction {lead_fraction!r} outside [0, 1.5]')
         self.lead_fraction = float(lead_fraction)
@@ -385,9 +386,9 @@ class TrackingOptions:
     evaluator's settings both become these.
 
     ``predict`` False is the loop without prediction: the newest measured position, no
-    lag estimate and no response inverse. ``lag_s``, ``lead_fraction`` and ``max_lag_s``
-    (the largest lag estimate) default to the values for the loop with or without the
-    response inverse.
+    lag estimate and no response inverse. ``lag_s`` and ``lead_fraction`` default to the
+    values for the loop with or without the response inverse; ``max_lag_s`` is the largest
+    lag estimate.
     """
 
     predict: bool = True
@@ -400,7 +401,7 @@ class TrackingOptions:
     identify_response: bool = True
     lag_s: float | None = None
     lead_fraction: float | None = None
-    max_lag_s: float | None = None
+    max_lag_s: float = MAX_LAG_S
     estimate_lag: bool = True
     stale_after_s: float = 1.0
 
@@ -412,11 +413,6 @@ class TrackingOptions:
         if self.lag_s is not None:
             return self.lag_s
         return RESIDUAL_LAG_S if self.compensating else UNCOMPENSATED_LAG_S
-
-    def largest_lag_s(self) -> float:
-        if self.max_lag_s is not None:
-            return self.max_lag_s
-        return RESIDUAL_MAX_LAG_S if self.compensating else UNCOMPENSATED_MAX_LAG_S
 
     def lead(self) -> float:
         if self.lead_fraction is not None:
@@ -442,4 +438,4 @@ def make_tracking(options: TrackingOptions, model: Predictor | None = None) -> T
     return TrackingController(predictor, o.directions, lag_s=o.initial_lag_s(),
                               estimate_lag=o.estimate_lag and o.predict,
                               stale_after_s=o.stale_after_s, lead_fraction=o.lead(),
-                              compensation=compensation, max_lag_s=o.largest_lag_s())
+                              compensation=compensation, max_lag_s=o.max_lag_s)

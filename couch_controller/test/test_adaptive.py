@@ -216,6 +216,25 @@ def test_make_tracking_builds_the_loop_with_and_without_prediction() -> None:
     assert off.lag_s == pytest.approx(0.2)
     with pytest.raises(SettingsError):
         make_tracking(TrackingOptions(predictor='crystal_ball'))
+    # The largest lag estimate (0.6 s unless told), at least the initial one.
+    assert on.lag is not None and on.lag.max_lag_s == pytest.approx(0.6)
+    bounded = make_tracking(TrackingOptions(max_lag_s=0.15))
+    assert bounded.lag is not None and bounded.lag.max_lag_s == pytest.approx(0.15)
+    for bad in ({'max_lag_s': 0.0}, {'max_lag_s': math.nan}, {'max_lag_s': 0.1, 'lag_s': 0.3}):
+        with pytest.raises(SettingsError):
+            make_tracking(TrackingOptions(**bad))
+
+
+def test_a_couch_far_behind_does_not_push_the_lag_estimate_past_its_bound() -> None:
+    """A couch that falls 0.5 s behind (at its limits) is estimated at the bound."""
+    from couch_controller.tracking import LagEstimator
+    lag = LagEstimator(0.02, max_lag_s=0.15)
+    t = np.arange(0.0, 30.0, 0.01)
+    for ti in t:
+        ref = np.array([0.0, 0.005 * math.sin(2 * math.pi * 0.3 * ti), 0.0])
+        late = np.array([0.0, 0.005 * math.sin(2 * math.pi * 0.3 * (ti - 0.5)), 0.0])
+        lag.observe(float(ti), ref, late)
+    assert lag.updates > 0 and lag.estimate_s == pytest.approx(0.15)
 
 
 def test_a_target_that_does_not_move_gives_a_finite_forecast() -> None:
