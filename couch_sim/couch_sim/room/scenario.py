@@ -16,8 +16,10 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
+import os
 import shutil
 import sys
 import tempfile
@@ -28,12 +30,19 @@ import yaml
 
 from couch_interfaces import names, qos
 from couch_interfaces.processes import NodeProcess, find_executable
+from couch_interfaces.realtime import RealtimeRequest, make_process_realtime
 from couch_interfaces.statuses import OUTCOMES, CorrectionResult, StatusKey, StatusName
 from couch_sim.bags.traces import Trace
 from couch_sim.room.launcher import DEFAULT_PARAMS, Room, replay_spec, room_nodes
 
 #: How long the operator lets go of the enable between two corrections, s.
 RELEASE_S = 0.3
+#: SCHED_FIFO priority of this process (the operator's hand on the enable) while the room
+#: runs: above the recorder, below the controller. A clinical couch's enable is a switch
+#: on the pendant, which no busy computer delays; simulated by a process of the default
+#: policy it was starved by the room's real-time loops on a loaded machine for longer
+#: than the controller's 0.5 s enable timeout, and the correction stopped half way.
+OPERATOR_PRIORITY = 35
 TRACE = Path(__file__).resolve().parent / 'traces' / 'LiverTraj_RegularBreathing70s_robot.txt'
 
 
@@ -129,6 +138,10 @@ def run_room_demo(model: str, hardware: str, out_dir: Path, trace_s: float,
     try:
         say(f'starting the room ({model}, {"serial bridge + mock device" if hardware == "bridge" else "plant node"})')
         room.start()
+        # After the room started (its processes do not inherit it), before holding the enable.
+        hand = make_process_realtime(RealtimeRequest(priority=OPERATOR_PRIORITY))
+        for problem in hand.problems:
+            say(f'operator: {problem}')
         say('room up; holding the enable; imaging the patient')
         attempt_seen = '0'
 
@@ -183,6 +196,9 @@ def run_room_demo(model: str, hardware: str, out_dir: Path, trace_s: float,
         node.destroy_node()
         rclpy.try_shutdown()
         room.stop()
+        # The report and the offline figure are ordinary work again: not above others.
+        with contextlib.suppress(OSError):
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
         for scratch in (trace_bag.parent, work):  # the trace bag and the pty's folder
             shutil.rmtree(scratch, ignore_errors=True)
     report_dir = out_dir / 'report'
