@@ -28,6 +28,11 @@ from couch_sim.bags.traces import load_trace
 SHIPPED_TRACE = (Path(__file__).resolve().parents[1] / 'couch_sim' / 'couch_sim' / 'room' / 'traces'
                  / 'LiverTraj_RegularBreathing70s_robot.txt')
 TRACE_S = 15.0
+#: The rooms of this module run one at a time (one xdist worker: ``--dist loadgroup``): two
+#: rooms at once are some twelve processes, most of them real-time in the room, which on two
+#: cores beside the rest of the suite starved each other's loops (the drive faulted, the
+#: operator's enable lapsed).
+pytestmark = pytest.mark.xdist_group('room')
 
 
 def room_processes() -> list[tuple[int, str]]:
