@@ -18,9 +18,12 @@ every second.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import importlib
+import os
 import sys
+import threading
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -63,6 +66,15 @@ def offered_qos(profile: QoSProfile) -> Qos:
                bool(profile.avoid_ros_namespace_conventions))
 
 
+def _set_nice(value: int) -> int:
+    """Give every thread of this process the nice value ``value`` (on Linux each thread has
+    its own; threads started later inherit their creator's); the value in effect."""
+    for entry in os.listdir('/proc/self/task'):
+        with contextlib.suppress(OSError):  # refused (no privilege), or the thread ended
+            os.setpriority(os.PRIO_PROCESS, int(entry), value)
+    return os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+
+
 def _topic_name_problem(topic: str) -> str | None:
     """None for '' or an absolute topic name: the graph's names are absolute, so a relative
     one would never be recorded."""
@@ -85,6 +97,10 @@ PARAMETERS = (
                   exclusive_minimum=0.0),
     # A recorder that a busy machine preempts loses messages: best-effort samples that
     # arrive while it waits for a core are dropped by the middleware, whatever the queue.
+    # It needs its share of the cores, not deadlines: a nice value below 0 gives it that
+    # against ordinary processes without taking time from the real-time loops.
+    ParameterSpec('nice', 0, 'nice value of the process, -20 (most favoured) to 19; below '
+                  '0 needs the privilege (refused with one warning)', minimum=-20, maximum=19),
     *realtime_parameters('recorder (the executor and the middleware\'s threads)'),
 )
 
@@ -130,6 +146,9 @@ class RecorderNode(CouchNode):
         self.realtime = make_process_realtime(request_from_parameters(p))
         for problem in self.realtime.problems:
             self.get_logger().warning(f'recorder: {problem}')
+        self.nice = _set_nice(int(p['nice']))
+        if self.nice != int(p['nice']):
+            self.get_logger().warning(f'recorder: nice {p["nice"]} refused; it runs at {self.nice}')
         self.discover()
         self.get_logger().info(f'recording to {self.output} ({storage}, splits of {split_s:g} s)')
 
@@ -182,7 +201,8 @@ class RecorderNode(CouchNode):
         lost = sum(self.lost.values())
         values = {'bag': str(self.output), 'files': str(len(stats.files)),
                   'bytes_on_disk': str(self.file_bytes()), 'lost': str(lost),
-                  'write_errors': str(self.write_errors), 'realtime': self.realtime.describe()}
+                  'write_errors': str(self.write_errors), 'realtime': self.realtime.describe(),
+                  'nice': str(self.nice)}
         for topic, count in stats.messages.items():
             values[f'count{topic}'] = str(count)
         for topic, count in self.lost.items():

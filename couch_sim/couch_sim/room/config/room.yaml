@@ -33,7 +33,8 @@ couch_record:
   ros__parameters:
     storage: mcap
     split_duration_s: 0.9
-    thread_priority: 30      # below the controller: preempted, it loses messages
+    nice: -10                # its share of the cores against ordinary processes: preempted,
+                             # it lost messages (real-time, it took time from the loops)
 couch_replay:
   ros__parameters:
     thread_priority: 50
