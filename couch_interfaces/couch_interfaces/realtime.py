@@ -19,10 +19,11 @@ two calls does not warrant a dependency. No clock is read here.
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import os
 import threading
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -205,18 +206,37 @@ def make_process_realtime(request: RealtimeRequest) -> RealtimePolicy:
     """
     policy = make_thread_realtime(request)
     if policy.priority:
-        me = threading.get_native_id()
-        for entry in os.listdir('/proc/self/task'):
-            tid = int(entry)
-            if tid == me:
-                continue
-            try:
-                os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(policy.priority))
-                if request.cpus:
-                    os.sched_setaffinity(tid, request.cpus)
-            except OSError:
-                pass  # a thread that ended meanwhile
+        def apply(tid: int) -> None:
+            os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(policy.priority))
+            if request.cpus:
+                os.sched_setaffinity(tid, request.cpus)
+        _each_other_thread(apply)
     return policy
+
+
+def set_process_nice(value: int) -> int:
+    """Give every thread of this process the nice value ``value`` (on Linux each thread has
+    its own; threads started later inherit their creator's), for work that needs its share
+    of the cores rather than deadlines; returns the value in effect (the old one where the
+    system refused: below 0 needs the privilege)."""
+    def apply(tid: int) -> None:
+        os.setpriority(os.PRIO_PROCESS, tid, value)
+    me = threading.get_native_id()
+    with contextlib.suppress(OSError):
+        apply(me)
+    _each_other_thread(apply)
+    return os.getpriority(os.PRIO_PROCESS, me)
+
+
+def _each_other_thread(apply: Callable[[int], None]) -> None:
+    """``apply`` to every thread of this process but the calling one; a thread that ended
+    meanwhile, or a refusal, is skipped."""
+    me = threading.get_native_id()
+    for entry in os.listdir('/proc/self/task'):
+        tid = int(entry)
+        if tid != me:
+            with contextlib.suppress(OSError):
+                apply(tid)
 
 
 def realtime_parameters(loop: str, priority: int = 0) -> tuple[ParameterSpec, ...]:

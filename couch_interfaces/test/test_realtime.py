@@ -122,3 +122,23 @@ def test_the_timer_slack_is_tightened_for_the_calling_thread_only() -> None:
     thread.join()
     assert seen == [(True, 1_000)]
     assert libc.prctl(_PR_GET_TIMERSLACK, 0, 0, 0, 0) == before
+
+
+def test_set_process_nice_reaches_every_thread_and_says_what_holds() -> None:
+    import os
+    import threading
+
+    from couch_interfaces.realtime import set_process_nice
+
+    before = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+    stop = threading.Event()
+    worker = threading.Thread(target=stop.wait)
+    worker.start()
+    try:
+        wanted = min(before + 1, 19)  # raising the value is always allowed
+        assert set_process_nice(wanted) == wanted
+        assert os.getpriority(os.PRIO_PROCESS, worker.native_id) == wanted
+    finally:
+        stop.set()
+        worker.join()
+        set_process_nice(before)  # back (allowed here: the suite runs as root)

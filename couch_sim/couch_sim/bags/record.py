@@ -18,12 +18,9 @@ every second.
 
 from __future__ import annotations
 
-import contextlib
 import functools
 import importlib
-import os
 import sys
-import threading
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -38,7 +35,12 @@ from couch_interfaces.conversions import Level, Status, status_to_msg
 from couch_interfaces.errors import ContractError
 from couch_interfaces.node_support import CouchNode, declare_parameters, run_node
 from couch_interfaces.params import NodeHelp, ParameterSpec
-from couch_interfaces.realtime import make_process_realtime, realtime_parameters, request_from_parameters
+from couch_interfaces.realtime import (
+    make_process_realtime,
+    realtime_parameters,
+    request_from_parameters,
+    set_process_nice,
+)
 from couch_sim.bags.storage import STORAGES, SplitBagWriter
 from couch_sim.errors import BagError
 
@@ -64,15 +66,6 @@ def offered_qos(profile: QoSProfile) -> Qos:
                _qos_time(profile.deadline), _qos_time(profile.lifespan),
                QosLiveliness(int(profile.liveliness)), _qos_time(profile.liveliness_lease_duration),
                bool(profile.avoid_ros_namespace_conventions))
-
-
-def _set_nice(value: int) -> int:
-    """Give every thread of this process the nice value ``value`` (on Linux each thread has
-    its own; threads started later inherit their creator's); the value in effect."""
-    for entry in os.listdir('/proc/self/task'):
-        with contextlib.suppress(OSError):  # refused (no privilege), or the thread ended
-            os.setpriority(os.PRIO_PROCESS, int(entry), value)
-    return os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
 
 
 def _topic_name_problem(topic: str) -> str | None:
@@ -146,7 +139,7 @@ class RecorderNode(CouchNode):
         self.realtime = make_process_realtime(request_from_parameters(p))
         for problem in self.realtime.problems:
             self.get_logger().warning(f'recorder: {problem}')
-        self.nice = _set_nice(int(p['nice']))
+        self.nice = set_process_nice(int(p['nice']))
         if self.nice != int(p['nice']):
             self.get_logger().warning(f'recorder: nice {p["nice"]} refused; it runs at {self.nice}')
         self.discover()
