@@ -316,3 +316,16 @@ def test_a_refit_is_spread_over_three_observations_one_axis_each() -> None:
     assert list(models[first][1] != 0.5) == [True, False, False] and models[first][0] == 0
     assert list(models[first + 1][1] != 0.5) == [True, True, False]
     assert np.all(models[first + 2][1] != 0.5) and models[first + 2][0] == 1
+
+
+@pytest.mark.parametrize('bad', [0.0, -0.1, math.nan, math.inf, 1e9, 'far'])
+def test_the_node_refuses_a_largest_lag_it_cannot_use(bad: object) -> None:
+    """max_lag_s, as the controller node declares it: zero, negative, NaN, infinite, huge
+    or not a number is refused before any tracking starts."""
+    from couch_controller.controller_node import PARAMETERS
+    from couch_interfaces.params import check_value
+
+    spec = next(s for s in PARAMETERS if s.name == 'max_lag_s')
+    assert check_value(spec, 0.3) == 0.3
+    with pytest.raises((TypeError, ValueError)):
+        check_value(spec, bad)

@@ -142,3 +142,4 @@ def test_set_process_nice_reaches_every_thread_and_says_what_holds() -> None:
         stop.set()
         worker.join()
         set_process_nice(before)  # back (allowed here: the suite runs as root)
+
