@@ -434,7 +434,9 @@ class BridgeNode(CouchNode):
 
 
 def main(args: Sequence[str] | None = None) -> int:
-    return run_node(BridgeNode, args, HELP)
+    # The wait-set executor: the drive services' answers wake it through a guard condition,
+    # which the events executor does not serve.
+    return run_node(BridgeNode, args, HELP, events=False)
 
 
 if __name__ == '__main__':
