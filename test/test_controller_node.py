@@ -23,8 +23,6 @@ from geometry_msgs.msg import TransformStamped
 from couch_interfaces import names
 from couch_interfaces.conversions import (
     StampedTransform,
-    StampedVector,
-    point_to_msg,
     transform_to_msg,
 )
 from couch_interfaces.processes import NodeProcess
@@ -232,31 +230,42 @@ def test_a_controller_held_up_again_and_again_still_finds_a_silent_couch(
 
 
 @pytest.mark.long
-def test_tracking_a_replayed_trace_matches_the_offline_evaluator(room: Callable[..., Probe]) -> None:
+# On the treatment rooms' worker (test_room.py), one at a time: a room's real-time
+# processes beside it would take the cores from this one's.
+@pytest.mark.xdist_group('room')
+def test_tracking_a_replayed_trace_matches_the_offline_evaluator(
+        room: Callable[..., Probe], suite_process: Callable[..., NodeProcess],
+        tmp_path: Path) -> None:
+    from geometry_msgs.msg import PointStamped
+
+    from couch_interfaces import qos
+    from couch_sim.bags.trace_to_bag import write_trace_bag
+
     trace = load_trace(KIM / 'LiverTraj_LargeSI70s_robot.txt', 'kim').head(20.0)
-    probe = room('hexapod')  # the node's defaults: the adaptive predictor, the response inverse
+    # The room's scheduling (room.yaml): the couch's loop and the replay at SCHED_FIFO 50,
+    # the controller at 40 where allowed, so that the rest of the suite on the same cores
+    # does not delay the live loop. The controller's defaults otherwise: the adaptive
+    # predictor, the response inverse.
+    probe = room('hexapod', 'thread_priority:=40', plant_params=('thread_priority:=50',))
     probe.holding = True
     assert probe.spin(lambda: probe.motion_state() == 'idle', 10)
-    # Replay the trace in real time as the imaging system would, stamped when true.
-    start_ns = probe.now_ns()
     sent: dict[int, np.ndarray] = {}
-    k = 0
-
-    def publish_due() -> bool:
-        nonlocal k
-        now = probe.now_ns()
-        while k < trace.t_s.size and start_ns + int(trace.t_s[k] * 1e9) <= now:
-            stamp = start_ns + int(trace.t_s[k] * 1e9)
-            probe.tumour_pub.publish(point_to_msg(StampedVector(trace.position_m[k], stamp)))
-            sent[stamp] = trace.position_m[k]
-            k += 1
-        return k >= trace.t_s.size
-
-    assert probe.spin(publish_due, trace.duration_s + 10)
-    assert probe.motion_state() == 'tracking', [
-        (s.message, s.values.get('to')) for s in probe.statuses
-        if s.name == StatusName.MOTION]
-    probe.spin(lambda: False, 0.3)  # the last tracking errors
+    probe.node.create_subscription(
+        PointStamped, names.TOPIC_TUMOR_POSITION,
+        lambda m: sent.__setitem__(m.header.stamp.sec * 10**9 + m.header.stamp.nanosec,
+                                   np.array([m.point.x, m.point.y, m.point.z])), qos.STATE)
+    # Played in real time, as the imaging system would, stamped when true (restamped).
+    bag = tmp_path / 'trace'
+    write_trace_bag(trace, bag, 0)
+    replay = suite_process('couch_sim', 'couch_replay', '--ros-args', '-p', f'bag:={bag}',
+                           '-p', 'restamp:=true', '-p', 'thread_priority:=50',
+                           '-p', 'min_subscribers:=2')
+    assert probe.spin(lambda: replay.returncode is not None, trace.duration_s + 30), replay.output()
+    assert replay.returncode == 0, replay.output()
+    assert len(sent) >= 0.95 * trace.t_s.size, (len(sent), replay.output())
+    motion = [(s.message, s.values.get('to')) for s in probe.statuses
+              if s.name == StatusName.MOTION]
+    assert [to for _, to in motion].count('tracking') == 1, motion  # tracked, once through
     errors = {stamp: e for stamp, e in probe.errors if stamp in sent}
     assert len(errors) > 0.95 * len(sent)
     stamps = sorted(errors)
@@ -264,8 +273,7 @@ def test_tracking_a_replayed_trace_matches_the_offline_evaluator(room: Callable[
     live_tracking = rms_3d_mm(np.array([errors[s] for s in stamps]))
     live = 1.0 - live_tracking / live_static
     offline = evaluate(trace).reduction  # the same loop, offline
-    # The same loop: within 5 points on 20 s (the demo's 60 s agree within 2; a busy machine
-    # delays the live one's ticks).
+    # The same loop: within 5 points on 20 s (the demo's 60 s agree within 2).
     assert live == pytest.approx(offline, abs=0.05), (live, offline)
     # The stream stops: tracking holds and ends.
     assert probe.spin(lambda: probe.motion_state() == 'idle', 5)

@@ -442,7 +442,15 @@ def run_fuzz(*args: str, cwd: Path, timeout_s: float = 240.0) -> tuple[int, dict
     return done.returncode, summary, done.stderr
 
 
+#: The fuzz runs against the nodes share the worker of the treatment rooms (test_room.py),
+#: one test at a time: beside a room's real-time processes their nodes, at the default
+#: policy, stood still for seconds (a full run: "the controller's diagnostics paused for
+#: 9.8 s").
+TIMING = pytest.mark.xdist_group('room')
+
+
 @pytest.mark.long
+@TIMING
 def test_the_short_form_passes_against_the_plant_and_the_controller(tmp_path: Path) -> None:
     started = time.monotonic()
     code, summary, err = run_fuzz('--start', '--seed', '1', '--duration-s', str(SHORT_PHASE_S),
@@ -470,6 +478,7 @@ def test_the_short_form_passes_against_the_plant_and_the_controller(tmp_path: Pa
 
 
 @pytest.mark.long
+@TIMING
 def test_it_fails_when_the_couch_moves_while_disabled(room: Callable[..., Probe],
                                                       tmp_path: Path) -> None:
     """Attached to a running couch that something else moves (valid setpoints published
