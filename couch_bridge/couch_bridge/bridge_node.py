@@ -434,9 +434,7 @@ class BridgeNode(CouchNode):
 
 
 def main(args: Sequence[str] | None = None) -> int:
-    # The wait-set executor: the drive services' answers wake it through a guard condition,
-    # which the events executor does not serve.
-    return run_node(BridgeNode, args, HELP, events=False)
+    return run_node(BridgeNode, args, HELP)
 
 
 if __name__ == '__main__':

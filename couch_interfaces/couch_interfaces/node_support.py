@@ -18,8 +18,7 @@ from rcl_interfaces.srv import SetParameters, SetParametersAtomically
 from rclpy.callback_groups import CallbackGroup
 from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
 from rclpy.exceptions import InvalidParameterTypeException
-from rclpy.executors import Executor, ExternalShutdownException, SingleThreadedExecutor
-from rclpy.experimental import EventsExecutor
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
 from rclpy.parameter import Parameter
@@ -408,11 +407,8 @@ def _ros_args_problem(err: Exception) -> str:
 
 
 def run_node(factory: Callable[[], Node], args: Sequence[str] | None = None,
-             node_help: NodeHelp | None = None, *, events: bool = True) -> int:
+             node_help: NodeHelp | None = None) -> int:
     """Create the node from ``factory`` and spin it until SIGINT, SIGTERM or shutdown.
-
-    The spin is rclpy's ``EventsExecutor`` (``events``; see ``make_executor``), or its
-    wait-set executor for a node that needs guard conditions (``events=False``).
 
     With ``node_help``, ``-h`` / ``--help`` anywhere on the command line (also after
     ``--ros-args``) prints the help and returns 0 before ``rclpy.init``.
@@ -439,31 +435,14 @@ def run_node(factory: Callable[[], Node], args: Sequence[str] | None = None,
     # SIGUSR1 prints every thread's stack to stderr: for a node that does not stop, or stalls.
     faulthandler.register(signal.SIGUSR1, all_threads=True, chain=False)
     try:
-        return _init_and_spin(executable, factory, args, stop, events)
+        return _init_and_spin(executable, factory, args, stop)
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
 
 
-def make_executor(events: bool) -> Executor:
-    """The executor a node process spins.
-
-    ``events``: rclpy's ``EventsExecutor`` (``rclpy.experimental``, in Jazzy since 7.1.5).
-    It takes what the middleware reports ready from a queue, in C++; the wait-set executor
-    instead builds a wait set of every entity of the node in Python at every wake-up. On
-    this 2-core machine that cost an idle controller (about 200 wake-ups a second: its
-    100 Hz tick and the couch state) 47 % of a core, against 22 % with the events executor,
-    and the room's processes together used both cores. It serves no guard conditions
-    (``RuntimeError: Guard conditions not supported``): a node that has one spins the
-    wait-set executor (``events=False``).
-    """
-    if events:
-        return EventsExecutor()
-    return _Executor()
-
-
 def _init_and_spin(executable: str, factory: Callable[[], Node],
-                   args: Sequence[str] | None, stop: _StopRequest, events: bool) -> int:
+                   args: Sequence[str] | None, stop: _StopRequest) -> int:
     """``run_node`` from ``rclpy.init`` on (rclpy's own signal handlers are never in)."""
     try:
         init_ros(args, signal_handlers=False)
@@ -483,7 +462,7 @@ def _init_and_spin(executable: str, factory: Callable[[], Node],
             rclpy.logging.get_logger('couch').fatal(f'cannot start: {err}')
             return 2
         log_environment(node)
-        executor = make_executor(events)
+        executor = _Executor()
         executor.add_node(node)
         # The stop is this process's own, not rclpy's: rclpy's handler shuts the context
         # down from another thread at once, while a callback of the node may still run,
