@@ -8,10 +8,15 @@
 - ``replay``: a 200 s KIM liver trace converted with ``couch_trace_to_bag`` and played by
   ``couch_replay`` at rate 1; the node measures each message's publish lateness against its
   schedule (p50/p99/max), and this process the arrival jitter.
+- ``split``: the recorder's cost of a split, in this process (no ROS): a
+  ``SplitBagWriter`` with the room's nine topics and 0.9 s splits writes 60 s of a 100 Hz
+  topic; the CPU time of each write that closed a split and opened the next, first and
+  last (the bag's metadata grows with its files), and the CPU of the whole run as a share
+  of a core.
 
 Prints one JSON object.
 
-    .venv/bin/python bench/bench_bags.py [--soak-minutes 20] [--skip-soak] [--skip-replay]
+    .venv/bin/python bench/bench_bags.py [--soak-minutes 20] [--skip-soak] [--skip-replay] [--skip-split]
 """
 
 from __future__ import annotations
@@ -95,15 +100,55 @@ def replay(work: Path) -> dict:
         'p50': float(p50), 'p99': float(p99), 'max': float(worst)}, 'target_p99_ms': 2.0}
 
 
+#: The room's recorded topics and their types (the split re-adds every topic).
+ROOM_TOPICS = (
+    ('/couch/joint_states', 'sensor_msgs/msg/JointState'),
+    ('/couch/table_top_pose', 'geometry_msgs/msg/PoseStamped'),
+    ('/couch/reference_pose', 'geometry_msgs/msg/PoseStamped'),
+    ('/couch/setpoint', 'sensor_msgs/msg/JointState'),
+    ('/couch/correction_request', 'geometry_msgs/msg/TransformStamped'),
+    ('/couch/correction_status', 'diagnostic_msgs/msg/DiagnosticStatus'),
+    ('/couch/tracking_error', 'geometry_msgs/msg/Vector3Stamped'),
+    ('/patient/tumor_position', 'geometry_msgs/msg/PointStamped'),
+    ('/diagnostics', 'diagnostic_msgs/msg/DiagnosticArray'),
+)
+
+
+def split(work: Path, seconds: float = 60.0, split_s: float = 0.9) -> dict:
+    from couch_interfaces import qos
+    from couch_sim.bags.record import offered_qos
+    from couch_sim.bags.storage import SplitBagWriter
+
+    per_split = []
+    raw = bytes(200)
+    started = time.process_time()
+    with SplitBagWriter(work / 'split', 'mcap', split_duration_s=split_s) as writer:
+        for topic, msgtype in ROOM_TOPICS:
+            writer.add_topic(topic, msgtype, [offered_qos(qos.STATE)])
+        for k in range(int(seconds * 100)):
+            files, cpu = len(writer.stats.files), time.process_time()
+            writer.write(ROOM_TOPICS[0][0], k * 10_000_000, raw)
+            if len(writer.stats.files) > files:
+                per_split.append(time.process_time() - cpu)
+    cpu_s = time.process_time() - started
+    return {'splits': len(per_split), 'first_split_cpu_ms': round(per_split[0] * 1e3, 1),
+            'last_split_cpu_ms': round(per_split[-1] * 1e3, 1),
+            'median_split_cpu_ms': round(float(np.median(per_split)) * 1e3, 1),
+            'cpu_share_of_a_core': round(cpu_s / seconds, 3)}
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split('\n')[0])
     parser.add_argument('--soak-minutes', type=float, default=20.0)
     parser.add_argument('--skip-soak', action='store_true')
     parser.add_argument('--skip-replay', action='store_true')
+    parser.add_argument('--skip-split', action='store_true')
     args = parser.parse_args()
     work = Path(tempfile.mkdtemp(prefix='couch-bench-bags-'))
     report = {}
     try:
+        if not args.skip_split:
+            report['split'] = split(work)
         if not args.skip_replay:
             report['replay'] = replay(work)
         if not args.skip_soak:

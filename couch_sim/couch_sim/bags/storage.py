@@ -33,6 +33,13 @@ from rosbags.typesys.msg import get_types_from_msg
 
 from couch_sim.errors import BagError
 
+# PyYAML's libyaml (C) loader and dumper where the wheel has them: a split of the recorder
+# reads the split's metadata and writes the bag's at every split (0.9 s in the room), and
+# the pure-Python ones took a third of a split's CPU (about 60 ms of 200 ms here), more as
+# the bag's file list grew.
+_LOADER = getattr(yaml, 'CSafeLoader', yaml.SafeLoader)
+_DUMPER = getattr(yaml, 'CSafeDumper', yaml.SafeDumper)
+
 STORAGES = {'mcap': (StoragePlugin.MCAP, '.mcap'), 'sqlite3': (StoragePlugin.SQLITE3, '.db3')}
 
 
@@ -171,7 +178,8 @@ class SplitBagWriter:
             shutil.rmtree(folder, ignore_errors=True)
             self._index += 1
             return
-        meta = yaml.safe_load((folder / 'metadata.yaml').read_text())['rosbag2_bagfile_information']
+        meta = yaml.load((folder / 'metadata.yaml').read_text(), Loader=_LOADER)  # noqa: S506 - safe
+        meta = meta['rosbag2_bagfile_information']
         name = f'{self.path.name}_{self._index}{self.suffix}'
         src = folder / meta['relative_file_paths'][0]
         os.replace(src, self.path / name)
@@ -214,7 +222,8 @@ class SplitBagWriter:
             'ros_distro': 'jazzy',
         }
         tmp = self.path / '.metadata.yaml.tmp'
-        tmp.write_text(yaml.safe_dump({'rosbag2_bagfile_information': info}, sort_keys=False))
+        tmp.write_text(yaml.dump({'rosbag2_bagfile_information': info}, Dumper=_DUMPER,
+                                 sort_keys=False))
         os.replace(tmp, self.path / 'metadata.yaml')
 
     def flush(self) -> None:
