@@ -27,7 +27,9 @@ from pathlib import Path
 
 from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.event_handler import SubscriptionEventCallbacks
+from rclpy.exceptions import InvalidHandle
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.subscription import Subscription
 from rosbags.interfaces import Qos, QosDurability, QosHistory, QosLiveliness, QosReliability, QosTime
 
 from couch_interfaces import contract, names, qos
@@ -130,7 +132,7 @@ class RecorderNode(CouchNode):
             raise ContractError(str(err)) from err
         self.output = Path(output)
         self.lost: dict[str, int] = {}
-        self.subscriptions_by_topic: dict[str, object] = {}
+        self.subscriptions_by_topic: dict[str, Subscription] = {}
         self.write_errors = 0
         self.diag_pub = self.create_publisher(DiagnosticArray, names.TOPIC_DIAGNOSTICS, qos.STATE)
         self.create_timer(period, self.discover)
@@ -180,6 +182,28 @@ class RecorderNode(CouchNode):
         self.lost[topic] = int(getattr(info, 'total_count', self.lost[topic] + 1))
 
     def _on_message(self, topic: str, raw: bytes) -> None:
+        """Write the message the executor took, and every one that waits behind it on the
+        same subscription.
+
+        rclpy's executor hands over one message per wait of its wait set, and on this
+        2-core machine a wait cost the node about a millisecond: at the room's 300 and more
+        messages a second, with a split every 0.9 s, the recorder fell seconds behind and
+        its 1 000-deep queues overflowed (it recorded half the joint states of a demo). The
+        queue is drained here with the subscription's own take, as the executor takes.
+        """
+        self._write(topic, raw)
+        subscription = self.subscriptions_by_topic[topic]
+        for _ in range(DEPTH):
+            try:
+                with subscription.handle:
+                    taken = subscription.handle.take_message(subscription.msg_type, True)
+            except InvalidHandle:
+                return  # destroyed meanwhile (a stop)
+            if taken is None:
+                return
+            self._write(topic, taken[0])
+
+    def _write(self, topic: str, raw: bytes) -> None:
         try:
             self.writer.write(topic, self.get_clock().now().nanoseconds, raw)
         except Exception as err:  # noqa: BLE001 - a failed write is counted, recording goes on
