@@ -212,7 +212,10 @@ def test_a_controller_held_up_again_and_again_still_finds_a_silent_couch(
     """Each hold-up lets the watchdogs judge the world as at the last punctual tick for a
     while; hold-ups that keep coming (0.3 s each, 50 ms apart) must not hide a couch that
     stopped sending its state."""
-    probe = room('pps')
+    # The enable is not what is tested: a 2 s timeout, so that the probe's presses, late
+    # on a busy machine around the hold-ups, do not disable the couch before the state's
+    # watchdog judges it (a full run: "enable not refreshed within 0.5 s", no fault).
+    probe = room('pps', 'enable_timeout_s:=2.0')
     probe.holding = True
     assert probe.spin(lambda: probe.motion_state() == 'idle', 10)
     plant, controller = probe.processes['plant'], probe.processes['controller']
