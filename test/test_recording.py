@@ -308,3 +308,47 @@ def test_recorder_gets_every_message_a_replay_plays(
     assert recorder.stop() == 0, recorder.output()
     got = read_back(bag)[names.TOPIC_TUMOR_POSITION]
     assert [round(m.point.x * 1e3) for m in got] == list(range(n)), recorder.output()
+
+
+def test_recorder_takes_a_backlog_in_one_callback_and_loses_none_of_it(
+        suite_process: Callable[..., NodeProcess], ros_node: object,
+        spin_until: Callable[..., bool], tmp_path: Path) -> None:
+    """A recorder held up (here: stopped) while 400 messages arrive takes them all, in one
+    callback (``largest_batch``), when it runs again: one message per executor wake-up left
+    it seconds behind at the room's rates."""
+    import os
+
+    bag = tmp_path / 'backlog'
+    recorder = suite_process('couch_sim', 'couch_record', '--ros-args', '-p', f'output:={bag}',
+                             '-p', 'discovery_period_s:=0.2')
+    node = ros_node
+    poses = node.create_publisher(PoseStamped, names.TOPIC_TABLE_TOP_POSE, qos.STATE)
+    batches: list[int] = []
+
+    def on_diagnostics(msg: DiagnosticArray) -> None:
+        batches.extend(int(kv.value) for status in msg.status if status.name == 'couch_record'
+                       for kv in status.values if kv.key == 'largest_batch')
+    node.create_subscription(DiagnosticArray, names.TOPIC_DIAGNOSTICS, on_diagnostics, qos.STATE)
+    assert spin_until(node, lambda: poses.get_subscription_count() > 0 and batches, 60), \
+        recorder.output()
+    # 400: fewer than the middleware's shared-memory port holds for a reader that is not
+    # running (512 by default), which would drop the rest before the recorder saw them.
+    os.killpg(recorder.pid, signal.SIGSTOP)
+    try:
+        for k in range(400):
+            msg = PoseStamped()
+            msg.header.frame_id = 'iec_fixed'
+            msg.header.stamp.sec = 1 + k
+            poses.publish(msg)
+            if k % 100 == 99:
+                spin_until(node, lambda: False, 0.05)  # the middleware hands them on
+    finally:
+        os.killpg(recorder.pid, signal.SIGCONT)
+    assert spin_until(node, lambda: bool(batches) and batches[-1] >= 300, 30), \
+        (batches[-5:], recorder.output())
+    recorder.stop()
+    with AnyReader([bag]) as reader:
+        connections = [c for c in reader.connections if c.topic == names.TOPIC_TABLE_TOP_POSE]
+        seconds = sorted(reader.deserialize(raw, c.msgtype).header.stamp.sec
+                         for c, _, raw in reader.messages(connections=connections))
+    assert seconds == list(range(1, 401))

@@ -134,6 +134,7 @@ class RecorderNode(CouchNode):
         self.lost: dict[str, int] = {}
         self.subscriptions_by_topic: dict[str, Subscription] = {}
         self.write_errors = 0
+        self.largest_batch = 0  # the most messages of a topic taken in one callback
         self.diag_pub = self.create_publisher(DiagnosticArray, names.TOPIC_DIAGNOSTICS, qos.STATE)
         self.create_timer(period, self.discover)
         self.create_timer(0.1, lambda: self.writer.maybe_split(self.get_clock().now().nanoseconds))
@@ -193,15 +194,19 @@ class RecorderNode(CouchNode):
         """
         self._write(topic, raw)
         subscription = self.subscriptions_by_topic[topic]
-        for _ in range(DEPTH):
-            try:
+        batch = 1
+        try:
+            while batch < DEPTH:
                 with subscription.handle:
                     taken = subscription.handle.take_message(subscription.msg_type, True)
-            except InvalidHandle:
-                return  # destroyed meanwhile (a stop)
-            if taken is None:
-                return
-            self._write(topic, taken[0])
+                if taken is None:
+                    break
+                self._write(topic, taken[0])
+                batch += 1
+        except InvalidHandle:
+            pass  # destroyed meanwhile (a stop)
+        # How far behind the recorder fell at worst, in messages of one topic (diagnostics).
+        self.largest_batch = max(self.largest_batch, batch)
 
     def _write(self, topic: str, raw: bytes) -> None:
         try:
@@ -218,7 +223,8 @@ class RecorderNode(CouchNode):
         lost = sum(self.lost.values())
         values = {'bag': str(self.output), 'files': str(len(stats.files)),
                   'bytes_on_disk': str(self.file_bytes()), 'lost': str(lost),
-                  'write_errors': str(self.write_errors), 'realtime': self.realtime.describe(),
+                  'write_errors': str(self.write_errors), 'largest_batch': str(self.largest_batch),
+                  'realtime': self.realtime.describe(),
                   'nice': str(self.nice)}
         for topic, count in stats.messages.items():
             values[f'count{topic}'] = str(count)
