@@ -214,6 +214,16 @@ def make_process_realtime(request: RealtimeRequest) -> RealtimePolicy:
     return policy
 
 
+def make_process_ordinary() -> None:
+    """Every thread of this process back to the default policy (SCHED_OTHER), the undoing of
+    ``make_process_realtime``; a refusal is skipped."""
+    def apply(tid: int) -> None:
+        os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
+    with contextlib.suppress(OSError):
+        apply(threading.get_native_id())
+    _each_other_thread(apply)
+
+
 def set_process_nice(value: int) -> int:
     """Give every thread of this process the nice value ``value`` (on Linux each thread has
     its own; threads started later inherit their creator's), for work that needs its share

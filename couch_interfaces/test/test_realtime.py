@@ -143,3 +143,31 @@ def test_set_process_nice_reaches_every_thread_and_says_what_holds() -> None:
         worker.join()
         set_process_nice(before)  # back (allowed here: the suite runs as root)
 
+
+
+def test_make_process_ordinary_undoes_make_process_realtime_on_every_thread() -> None:
+    import os
+    import threading
+
+    from couch_interfaces.realtime import (
+        RealtimeRequest,
+        make_process_ordinary,
+        make_process_realtime,
+        may_use_fifo,
+    )
+
+    if not may_use_fifo():
+        pytest.skip('SCHED_FIFO not allowed here')
+    stop = threading.Event()
+    worker = threading.Thread(target=stop.wait)
+    worker.start()
+    try:
+        make_process_realtime(RealtimeRequest(priority=5))
+        assert os.sched_getscheduler(worker.native_id) == os.SCHED_FIFO
+        make_process_ordinary()
+        assert os.sched_getscheduler(worker.native_id) == os.SCHED_OTHER
+    finally:
+        make_process_ordinary()
+        stop.set()
+        worker.join()
+    assert os.sched_getscheduler(threading.get_native_id()) == os.SCHED_OTHER

@@ -16,10 +16,8 @@
 
 from __future__ import annotations
 
-import contextlib
 import json
 import math
-import os
 import shutil
 import sys
 import tempfile
@@ -30,7 +28,7 @@ import yaml
 
 from couch_interfaces import names, qos
 from couch_interfaces.processes import NodeProcess, find_executable
-from couch_interfaces.realtime import RealtimeRequest, make_process_realtime
+from couch_interfaces.realtime import RealtimeRequest, make_process_ordinary, make_process_realtime
 from couch_interfaces.statuses import OUTCOMES, CorrectionResult, StatusKey, StatusName
 from couch_sim.bags.traces import Trace
 from couch_sim.room.launcher import DEFAULT_PARAMS, Room, replay_spec, room_nodes
@@ -196,9 +194,9 @@ def run_room_demo(model: str, hardware: str, out_dir: Path, trace_s: float,
         node.destroy_node()
         rclpy.try_shutdown()
         room.stop()
-        # The report and the offline figure are ordinary work again: not above others.
-        with contextlib.suppress(OSError):
-            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        # The report and the offline figure are ordinary work again: not above others (every
+        # thread, as every thread was raised: numpy's BLAS threads do the report's work).
+        make_process_ordinary()
         for scratch in (trace_bag.parent, work):  # the trace bag and the pty's folder
             shutil.rmtree(scratch, ignore_errors=True)
     report_dir = out_dir / 'report'
