@@ -4,7 +4,15 @@ from __future__ import annotations
 
 import os
 from collections.abc import Callable
+from typing import Any
 
+import numpy as np
+import pytest
+from sensor_msgs.msg import JointState
+
+from couch_interfaces import names, qos
+from couch_interfaces.conversions import JointSample, joint_state_from_msg, joint_state_to_msg
+from couch_interfaces.names import CouchModel
 from couch_interfaces.processes import NodeProcess
 
 
@@ -38,3 +46,41 @@ def test_processes_on_another_domain_do_not_answer(
     )
     assert client.wait(timeout_s=60) == 1
     assert 'no /couch/joint_states within 2 s' in client.output()
+
+
+def test_a_setpoint_the_couch_did_not_take_is_sent_again(
+    suite_process: Callable[..., NodeProcess], ros_node: Any,
+    spin_until: Callable[[object, Callable[[], bool], float], bool],
+) -> None:
+    """A couch that drops the first setpoint (as a plant still starting refuses a stale
+    one) gets it again with a fresh stamp, and the client settles."""
+    model = CouchModel.HEXAPOD
+    joints = names.joint_names(model)
+    position = np.zeros(len(joints))
+    received: list[int] = []
+
+    def on_setpoint(msg: JointState) -> None:
+        sample = joint_state_from_msg(msg, expected_names=joints, now_ns=None)
+        received.append(sample.stamp_ns)
+        if len(received) >= 2:
+            position[:] = sample.position
+
+    def publish_state() -> None:
+        ros_node.states.publish(joint_state_to_msg(JointSample(
+            names=joints, position=position.copy(),
+            stamp_ns=ros_node.get_clock().now().nanoseconds)))
+
+    ros_node.states = ros_node.create_publisher(JointState, names.TOPIC_JOINT_STATES,
+                                                qos.STATE_LATEST)
+    ros_node.create_subscription(JointState, names.TOPIC_SETPOINT, on_setpoint, qos.COMMAND)
+    ros_node.create_timer(0.02, publish_state)
+    client = suite_process('couch_controller', 'couch_send_setpoint', '--model', 'hexapod',
+                           '--joint-mm', 'base_leg_3=4', '--wait', '--timeout-s', '30',
+                           '--resend-s', '0.5')
+    assert spin_until(ros_node, lambda: client.returncode is not None, 60.0), client.output()
+    assert client.returncode == 0, client.output()
+    assert len(received) == 2, (received, client.output())
+    assert received[1] > received[0]                      # a fresh stamp, not the old one
+    assert 'sent again (1)' in client.output()
+    assert 'settled' in client.output()
+    assert position[joints.index('base_leg_3')] == pytest.approx(0.004)

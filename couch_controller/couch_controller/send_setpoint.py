@@ -6,6 +6,12 @@ within tolerance, printing the residuals. Positions are given in mm or degrees
 (``--joint-mm base_leg_1=5``, ``--joint-deg turntable=2``) or in SI (``--joint NAME=VALUE``,
 m or rad).
 
+With ``--wait``, a setpoint that no joint has answered within ``--resend-s`` (1 s) is sent
+again with a fresh stamp, until the couch moves or the timeout passes. A couch refuses a
+setpoint older than its ``max_command_age_s`` when it takes it, and a couch process still
+starting, or held up on a loaded machine, may take the first one too late; a setpoint is
+absolute, so sending it again cannot move the couch further than once.
+
 Exit status: 0 on success, 1 when the couch does not answer or settle in time, 2 for
 invalid input (nothing is published then).
 """
@@ -36,7 +42,8 @@ _SUMMARY = (
     'joint is within tolerance, printing the residuals. Positions in mm or degrees '
     '(--joint-mm, --joint-deg) or in SI (--joint, m or rad). Exit status 0 on success, 1 '
     'when the couch does not answer or settle in time, 2 for invalid input (nothing is '
-    'published then).'
+    'published then). With --wait, a setpoint no joint answered within --resend-s is sent '
+    'again with a fresh stamp.'
 )
 _EXAMPLE = ('couch_send_setpoint --model pps --joint-mm vertical=-12.5 --joint-deg rotation=2'
             ' --wait')
@@ -101,6 +108,37 @@ def requested_positions(
     return wanted
 
 
+class Resender:
+    """When to send an unanswered setpoint again (pure: given times and positions).
+
+    The setpoint counts as answered once any joint has left its position at the first
+    send by more than its tolerance; after that it is never sent again. Until then it is
+    due every ``period_s`` (0 turns resending off).
+    """
+
+    def __init__(self, start_position: np.ndarray, tolerance: np.ndarray, sent_s: float,
+                 period_s: float) -> None:
+        self.start_position = start_position.copy()
+        self.tolerance = tolerance
+        self.sent_s = sent_s
+        self.period_s = period_s
+        self.answered = False
+        self.resent = 0
+
+    def due(self, now_s: float, position: np.ndarray) -> bool:
+        """Whether to send again now; marks the setpoint answered once the couch moved."""
+        if not self.answered and bool(
+                np.any(np.abs(position - self.start_position) > self.tolerance)):
+            self.answered = True
+        return (not self.answered and self.period_s > 0.0
+                and now_s - self.sent_s >= self.period_s)
+
+    def sent(self, now_s: float) -> None:
+        """Record a send made again at ``now_s``."""
+        self.sent_s = now_s
+        self.resent += 1
+
+
 class SetpointClient(CouchNode):
     """Publishes one setpoint and follows the joint states."""
 
@@ -146,6 +184,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument('--timeout-s', type=float, default=10.0)
     parser.add_argument('--tolerance-mm', type=float, default=0.1)
     parser.add_argument('--tolerance-deg', type=float, default=0.01)
+    parser.add_argument('--resend-s', type=float, default=1.0,
+                        help='with --wait: send again when no joint moved for this long, s '
+                             '(0: never)')
     return parser
 
 
@@ -155,6 +196,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     model = names.CouchModel.parse(args.model)
     try:
         wanted = requested_positions(model, args.joint, args.joint_mm, args.joint_deg)
+        if not math.isfinite(args.resend_s) or args.resend_s < 0.0:
+            msg = f'--resend-s {args.resend_s!r}: expected a finite number >= 0'
+            raise SetpointError(msg)
     except SetpointError as err:
         print(f'couch_send_setpoint: {err}', file=sys.stderr)
         return EXIT_INVALID
@@ -172,26 +216,46 @@ def main(argv: Sequence[str] | None = None) -> int:
                   file=sys.stderr)
             return EXIT_TIMEOUT
         assert node.latest is not None
-        target = node.latest.position.copy()
+        start_position = node.latest.position.copy()
+        target = start_position.copy()
         for i, name in enumerate(node.joint_names):
             target[i] = wanted.get(name, target[i])
-        setpoint = JointSample(
-            names=node.joint_names, position=target, stamp_ns=node.get_clock().now().nanoseconds
-        )
-        node.publisher.publish(joint_state_to_msg(setpoint))
+
+        def send() -> None:
+            setpoint = JointSample(names=node.joint_names, position=target,
+                                   stamp_ns=node.get_clock().now().nanoseconds)
+            node.publisher.publish(joint_state_to_msg(setpoint))
+
+        send()
         print(f'sent {names.TOPIC_SETPOINT}: ' + ', '.join(
-            f'{n}={v:.6g}' for n, v in zip(node.joint_names, target)))
+            f'{n}={v:.6g}' for n, v in zip(node.joint_names, target)), flush=True)
         if not args.wait:
             return EXIT_OK
         tolerance = _tolerances(node.joint_names, model, args.tolerance_mm * 1e-3,
                                 math.radians(args.tolerance_deg))
+        started = time.monotonic()
+        resender = Resender(start_position, tolerance, started, args.resend_s)
 
         def settled() -> bool:
             return node.latest is not None and bool(
                 np.all(np.abs(node.latest.position - target) <= tolerance))
 
-        started = time.monotonic()
-        ok = node.spin_until(settled, args.timeout_s)
+        def settled_or_due() -> bool:
+            assert node.latest is not None
+            return settled() or resender.due(time.monotonic(), node.latest.position)
+
+        ok = False
+        while True:
+            remaining_s = started + args.timeout_s - time.monotonic()
+            if remaining_s <= 0.0 or not node.spin_until(settled_or_due, remaining_s):
+                break
+            if settled():
+                ok = True
+                break
+            send()
+            resender.sent(time.monotonic())
+            print(f'no joint moved within {args.resend_s:g} s: sent again '
+                  f'({resender.resent})', flush=True)
         residual = node.latest.position - target
         print(('settled' if ok else 'NOT settled') + f' after {time.monotonic() - started:.3f} s; '
               'residual: ' + ', '.join(f'{n}={r:.3g}' for n, r in zip(node.joint_names, residual)))

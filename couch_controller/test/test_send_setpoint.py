@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 
 from couch_controller.send_setpoint import (
     EXIT_INVALID,
+    Resender,
     SetpointError,
     main,
     parse_assignment,
@@ -57,3 +59,28 @@ def test_no_joint_is_refused() -> None:
 def test_invalid_input_exits_2_without_starting_ros(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(['--model', 'hexapod', '--joint-deg', 'base_leg_1=3']) == EXIT_INVALID
     assert 'prismatic: degrees do not apply' in capsys.readouterr().err
+
+
+def test_resend_is_due_only_while_no_joint_has_moved() -> None:
+    tolerance = np.full(2, 1e-4)
+    start = np.zeros(2)
+    resender = Resender(start, tolerance, sent_s=10.0, period_s=1.0)
+    assert not resender.due(10.9, start)
+    assert resender.due(11.0, start + 0.5e-4)          # within tolerance: not an answer
+    resender.sent(11.0)
+    assert resender.resent == 1
+    assert not resender.due(11.5, start)
+    assert not resender.due(12.5, np.array([0.0, 2e-4]))  # one joint moved: answered
+    assert resender.answered
+    assert not resender.due(100.0, start)              # and it stays answered
+
+
+def test_resending_can_be_turned_off() -> None:
+    resender = Resender(np.zeros(1), np.full(1, 1e-4), sent_s=0.0, period_s=0.0)
+    assert not resender.due(1e6, np.zeros(1))
+
+
+@pytest.mark.parametrize('value', ['-1', 'nan', 'inf'])
+def test_invalid_resend_period_exits_2(value: str, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(['--joint-mm', 'base_leg_1=1', '--resend-s', value]) == EXIT_INVALID
+    assert '--resend-s' in capsys.readouterr().err
