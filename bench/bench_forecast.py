@@ -19,16 +19,24 @@ Prints one JSON object; targets: forecast p99 <= 1 ms, offline real-time factor 
 
 from __future__ import annotations
 
-import argparse
-import json
-import time
-from pathlib import Path
+import os
 
-import numpy as np
+from couch_interfaces.environment import set_blas_default
 
-from couch_controller.tracking import TrackingOptions, make_tracking
-from couch_sim.bags.traces import Trace, load_trace
-from couch_sim.evaluation.evaluate import evaluate
+# Before numpy loads: one BLAS thread, as in the controller node and couch_track (their
+# entry points set the same default); a second thread spinning beside the loop costs it.
+set_blas_default(os.environ)
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+from couch_controller.tracking import TrackingOptions, make_tracking  # noqa: E402
+from couch_sim.bags.traces import Trace, load_trace  # noqa: E402
+from couch_sim.evaluation.evaluate import evaluate  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 TRACE = ROOT / 'data' / 'traces' / 'kim' / 'LiverTraj_RegularBreathing_robot_20min.txt'

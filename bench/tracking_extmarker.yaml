@@ -1,6 +1,8 @@
-# The default (adaptive, response inverse) and the earlier default (pattern) on the 18 external-marker traces of data/traces/extmarker/
-# (volunteers' chest and abdomen markers, 60 Hz), tracked in three directions, with the
-# oracle and the ideal couch as references:
+# The default (adaptive, response inverse), the earlier default (pattern) and the same loop
+# without prediction (what prediction must never be worse than, by more than 1 point) on
+# the 18 external-marker traces of data/traces/extmarker/ (volunteers' chest and abdomen
+# markers, 60 Hz), tracked in three directions, with the oracle and the ideal couch as
+# references:
 #   .venv/bin/couch_study bench/tracking_extmarker.yaml --out out/tracking_extmarker
 traces:
   - {path: ../data/traces/extmarker, format: extmarker}
@@ -13,4 +15,7 @@ settings:
   pattern_3d:
     predictor: pattern
     compensate: false
+    grid: {latency_s: [0, 0.2]}
+  hold_3d:
+    predict: false
     grid: {latency_s: [0, 0.2]}

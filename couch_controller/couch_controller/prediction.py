@@ -47,6 +47,15 @@ class Predictor(Protocol):
     def trajectory(self, horizons_s: np.ndarray) -> np.ndarray:
         """Forecasts (3, m) at the newest measurement's time plus each of ``horizons_s``."""
 
+    def maintain(self) -> bool:
+        """Do work an update left due (a refit); True if there was some.
+
+        The tracking loop calls it on a control tick that brought no measurement, so that
+        a refit does not lengthen the tick that did (a 5 Hz imager leaves 19 ticks of 20
+        free). Work nobody did is done by the next update, first: a caller that never
+        calls this gets each refit one measurement later.
+        """
+
     @property
     def last_time_s(self) -> float | None:
         """Time of the newest measurement, None before the first."""
@@ -119,6 +128,9 @@ class HoldPredictor:
         last = np.zeros(3) if self._last is None else self._last
         return np.repeat(last[:, None], len(horizons_s), axis=1)
 
+    def maintain(self) -> bool:
+        return False
+
     @property
     def last_time_s(self) -> float | None:
         return self._time
@@ -170,6 +182,9 @@ class VelocityPredictor:
         out: np.ndarray = intercept[:, None] + slope[:, None] * h[None, :]
         return out
 
+    def maintain(self) -> bool:
+        return False
+
     @property
     def last_time_s(self) -> float | None:
         return float(self._history.t[-1]) if len(self._history) else None
@@ -202,6 +217,7 @@ class RidgePredictor:
         self.horizons_s = np.arange(0.0, s.max_horizon_s + 1e-9, s.horizon_step_s)
         self._weights: np.ndarray | None = None  # (taps, horizons)
         self._fitted_at = -math.inf
+        self._fit_due = False  # a refit an update left to maintain()
         self._cache: tuple[Any, ...] | None = None
         self._resamplers: dict[bytes, np.ndarray] = {}
         self.fits = 0
@@ -215,9 +231,6 @@ class RidgePredictor:
         width = 3 * (s.taps - 1)
         self._lib_anchor = np.empty(capacity)
         self._lib_patterns = np.empty((capacity, width))  # features, (axis, lag) flattened
-        # Single-precision copies, for the pattern predictor's choice of neighbours.
-        self._lib_patterns32 = np.empty((capacity, width), dtype=np.float32)
-        self._lib_norms32 = np.empty(capacity, dtype=np.float32)
         self._lib_futures = np.empty((capacity, 3, self.horizons_s.size))
         self._head = self._tail = 0
         self._next_anchor = -math.inf  # index (in anchor steps) of the next window to add
@@ -237,10 +250,19 @@ class RidgePredictor:
     def update(self, t_s: float, position_m: np.ndarray) -> None:
         self._history.add(t_s, position_m)
         self._fallback.update(t_s, position_m)
+        self.maintain()  # a refit left due that no tick did: now, before this forecast
         span = self._history.t[-1] - self._history.t[0]
         if span >= self.settings.min_train_s and t_s - self._fitted_at >= self.settings.refit_s:
-            self._fit()
+            self._fit_due = True
             self._fitted_at = t_s
+
+    def maintain(self) -> bool:
+        """The refit the last update left due, if any (see :class:`Predictor`)."""
+        if not self._fit_due:
+            return False
+        self._fit_due = False
+        self._fit()
+        return True
 
     def _features(self, t: np.ndarray, x: np.ndarray, anchors: np.ndarray) -> np.ndarray:
         """(anchors, axes, taps): displacement of each lag point relative to the anchor."""
@@ -305,8 +327,7 @@ class RidgePredictor:
         if self._tail + n > len(self._lib_anchor):
             kept = slice(self._head, self._tail)
             size = self._tail - self._head
-            for array in (self._lib_anchor, self._lib_patterns, self._lib_futures,
-                          self._lib_patterns32, self._lib_norms32):
+            for array in self._library_arrays():
                 array[:size] = array[kept].copy()
             self._head, self._tail = 0, size
             if size + n > len(self._lib_anchor):  # more new windows than the room: keep the newest
@@ -316,10 +337,16 @@ class RidgePredictor:
         rows = slice(self._tail, self._tail + n)
         self._lib_anchor[rows] = anchors
         self._lib_patterns[rows] = patterns
-        self._lib_patterns32[rows] = patterns
-        self._lib_norms32[rows] = (patterns ** 2).sum(axis=1)
         self._lib_futures[rows] = futures
+        self._appended(rows, patterns)
         self._tail += n
+
+    def _library_arrays(self) -> list[np.ndarray]:
+        """The arrays of the library, row by row (compacted together)."""
+        return [self._lib_anchor, self._lib_patterns, self._lib_futures]
+
+    def _appended(self, rows: slice, patterns: np.ndarray) -> None:
+        """Hook: ``patterns`` were stored at ``rows``."""
 
     def _newest_features(self) -> tuple[np.ndarray, np.ndarray]:
         t, x = self._history.arrays()
@@ -413,9 +440,27 @@ class PatternPredictor(RidgePredictor):
         super().__init__(settings)
         self._patterns: np.ndarray | None = None
         self._futures: np.ndarray | None = None
-        self._patterns32: np.ndarray | None = None
-        self._norms32: np.ndarray | None = None
-        self._kth_distance = math.inf  # the last query's k-th nearest distance (see _smallest)
+        # Per window, its squared norm and, for the search's lower bound (see _nearest),
+        # its coordinates C on a fixed orthonormal basis and −|C|²/2, as the columns of an
+        # array (basis + 1, windows): one product with (c, 1) gives c·C − |C|²/2 for all.
+        self._basis = projection_basis(settings.taps - 1)
+        capacity = len(self._lib_anchor)
+        self._lib_norms = np.empty(capacity)
+        self._lib_bound = np.empty((self._basis.shape[1] + 1, capacity))
+        self._norms: np.ndarray | None = None
+        self._bound: np.ndarray | None = None
+        self._kth_distance = math.inf  # the last query's k-th nearest distance (see _nearest)
+        self.searched = 0  # windows whose distance the last search computed
+
+    def _library_arrays(self) -> list[np.ndarray]:
+        # The bound's array by window (a view): compacted along its columns.
+        return [*super()._library_arrays(), self._lib_norms, self._lib_bound.T]
+
+    def _appended(self, rows: slice, patterns: np.ndarray) -> None:
+        coords = patterns @ self._basis
+        self._lib_norms[rows] = (patterns ** 2).sum(axis=1)
+        self._lib_bound[:-1, rows] = coords.T
+        self._lib_bound[-1, rows] = -0.5 * (coords ** 2).sum(axis=1)
 
     def _library_step_s(self) -> float:
         """Spacing of the library's windows: finer than the grid (see PatternSettings)."""
@@ -426,61 +471,91 @@ class PatternPredictor(RidgePredictor):
         if rows is None:
             return
         self._patterns, self._futures = self._lib_patterns[rows], self._lib_futures[rows]
-        self._patterns32, self._norms32 = self._lib_patterns32[rows], self._lib_norms32[rows]
+        self._norms, self._bound = self._lib_norms[rows], self._lib_bound[:, rows]
         self._weights = self._patterns  # marks the predictor trained
         self.fits += 1
 
-    def _smallest(self, score: np.ndarray, k: int, query_norm: float) -> np.ndarray:
-        """Indices of the k smallest scores (|p|² − 2 p·q, so distance − |q|²).
+    def _nearest(self, query: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The k windows nearest ``query``: (indices, offsets p − q (k, d), |p − q|² (k,)).
 
-        Successive queries have neighbours at similar distances: the entries within a few
-        times the last query's k-th distance are chosen first (one comparison per entry)
-        and partitioned alone, which is several times cheaper than partitioning the whole
-        library. The result is exact: when at least k entries are within the bound, the k
-        smallest all are; otherwise the whole library is partitioned.
+        Exact, without computing every distance: the coordinates on an orthonormal basis
+        give a lower bound of each distance (|p − q|² >= |B·(p − q)|²), and successive
+        queries have neighbours at similar distances. So the windows whose bound is within
+        a few times the last query's k-th distance are the candidates, their distances are
+        computed, and when at least k are within that radius the k nearest all are (every
+        other window is farther). Otherwise every distance is computed. On the liver
+        traces the bound leaves about 1 % of the windows (6 coordinates of 27).
         """
+        assert self._patterns is not None and self._norms is not None
+        assert self._bound is not None
         if math.isfinite(self._kth_distance):
-            bound = _NEIGHBOUR_BOUND_FACTOR * self._kth_distance - query_norm
-            candidates = np.flatnonzero(score <= bound)
-            if candidates.size >= k:
-                chosen: np.ndarray = candidates[np.argpartition(score[candidates], k - 1)[:k]]
-                return chosen
-        everything: np.ndarray = np.argpartition(score, k - 1)[:k]
-        return everything
+            radius = _NEIGHBOUR_BOUND_FACTOR * self._kth_distance
+            c = np.append(query @ self._basis, 1.0)
+            # |C − c|² <= radius  ⇔  c·C − |C|²/2 >= (|c|² − radius)/2; the slack is far
+            # above the rounding of this difference of norms, so no candidate is lost.
+            level = 0.5 * (float(c[:-1] @ c[:-1]) - radius) - (1e-6 * radius + 1e-18)
+            candidates = np.flatnonzero(c @ self._bound >= level)
+            # Past a share of the library, gathering the candidates costs more than
+            # computing every distance (a breath hold: many windows alike).
+            if k <= candidates.size <= _DENSE_SHARE * self._patterns.shape[0]:
+                offsets = self._patterns[candidates] - query
+                distance = (offsets ** 2).sum(axis=1)
+                if np.count_nonzero(distance <= radius) >= k:
+                    chosen = np.argpartition(distance, k - 1)[:k]
+                    self.searched = candidates.size
+                    return candidates[chosen], offsets[chosen], distance[chosen]
+        score = self._norms - 2.0 * (self._patterns @ query)  # distance − |q|²
+        nearest: np.ndarray = np.argpartition(score, k - 1)[:k]
+        offsets = self._patterns[nearest] - query
+        self.searched = score.size
+        return nearest, offsets, (offsets ** 2).sum(axis=1)
 
     def _ahead(self, feats: np.ndarray) -> np.ndarray:
         assert self._patterns is not None and self._futures is not None
-        assert self._patterns32 is not None and self._norms32 is not None
         s = self.settings
         query = feats.reshape(-1)
-        # The neighbours by |p − q|² = |p|² − 2 p·q + |q|², with |p|² kept: one product
-        # with the library, in single precision (half the memory traffic; the candidates'
-        # order needs no more: a near neighbour's distance is about 1e-3 of |p|², single
-        # precision's error 1e-7 of it). |q|² is the same for all, so it is left out.
-        score = self._patterns32 @ query.astype(np.float32)
-        score *= -2.0
-        score += self._norms32
-        k = min(int(s.neighbours), score.size)
-        nearest = self._smallest(score, k, float(query @ query))
-        offsets = self._patterns[nearest] - query  # in double precision from here on
-        distance = (offsets ** 2).sum(axis=1)
+        k = min(int(s.neighbours), self._patterns.shape[0])
+        nearest, offsets, distance = self._nearest(query, k)
         self._kth_distance = float(distance.max())
         weights = 1.0 / (distance + distance.min() + 1e-18)
         # A weighted local linear fit around the query (a ridge on the slopes), whose value
         # at the query is the forecast: less biased than the neighbours' mean where the
         # query lies off-centre among them.
         design = np.column_stack([np.ones(k), offsets])
-        targets = self._futures[nearest].reshape(k, -1)
-        gram = design.T @ (design * weights[:, None])
-        scale = float(np.diag(gram)[1:].mean()) + 1e-18
-        gram[1:, 1:] += s.local_ridge * scale * np.eye(design.shape[1] - 1)
-        coef = np.linalg.solve(gram, (design * weights[:, None]).T @ targets)
-        out: np.ndarray = coef[0].reshape(3, -1)
-        return out
+        weighted = design * weights[:, None]
+        gram = design.T @ weighted
+        diagonal = gram.reshape(-1)[gram.shape[0] + 1::gram.shape[0] + 1]  # the slopes'
+        diagonal += s.local_ridge * (float(diagonal.mean()) + 1e-18)
+        # Only the intercept is the forecast: e₀ᵀ G⁻¹ (DᵀW) T = (W D G⁻¹ e₀)ᵀ T, G symmetric,
+        # which is one solve with one right-hand side instead of one per horizon and axis.
+        unit = np.zeros(gram.shape[0])
+        unit[0] = 1.0
+        out: np.ndarray = (weighted @ np.linalg.solve(gram, unit)) @ \
+            self._futures[nearest].reshape(k, -1)
+        return out.reshape(3, -1)
 
 
 #: The pattern search looks first within this many times the last query's k-th distance.
 _NEIGHBOUR_BOUND_FACTOR = 3.0
+#: Above this share of the library as candidates, the search computes every distance.
+_DENSE_SHARE = 0.25
+
+
+def projection_basis(lags: int) -> np.ndarray:
+    """An orthonormal basis (3·lags, 6) of the pattern search's lower bound: per axis the
+    mean and the linear trend of the displacements over the lags. Fixed, not fitted: the
+    bound is exact for any orthonormal basis, and a window of breathing is mostly its
+    level and slope (these six coordinates leave about 1 % of the liver windows as
+    candidates; three principal components of the library, fitted, leave a similar share)."""
+    columns = []
+    for axis in range(3):
+        for power in range(2):
+            column = np.zeros(3 * lags)
+            column[axis * lags:(axis + 1) * lags] = np.arange(1.0, lags + 1.0) ** power
+            columns.append(column)
+    basis, _ = np.linalg.qr(np.column_stack(columns))
+    out: np.ndarray = basis
+    return out
 
 
 @dataclass(frozen=True)
@@ -596,6 +671,14 @@ class AdaptivePredictor:
         self._innovation_ms += min(dt / s.memory_s, 1.0) * (min(innovation, limit)
                                                             - self._innovation_ms)
         return innovation > limit
+
+    def maintain(self) -> bool:
+        """One expert's due work (the first that has some): one refit per call, so that
+        the refits of several experts fall on different ticks."""
+        for expert in self.experts:  # (a loop: any() over a generator costs more per tick)
+            if expert.maintain():
+                return True
+        return False
 
     @property
     def guarded(self) -> bool:

@@ -22,7 +22,7 @@ Pure numpy, no ROS; times are arguments.
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -80,6 +80,33 @@ def direction_axes(directions: Iterable[str]) -> tuple[int, ...]:
     return tuple(sorted(AXES[d] for d in names))
 
 
+class Staged:
+    """Work done in stages, one per :meth:`step`: a generator that yields between them.
+
+    The tracking loop's refits run so (on ticks with time to spare), and no tick holds a
+    whole refit.
+    """
+
+    def __init__(self) -> None:
+        self._work: Iterator[None] | None = None
+
+    @property
+    def busy(self) -> bool:
+        return self._work is not None
+
+    def start(self, work: Iterator[None]) -> None:
+        self._work = work
+
+    def step(self) -> bool:
+        """Run the next stage; True when the work has ended (this call found no stage left)."""
+        if self._work is None:
+            return False
+        if next(self._work, _DONE) is _DONE:
+            self._work = None
+            return True
+        return False
+
+
 class LagEstimator:
     """The couch's response lag: the shift that best aligns measured with reference motion.
 
@@ -87,7 +114,8 @@ class LagEstimator:
     ``every_s``, finds the delay d in [0, ``max_lag_s``] minimizing the mean squared
     difference between measured(t) and reference(t − d) (grid of ``resolution_s``, then a
     parabola through the best three points). The estimate changes only while the reference
-    moves more than ``min_motion_m`` (RMS); otherwise the last one holds.
+    moves more than ``min_motion_m`` (RMS); otherwise the last one holds. A fit runs in
+    four stages (one per axis, then the estimate), on observations with time to ``spare``.
     """
 
     def __init__(self, initial_s: float, window_s: float = 20.0, max_lag_s: float = 0.6,
@@ -101,22 +129,28 @@ class LagEstimator:
         self.resolution_s, self.every_s, self.min_motion_m = resolution_s, every_s, min_motion_m
         self._samples = SampleWindow(window_s, 6)  # (reference, measured) translations
         self._last_fit = -math.inf
+        self._fit = Staged()
         self.updates = 0
 
-    def observe(self, t_s: float, reference_m: np.ndarray, measured_m: np.ndarray) -> float:
+    def observe(self, t_s: float, reference_m: np.ndarray, measured_m: np.ndarray,
+                spare: bool = True) -> float:
         """Add one sample; returns the current estimate, s."""
         samples = self._samples
         if len(samples) and t_s <= samples.newest_t:
             return self.estimate_s
         samples.append(float(t_s), reference_m, measured_m)
-        if (t_s - self._last_fit >= self.every_s
+        if not spare:
+            return self.estimate_s
+        if (not self._fit.busy and t_s - self._last_fit >= self.every_s
                 and samples.newest_t - samples.oldest_t > 2 * self.max_lag_s):
             self._last_fit = t_s
-            self._fit()
+            self._fit.start(self._fit_stages())
+        self._fit.step()
         return self.estimate_s
 
-    def _fit(self) -> None:
-        t, values = self._samples.t, self._samples.values
+    def _fit_stages(self) -> Iterator[None]:
+        # The window as it is now (the samples' arrays are views the next append moves).
+        t, values = self._samples.t.copy(), self._samples.values.copy()
         ref, meas = values[:, :3], values[:, 3:]
         if float(np.sqrt(((ref - ref.mean(axis=0)) ** 2).sum(axis=1).mean())) < self.min_motion_m:
             return
@@ -124,8 +158,10 @@ class LagEstimator:
         valid = np.flatnonzero(t >= t[0] + self.max_lag_s)[::4]
         lags = np.arange(0.0, self.max_lag_s + 1e-12, self.resolution_s)
         at = t[valid][None, :] - lags[:, None]  # (lags, samples): every delay at once
-        costs = sum(((meas[valid, k][None, :] - np.interp(at, t, ref[:, k])) ** 2).mean(axis=1)
-                    for k in range(3))
+        costs = np.zeros(lags.size)
+        for k in range(3):
+            costs += ((meas[valid, k][None, :] - np.interp(at, t, ref[:, k])) ** 2).mean(axis=1)
+            yield
         best = int(np.argmin(costs))
         estimate = lags[best]
         if 0 < best < lags.size - 1:
@@ -171,7 +207,7 @@ class ResponseInverse:
         self.max_s, self.min_motion_m, self.identify = max_s, min_motion_m, identify
         self._samples = SampleWindow(window_s, 6)  # (commanded, measured) translations
         self._last_fit = -math.inf
-        self._axes_due: list[int] = []  # the axes of a refit still to do (see observe)
+        self._refit = Staged()  # the refit under way (see observe)
         self._lag_cache: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # see _lags
         self._gain_cache: tuple[tuple[float, bytes], np.ndarray] | None = None
         self._state: np.ndarray | None = None  # the filter's last output r, m
@@ -202,30 +238,52 @@ class ResponseInverse:
             self._gain_cache = (key, gain)
         return self._gain_cache[1]
 
-    def observe(self, t_s: float, commanded_m: np.ndarray, measured_m: np.ndarray) -> None:
-        """The commanded and the measured translation (3,) at ``t_s``."""
+    def observe(self, t_s: float, commanded_m: np.ndarray, measured_m: np.ndarray,
+                spare: bool = True) -> None:
+        """The commanded and the measured translation (3,) at ``t_s``.
+
+        A refit runs in stages, one per observation that has time to ``spare`` (the
+        tracking loop passes False on a tick that brought a measurement, whose forecast
+        costs most): per axis the resampling, the candidates' filtering, then each
+        transport delay. So no tick holds more than a fraction of a refit (at most about
+        0.5 ms of 1.3 ms per axis here, once the window's length is known).
+        """
         samples = self._samples
         if not self.identify or (len(samples) and t_s <= samples.newest_t):
             return
         samples.append(float(t_s), commanded_m, measured_m)
-        if self._axes_due:
-            # One axis per observation: a refit holds the control loop a third as long.
-            self._fit_axis(self._axes_due.pop(0))
-            if not self._axes_due:
-                self.fits += 1
-        elif (t_s - self._last_fit >= self.every_s
-                and samples.newest_t - samples.oldest_t >= 4 * self.segment_s):
+        if not spare:
+            return
+        if not self._refit.busy and (t_s - self._last_fit >= self.every_s
+                                     and samples.newest_t - samples.oldest_t >= 4 * self.segment_s):
             self._last_fit = t_s
-            self._axes_due = [1, 2]
-            self._fit_axis(0)
+            self._refit.start(self._refit_stages())
+        if self._refit.step():
+            self.fits += 1
 
-    def _fit_axis(self, k: int) -> None:
-        t, values = self._samples.t, self._samples.values
-        # Resampled at the fit's step: the responses are smooth at breathing frequencies.
-        grid = np.arange(t[0], t[-1], _FIT_STEP_S)
-        rk, yk = np.interp(grid, t, values[:, k]), np.interp(grid, t, values[:, 3 + k])
-        if float(np.sqrt(((yk - yk.mean()) ** 2).mean())) >= self.min_motion_m:
-            self.t1_s[k], self.t2_s[k] = self._best_model(rk, yk)
+    def _refit_stages(self) -> Iterator[None]:
+        """The refit of the three axes, yielding between stages (see observe)."""
+        for k in range(3):
+            t, values = self._samples.t, self._samples.values
+            # Resampled at the fit's step: the responses are smooth at breathing frequencies.
+            grid = np.arange(t[0], t[-1], _FIT_STEP_S)
+            rk, yk = np.interp(grid, t, values[:, k]), np.interp(grid, t, values[:, 3 + k])
+            if float(np.sqrt(((yk - yk.mean()) ** 2).mean())) >= self.min_motion_m:
+                yield
+                fit = self._best_model_stages(rk, yk)
+                while (found := next(fit)) is None:
+                    yield
+                self.t1_s[k], self.t2_s[k] = found
+            yield
+        # The last axis's model is in place when the refit counts as done (the next stage).
+
+    def _best_model(self, r: np.ndarray, y: np.ndarray) -> tuple[float, float]:
+        """(T1, T2) of the candidate model whose simulated response to r is nearest y (all
+        stages of :meth:`_best_model_stages` at once)."""
+        fit = self._best_model_stages(r, y)
+        while (found := next(fit)) is None:
+            pass
+        return found
 
     def _lags(self, n: int) -> tuple[np.ndarray, np.ndarray]:
         """For signals of n samples: the spectra (candidates, n + 1) of the candidate lags'
@@ -236,11 +294,17 @@ class ResponseInverse:
             a = np.exp(-_FIT_STEP_S / _T1_CANDIDATES_S)[:, None]
             powers = a ** np.arange(n + 1)[None, :]
             cached = np.fft.rfft((1.0 - a) * powers[:, :n], n=2 * n, axis=1), powers[:, 1:]
-            self._lag_cache = {n: cached}  # the window's length changes rarely once full
+            # A full window's resampled length still alternates between neighbours (its
+            # start moves against the fit's grid): keep a few lengths, not one.
+            if len(self._lag_cache) >= 4:
+                self._lag_cache.clear()
+            self._lag_cache[n] = cached
         return cached
 
-    def _best_model(self, r: np.ndarray, y: np.ndarray) -> tuple[float, float]:
-        """(T1, T2) of the candidate model whose simulated response to r is nearest y.
+    def _best_model_stages(self, r: np.ndarray,
+                           y: np.ndarray) -> Iterator[tuple[float, float] | None]:
+        """(T1, T2) of the candidate model whose simulated response to r is nearest y,
+        yielded last; None is yielded between the stages (the filtering, each delay).
 
         An output-error fit: the equation-error least squares (regressing on Δr and Δy)
         cannot tell T1 from T2 here, because r and y move almost together; simulating the
@@ -257,6 +321,7 @@ class ResponseInverse:
         n = r.size
         spectra, powers = self._lags(n)
         filtered = np.fft.irfft(spectra * np.fft.rfft(r, n=2 * n)[None, :], n=2 * n, axis=1)[:, :n]
+        yield None
         best_cost, best = math.inf, (float(self.t1_s[0]), float(self.t2_s[0]))
         # The response also has a transport delay (commands, filters), which the remaining-
         # lag estimate covers; fitted without it, T1 would stand in for it.
@@ -273,10 +338,14 @@ class ResponseInverse:
             if costs[i] < best_cost:
                 best_cost = float(costs[i])
                 best = (float(_T1_CANDIDATES_S[i]), float(ratio[i] * _T1_CANDIDATES_S[i]))
+            if shift < _MAX_SHIFT:
+                yield None
         first = min(best[0], self.max_s)
-        return first, min(best[1], first)
+        yield first, min(best[1], first)
 
 
+#: The end of a refit's stages (see ResponseInverse.observe).
+_DONE = object()
 #: Step of the response identification's resampled signals, s.
 _FIT_STEP_S = 0.05
 #: Transport delays tried by the identification, in fit steps (0 to 0.1 s).
@@ -312,6 +381,8 @@ class TrackingController:
         #: against the measured one), and the forecast covers only that and the latency.
         self.compensation = compensation
         self._desired_m = np.zeros(3)
+        self._measured_since_tick = False  # see reference()
+        self._tick_measured = False  # whether the last reference's tick brought one
 
     @property
     def lag_s(self) -> float:
@@ -327,6 +398,7 @@ class TrackingController:
     def measurement(self, t_s: float, position_m: np.ndarray) -> None:
         """A tumour displacement true at ``t_s`` (its stamp)."""
         self.predictor.update(t_s, position_m)
+        self._measured_since_tick = True
         self.last_measurement_s = float(t_s)
         self.last_position_m = np.asarray(position_m, dtype=float).reshape(3).copy()
 
@@ -358,7 +430,17 @@ class TrackingController:
         return self.compensation.reference(now_s, desired, rate)
 
     def reference(self, now_s: float) -> np.ndarray:
-        """The table-top pose reference (4, 4) at ``now_s``."""
+        """The table-top pose reference (4, 4) at ``now_s``.
+
+        A tick that brought no measurement first lets the predictor do the work its last
+        update left due (a refit: see Predictor.maintain), so the two costs fall on
+        different ticks.
+        """
+        self._tick_measured = self._measured_since_tick
+        if self._measured_since_tick:
+            self._measured_since_tick = False
+        else:
+            self.predictor.maintain()
         pose = self.baseline.copy()
         pose[:3, 3] += self.offset_m(now_s)
         return pose
@@ -369,10 +451,10 @@ class TrackingController:
         commanded = reference[:3, 3] - self.baseline[:3, 3]
         moved = measured[:3, 3] - self.baseline[:3, 3]
         if self.compensation is not None:
-            self.compensation.observe(now_s, commanded, moved)
+            self.compensation.observe(now_s, commanded, moved, spare=not self._tick_measured)
             commanded = self._desired_m
         if self.lag is not None:
-            self.lag.observe(now_s, commanded, moved)
+            self.lag.observe(now_s, commanded, moved, spare=not self._tick_measured)
 
     def tracking_error_m(self, tumour_m: np.ndarray, measured: np.ndarray) -> np.ndarray:
         """The tumour relative to the beam (3,): its displacement plus the couch's."""

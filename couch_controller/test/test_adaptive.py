@@ -153,9 +153,11 @@ def test_the_pattern_library_grown_incrementally_is_the_library_built_at_once() 
     feats, targets = p._examples(ht, hx, anchors)
     assert np.allclose(p._patterns, feats.reshape(len(anchors), -1), atol=1e-15)
     assert np.allclose(p._futures, targets, atol=1e-15)
-    assert p._patterns32 is not None and p._norms32 is not None
-    assert np.allclose(p._patterns32, p._patterns, rtol=1e-6, atol=0.0)
-    assert np.allclose(p._norms32, (p._patterns ** 2).sum(axis=1), rtol=1e-6, atol=0.0)
+    assert p._norms is not None and p._bound is not None
+    assert np.allclose(p._norms, (p._patterns ** 2).sum(axis=1), rtol=1e-12, atol=0.0)
+    coords = p._patterns @ p._basis
+    assert np.allclose(p._bound[:-1].T, coords, rtol=1e-12, atol=1e-18)
+    assert np.allclose(p._bound[-1], -0.5 * (coords ** 2).sum(axis=1), rtol=1e-12, atol=0.0)
 
 
 def simulate(t1: float, t2: float, delay_s: float, r: np.ndarray, dt: float) -> np.ndarray:
@@ -265,20 +267,31 @@ def test_the_bounded_neighbour_search_finds_the_same_neighbours_as_a_full_search
     bounded = 0
     for ti, xi in zip(t, x):
         p.update(float(ti), xi)
-        if p._patterns32 is None:
+        p.maintain()
+        if p._patterns is None:
             continue
         feats, _ = p._newest_features()
         query = feats.reshape(-1)
-        score = p._patterns32 @ query.astype(np.float32) * -2.0 + p._norms32
-        k = min(p.settings.neighbours, score.size)
-        before = p._kth_distance
-        chosen = p._smallest(score, k, float(query @ query))
-        full = np.argpartition(score, k - 1)[:k]
-        assert sorted(score[chosen]) == sorted(score[full])  # the same k (ties aside)
-        bounded += math.isfinite(before) and bool(np.all(
-            score[chosen] <= 3.0 * before - query @ query))
+        distance = ((p._patterns - query) ** 2).sum(axis=1)
+        k = min(p.settings.neighbours, distance.size)
+        chosen, offsets, chosen_distance = p._nearest(query, k)
+        full = np.argpartition(distance, k - 1)[:k]
+        assert np.allclose(sorted(distance[chosen]), sorted(distance[full]), rtol=1e-12, atol=0.0)
+        assert np.allclose(offsets, p._patterns[chosen] - query)
+        assert np.allclose(chosen_distance, distance[chosen], rtol=1e-12, atol=0.0)
+        bounded += p.searched < distance.size
         p.predict(float(ti) + 0.2)  # sets the k-th distance the next query starts from
     assert bounded > 500  # the bound did the work most of the time
+
+
+def test_the_projection_basis_is_orthonormal_and_bounds_every_distance() -> None:
+    from couch_controller.prediction import projection_basis
+    basis = projection_basis(9)
+    assert basis.shape == (27, 6)
+    assert np.allclose(basis.T @ basis, np.eye(6), atol=1e-12)
+    rng = np.random.default_rng(8)
+    a, b = rng.normal(size=(200, 27)), rng.normal(size=(200, 27))
+    assert np.all((((a - b) @ basis) ** 2).sum(axis=1) <= ((a - b) ** 2).sum(axis=1) + 1e-12)
 
 
 def test_the_response_fit_filters_the_candidates_as_the_recursion_does() -> None:
@@ -301,7 +314,7 @@ def test_the_response_fit_filters_the_candidates_as_the_recursion_does() -> None
         assert np.allclose(filtered[c] + powers[c] * y0, out, rtol=0.0, atol=1e-15)
 
 
-def test_a_refit_is_spread_over_three_observations_one_axis_each() -> None:
+def test_a_refit_is_spread_over_observations_in_stages_one_axis_at_a_time() -> None:
     dt = 0.01
     t = np.arange(0.0, 12.0, dt)
     r = 0.005 * np.sin(2 * math.pi * 0.25 * t)
@@ -311,11 +324,28 @@ def test_a_refit_is_spread_over_three_observations_one_axis_each() -> None:
     for ti, ri, yi in zip(t, r, y):
         inverse.observe(float(ti), np.array([ri, ri, ri]), np.array([yi, yi, yi]))
         models.append((inverse.fits, inverse.t1_s.copy()))
-    first = next(i for i, (_, t1) in enumerate(models) if np.any(t1 != 0.5))
-    # The first axis is fitted alone, the next two on the two observations after it.
-    assert list(models[first][1] != 0.5) == [True, False, False] and models[first][0] == 0
-    assert list(models[first + 1][1] != 0.5) == [True, True, False]
-    assert np.all(models[first + 2][1] != 0.5) and models[first + 2][0] == 1
+    changed = [next(i for i, (_, t1) in enumerate(models) if t1[k] != 0.5) for k in range(3)]
+    done = next(i for i, (fits, _) in enumerate(models) if fits == 1)
+    # Per axis five stages (the resampling, the filtering, three delays), the model set at
+    # the last; the axes one after another, and the refit counted one observation later.
+    assert changed[1] - changed[0] == 5 and changed[2] - changed[1] == 5
+    assert list(models[changed[0]][1] != 0.5) == [True, False, False]
+    assert done == changed[2] + 1
+    assert models[changed[2]][0] == 0
+
+
+def test_a_refit_waits_for_observations_with_time_to_spare() -> None:
+    """A tick that brought a measurement records its observation but runs no stage."""
+    dt = 0.01
+    t = np.arange(0.0, 12.0, dt)
+    r = 0.005 * np.sin(2 * math.pi * 0.25 * t)
+    y = simulate(0.26, 0.12, 0.0, r, dt)
+    busy, spare = ResponseInverse(0.5, 0.0), ResponseInverse(0.5, 0.0)
+    for i, (ti, ri, yi) in enumerate(zip(t, r, y)):
+        busy.observe(float(ti), np.array([ri] * 3), np.array([yi] * 3), spare=i % 2 == 0)
+        spare.observe(float(ti), np.array([ri] * 3), np.array([yi] * 3))
+    assert busy.fits >= 1 and busy._samples.newest_t == spare._samples.newest_t
+    assert np.allclose(busy.t1_s, spare.t1_s, atol=0.03)
 
 
 @pytest.mark.parametrize('bad', [0.0, -0.1, math.nan, math.inf, 1e9, 'far'])

@@ -61,6 +61,9 @@ class OraclePredictor:
         out: np.ndarray = np.stack([np.interp(t, self._t, x) for x in self._x])
         return out
 
+    def maintain(self) -> bool:
+        return False
+
     @property
     def last_time_s(self) -> float | None:
         return self._last
