@@ -105,3 +105,45 @@ def test_before_training_the_straight_line_is_extrapolated_by_at_most_the_fallba
     expected = np.array([1.0, 2.0, 3.0]) * (0.9 + capped)
     assert p.predict(0.9 + 0.1) == pytest.approx(np.array([1.0, 2.0, 3.0]) * 1.0)
     assert p.predict(0.9 + 0.6) == pytest.approx(expected)
+
+
+@pytest.mark.parametrize('kind', ['ridge', 'pattern', 'adaptive'])
+def test_a_refit_waits_for_maintain_or_else_for_the_next_update(kind: str) -> None:
+    t = np.arange(0.0, 30.0, 0.2)
+    x = breathing(t)
+
+    def fits(p: object) -> int:
+        experts = getattr(p, 'experts', [p])
+        return sum(getattr(e, 'fits', 0) for e in experts)
+
+    # Called: each refit runs in maintain(), none in update().
+    p = make_predictor(kind)
+    maintained = 0
+    for ti, xi in zip(t, x):
+        before = fits(p)
+        p.update(float(ti), xi)
+        assert fits(p) == before  # the update did no refit
+        while p.maintain():
+            maintained += 1
+        assert not p.maintain()  # nothing left
+    assert maintained > 10 and fits(p) == maintained
+    # Never called: the next update does the refit left due, so it is one sample late.
+    q = make_predictor(kind)
+    for ti, xi in zip(t, x):
+        q.update(float(ti), xi)
+    assert abs(fits(q) - fits(p)) <= 2 and fits(q) > 10
+
+
+def test_the_tracking_loop_refits_on_a_tick_without_a_measurement() -> None:
+    from couch_controller.tracking import TrackingOptions, make_tracking
+    controller = make_tracking(TrackingOptions(predictor='ridge'))
+    predictor = controller.predictor
+    assert isinstance(predictor, RidgePredictor)
+    for ti in np.arange(0.0, 20.0, 0.2):
+        controller.measurement(float(ti), breathing(np.array([ti]))[0])
+        before = predictor.fits
+        controller.reference(float(ti))          # the tick that brought it: no refit
+        assert predictor.fits == before
+        controller.reference(float(ti) + 0.01)   # the next tick: the refit, if one is due
+        assert not predictor.maintain()          # nothing left for later
+    assert predictor.fits > 5
