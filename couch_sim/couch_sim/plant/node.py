@@ -328,6 +328,11 @@ class PlantNode(CouchNode):
         the window takes about 3 ms, and a report of a new drive state (a stop, an e-stop,
         published before the service answers) must not wait for that."""
         pacer = self.pacer
+        # The steps done and the simulated time, read together: the pacer counts a step
+        # when it hands it out, before the plant has taken it, so its count and the plant's
+        # time read apart could disagree by the steps in progress.
+        with self.lock:
+            steps, sim_time_s = self.plant.steps, self.plant.time_s
         elapsed_s = max((time.monotonic_ns() - pacer.start_ns) * 1e-9, 1e-9)
         lateness = self.lateness_us
         mode = self.plant.mode
@@ -349,9 +354,9 @@ class PlantNode(CouchNode):
                 names.DRIVE_STATE_KEY: DRIVE_STATES[mode].value,
                 names.DRIVE_RESETS_KEY: str(self.resets),
                 'last_refusal': self.last_refusal,
-                'steps': str(pacer.steps),
-                'sim_time_s': str(self.plant.time_s),
-                'step_rate_hz': str(pacer.steps / elapsed_s),
+                'steps': str(steps),
+                'sim_time_s': str(sim_time_s),
+                'step_rate_hz': str(steps / elapsed_s),
                 'late_steps': str(pacer.late_steps),
                 'lateness_p50_us': str(lateness['p50']),
                 'lateness_p99_us': str(lateness['p99']),
