@@ -22,7 +22,7 @@ Pure numpy, no ROS; times are arguments.
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable, Iterator, Mapping, Sequence
+from collections.abc import Generator, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -78,6 +78,10 @@ def direction_axes(directions: Iterable[str]) -> tuple[int, ...]:
     if len(set(names)) != len(names):
         raise SettingsError(f'repeated tracking direction in {names}')
     return tuple(sorted(AXES[d] for d in names))
+
+
+#: What ``next`` returns from a generator that has ended (see Staged).
+_DONE = object()
 
 
 class Staged:
@@ -189,7 +193,8 @@ class ResponseInverse:
     (see TrackingController), not also over the couch's own lag.
 
     T1 and T2 are identified online from the commanded and measured translations, per axis,
-    by an output-error fit (see :meth:`_best_model`), one axis per observation. They are
+    by an output-error fit (see :meth:`_best_model_stages`), in stages over the observations
+    that have time to spare (see :meth:`observe`). They are
     refitted every ``every_s`` from the last ``window_s`` (once it spans ``4 × segment_s``)
     while the axis moves more than ``min_motion_m`` (RMS), and kept within [0, ``max_s``]
     with T2 <= T1; until then the initial values hold.
@@ -270,20 +275,9 @@ class ResponseInverse:
             rk, yk = np.interp(grid, t, values[:, k]), np.interp(grid, t, values[:, 3 + k])
             if float(np.sqrt(((yk - yk.mean()) ** 2).mean())) >= self.min_motion_m:
                 yield
-                fit = self._best_model_stages(rk, yk)
-                while (found := next(fit)) is None:
-                    yield
-                self.t1_s[k], self.t2_s[k] = found
+                self.t1_s[k], self.t2_s[k] = yield from self._best_model_stages(rk, yk)
             yield
         # The last axis's model is in place when the refit counts as done (the next stage).
-
-    def _best_model(self, r: np.ndarray, y: np.ndarray) -> tuple[float, float]:
-        """(T1, T2) of the candidate model whose simulated response to r is nearest y (all
-        stages of :meth:`_best_model_stages` at once)."""
-        fit = self._best_model_stages(r, y)
-        while (found := next(fit)) is None:
-            pass
-        return found
 
     def _lags(self, n: int) -> tuple[np.ndarray, np.ndarray]:
         """For signals of n samples: the spectra (candidates, n + 1) of the candidate lags'
@@ -302,9 +296,10 @@ class ResponseInverse:
         return cached
 
     def _best_model_stages(self, r: np.ndarray,
-                           y: np.ndarray) -> Iterator[tuple[float, float] | None]:
-        """(T1, T2) of the candidate model whose simulated response to r is nearest y,
-        yielded last; None is yielded between the stages (the filtering, each delay).
+                           y: np.ndarray) -> Generator[None, None, tuple[float, float]]:
+        """(T1, T2) of the candidate model whose simulated response to r is nearest y, as
+        the generator's return value; it yields between the stages (the filtering, each
+        delay but the last).
 
         An output-error fit: the equation-error least squares (regressing on Δr and Δy)
         cannot tell T1 from T2 here, because r and y move almost together; simulating the
@@ -321,7 +316,7 @@ class ResponseInverse:
         n = r.size
         spectra, powers = self._lags(n)
         filtered = np.fft.irfft(spectra * np.fft.rfft(r, n=2 * n)[None, :], n=2 * n, axis=1)[:, :n]
-        yield None
+        yield
         best_cost, best = math.inf, (float(self.t1_s[0]), float(self.t2_s[0]))
         # The response also has a transport delay (commands, filters), which the remaining-
         # lag estimate covers; fitted without it, T1 would stand in for it.
@@ -339,13 +334,11 @@ class ResponseInverse:
                 best_cost = float(costs[i])
                 best = (float(_T1_CANDIDATES_S[i]), float(ratio[i] * _T1_CANDIDATES_S[i]))
             if shift < _MAX_SHIFT:
-                yield None
+                yield
         first = min(best[0], self.max_s)
-        yield first, min(best[1], first)
+        return first, min(best[1], first)
 
 
-#: The end of a refit's stages (see ResponseInverse.observe).
-_DONE = object()
 #: Step of the response identification's resampled signals, s.
 _FIT_STEP_S = 0.05
 #: Transport delays tried by the identification, in fit steps (0 to 0.1 s).
@@ -436,10 +429,8 @@ class TrackingController:
         update left due (a refit: see Predictor.maintain), so the two costs fall on
         different ticks.
         """
-        self._tick_measured = self._measured_since_tick
-        if self._measured_since_tick:
-            self._measured_since_tick = False
-        else:
+        self._tick_measured, self._measured_since_tick = self._measured_since_tick, False
+        if not self._tick_measured:
             self.predictor.maintain()
         pose = self.baseline.copy()
         pose[:3, 3] += self.offset_m(now_s)
