@@ -10,7 +10,10 @@ With ``--wait``, a setpoint that no joint has answered within ``--resend-s`` (1 
 again with a fresh stamp, until the couch moves or the timeout passes. A couch refuses a
 setpoint older than its ``max_command_age_s`` when it takes it, and a couch process still
 starting, or held up on a loaded machine, may take the first one too late; a setpoint is
-absolute, so sending it again cannot move the couch further than once.
+absolute, so sending it again cannot move the couch further than once. It is never sent
+again once any drive on ``/diagnostics`` has reported a state other than running (an e-stop,
+a stop, a fault) since the client started: after a reset the couch must not move on a copy
+nobody sent after it.
 
 Exit status: 0 on success, 1 when the couch does not answer or settle in time, 2 for
 invalid input (nothing is published then).
@@ -27,11 +30,17 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 import rclpy
+from diagnostic_msgs.msg import DiagnosticArray
 from sensor_msgs.msg import JointState
 
 from couch_controller.errors import SetpointError as SetpointError  # where it was defined
 from couch_interfaces import names, qos
-from couch_interfaces.conversions import JointSample, joint_state_from_msg, joint_state_to_msg
+from couch_interfaces.conversions import (
+    JointSample,
+    joint_state_from_msg,
+    joint_state_to_msg,
+    status_from_msg,
+)
 from couch_interfaces.errors import ContractError
 from couch_interfaces.node_support import CouchNode, init_ros, log_environment, spin_until
 
@@ -113,7 +122,8 @@ class Resender:
 
     The setpoint counts as answered once any joint has left its position at the first
     send by more than its tolerance; after that it is never sent again. Until then it is
-    due every ``period_s`` (0 turns resending off).
+    due every ``period_s`` (0 turns resending off). Once :meth:`halt` was called (a drive
+    reported an e-stop, a stop or a fault) it is never due again, whatever comes after.
     """
 
     def __init__(self, start_position: np.ndarray, tolerance: np.ndarray, sent_s: float,
@@ -123,14 +133,20 @@ class Resender:
         self.sent_s = sent_s
         self.period_s = period_s
         self.answered = False
+        self.halted: str | None = None  # why it was halted, if it was
         self.resent = 0
+
+    def halt(self, reason: str) -> None:
+        """Never send again (latched: a reset of the drive does not undo it)."""
+        if self.halted is None:
+            self.halted = reason
 
     def due(self, now_s: float, position: np.ndarray) -> bool:
         """Whether to send again now; marks the setpoint answered once the couch moved."""
         if not self.answered and bool(
                 np.any(np.abs(position - self.start_position) > self.tolerance)):
             self.answered = True
-        return (not self.answered and self.period_s > 0.0
+        return (not self.answered and self.halted is None and self.period_s > 0.0
                 and now_s - self.sent_s >= self.period_s)
 
     def sent(self, now_s: float) -> None:
@@ -146,9 +162,25 @@ class SetpointClient(CouchNode):
         super().__init__('couch_send_setpoint')
         self.joint_names = names.joint_names(model)
         self.latest: JointSample | None = None
+        self.drive_halted: str | None = None  # the first drive state not running, latched
         self.publisher = self.create_publisher(JointState, names.TOPIC_SETPOINT, qos.COMMAND)
         self.create_subscription(JointState, names.TOPIC_JOINT_STATES, self._on_state,
                                  qos.STATE_LATEST)
+        self.create_subscription(DiagnosticArray, names.TOPIC_DIAGNOSTICS,
+                                 self._on_diagnostics, qos.STATE)
+
+    def _on_diagnostics(self, msg: DiagnosticArray) -> None:
+        if self.drive_halted is not None:
+            return
+        for raw in msg.status:
+            try:
+                status = status_from_msg(raw)
+            except ContractError:
+                continue  # someone else's malformed status says nothing of the drive
+            state = status.values.get(names.DRIVE_STATE_KEY)
+            if state is not None and state != names.DriveState.RUNNING.value:
+                self.drive_halted = f'{status.name} reported drive state {state!r}'
+                return
 
     def _on_state(self, msg: JointState) -> None:
         try:
@@ -242,6 +274,9 @@ def main(argv: Sequence[str] | None = None) -> int:
 
         def settled_or_due() -> bool:
             assert node.latest is not None
+            if node.drive_halted is not None and resender.halted is None:
+                resender.halt(node.drive_halted)
+                print(f'{node.drive_halted}: the setpoint is not sent again', flush=True)
             return settled() or resender.due(time.monotonic(), node.latest.position)
 
         ok = False

@@ -84,3 +84,13 @@ def test_resending_can_be_turned_off() -> None:
 def test_invalid_resend_period_exits_2(value: str, capsys: pytest.CaptureFixture[str]) -> None:
     assert main(['--joint-mm', 'base_leg_1=1', '--resend-s', value]) == EXIT_INVALID
     assert '--resend-s' in capsys.readouterr().err
+
+
+def test_a_halted_resender_never_sends_again_even_after_a_reset() -> None:
+    resender = Resender(np.zeros(1), np.full(1, 1e-4), sent_s=0.0, period_s=1.0)
+    assert resender.due(1.0, np.zeros(1))
+    resender.halt("couch_plant reported drive state 'estop'")
+    resender.halt('a later report')  # the first reason is kept
+    assert resender.halted == "couch_plant reported drive state 'estop'"
+    assert not resender.due(5.0, np.zeros(1))
+    assert not resender.due(1e6, np.zeros(1))  # latched: nothing undoes it
