@@ -168,14 +168,19 @@ class ReplayNode(CouchNode):
         if not publish_unless_shut_down(self, publisher, msg):
             raise _ShutDown
 
-    def _wait_until(self, due: float, bag_ns_at: Callable[[float], int]) -> None:
-        """Wait for ``due`` (monotonic s) with the pacer, publishing /clock meanwhile if asked."""
+    def _wait_until(self, due: float, bag_ns_at: Callable[[float], int], next_ns: int) -> None:
+        """Wait for ``due`` (monotonic s) with the pacer, publishing /clock meanwhile if asked.
+
+        The clock meanwhile stops at ``next_ns``, the bag time of the message waited for: a
+        sleep that overran (a loaded machine) would otherwise publish a time past that
+        message's, and the clock would step back when it is played.
+        """
 
         def idle(seconds: float) -> bool:
             if self.clock_pub is not None and seconds > CLOCK_PERIOD_S:
                 time.sleep(CLOCK_PERIOD_S)
-                self._publish(self.clock_pub,
-                              Clock(clock=time_from_ns(bag_ns_at(time.monotonic()))))
+                now_ns = min(bag_ns_at(time.monotonic()), next_ns)
+                self._publish(self.clock_pub, Clock(clock=time_from_ns(now_ns)))
             elif self.running:
                 time.sleep(seconds)
             return self.running
@@ -224,7 +229,7 @@ class ReplayNode(CouchNode):
                     if t_ns < first_ns:
                         continue
                     due = base + (t_ns - first_ns) * 1e-9 / self.rate
-                    self._wait_until(due, bag_ns_at)
+                    self._wait_until(due, bag_ns_at, t_ns)
                     if self.restamp and self.stamped[topic]:
                         raw = restamp_cdr(raw, read_stamp_ns(raw) + shift_ns)
                     if self.clock_pub is not None:
