@@ -39,6 +39,7 @@ from couch_sim.evaluation.study import (
     load_traces,
     plan_tasks,
     run_study,
+    shortfall,
     split_counts,
 )
 from couch_sim.evaluation.study_executors import DaskExecutor
@@ -425,6 +426,64 @@ def test_a_choice_per_latency_tunes_each_on_its_own(tmp_path: Path) -> None:
     assert [g['conditions'] for g in report['groups']] == [['latency_s=0'], ['latency_s=0.2']]
     assert [g['chosen_on_all'] for g in report['groups']] == ['taps=8', 'taps=16']
     assert report['groups'][0]['loto_median'] == pytest.approx({'latency_s=0': 0.83})
+
+
+def test_a_floor_keeps_only_the_choices_never_far_below_it() -> None:
+    traces = ['t1', 't2', 't3']
+    table = {'A': {'t1': 0.90, 't2': 0.90, 't3': 0.40},  # best median, 10 points below F on t3
+             'B': {'t1': 0.80, 't2': 0.80, 't3': 0.495},  # 0.5 points below F at worst
+             'F': {'t1': 0.60, 't2': 0.60, 't3': 0.50}}
+    assert shortfall(table, ['A'], ['F'], traces) == pytest.approx(0.10)
+    assert shortfall(table, ['B'], ['F'], traces) == pytest.approx(0.005)
+    assert choose(table, [['A'], ['B']], traces) == 0
+    assert choose(table, [['A'], ['B']], traces, floor=['F'], margin=0.01) == 1
+    # Where no choice keeps within the margin, the one that falls least below wins.
+    assert choose(table, [['A'], ['B']], traces, floor=['F'], margin=0.0) == 1
+    assert choose(table, [['A']], traces, floor=['F'], margin=0.0) == 0
+    # Left out, t3 is not seen: A is chosen on t1 and t2, and scored on t3.
+    result = leave_one_trace_out(table, [['A'], ['B']], traces, floor=['F'], margin=0.01)
+    assert [i for _, i, _ in result.per_trace] == [1, 1, 0]
+    assert result.chosen_on_all == 1
+
+
+def test_a_floor_in_the_study_file_is_checked_and_reported(tmp_path: Path) -> None:
+    body = f'''\
+        {GOOD_TRACES}
+        settings:
+          ridge:
+            predictor: ridge
+            grid: {{latency_s: [0, 0.2], predictor_options.taps: [8, 16]}}
+          hold:
+            predict: false
+            grid: {{latency_s: [0, 0.2]}}
+        '''.rstrip(' ')
+    study = load_study(write(tmp_path / 'cv.yaml', body + '''\
+        cross_validation:
+          ridge: {never_worse_than: hold, margin: 0.02}
+        '''))
+    (family,) = study.families
+    assert family.never_worse_than == 'hold' and family.margin == 0.02
+    traces = ['a', 'b', 'c']
+    table = _cv_table(traces)
+    # taps=16 is best on average but 15 points below holding at latency 0 on trace b.
+    table['hold[latency_s=0]'] = {'a': 0.7, 'b': 0.96, 'c': 0.7}
+    table['hold[latency_s=0.2]'] = {'a': 0.4, 'b': 0.4, 'c': 0.4}
+    report = cross_validate(study, family, table, traces)
+    (group,) = report['groups']
+    assert report['never_worse_than'] == 'hold' and report['margin'] == 0.02
+    # On all three neither keeps within 2 points of holding on b: taps=8 falls least (13).
+    assert group['chosen_on_all'] == 'taps=8'
+    by_trace = {p['trace']: p for p in group['per_trace']}
+    assert by_trace['b']['chosen'] == 'taps=16'  # b left out: its shortfall is unseen
+    assert by_trace['b']['held_out_above_floor']['latency_s=0'] == pytest.approx(0.81 - 0.96)
+    for bad, message in [('{never_worse_than: nothing}', 'no such setting'),
+                         ('{never_worse_than: hold, margin: -1}', 'fraction >= 0'),
+                         ('{never_worse_than: hold, margin: .nan}', 'fraction >= 0')]:
+        with pytest.raises(StudyError, match=message):
+            load_study(write(tmp_path / 'bad.yaml', body + f'''\
+        cross_validation:
+          ridge: {bad}
+        '''))
 
 
 # ---------------------------------------------------------------- runs and outputs

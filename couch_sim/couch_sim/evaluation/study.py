@@ -16,6 +16,9 @@ A study file (YAML) names the traces, the settings and what to report::
     targets: {pattern: 0.8}       # optional: setting (or grid) → minimum median reduction
     cross_validation:             # optional: tuned families, scored leave-one-trace-out
       pattern: {tune: [predictor_options.neighbours], per_latency: false}
+      # or, choosing only among candidates never more than `margin` (a fraction) below
+      # another setting's reduction on any training trace, at its condition:
+      #   adaptive: {tune: [guard_memory_s], never_worse_than: hold, margin: 0.01}
 
 A setting's keys are the fields of :class:`TrackingSetting` (but ``model``); a grid
 expands into settings named ``pattern[latency_s=0.2,neighbours=10]``. Everything is checked
@@ -79,7 +82,7 @@ RowKind = Literal['setting', 'oracle', 'ideal']
 TOP_KEYS = ('traces', 'defaults', 'settings', 'references', 'targets', 'cross_validation',
             'plant_params', 'control_period_s')
 TRACE_KEYS = ('path', 'format', 'glob')
-CV_KEYS = ('tune', 'per_latency')
+CV_KEYS = ('tune', 'per_latency', 'never_worse_than', 'margin')
 #: The TrackingSetting fields a study file may set (all but the predictor instance).
 SETTING_FIELDS: tuple[str, ...] = tuple(f.name for f in dataclasses.fields(TrackingSetting)
                                         if f.name != 'model')
@@ -151,6 +154,10 @@ class Family:
     base: str
     tune: tuple[str, ...]
     per_latency: bool = False
+    #: A setting (its grid's conditions must match) that a choice must not fall more than
+    #: ``margin`` below on any training trace (see :func:`choose`); None: no such bound.
+    never_worse_than: str | None = None
+    margin: float = 0.01
 
 
 @dataclass(frozen=True)
@@ -503,7 +510,23 @@ def _families(value: Any, path: Path, settings: Sequence[StudySetting]) -> list[
         per_latency = spec.get('per_latency', False)
         if not isinstance(per_latency, bool):
             raise _fail(path, f'{key}.per_latency', f'expected true or false, got {per_latency!r}')
-        families.append(Family(base, tuple(tune), per_latency))
+        floor = spec.get('never_worse_than')
+        if floor is not None:
+            floor_members = [s for s in settings if s.base == floor]
+            if not isinstance(floor, str) or not floor_members:
+                raise _fail(path, f'{key}.never_worse_than', f'no such setting: {floor!r}')
+            wanted = {_assignment_label({k: v for k, v in m.grid.items() if k not in tune})
+                      for m in members}
+            have = {_assignment_label(m.grid) for m in floor_members}
+            if not wanted <= have:
+                raise _fail(path, f'{key}.never_worse_than',
+                            f'{floor} has no member for the conditions '
+                            f'{", ".join(sorted(wanted - have))}')
+        margin = spec.get('margin', 0.01)
+        if (isinstance(margin, bool) or not isinstance(margin, (int, float))
+                or not (math.isfinite(margin) and margin >= 0.0)):
+            raise _fail(path, f'{key}.margin', f'expected a fraction >= 0, got {margin!r}')
+        families.append(Family(base, tuple(tune), per_latency, floor, float(margin)))
     return families
 
 
@@ -911,19 +934,38 @@ def score(table: Mapping[str, Mapping[str, float]], candidate: Sequence[str],
     return statistics.fmean(statistics.median(table[s][t] for t in traces) for s in candidate)
 
 
+def shortfall(table: Mapping[str, Mapping[str, float]], candidate: Sequence[str],
+              floor: Sequence[str], traces: Sequence[str]) -> float:
+    """How far the candidate falls below the floor's settings (one per condition, in the
+    same order) at worst on ``traces``: the largest floor − candidate reduction, or 0."""
+    return max([0.0] + [table[f][t] - table[c][t] for c, f in zip(candidate, floor) for t in traces])
+
+
 def choose(table: Mapping[str, Mapping[str, float]], candidates: Sequence[Sequence[str]],
-           traces: Sequence[str]) -> int:
-    """The candidate with the best :func:`score` on ``traces``; the first of equals."""
-    best, best_score = 0, -math.inf
-    for i, candidate in enumerate(candidates):
-        value = score(table, candidate, traces)
+           traces: Sequence[str], floor: Sequence[str] | None = None, margin: float = 0.0) -> int:
+    """The candidate with the best :func:`score` on ``traces``; the first of equals.
+
+    With a ``floor`` (settings, one per condition) only the candidates whose
+    :func:`shortfall` below it is at most ``margin`` on every trace compete; if none is,
+    the one that falls least below it.
+    """
+    pool = list(range(len(candidates)))
+    if floor is not None:
+        falls = [shortfall(table, c, floor, traces) for c in candidates]
+        pool = [i for i in pool if falls[i] <= margin + 1e-12]
+        if not pool:
+            return min(range(len(candidates)), key=lambda i: falls[i])
+    best, best_score = pool[0], -math.inf
+    for i in pool:
+        value = score(table, candidates[i], traces)
         if value > best_score:
             best, best_score = i, value
     return best
 
 
 def leave_one_trace_out(table: Mapping[str, Mapping[str, float]],
-                        candidates: Sequence[Sequence[str]], traces: Sequence[str]) -> LotoResult:
+                        candidates: Sequence[Sequence[str]], traces: Sequence[str],
+                        floor: Sequence[str] | None = None, margin: float = 0.0) -> LotoResult:
     """Choose on all traces but one, score on that one, for each trace.
 
     Args:
@@ -931,6 +973,7 @@ def leave_one_trace_out(table: Mapping[str, Mapping[str, float]],
         candidates: the family's choices of hyper-parameters; each is the list of its
             settings, one per condition (latency), in the same order for every candidate.
         traces: at least two.
+        floor, margin: see :func:`choose`.
 
     Raises:
         StudyError: fewer than two traces, no candidate, or candidates of unequal length.
@@ -943,13 +986,13 @@ def leave_one_trace_out(table: Mapping[str, Mapping[str, float]],
     per_trace = []
     for left_out in traces:
         others = [t for t in traces if t != left_out]
-        chosen = choose(table, candidates, others)
+        chosen = choose(table, candidates, others, floor, margin)
         per_trace.append((left_out, chosen,
                           tuple(float(table[s][left_out]) for s in candidates[chosen])))
     conditions = len(candidates[0])
     loto = tuple(float(statistics.median(held[c] for _, _, held in per_trace))
                  for c in range(conditions))
-    best = choose(table, candidates, traces)
+    best = choose(table, candidates, traces, floor, margin)
     full = tuple(float(statistics.median(table[s][t] for t in traces)) for s in candidates[best])
     return LotoResult(tuple(per_trace), loto, best, full)
 
@@ -974,23 +1017,32 @@ def cross_validate(study: Study, family: Family, table: Mapping[str, Mapping[str
         if h not in hyper_labels:
             hyper_labels.append(h)
     groups = [[c] for c in conditions] if family.per_latency else [list(conditions)]
+    floors = ({_assignment_label(m.grid): m.name for m in study.members(family.never_worse_than)}
+              if family.never_worse_than is not None else None)
     out_groups = []
     for group in groups:
         candidates = [[conditions[c][h].name for c in group] for h in hyper_labels]
-        result = leave_one_trace_out(table, candidates, traces)
+        floor = [floors[c] for c in group] if floors is not None else None
+        result = leave_one_trace_out(table, candidates, traces, floor, family.margin)
         out_groups.append({
             'conditions': group,
             'candidates': hyper_labels,
             'per_trace': [{'trace': t, 'chosen': hyper_labels[i],
                            'settings': candidates[i],
-                           'held_out_reduction': dict(zip(group, held))}
+                           'held_out_reduction': dict(zip(group, held)),
+                           'held_out_above_floor': (
+                               {c: h - float(table[f][t]) for c, h, f in zip(group, held, floor)}
+                               if floor is not None else None)}
                           for t, i, held in result.per_trace],
             'loto_median': dict(zip(group, result.loto_median)),
             'chosen_on_all': hyper_labels[result.chosen_on_all],
             'chosen_settings': candidates[result.chosen_on_all],
             'full_set_median': dict(zip(group, result.full_set_median)),
         })
-    return {'tune': list(family.tune), 'per_latency': family.per_latency, 'groups': out_groups}
+    return {'tune': list(family.tune), 'per_latency': family.per_latency,
+            'never_worse_than': family.never_worse_than,
+            'margin': family.margin if family.never_worse_than is not None else None,
+            'groups': out_groups}
 
 
 # ---------------------------------------------------------------- summary

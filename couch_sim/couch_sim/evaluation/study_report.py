@@ -63,6 +63,11 @@ def _pct(value: float | None, digits: int = 1) -> str:
     return '—' if value is None else f'{100.0 * value:.{digits}f} %'
 
 
+def _points(value: float | None) -> str:
+    """A difference of reductions in percentage points, signed."""
+    return '—' if value is None else f'{100.0 * value:+.2f}'
+
+
 def _num(value: float | None) -> str:
     return '—' if value is None else f'{value:.3g}'
 
@@ -116,6 +121,10 @@ def summary_markdown(summary: dict[str, Any]) -> str:
     cv = summary.get('cross_validation') or {}
     for base, report in cv.items():
         how = 'per latency' if report['per_latency'] else 'shared across latencies'
+        floor = report.get('never_worse_than')
+        if floor:
+            how += (f'; only choices never more than {100 * report["margin"]:g} points below '
+                    f'`{floor}` on a training trace')
         lines += ['', f'Cross-validation of `{base}` (tuning {", ".join(report["tune"])}, {how}), '
                   'leave one trace out:', '']
         cv_rows = []
@@ -128,10 +137,13 @@ def summary_markdown(summary: dict[str, Any]) -> str:
                         cv_rows)
         for group in report['groups']:
             lines += ['', f'Held out ({", ".join(group["conditions"])}):', '']
+            above = [f'{c}, above {floor}' for c in group['conditions']] if floor else []
             lines += _table(['trace left out', 'chosen on the others',
-                             *group['conditions']],
+                             *group['conditions'], *above],
                             [[p['trace'], p['chosen'],
-                              *[_pct(p['held_out_reduction'][c]) for c in group['conditions']]]
+                              *[_pct(p['held_out_reduction'][c]) for c in group['conditions']],
+                              *([_points(p['held_out_above_floor'][c])
+                                 for c in group['conditions']] if floor else [])]
                              for p in group['per_trace']])
     return '\n'.join(lines) + '\n'
 
