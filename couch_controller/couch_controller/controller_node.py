@@ -74,6 +74,8 @@ from couch_controller.prediction import (
 from couch_controller.tracking import (
     AXES,
     DEFAULT_PREDICTOR,
+    GUARD_MEMORY_S,
+    GUARD_WARMUP_S,
     LEAD_FRACTION,
     MAX_LAG_S,
     RESIDUAL_LAG_S,
@@ -179,6 +181,11 @@ PARAMETERS = (
     ParameterSpec('residual_lead_fraction', RESIDUAL_LEAD_FRACTION, 'forecast this fraction '
                   'of the lag left ahead (with the response inverse)', minimum=0.0, maximum=1.5),
     ParameterSpec('estimate_lag', True, 're-estimate the latency from the couch response'),
+    ParameterSpec('guard_memory_s', GUARD_MEMORY_S, 'memory of the loop guard, which weighs '
+                  'the prediction\'s correction to holding by the loops\' tracking errors '
+                  '(0: no guard)', unit='s', minimum=0.0, maximum=3600.0),
+    ParameterSpec('guard_warmup_s', GUARD_WARMUP_S, 'the loop guard acts only after this '
+                  'much tracking', unit='s', minimum=0.0, maximum=3600.0),
     ParameterSpec('estop_reset_hold_s', 1.0, 'a reset sooner than this after an e-stop is '
                   'refused (a released-button check)', unit='s', minimum=0.0),
     ParameterSpec('tumour_max_future_s', 0.05, 'tumour positions stamped further ahead of '
@@ -262,7 +269,8 @@ class ControllerNode(CouchNode):
                 max_lag_s=p['max_lag_s'],
                 lead_fraction=(p['residual_lead_fraction'] if compensating
                                else p['lead_fraction']),
-                estimate_lag=p['estimate_lag'], stale_after_s=p['tracking_timeout_s']))
+                estimate_lag=p['estimate_lag'], stale_after_s=p['tracking_timeout_s'],
+                guard_memory_s=p['guard_memory_s'], guard_warmup_s=p['guard_warmup_s']))
         except SettingsError as err:
             raise ContractError(f'couch_controller parameters: {err}') from err
         try:
@@ -509,6 +517,11 @@ class ControllerNode(CouchNode):
             # The identified couch response, per axis (lateral, longitudinal, vertical).
             values['tracking_response_t1_s'] = ' '.join(f'{v:.3f}' for v in response.t1_s)
             values['tracking_response_t2_s'] = ' '.join(f'{v:.3f}' for v in response.t2_s)
+            values['tracking_response_delay_s'] = ' '.join(f'{v:.3f}' for v in response.delay_s)
+        guard = ex.tracking.guard
+        if guard is not None:
+            # The share of the prediction's correction commanded, per axis (1: all of it).
+            values['tracking_guard_weight'] = ' '.join(f'{v:.2f}' for v in guard.weight)
         predictor = ex.tracking.predictor
         if isinstance(predictor, AdaptivePredictor):
             values['tracking_weights'] = ' '.join(

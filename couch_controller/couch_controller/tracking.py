@@ -9,7 +9,9 @@ predictor to about the time at which the couch will have got there (now plus
 online from the measured couch pose against the reference (:class:`LagEstimator`). With a
 :class:`ResponseInverse` (the default of :func:`make_tracking`) the couch's own response is
 identified and inverted, so that the lag left to forecast over is only the imaging latency
-and a small transport delay. The tracking error is the tumour position relative to the
+and a small transport delay. A :class:`LoopGuard` weighs how much of the prediction's
+correction to the hold reference is commanded, by the loops' outcomes, so that tracking is
+not worse than holding the newest position. The tracking error is the tumour position relative to the
 beam: its displacement plus the couch's displacement from the baseline.
 
 :func:`make_tracking` builds the controller from :class:`TrackingOptions`; the controller
@@ -22,6 +24,7 @@ Pure numpy, no ROS; times are arguments.
 from __future__ import annotations
 
 import math
+from collections import deque
 from collections.abc import Generator, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -61,6 +64,11 @@ UNCOMPENSATED_LAG_S = 0.2
 #: longitudinal legs (T1 = (c + kd)/kp, T2 = kd/kp with Jöhl et al.'s fitted gains).
 RESPONSE_T1_S = 0.29
 RESPONSE_T2_S = 0.15
+#: The loop guard's memory and warm-up, s (LoopGuard; a memory of 0 turns it off): chosen
+#: by leave-one-trace-out over the 24 shared traces among the choices never more than 1
+#: point below holding (bench/tracking_cv_guard.yaml, the README).
+GUARD_MEMORY_S = 30.0
+GUARD_WARMUP_S = 40.0
 #: The paper's tracked directions (Jöhl et al. tracked longitudinal and vertical motion).
 DEFAULT_DIRECTIONS = ('longitudinal', 'vertical')
 #: Half the span of the central difference that gives the forecast's rate, s.
@@ -208,6 +216,7 @@ class ResponseInverse:
                                 f'0 <= T2 <= T1 <= {max_s} s expected')
         self.t1_s = np.full(3, float(t1_s))
         self.t2_s = np.full(3, float(t2_s))
+        self.delay_s = np.zeros(3)  # the transport delay the fit found, s
         self.window_s, self.segment_s, self.every_s = window_s, segment_s, every_s
         self.max_s, self.min_motion_m, self.identify = max_s, min_motion_m, identify
         self._samples = SampleWindow(window_s, 6)  # (commanded, measured) translations
@@ -275,7 +284,7 @@ class ResponseInverse:
             rk, yk = np.interp(grid, t, values[:, k]), np.interp(grid, t, values[:, 3 + k])
             if float(np.sqrt(((yk - yk.mean()) ** 2).mean())) >= self.min_motion_m:
                 yield
-                self.t1_s[k], self.t2_s[k] = yield from self._best_model_stages(rk, yk)
+                self.t1_s[k], self.t2_s[k], self.delay_s[k] = yield from self._best_model_stages(rk, yk)
             yield
         # The last axis's model is in place when the refit counts as done (the next stage).
 
@@ -296,8 +305,8 @@ class ResponseInverse:
         return cached
 
     def _best_model_stages(self, r: np.ndarray,
-                           y: np.ndarray) -> Generator[None, None, tuple[float, float]]:
-        """(T1, T2) of the candidate model whose simulated response to r is nearest y, as
+                           y: np.ndarray) -> Generator[None, None, tuple[float, float, float]]:
+        """(T1, T2, transport delay) of the candidate model whose simulated response to r is nearest y, as
         the generator's return value; it yields between the stages (the filtering, each
         delay but the last).
 
@@ -317,7 +326,7 @@ class ResponseInverse:
         spectra, powers = self._lags(n)
         filtered = np.fft.irfft(spectra * np.fft.rfft(r, n=2 * n)[None, :], n=2 * n, axis=1)[:, :n]
         yield
-        best_cost, best = math.inf, (float(self.t1_s[0]), float(self.t2_s[0]))
+        best_cost, best = math.inf, (float(self.t1_s[0]), float(self.t2_s[0]), 0.0)
         # The response also has a transport delay (commands, filters), which the remaining-
         # lag estimate covers; fitted without it, T1 would stand in for it.
         for shift in range(_MAX_SHIFT + 1):
@@ -332,11 +341,12 @@ class ResponseInverse:
             i = int(np.argmin(costs))
             if costs[i] < best_cost:
                 best_cost = float(costs[i])
-                best = (float(_T1_CANDIDATES_S[i]), float(ratio[i] * _T1_CANDIDATES_S[i]))
+                best = (float(_T1_CANDIDATES_S[i]), float(ratio[i] * _T1_CANDIDATES_S[i]),
+                        shift * _FIT_STEP_S)
             if shift < _MAX_SHIFT:
                 yield
         first = min(best[0], self.max_s)
-        return first, min(best[1], first)
+        return first, min(best[1], first), best[2]
 
 
 #: Step of the response identification's resampled signals, s.
@@ -346,6 +356,122 @@ _MAX_SHIFT = 2
 #: Candidate time constants T1 of the identification, s, and the largest T2/T1.
 _T1_CANDIDATES_S = np.arange(0.02, 0.601, 0.02)
 _MAX_RATIO = 0.9
+#: Tumour samples that may wait for the ticks to cover their time (see LoopGuard).
+_GUARD_PENDING = 64
+_HOLD_T1_S = np.full(3, RESPONSE_T1_S)
+_HOLD_T2_S = np.full(3, RESPONSE_T2_S)
+
+
+class LoopGuard:
+    """How much of the prediction's correction to command: a weight per axis in [0, 1],
+    chosen from the loops' outcomes, so that tracking is not worse than holding.
+
+    The reference commanded is r = h + w·δ: h the hold loop's reference (minus the newest
+    measured position) and δ the full loop's reference minus h. At each measured sample's
+    time t the guard knows the tracking error its couch made, e = p + y (p the tumour, y
+    the couch's measured offset from the baseline), and estimates the errors of the two
+    loops it blends with G, the couch's identified response (the response inverse's model,
+    delayed by its transport delay):
+
+    - holding: e_h = p + G(h), the model simulated on the hold reference;
+    - the full loop: e_f = e + G((1 − w)·δ), the measured error plus the part of the
+      correction left out (measured outright while w is 1).
+
+    With g = e_f − e_h, the weight minimizes the expected Σ(e_h + w·g)² per axis over a
+    memory of ``memory_s``. The model is not the couch (friction, limits), and e_h rests
+    on it: the residual R = Σ(y − G(r))², what the model missed of the couch's actual
+    motion over the same memory, counts as that much more uncertain error in e_h, so
+
+        w = (R − Σ e_h·g) / (Σ g² + R),  clipped to [0, 1]
+
+    leans to the measured loop as far as the model is wrong. Holding is w = 0 and the
+    full loop w = 1. The weight stays 1 for the first ``warmup_s`` of samples, while the
+    response is identified. (Both hyper-parameters were chosen by leave-one-trace-out,
+    ``bench/tracking_cv_guard.yaml``.)
+    """
+
+    def __init__(self, memory_s: float, warmup_s: float = 0.0, history_s: float = 3.0):
+        if not (math.isfinite(memory_s) and memory_s > 0.0):
+            raise SettingsError(f'guard memory {memory_s!r} s: a positive number expected')
+        if not (math.isfinite(warmup_s) and warmup_s >= 0.0):
+            raise SettingsError(f'guard warm-up {warmup_s!r} s: a number >= 0 expected')
+        self.memory_s, self.warmup_s = float(memory_s), float(warmup_s)
+        self.weight = np.ones(3)
+        #: Per tick: the couch's measured offset y, and the model's responses G(h),
+        #: G((1 − w)·δ) and G(r) (each (3,)).
+        self._history = SampleWindow(history_s, 12)
+        self._inputs = np.zeros((3, 3))  # the last tick's h, (1 − w)·δ and r
+        self._lagged: np.ndarray | None = None  # the model's first-order lag of each
+        self._delay_s = np.zeros(3)
+        self._last_t = -math.inf
+        self._pending: deque[tuple[float, np.ndarray]] = deque(maxlen=_GUARD_PENDING)
+        self._cross = np.zeros(3)  # Σ e_h·g, m²
+        self._energy = np.zeros(3)  # Σ g², m²
+        self._residual = np.zeros(3)  # Σ (y − G(r))², m²
+        self._first_s: float | None = None
+        self._last_sample_s: float | None = None
+
+    def tick(self, now_s: float, held_m: np.ndarray, left_out_m: np.ndarray,
+             commanded_m: np.ndarray, moved_m: np.ndarray, t1_s: np.ndarray, t2_s: np.ndarray,
+             delay_s: np.ndarray | None = None) -> None:
+        """One control tick at ``now_s``: the hold reference h, the part of the correction
+        left out (1 − w)·δ, the reference commanded r and the couch's measured offset y
+        (each (3,), from the baseline), and the response model per axis (T1, T2 and the
+        transport delay, s). A tick not after the last one is ignored."""
+        if delay_s is not None:
+            self._delay_s = np.asarray(delay_s, dtype=float)
+        inputs = np.stack([held_m, left_out_m, commanded_m])
+        if self._lagged is None:
+            self._lagged = inputs.copy()
+        elif now_s <= self._last_t:
+            return
+        else:
+            # The model's response (see ResponseInverse), its input held over the tick.
+            a = np.exp(-(now_s - self._last_t) / np.maximum(t1_s, 1e-6))
+            self._lagged = a * self._lagged + (1.0 - a) * self._inputs
+        self._inputs = inputs
+        ratio = np.where(t1_s > 1e-6, t2_s / np.maximum(t1_s, 1e-6), 1.0)
+        response = ratio * inputs + (1.0 - ratio) * self._lagged
+        self._last_t = float(now_s)
+        self._history.append(self._last_t, moved_m, response[0], response[1], response[2])
+        while self._pending and self._pending[0][0] <= self._last_t:
+            self._outcome(*self._pending.popleft())
+
+    def measurement(self, t_s: float, position_m: np.ndarray) -> None:
+        """A tumour position (3,) true at ``t_s``, just arrived: scored against the ticks
+        at that time, or once they cover it (at most the newest few wait)."""
+        h = self._history
+        if len(h) and t_s > h.newest_t:
+            self._pending.append((float(t_s), np.asarray(position_m, dtype=float).copy()))
+            return
+        self._outcome(t_s, position_m)
+
+    def _outcome(self, t_s: float, position_m: np.ndarray) -> None:
+        h = self._history
+        if (len(h) < 2 or not h.oldest_t <= t_s <= h.newest_t
+                or (self._last_sample_s is not None and t_s <= self._last_sample_s)):
+            return  # before the ticks kept, or not after the last sample scored
+        t, v, delay = h.t, h.values, self._delay_s
+        # y at the sample's time; the model's responses at that time less their delay.
+        at = np.array([np.interp(t_s if k < 3 else t_s - delay[k % 3], t, v[:, k])
+                       for k in range(12)])
+        p = np.asarray(position_m, dtype=float)
+        held = p + at[3:6]
+        gap = p + at[0:3] + at[6:9] - held
+        missed = at[0:3] - at[9:12]
+        if self._first_s is None:
+            self._first_s = t_s
+        decay = (1.0 if self._last_sample_s is None
+                 else math.exp(-(t_s - self._last_sample_s) / self.memory_s))
+        self._last_sample_s = t_s
+        self._cross = decay * self._cross + held * gap
+        self._energy = decay * self._energy + gap * gap
+        self._residual = decay * self._residual + missed * missed
+        if t_s - self._first_s >= self.warmup_s:
+            total = self._energy + self._residual
+            safe = np.maximum(total, 1e-18)
+            self.weight = np.where(total > 1e-18,
+                                   np.clip((self._residual - self._cross) / safe, 0.0, 1.0), 1.0)
 
 
 class TrackingController:
@@ -355,7 +481,7 @@ class TrackingController:
                  lag_s: float = 0.2, estimate_lag: bool = True, baseline: np.ndarray | None = None,
                  stale_after_s: float = 1.0, lead_fraction: float = LEAD_FRACTION,
                  compensation: ResponseInverse | None = None,
-                 max_lag_s: float = MAX_LAG_S):
+                 max_lag_s: float = MAX_LAG_S, guard: LoopGuard | None = None):
         if not (math.isfinite(lead_fraction) and 0.0 <= lead_fraction <= 1.5):
             raise SettingsError(f'lead fraction {lead_fraction!r} outside [0, 1.5]')
         self.lead_fraction = float(lead_fraction)
@@ -376,6 +502,9 @@ class TrackingController:
         self._desired_m = np.zeros(3)
         self._measured_since_tick = False  # see reference()
         self._tick_measured = False  # whether the last reference's tick brought one
+        self.guard = guard
+        self._delta_m = np.zeros(3)
+        self._held_m = np.zeros(3)
 
     @property
     def lag_s(self) -> float:
@@ -394,6 +523,8 @@ class TrackingController:
         self._measured_since_tick = True
         self.last_measurement_s = float(t_s)
         self.last_position_m = np.asarray(position_m, dtype=float).reshape(3).copy()
+        if self.guard is not None:
+            self.guard.measurement(float(t_s), self.last_position_m * -self._mask)
 
     def is_stale(self, now_s: float) -> bool:
         """True when no measurement is younger than ``stale_after_s``."""
@@ -410,6 +541,15 @@ class TrackingController:
 
     def offset_m(self, now_s: float) -> np.ndarray:
         """The table-top translation from the baseline to command at ``now_s`` (3,)."""
+        full = self._full_offset_m(now_s)
+        if self.guard is None:
+            return full
+        held = self._tracked(self.last_position_m)
+        self._held_m = held
+        self._delta_m = full - held
+        return held + self.guard.weight * self._delta_m
+
+    def _full_offset_m(self, now_s: float) -> np.ndarray:
         ahead = now_s + self.lead_fraction * self.lag_s
         desired = self._tracked(self.predictor.predict(ahead))
         self._desired_m = desired
@@ -443,9 +583,16 @@ class TrackingController:
         moved = measured[:3, 3] - self.baseline[:3, 3]
         if self.compensation is not None:
             self.compensation.observe(now_s, commanded, moved, spare=not self._tick_measured)
-            commanded = self._desired_m
         if self.lag is not None:
-            self.lag.observe(now_s, commanded, moved, spare=not self._tick_measured)
+            self.lag.observe(now_s, self._desired_m if self.compensation is not None else commanded,
+                             moved, spare=not self._tick_measured)
+        if self.guard is not None:
+            c = self.compensation
+            t1 = c.t1_s if c is not None else _HOLD_T1_S
+            t2 = c.t2_s if c is not None else _HOLD_T2_S
+            self.guard.tick(now_s, self._held_m, (1.0 - self.guard.weight) * self._delta_m,
+                            commanded, moved, t1, t2,
+                            c.delay_s if c is not None else None)
 
     def tracking_error_m(self, tumour_m: np.ndarray, measured: np.ndarray) -> np.ndarray:
         """The tumour relative to the beam (3,): its displacement plus the couch's."""
@@ -461,7 +608,8 @@ class TrackingOptions:
     ``predict`` False is the loop without prediction: the newest measured position, no
     lag estimate and no response inverse. ``lag_s`` and ``lead_fraction`` default to the
     values for the loop with or without the response inverse; ``max_lag_s`` is the largest
-    lag estimate.
+    lag estimate. ``guard_memory_s`` and ``guard_warmup_s`` are the :class:`LoopGuard`'s
+    (a memory of 0: no guard).
     """
 
     predict: bool = True
@@ -476,6 +624,8 @@ class TrackingOptions:
     lead_fraction: float | None = None
     max_lag_s: float = MAX_LAG_S
     estimate_lag: bool = True
+    guard_memory_s: float = GUARD_MEMORY_S
+    guard_warmup_s: float = GUARD_WARMUP_S
     stale_after_s: float = 1.0
 
     @property
@@ -511,4 +661,14 @@ def make_tracking(options: TrackingOptions, model: Predictor | None = None) -> T
     return TrackingController(predictor, o.directions, lag_s=o.initial_lag_s(),
                               estimate_lag=o.estimate_lag and o.predict,
                               stale_after_s=o.stale_after_s, lead_fraction=o.lead(),
-                              compensation=compensation, max_lag_s=o.max_lag_s)
+                              compensation=compensation, max_lag_s=o.max_lag_s,
+                              guard=_make_guard(o))
+
+
+def _make_guard(o: TrackingOptions) -> LoopGuard | None:
+    if not (math.isfinite(o.guard_memory_s) and o.guard_memory_s >= 0.0):
+        raise SettingsError(f'guard memory {o.guard_memory_s!r} s: a number >= 0 expected '
+                            f'(0: no guard)')
+    if not o.predict or o.guard_memory_s == 0.0:
+        return None
+    return LoopGuard(o.guard_memory_s, o.guard_warmup_s)

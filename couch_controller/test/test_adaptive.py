@@ -222,9 +222,15 @@ def test_make_tracking_builds_the_loop_with_and_without_prediction() -> None:
     assert on.lag is not None and on.lag.max_lag_s == pytest.approx(0.6)
     bounded = make_tracking(TrackingOptions(max_lag_s=0.15))
     assert bounded.lag is not None and bounded.lag.max_lag_s == pytest.approx(0.15)
-    for bad in ({'max_lag_s': 0.0}, {'max_lag_s': math.nan}, {'max_lag_s': 0.1, 'lag_s': 0.3}):
+    for bad in ({'max_lag_s': 0.0}, {'max_lag_s': math.nan}, {'max_lag_s': 0.1, 'lag_s': 0.3},
+                {'guard_memory_s': -1.0}, {'guard_memory_s': math.nan},
+                {'guard_memory_s': math.inf}, {'guard_warmup_s': -1.0}):
         with pytest.raises(SettingsError):
             make_tracking(TrackingOptions(**bad))
+    # The loop guard: on with prediction (30 s memory, 40 s warm-up), off without or at 0.
+    assert on.guard is not None and (on.guard.memory_s, on.guard.warmup_s) == (30.0, 40.0)
+    assert off.guard is None
+    assert make_tracking(TrackingOptions(guard_memory_s=0.0)).guard is None
 
 
 def test_a_couch_far_behind_does_not_push_the_lag_estimate_past_its_bound() -> None:
