@@ -411,6 +411,15 @@ class LoopGuard:
         self._first_s: float | None = None
         self._last_sample_s: float | None = None
 
+    def reset(self) -> None:
+        """A new baseline (the couch's offsets start again from it): forget the ticks and
+        the model's state; the weight and the scores, which are about the patient's
+        motion and the predictor, stay."""
+        self._history.clear()
+        self._lagged = None
+        self._last_t = -math.inf
+        self._pending.clear()
+
     def tick(self, now_s: float, held_m: np.ndarray, left_out_m: np.ndarray,
              commanded_m: np.ndarray, moved_m: np.ndarray, t1_s: np.ndarray, t2_s: np.ndarray,
              delay_s: np.ndarray | None = None) -> None:
@@ -516,6 +525,8 @@ class TrackingController:
         self.baseline = np.array(table_top2room, dtype=float)
         if self.compensation is not None:
             self.compensation.reset()
+        if self.guard is not None:
+            self.guard.reset()
 
     def measurement(self, t_s: float, position_m: np.ndarray) -> None:
         """A tumour displacement true at ``t_s`` (its stamp)."""

@@ -192,3 +192,21 @@ def test_the_controller_commands_hold_plus_the_weighted_correction() -> None:
     ctl.guard.weight = np.zeros(3)
     assert ctl.offset_m(10.5)[2] == pytest.approx(-0.004)  # holding the newest position
     assert ctl.offset_m(10.5)[0] == 0.0
+
+
+def test_a_new_baseline_restarts_the_guards_ticks_but_keeps_its_weight() -> None:
+    ctl = TrackingController(_Clock(), ('vertical',), lag_s=0.2, estimate_lag=False,
+                             guard=LoopGuard(10.0))
+    assert ctl.guard is not None
+    for k in range(50):
+        now = 10.0 + 0.01 * k
+        ctl.measurement(now, np.full(3, 0.001))
+        ref = ctl.reference(now)
+        ctl.observe(now, ref, ref)
+    ctl.guard.weight = np.array([1.0, 1.0, 0.5])
+    ctl.guard.measurement(20.0, np.zeros(3))  # waits for ticks that cover it
+    moved = np.eye(4)
+    moved[:3, 3] = [0.0, 0.0, 0.02]
+    ctl.set_baseline(moved)
+    assert len(ctl.guard._history) == 0 and not ctl.guard._pending
+    assert ctl.guard.weight[2] == 0.5
