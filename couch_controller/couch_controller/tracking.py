@@ -358,8 +358,9 @@ _T1_CANDIDATES_S = np.arange(0.02, 0.601, 0.02)
 _MAX_RATIO = 0.9
 #: Tumour samples that may wait for the ticks to cover their time (see LoopGuard).
 _GUARD_PENDING = 64
-_HOLD_T1_S = np.full(3, RESPONSE_T1_S)
-_HOLD_T2_S = np.full(3, RESPONSE_T2_S)
+#: The response the guard models without a response inverse (none is identified then).
+_FIXED_T1_S = np.full(3, RESPONSE_T1_S)
+_FIXED_T2_S = np.full(3, RESPONSE_T2_S)
 
 
 class LoopGuard:
@@ -599,8 +600,8 @@ class TrackingController:
                              moved, spare=not self._tick_measured)
         if self.guard is not None:
             c = self.compensation
-            t1 = c.t1_s if c is not None else _HOLD_T1_S
-            t2 = c.t2_s if c is not None else _HOLD_T2_S
+            t1 = c.t1_s if c is not None else _FIXED_T1_S
+            t2 = c.t2_s if c is not None else _FIXED_T2_S
             self.guard.tick(now_s, self._held_m, (1.0 - self.guard.weight) * self._delta_m,
                             commanded, moved, t1, t2,
                             c.delay_s if c is not None else None)
