@@ -56,6 +56,10 @@ BAD_VALUES = [
      'parameter following_lag_s must be >= 0 s, got -1.0'),
     ('couch_controller', 'couch_controller', (), 'lead_fraction:=nan',
      'parameter lead_fraction must be a finite number >= 0 and <= 1.5, got nan'),
+    ('couch_controller', 'couch_controller', (), 'guard_memory_s:=nan',
+     'parameter guard_memory_s must be a finite number >= 0 and <= 3600 s, got nan'),
+    ('couch_controller', 'couch_controller', (), 'guard_warmup_s:=1e9',
+     'parameter guard_warmup_s must be >= 0 and <= 3600 s, got 1000000000.0'),
     ('couch_controller', 'couch_controller', (), 'directions:=[banana]',
      "parameter directions[0] must be one of lateral, longitudinal, vertical, got 'banana'"),
     # An integer for a float: converted, then refused for its value, not its type.

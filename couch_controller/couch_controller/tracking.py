@@ -536,6 +536,7 @@ class TrackingController:
         self.last_measurement_s = float(t_s)
         self.last_position_m = np.asarray(position_m, dtype=float).reshape(3).copy()
         if self.guard is not None:
+            # The tracked axes only (−mask is 1 there): the others' error is not the loop's.
             self.guard.measurement(float(t_s), self.last_position_m * -self._mask)
 
     def is_stale(self, now_s: float) -> bool:
