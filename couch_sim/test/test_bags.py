@@ -3,13 +3,22 @@
 from __future__ import annotations
 
 import json
+import threading
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 from rosbags.highlevel import AnyReader
 
 from couch_sim.bags.report import main as report_main
-from couch_sim.bags.storage import BagSource, SplitBagWriter, jazzy_typestore, read_stamp_ns, restamp_cdr
+from couch_sim.bags.storage import (
+    BagSource,
+    SplitBagWriter,
+    jazzy_typestore,
+    read_ahead,
+    read_stamp_ns,
+    restamp_cdr,
+)
 from couch_sim.bags.trace_to_bag import main as trace_to_bag
 from couch_sim.errors import BagError
 
@@ -119,6 +128,46 @@ def test_source_selects_topics_and_refuses_unknown_ones() -> None:
         BagSource(FIXTURES / 'rosbag2_py__mcap_talker', ['/nope'])
     with pytest.raises(BagError, match='not a rosbag2 bag'):
         BagSource(FIXTURES)
+
+
+def test_read_ahead_gives_every_message_of_a_bag_in_order() -> None:
+    """The replay's read-ahead thread changes nothing of what is played."""
+    source = BagSource(FIXTURES / 'rosbag2_py__mcap_talker')
+    expected = list(source.messages())
+    assert expected and list(read_ahead(source.messages(), depth=3)) == expected
+
+
+def test_read_ahead_stays_within_its_depth_and_stops_when_the_player_does() -> None:
+    taken: list[int] = []
+    stopped = threading.Event()
+
+    def counting() -> Iterator[int]:
+        try:
+            for k in range(10_000):
+                taken.append(k)
+                yield k
+        finally:
+            stopped.set()
+
+    stream = read_ahead(counting(), depth=5)
+    assert [next(stream) for _ in range(3)] == [0, 1, 2]
+    # Three handed over, five waiting and one in the reader's hand, at most.
+    assert len(taken) <= 3 + 5 + 1
+    stream.close()  # the player stops early: the reader ends too
+    assert stopped.wait(2.0)
+
+
+def test_read_ahead_raises_the_source_failure_where_its_item_would_have_come() -> None:
+    def failing() -> Iterator[int]:
+        yield 1
+        raise BagError('chunk 2 is corrupt')
+
+    stream = read_ahead(failing())
+    assert next(stream) == 1
+    with pytest.raises(BagError, match='chunk 2 is corrupt'):
+        next(stream)
+    with pytest.raises(ValueError, match='depth >= 1'):
+        read_ahead([1], depth=0)
 
 
 def test_restamp_rewrites_only_the_stamp() -> None:

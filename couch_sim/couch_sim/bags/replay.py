@@ -17,16 +17,19 @@ every topic has ``min_subscribers`` matched subscriptions: a recorder subscribes
 has discovered the replay's publisher, and what was published before that is lost to it (as
 is everything a volatile topic carried before a subscriber matched). A bag or topic it
 cannot play (unknown type, unparseable definition, a type not installed here) stops it at
-start with the topic and the reason. Publish lateness p50/p99/max goes to ``/diagnostics``
-and the log.
+start with the topic and the reason. Publish lateness p50/p99/p99.9/max and the messages
+more than 1 ms late go to ``/diagnostics`` and the log. A thread of its own reads the bag
+2 000 messages ahead of the playing thread (``storage.read_ahead``), so that reading a chunk
+of the bag never holds a message up.
 """
 
 from __future__ import annotations
 
+import itertools
 import sys
 import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
@@ -36,6 +39,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from rosgraph_msgs.msg import Clock
 
 from couch_interfaces import names, qos
+from couch_interfaces.collector import CollectorWatch, freeze_startup_heap
 from couch_interfaces.conversions import Level, Status, status_to_msg, time_from_ns
 from couch_interfaces.errors import ContractError
 from couch_interfaces.node_support import (
@@ -53,7 +57,7 @@ from couch_interfaces.realtime import (
     request_from_parameters,
 )
 from couch_sim.bags.record import message_class
-from couch_sim.bags.storage import BagSource, read_stamp_ns, restamp_cdr
+from couch_sim.bags.storage import BagSource, read_ahead, read_stamp_ns, restamp_cdr
 from couch_sim.errors import BagError
 
 #: Sleep until this long before a message is due, then wait actively, s.
@@ -61,6 +65,14 @@ SPIN_BEFORE_S = 0.0005
 CLOCK_PERIOD_S = 0.025
 #: The pacer's grid period; unused, the replay waits for each message's own time, ns.
 PACER_PERIOD_NS = 1_000_000
+#: A message published more than this after its time counts as late (one step of a 1 kHz
+#: stream), s.
+LATE_S = 0.001
+#: How many messages a thread of their own reads ahead of the playing thread (2 s at 1 kHz).
+READ_AHEAD = 2000
+#: Python's thread switch interval in the replay, s (default 5 ms): the playing thread gets
+#: the interpreter lock back this soon from the reading one when a message is due.
+GIL_SWITCH_INTERVAL_S = 0.0001
 #: At the end, wait at most this long for reliable subscribers to acknowledge every message.
 ACK_TIMEOUT_S = 5.0
 
@@ -96,7 +108,7 @@ HELP = NodeHelp(
     'Plays a rosbag2 bag\'s topics with their original timing, like ros2 bag play: each '
     'message\'s CDR bytes as recorded, from a thread that sleeps until just before each '
     'message is due. Split bags and metadata versions 4-9 are read; a topic whose type is not '
-    'installed stops it at start with the reason. Publish lateness p50/p99/max goes to '
+    'installed stops it at start with the reason. Publish lateness p50/p99/p99.9/max goes to '
     '/diagnostics and the log.',
     PARAMETERS,
     "couch_replay --ros-args -p bag:=room_bag -p rate:=2.0 "
@@ -121,6 +133,7 @@ class ReplayNode(CouchNode):
         self.min_subscribers = int(p['min_subscribers'])
         self.realtime_request = request_from_parameters(p)
         self.realtime: RealtimePolicy | None = None  # set by the playing thread
+        self.collector = CollectorWatch().install()  # its pauses hold the playing thread
         self.pacer = Pacer(PACER_PERIOD_NS)  # replaced by the playing thread's
         try:
             self.source = BagSource(bag, topics)
@@ -155,6 +168,7 @@ class ReplayNode(CouchNode):
         # A stop signal shuts the context down before destroy_node() runs: stop at once.
         self.context.on_shutdown(self._on_context_shutdown)
         self.create_timer(1.0, self.publish_diagnostics)
+        sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
         self.thread = threading.Thread(target=self.play, name='couch-replay', daemon=True)
         self.thread.start()
         self.get_logger().info(
@@ -211,36 +225,29 @@ class ReplayNode(CouchNode):
         # from every other process, and did (a replay at 1.3 cores).
         spin_ns = 0 if self.realtime.priority else int(SPIN_BEFORE_S * 1e9)
         self.pacer = Pacer(PACER_PERIOD_NS, busy_wait_ns=spin_ns)
+        freeze_startup_heap()  # the collector's walks of the start-up heap held messages up
         try:
             self._wait_for_subscribers()
             first_ns = self.source.start_ns + int(self.offset_s * 1e9)
-            started = time.monotonic() + self.delay_s
+            delay_s = self.delay_s
             while self.running:
-                base = started
-
-                def bag_ns_at(now: float, base: float = base) -> int:
-                    return first_ns + max(int((now - base) * self.rate * 1e9), 0)
-
-                # Header stamps move by as much as the play start is after the bag's start.
-                shift_ns = time.time_ns() + int((base - time.monotonic()) * 1e9) - first_ns
-                for t_ns, topic, _msgtype, raw in self.source.messages():
-                    if not self.running:
-                        return
-                    if t_ns < first_ns:
-                        continue
-                    due = base + (t_ns - first_ns) * 1e-9 / self.rate
-                    self._wait_until(due, bag_ns_at, t_ns)
-                    if self.restamp and self.stamped[topic]:
-                        raw = restamp_cdr(raw, read_stamp_ns(raw) + shift_ns)
-                    if self.clock_pub is not None:
-                        self._publish(self.clock_pub, Clock(clock=time_from_ns(t_ns)))
-                    self._publish(self.publishers_by_topic[topic], raw)
-                    self.lateness_s.append(time.monotonic() - due)
-                    self.published += 1
+                stream = read_ahead(self.source.messages(), READ_AHEAD)
+                try:
+                    # The pass's clock starts once the first message is read: opening the bag
+                    # and reading its first chunk took 6-10 ms, and its first messages were
+                    # late by as much.
+                    head = next(stream, None)
+                    base = time.monotonic() + delay_s
+                    self._play_pass(itertools.chain(() if head is None else (head,), stream),
+                                    base, first_ns)
+                finally:
+                    stream.close()
+                if not self.running:
+                    return
                 self.loops += 1
                 if not self.loop:
                     break
-                started = time.monotonic()
+                delay_s = 0.0
             self._wait_for_acks()
         except _ShutDown:
             self.stopped_by_shutdown = True
@@ -256,9 +263,35 @@ class ReplayNode(CouchNode):
             self._say(
                 f'replay {"stopped" if self.stopped_by_shutdown or not self.context.ok() else "done"}: '
                 f'{self.published} messages, {self.loops} pass(es), lateness p50 '
-                f'{stats["p50_ms"]:.3f} ms, p99 {stats["p99_ms"]:.3f} ms, max {stats["max_ms"]:.3f} ms')
+                f'{stats["p50_ms"]:.3f} ms, p99 {stats["p99_ms"]:.3f} ms, max {stats["max_ms"]:.3f} ms'
+                f'; p99.9 {stats["p999_ms"]:.3f} ms, {int(stats["late_messages"])} more than '
+                f'{LATE_S * 1e3:g} ms late; collector {self.collector.describe()}')
             if self.exit_when_done and not self.loop:
                 self.context.try_shutdown()
+
+    def _play_pass(self, messages: Iterator[tuple[int, str, str, bytes]], base: float,
+                   first_ns: int) -> None:
+        """Publish ``messages`` (one pass of the bag) each at its time after ``base``
+        (monotonic s), from the bag's ``first_ns`` on; returns early on a stop."""
+        def bag_ns_at(now: float) -> int:
+            return first_ns + max(int((now - base) * self.rate * 1e9), 0)
+
+        # Header stamps move by as much as the play start is after the bag's start.
+        shift_ns = time.time_ns() + int((base - time.monotonic()) * 1e9) - first_ns
+        for t_ns, topic, _msgtype, raw in messages:
+            if not self.running:
+                return
+            if t_ns < first_ns:
+                continue
+            due = base + (t_ns - first_ns) * 1e-9 / self.rate
+            self._wait_until(due, bag_ns_at, t_ns)
+            if self.restamp and self.stamped[topic]:
+                raw = restamp_cdr(raw, read_stamp_ns(raw) + shift_ns)
+            if self.clock_pub is not None:
+                self._publish(self.clock_pub, Clock(clock=time_from_ns(t_ns)))
+            self._publish(self.publishers_by_topic[topic], raw)
+            self.lateness_s.append(time.monotonic() - due)
+            self.published += 1
 
     def _wait_for_acks(self) -> None:
         """Before the process ends: let reliable subscribers acknowledge the last messages."""
@@ -276,17 +309,22 @@ class ReplayNode(CouchNode):
             print(f'couch_replay: {text}', file=sys.stderr, flush=True)
 
     def lateness_stats(self) -> dict[str, float]:
+        """Publish lateness p50, p99, p99.9 and max, ms, and how many messages went out
+        more than ``LATE_S`` after their time."""
         if not self.lateness_s:
-            return {'p50_ms': 0.0, 'p99_ms': 0.0, 'max_ms': 0.0}
+            return {'p50_ms': 0.0, 'p99_ms': 0.0, 'p999_ms': 0.0, 'max_ms': 0.0, 'late_messages': 0.0}
         values = np.array(self.lateness_s) * 1e3
-        return {'p50_ms': float(np.percentile(values, 50)), 'p99_ms': float(np.percentile(values, 99)),
-                'max_ms': float(values.max())}
+        p50, p99, p999 = np.percentile(values, [50, 99, 99.9])
+        return {'p50_ms': float(p50), 'p99_ms': float(p99), 'p999_ms': float(p999),
+                'max_ms': float(values.max()), 'late_messages': float(np.count_nonzero(values > LATE_S * 1e3))}
 
     def publish_diagnostics(self) -> None:
         stats = self.lateness_stats()
         values = {'published': str(self.published), 'loops': str(self.loops),
-                  'done': str(self.done).lower(), **{k: f'{v:.4f}' for k, v in stats.items()},
-                  'realtime': self.realtime.describe() if self.realtime else 'starting'}
+                  'done': str(self.done).lower(),
+                  **{k: f'{v:.4f}' if k.endswith('_ms') else f'{v:.0f}' for k, v in stats.items()},
+                  'realtime': self.realtime.describe() if self.realtime else 'starting',
+                  'collector': self.collector.describe()}
         array = DiagnosticArray()
         array.header.stamp = self.get_clock().now().to_msg()
         array.status = [status_to_msg(Status(Level.OK, 'couch_replay',

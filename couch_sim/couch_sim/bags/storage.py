@@ -12,18 +12,23 @@
   cannot read (a type it does not know, a definition that does not parse), instead of
   playing nothing. Old bags whose folder yields no messages because their metadata's QoS
   does not match their storage (a rosbags quirk on metadata v4) are read file by file.
+- :func:`read_ahead` reads any such stream in a thread of its own, a bounded way ahead of
+  the one who plays it: a replay's thread then never waits for a chunk of the bag to be
+  read (2.6-5.7 ms each, every 3 750 messages of a 1 kHz bag).
 
-Pure code (no rclpy).
+Pure code (no rclpy, no clock).
 """
 
 from __future__ import annotations
 
 import os
+import queue
 import shutil
-from collections.abc import Iterator, Sequence
+import threading
+from collections.abc import Generator, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, TypeVar
 
 import yaml
 from rosbags.interfaces import Connection, ConnectionExtRosbag2
@@ -371,3 +376,67 @@ def read_stamp_ns(raw: bytes) -> int:
     order: Literal['little', 'big'] = 'little' if raw[1] & 1 else 'big'
     return int.from_bytes(raw[4:8], order, signed=True) * 1_000_000_000 + \
         int.from_bytes(raw[8:12], order)
+
+
+_T = TypeVar('_T')
+#: What read_ahead's thread hands over after the last item.
+_END = object()
+
+
+@dataclass(frozen=True)
+class _Failure:
+    """What read_ahead's thread hands over when ``items`` failed: raised by the consumer."""
+
+    error: BaseException
+
+
+def read_ahead(items: Iterable[_T], depth: int = 2000) -> Generator[_T, None, None]:
+    """``items`` in order, read by a thread of their own at most ``depth`` items ahead.
+
+    A failure of ``items`` is raised here, where the consumer takes the item that would
+    have come next. Ending the iteration early (``close``, or the generator collected) stops
+    the thread. The thread is started by the first ``next`` and inherits the scheduling
+    policy of the consumer's thread, which starts it.
+
+    Raises:
+        ValueError: ``depth`` < 1.
+    """
+    if depth < 1:
+        raise ValueError(f'read_ahead needs depth >= 1, got {depth}')
+    return _read_ahead(items, depth)
+
+
+def _read_ahead(items: Iterable[_T], depth: int) -> Generator[_T, None, None]:
+    handed: queue.Queue[Any] = queue.Queue(maxsize=depth)
+    stop = threading.Event()
+
+    def hand(item: object) -> bool:
+        """Put ``item``, waiting while the queue is full; False once the consumer stopped."""
+        while not stop.is_set():
+            try:
+                handed.put(item, timeout=0.1)
+                return True
+            except queue.Full:
+                continue
+        return False
+
+    def read() -> None:
+        try:
+            for item in items:
+                if not hand(item):
+                    return
+        except BaseException as err:  # noqa: BLE001 - handed over, raised by the consumer
+            hand(_Failure(err))
+            return
+        hand(_END)
+
+    reader = threading.Thread(target=read, name='bag-read-ahead', daemon=True)
+    reader.start()
+    try:
+        while (item := handed.get()) is not _END:
+            if isinstance(item, _Failure):
+                raise item.error
+            yield item
+    finally:
+        stop.set()
+        reader.join(timeout=1.0)
