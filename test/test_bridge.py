@@ -150,6 +150,14 @@ def test_a_device_held_up_while_the_host_talks_is_not_a_silent_host(
         assert status.state is DeviceState.ENABLED, status
     finally:
         driver.close()
+    # Its plant's loop caught the three holds up step by step (no simulated time lost) and
+    # says so in its last line.
+    device.stop()
+    found = re.search(r'loop (\d+) steps, (\d+) late, lateness p50 \d+ us, p99 \d+ us, p99\.9 '
+                      r'\d+ us, max (\d+) us', device.output().rsplit('stopped;', 1)[-1])
+    assert found, device.output()
+    steps, late, worst_us = map(int, found.groups())
+    assert late >= 3 * 550 and steps > late and worst_us >= 550_000, found.group(0)
 
 
 def test_host_silence_stops_the_couch(suite_process: Callable[..., NodeProcess],

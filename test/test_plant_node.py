@@ -27,6 +27,7 @@ from couch_interfaces.conversions import (
 from couch_interfaces.processes import NodeProcess
 from couch_interfaces.realtime import may_use_fifo
 from couch_kinematics.poses import pose_from_correction
+from couch_sim.plant.node import BUSY_WAIT_S
 
 HEXAPOD = names.joint_names('hexapod')
 
@@ -90,10 +91,10 @@ def test_a_plant_that_sleeps_between_steps_keeps_time_and_says_so(
     suite_process: Callable[..., NodeProcess], ros_node: object,
     spin_until: Callable[..., bool],
 ) -> None:
-    """busy_wait_s:=0 (the room's setting): steps still come at 1 kHz on average, late ones
-    are caught up, and /diagnostics reports the setting in effect."""
-    plant = suite_process('couch_sim', 'couch_plant', '--ros-args', '-p', 'busy_wait_s:=0.0',
-                          '-p', 'thread_priority:=50')
+    """Under SCHED_FIFO (the room's thread_priority) the plant sleeps between its steps
+    whatever busy_wait_s says (here its default): steps still come at 1 kHz on average, late
+    ones are caught up, and /diagnostics reports the setting in effect."""
+    plant = suite_process('couch_sim', 'couch_plant', '--ros-args', '-p', 'thread_priority:=50')
     reports: list[dict[str, str]] = []
     ros_node.create_subscription(
         DiagnosticArray, names.TOPIC_DIAGNOSTICS,
@@ -101,7 +102,8 @@ def test_a_plant_that_sleeps_between_steps_keeps_time_and_says_so(
                                  if s.name == 'couch_plant'), qos.STATE)
     assert spin_until(ros_node, lambda: len(reports) >= 3, 30)
     last = reports[-1]
-    assert float(last['busy_wait_s']) == 0.0
+    # Where SCHED_FIFO is refused, the default policy's active wait stays.
+    assert float(last['busy_wait_s']) == pytest.approx(0.0 if may_use_fifo() else BUSY_WAIT_S)
     assert last['timer_slack'] == 'tight'
     # Its stepping thread runs under SCHED_FIFO 50 as asked, where this machine allows it.
     expected = 'SCHED_FIFO 50' if may_use_fifo() else 'SCHED_OTHER'

@@ -49,6 +49,7 @@ from couch_bridge.messages import (
     pose_payload,
 )
 from couch_interfaces import names, qos
+from couch_interfaces.collector import freeze_startup_heap
 from couch_interfaces.conversions import (
     JointSample,
     Level,
@@ -183,6 +184,7 @@ class BridgeNode(CouchNode):
         self.create_timer(0.02, self.on_tick)
         self.create_timer(1.0, self.publish_diagnostics)
         self.report_to_new_subscribers(self.diag_pub, self.publish_diagnostics)
+        freeze_startup_heap()  # the collector never walks the start-up heap in the I/O loop
         self.driver.start()
         self.get_logger().info(f'bridge to {port} at {baud} baud, {self.model} joints')
 

@@ -39,6 +39,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from couch_bridge.messages import STATUS_RATE_MAX_HZ, STATUS_RATE_MIN_HZ
+from couch_interfaces.collector import CollectorWatch, freeze_startup_heap
 from couch_interfaces.pacing import Pacer
 from couch_interfaces.realtime import RealtimeRequest, make_process_realtime
 from couch_sim.device.engine import CouchDevice
@@ -173,6 +174,9 @@ def run(args: argparse.Namespace) -> int:
     reported_errors = 0
     greeted_at: float | None = None  # t of the first handshake: the faults count from it
     silent = False
+    # The collector never walks the start-up heap in the loop (its one full collection now).
+    freeze_startup_heap()
+    collector = CollectorWatch().install()
     pacer = Pacer(int(round(step_s * 1e9)))
 
     def read_line(timeout_s: float) -> bool:
@@ -274,15 +278,25 @@ def run(args: argparse.Namespace) -> int:
             print(f'couch_mock_device: t={t:.0f} s, frames {stats.frames}, bad crc {stats.bad_crc}, '
                   f'flipped {to_host.flipped + from_host.flipped}, dropped '
                   f'{to_host.dropped + from_host.dropped}, executed {len(device.executed_counts)}, '
-                  f'state {device.state.name.lower()}', flush=True)
+                  f'state {device.state.name.lower()}; {loop_report(pacer)}; collector '
+                  f'{collector.describe()}', flush=True)
     line.close()
     if log is not None:
         log.close()
     twice = sum(1 for c in device.executed_counts.values() if c > 1)
     print(f'couch_mock_device: stopped; {len(device.executed_counts)} commands executed, '
-          f'{twice} more than once, {device.decoder.stats.bad_crc} corrupted frames dropped',
-          flush=True)
+          f'{twice} more than once, {device.decoder.stats.bad_crc} corrupted frames dropped; '
+          f'{loop_report(pacer)}; collector {collector.describe()}', flush=True)
     return 0
+
+
+def loop_report(pacer: Pacer) -> str:
+    """The plant loop's pacing since the start, as the periodic and the last line give it:
+    ``loop 1000 steps, 0 late, lateness p50 20 us, p99 60 us, p99.9 200 us, max 400 us``
+    (over the pacer's window of the last 60 000 wake-ups)."""
+    q = pacer.percentiles_us()
+    return (f'loop {pacer.steps} steps, {pacer.late_steps} late, lateness p50 {q["p50"]:.0f} us, '
+            f'p99 {q["p99"]:.0f} us, p99.9 {q["p999"]:.0f} us, max {q["max"]:.0f} us')
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -31,6 +31,7 @@ from sensor_msgs.msg import JointState
 from std_srvs.srv import Trigger
 
 from couch_interfaces import names, qos
+from couch_interfaces.collector import CollectorWatch, freeze_startup_heap
 from couch_interfaces.conversions import (
     JointSample,
     Level,
@@ -87,9 +88,10 @@ PARAMETERS = (
                   unit='s', exclusive_minimum=0.0, read_only=False),
     ParameterSpec('estop_reset_hold_s', 1.0, 'a reset sooner than this after an e-stop is '
                   'refused (a released-button check)', unit='s', minimum=0.0),
-    ParameterSpec('busy_wait_s', BUSY_WAIT_S, 'the stepping thread waits actively for this '
-                  'long before each step (punctual steps on a core of its own, at that share '
-                  'of the core); 0 sleeps only', unit='s', minimum=0.0, maximum=1e-3),
+    ParameterSpec('busy_wait_s', BUSY_WAIT_S, 'under the default policy the stepping thread '
+                  'waits actively for this long before each step (punctual steps on a core of '
+                  'its own, at that share of the core); 0 sleeps only; under SCHED_FIFO it '
+                  'always sleeps only', unit='s', minimum=0.0, maximum=1e-3),
     *realtime_parameters('stepping thread'),
 )
 
@@ -126,7 +128,6 @@ class PlantNode(CouchNode):
         self.step_ns = int(round(params.step_s * 1e9))
         self.publish_every = max(1, int(round(1000.0 / rate)))
         self.lock = threading.Lock()
-        self.epoch_ns = self.get_clock().now().nanoseconds
         self.accepted = 0
         self.refused = 0
         self.last_refusal = ''
@@ -155,10 +156,15 @@ class PlantNode(CouchNode):
         # The pacing thread must get the GIL back quickly when it wakes: with Python's default
         # 5 ms switch interval another thread in the interpreter could hold it that long.
         sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
+        # The collector never walks the start-up heap again (its one full collection now,
+        # not in the loop); simulated time starts after it.
+        freeze_startup_heap()
+        self.epoch_ns = self.get_clock().now().nanoseconds
         self.pacer = Pacer(self.step_ns, busy_wait_ns=int(round(p['busy_wait_s'] * 1e9)))
         self.lateness_us = self.pacer.percentiles_us()  # as of the last periodic report
         self.realtime_request = request_from_parameters(p)
         self.realtime: RealtimePolicy | None = None  # set by the stepping thread
+        self.collector = CollectorWatch().install()  # its pauses hold the stepping thread
         self.running = True
         self.thread = threading.Thread(target=self.loop, name='couch-plant-1kHz', daemon=True)
         self.thread.start()
@@ -183,6 +189,11 @@ class PlantNode(CouchNode):
         self.realtime = make_process_realtime(self.realtime_request)
         for problem in self.realtime.problems:
             self.get_logger().warning(f'stepping thread: {problem}')
+        if self.realtime.priority:
+            # Under SCHED_FIFO the sleep ends on time (lateness p99 57 µs idle at 250 Hz
+            # publishing, bench/bench_plant.py): an active wait would only take the core from
+            # every other process (45 % of a core instead of 11 %), as it did the replay's.
+            self.pacer.busy_wait_ns = 0
         try:
             while self.running:
                 due = self.pacer.wait()
@@ -369,6 +380,8 @@ class PlantNode(CouchNode):
                 'timer_slack': 'tight' if self.realtime and self.realtime.timer_slack_ns >= 0
                                else 'default',
                 'realtime': self.realtime.describe() if self.realtime else 'starting',
+                'collector': self.collector.describe(),
+                'collector_longest_us': str(self.collector.longest_us),
             },
         )
         array = DiagnosticArray()
