@@ -5,12 +5,21 @@ Prints one JSON object:
 - ``core``: µs per 1 ms step of one hexapod plant following a moving reference;
 - ``chirp``: real-time factor of the 200 s longitudinal chirp run offline;
 - ``batch``: aggregate real-time factor of N plants stepped together (N = 100);
-- ``node``: ``couch_plant`` run for ``--node-seconds`` with this process subscribed to its
-  joint states from another process: achieved step rate, wake-up lateness p50/p99/p99.9
-  (from the node's /diagnostics), late steps, delivered publish rate, the node's CPU and
-  its real-time policy;
-- ``node_loaded`` (with ``--load N``): the same with N CPU-bound processes running beside it
-  (``python -c 'while True: pass'``), as on a console PC that does other work.
+- ``node``: ``couch_plant`` as the room runs it (``room.yaml``'s ``thread_priority``:
+  SCHED_FIFO 50 where allowed, sleeping between steps) publishing at 250 Hz for
+  ``--node-seconds``, with this process subscribed to its joint states from another process:
+  achieved step rate, wake-up lateness p50/p99/p99.9/max (from the node's /diagnostics), late
+  steps (started more than 1 ms after their deadline, and caught up), how far simulated time
+  is behind the clock at the end, delivered publish rate, the node's CPU, its real-time
+  policy, the garbage collector's runs and longest pause since its start, its page faults,
+  and the time the hypervisor took from this virtual machine's
+  CPUs meanwhile (``steal`` in /proc/stat);
+- ``node_loaded`` (with ``--load N``; ``bench/run_all`` gives 2): the same with N CPU-bound
+  processes running beside it (``python -c 'while True: pass'``), as on a console PC that
+  does other work.
+
+``--thread-priority 0`` measures the node's own default (the default policy, with its active
+wait before each step).
 
     .venv/bin/python bench/bench_plant.py [--node-seconds 60] [--skip-node] [--busy-wait-s S]
         [--thread-priority P] [--load N]
@@ -26,6 +35,7 @@ import sys
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -34,11 +44,32 @@ from couch_kinematics.poses import pose_from_correction
 from couch_sim.plant.chirp import Chirp, run_chirp
 from couch_sim.plant.core import Plant, default_parameters
 
+ROOM = Path(__file__).resolve().parent.parent / 'couch_sim' / 'couch_sim' / 'room' / 'config' / 'room.yaml'
+#: Issue 17's targets for the node: idle lateness p99 100 µs, p99.9 500 µs, CPU 40 % at 250 Hz
+#: publishing; beside two CPU-bound processes p99 250 µs, late steps 0.1 %, no simulated
+#: time lost: at the last report, simulated time within two steps of the clock (the step
+#: in progress, and the moment between the two readings).
 TARGETS = {'core_us_per_step': 50.0, 'chirp_real_time_factor': 20.0, 'batch_real_time_factor': 1000.0,
-           'node_steps_per_s': 999.0, 'node_lateness_p99_us': 250.0, 'node_cpu_percent': 50.0,
-           'node_loaded_lateness_p99_us': 250.0, 'node_loaded_late_fraction': 0.001}
-LOWER_IS_BETTER = {'core_us_per_step', 'node_lateness_p99_us', 'node_cpu_percent',
-                   'node_loaded_lateness_p99_us', 'node_loaded_late_fraction'}
+           'node_steps_per_s': 999.0, 'node_lateness_p99_us': 100.0, 'node_lateness_p999_us': 500.0,
+           'node_cpu_percent': 40.0, 'node_loaded_lateness_p99_us': 250.0,
+           'node_loaded_late_fraction': 0.001, 'node_loaded_sim_time_behind_ms': 2.0}
+LOWER_IS_BETTER = {'core_us_per_step', 'node_lateness_p99_us', 'node_lateness_p999_us',
+                   'node_cpu_percent', 'node_loaded_lateness_p99_us', 'node_loaded_late_fraction',
+                   'node_loaded_sim_time_behind_ms'}
+
+
+def room_priority() -> int:
+    """The 1 kHz loops' SCHED_FIFO priority in the room's parameter file."""
+    import yaml
+
+    data = yaml.safe_load(ROOM.read_text())
+    return int(data['couch_plant']['ros__parameters']['thread_priority'])
+
+
+def steal_s() -> float:
+    """CPU time the hypervisor took from this machine's CPUs so far (all CPUs), s."""
+    fields = Path('/proc/stat').read_text().splitlines()[0].split()
+    return int(fields[8]) / os.sysconf('SC_CLK_TCK')
 
 
 def bench_core(steps: int = 20000) -> float:
@@ -65,9 +96,20 @@ def bench_batch(n: int = 100, steps: int = 5000) -> float:
     return n * steps * plant.params.step_s / (time.perf_counter() - started)
 
 
+def _stat(pid: int) -> list[str]:
+    """The fields of /proc/PID/stat after the command name (field 3 on)."""
+    return Path(f'/proc/{pid}/stat').read_text().rsplit(')', 1)[1].split()
+
+
 def _cpu_s(pid: int) -> float:
-    fields = open(f'/proc/{pid}/stat').read().rsplit(')', 1)[1].split()
+    fields = _stat(pid)
     return (int(fields[11]) + int(fields[12])) / os.sysconf('SC_CLK_TCK')
+
+
+def _page_faults(pid: int) -> tuple[int, int]:
+    """The process's minor and major page faults so far."""
+    fields = _stat(pid)
+    return int(fields[7]), int(fields[9])
 
 
 def _is_number(text: str) -> bool:
@@ -154,17 +196,22 @@ def _measure(executor: Any, pid: int, received: list[float], stats: dict[str, fl
     deadline = time.monotonic() + 30.0
     while not received and time.monotonic() < deadline:
         spin_once(timeout_sec=0.1)
-    cpu0, wall0, count0 = _cpu_s(pid), time.monotonic(), len(received)
+    cpu0, wall0, count0, steal0 = _cpu_s(pid), time.monotonic(), len(received), steal_s()
+    faults0 = _page_faults(pid)
     steps0, late0 = stats.get('steps', 0.0), stats.get('late_steps', 0.0)
     while time.monotonic() - wall0 < seconds:
         spin_once(timeout_sec=0.1)
     wall = time.monotonic() - wall0
-    cpu = _cpu_s(pid) - cpu0
+    cpu, steal = _cpu_s(pid) - cpu0, steal_s() - steal0
+    minor, major = (b - a for a, b in zip(faults0, _page_faults(pid)))
     delivered = (len(received) - count0) / wall
     for _ in range(15):  # the next diagnostics (1 Hz) for the lateness figures
         spin_once(timeout_sec=0.1)
     steps = stats.get('steps', 0.0) - steps0
     late = stats.get('late_steps', 0.0) - late0
+    # The node's clock since its start (steps / rate) against its simulated time (steps ms).
+    total, rate = stats.get('steps', 0.0), stats.get('step_rate_hz', 0.0)
+    behind_ms = total / rate * 1e3 - total if rate > 0 else -1.0
     return {
         'seconds': wall,
         'load_processes': load,
@@ -176,8 +223,14 @@ def _measure(executor: Any, pid: int, received: list[float], stats: dict[str, fl
         'lateness_p99_us': stats.get('lateness_p99_us', -1.0),
         'lateness_p999_us': stats.get('lateness_p999_us', -1.0),
         'lateness_max_us': stats.get('lateness_max_us', -1.0),
+        'sim_time_behind_ms': behind_ms,
         'delivered_publish_hz': delivered,
         'cpu_percent': 100.0 * cpu / wall,
+        'steal_percent': 100.0 * steal / wall,
+        'collector': words.get('collector', 'not reported'),
+        'collector_longest_us': stats.get('collector_longest_us', -1.0),
+        'page_faults_minor': minor,
+        'page_faults_major': major,
     }
 
 
@@ -188,28 +241,30 @@ def main() -> None:
     parser.add_argument('--busy-wait-s', type=float, default=None,
                         help="the node's busy_wait_s (default: the node's default)")
     parser.add_argument('--thread-priority', type=int, default=None,
-                        help="the node's thread_priority (default: the node's default)")
+                        help="the node's thread_priority (default: the room's, room.yaml)")
     parser.add_argument('--load', type=int, default=0, metavar='N',
                         help='also measure the node beside N CPU-bound processes')
     parser.add_argument('--chirp-seconds', type=float, default=200.0)
     args = parser.parse_args()
+    priority = room_priority() if args.thread_priority is None else args.thread_priority
     report: dict[str, Any] = {}
     report['core_us_per_step'] = bench_core()
     run = run_chirp(default_parameters(), 'longitudinal', Chirp(duration_s=args.chirp_seconds))
     report['chirp_real_time_factor'] = run.real_time_factor
     report['batch_real_time_factor'] = bench_batch()
     if not args.skip_node:
-        node = bench_node(args.node_seconds, args.busy_wait_s, args.thread_priority)
+        node = bench_node(args.node_seconds, args.busy_wait_s, priority)
         report['node'] = node
         report['node_steps_per_s'] = node['steps_per_s']
         report['node_lateness_p99_us'] = node['lateness_p99_us']
+        report['node_lateness_p999_us'] = node['lateness_p999_us']
         report['node_cpu_percent'] = node['cpu_percent']
         if args.load > 0:
-            loaded = bench_node(args.node_seconds, args.busy_wait_s, args.thread_priority,
-                                args.load)
+            loaded = bench_node(args.node_seconds, args.busy_wait_s, priority, args.load)
             report['node_loaded'] = loaded
             report['node_loaded_lateness_p99_us'] = loaded['lateness_p99_us']
             report['node_loaded_late_fraction'] = loaded['late_fraction']
+            report['node_loaded_sim_time_behind_ms'] = loaded['sim_time_behind_ms']
     report['targets'] = {
         key: {'target': target, 'measured': report[key],
               'met': (report[key] <= target) if key in LOWER_IS_BETTER else report[key] >= target}
