@@ -116,6 +116,9 @@ def test_a_plant_that_sleeps_between_steps_keeps_time_and_says_so(
     # Simulated time is exact: one step per millisecond since the start, caught up.
     assert float(last['step_rate_hz']) == pytest.approx(1000.0, rel=0.01)
     assert float(last['sim_time_s']) == pytest.approx(int(last['steps']) * 1e-3)
+    # The collector's runs since the start, and its longest pause.
+    assert re.fullmatch(r'gen0 \d+.*, gen1 \d+.*, gen2 \d+.*', last['collector']), last['collector']
+    assert float(last['collector_longest_us']) >= 0.0
 
 
 def test_a_flood_of_bad_setpoints_is_counted_and_summed_up_not_logged_line_by_line(

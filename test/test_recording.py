@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 import signal
 import time
 from collections.abc import Callable
@@ -305,6 +307,10 @@ def test_recorder_gets_every_message_a_replay_plays(
     player = play(suite_process, tmp_path / 'trace')
     assert player.wait(timeout_s=60) == 0, player.output()
     assert f'replay done: {n} messages' in player.output(), player.output()
+    # Its last line gives the tail of the lateness, the late messages and the collector's
+    # runs (whose walks of the start-up heap it froze before playing).
+    assert re.search(r'p99\.9 [\d.]+ ms, \d+ more than 1 ms late; collector gen0 \d+',
+                     player.output()), player.output()
     assert recorder.stop() == 0, recorder.output()
     got = read_back(bag)[names.TOPIC_TUMOR_POSITION]
     assert [round(m.point.x * 1e3) for m in got] == list(range(n)), recorder.output()

@@ -335,6 +335,7 @@ class ReplayNode(CouchNode):
         self.running = False
         if self.thread.is_alive() and threading.current_thread() is not self.thread:
             self.thread.join(timeout=2.0)
+        self.collector.uninstall()
         super().destroy_node()
 
 

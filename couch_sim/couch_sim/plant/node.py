@@ -394,6 +394,7 @@ class PlantNode(CouchNode):
         self.running = False
         if self.thread.is_alive():
             self.thread.join(timeout=2.0)
+        self.collector.uninstall()
         super().destroy_node()
 
 
