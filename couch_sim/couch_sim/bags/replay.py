@@ -133,7 +133,6 @@ class ReplayNode(CouchNode):
         self.min_subscribers = int(p['min_subscribers'])
         self.realtime_request = request_from_parameters(p)
         self.realtime: RealtimePolicy | None = None  # set by the playing thread
-        self.collector = CollectorWatch().install()  # its pauses hold the playing thread
         self.pacer = Pacer(PACER_PERIOD_NS)  # replaced by the playing thread's
         try:
             self.source = BagSource(bag, topics)
@@ -169,6 +168,8 @@ class ReplayNode(CouchNode):
         self.context.on_shutdown(self._on_context_shutdown)
         self.create_timer(1.0, self.publish_diagnostics)
         sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
+        freeze_startup_heap()  # the collector's walks of the start-up heap held messages up
+        self.collector = CollectorWatch().install()  # its pauses hold the playing thread
         self.thread = threading.Thread(target=self.play, name='couch-replay', daemon=True)
         self.thread.start()
         self.get_logger().info(
@@ -225,7 +226,6 @@ class ReplayNode(CouchNode):
         # from every other process, and did (a replay at 1.3 cores).
         spin_ns = 0 if self.realtime.priority else int(SPIN_BEFORE_S * 1e9)
         self.pacer = Pacer(PACER_PERIOD_NS, busy_wait_ns=spin_ns)
-        freeze_startup_heap()  # the collector's walks of the start-up heap held messages up
         try:
             self._wait_for_subscribers()
             first_ns = self.source.start_ns + int(self.offset_s * 1e9)

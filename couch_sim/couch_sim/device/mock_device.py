@@ -278,8 +278,8 @@ def run(args: argparse.Namespace) -> int:
             print(f'couch_mock_device: t={t:.0f} s, frames {stats.frames}, bad crc {stats.bad_crc}, '
                   f'flipped {to_host.flipped + from_host.flipped}, dropped '
                   f'{to_host.dropped + from_host.dropped}, executed {len(device.executed_counts)}, '
-                  f'state {device.state.name.lower()}; {loop_report(pacer)}; collector '
-                  f'{collector.describe()}', flush=True)
+                  f'state {device.state.name.lower()}; loop {pacer.steps} steps, '
+                  f'{pacer.late_steps} late; collector {collector.describe()}', flush=True)
     line.close()
     if log is not None:
         log.close()
@@ -291,9 +291,11 @@ def run(args: argparse.Namespace) -> int:
 
 
 def loop_report(pacer: Pacer) -> str:
-    """The plant loop's pacing since the start, as the periodic and the last line give it:
+    """The plant loop's pacing since the start, as the last line gives it:
     ``loop 1000 steps, 0 late, lateness p50 20 us, p99 60 us, p99.9 200 us, max 400 us``
-    (over the pacer's window of the last 60 000 wake-ups)."""
+    (over the pacer's window of the last 60 000 wake-ups). The periodic lines give the
+    counts only: the percentiles over the window take about 1 ms, which the loop's own
+    thread would spend between two steps."""
     q = pacer.percentiles_us()
     return (f'loop {pacer.steps} steps, {pacer.late_steps} late, lateness p50 {q["p50"]:.0f} us, '
             f'p99 {q["p99"]:.0f} us, p99.9 {q["p999"]:.0f} us, max {q["max"]:.0f} us')
