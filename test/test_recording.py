@@ -315,12 +315,17 @@ def test_recorder_gets_every_message_a_replay_plays(
     assert [round(m.point.x * 1e3) for m in got] == list(range(n)), recorder.output()
 
 
-def test_recorder_takes_a_backlog_in_one_callback_and_loses_none_of_it(
+def test_recorder_takes_a_backlog_in_batches_and_loses_none_of_it(
         suite_process: Callable[..., NodeProcess], ros_node: object,
         spin_until: Callable[..., bool], tmp_path: Path) -> None:
-    """A recorder held up (here: stopped) while 400 messages arrive takes them all, in one
-    callback (``largest_batch``), when it runs again: one message per executor wake-up left
-    it seconds behind at the room's rates."""
+    """A recorder held up (here: stopped) while 400 messages arrive takes them in batches
+    (``largest_batch``) when it runs again, and loses none: one message per executor
+    wake-up left it seconds behind at the room's rates.
+
+    Idle, all 400 come in one callback. The middleware's receiving thread hands the backlog
+    on while the callback drains it, though, and on a loaded machine the callback can catch
+    up with it: CI once saw 243 and then the rest. So the bound is a quarter of the
+    backlog, which one message per wake-up (a batch of 1) is far from."""
     import os
 
     bag = tmp_path / 'backlog'
@@ -349,7 +354,7 @@ def test_recorder_takes_a_backlog_in_one_callback_and_loses_none_of_it(
                 spin_until(node, lambda: False, 0.05)  # the middleware hands them on
     finally:
         os.killpg(recorder.pid, signal.SIGCONT)
-    assert spin_until(node, lambda: bool(batches) and batches[-1] >= 300, 30), \
+    assert spin_until(node, lambda: bool(batches) and batches[-1] >= 100, 30), \
         (batches[-5:], recorder.output())
     recorder.stop()
     with AnyReader([bag]) as reader:
