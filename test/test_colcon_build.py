@@ -59,6 +59,9 @@ def test_colcon_build_installs_every_executable_and_index_entry(tmp_path: Path) 
     # The installed copy runs on its own: the client refuses an unknown joint (exit 2),
     # importing couch_interfaces from the colcon install, not from this checkout.
     site = sorted((tmp_path / 'install').glob('*/lib/python3*/site-packages'))
+    # The suite's Fast DDS profile is package data, installed beside environment.py.
+    assert sorted((tmp_path / 'install' / 'couch_interfaces').glob(
+        'lib/python3*/site-packages/couch_interfaces/fastdds_profile.xml'))
     run_env = dict(env, PYTHONPATH=os.pathsep.join(map(str, site)),
                    AMENT_PREFIX_PATH=os.pathsep.join(
                        str(tmp_path / 'install' / p) for p in PACKAGES))

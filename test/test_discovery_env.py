@@ -1,4 +1,5 @@
-"""Every process of the suite runs with localhost-only discovery unless the user says otherwise."""
+"""Every process of the suite runs with localhost-only discovery and the suite's Fast DDS
+profile unless the user says otherwise."""
 
 from __future__ import annotations
 
@@ -8,6 +9,7 @@ from pathlib import Path
 
 import pytest
 
+from couch_interfaces.environment import FASTDDS_PROFILE
 from couch_interfaces.processes import NodeProcess
 
 
@@ -32,6 +34,26 @@ def test_node_started_with_the_variable_unset_uses_localhost(
     # Read /proc only once the child has exec'd (before that it shows the parent's copy).
     assert plant.wait_for_line('discovery range LOCALHOST', timeout_s=30), plant.output()
     assert 'ROS_AUTOMATIC_DISCOVERY_RANGE' not in _environ_of(plant.pid)
+
+
+def test_a_node_loads_the_suite_profile_and_fast_dds_takes_it(
+    suite_process: Callable[..., NodeProcess], tmp_path: Path
+) -> None:
+    # Set by the node's own main(), read by Fast DDS when rclpy creates the participant: a
+    # profile it cannot parse would print XMLPARSER errors and be ignored.
+    env = dict(os.environ)
+    env.pop('FASTRTPS_DEFAULT_PROFILES_FILE', None)
+    env.pop('FASTDDS_DEFAULT_PROFILES_FILE', None)
+    plant = suite_process('couch_sim', 'couch_ideal_plant', env=env)
+    assert plant.wait_for_line(f'Fast DDS profile {FASTDDS_PROFILE}', timeout_s=30), \
+        plant.output()
+    assert 'XMLPARSER' not in plant.output()
+    # A user's own profile is kept, and named in the same line.
+    mine = tmp_path / 'mine.xml'
+    mine.write_text(FASTDDS_PROFILE.read_text())
+    env['FASTDDS_DEFAULT_PROFILES_FILE'] = str(mine)
+    other = suite_process('couch_sim', 'couch_ideal_plant', env=env)
+    assert other.wait_for_line(f'Fast DDS profile {mine}', timeout_s=30), other.output()
 
 
 def test_launcher_gives_children_localhost(

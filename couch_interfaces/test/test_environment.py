@@ -1,14 +1,21 @@
-"""The suite's environment defaults: localhost discovery and a writable log folder."""
+"""The suite's environment defaults: localhost discovery, a writable log folder, one BLAS
+thread and the suite's Fast DDS profile."""
 
 from __future__ import annotations
 
 import os
+import xml.etree.ElementTree as ET
 from pathlib import Path
 
 import pytest
 
 from couch_interfaces.entry import EntryPoint
-from couch_interfaces.environment import apply_suite_defaults, default_log_dir, suite_environment
+from couch_interfaces.environment import (
+    FASTDDS_PROFILE,
+    apply_suite_defaults,
+    default_log_dir,
+    suite_environment,
+)
 
 
 def test_discovery_defaults_to_localhost() -> None:
@@ -23,7 +30,8 @@ def test_empty_discovery_range_counts_as_unset() -> None:
 
 def test_user_choices_are_kept() -> None:
     base = {'ROS_AUTOMATIC_DISCOVERY_RANGE': 'SUBNET', 'ROS_LOG_DIR': '/my/logs',
-            'OPENBLAS_NUM_THREADS': '4', 'A': 'b'}
+            'OPENBLAS_NUM_THREADS': '4', 'FASTRTPS_DEFAULT_PROFILES_FILE': '/my/profile.xml',
+            'A': 'b'}
     assert suite_environment(base) == base
 
 
@@ -74,3 +82,31 @@ def test_apply_sets_this_process(monkeypatch: pytest.MonkeyPatch) -> None:
     apply_suite_defaults()
     assert os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] == 'LOCALHOST'
     assert os.environ['ROS_LOG_DIR'] == '/tmp/x'
+
+
+def test_fast_dds_reads_the_suite_profile_unless_the_user_names_one() -> None:
+    env = suite_environment({'HOME': '/nonexistent'})
+    assert Path(env['FASTRTPS_DEFAULT_PROFILES_FILE']) == FASTDDS_PROFILE
+    assert FASTDDS_PROFILE.is_file()
+    # Fast DDS 3's variable counts as the user's choice too: no second profile beside it.
+    env = suite_environment({'FASTDDS_DEFAULT_PROFILES_FILE': '/my/profile.xml'})
+    assert 'FASTRTPS_DEFAULT_PROFILES_FILE' not in env
+    assert suite_environment({'FASTRTPS_DEFAULT_PROFILES_FILE': ''})[
+        'FASTRTPS_DEFAULT_PROFILES_FILE'] == str(FASTDDS_PROFILE)
+
+
+def test_the_profile_announces_every_half_second_and_keeps_the_default_lease() -> None:
+    ns = {'dds': 'http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles'}
+    participants = ET.parse(FASTDDS_PROFILE).getroot().findall(
+        'dds:profiles/dds:participant', ns)
+    assert [p.get('is_default_profile') for p in participants] == ['true']
+    discovery = participants[0].find('dds:rtps/dds:builtin/dds:discovery_config', ns)
+    assert discovery is not None
+    announcement = discovery.find('dds:leaseAnnouncement', ns)
+    assert announcement is not None
+    period_s = (int(announcement.findtext('dds:sec', '0', ns))
+                + int(announcement.findtext('dds:nanosec', '0', ns)) * 1e-9)
+    assert period_s == pytest.approx(0.5)
+    # The lease (Fast DDS's 20 s) must stay well above the announcement period, or a
+    # participant on a busy machine would be dropped between two announcements.
+    assert discovery.find('dds:leaseDuration', ns) is None
