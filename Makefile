@@ -40,10 +40,12 @@ $(STAMP): requirements.txt constraints.txt Makefile \
 
 # The packages' byte code, written once (compileall redoes only what changed since). The
 # demo and the tests start a few hundred Python processes, and where PYTHONDONTWRITEBYTECODE
-# is set (as on this project's machines) each of them compiled every module it imports:
-# about 17 % of the suite's CPU time. __pycache__ is ignored by git.
+# is set (as on this project's machines) each of them compiled every couch module it
+# imported (test/test_bridge.py: 9-17 % of its CPU time). Only the packages' sources: pytest
+# compiles test files itself, and a bench script runs as __main__. __pycache__ is ignored by
+# git. compileall -q prints only errors, and they show.
 bytecode: setup
-	$(VENV)/bin/python -m compileall -q $(PACKAGES) test bench > /dev/null
+	$(VENV)/bin/python -m compileall -q $(foreach p,$(PACKAGES),$(p)/$(p))
 
 demo: bytecode
 	$(VENV)/bin/couch_demo
@@ -66,4 +68,4 @@ freeze: setup
 
 clean:
 	rm -rf $(VENV) .ros build install log .pytest_cache .ruff_cache .mypy_cache
-	find $(PACKAGES) test bench -name __pycache__ -type d -prune -exec rm -rf {} +
+	find . -path ./$(VENV) -prune -o -name __pycache__ -type d -prune -exec rm -rf {} +

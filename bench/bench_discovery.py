@@ -8,7 +8,7 @@ joiner's start-up is not counted). Measured twice, each in a process of its own 
 reads its profile once per process): with Fast DDS's defaults (participants announce
 themselves every 3 s) and with the suite's profile (``couch_interfaces/fastdds_profile.xml``,
 every 0.5 s). Prints one JSON object: per variant the joins, p50, p95 and maximum of the wait
-and how many waited more than 1 s.
+(of the joins that matched), how many waited more than 1 s and how many did not match in 20 s.
 
     .venv/bin/python bench/bench_discovery.py [--joins 30]
 """
@@ -52,18 +52,31 @@ def measure(joins: int) -> dict:
     executor = SingleThreadedExecutor()
     executor.add_node(node)
     waits_s: list[float] = []
+    never = 0  # joins not matched within 20 s
     for _ in range(joins):
         received.clear()
         joiner = subprocess.Popen([sys.executable, '-c', JOINER], stdout=subprocess.PIPE,
                                   text=True)
         assert joiner.stdout is not None
-        ready = float(joiner.stdout.readline().split()[1])
+        line = joiner.stdout.readline().split()
+        if line[:1] != ['ready']:
+            joiner.kill()
+            joiner.wait()
+            raise SystemExit(f'a joiner ended before its publisher existed: {line}')
+        ready = float(line[1])
         deadline = time.monotonic() + 20.0
         while not received and time.monotonic() < deadline:
             executor.spin_once(timeout_sec=0.005)
         joiner.terminate()
-        joiner.wait()
-        waits_s.append(received[0] - ready if received else float('inf'))
+        try:
+            joiner.wait(timeout=10.0)
+        except subprocess.TimeoutExpired:
+            joiner.kill()
+            joiner.wait()
+        if received:
+            waits_s.append(received[0] - ready)
+        else:
+            never += 1
         # Let the listener see the joiner go before the next one comes.
         end = time.monotonic() + 0.5
         while time.monotonic() < end:
@@ -71,11 +84,16 @@ def measure(joins: int) -> dict:
     node.destroy_node()
     rclpy.shutdown()
     waits = np.array(waits_s)
+
+    def stat(value: float) -> float | None:
+        return round(value, 3) if waits.size else None
+
     return {
         'joins': joins,
-        'wait_p50_s': round(float(np.percentile(waits, 50)), 3),
-        'wait_p95_s': round(float(np.percentile(waits, 95)), 3),
-        'wait_max_s': round(float(waits.max()), 3),
+        'never_matched': never,
+        'wait_p50_s': stat(float(np.percentile(waits, 50)) if waits.size else 0.0),
+        'wait_p95_s': stat(float(np.percentile(waits, 95)) if waits.size else 0.0),
+        'wait_max_s': stat(float(waits.max()) if waits.size else 0.0),
         'waits_over_1_s': int((waits > 1.0).sum()),
     }
 

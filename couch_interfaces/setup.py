@@ -13,7 +13,7 @@ setup(
         ('share/' + package_name, ['package.xml']),
     ],
     install_requires=['setuptools'],
-    zip_safe=True,
+    zip_safe=False,  # environment.py hands Fast DDS the profile's path on disk
     maintainer='couch developers',
     maintainer_email='couch@example.org',
     description=(

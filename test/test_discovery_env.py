@@ -36,24 +36,26 @@ def test_node_started_with_the_variable_unset_uses_localhost(
     assert 'ROS_AUTOMATIC_DISCOVERY_RANGE' not in _environ_of(plant.pid)
 
 
-def test_a_node_loads_the_suite_profile_and_fast_dds_takes_it(
+def test_a_node_loads_the_suite_profile_and_fast_dds_reads_a_users_own(
     suite_process: Callable[..., NodeProcess], tmp_path: Path
 ) -> None:
-    # Set by the node's own main(), read by Fast DDS when rclpy creates the participant: a
-    # profile it cannot parse would print XMLPARSER errors and be ignored.
+    # Set by the node's own main(), read by Fast DDS when rclpy creates the participant.
     env = dict(os.environ)
     env.pop('FASTRTPS_DEFAULT_PROFILES_FILE', None)
     env.pop('FASTDDS_DEFAULT_PROFILES_FILE', None)
     plant = suite_process('couch_sim', 'couch_ideal_plant', env=env)
     assert plant.wait_for_line(f'Fast DDS profile {FASTDDS_PROFILE}', timeout_s=30), \
         plant.output()
-    assert 'XMLPARSER' not in plant.output()
-    # A user's own profile is kept, and named in the same line.
+    assert 'XMLPARSER' not in plant.output()  # Fast DDS parsed it (it logs before the node)
+    plant.stop()
+    # A user's own file, named in Fast DDS 3's variable only, is the one Jazzy's Fast DDS
+    # reads: a file it cannot parse shows that it read it.
     mine = tmp_path / 'mine.xml'
-    mine.write_text(FASTDDS_PROFILE.read_text())
+    mine.write_text(FASTDDS_PROFILE.read_text().replace('<sec>0</sec>', '<sec>zero</sec>'))
     env['FASTDDS_DEFAULT_PROFILES_FILE'] = str(mine)
     other = suite_process('couch_sim', 'couch_ideal_plant', env=env)
     assert other.wait_for_line(f'Fast DDS profile {mine}', timeout_s=30), other.output()
+    assert 'XMLPARSER' in other.output(), other.output()
 
 
 def test_launcher_gives_children_localhost(

@@ -12,12 +12,13 @@ for the current one (each node's ``main`` calls it before ``rclpy.init``):
   a machine whose cores its nodes share; its linear algebra is on small matrices. It only
   counts if set before numpy loads: for a child, and for an executable itself
   (``couch_interfaces.entry`` sets it before importing the executable's module).
-- ``FASTRTPS_DEFAULT_PROFILES_FILE`` (Fast DDS 2, Jazzy's) defaults to the suite's profile,
-  ``fastdds_profile.xml`` beside this module, unless it or Fast DDS 3's
-  ``FASTDDS_DEFAULT_PROFILES_FILE`` is set: participants announce themselves every 0.5 s
+- The Fast DDS profile: Jazzy's Fast DDS 2 reads ``FASTRTPS_DEFAULT_PROFILES_FILE`` (Fast
+  DDS 3 reads ``FASTDDS_DEFAULT_PROFILES_FILE``). A file named in either is the user's and is
+  kept (one named only in the Fast DDS 3 variable is copied into the Fast DDS 2 one, which
+  would otherwise ignore it); with neither, both name the suite's profile,
+  ``fastdds_profile.xml`` beside this module: participants announce themselves every 0.5 s
   instead of 3 s, so that one joining a running system matches within about half a second
-  (it waited up to 3.3 s for a running participant's next announcement). Other middlewares
-  ignore the variable.
+  instead of up to 3 s (``bench/bench_discovery.py``). Other middlewares ignore both.
 - ``ROS_LOG_DIR`` defaults to ROS's own place (``$ROS_HOME/log`` or ``~/.ros/log``) when that
   is writable, else to a folder in the temporary directory: ``rclpy.init`` fails without a
   writable log directory.
@@ -35,8 +36,8 @@ DEFAULT_DISCOVERY_RANGE = 'LOCALHOST'
 LOG_DIR_VAR = 'ROS_LOG_DIR'
 BLAS_THREADS_VAR = 'OPENBLAS_NUM_THREADS'
 DEFAULT_BLAS_THREADS = '1'
-FASTDDS_PROFILES_VAR = 'FASTRTPS_DEFAULT_PROFILES_FILE'
-FASTDDS3_PROFILES_VAR = 'FASTDDS_DEFAULT_PROFILES_FILE'
+FASTDDS_PROFILES_VAR = 'FASTRTPS_DEFAULT_PROFILES_FILE'  # read by Fast DDS 2 (Jazzy)
+FASTDDS3_PROFILES_VAR = 'FASTDDS_DEFAULT_PROFILES_FILE'  # read by Fast DDS 3
 #: The suite's Fast DDS participant profile (installed with the package).
 FASTDDS_PROFILE = Path(__file__).with_name('fastdds_profile.xml')
 
@@ -69,8 +70,10 @@ def _fill_defaults(env: MutableMapping[str, str]) -> None:
         env[DISCOVERY_RANGE_VAR] = DEFAULT_DISCOVERY_RANGE
     if not env.get(LOG_DIR_VAR):
         env[LOG_DIR_VAR] = default_log_dir(env)
-    if not env.get(FASTDDS_PROFILES_VAR) and not env.get(FASTDDS3_PROFILES_VAR):
-        env[FASTDDS_PROFILES_VAR] = str(FASTDDS_PROFILE)
+    if not env.get(FASTDDS_PROFILES_VAR):
+        env[FASTDDS_PROFILES_VAR] = env.get(FASTDDS3_PROFILES_VAR) or str(FASTDDS_PROFILE)
+    if not env.get(FASTDDS3_PROFILES_VAR):
+        env[FASTDDS3_PROFILES_VAR] = env[FASTDDS_PROFILES_VAR]
     set_blas_default(env)
 
 

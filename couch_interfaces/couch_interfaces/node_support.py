@@ -31,7 +31,6 @@ from rclpy.subscription import Subscription
 from couch_interfaces.domains import DomainClaim, claim_domain_id
 from couch_interfaces.environment import (
     DISCOVERY_RANGE_VAR,
-    FASTDDS3_PROFILES_VAR,
     FASTDDS_PROFILES_VAR,
     apply_suite_defaults,
 )
@@ -68,10 +67,12 @@ def init_ros(args: Sequence[str] | None = None, signal_handlers: bool = True) ->
 def log_environment(node: Node) -> None:
     """Log the discovery range, domain and Fast DDS profile this process uses (tests look
     for this line)."""
-    profile = os.environ.get(FASTDDS_PROFILES_VAR) or os.environ.get(FASTDDS3_PROFILES_VAR)
+    profile = 'n/a'
+    if 'fastrtps' in os.environ.get('RMW_IMPLEMENTATION', 'rmw_fastrtps_cpp'):
+        profile = os.environ.get(FASTDDS_PROFILES_VAR) or 'none'  # the name Fast DDS 2 reads
     node.get_logger().info(
         f'discovery range {os.environ[DISCOVERY_RANGE_VAR]}, '
-        f'domain id {node.context.get_domain_id()}, Fast DDS profile {profile or "none"}'
+        f'domain id {node.context.get_domain_id()}, Fast DDS profile {profile}'
     )
 
 

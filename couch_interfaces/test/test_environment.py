@@ -31,7 +31,7 @@ def test_empty_discovery_range_counts_as_unset() -> None:
 def test_user_choices_are_kept() -> None:
     base = {'ROS_AUTOMATIC_DISCOVERY_RANGE': 'SUBNET', 'ROS_LOG_DIR': '/my/logs',
             'OPENBLAS_NUM_THREADS': '4', 'FASTRTPS_DEFAULT_PROFILES_FILE': '/my/profile.xml',
-            'A': 'b'}
+            'FASTDDS_DEFAULT_PROFILES_FILE': '/my/profile3.xml', 'A': 'b'}
     assert suite_environment(base) == base
 
 
@@ -87,12 +87,16 @@ def test_apply_sets_this_process(monkeypatch: pytest.MonkeyPatch) -> None:
 def test_fast_dds_reads_the_suite_profile_unless_the_user_names_one() -> None:
     env = suite_environment({'HOME': '/nonexistent'})
     assert Path(env['FASTRTPS_DEFAULT_PROFILES_FILE']) == FASTDDS_PROFILE
+    assert Path(env['FASTDDS_DEFAULT_PROFILES_FILE']) == FASTDDS_PROFILE
     assert FASTDDS_PROFILE.is_file()
-    # Fast DDS 3's variable counts as the user's choice too: no second profile beside it.
-    env = suite_environment({'FASTDDS_DEFAULT_PROFILES_FILE': '/my/profile.xml'})
-    assert 'FASTRTPS_DEFAULT_PROFILES_FILE' not in env
     assert suite_environment({'FASTRTPS_DEFAULT_PROFILES_FILE': ''})[
         'FASTRTPS_DEFAULT_PROFILES_FILE'] == str(FASTDDS_PROFILE)
+    # The user's file, named in the variable of either version, is the one both name: Jazzy's
+    # Fast DDS 2 reads only FASTRTPS_DEFAULT_PROFILES_FILE.
+    for var in ('FASTRTPS_DEFAULT_PROFILES_FILE', 'FASTDDS_DEFAULT_PROFILES_FILE'):
+        env = suite_environment({var: '/my/profile.xml'})
+        assert env['FASTRTPS_DEFAULT_PROFILES_FILE'] == '/my/profile.xml'
+        assert env['FASTDDS_DEFAULT_PROFILES_FILE'] == '/my/profile.xml'
 
 
 def test_the_profile_announces_every_half_second_and_keeps_the_default_lease() -> None:
