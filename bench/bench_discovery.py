@@ -84,16 +84,13 @@ def measure(joins: int) -> dict:
     node.destroy_node()
     rclpy.shutdown()
     waits = np.array(waits_s)
-
-    def stat(value: float) -> float | None:
-        return round(value, 3) if waits.size else None
-
+    matched = waits.size > 0  # the wait's figures are of the joins that matched
     return {
         'joins': joins,
         'never_matched': never,
-        'wait_p50_s': stat(float(np.percentile(waits, 50)) if waits.size else 0.0),
-        'wait_p95_s': stat(float(np.percentile(waits, 95)) if waits.size else 0.0),
-        'wait_max_s': stat(float(waits.max()) if waits.size else 0.0),
+        'wait_p50_s': round(float(np.percentile(waits, 50)), 3) if matched else None,
+        'wait_p95_s': round(float(np.percentile(waits, 95)), 3) if matched else None,
+        'wait_max_s': round(float(waits.max()), 3) if matched else None,
         'waits_over_1_s': int((waits > 1.0).sum()),
     }
 

@@ -36,7 +36,7 @@ DEFAULT_DISCOVERY_RANGE = 'LOCALHOST'
 LOG_DIR_VAR = 'ROS_LOG_DIR'
 BLAS_THREADS_VAR = 'OPENBLAS_NUM_THREADS'
 DEFAULT_BLAS_THREADS = '1'
-FASTDDS_PROFILES_VAR = 'FASTRTPS_DEFAULT_PROFILES_FILE'  # read by Fast DDS 2 (Jazzy)
+FASTDDS2_PROFILES_VAR = 'FASTRTPS_DEFAULT_PROFILES_FILE'  # read by Fast DDS 2 (Jazzy)
 FASTDDS3_PROFILES_VAR = 'FASTDDS_DEFAULT_PROFILES_FILE'  # read by Fast DDS 3
 #: The suite's Fast DDS participant profile (installed with the package).
 FASTDDS_PROFILE = Path(__file__).with_name('fastdds_profile.xml')
@@ -70,10 +70,10 @@ def _fill_defaults(env: MutableMapping[str, str]) -> None:
         env[DISCOVERY_RANGE_VAR] = DEFAULT_DISCOVERY_RANGE
     if not env.get(LOG_DIR_VAR):
         env[LOG_DIR_VAR] = default_log_dir(env)
-    if not env.get(FASTDDS_PROFILES_VAR):
-        env[FASTDDS_PROFILES_VAR] = env.get(FASTDDS3_PROFILES_VAR) or str(FASTDDS_PROFILE)
+    if not env.get(FASTDDS2_PROFILES_VAR):
+        env[FASTDDS2_PROFILES_VAR] = env.get(FASTDDS3_PROFILES_VAR) or str(FASTDDS_PROFILE)
     if not env.get(FASTDDS3_PROFILES_VAR):
-        env[FASTDDS3_PROFILES_VAR] = env[FASTDDS_PROFILES_VAR]
+        env[FASTDDS3_PROFILES_VAR] = env[FASTDDS2_PROFILES_VAR]
     set_blas_default(env)
 
 

@@ -31,7 +31,7 @@ from rclpy.subscription import Subscription
 from couch_interfaces.domains import DomainClaim, claim_domain_id
 from couch_interfaces.environment import (
     DISCOVERY_RANGE_VAR,
-    FASTDDS_PROFILES_VAR,
+    FASTDDS2_PROFILES_VAR,
     apply_suite_defaults,
 )
 from couch_interfaces.errors import (
@@ -69,7 +69,7 @@ def log_environment(node: Node) -> None:
     for this line)."""
     profile = 'n/a'
     if 'fastrtps' in os.environ.get('RMW_IMPLEMENTATION', 'rmw_fastrtps_cpp'):
-        profile = os.environ.get(FASTDDS_PROFILES_VAR) or 'none'  # the name Fast DDS 2 reads
+        profile = os.environ.get(FASTDDS2_PROFILES_VAR) or 'none'  # the name Fast DDS 2 reads
     node.get_logger().info(
         f'discovery range {os.environ[DISCOVERY_RANGE_VAR]}, '
         f'domain id {node.context.get_domain_id()}, Fast DDS profile {profile}'
