@@ -27,6 +27,14 @@ TOPIC_TUMOR_POSITION = '/patient/tumor_position'
 TOPIC_TRACKING_ERROR = '/couch/tracking_error'
 TOPIC_DIAGNOSTICS = '/diagnostics'
 TOPIC_CLOCK = '/clock'
+#: The controller's arming of a drive (diagnostic_msgs/DiagnosticStatus, authenticated under
+#: the room key; ``couch_interfaces.arming``): a drive follows commands only while armed.
+TOPIC_DRIVE_ARM = '/couch/drive/arm'
+
+#: The topics that command motion: a replay leaves them out unless they are named, and a
+#: drive follows them only from the controller that armed it.
+COMMAND_TOPICS = (TOPIC_SETPOINT, TOPIC_REFERENCE_POSE, TOPIC_CORRECTION_REQUEST,
+                  TOPIC_DRIVE_ARM)
 
 # Services. The operator's ones are served by the controller (couch_controller), the one
 # authority over motion; the drive's are served by whatever moves the couch (the plant node
