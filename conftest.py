@@ -27,7 +27,9 @@ import couch_bridge  # noqa: F401
 import couch_controller  # noqa: F401
 import couch_kinematics  # noqa: F401
 import couch_sim  # noqa: F401
+from couch_interfaces.arming import create_key
 from couch_interfaces.domains import DomainClaim, claim_domain_id
+from couch_interfaces.drive_arm import ROOM_KEY_VAR
 from couch_interfaces.environment import suite_environment
 from couch_interfaces.processes import NodeProcess, find_executable
 
@@ -42,6 +44,10 @@ def pytest_configure(config: pytest.Config) -> None:
     os.environ['ROS_DOMAIN_ID'] = str(_claim.domain_id)
     log_dir = tempfile.mkdtemp(prefix='couch-test-ros-log-')
     os.environ['ROS_LOG_DIR'] = log_dir
+    # A room key of this test process's own (mode 0600), which every node it starts reads:
+    # the drives follow only commands their controller arms under it (couch_interfaces.arming).
+    os.environ[ROOM_KEY_VAR] = os.path.join(log_dir, 'room_key')
+    create_key(os.environ[ROOM_KEY_VAR])
     os.environ.update(suite_environment())
 
 

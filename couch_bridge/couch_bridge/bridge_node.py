@@ -61,6 +61,7 @@ from couch_interfaces.conversions import (
     status_to_msg,
 )
 from couch_interfaces.conversions import Status as DiagStatus
+from couch_interfaces.drive_arm import ROOM_KEY_PARAMETER, DriveGate, read_room_key
 from couch_interfaces.drive_resets import ResetCount
 from couch_interfaces.errors import ContractError
 from couch_interfaces.estop import DEFAULT_HOLD_S, EstopLatch
@@ -105,6 +106,7 @@ PARAMETERS = (
     ParameterSpec('refusal_report_s', 5.0, 'a refused command keeps /diagnostics at WARN this '
                   'long after the latest refusal (the counts stay)', unit='s',
                   exclusive_minimum=0.0),
+    ROOM_KEY_PARAMETER,
     *realtime_parameters('serial I/O thread'),
 )
 
@@ -133,6 +135,7 @@ class BridgeNode(CouchNode):
         self.max_age_s = float(p['max_command_age_s'])
         self.refusal_report_s = p['refusal_report_s']
         self.joint_names = names.joint_names(self.model)
+        key = read_room_key(p['room_key_file'])  # refused if others can read it
         self.refused = 0
         self.last_refusal = ''
         self.last_refusal_s: float | None = None  # monotonic
@@ -169,6 +172,10 @@ class BridgeNode(CouchNode):
                             callback_group=drive_services)
         self.create_service(Trigger, names.SERVICE_DRIVE_RESET, self.on_reset,
                             callback_group=drive_services)
+        # Setpoints and references go to the device only while the operator's controller
+        # arms this drive; when its arm ends, the device stops (STOP: decelerate at its
+        # limits and hold) until the controller resets the drive on the next press.
+        self.gate = DriveGate(self, key, self.on_arm_lapse)
         self.waits: list[tuple[Command, float, Future]] = []  # (command, deadline, result)
         self.answered = self.create_guard_condition(self.deliver_results)
         self.halts = 0  # stops and e-stops asked for (a reset does not enable after one)
@@ -244,6 +251,10 @@ class BridgeNode(CouchNode):
         except ContractError as err:
             self.refuse('setpoint', err)
             return
+        unarmed = self.gate.refusal(names.TOPIC_SETPOINT)
+        if unarmed is not None:
+            self.refuse('setpoint', unarmed)
+            return
         try:  # what the protocol cannot carry (beyond ±2147 m or rad, say) is not sent
             payload = joints_payload(sample.position)
         except ProtocolError as err:
@@ -259,6 +270,10 @@ class BridgeNode(CouchNode):
         except ContractError as err:
             self.refuse('pose reference', err)
             return
+        unarmed = self.gate.refusal(names.TOPIC_REFERENCE_POSE)
+        if unarmed is not None:
+            self.refuse('pose reference', unarmed)
+            return
         try:
             payload = pose_payload(pose.translation_m, pose.rotation.as_rotvec())
         except ProtocolError as err:
@@ -267,6 +282,14 @@ class BridgeNode(CouchNode):
         # The couch converts pose references itself (its internal controller's reference
         # conversion, Jöhl et al. Fig. 4): the device answers NACK 4 for an unreachable pose.
         self.send(T.POSE, payload, 'pose reference')
+
+    def on_arm_lapse(self, reason: str) -> None:
+        """The drive's arm ended: the device stops at its limits and holds."""
+        self.get_logger().info(reason)
+        if self.driver.state in (LinkState.CONNECTED, LinkState.DEGRADED):
+            self.halts += 1  # a reset and enable under way do not enable after it
+            self.driver.command(T.STOP)
+        self.publish_diagnostics()
 
     # -- drive services: coroutines, completed from the driver's thread through a guard
     def _wake_for_result(self, _command: Command) -> None:
@@ -419,7 +442,8 @@ class BridgeNode(CouchNode):
                   'realtime': d.realtime_policy.describe() if d.realtime_policy else 'starting',
                   names.DRIVE_STATE_KEY: drive_state(
                       state, None if device is None else device[0]).value,
-                  names.DRIVE_RESETS_KEY: str(resets or self.resets)}
+                  names.DRIVE_RESETS_KEY: str(resets or self.resets),
+                  **self.gate.values()}
         if device is not None:
             values['device_state'] = device[0].name.lower()
             values['device_faults'] = str(device[1])

@@ -88,6 +88,7 @@ from couch_controller.tracking import (
 )
 from couch_controller.tumour_input import TumourGate, TumourLimits
 from couch_interfaces import names, qos
+from couch_interfaces.arming import Arm, ArmError
 from couch_interfaces.conversions import (
     JointSample,
     StampedTransform,
@@ -103,6 +104,14 @@ from couch_interfaces.conversions import (
     transform_from_msg,
     vector3_to_msg,
 )
+from couch_interfaces.drive_arm import (
+    ARM_QOS,
+    MAX_ARM_VALUES,
+    ROOM_KEY_PARAMETER,
+    ArmStream,
+    read_room_key,
+)
+from couch_interfaces.drive_arm import now_ns as arm_clock_ns
 from couch_interfaces.drive_resets import ResetCount
 from couch_interfaces.errors import ContractError
 from couch_interfaces.node_support import CouchNode, declare_parameters, run_node
@@ -203,6 +212,11 @@ PARAMETERS = (
                   'baseline are refused', unit='m', exclusive_minimum=0.0),
     ParameterSpec('tumour_max_refusals', 3, 'after this many refused tumour positions or '
                   'references in a row, tracking soft-stops', minimum=1),
+    ROOM_KEY_PARAMETER,
+    ParameterSpec('drives', names.DRIVE_NODES, 'node names of the drives this controller arms '
+                  'while the enable is held', min_items=1, max_items=8, unique=True),
+    ParameterSpec('arm_rate_hz', 50.0, 'how often the drives are armed while the enable is '
+                  'held (each arm lasts 0.1 s)', unit='Hz', minimum=20.0, maximum=1000.0),
     # The room's: 40, below the couch's own 1 kHz loops (50).
     *realtime_parameters('control loop (the executor and the middleware\'s threads)'),
 )
@@ -316,6 +330,23 @@ class ControllerNode(CouchNode):
         }
         self.create_timer(1.0 / p['control_rate_hz'], self.on_tick)
         self.create_timer(1.0, self.publish_diagnostics)
+        # Arming (couch_interfaces.arming): the drives follow this controller's setpoints and
+        # references only while it arms them, which it does while the enable is held and
+        # nothing stops motion. One commander: another controller of this name on the graph,
+        # or one arming the drives, keeps this one from enabling.
+        self.drives = tuple(p['drives'])
+        self.arms = ArmStream(self, read_room_key(p['room_key_file']),
+                              [self.setpoint_pub, self.reference_pub])
+        self.arms.resolve()  # RoomKeyError (no start) if another node of this name publishes
+        self.room_key = self.arms.signer.key
+        self.armed = False
+        self.conflict = ''  # why another commander keeps this one from enabling ('' none)
+        self.other_arm_s = -math.inf  # monotonic-ish ROS time of another commander's arm
+        self.other_arm_by = ''
+        self.create_subscription(DiagnosticStatus, names.TOPIC_DRIVE_ARM, self.on_arm_seen,
+                                 ARM_QOS)
+        self.create_timer(1.0 / p['arm_rate_hz'], self.on_arm_tick)
+        self.create_timer(0.5, self.check_commanders)
         # The executor runs in this thread: the control loop, with the middleware's threads.
         self.realtime = make_process_realtime(request_from_parameters(p))
         for problem in self.realtime.problems:
@@ -405,8 +436,55 @@ class ControllerNode(CouchNode):
         response.success, response.message = reply.success, reply.message
 
     def on_enable(self, request: SetBool.Request, response: SetBool.Response) -> SetBool.Response:
+        if request.data and self.conflict:
+            response.success, response.message = False, f'cannot enable: {self.conflict}'
+            self.get_logger().warning(response.message, throttle_duration_sec=1.0)
+            return response
         self._answer(self.core.enable(bool(request.data), self.now_s()), response)
         return response
+
+    # ------------------------------------------------------------ arming
+
+    def on_arm_tick(self) -> None:
+        """Arm the drives while motion may be commanded; disarm once when it may not."""
+        active = self.core.supervisor.may_move and not self.conflict
+        if active or self.armed:
+            self.arms.arm(self.drives, armed=active)
+        self.armed = active
+
+    def on_arm_seen(self, msg: DiagnosticStatus) -> None:
+        """An arm on the graph: another controller's genuine, live arm is a conflict."""
+        if len(msg.values) > MAX_ARM_VALUES:
+            return
+        try:
+            arm = Arm.parse(msg.name, msg.message,
+                            {kv.key: kv.value for kv in msg.values})
+        except ArmError:
+            return
+        if arm.session == self.arms.signer.session or not arm.armed:
+            return
+        if arm.verify(self.room_key) and arm.expires_ns > arm_clock_ns():
+            self.other_arm_s = self.now_s()
+            self.other_arm_by = arm.holder
+
+    def check_commanders(self) -> None:
+        """Another node of this name, or another controller arming the drives: this one
+        then neither enables nor arms (and lets go if it was enabled)."""
+        me = self.get_name(), self.get_namespace()
+        same = sum(1 for n in self.get_node_names_and_namespaces() if n == me)
+        conflict = ''
+        if same > 1:
+            conflict = (f'{same} nodes named {self.get_fully_qualified_name()} on the graph: '
+                        'one commander at a time (stop the other, or rename one)')
+        elif self.now_s() - self.other_arm_s < 0.5:
+            conflict = f'the drives are armed by another controller ({self.other_arm_by})'
+        if conflict and conflict != self.conflict:
+            self.get_logger().error(f'{conflict}: not enabling')
+            if self.core.supervisor.may_move:
+                self.perform(self.core.enable(False, self.now_s()).actions)
+        elif self.conflict and not conflict:
+            self.get_logger().info('the other commander is gone: the enable may be pressed')
+        self.conflict = conflict
 
     def on_stop(self, _request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
         self._answer(self.core.stop(self.now_s()), response)
@@ -511,7 +589,10 @@ class ControllerNode(CouchNode):
                   'tracking_lag_s': f'{ex.tracking.lag_s:.3f}',
                   'drive_ready': str(ex.drive_ready).lower(),
                   'drive_reports': str(ex.drive_state),
-                  'realtime': self.realtime.describe()}
+                  'realtime': self.realtime.describe(),
+                  'armed': str(self.armed).lower(),
+                  'arms_sent': str(self.arms.sent),
+                  'commander_conflict': self.conflict}
         response = ex.tracking.compensation
         if response is not None:
             # The identified couch response, per axis (lateral, longitudinal, vertical).

@@ -15,6 +15,13 @@ again once any drive on ``/diagnostics`` has reported a state other than running
 a stop, a fault) since the client started: after a reset the couch must not move on a copy
 nobody sent after it.
 
+A drive follows setpoints only while it is armed (``couch_interfaces.arming``): the client
+arms the drives under the room key (``--room-key-file``, else ``$COUCH_ROOM_KEY_FILE``, else
+``~/.config/couch/room_key``) for as long as it runs, as a controller would, and a drive
+already armed by another (a controller whose enable is held) refuses it. Without ``--wait``
+it stays until a joint answered (or ``--timeout-s``): a dynamic couch brakes to rest once
+its arm ends, so a move of more than a moment needs ``--wait``.
+
 Exit status: 0 on success, 1 when the couch does not answer or settle in time, 2 for
 invalid input (nothing is published then).
 """
@@ -41,6 +48,7 @@ from couch_interfaces.conversions import (
     joint_state_to_msg,
     status_from_msg,
 )
+from couch_interfaces.drive_arm import ArmStream, read_room_key
 from couch_interfaces.errors import ContractError
 from couch_interfaces.node_support import CouchNode, init_ros, log_environment, spin_until
 
@@ -158,12 +166,17 @@ class Resender:
 class SetpointClient(CouchNode):
     """Publishes one setpoint and follows the joint states."""
 
-    def __init__(self, model: names.CouchModel) -> None:
+    def __init__(self, model: names.CouchModel, key: bytes) -> None:
         super().__init__('couch_send_setpoint')
         self.joint_names = names.joint_names(model)
         self.latest: JointSample | None = None
         self.drive_halted: str | None = None  # the first drive state not running, latched
         self.publisher = self.create_publisher(JointState, names.TOPIC_SETPOINT, qos.COMMAND)
+        # The drives follow this client's setpoints while it arms them: 50 Hz, every arm
+        # lasting 0.1 s, for as long as the client runs.
+        self.arms = ArmStream(self, key, [self.publisher])
+        self.arms.arm(names.DRIVE_NODES)
+        self.create_timer(0.02, lambda: self.arms.arm(names.DRIVE_NODES))
         self.create_subscription(JointState, names.TOPIC_JOINT_STATES, self._on_state,
                                  qos.STATE_LATEST)
         self.create_subscription(DiagnosticArray, names.TOPIC_DIAGNOSTICS,
@@ -219,6 +232,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument('--resend-s', type=float, default=1.0,
                         help='with --wait: send again when no joint moved for this long, s '
                              '(0: never)')
+    parser.add_argument('--room-key-file', default='',
+                        help='the room key that arms the drives (default: '
+                             '$COUCH_ROOM_KEY_FILE, else ~/.config/couch/room_key)')
     return parser
 
 
@@ -235,8 +251,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f'couch_send_setpoint: {err}', file=sys.stderr)
         return EXIT_INVALID
 
+    try:
+        key = read_room_key(args.room_key_file)
+    except ContractError as err:
+        print(f'couch_send_setpoint: {err}', file=sys.stderr)
+        return EXIT_INVALID
     init_ros()
-    node = SetpointClient(model)
+    node = SetpointClient(model, key)
     log_environment(node)
     try:
         if not node.spin_until(lambda: node.latest is not None, args.timeout_s):
@@ -262,6 +283,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f'sent {names.TOPIC_SETPOINT}: ' + ', '.join(
             f'{n}={v:.6g}' for n, v in zip(node.joint_names, target)), flush=True)
         if not args.wait:
+            # Armed until a joint answered: the drive takes the setpoint while armed.
+            node.spin_until(lambda: node.latest is not None and bool(np.any(
+                np.abs(node.latest.position - start_position) > 0.0)) or bool(
+                np.all(start_position == target)), min(args.timeout_s, 2.0))
             return EXIT_OK
         tolerance = _tolerances(node.joint_names, model, args.tolerance_mm * 1e-3,
                                 math.radians(args.tolerance_deg))

@@ -78,6 +78,7 @@ FIELDS = (KEY_CONTROLLER, KEY_SESSION, KEY_COUNTER, KEY_EXPIRES_NS, KEY_PUBLISHE
 #: Bounds of an arm's fields (a drive refuses anything longer before it computes a code).
 MAX_NAME_CHARS = 256
 MAX_PUBLISHERS = 8
+MAX_DRIVES = 8
 _NAME = re.compile(r'[A-Za-z0-9_/~.-]{1,256}')
 _SESSION = re.compile(r'[0-9a-f]{16,64}')
 _GID = re.compile(r'[0-9a-f]{32,48}')
@@ -160,7 +161,7 @@ def load_or_create_key(path: str | Path) -> bytes:
 
 @dataclass(frozen=True)
 class Arm:
-    """One arming (or disarming) of ``drive`` by a controller.
+    """One arming (or disarming) of the ``drives`` named by a controller.
 
     ``controller`` is the controller's node name, ``session`` a random id of its run (so that
     a restarted controller is another session), ``counter`` grows with every arm of the
@@ -169,7 +170,7 @@ class Arm:
     of it.
     """
 
-    drive: str
+    drives: tuple[str, ...]
     controller: str
     session: str
     counter: int
@@ -180,14 +181,14 @@ class Arm:
 
     def signed_bytes(self) -> bytes:
         """What the code covers, unambiguously (fields are checked to hold no NUL)."""
-        parts = (self.drive, self.controller, self.session, str(self.counter),
+        parts = (','.join(self.drives), self.controller, self.session, str(self.counter),
                  str(self.expires_ns), ','.join(self.publishers), '1' if self.armed else '0')
         return DOMAIN + b'\0' + '\0'.join(parts).encode('utf-8')
 
     def signed(self, key: bytes) -> Arm:
         """This arm with its code under ``key``."""
         code = hmac.new(key, self.signed_bytes(), hashlib.sha256).hexdigest()
-        return Arm(self.drive, self.controller, self.session, self.counter, self.expires_ns,
+        return Arm(self.drives, self.controller, self.session, self.counter, self.expires_ns,
                    self.publishers, self.armed, code)
 
     def verify(self, key: bytes) -> bool:
@@ -211,8 +212,9 @@ class Arm:
         return ARM if self.armed else DISARM
 
     @classmethod
-    def parse(cls, drive: str, message: str, values: dict[str, str]) -> Arm:
-        """Read an arm from its status's name, message and values.
+    def parse(cls, drives: str, message: str, values: dict[str, str]) -> Arm:
+        """Read an arm from its status's name (the drives, comma-separated), message and
+        values.
 
         Raises:
             ArmError: a field missing, of the wrong form or out of its bounds (named).
@@ -222,8 +224,10 @@ class Arm:
         missing = [k for k in FIELDS if k not in values]
         if missing:
             raise ArmError(f'arm without {", ".join(missing)}')
-        if not _NAME.fullmatch(drive):
-            raise ArmError(f'arm for drive {drive[:40]!r}: not a node name')
+        named = tuple(drives.split(','))
+        if len(named) > MAX_DRIVES or not all(_NAME.fullmatch(d) for d in named):
+            raise ArmError(f'arm for drives {drives[:80]!r}: at most {MAX_DRIVES} node names, '
+                           'comma-separated')
         controller = values[KEY_CONTROLLER]
         if not _NAME.fullmatch(controller):
             raise ArmError(f'arm from controller {controller[:40]!r}: not a node name')
@@ -240,7 +244,7 @@ class Arm:
         mac = values[KEY_MAC]
         if not _MAC.fullmatch(mac):
             raise ArmError('arm code is not 64 hex digits (HMAC-SHA256)')
-        return cls(drive, controller, session, counter, expires_ns, publishers,
+        return cls(named, controller, session, counter, expires_ns, publishers,
                    message == ARM, mac)
 
 
@@ -275,11 +279,11 @@ class ArmSigner:
             raise ArmError(f'arm lifetime {self.lifetime_ns} ns: it must be in '
                            f'(0, {ARM_LIFETIME_NS}] ns')
 
-    def make(self, drive: str, now_ns: int, publishers: tuple[str, ...],
+    def make(self, drives: tuple[str, ...], now_ns: int, publishers: tuple[str, ...],
              armed: bool = True) -> Arm:
-        """The next arm (or disarm) of ``drive``, made at ``now_ns``."""
+        """The next arm (or disarm) of ``drives``, made at ``now_ns``."""
         self.counter += 1
-        return Arm(drive, self.controller, self.session, self.counter,
+        return Arm(tuple(drives), self.controller, self.session, self.counter,
                    now_ns + self.lifetime_ns if armed else now_ns, tuple(publishers),
                    armed).signed(self.key)
 
@@ -332,11 +336,11 @@ class ArmGuard:
         self.last_refusal = reason
         return False, reason
 
-    def offer_fields(self, drive: str, message: str, values: dict[str, str],
+    def offer_fields(self, drives: str, message: str, values: dict[str, str],
                      now_ns: int) -> tuple[bool, str]:
         """An arm as it arrived (status name, message, values): parse, then :meth:`offer`."""
         try:
-            arm = Arm.parse(drive, message, values)
+            arm = Arm.parse(drives, message, values)
         except ArmError as err:
             return self._refuse('malformed', f'arm refused: {err}')
         return self.offer(arm, now_ns)
@@ -346,9 +350,9 @@ class ArmGuard:
 
         A refused arm changes nothing: the drive stays as armed, or unarmed, as it was.
         """
-        if arm.drive != self.drive:
+        if self.drive not in arm.drives:
             self.other_drives += 1
-            return False, f'arm for drive {arm.drive}, not {self.drive}'
+            return False, f'arm for drive {",".join(arm.drives)}, not {self.drive}'
         if not arm.verify(self.key):
             return self._refuse('forged', f'arm from {arm.holder} refused: its code does not '
                                           'match the room key (no key, another key, or changed)')

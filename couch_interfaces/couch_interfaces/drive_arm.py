@@ -125,7 +125,7 @@ def arm_to_msg(arm: Arm) -> DiagnosticStatus:
     """An arm as the status published on /couch/drive/arm."""
     msg = DiagnosticStatus()
     msg.level = DiagnosticStatus.OK
-    msg.name = arm.drive
+    msg.name = ','.join(arm.drives)
     msg.message = arm.message
     msg.hardware_id = arm.holder
     msg.values = [KeyValue(key=k, value=v) for k, v in arm.values().items()]
@@ -246,8 +246,7 @@ class ArmStream:
         return self.gids
 
     def arm(self, drives: Sequence[str], armed: bool = True) -> None:
-        """Publish an arm (or, ``armed=False``, a disarm) for each of ``drives``."""
+        """Publish one arm (or, ``armed=False``, a disarm) of ``drives``."""
         gids = self.resolve()
-        for drive in drives:
-            self.publisher.publish(arm_to_msg(self.signer.make(drive, now_ns(), gids, armed)))
-            self.sent += 1
+        self.publisher.publish(arm_to_msg(self.signer.make(tuple(drives), now_ns(), gids, armed)))
+        self.sent += 1

@@ -36,6 +36,10 @@ TOPIC_DRIVE_ARM = '/couch/drive/arm'
 COMMAND_TOPICS = (TOPIC_SETPOINT, TOPIC_REFERENCE_POSE, TOPIC_CORRECTION_REQUEST,
                   TOPIC_DRIVE_ARM)
 
+#: The node names of the suite's drives, which the controller arms by default (an arm names
+#: the drives it arms; a drive takes only those naming it).
+DRIVE_NODES = ('couch_plant', 'couch_ideal_plant', 'couch_bridge')
+
 # Services. The operator's ones are served by the controller (couch_controller), the one
 # authority over motion; the drive's are served by whatever moves the couch (the plant node
 # or the serial bridge), which the controller calls and an operator may call directly.

@@ -73,18 +73,18 @@ def test_a_malformed_or_missing_key_is_refused(tmp_path: Path, text: str) -> Non
 
 
 def test_an_arm_round_trips_and_verifies_only_under_its_key() -> None:
-    arm = signer().make('couch_plant', T0, (GID,))
-    back = Arm.parse(arm.drive, arm.message, arm.values())
+    arm = signer().make(('couch_plant',), T0, (GID,))
+    back = Arm.parse(','.join(arm.drives), arm.message, arm.values())
     assert back == arm and back.verify(KEY) and not back.verify(OTHER_KEY)
     assert back.expires_ns == T0 + ARM_LIFETIME_NS and back.counter == 1
 
 
 @pytest.mark.parametrize('field, value', [
-    ('drive', 'couch_bridge'), ('controller', '/evil'), ('session', '1' * 16),
+    ('drives', ('couch_bridge',)), ('controller', '/evil'), ('session', '1' * 16),
     ('counter', 99), ('expires_ns', T0 + 10 ** 12), ('publishers', ('cd' * 16,)),
     ('armed', False)])
 def test_changing_any_field_breaks_the_code(field: str, value: object) -> None:
-    arm = signer().make('couch_plant', T0, (GID,))
+    arm = signer().make(('couch_plant',), T0, (GID,))
     fields = dict(arm.__dict__)
     fields[field] = value
     assert not Arm(**fields).verify(KEY)
@@ -98,7 +98,7 @@ def test_changing_any_field_breaks_the_code(field: str, value: object) -> None:
     ({'controller': 'a\0b'}, 'controller'), ({'controller': 'x' * 300}, 'controller')])
 def test_a_malformed_arm_is_refused_with_the_field_named(change: dict[str, str],
                                                          match: str) -> None:
-    values = signer().make('couch_plant', T0, (GID,)).values()
+    values = signer().make(('couch_plant',), T0, (GID,)).values()
     values.update(change)
     with pytest.raises(ArmError, match=match):
         Arm.parse('couch_plant', 'arm', values)
@@ -114,7 +114,7 @@ def test_a_malformed_arm_is_refused_with_the_field_named(change: dict[str, str],
 def test_an_arm_holds_for_its_lifetime_and_then_lapses_once() -> None:
     g = guard()
     assert not g.armed(T0)
-    taken, reason = g.offer(signer().make('couch_plant', T0, (GID,)), T0)
+    taken, reason = g.offer(signer().make(('couch_plant',), T0, (GID,)), T0)
     assert taken, reason
     assert g.armed(T0 + ARM_LIFETIME_NS - 1) and not g.armed(T0 + ARM_LIFETIME_NS)
     assert not g.lapsed(T0 + 50 * MS)
@@ -125,23 +125,23 @@ def test_an_arm_lasts_from_its_arrival_at_most_the_lifetime() -> None:
     """An arm whose expiry is a little ahead of the drive's clock (skew) still ends within
     the lifetime of its arrival."""
     g = guard()
-    assert g.offer(signer().make('couch_plant', T0 + 40 * MS, (GID,)), T0)[0]
+    assert g.offer(signer().make(('couch_plant',), T0 + 40 * MS, (GID,)), T0)[0]
     assert g.holder is not None and g.holder.until_ns == T0 + ARM_LIFETIME_NS
 
 
 def test_a_disarm_ends_the_arm_at_once() -> None:
     g, s = guard(), signer()
-    g.offer(s.make('couch_plant', T0, (GID,)), T0)
-    taken, reason = g.offer(s.make('couch_plant', T0 + MS, (GID,), armed=False), T0 + MS)
+    g.offer(s.make(('couch_plant',), T0, (GID,)), T0)
+    taken, reason = g.offer(s.make(('couch_plant',), T0 + MS, (GID,), armed=False), T0 + MS)
     assert taken and 'disarmed' in reason
     assert not g.armed(T0 + MS) and g.lapsed(T0 + MS)
 
 
 @pytest.mark.parametrize('arm, now, kind, match', [
-    (signer(key=OTHER_KEY).make('couch_plant', T0, (GID,)), T0, 'forged', 'room key'),
-    (signer().make('couch_plant', T0, (GID,)), T0 + ARM_LIFETIME_NS, 'expired', 'expired'),
-    (signer().make('couch_plant', T0 - 3600 * 10 ** 9, (GID,)), T0, 'expired', 'expired'),
-    (signer().make('couch_plant', T0 + 10 ** 9, (GID,)), T0, 'future', 'ahead')])
+    (signer(key=OTHER_KEY).make(('couch_plant',), T0, (GID,)), T0, 'forged', 'room key'),
+    (signer().make(('couch_plant',), T0, (GID,)), T0 + ARM_LIFETIME_NS, 'expired', 'expired'),
+    (signer().make(('couch_plant',), T0 - 3600 * 10 ** 9, (GID,)), T0, 'expired', 'expired'),
+    (signer().make(('couch_plant',), T0 + 10 ** 9, (GID,)), T0, 'future', 'ahead')])
 def test_forged_expired_and_future_arms_are_refused(arm: Arm, now: int, kind: str,
                                                     match: str) -> None:
     g = guard()
@@ -152,11 +152,11 @@ def test_forged_expired_and_future_arms_are_refused(arm: Arm, now: int, kind: st
 
 def test_an_arm_sent_again_is_refused_by_its_counter() -> None:
     g, s = guard(), signer()
-    first = s.make('couch_plant', T0, (GID,))
+    first = s.make(('couch_plant',), T0, (GID,))
     assert g.offer(first, T0)[0]
     taken, reason = g.offer(first, T0 + MS)
     assert not taken and 'counter 1 not above 1' in reason
-    second = s.make('couch_plant', T0 + 2 * MS, (GID,))
+    second = s.make(('couch_plant',), T0 + 2 * MS, (GID,))
     assert g.offer(second, T0 + 2 * MS)[0]
     assert not g.offer(first, T0 + 3 * MS)[0]  # an older one, later
 
@@ -164,26 +164,34 @@ def test_an_arm_sent_again_is_refused_by_its_counter() -> None:
 def test_one_commander_at_a_time() -> None:
     g = guard()
     mine, theirs = signer('1' * 16), signer('2' * 16, name='/couch_controller')
-    assert g.offer(mine.make('couch_plant', T0, (GID,)), T0)[0]
-    taken, reason = g.offer(theirs.make('couch_plant', T0 + MS, ('cd' * 16,)), T0 + MS)
+    assert g.offer(mine.make(('couch_plant',), T0, (GID,)), T0)[0]
+    taken, reason = g.offer(theirs.make(('couch_plant',), T0 + MS, ('cd' * 16,)), T0 + MS)
     assert not taken and 'armed by /couch_controller#11111111' in reason
     assert g.holder is not None and g.holder.session == '1' * 16
     # Once the holder's arm lapsed, another may take the drive.
     later = T0 + ARM_LIFETIME_NS + MS
-    assert g.offer(theirs.make('couch_plant', later, ('cd' * 16,)), later)[0]
+    assert g.offer(theirs.make(('couch_plant',), later, ('cd' * 16,)), later)[0]
     assert g.holder is not None and g.holder.session == '2' * 16
+
+
+def test_one_arm_may_name_several_drives() -> None:
+    arm = signer().make(('couch_bridge', 'couch_plant'), T0, (GID,))
+    back = Arm.parse('couch_bridge,couch_plant', 'arm', arm.values())
+    assert back.verify(KEY) and guard().offer(back, T0)[0]
+    with pytest.raises(ArmError, match='drives'):
+        Arm.parse(','.join(['d'] * 9), 'arm', arm.values())
 
 
 def test_arms_for_another_drive_are_not_refusals() -> None:
     g = guard()
-    taken, _ = g.offer(signer().make('couch_bridge', T0, (GID,)), T0)
+    taken, _ = g.offer(signer().make(('couch_bridge',), T0, (GID,)), T0)
     assert not taken and g.other_drives == 1 and g.refused == {} and not g.armed(T0)
 
 
 def test_commands_follow_only_the_armed_controllers_publishers() -> None:
     g = guard()
     assert 'not armed' in (g.command_refusal(T0, {GID: '/couch_controller'}) or '')
-    g.offer(signer().make('couch_plant', T0, (GID,)), T0)
+    g.offer(signer().make(('couch_plant',), T0, (GID,)), T0)
     assert g.command_refusal(T0, {GID: '/couch_controller'}) is None
     assert g.command_refusal(T0, {}) is None
     why = g.command_refusal(T0, {GID: '/couch_controller', 'cd' * 16: '/couch_replay'})
@@ -193,10 +201,10 @@ def test_commands_follow_only_the_armed_controllers_publishers() -> None:
 
 def test_a_refused_arm_changes_nothing() -> None:
     g, s = guard(), signer()
-    g.offer(s.make('couch_plant', T0, (GID,)), T0)
+    g.offer(s.make(('couch_plant',), T0, (GID,)), T0)
     holder = g.holder
-    g.offer(signer(key=OTHER_KEY).make('couch_plant', T0 + MS, ('cd' * 16,)), T0 + MS)
-    g.offer(signer('3' * 16).make('couch_plant', T0 + MS, ('cd' * 16,), armed=False), T0 + MS)
+    g.offer(signer(key=OTHER_KEY).make(('couch_plant',), T0 + MS, ('cd' * 16,)), T0 + MS)
+    g.offer(signer('3' * 16).make(('couch_plant',), T0 + MS, ('cd' * 16,), armed=False), T0 + MS)
     assert g.holder == holder and g.armed(T0 + MS)
 
 

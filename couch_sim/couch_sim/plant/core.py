@@ -203,6 +203,16 @@ class Plant:
         self._hold(self.trajectory_position + braking)
         self.mode = PlantMode.STOPPED
 
+    def halt(self) -> None:
+        """Decelerate at the acceleration limits and hold, still RUNNING (references are
+        taken again): a drive whose arm ended brakes so. Nothing to do when e-stopped or
+        stopped (those brake already)."""
+        if self.mode is not PlantMode.RUNNING:
+            return
+        v = self.trajectory_velocity
+        braking = np.sign(v) * v * v / (2.0 * self.params.accel_limit)
+        self._hold(self.trajectory_position + braking)
+
     def estop(self) -> None:
         """Emergency stop: brakes on (all velocities zero now), hold; refuse references."""
         self.joint_velocities[...] = 0.0

@@ -27,6 +27,7 @@ from couch_interfaces.conversions import (
     status_to_msg,
     time_from_ns,
 )
+from couch_interfaces.drive_arm import ROOM_KEY_PARAMETER, DriveGate, read_room_key
 from couch_interfaces.errors import ContractError
 from couch_interfaces.node_support import CouchNode, declare_parameters, run_node
 from couch_interfaces.params import NodeHelp, ParameterSpec
@@ -40,6 +41,7 @@ PARAMETERS = (
                   exclusive_minimum=0.0, maximum=1000.0, read_only=False),
     ParameterSpec('max_setpoint_age_s', 0.5, 'oldest accepted setpoint stamp', unit='s',
                   exclusive_minimum=0.0, read_only=False),
+    ROOM_KEY_PARAMETER,
 )
 
 HELP = NodeHelp(
@@ -63,6 +65,7 @@ class IdealPlantNode(CouchNode):
         self.model = names.CouchModel.parse(p['model'])
         self.publish_rate_hz = p['publish_rate_hz']
         self.max_setpoint_age_s = p['max_setpoint_age_s']
+        key = read_room_key(p['room_key_file'])  # refused if others can read it
 
         self.joint_names = names.joint_names(self.model)
         self.kinematics = load_model(self.model.value)
@@ -76,6 +79,9 @@ class IdealPlantNode(CouchNode):
             DiagnosticArray, names.TOPIC_DIAGNOSTICS, qos.STATE
         )
         self.create_subscription(JointState, names.TOPIC_SETPOINT, self._on_setpoint, qos.COMMAND)
+        # Setpoints are followed only while the operator's controller arms this drive; an
+        # ideal couch has no motion to brake when the arm ends: it holds where it is.
+        self.gate = DriveGate(self, key, self._on_arm_lapse)
         self._state_timer = self.create_timer(1.0 / self.publish_rate_hz, self._publish_state)
         self.create_timer(1.0, self._publish_diagnostics)
         self.get_logger().info(
@@ -102,6 +108,9 @@ class IdealPlantNode(CouchNode):
             )
             # The model's joint limits: refused whole, never clipped.
             self.kinematics.check_joints(sample.position)
+            unarmed = self.gate.refusal(names.TOPIC_SETPOINT)
+            if unarmed is not None:
+                raise ContractError(unarmed)
         except (ContractError, KinematicsError) as err:
             self.rejected += 1
             self.last_rejection = str(err)
@@ -110,6 +119,10 @@ class IdealPlantNode(CouchNode):
             return
         self.accepted += 1
         self.position = sample.position.copy()
+
+    def _on_arm_lapse(self, reason: str) -> None:
+        self.get_logger().info(f'{reason} (an ideal couch holds where it is)')
+        self._publish_diagnostics()
 
     def _publish_state(self) -> None:
         sample = JointSample(
@@ -127,7 +140,8 @@ class IdealPlantNode(CouchNode):
             name=f'{self.get_name()}: setpoints',
             message=self.last_rejection or 'no setpoint refused',
             hardware_id=f'ideal_{self.model.value}',
-            values={'accepted': str(self.accepted), 'rejected': str(self.rejected)},
+            values={'accepted': str(self.accepted), 'rejected': str(self.rejected),
+                    **self.gate.values()},
         )
         array = DiagnosticArray()
         array.header.stamp = time_from_ns(self.get_clock().now().nanoseconds)

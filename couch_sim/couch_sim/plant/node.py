@@ -44,6 +44,7 @@ from couch_interfaces.conversions import (
     status_to_msg,
     time_from_ns,
 )
+from couch_interfaces.drive_arm import ROOM_KEY_PARAMETER, DriveGate, read_room_key
 from couch_interfaces.drive_resets import ResetCount
 from couch_interfaces.errors import ContractError
 from couch_interfaces.estop import EstopLatch
@@ -92,6 +93,7 @@ PARAMETERS = (
                   'waits actively for this long before each step (punctual steps on a core of '
                   'its own, at that share of the core); 0 sleeps only; under SCHED_FIFO it '
                   'always sleeps only', unit='s', minimum=0.0, maximum=1e-3),
+    ROOM_KEY_PARAMETER,
     *realtime_parameters('stepping thread'),
 )
 
@@ -123,6 +125,8 @@ class PlantNode(CouchNode):
         except PlantError as err:
             raise ContractError(str(err)) from err
         self.plant = Plant(params)
+        # Before any endpoint: a drive refuses to start on a key others can read.
+        key = read_room_key(p['room_key_file'])
         self.model = params.model
         self.joint_names = names.joint_names(self.model)
         self.step_ns = int(round(params.step_s * 1e9))
@@ -149,6 +153,9 @@ class PlantNode(CouchNode):
         self.create_service(Trigger, names.SERVICE_DRIVE_ESTOP, self.on_estop)
         self.create_service(Trigger, names.SERVICE_DRIVE_STOP, self.on_stop)
         self.create_service(Trigger, names.SERVICE_DRIVE_RESET, self.on_reset)
+        # Setpoints and references are followed only while the operator's controller arms
+        # the drive (couch_interfaces.arming); when its arm ends, the couch brakes to rest.
+        self.gate = DriveGate(self, key, self.on_arm_lapse)
         self.create_timer(1.0, self.publish_periodic_report)
         self.report_to_new_subscribers(self.diag_pub, self.publish_diagnostics)
         self.create_timer(REFUSAL_LOG_S, self.report_refusals)
@@ -263,12 +270,22 @@ class PlantNode(CouchNode):
         self.get_logger().warning(f'{self.last_refusal}; the couch holds{more}')
         self.publish_diagnostics()
 
+    def on_arm_lapse(self, reason: str) -> None:
+        """The drive's arm ended: brake to rest at the limits and hold."""
+        with self.lock:
+            self.plant.halt()
+        self.get_logger().info(reason)
+        self.publish_diagnostics()
+
     def on_setpoint(self, msg: JointState) -> None:
-        """A joint setpoint: validate, then make it the reference."""
+        """A joint setpoint: validate, check the arm, then make it the reference."""
         try:
             sample = joint_state_from_msg(msg, expected_names=self.joint_names,
                                           now_ns=self.get_clock().now().nanoseconds,
                                           max_age_s=self.max_age_s)
+            unarmed = self.gate.refusal(names.TOPIC_SETPOINT)
+            if unarmed is not None:
+                raise ContractError(unarmed)
             with self.lock:
                 self.plant.set_joint_reference(sample.position)
         except (ContractError, PlantError) as err:
@@ -281,6 +298,9 @@ class PlantNode(CouchNode):
         try:
             pose = pose_from_msg(msg, now_ns=self.get_clock().now().nanoseconds,
                                  max_age_s=self.max_age_s)
+            unarmed = self.gate.refusal(names.TOPIC_REFERENCE_POSE)
+            if unarmed is not None:
+                raise ContractError(unarmed)
             with self.lock:
                 self.plant.set_pose_reference(pose.matrix)
         except (ContractError, PlantError) as err:
@@ -382,6 +402,7 @@ class PlantNode(CouchNode):
                 'realtime': self.realtime.describe() if self.realtime else 'starting',
                 'collector': self.collector.describe(),
                 'collector_longest_us': str(self.collector.longest_us),
+                **self.gate.values(),
             },
         )
         array = DiagnosticArray()
