@@ -433,6 +433,10 @@ class ControllerNode(CouchNode):
 
     def _answer(self, reply: Reply, response: Trigger.Response | SetBool.Response) -> None:
         self.perform(reply.actions)
+        # A press arms the drives now, a release or a stop disarms them now: not at the
+        # next arm tick (up to 1/arm_rate_hz later).
+        if self.core.supervisor.may_move != self.armed:
+            self.on_arm_tick()
         response.success, response.message = reply.success, reply.message
 
     def on_enable(self, request: SetBool.Request, response: SetBool.Response) -> SetBool.Response:
