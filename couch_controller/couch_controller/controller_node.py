@@ -105,7 +105,6 @@ from couch_interfaces.conversions import (
     vector3_to_msg,
 )
 from couch_interfaces.drive_arm import (
-    ARM_QOS,
     MAX_ARM_VALUES,
     ROOM_KEY_PARAMETER,
     ArmStream,
@@ -344,7 +343,7 @@ class ControllerNode(CouchNode):
         self.other_arm_s = -math.inf  # monotonic-ish ROS time of another commander's arm
         self.other_arm_by = ''
         self.create_subscription(DiagnosticStatus, names.TOPIC_DRIVE_ARM, self.on_arm_seen,
-                                 ARM_QOS)
+                                 qos.COMMAND)
         self.create_timer(1.0 / p['arm_rate_hz'], self.on_arm_tick)
         self.create_timer(0.5, self.check_commanders)
         # The executor runs in this thread: the control loop, with the middleware's threads.

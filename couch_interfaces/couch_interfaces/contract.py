@@ -36,6 +36,8 @@ TOPICS: dict[str, TopicSpec] = {
         TopicSpec(names.TOPIC_TRACKING_ERROR, Vector3Stamped, qos.STATE),
         TopicSpec(names.TOPIC_DIAGNOSTICS, DiagnosticArray, qos.STATE),
         TopicSpec(names.TOPIC_CLOCK, Clock, qos.STATE),
+        # Command QoS: a late joiner never takes an old arm.
+        TopicSpec(names.TOPIC_DRIVE_ARM, DiagnosticStatus, qos.COMMAND),
     )
 }
 

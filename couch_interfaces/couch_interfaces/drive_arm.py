@@ -27,9 +27,8 @@ from pathlib import Path
 from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
 from rclpy.node import Node
 from rclpy.publisher import Publisher
-from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-from couch_interfaces import names
+from couch_interfaces import names, qos
 from couch_interfaces.arming import (
     ARM_LIFETIME_NS,
     FIELDS,
@@ -44,11 +43,6 @@ from couch_interfaces.params import ParameterSpec
 #: The environment variable naming the room key file (a parameter ``room_key_file`` given
 #: to a node wins over it).
 ROOM_KEY_VAR = 'COUCH_ROOM_KEY_FILE'
-#: An arm's QoS: reliable and volatile (a late joiner never takes an old arm), and only the
-#: newest few matter.
-ARM_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=5,
-                     reliability=ReliabilityPolicy.RELIABLE,
-                     durability=DurabilityPolicy.VOLATILE)
 #: How often a drive looks whether its arm lapsed, s (the brake comes at most this late
 #: after the arm's expiry).
 LAPSE_CHECK_S = 0.005
@@ -150,7 +144,7 @@ class DriveGate:
         self.refused_unarmed = 0  # commands refused because no arm held
         self.refused_foreign = 0  # commands refused because of a publisher not the armer's
         self.lapses = 0
-        node.create_subscription(DiagnosticStatus, names.TOPIC_DRIVE_ARM, self.on_arm, ARM_QOS)
+        node.create_subscription(DiagnosticStatus, names.TOPIC_DRIVE_ARM, self.on_arm, qos.COMMAND)
         node.create_timer(LAPSE_CHECK_S, self.check_lapse)
 
     def on_arm(self, msg: DiagnosticStatus) -> None:
@@ -231,7 +225,7 @@ class ArmStream:
         self.signer = ArmSigner(key, node.get_fully_qualified_name(), secrets.token_hex(16),
                                 lifetime_ns)
         self.topics = tuple(p.topic_name for p in publishers)
-        self.publisher = node.create_publisher(DiagnosticStatus, names.TOPIC_DRIVE_ARM, ARM_QOS)
+        self.publisher = node.create_publisher(DiagnosticStatus, names.TOPIC_DRIVE_ARM, qos.COMMAND)
         self.gids: tuple[str, ...] | None = None
         self.sent = 0
 
