@@ -158,11 +158,11 @@ def test_the_ideal_plant_takes_integers_for_floats_and_checks_changes_at_run_tim
         suite_process: Callable[..., NodeProcess], ros_node: object,
         spin_until: Callable[..., bool]) -> None:
     """Integers given for its float parameters at start are taken, as floats (the declared
-    type), and work; at run time a value out of range, a wrong type and a change to a
-    start-only parameter are refused with the reason, and an accepted rate and setpoint age
-    (integers too) take effect."""
+    type), and work; at run time a value out of range, a wrong type, a change to a
+    start-only parameter and a raised setpoint age (a safety bound) are refused with the
+    reason, and an accepted rate and lowered setpoint age (integers too) take effect."""
     plant = suite_process('couch_sim', 'couch_ideal_plant', '--ros-args',
-                          '-p', 'publish_rate_hz:=50', '-p', 'max_setpoint_age_s:=1')
+                          '-p', 'publish_rate_hz:=50', '-p', 'max_setpoint_age_s:=2')
     node = ros_node
     params = _ParameterClient(node, spin_until, 'couch_ideal_plant')
     stamps_ns: list[int] = []
@@ -188,7 +188,7 @@ def test_the_ideal_plant_takes_integers_for_floats_and_checks_changes_at_run_tim
         return statistics.median(np.diff(stamps_ns[start:]) * 1e-9)
 
     assert params.get('publish_rate_hz') == (ParameterType.PARAMETER_DOUBLE, 50.0)
-    assert params.get('max_setpoint_age_s') == (ParameterType.PARAMETER_DOUBLE, 1.0)
+    assert params.get('max_setpoint_age_s') == (ParameterType.PARAMETER_DOUBLE, 2.0)
     assert period_s() == pytest.approx(0.02, abs=0.01)
 
     assert params.set('publish_rate_hz', 0.0) == (
@@ -211,19 +211,53 @@ def test_the_ideal_plant_takes_integers_for_floats_and_checks_changes_at_run_tim
     period_s(count=1)  # the last period at the old rate
     assert period_s(count=4) == pytest.approx(0.2, abs=0.05)
 
-    # The setpoint age: a setpoint 1.5 s old is refused at 1 s and taken at 2 s.
-    good = np.full(len(HEXAPOD), 0.001)
+    # The setpoint age, a safety bound: a setpoint 1.5 s old is taken at 2 s; the age may be
+    # lowered at run time (to 1 s, given as an integer), not raised, and at 1 s a setpoint
+    # as old is refused.
+    good, later = np.full(len(HEXAPOD), 0.001), np.full(len(HEXAPOD), 0.002)
 
-    def publish_old_setpoint() -> None:
+    def publish_old_setpoint(position: np.ndarray) -> None:
         stamp_ns = node.get_clock().now().nanoseconds - 1_500_000_000  # type: ignore[attr-defined]
-        setpoints.publish(joint_state_to_msg(JointSample(HEXAPOD, good, stamp_ns=stamp_ns)))
+        setpoints.publish(joint_state_to_msg(JointSample(HEXAPOD, position, stamp_ns=stamp_ns)))
 
-    publish_old_setpoint()
+    publish_old_setpoint(good)
+    assert spin_until(node, lambda: np.array_equal(positions[-1], good), 10), plant.output()
+    assert params.set('max_setpoint_age_s', 3.0) == (
+        False, 'parameter max_setpoint_age_s is a safety bound: at run time it may only be '
+               'lowered (now 2 s, asked 3 s); restart couch_ideal_plant with --ros-args -p '
+               'max_setpoint_age_s:=3.0 to loosen it')
+    assert params.set('max_setpoint_age_s', 1) == (True, '')
+    assert params.get('max_setpoint_age_s') == (ParameterType.PARAMETER_DOUBLE, 1.0)
+    publish_old_setpoint(later)
     assert spin_until(node, lambda: any('s old' in r for r in reports), 10), (reports,
                                                                               plant.output())
-    assert params.set('max_setpoint_age_s', 2) == (True, '')
-    publish_old_setpoint()
-    assert spin_until(node, lambda: np.array_equal(positions[-1], good), 10), plant.output()
+    assert np.array_equal(positions[-1], good)
+
+
+def test_the_plant_lets_its_command_age_be_lowered_at_run_time_not_raised(
+        suite_process: Callable[..., NodeProcess], ros_node: object,
+        spin_until: Callable[..., bool]) -> None:
+    """max_command_age_s is a safety bound: a change that raises it above its current value
+    is refused with the reason (and the value stays), one that lowers it or keeps it is
+    taken and applied, and the lowered value is the one a later change must not exceed."""
+    plant = suite_process('couch_sim', 'couch_plant', '--ros-args', '-p', 'busy_wait_s:=0.0')
+    params = _ParameterClient(ros_node, spin_until, 'couch_plant')
+    assert spin_until(ros_node, params.ready, 60), plant.output()
+
+    def refused(now: str, asked: str, given: str) -> tuple[bool, str]:
+        return False, (f'parameter max_command_age_s is a safety bound: at run time it may '
+                       f'only be lowered (now {now} s, asked {asked} s); restart couch_plant '
+                       f'with --ros-args -p max_command_age_s:={given} to loosen it')
+
+    assert params.set('max_command_age_s', 1e9) == refused('0.5', '1e+09', '1e+09')
+    assert params.set('max_command_age_s', 0.6) == refused('0.5', '0.6', '0.6')
+    assert params.get('max_command_age_s') == (ParameterType.PARAMETER_DOUBLE, 0.5)
+    assert params.set('max_command_age_s', 0.5) == (True, '')  # the same value: no loosening
+    assert params.set('max_command_age_s', 0.3) == (True, '')
+    assert params.get('max_command_age_s') == (ParameterType.PARAMETER_DOUBLE, 0.3)
+    assert plant.wait_for_line('max_command_age_s now 0.3 s', 10), plant.output()
+    assert params.set('max_command_age_s', 0.4) == refused('0.3', '0.4', '0.4')
+    assert params.get('max_command_age_s') == (ParameterType.PARAMETER_DOUBLE, 0.3)
 
 
 # ---------------------------------------------------------------- declare_parameters in-process
@@ -232,6 +266,13 @@ SPECS = (
     ParameterSpec('rate_hz', 100.0, 'rate', unit='Hz', exclusive_minimum=0.0, read_only=False),
     ParameterSpec('gains', (1.0, 2.0), 'gains', min_items=2, max_items=2, read_only=False),
     ParameterSpec('model', 'hexapod', 'model', choices=names.MODEL_NAMES),
+)
+#: Safety bounds, which may only be tightened at run time.
+BOUNDS = (
+    ParameterSpec('max_age_s', 0.5, 'age', unit='s', exclusive_minimum=0.0, read_only=False,
+                  tightens='down'),
+    ParameterSpec('min_hold_s', 1.0, 'hold', unit='s', minimum=0.0, read_only=False,
+                  tightens='up'),
 )
 
 
@@ -323,3 +364,57 @@ def test_changes_are_checked_and_the_accepted_ones_passed_on(
                                              Parameter('gains', value=[2.0, 3.0])])
     assert result.successful
     assert changes[-1] == {'rate_hz': 7.5, 'gains': (2.0, 3.0)}
+
+
+def test_a_safety_bound_may_be_tightened_at_run_time_not_loosened(
+        make_node: Callable[..., Node]) -> None:
+    """Against the current value, each parameter of a SetParameters request on its own; an
+    atomic request is refused whole when one of its changes loosens a bound."""
+    changes: list[dict[str, object]] = []
+    node = make_node()
+    declare_parameters(node, SPECS + BOUNDS, on_change=changes.append)
+    assert node.describe_parameter('max_age_s').additional_constraints == (
+        'allowed: > 0 s; can be changed at run time, only lowered')
+    assert node.describe_parameter('min_hold_s').additional_constraints == (
+        'allowed: >= 0 s; can be changed at run time, only raised')
+
+    def reasons(*params: Parameter) -> list[str]:
+        return [r.reason for r in node.set_parameters(list(params)) if not r.successful]
+
+    assert reasons(Parameter('max_age_s', value=1e9)) == [
+        'parameter max_age_s is a safety bound: at run time it may only be lowered (now 0.5 s, '
+        'asked 1e+09 s); restart couch_params_probe with --ros-args -p max_age_s:=1e+09 to '
+        'loosen it']
+    assert reasons(Parameter('min_hold_s', value=0)) == [
+        'parameter min_hold_s is a safety bound: at run time it may only be raised (now 1 s, '
+        'asked 0 s); restart couch_params_probe with --ros-args -p min_hold_s:=0.0 to loosen '
+        'it']
+    # A bad value is refused for its value first.
+    assert reasons(Parameter('max_age_s', value=math.nan)) == [
+        'parameter max_age_s must be a finite number > 0 s, got nan']
+    assert changes == []
+
+    # The same value, and tightened ones (an integer too); each change of a request is
+    # checked against the value the one before left.
+    assert reasons(Parameter('max_age_s', value=0.5), Parameter('min_hold_s', value=2)) == []
+    assert reasons(Parameter('max_age_s', value=0.3), Parameter('max_age_s', value=0.4)) == [
+        'parameter max_age_s is a safety bound: at run time it may only be lowered (now 0.3 s, '
+        'asked 0.4 s); restart couch_params_probe with --ros-args -p max_age_s:=0.4 to loosen '
+        'it']
+    assert changes == [{'max_age_s': 0.5}, {'min_hold_s': 2.0}, {'max_age_s': 0.3}]
+    assert node.get_parameter('max_age_s').value == 0.3
+
+    # Atomic: refused whole for one loosening change, taken whole otherwise.
+    result = node.set_parameters_atomically([Parameter('rate_hz', value=5.0),
+                                             Parameter('max_age_s', value=0.2),
+                                             Parameter('min_hold_s', value=1.5)])
+    assert not result.successful
+    assert result.reason.startswith('parameter min_hold_s is a safety bound: at run time it '
+                                    'may only be raised (now 2 s, asked 1.5 s)')
+    assert [node.get_parameter(n).value for n in ('rate_hz', 'max_age_s', 'min_hold_s')] == [
+        100.0, 0.3, 2.0]
+    result = node.set_parameters_atomically([Parameter('rate_hz', value=5.0),
+                                             Parameter('max_age_s', value=0.2),
+                                             Parameter('min_hold_s', value=3.0)])
+    assert result.successful
+    assert changes[-1] == {'rate_hz': 5.0, 'max_age_s': 0.2, 'min_hold_s': 3.0}

@@ -43,6 +43,7 @@ from couch_interfaces.errors import (
 from couch_interfaces.params import (
     NodeHelp,
     ParameterSpec,
+    check_tightening,
     check_value,
     coerce_value,
     format_help,
@@ -274,9 +275,9 @@ def declare_parameters(node: Node, specs: Sequence[ParameterSpec],
     Each value is cleaned by ``check_value`` (an integer given for a float parameter is
     declared as that float; lists are tuples), which a static type cannot say per name:
     hence ``Any``. At run time an integer for a float is converted too; a change to a
-    parameter the node reads only at start (``read_only``) or a value its spec does not
-    allow is refused with the reason; the accepted changes of the others go to
-    ``on_change``.
+    parameter the node reads only at start (``read_only``), a value its spec does not
+    allow, or one that loosens a safety bound (``tightens``) is refused with the reason;
+    the accepted changes of the others go to ``on_change``.
 
     Raises:
         ParameterTypeError: a parameter was given with another type than its default's.
@@ -312,7 +313,7 @@ def _descriptor(spec: ParameterSpec) -> ParameterDescriptor:
     # 'Trying to set a read-only parameter', which does not say why; _checked_change
     # refuses it with the reason (and additional_constraints says it, for describe).
     constraints = [f'allowed: {spec.allowed_text}'] if spec.allowed_text else []
-    constraints.append('read at start only' if spec.read_only else 'can be changed at run time')
+    constraints.append(spec.run_time_text or 'read at start only')
     return ParameterDescriptor(description=spec.describe(),
                                additional_constraints='; '.join(constraints))
 
@@ -358,8 +359,12 @@ def _as_declared(specs: dict[str, ParameterSpec], params: list[Parameter]) -> li
 
 def _check_change(node: Node, specs: dict[str, ParameterSpec],
                   params: list[Parameter]) -> SetParametersResult:
-    """rclpy's on-set callback: refuse a change to a start-only parameter, or a value the
-    spec does not allow, with the reason.
+    """rclpy's on-set callback: refuse a change to a start-only parameter, a value the
+    spec does not allow, or one that loosens a safety bound (against the parameter's
+    current value), with the reason.
+
+    rclpy asks it once for all the parameters of an atomic request, which is refused whole
+    if one of them is refused, and once per parameter of a SetParameters request.
 
     rclpy's ``use_sim_time`` is start-only too: changed at run time, the node's clock would
     wait for /clock and its timers (control loop, watchdogs, diagnostics) would stop. This
@@ -383,6 +388,7 @@ def _check_change(node: Node, specs: dict[str, ParameterSpec],
                 f'--ros-args -p {spec.name}:=VALUE to change it'))
         try:
             check_value(spec, param.value)
+            check_tightening(spec, node.get_parameter(spec.name).value, param.value, node_name)
         except ParameterError as err:
             return SetParametersResult(successful=False, reason=str(err))
     return SetParametersResult(successful=True)

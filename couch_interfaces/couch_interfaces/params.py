@@ -16,7 +16,7 @@ import math
 import textwrap
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Literal
 
 from couch_interfaces.errors import ParameterTypeError, ParameterValueError
 
@@ -27,6 +27,11 @@ ParameterValue = bool | int | float | str | tuple[bool, ...] | tuple[int, ...] |
 #: A constraint that bounds and choices cannot say: what is wrong with a value (a few
 #: words), or None when it is fine. For a list it is asked about each element.
 Check = Callable[[Any], str | None]
+
+#: Which way a safety bound may move at run time: ``'down'`` (only lowered), ``'up'`` (only
+#: raised), ``''`` (either way, or not a safety bound).
+Tightens = Literal['down', 'up', '']
+_TIGHTEN_WORDS = {'down': 'lowered', 'up': 'raised'}
 
 #: The command-line flags that ask for the help, before or after ``--ros-args``.
 HELP_FLAGS = ('-h', '--help')
@@ -51,6 +56,10 @@ class ParameterSpec:
         unit: the unit of a number (``Hz``, ``s``, ``m``), empty for none.
         read_only: whether the node reads it only at start (most do); if not, the node
             applies a change at run time.
+        tightens: for a number that can be changed at run time and is a safety bound, the
+            way it may move at run time: ``'down'`` (only lowered, as a maximum age) or
+            ``'up'`` (only raised); a change the other way (loosening it) is refused, and
+            needs a restart. Empty: either way.
         required: the node refuses to start while it has its (empty) default.
         example: a value to show in the message about a missing required parameter.
         minimum: the smallest allowed number.
@@ -71,6 +80,7 @@ class ParameterSpec:
     description: str
     unit: str = ''
     read_only: bool = True
+    tightens: Tightens = ''
     required: bool = False
     example: str = ''
     minimum: float | None = None
@@ -125,6 +135,13 @@ class ParameterSpec:
             return 'min_items, max_items and unique are for lists'
         if (self.check is None) != (not self.allowed):
             return 'a check needs its allowed words, and allowed words need their check'
+        if self.tightens:
+            if self.tightens not in _TIGHTEN_WORDS:
+                return f"tightens must be 'down', 'up' or '', not {self.tightens!r}"
+            if self.read_only:
+                return 'tightens is for a parameter that can be changed at run time'
+            if is_list or element not in (int, float):
+                return f'tightens needs a number, not {self.type_name} values'
         return ''
 
     @property
@@ -154,6 +171,16 @@ class ParameterSpec:
     def ros_default(self) -> bool | int | float | str | list[Any]:
         """The default as ``declare_parameter`` takes it (lists as lists)."""
         return list(self.default) if isinstance(self.default, tuple) else self.default
+
+    @property
+    def run_time_text(self) -> str:
+        """``can be changed at run time`` (with ``, only lowered`` or ``, only raised`` for a
+        safety bound), '' for a parameter read only at start."""
+        if self.read_only:
+            return ''
+        if self.tightens:
+            return f'can be changed at run time, only {_TIGHTEN_WORDS[self.tightens]}'
+        return 'can be changed at run time'
 
     def describe(self) -> str:
         """The description with its unit, for the ROS parameter descriptor."""
@@ -336,6 +363,28 @@ def check_value(spec: ParameterSpec, value: object) -> ParameterValue:
     return cleaned
 
 
+def check_tightening(spec: ParameterSpec, current: float, value: float,
+                     node_name: str) -> None:
+    """Refuse a run-time change of a safety bound that loosens it (see
+    ``ParameterSpec.tightens``): ``value`` (one :func:`check_value` allows) against the
+    parameter's ``current`` value. The same value, or one that tightens it, passes; so does
+    any value of a parameter that is not a safety bound.
+
+    Raises:
+        ParameterValueError: it loosens the bound; the message says which way it may move,
+            both values, and the restart that loosens it.
+    """
+    if not spec.tightens:
+        return
+    if value > current if spec.tightens == 'down' else value < current:
+        unit = f' {spec.unit}' if spec.unit else ''
+        msg = (f'parameter {spec.name} is a safety bound: at run time it may only be '
+               f'{_TIGHTEN_WORDS[spec.tightens]} (now {_number(current)}{unit}, asked '
+               f'{_number(value)}{unit}); restart {node_name} with --ros-args -p '
+               f'{spec.name}:={format_value(value)} to loosen it')
+        raise ParameterValueError(msg)
+
+
 def format_value(value: ParameterValue) -> str:
     """A value as it is written after ``-p name:=`` (floats always with a point)."""
     if isinstance(value, tuple):
@@ -402,8 +451,8 @@ def _parameter_lines(spec: ParameterSpec) -> list[str]:
     facts.append('required' if spec.required else f'default {format_value(spec.default)}')
     if spec.allowed_text:
         facts.append(f'allowed: {spec.allowed_text}')
-    if not spec.read_only:
-        facts.append('can be changed at run time')
+    if spec.run_time_text:
+        facts.append(spec.run_time_text)
     head = textwrap.wrap(f'{spec.name} ({"; ".join(facts)})', _WIDTH, initial_indent='  ',
                          subsequent_indent=' ' * 4, break_on_hyphens=False)
     body = textwrap.wrap(spec.description, _WIDTH, initial_indent=' ' * 6,
@@ -416,7 +465,7 @@ _VALIDATION_NOTE = (
     'Floats must be finite and take integers too (250 for 250.0). A value the node cannot '
     'use stops it at start with one line and exit status 2; at run time (ros2 param set) '
     'the node refuses it with the reason, and refuses a change to a parameter it reads only '
-    'at start.')
+    'at start, or one that loosens a safety bound marked "only lowered" or "only raised".')
 
 
 def format_help(node_help: NodeHelp) -> str:

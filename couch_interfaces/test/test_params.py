@@ -11,6 +11,7 @@ from couch_interfaces.errors import ParameterTypeError, ParameterValueError
 from couch_interfaces.params import (
     NodeHelp,
     ParameterSpec,
+    check_tightening,
     check_value,
     coerce_value,
     format_help,
@@ -191,11 +192,70 @@ def test_a_value_of_another_type_is_refused_with_both_types(spec: ParameterSpec,
      r'the default breaks the constraints \(parameter x must be >= 0, got -1.0\)'),
     ({'default': math.nan}, 'the default breaks the constraints'),
     ({'default': 'up', 'choices': ('down',)}, 'the default breaks the constraints'),
+    ({'default': 1.0, 'tightens': 'down'},
+     'tightens is for a parameter that can be changed at run time'),
+    ({'default': 1.0, 'read_only': False, 'tightens': 'lower'},
+     "tightens must be 'down', 'up' or '', not 'lower'"),
+    ({'default': 'a', 'read_only': False, 'tightens': 'up'},
+     'tightens needs a number, not string values'),
+    ({'default': True, 'read_only': False, 'tightens': 'up'},
+     'tightens needs a number, not bool values'),
+    ({'default': (1.0,), 'read_only': False, 'tightens': 'down'},
+     'tightens needs a number, not float list values'),
 ])
 def test_constraints_that_cannot_hold_are_refused_when_the_spec_is_made(
         kwargs: dict[str, object], message: str) -> None:
     with pytest.raises(ValueError, match=f'parameter x: .*{message}'):
         ParameterSpec('x', description='x', **kwargs)  # type: ignore[arg-type]
+
+
+#: Safety bounds that may only be tightened at run time.
+MAX_AGE = ParameterSpec('max_command_age_s', 0.5, 'oldest command', unit='s',
+                        exclusive_minimum=0.0, read_only=False, tightens='down')
+MIN_ATTEMPTS = ParameterSpec('min_attempts', 2, 'attempts at least', minimum=1,
+                             read_only=False, tightens='up')
+
+
+def test_the_help_and_the_spec_say_which_way_a_safety_bound_may_move() -> None:
+    assert MAX_AGE.run_time_text == 'can be changed at run time, only lowered'
+    assert MIN_ATTEMPTS.run_time_text == 'can be changed at run time, only raised'
+    assert SPECS[1].run_time_text == 'can be changed at run time'
+    assert SPECS[0].run_time_text == ''
+    text = format_help(NodeHelp('couch_x', 'x', (MAX_AGE, MIN_ATTEMPTS)))
+    assert ('  max_command_age_s (float; s; default 0.5; allowed: > 0 s; can be changed at run '
+            'time, only\n    lowered)\n') in text
+    assert ('  min_attempts (int; default 2; allowed: >= 1; can be changed at run time, only '
+            'raised)\n') in text
+    assert 'or one that loosens a safety bound marked "only lowered" or "only raised"' in ' '.join(
+        text.split())
+
+
+@pytest.mark.parametrize(('spec', 'now', 'asked'), [
+    (MAX_AGE, 0.5, 0.5), (MAX_AGE, 0.5, 0.3), (MAX_AGE, 0.5, 1e-9),
+    (MIN_ATTEMPTS, 2, 2), (MIN_ATTEMPTS, 2, 5),
+    (SPECS[1], 250.0, 1000.0), (SPECS[1], 250.0, 1.0),  # not a safety bound: either way
+])
+def test_a_safety_bound_may_be_tightened_or_kept(spec: ParameterSpec, now: object,
+                                                 asked: object) -> None:
+    check_tightening(spec, now, asked, 'couch_x')
+
+
+@pytest.mark.parametrize(('spec', 'now', 'asked', 'message'), [
+    (MAX_AGE, 0.5, 1e9, 'parameter max_command_age_s is a safety bound: at run time it may only '
+     'be lowered (now 0.5 s, asked 1e+09 s); restart couch_plant with --ros-args -p '
+     'max_command_age_s:=1e+09 to loosen it'),
+    (MAX_AGE, 0.3, 0.4, 'parameter max_command_age_s is a safety bound: at run time it may only '
+     'be lowered (now 0.3 s, asked 0.4 s); restart couch_plant with --ros-args -p '
+     'max_command_age_s:=0.4 to loosen it'),
+    (MIN_ATTEMPTS, 2, 1, 'parameter min_attempts is a safety bound: at run time it may only be '
+     'raised (now 2, asked 1); restart couch_plant with --ros-args -p min_attempts:=1 to '
+     'loosen it'),
+])
+def test_a_safety_bound_loosened_is_refused_with_both_values_and_the_restart(
+        spec: ParameterSpec, now: object, asked: object, message: str) -> None:
+    with pytest.raises(ParameterValueError) as raised:
+        check_tightening(spec, now, asked, 'couch_plant')
+    assert str(raised.value) == message
 
 
 def test_the_empty_default_of_a_required_parameter_need_not_satisfy_the_constraints() -> None:

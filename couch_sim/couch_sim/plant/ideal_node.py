@@ -39,7 +39,7 @@ PARAMETERS = (
     ParameterSpec('publish_rate_hz', 100.0, 'joint state publishing rate', unit='Hz',
                   exclusive_minimum=0.0, maximum=1000.0, read_only=False),
     ParameterSpec('max_setpoint_age_s', 0.5, 'oldest accepted setpoint stamp', unit='s',
-                  exclusive_minimum=0.0, read_only=False),
+                  exclusive_minimum=0.0, read_only=False, tightens='down'),
 )
 
 HELP = NodeHelp(
@@ -84,7 +84,8 @@ class IdealPlantNode(CouchNode):
         )
 
     def _on_parameters(self, changed: dict[str, Any]) -> None:
-        """A change at run time (checked by declare_parameters): rate and setpoint age."""
+        """A change at run time (checked by declare_parameters): rate and setpoint age (only
+        lowered)."""
         if 'publish_rate_hz' in changed:
             self.publish_rate_hz = changed['publish_rate_hz']
             self._state_timer.timer_period_ns = int(1e9 / self.publish_rate_hz)

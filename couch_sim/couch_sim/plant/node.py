@@ -85,7 +85,7 @@ PARAMETERS = (
                   unit='Hz', exclusive_minimum=0.0, maximum=1000.0),
     ParameterSpec('publish_clock', False, 'publish the simulated time on /clock'),
     ParameterSpec('max_command_age_s', 0.5, 'oldest accepted setpoint or pose reference stamp',
-                  unit='s', exclusive_minimum=0.0, read_only=False),
+                  unit='s', exclusive_minimum=0.0, read_only=False, tightens='down'),
     ParameterSpec('estop_reset_hold_s', 1.0, 'a reset sooner than this after an e-stop is '
                   'refused (a released-button check)', unit='s', minimum=0.0),
     ParameterSpec('busy_wait_s', BUSY_WAIT_S, 'under the default policy the stepping thread '
@@ -173,7 +173,8 @@ class PlantNode(CouchNode):
             f'{self.publish_every} steps, parameters {params.source}')
 
     def on_parameters(self, changed: dict[str, Any]) -> None:
-        """A change at run time (checked by declare_parameters): the command age."""
+        """A change at run time (checked by declare_parameters): the command age, only
+        lowered."""
         if 'max_command_age_s' in changed:
             self.max_age_s = changed['max_command_age_s']
             self.get_logger().info(f'max_command_age_s now {self.max_age_s:g} s')
