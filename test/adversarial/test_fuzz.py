@@ -38,7 +38,7 @@ from couch_interfaces.conversions import (
 )
 from couch_interfaces.environment import suite_environment
 from couch_interfaces.errors import ContractError
-from couch_interfaces.params import check_value
+from couch_interfaces.params import check_tightening, check_value
 from couch_interfaces.processes import find_executable
 from couch_kinematics.errors import KinematicsError
 from couch_kinematics.models import load_model
@@ -50,6 +50,7 @@ from couch_sim.room.fuzz_inputs import (
     BAD_MESSAGE_KINDS,
     KINDS,
     KNOWN_FAILURES,
+    LOOSENING_VALUES,
     PARAMETER_NOT_SET,
     STOPPING_REPORTS,
     Channel,
@@ -279,8 +280,9 @@ def test_the_spoofed_drive_reports_say_what_their_kind_says() -> None:
 
 
 def test_every_parameter_change_is_one_the_node_must_refuse() -> None:
-    seen = set()
-    for item in planner(include_known_failures=True).plan(Phase.ENABLED, 60.0):
+    seen, loosened = set(), set()
+    fuzz = planner(include_known_failures=True)
+    for item in [*fuzz.plan(Phase.DISABLED, 60.0), *fuzz.plan(Phase.ENABLED, 60.0)]:
         if item.channel is not Channel.PARAMETERS:
             continue
         change = item.payload
@@ -292,9 +294,19 @@ def test_every_parameter_change_is_one_the_node_must_refuse() -> None:
             continue
         if spec.read_only or change.type == PARAMETER_NOT_SET or change.type > 9:
             continue  # refused at run time whatever the value (not_set would undeclare it)
+        if item.kind == 'parameters.loosening':
+            # A sound value, refused for loosening the bound from the node's default (the
+            # value couch_fuzz --start starts it with).
+            assert (change.name, change.value) in LOOSENING_VALUES[change.node]
+            check_value(spec, change.value)
+            with pytest.raises(ContractError):
+                check_tightening(spec, spec.default, change.value, change.node)  # type: ignore[arg-type]
+            loosened.add(change.value)
+            continue
         with pytest.raises(ContractError):
             check_value(spec, change.value)
     assert seen == {f'parameters.{k}' for k in KINDS[Channel.PARAMETERS]}
+    assert loosened == {v for values in LOOSENING_VALUES.values() for _, v in values}
 
 
 def test_a_repeated_input_is_an_earlier_bad_one_sent_again_with_its_stamp() -> None:

@@ -27,8 +27,9 @@ only in that way (the rest of it is sound, so that a missing check would show):
   start it (``running``);
 - calls of the nodes' ``set_parameters`` services that must be refused: NaN, infinite,
   negative or zero values, wrong types, undeclared names, undeclaring, sound values of
-  parameters read only at start, a change of ``use_sim_time`` and a value type rclpy does
-  not know (kinds in :data:`KNOWN_FAILURES` are left out unless asked for).
+  parameters read only at start, sound values that loosen a safety bound which may only be
+  tightened at run time, a change of ``use_sim_time`` and a value type rclpy does not know
+  (kinds in :data:`KNOWN_FAILURES` are left out unless asked for).
 
 Beside them: plausible tumour positions (a breathing motion within 22 mm,
 ``tumour.plausible``)
@@ -143,7 +144,7 @@ KINDS: dict[Channel, tuple[str, ...]] = {
                           'unknown_state', 'malformed'),
     Channel.CALL: tuple(SERVICES),
     Channel.PARAMETERS: ('nan', 'inf', 'negative', 'zero', 'wrong_type', 'undeclared', 'not_set',
-                         'start_only', 'use_sim_time', 'unknown_type'),
+                         'start_only', 'loosening', 'use_sim_time', 'unknown_type'),
     Channel.OPERATOR: ('reset', 'release', 'press'),
 }
 
@@ -187,6 +188,14 @@ START_ONLY_VALUES: dict[str, tuple[tuple[str, bool | float | str], ...]] = {
                          ('max_rotation_deg', 90.0), ('tumour_max_displacement_m', 1.0),
                          ('estop_reset_hold_s', 0.0), ('max_request_age_s', 3600.0),
                          ('tracking_enabled', False), ('model', 'hexapod')),
+}
+#: Sound values of safety bounds that may only be tightened at run time
+#: (``ParameterSpec.tightens``), each one loosening the bound from the value ``couch_fuzz
+#: --start`` starts the node with (its default: max_command_age_s 0.5 s): a huge one and
+#: twice the default. Attached to a plant started with a max_command_age_s of 1 s or more,
+#: the second would tighten it, and be reported as accepted.
+LOOSENING_VALUES: dict[str, tuple[tuple[str, float], ...]] = {
+    'couch_plant': (('max_command_age_s', 1e9), ('max_command_age_s', 1.0)),
 }
 #: Names no node of the suite declares (not the empty name, which rclpy takes).
 UNDECLARED_PARAMETERS = ('max_age_s', 'enable', 'Model', 'tracking_max_excursion', 'x' * 300,
@@ -902,6 +911,12 @@ class InputPlanner:
             code = (PARAMETER_BOOL if isinstance(value, bool) else
                     PARAMETER_STRING if isinstance(value, str) else PARAMETER_DOUBLE)
             return ParameterChange(node, name, code, value)
+        if what == 'loosening':
+            targets = sorted(LOOSENING_VALUES)
+            node = targets[int(rng.integers(len(targets)))]
+            values = LOOSENING_VALUES[node]
+            name, value = values[int(rng.integers(len(values)))]
+            return ParameterChange(node, name, PARAMETER_DOUBLE, value)
         if what == 'use_sim_time':
             return ParameterChange(node, 'use_sim_time', PARAMETER_BOOL, True)
         if what == 'unknown_type':
