@@ -339,6 +339,7 @@ class ControllerNode(CouchNode):
         self.arms.resolve()  # RoomKeyError (no start) if another node of this name publishes
         self.room_key = self.arms.signer.key
         self.armed = False
+        self.press = 0  # the enable's presses that armed the drives
         self.conflict = ''  # why another commander keeps this one from enabling ('' none)
         self.other_arm_s = -math.inf  # monotonic-ish ROS time of another commander's arm
         self.other_arm_by = ''
@@ -451,8 +452,10 @@ class ControllerNode(CouchNode):
     def on_arm_tick(self) -> None:
         """Arm the drives while motion may be commanded; disarm once when it may not."""
         active = self.core.supervisor.may_move and not self.conflict
+        if active and not self.armed:
+            self.press += 1  # a new press of the enable: a drive whose arm lapsed takes it
         if active or self.armed:
-            self.arms.arm(self.drives, armed=active)
+            self.arms.arm(self.drives, armed=active, press=self.press)
         self.armed = active
 
     def on_arm_seen(self, msg: DiagnosticStatus) -> None:
@@ -595,6 +598,7 @@ class ControllerNode(CouchNode):
                   'realtime': self.realtime.describe(),
                   'armed': str(self.armed).lower(),
                   'arms_sent': str(self.arms.sent),
+                  'arm_press': str(self.press),
                   'commander_conflict': self.conflict}
         response = ex.tracking.compensation
         if response is not None:

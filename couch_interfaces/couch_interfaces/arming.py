@@ -23,7 +23,12 @@ publishers the controller commands through, so that:
 - an arm sent again within its life (a live replay) is refused by its counter, which must
   grow within a session;
 - one controller holds a drive at a time: an arm of another session is refused while the
-  holder's arm lives (:class:`ArmGuard`).
+  holder's arm lives (:class:`ArmGuard`);
+- an arm that ended (expired, or disarmed) is not renewed by the same press: each arm
+  carries the controller's count of presses of the enable, and once an arm of a press has
+  ended, the drive takes only arms of a later press (or of another session). A controller
+  that stalls past its arm's life, or loses its link, cannot carry on moving the couch where
+  it left off when it comes back: motion needs the enable released and pressed again.
 
 A drive binds the commands it follows to the armed controller by the publishers on its
 command topics: the arm names the global ids (GIDs) of the controller's own command
@@ -72,8 +77,10 @@ KEY_SESSION = 'session'
 KEY_COUNTER = 'counter'
 KEY_EXPIRES_NS = 'expires_ns'
 KEY_PUBLISHERS = 'publishers'
+KEY_PRESS = 'press'
 KEY_MAC = 'mac'
-FIELDS = (KEY_CONTROLLER, KEY_SESSION, KEY_COUNTER, KEY_EXPIRES_NS, KEY_PUBLISHERS, KEY_MAC)
+FIELDS = (KEY_CONTROLLER, KEY_SESSION, KEY_COUNTER, KEY_EXPIRES_NS, KEY_PUBLISHERS, KEY_PRESS,
+          KEY_MAC)
 
 #: Bounds of an arm's fields (a drive refuses anything longer before it computes a code).
 MAX_NAME_CHARS = 256
@@ -166,8 +173,8 @@ class Arm:
     ``controller`` is the controller's node name, ``session`` a random id of its run (so that
     a restarted controller is another session), ``counter`` grows with every arm of the
     session, ``expires_ns`` is when the arm ends (system time, ns), ``publishers`` the GIDs
-    (hex) of the publishers whose commands the drive may follow, ``mac`` the code over all
-    of it.
+    (hex) of the publishers whose commands the drive may follow, ``press`` the controller's
+    count of presses of the enable, ``mac`` the code over all of it.
     """
 
     drives: tuple[str, ...]
@@ -177,19 +184,21 @@ class Arm:
     expires_ns: int
     publishers: tuple[str, ...]
     armed: bool
+    press: int = 0
     mac: str = ''
 
     def signed_bytes(self) -> bytes:
         """What the code covers, unambiguously (fields are checked to hold no NUL)."""
         parts = (','.join(self.drives), self.controller, self.session, str(self.counter),
-                 str(self.expires_ns), ','.join(self.publishers), '1' if self.armed else '0')
+                 str(self.expires_ns), ','.join(self.publishers), '1' if self.armed else '0',
+                 str(self.press))
         return DOMAIN + b'\0' + '\0'.join(parts).encode('utf-8')
 
     def signed(self, key: bytes) -> Arm:
         """This arm with its code under ``key``."""
         code = hmac.new(key, self.signed_bytes(), hashlib.sha256).hexdigest()
         return Arm(self.drives, self.controller, self.session, self.counter, self.expires_ns,
-                   self.publishers, self.armed, code)
+                   self.publishers, self.armed, self.press, code)
 
     def verify(self, key: bytes) -> bool:
         """Whether ``mac`` is this arm's code under ``key`` (in constant time)."""
@@ -205,7 +214,8 @@ class Arm:
         """The fields as the values of a diagnostic status."""
         return {KEY_CONTROLLER: self.controller, KEY_SESSION: self.session,
                 KEY_COUNTER: str(self.counter), KEY_EXPIRES_NS: str(self.expires_ns),
-                KEY_PUBLISHERS: ','.join(self.publishers), KEY_MAC: self.mac}
+                KEY_PUBLISHERS: ','.join(self.publishers), KEY_PRESS: str(self.press),
+                KEY_MAC: self.mac}
 
     @property
     def message(self) -> str:
@@ -241,11 +251,12 @@ class Arm:
         if len(publishers) > MAX_PUBLISHERS or not all(_GID.fullmatch(g) for g in publishers):
             raise ArmError(f'arm publishers {text[:80]!r}: at most {MAX_PUBLISHERS} GIDs '
                            'of 32-48 hex digits, comma-separated')
+        press = _integer(values[KEY_PRESS], KEY_PRESS)
         mac = values[KEY_MAC]
         if not _MAC.fullmatch(mac):
             raise ArmError('arm code is not 64 hex digits (HMAC-SHA256)')
         return cls(named, controller, session, counter, expires_ns, publishers,
-                   message == ARM, mac)
+                   message == ARM, press, mac)
 
 
 def _integer(text: str, what: str) -> int:
@@ -280,12 +291,13 @@ class ArmSigner:
                            f'(0, {ARM_LIFETIME_NS}] ns')
 
     def make(self, drives: tuple[str, ...], now_ns: int, publishers: tuple[str, ...],
-             armed: bool = True) -> Arm:
-        """The next arm (or disarm) of ``drives``, made at ``now_ns``."""
+             armed: bool = True, press: int = 0) -> Arm:
+        """The next arm (or disarm) of ``drives``, made at ``now_ns`` for the enable's
+        ``press`` (its count of presses)."""
         self.counter += 1
         return Arm(tuple(drives), self.controller, self.session, self.counter,
                    now_ns + self.lifetime_ns if armed else now_ns, tuple(publishers),
-                   armed).signed(self.key)
+                   armed, press).signed(self.key)
 
 
 @dataclass(frozen=True)
@@ -296,6 +308,7 @@ class Holder:
     session: str
     until_ns: int
     publishers: frozenset[str]
+    press: int = 0
 
     @property
     def name(self) -> str:
@@ -375,13 +388,19 @@ class ArmGuard:
         if held_by_other and holder is not None:
             return self._refuse('taken', f'arm from {arm.holder} refused: the drive is armed '
                                          f'by {holder.name} (one commander at a time)')
+        if (arm.armed and holder is not None and holder.session == arm.session
+                and now_ns >= holder.until_ns and arm.press <= holder.press):
+            return self._refuse('lapsed', f'arm from {arm.holder} refused: its arm of press '
+                                          f'{holder.press} ended; motion needs the enable '
+                                          'released and pressed again')
         self._remember(arm.session, arm.counter)
         if not arm.armed:
             if holder is not None and holder.session == arm.session:
                 self._end(now_ns)
             return True, f'disarmed by {arm.holder}'
         until = min(arm.expires_ns, now_ns + self.lifetime_ns)
-        self.holder = Holder(arm.controller, arm.session, until, frozenset(arm.publishers))
+        self.holder = Holder(arm.controller, arm.session, until, frozenset(arm.publishers),
+                             arm.press)
         self._lapse_pending = True
         self.taken += 1
         return True, f'armed by {arm.holder} until {until}'
@@ -396,7 +415,7 @@ class ArmGuard:
         holder = self.holder
         if holder is not None:
             self.holder = Holder(holder.controller, holder.session, min(holder.until_ns, now_ns),
-                                 holder.publishers)
+                                 holder.publishers, holder.press)
 
     def lapsed(self, now_ns: int) -> bool:
         """True once after an arm ended (expired or disarmed): the drive then brakes."""

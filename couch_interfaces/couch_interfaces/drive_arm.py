@@ -239,8 +239,10 @@ class ArmStream:
             self.gids = own_publisher_gids(self.node, self.topics)
         return self.gids
 
-    def arm(self, drives: Sequence[str], armed: bool = True) -> None:
-        """Publish one arm (or, ``armed=False``, a disarm) of ``drives``."""
+    def arm(self, drives: Sequence[str], armed: bool = True, press: int = 1) -> None:
+        """Publish one arm (or, ``armed=False``, a disarm) of ``drives`` for the enable's
+        ``press``."""
         gids = self.resolve()
-        self.publisher.publish(arm_to_msg(self.signer.make(tuple(drives), now_ns(), gids, armed)))
+        self.publisher.publish(arm_to_msg(self.signer.make(tuple(drives), now_ns(), gids, armed,
+                                                           press)))
         self.sent += 1

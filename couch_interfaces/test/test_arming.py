@@ -211,3 +211,21 @@ def test_a_refused_arm_changes_nothing() -> None:
 def test_a_signer_refuses_a_lifetime_beyond_the_bound() -> None:
     with pytest.raises(ArmError, match='lifetime'):
         ArmSigner(KEY, '/c', '0' * 16, lifetime_ns=ARM_LIFETIME_NS + 1)
+
+
+def test_an_arm_that_ended_is_not_renewed_by_the_same_press() -> None:
+    """A controller that stalled past its arm's life (or lost its link) cannot carry on where
+    it left off: the drive takes only an arm of a later press."""
+    g, s = guard(), signer()
+    assert g.offer(s.make(('couch_plant',), T0, (GID,), press=1), T0)[0]
+    later = T0 + ARM_LIFETIME_NS + 50 * MS
+    assert g.lapsed(later)
+    taken, reason = g.offer(s.make(('couch_plant',), later, (GID,), press=1), later)
+    assert not taken and 'pressed again' in reason and g.refused == {'lapsed': 1}
+    assert g.offer(s.make(('couch_plant',), later + MS, (GID,), press=2), later + MS)[0]
+    # After a disarm, too.
+    g.offer(s.make(('couch_plant',), later + 2 * MS, (GID,), armed=False, press=2), later + 2 * MS)
+    assert not g.offer(s.make(('couch_plant',), later + 3 * MS, (GID,), press=2), later + 3 * MS)[0]
+    # A new session (a restarted controller) starts its own presses.
+    other = signer('4' * 16)
+    assert g.offer(other.make(('couch_plant',), later + 4 * MS, (GID,), press=1), later + 4 * MS)[0]
