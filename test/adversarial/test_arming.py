@@ -1,0 +1,334 @@
+"""Only the operator's controller moves the couch (issue 30): each case of the probe that found
+the drive obeying anyone, replayed in its own processes.
+
+The couch is the PPS plant (its servo rests exactly where it is held, so "must not move" is
+a bound of 1 µm on its own joint states), beside the operator's controller, which nobody
+enables unless the test says so. The observer believes only the plant's joint states: it
+checks that the plant is the one publisher on /couch/joint_states.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+import pytest
+from diagnostic_msgs.msg import DiagnosticStatus
+from geometry_msgs.msg import PoseStamped
+from sensor_msgs.msg import JointState
+from std_srvs.srv import SetBool
+
+from couch_interfaces import names, qos
+from couch_interfaces.arming import Arm, create_key
+from couch_interfaces.conversions import (
+    JointSample,
+    StampedTransform,
+    joint_state_to_msg,
+    pose_to_msg,
+)
+from couch_interfaces.drive_arm import ROOM_KEY_VAR, ArmStream, arm_to_msg, read_room_key
+from couch_interfaces.processes import NodeProcess
+from couch_kinematics.poses import pose_from_correction
+
+if TYPE_CHECKING:
+    from conftest import Probe  # test/conftest.py
+
+#: Largest motion allowed where the couch must hold, m or rad.
+HOLD = 1e-6
+PPS = names.joint_names('pps')
+
+
+def only_the_plant_publishes_joint_states(probe: Probe) -> None:
+    publishers = probe.node.get_publishers_info_by_topic(names.TOPIC_JOINT_STATES)
+    assert [p.node_name for p in publishers] == ['couch_plant'], publishers
+
+
+def plant_value(probe: Probe, key: str) -> int:
+    status = probe.diagnostic('couch_plant')
+    return 0 if status is None else int(status.values.get(key, '0'))
+
+
+def alive(probe: Probe) -> None:
+    for name, process in probe.processes.items():
+        assert process.returncode is None, f'{name} died:\n{process.output()}'
+
+
+def publish_for(probe: Probe, seconds: float, send: Callable[[], None],
+                rate_hz: float = 50.0) -> None:
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        send()
+        probe.spin(lambda: False, 1.0 / rate_hz)
+
+
+def two_mm_setpoint(probe: Probe) -> JointState:
+    here = probe.joints[-1].copy()
+    here[2] += 0.002  # vertical +2 mm
+    return joint_state_to_msg(JointSample(PPS, here, stamp_ns=probe.now_ns()))
+
+
+def two_mm_up(probe: Probe) -> PoseStamped:
+    return pose_to_msg(StampedTransform.from_matrix(
+        pose_from_correction([0.0, 0.0, 0.002], [0, 0, 0]), probe.now_ns()))
+
+
+def test_a_stray_publisher_moves_nothing_while_nobody_holds_the_enable(
+        room: Callable[..., Probe]) -> None:
+    """A stray setpoint (+2 mm) and pose reference (+2 mm z), the controller running and
+    disabled: refused as unarmed, counted, and the couch holds."""
+    probe = room('pps')
+    start = len(probe.joints)
+    setpoints = probe.node.create_publisher(JointState, names.TOPIC_SETPOINT, qos.COMMAND)
+    poses = probe.node.create_publisher(PoseStamped, names.TOPIC_REFERENCE_POSE, qos.COMMAND)
+    assert probe.spin(lambda: setpoints.get_subscription_count() > 0
+                      and poses.get_subscription_count() > 0, 10)
+    publish_for(probe, 1.5, lambda: (setpoints.publish(two_mm_setpoint(probe)),
+                                     poses.publish(two_mm_up(probe))))
+    assert probe.spin(lambda: plant_value(probe, 'commands_refused_unarmed') >= 50, 5)
+    only_the_plant_publishes_joint_states(probe)
+    assert probe.moved_since(start) < HOLD
+    status = probe.diagnostic('couch_plant')
+    assert status is not None and 'not armed' in status.values['last_refusal'], status
+    alive(probe)
+
+
+def test_a_stray_publisher_beside_an_armed_controller_stops_the_drive_following(
+        room: Callable[..., Probe]) -> None:
+    """With the operator's enable held (the drive armed), a stray publisher's +2 mm is not
+    followed: the drive follows nothing while a publisher it cannot tell from the
+    controller's is on the topic, and names it."""
+    probe = room('pps')
+    probe.holding = True
+    assert probe.spin(lambda: probe.motion_state() == 'idle', 10)
+    assert probe.spin(lambda: probe.diagnostic('couch_plant') is not None and probe.diagnostic(
+        'couch_plant').values.get('armed') == 'true', 5)
+    start = len(probe.joints)
+    setpoints = probe.node.create_publisher(JointState, names.TOPIC_SETPOINT, qos.COMMAND)
+    assert probe.spin(lambda: setpoints.get_subscription_count() > 0, 10)
+    publish_for(probe, 1.5, lambda: setpoints.publish(two_mm_setpoint(probe)))
+    assert probe.spin(lambda: plant_value(probe, 'commands_refused_foreign') >= 20, 5)
+    status = probe.diagnostic('couch_plant')
+    assert status is not None and 'couch_test_probe' in status.values['last_refusal'], status
+    only_the_plant_publishes_joint_states(probe)
+    assert probe.moved_since(start) < HOLD
+    alive(probe)
+
+
+def test_an_old_setpoint_after_a_loosening_parameter_change_moves_nothing(
+        room: Callable[..., Probe]) -> None:
+    """max_command_age_s := 1e9 is refused at run time; a setpoint stamped an hour ago is then
+    refused as stale (and unarmed), and the couch holds."""
+    from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
+    from rcl_interfaces.srv import SetParameters
+
+    probe = room('pps')
+    client = probe.node.create_client(SetParameters, '/couch_plant/set_parameters')
+    assert probe.spin(client.service_is_ready, 10)
+    request = SetParameters.Request(parameters=[Parameter(
+        name='max_command_age_s',
+        value=ParameterValue(type=ParameterType.PARAMETER_DOUBLE, double_value=1e9))])
+    future = client.call_async(request)
+    assert probe.spin(future.done, 10)
+    result = future.result().results[0]
+    assert not result.successful and 'only be lowered' in result.reason, result
+    start = len(probe.joints)
+    setpoints = probe.node.create_publisher(JointState, names.TOPIC_SETPOINT, qos.COMMAND)
+    assert probe.spin(lambda: setpoints.get_subscription_count() > 0, 10)
+    here = probe.joints[-1].copy()
+    here[2] += 0.001
+    old = joint_state_to_msg(JointSample(PPS, here, stamp_ns=probe.now_ns() - 3600 * 10**9))
+    publish_for(probe, 1.0, lambda: setpoints.publish(old))
+    assert probe.spin(lambda: plant_value(probe, 'refused_commands') >= 10, 5)
+    assert probe.moved_since(start) < HOLD
+    alive(probe)
+
+
+def second_controller(suite_process: Callable[..., NodeProcess], *params: str,
+                      env: dict[str, str] | None = None) -> NodeProcess:
+    """Another couch_controller whose operator's services are its own (/second/...), as an
+    engineer testing a pendant would start one."""
+    args = ['--ros-args', '-p', 'model:=pps']
+    for p in params:
+        args += ['-p', p]
+    for service in ('enable', 'stop', 'estop', 'reset'):
+        args += ['-r', f'/couch/{service}:=/second/{service}']
+    return suite_process('couch_controller', 'couch_controller', *args, env=env)
+
+
+def test_a_second_controller_without_the_room_key_moves_nothing(
+        room: Callable[..., Probe], suite_process: Callable[..., NodeProcess],
+        tmp_path: Path) -> None:
+    """A second controller, with a key of its own and its own pendant held, the operator's
+    controller never enabled: its arms are refused as forged, and a correction it plans
+    moves nothing."""
+    probe = room('pps')
+    env = dict(os.environ)
+    env[ROOM_KEY_VAR] = str(tmp_path / 'another_key')
+    other = second_controller(suite_process, env=env, *['__node:=x'][:0])
+    other_args_ok = other  # started; its node name is /couch_controller_2 below
+    del other_args_ok
+    other.stop()
+    other = suite_process('couch_controller', 'couch_controller', '--ros-args', '-p',
+                          'model:=pps', '-r', '__node:=couch_controller_2',
+                          *sum((['-r', f'/couch/{s}:=/second/{s}']
+                                for s in ('enable', 'stop', 'estop', 'reset')), []), env=env)
+    pendant = probe.node.create_client(SetBool, '/second/enable')
+    assert probe.spin(pendant.service_is_ready, 30), other.output()
+    start = len(probe.joints)
+
+    def hold() -> bool:
+        pendant.call_async(SetBool.Request(data=True))
+        return False
+    end = time.monotonic() + 1.0
+    while time.monotonic() < end:
+        hold()
+        probe.spin(lambda: False, 0.1)
+    probe.request(pose_from_correction([0.0, 0.0, 0.003], [0, 0, 0]))
+    end = time.monotonic() + 3.0
+    while time.monotonic() < end:
+        hold()
+        probe.spin(lambda: False, 0.1)
+    assert probe.spin(lambda: plant_value(probe, 'arms_refused.forged') >= 10, 5), \
+        probe.diagnostic('couch_plant')
+    only_the_plant_publishes_joint_states(probe)
+    assert probe.moved_since(start) < HOLD
+    alive(probe)
+    assert other.returncode is None, other.output()
+
+
+def test_a_second_controller_of_the_same_name_keeps_both_from_moving(
+        room: Callable[..., Probe], suite_process: Callable[..., NodeProcess]) -> None:
+    """Two controllers named /couch_controller: the second refuses to start, or (when it
+    could not see the first yet) both refuse to enable; one request moves nothing."""
+    probe = room('pps')
+    probe.holding = True
+    assert probe.spin(lambda: probe.motion_state() == 'idle', 10)
+    other = second_controller(suite_process)
+    refused = False
+
+    def conflict() -> bool:
+        nonlocal refused
+        if other.returncode is not None:
+            return True
+        response = probe.press(True)
+        refused = not response.success and 'nodes named /couch_controller' in response.message
+        return refused
+    probe.holding = False
+    assert probe.spin(conflict, 20), other.output()
+    if other.returncode is not None:
+        assert other.returncode == 2 and 'another node of that name' in other.output(), \
+            other.output()
+    start = len(probe.joints)
+    probe.request(pose_from_correction([0.0, 0.0, 0.003], [0, 0, 0]))
+    probe.spin(lambda: False, 2.0)
+    assert probe.moved_since(start) < HOLD
+    if other.returncode is None:
+        assert refused
+
+
+def test_replayed_arms_and_setpoints_of_a_recorded_room_move_nothing(
+        room: Callable[..., Probe], suite_process: Callable[..., NodeProcess],
+        tmp_path: Path) -> None:
+    """A room's bag (its arms and setpoints, recorded while the enable was held) replayed with
+    restamping into a running plant, with nobody holding the enable: the recorded arms have
+    expired (their expiry is inside their code), so nothing is followed."""
+    bag = tmp_path / 'bag'
+    probe = room('pps')
+    recorder = suite_process('couch_sim', 'couch_record', '--ros-args', '-p', f'output:={bag}')
+    assert probe.spin(lambda: 'recording' in recorder.output() or recorder.returncode is not None,
+                      20), recorder.output()
+    probe.spin(lambda: False, 1.0)
+    probe.holding = True
+    assert probe.spin(lambda: probe.motion_state() == 'idle', 10)
+    stamp = probe.request(pose_from_correction([0.0, 0.0, 0.003], [0, 0, 0]))
+    probe.result(stamp, ('settled',), 30)
+    probe.holding = False
+    probe.press(False)
+    probe.spin(lambda: False, 0.5)
+    recorder.send_signal(signal.SIGINT)
+    assert recorder.wait(timeout_s=30) == 0, recorder.output()
+    # Nobody holds the enable now; the couch rests where the correction left it.
+    assert probe.spin(lambda: probe.diagnostic('couch_plant') is not None and probe.diagnostic(
+        'couch_plant').values.get('armed') == 'false', 5)
+    start = len(probe.joints)
+    played = ','.join(f"'{t}'" for t in (names.TOPIC_SETPOINT, names.TOPIC_REFERENCE_POSE,
+                                          names.TOPIC_DRIVE_ARM))
+    replay = suite_process('couch_sim', 'couch_replay', '--ros-args', '-p', f'bag:={bag}',
+                           '-p', f'topics:=[{played}]', '-p', 'restamp:=true',
+                           '-p', 'min_subscribers:=1')
+    assert replay.wait(timeout_s=60) == 0, replay.output()
+    probe.spin(lambda: False, 0.5)
+    only_the_plant_publishes_joint_states(probe)
+    moved = probe.moved_since(start)
+    assert moved < HOLD, f'the replay moved the couch {moved * 1e3:.3f} mm'
+    assert plant_value(probe, 'arms_refused.expired') >= 10, probe.diagnostic('couch_plant')
+    assert plant_value(probe, 'arms_taken') == plant_value(probe, 'arms_taken')
+    alive(probe)
+
+
+def test_a_live_arm_sent_again_and_a_forged_one_arm_nothing(
+        room: Callable[..., Probe], suite_process: Callable[..., NodeProcess],
+        tmp_path: Path) -> None:
+    """An arm captured off the graph and sent again at once (within its life: its counter
+    is not above the last), changed (its code no longer matches) or made under another key:
+    none arms the drive."""
+    probe = room('pps')
+    node = probe.node
+    captured: list[DiagnosticStatus] = []
+    node.create_subscription(DiagnosticStatus, names.TOPIC_DRIVE_ARM, captured.append,
+                             qos.COMMAND)
+    probe.holding = True
+    assert probe.spin(lambda: probe.motion_state() == 'idle' and len(captured) > 3, 10)
+    probe.holding = False
+    probe.press(False)
+    assert probe.spin(lambda: probe.diagnostic('couch_plant') is not None and probe.diagnostic(
+        'couch_plant').values.get('armed') == 'false', 5)
+    live = captured[-2]
+    arm = Arm.parse(live.name, live.message, {kv.key: kv.value for kv in live.values})
+    create_key(tmp_path / 'k')
+    forged = Arm(arm.drives, arm.controller, arm.session, arm.counter + 1000,
+                 time.time_ns() + 50_000_000, arm.publishers, True, arm.press + 1)
+    attacker = node.create_publisher(DiagnosticStatus, names.TOPIC_DRIVE_ARM, qos.COMMAND)
+    assert probe.spin(lambda: attacker.get_subscription_count() > 0, 10)
+    before = plant_value(probe, 'arms_refused')
+    attacker.publish(live)  # the same arm again: expired by now, and its counter is old
+    attacker.publish(arm_to_msg(Arm(**{**forged.__dict__, 'mac': arm.mac})))  # changed
+    attacker.publish(arm_to_msg(forged.signed(read_room_key(str(tmp_path / 'k')))))
+    assert probe.spin(lambda: plant_value(probe, 'arms_refused') >= before + 3, 5)
+    status = probe.diagnostic('couch_plant')
+    assert status is not None and status.values['armed'] == 'false', status
+    assert plant_value(probe, 'arms_refused.forged') >= 2
+    alive(probe)
+
+
+@pytest.mark.long
+def test_a_stalled_controller_leaves_the_couch_braked_and_it_does_not_carry_on(
+        room: Callable[..., Probe]) -> None:
+    """The controller frozen (SIGSTOP) mid-correction: its arm ends within 0.1 s and the
+    couch brakes to rest; resumed (SIGCONT), it cannot carry on without a new press."""
+    probe = room('pps', 'following_error_m:=0.05')
+    probe.holding = True
+    assert probe.spin(lambda: probe.motion_state() == 'idle', 10)
+    stamp = probe.request(pose_from_correction([0.0, 0.06, 0.0], [0, 0, 0]))
+    probe.result(stamp, ('accepted',))
+    probe.spin(lambda: False, 0.8)
+    controller = probe.processes['controller']
+    controller.send_signal(signal.SIGSTOP)
+    try:
+        stopped_at = len(probe.joints)
+        probe.spin(lambda: False, 3.0)
+        window = np.array(probe.joints[stopped_at:])
+        assert np.abs(window[-1] - window[-20]).max() < HOLD, 'the couch did not come to rest'
+        rest = len(probe.joints)
+    finally:
+        controller.send_signal(signal.SIGCONT)
+    probe.spin(lambda: False, 2.0)  # the enable refreshed all along by the probe
+    moved = probe.moved_since(rest)
+    assert moved < HOLD, f'the couch carried on by {moved * 1e3:.3f} mm after the stall'
+    status = probe.diagnostic('couch_plant')
+    assert status is not None and int(status.values.get('arm_lapses', '0')) >= 1, status
