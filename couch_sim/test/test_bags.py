@@ -18,6 +18,7 @@ from couch_sim.bags.storage import (
     read_ahead,
     read_stamp_ns,
     restamp_cdr,
+    select_topics,
 )
 from couch_sim.bags.trace_to_bag import main as trace_to_bag
 from couch_sim.errors import BagError
@@ -128,6 +129,54 @@ def test_source_selects_topics_and_refuses_unknown_ones() -> None:
         BagSource(FIXTURES / 'rosbag2_py__mcap_talker', ['/nope'])
     with pytest.raises(BagError, match='not a rosbag2 bag'):
         BagSource(FIXTURES)
+
+
+BAG_TOPICS = ('/patient/tumor_position', '/couch/setpoint', '/couch/joint_states')
+HELD_BACK = ('/couch/setpoint', '/couch/reference_pose')
+
+
+def test_selection_without_names_plays_all_but_the_held_back_topics() -> None:
+    assert select_topics(BAG_TOPICS, (), HELD_BACK) == (
+        ('/patient/tumor_position', '/couch/joint_states'), (), ('/couch/setpoint',))
+    # Nothing held back: every topic, as before.
+    assert select_topics(BAG_TOPICS).played == BAG_TOPICS
+    # Only held-back topics: nothing played, and the selection says why.
+    only = select_topics(('/couch/reference_pose', '/couch/setpoint'), (), HELD_BACK)
+    assert only.played == ()
+    assert only.held_back == ('/couch/reference_pose', '/couch/setpoint')
+    assert select_topics((), (), HELD_BACK) == ((), (), ())
+
+
+def test_selection_plays_the_named_topics_held_back_or_not() -> None:
+    """Named: played, whatever they are; the others are left out as not named (bag order)."""
+    assert select_topics(BAG_TOPICS, ['/couch/joint_states', '/couch/setpoint'], HELD_BACK) == (
+        ('/couch/setpoint', '/couch/joint_states'), ('/patient/tumor_position',), ())
+    assert select_topics(BAG_TOPICS, ['/patient/tumor_position'], HELD_BACK) == (
+        ('/patient/tumor_position',), ('/couch/setpoint', '/couch/joint_states'), ())
+
+
+def test_selection_refuses_a_name_not_in_the_bag() -> None:
+    with pytest.raises(BagError, match=r"no topic \['/couch/reference_pose'\] in the bag \(it has "
+                                       r"\['/couch/joint_states', "):
+        select_topics(BAG_TOPICS, ['/couch/reference_pose'], HELD_BACK)
+
+
+def test_source_holds_back_topics_unless_named(tmp_path: Path) -> None:
+    bag = tmp_path / 'bag'
+    with SplitBagWriter(bag, split_duration_s=10.0) as writer:
+        for topic in ('/a', '/held'):
+            writer.add_topic(topic, STRING)
+        for k in range(4):
+            writer.write('/a', 10**18 + 2 * k, string_cdr(f'a{k}'))
+            writer.write('/held', 10**18 + 2 * k + 1, string_cdr(f'held{k}'))
+    source = BagSource(bag, held_back=['/held'])
+    assert source.selection == (('/a',), (), ('/held',))
+    assert list(source.topics) == ['/a']
+    assert [t for _, t, _, _ in source.messages()] == ['/a'] * 4
+    named = BagSource(bag, ['/held'], held_back=['/held'])
+    assert named.selection == (('/held',), ('/a',), ())
+    assert [t for _, t, _, _ in named.messages()] == ['/held'] * 4
+    assert [t for _, t, _, _ in BagSource(bag).messages()] == ['/a', '/held'] * 4
 
 
 def test_read_ahead_gives_every_message_of_a_bag_in_order() -> None:

@@ -12,6 +12,9 @@
   cannot read (a type it does not know, a definition that does not parse), instead of
   playing nothing. Old bags whose folder yields no messages because their metadata's QoS
   does not match their storage (a rosbags quirk on metadata v4) are read file by file.
+- :func:`select_topics` chooses which of a bag's topics :class:`BagSource` plays: the ones
+  named, or, when none is, every topic but those held back (a replay's command topics), and
+  says which it left out and why (:class:`TopicSelection`).
 - :func:`read_ahead` reads any such stream in a thread of its own, a bounded way ahead of
   the one who plays it: a replay's thread then never waits for a chunk of the bag to be
   read (2.6-5.7 ms each, every 3 750 messages of a 1 kHz bag).
@@ -25,10 +28,10 @@ import os
 import queue
 import shutil
 import threading
-from collections.abc import Generator, Iterable, Iterator, Sequence
+from collections.abc import Collection, Generator, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal, TypeVar
+from typing import Any, Literal, NamedTuple, TypeVar
 
 import yaml
 from rosbags.interfaces import Connection, ConnectionExtRosbag2
@@ -262,10 +265,51 @@ class BagTopic:
     qos: str
 
 
-class BagSource:
-    """The messages of a rosbag2 bag, for replay; see the module docstring."""
+class TopicSelection(NamedTuple):
+    """Which topics of a bag are played, and which are left out and why (bag order)."""
 
-    def __init__(self, path: str | Path, topics: Sequence[str] = ()) -> None:
+    #: The topics played.
+    played: tuple[str, ...]
+    #: Left out because other topics were named.
+    not_named: tuple[str, ...]
+    #: Left out because they are played only when named, and none was named.
+    held_back: tuple[str, ...]
+
+
+def select_topics(bag_topics: Sequence[str], named: Sequence[str] = (),
+                  held_back: Collection[str] = ()) -> TopicSelection:
+    """The topics of a bag to play.
+
+    Args:
+        bag_topics: every topic of the bag, in the bag's order.
+        named: the topics asked for, played whatever they are; empty: every topic of the
+            bag but the ``held_back`` ones.
+        held_back: topics played only when ``named`` names them (a replay's command topics).
+
+    Raises:
+        BagError: ``named`` names a topic that is not in the bag.
+    """
+    unknown = set(named) - set(bag_topics)
+    if unknown:
+        raise BagError(f'no topic {sorted(unknown)} in the bag (it has {sorted(set(bag_topics))})')
+    if named:
+        return TopicSelection(tuple(t for t in bag_topics if t in named),
+                              tuple(t for t in bag_topics if t not in named), ())
+    return TopicSelection(tuple(t for t in bag_topics if t not in held_back), (),
+                          tuple(t for t in bag_topics if t in held_back))
+
+
+class BagSource:
+    """The messages of a rosbag2 bag, for replay; see the module docstring.
+
+    Args:
+        path: the bag folder.
+        topics: the topics to read; empty: every topic but the ``held_back`` ones.
+        held_back: topics read only when ``topics`` names them (:func:`select_topics`).
+    """
+
+    def __init__(self, path: str | Path, topics: Sequence[str] = (), *,
+                 held_back: Collection[str] = ()) -> None:
         self.path = Path(path)
         if not (self.path / 'metadata.yaml').is_file():
             raise BagError(f'{self.path}: not a rosbag2 bag (no metadata.yaml)')
@@ -280,12 +324,12 @@ class BagSource:
                 declared = reader.message_count
         except Exception as err:  # noqa: BLE001 - rosbags raises several unrelated types
             raise BagError(f'{self.path}: cannot open: {err}') from None
-        wanted = set(topics)
-        unknown = wanted - {c.topic for c in connections}
-        if unknown:
-            raise BagError(f'{self.path}: no topic {sorted(unknown)} in the bag (it has '
-                           f'{sorted({c.topic for c in connections})})')
-        self.connections = [c for c in connections if not wanted or c.topic in wanted]
+        try:
+            self.selection = select_topics(list(dict.fromkeys(c.topic for c in connections)),
+                                           topics, held_back)
+        except BagError as err:
+            raise BagError(f'{self.path}: {err}') from None
+        self.connections = [c for c in connections if c.topic in self.selection.played]
         self.typestore = jazzy_typestore()
         self.topics: dict[str, BagTopic] = {}
         for c in self.connections:
