@@ -286,6 +286,93 @@ def test_replay_loops_skips_and_publishes_the_clock(
     assert player.stop() == 0
 
 
+def write_setpoint_and_tumour_bag(bag: Path, n: int, tumour: bool = True) -> None:
+    """``n`` tumour positions (x = k mm; unless not ``tumour``) and ``n`` hexapod setpoints,
+    20 ms apart."""
+    from rclpy.serialization import serialize_message
+
+    from couch_sim.bags.storage import SplitBagWriter
+    with SplitBagWriter(bag, split_duration_s=10.0) as writer:
+        if tumour:
+            writer.add_topic(names.TOPIC_TUMOR_POSITION, 'geometry_msgs/msg/PointStamped')
+        writer.add_topic(names.TOPIC_SETPOINT, 'sensor_msgs/msg/JointState')
+        for k in range(n):
+            t_ns = 10**18 + k * 20_000_000
+            if tumour:
+                point = PointStamped()
+                point.header.frame_id = names.FRAME_ROOM
+                point.point.x = k * 1e-3
+                writer.write(names.TOPIC_TUMOR_POSITION, t_ns, serialize_message(point))
+            setpoint = JointState(name=list(HEXAPOD), position=[0.0] * len(HEXAPOD))
+            writer.write(names.TOPIC_SETPOINT, t_ns + 1, serialize_message(setpoint))
+
+
+def test_replay_plays_command_topics_only_when_named(
+        suite_process: Callable[..., NodeProcess], ros_node: object,
+        spin_until: Callable[..., bool], tmp_path: Path) -> None:
+    """A bag of setpoints and tumour positions: by default only the tumour positions are
+    played, and the start line and /diagnostics name /couch/setpoint as left out; named in
+    ``topics``, the setpoints are played, with a warning."""
+    from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+    from couch_interfaces.conversions import status_from_msg
+    n = 10
+    bag = tmp_path / 'bag'
+    write_setpoint_and_tumour_bag(bag, n)
+    node = ros_node
+    # Best effort: the replay then has no acknowledgements to wait for at the end (Fast
+    # DDS's heartbeat, every 3 s, asks for them) and exits right after its last message.
+    best_effort = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000,
+                         reliability=ReliabilityPolicy.BEST_EFFORT)
+    xs: list[float] = []
+    setpoints: list[JointState] = []
+    left_out: list[str] = []
+    node.create_subscription(PointStamped, names.TOPIC_TUMOR_POSITION,
+                             lambda m: xs.append(m.point.x), best_effort)
+    node.create_subscription(JointState, names.TOPIC_SETPOINT, setpoints.append, best_effort)
+    node.create_subscription(DiagnosticArray, names.TOPIC_DIAGNOSTICS, lambda m: left_out.extend(
+        status_from_msg(x).values['left_out'] for x in m.status if x.name == 'couch_replay'),
+        qos.STATE)
+
+    # delay_s: the status goes out every second from the start, once before the last message.
+    player = play(suite_process, bag, 'delay_s:=1.0', 'wait_for_subscribers_s:=20.0')
+    assert spin_until(node, lambda: player.returncode is not None, 30), player.output()
+    spin_until(node, lambda: False, 0.1)  # what is still on its way
+    assert player.wait(timeout_s=5) == 0, player.output()
+    assert f'replay done: {n} messages' in player.output(), player.output()  # of 2 n
+    assert [round(x * 1e3) for x in xs] == list(range(n))
+    assert setpoints == []
+    start = next(line for line in player.output().splitlines() if 'playing ' in line)
+    assert start.endswith('left out: /couch/setpoint (command topic: played only when named '
+                          'in topics)'), start
+    assert left_out and set(left_out) == {
+        '/couch/setpoint (command topic: played only when named in topics)'}
+    assert 'playing command topic' not in player.output()
+
+    xs.clear()
+    player = play(suite_process, bag, 'delay_s:=0.5', 'wait_for_subscribers_s:=20.0',
+                  f'topics:=[{names.TOPIC_SETPOINT}]')
+    assert spin_until(node, lambda: player.returncode is not None, 30), player.output()
+    spin_until(node, lambda: False, 0.1)
+    assert player.wait(timeout_s=5) == 0, player.output()
+    assert f'replay done: {n} messages' in player.output(), player.output()
+    assert [list(m.name) for m in setpoints] == [list(HEXAPOD)] * n
+    assert xs == []
+    assert 'left out: /patient/tumor_position (not in topics)' in player.output()
+    assert re.search(r'WARN.*playing command topic\(s\) /couch/setpoint, as topics names them',
+                     player.output()), player.output()
+
+
+def test_replay_of_command_topics_alone_stops_at_start(
+        suite_process: Callable[..., NodeProcess], tmp_path: Path) -> None:
+    bag = tmp_path / 'bag'
+    write_setpoint_and_tumour_bag(bag, 3, tumour=False)
+    player = play(suite_process, bag)
+    assert player.wait(timeout_s=30) == 2, player.output()
+    assert re.search(r'cannot start: .*/bag: nothing to play: the bag has only command topics '
+                     r'\(/couch/setpoint\)', player.output()), player.output()
+
+
 def test_recorder_gets_every_message_a_replay_plays(
         suite_process: Callable[..., NodeProcess], tmp_path: Path) -> None:
     """couch_record, then couch_replay with its defaults: all N of N messages in the bag.

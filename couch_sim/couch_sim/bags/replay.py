@@ -17,10 +17,20 @@ every topic has ``min_subscribers`` matched subscriptions: a recorder subscribes
 has discovered the replay's publisher, and what was published before that is lost to it (as
 is everything a volatile topic carried before a subscriber matched). A bag or topic it
 cannot play (unknown type, unparseable definition, a type not installed here) stops it at
-start with the topic and the reason. Publish lateness p50/p99/p99.9/max and the messages
-more than 1 ms late go to ``/diagnostics`` and the log. A thread of its own reads the bag
-2 000 messages ahead of the playing thread (``storage.read_ahead``), so that reading a chunk
-of the bag never holds a message up.
+start with the topic and the reason.
+
+Safe by default: the command topics (``names.COMMAND_TOPICS``: ``/couch/setpoint``,
+``/couch/reference_pose``, ``/couch/correction_request``, ``/couch/drive/arm``) are played
+only when ``topics`` names them, since a replayed command could move a couch that someone
+else operates. ``topics`` empty plays every other topic of the bag. The start line and the
+``left_out`` value of the ``/diagnostics`` status say which topics of the bag are not played
+and why; a command topic that is named is played, with a warning. A bag of command topics
+alone, none of them named, stops it at start (exit 2) with the reason.
+
+Publish lateness p50/p99/p99.9/max and the messages more than 1 ms late go to
+``/diagnostics`` and the log. A thread of its own reads the bag 2 000 messages ahead of the
+playing thread (``storage.read_ahead``), so that reading a chunk of the bag never holds a
+message up.
 """
 
 from __future__ import annotations
@@ -57,7 +67,13 @@ from couch_interfaces.realtime import (
     request_from_parameters,
 )
 from couch_sim.bags.record import message_class
-from couch_sim.bags.storage import BagSource, read_ahead, read_stamp_ns, restamp_cdr
+from couch_sim.bags.storage import (
+    BagSource,
+    TopicSelection,
+    read_ahead,
+    read_stamp_ns,
+    restamp_cdr,
+)
 from couch_sim.errors import BagError
 
 #: Sleep until this long before a message is due, then wait actively, s.
@@ -77,6 +93,45 @@ GIL_SWITCH_INTERVAL_S = 0.0001
 ACK_TIMEOUT_S = 5.0
 
 
+def left_out(selection: TopicSelection) -> str:
+    """The topics of the bag that are not played, and why, in one line ('none' if none).
+
+    For the start line and the ``left_out`` value of ``/diagnostics``:
+    ``/couch/setpoint (command topic: played only when named in topics); /clock (not in
+    topics)``.
+    """
+    parts = []
+    if selection.held_back:
+        kind = 'command topic' if len(selection.held_back) == 1 else 'command topics'
+        parts.append(f'{", ".join(selection.held_back)} ({kind}: played only when named in '
+                     'topics)')
+    if selection.not_named:
+        parts.append(f'{", ".join(selection.not_named)} (not in topics)')
+    return '; '.join(parts) or 'none'
+
+
+def commands_played(selection: TopicSelection) -> tuple[str, ...]:
+    """The command topics among those played (each was named in ``topics``)."""
+    return tuple(t for t in selection.played if t in names.COMMAND_TOPICS)
+
+
+def check_something_to_play(bag: str, selection: TopicSelection) -> TopicSelection:
+    """Return ``selection`` if it plays a topic.
+
+    Raises:
+        ContractError: it plays none: the bag has no topic, or only command topics and
+            ``topics`` names none of them.
+    """
+    if selection.played:
+        return selection
+    if selection.held_back:
+        raise ContractError(
+            f'{bag}: nothing to play: the bag has only command topics '
+            f'({", ".join(selection.held_back)}), which are played only when named '
+            f'(-p topics:="{list(selection.held_back)}")')
+    raise ContractError(f'{bag}: no topic to play')
+
+
 class _ShutDown(Exception):
     """The context shut down (SIGINT, SIGTERM) while playing: an ordinary end."""
 
@@ -89,7 +144,9 @@ PARAMETERS = (
     ParameterSpec('start_offset_s', 0.0, 'skip this much of the bag\'s beginning', unit='s',
                   minimum=0.0),
     ParameterSpec('delay_s', 0.0, 'wait this long before playing', unit='s', minimum=0.0),
-    ParameterSpec('topics', ('',), 'topics to play (empty: all)'),
+    ParameterSpec('topics', ('',), 'topics to play (empty: all but the command topics '
+                  f'{", ".join(names.COMMAND_TOPICS)}, which are played only when named '
+                  'here)'),
     ParameterSpec('clock', False, 'publish the bag\'s time on /clock'),
     ParameterSpec('restamp', False, 'shift header stamps by as much as the play time, so that '
                   'replayed messages look live'),
@@ -108,8 +165,11 @@ HELP = NodeHelp(
     'Plays a rosbag2 bag\'s topics with their original timing, like ros2 bag play: each '
     'message\'s CDR bytes as recorded, from a thread that sleeps until just before each '
     'message is due. Split bags and metadata versions 4-9 are read; a topic whose type is not '
-    'installed stops it at start with the reason. Publish lateness p50/p99/p99.9/max goes to '
-    '/diagnostics and the log.',
+    'installed stops it at start with the reason. Command topics '
+    f'({", ".join(names.COMMAND_TOPICS)}) are played only when topics names them; the start '
+    'line and /diagnostics (left_out) say which topics of the bag are left out and why, and a '
+    'bag of command topics alone, none named, stops it at start. Publish lateness '
+    'p50/p99/p99.9/max goes to /diagnostics and the log.',
     PARAMETERS,
     "couch_replay --ros-args -p bag:=room_bag -p rate:=2.0 "
     "-p topics:=\"['/patient/tumor_position']\"",
@@ -135,7 +195,8 @@ class ReplayNode(CouchNode):
         self.realtime: RealtimePolicy | None = None  # set by the playing thread
         self.pacer = Pacer(PACER_PERIOD_NS)  # replaced by the playing thread's
         try:
-            self.source = BagSource(bag, topics)
+            self.source = BagSource(bag, topics, held_back=names.COMMAND_TOPICS)
+            self.selection = check_something_to_play(bag, self.source.selection)
             self.publishers_by_topic = {}
             self.stamped = {}
             for topic, info in self.source.topics.items():
@@ -153,8 +214,6 @@ class ReplayNode(CouchNode):
                 self.stamped[topic] = self.source.header_first(info.msgtype)
         except BagError as err:
             raise ContractError(str(err)) from err
-        if not self.publishers_by_topic:
-            raise ContractError(f'{bag}: no topic to play')
         self.clock_pub = self.create_publisher(Clock, names.TOPIC_CLOCK, qos.STATE) \
             if self.clock else None
         self.diag_pub = self.create_publisher(DiagnosticArray, names.TOPIC_DIAGNOSTICS, qos.STATE)
@@ -170,11 +229,18 @@ class ReplayNode(CouchNode):
         sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
         freeze_startup_heap()  # the collector's walks of the start-up heap held messages up
         self.collector = CollectorWatch().install()  # its pauses hold the playing thread
-        self.thread = threading.Thread(target=self.play, name='couch-replay', daemon=True)
-        self.thread.start()
+        # Said before the playing thread starts: before any message goes out.
         self.get_logger().info(
             f'playing {bag}: {len(self.publishers_by_topic)} topic(s), '
-            f'{sum(t.count for t in self.source.topics.values())} messages, rate {self.rate:g}')
+            f'{sum(t.count for t in self.source.topics.values())} messages, rate {self.rate:g}; '
+            f'left out: {left_out(self.selection)}')
+        commands = commands_played(self.selection)
+        if commands:
+            self.get_logger().warning(
+                f'playing command topic(s) {", ".join(commands)}, as topics names them: a drive '
+                'or controller that follows them may move the couch')
+        self.thread = threading.Thread(target=self.play, name='couch-replay', daemon=True)
+        self.thread.start()
 
     def _on_context_shutdown(self) -> None:
         self.running = False
@@ -322,6 +388,8 @@ class ReplayNode(CouchNode):
         stats = self.lateness_stats()
         values = {'published': str(self.published), 'loops': str(self.loops),
                   'done': str(self.done).lower(),
+                  'left_out': left_out(self.selection),
+                  'commands_played': ', '.join(commands_played(self.selection)) or 'none',
                   **{k: f'{v:.4f}' if k.endswith('_ms') else f'{v:.0f}' for k, v in stats.items()},
                   'realtime': self.realtime.describe() if self.realtime else 'starting',
                   'collector': self.collector.describe()}
