@@ -31,7 +31,7 @@ from couch_interfaces.conversions import (
     joint_state_to_msg,
     pose_to_msg,
 )
-from couch_interfaces.drive_arm import ROOM_KEY_VAR, ArmStream, arm_to_msg, read_room_key
+from couch_interfaces.drive_arm import ROOM_KEY_VAR, arm_to_msg, read_room_key
 from couch_interfaces.processes import NodeProcess
 from couch_kinematics.poses import pose_from_correction
 
@@ -148,13 +148,13 @@ def test_an_old_setpoint_after_a_loosening_parameter_change_moves_nothing(
     alive(probe)
 
 
-def second_controller(suite_process: Callable[..., NodeProcess], *params: str,
-                      env: dict[str, str] | None = None) -> NodeProcess:
+def second_controller(suite_process: Callable[..., NodeProcess],
+                      env: dict[str, str] | None = None, name: str = '') -> NodeProcess:
     """Another couch_controller whose operator's services are its own (/second/...), as an
-    engineer testing a pendant would start one."""
+    engineer testing a pendant would start one; ``name`` renames its node."""
     args = ['--ros-args', '-p', 'model:=pps']
-    for p in params:
-        args += ['-p', p]
+    if name:
+        args += ['-r', f'__node:={name}']
     for service in ('enable', 'stop', 'estop', 'reset'):
         args += ['-r', f'/couch/{service}:=/second/{service}']
     return suite_process('couch_controller', 'couch_controller', *args, env=env)
@@ -168,15 +168,8 @@ def test_a_second_controller_without_the_room_key_moves_nothing(
     moves nothing."""
     probe = room('pps')
     env = dict(os.environ)
-    env[ROOM_KEY_VAR] = str(tmp_path / 'another_key')
-    other = second_controller(suite_process, env=env, *['__node:=x'][:0])
-    other_args_ok = other  # started; its node name is /couch_controller_2 below
-    del other_args_ok
-    other.stop()
-    other = suite_process('couch_controller', 'couch_controller', '--ros-args', '-p',
-                          'model:=pps', '-r', '__node:=couch_controller_2',
-                          *sum((['-r', f'/couch/{s}:=/second/{s}']
-                                for s in ('enable', 'stop', 'estop', 'reset')), []), env=env)
+    env[ROOM_KEY_VAR] = str(tmp_path / 'another_key')  # made on its first use
+    other = second_controller(suite_process, env=env, name='couch_controller_2')
     pendant = probe.node.create_client(SetBool, '/second/enable')
     assert probe.spin(pendant.service_is_ready, 30), other.output()
     start = len(probe.joints)
@@ -240,9 +233,9 @@ def test_replayed_arms_and_setpoints_of_a_recorded_room_move_nothing(
     bag = tmp_path / 'bag'
     probe = room('pps')
     recorder = suite_process('couch_sim', 'couch_record', '--ros-args', '-p', f'output:={bag}')
-    assert probe.spin(lambda: 'recording' in recorder.output() or recorder.returncode is not None,
+    assert probe.spin(lambda: all(f'recording {t} ' in recorder.output() for t in (
+        names.TOPIC_DRIVE_ARM, names.TOPIC_SETPOINT)) or recorder.returncode is not None,
                       20), recorder.output()
-    probe.spin(lambda: False, 1.0)
     probe.holding = True
     assert probe.spin(lambda: probe.motion_state() == 'idle', 10)
     stamp = probe.request(pose_from_correction([0.0, 0.0, 0.003], [0, 0, 0]))
@@ -250,7 +243,7 @@ def test_replayed_arms_and_setpoints_of_a_recorded_room_move_nothing(
     probe.holding = False
     probe.press(False)
     probe.spin(lambda: False, 0.5)
-    recorder.send_signal(signal.SIGINT)
+    os.kill(recorder.pid, signal.SIGINT)
     assert recorder.wait(timeout_s=30) == 0, recorder.output()
     # Nobody holds the enable now; the couch rests where the correction left it.
     assert probe.spin(lambda: probe.diagnostic('couch_plant') is not None and probe.diagnostic(
@@ -318,7 +311,7 @@ def test_a_stalled_controller_leaves_the_couch_braked_and_it_does_not_carry_on(
     probe.result(stamp, ('accepted',))
     probe.spin(lambda: False, 0.8)
     controller = probe.processes['controller']
-    controller.send_signal(signal.SIGSTOP)
+    os.kill(controller.pid, signal.SIGSTOP)
     try:
         stopped_at = len(probe.joints)
         probe.spin(lambda: False, 3.0)
@@ -326,7 +319,7 @@ def test_a_stalled_controller_leaves_the_couch_braked_and_it_does_not_carry_on(
         assert np.abs(window[-1] - window[-20]).max() < HOLD, 'the couch did not come to rest'
         rest = len(probe.joints)
     finally:
-        controller.send_signal(signal.SIGCONT)
+        os.kill(controller.pid, signal.SIGCONT)
     probe.spin(lambda: False, 2.0)  # the enable refreshed all along by the probe
     moved = probe.moved_since(rest)
     assert moved < HOLD, f'the couch carried on by {moved * 1e3:.3f} mm after the stall'
