@@ -24,7 +24,11 @@ correction request and its result, as ``motion.Supervisor`` holds the motion sta
   before it), and again when a reset is answered while the e-stop is latched. The drive's own
   reports (``drive_state``) are followed as :mod:`couch_controller.drive_reports` says.
 - Tracking starts when fresh tumour positions arrive while motion is enabled and idle and the
-  drive runs as commanded, and ends when they go stale.
+  drive runs as commanded, and ends when they go stale. Enabled and idle takes a press of the
+  enable: after a stop, an e-stop or a fault (the operator's, the drive's own as reported,
+  the watchdogs', too many refused tumour positions) and its reset, neither tracking nor a
+  correction moves the couch while the enable held since before it is refreshed; it must be
+  released and pressed again (:class:`~couch_controller.motion.Supervisor`).
 - After a hold-up of the node (a tick more than half the state timeout after the last), the
   watchdogs judge the world as at the last punctual tick for one state timeout, and a waiting
   request waits for a punctual tick: the couch states and enables that arrived meanwhile are
@@ -698,7 +702,8 @@ class CorrectionExecutor:
         return self._after_operator(success, message, now_s)
 
     def reset(self, now_s: float) -> Reply:
-        """``/couch/reset``: leave an e-stop, fault or stop (motion needs the enable again)."""
+        """``/couch/reset``: leave an e-stop, fault or stop for ``disabled`` (motion needs a
+        new press of the enable: one held since before the stop stays refused)."""
         self._start()
         success, message = self.supervisor.reset(now_s, self.state_ok(now_s))
         return self._after_operator(success, message, now_s)

@@ -12,11 +12,23 @@ and shared by setup correction and tumour tracking:
   which the speed is limited. A move whose path enters a box is refused before it starts.
 - :class:`Supervisor`: who may move, and what must happen when something goes wrong. States:
   ``disabled`` (no enable held), ``idle`` (enabled, holding), ``moving`` (a correction),
-  ``tracking``, ``stopped`` (a soft stop: cleared by releasing and pressing enable again, or
-  by reset), ``fault`` (a watchdog tripped: soft stop, cleared by reset once the cause is
-  gone), ``estop`` (latched until reset). Every transition is recorded with its reason, and
-  the drive actions the node must carry out (:class:`DriveAction`: ``stop``, ``estop``,
-  ``reset`` of the plant or bridge) are queued.
+  ``tracking``, ``stopped`` (a soft stop: cleared by releasing and pressing enable again;
+  a reset leaves it for ``disabled``), ``fault`` (a watchdog tripped: soft stop, cleared by
+  reset once the cause is gone), ``estop`` (latched until reset). Every transition is
+  recorded with its reason, and the drive actions the node must carry out
+  (:class:`DriveAction`: ``stop``, ``estop``, ``reset`` of the plant or bridge) are queued.
+
+No restart without a new press (IEC 60204-1, IEC 60601-2-1: motion stopped does not start
+again without a new deliberate action). A *press* is a ``true`` on the enable after it was
+released: by a ``false``, or by not being refreshed for longer than ``enable_timeout_s``
+(the hold-to-run button let go). The watchdog tick finds that, at the time it is handed (the
+executor hands it the last punctual tick's for a while after a hold-up of the node), so that
+refreshes still queued behind a hold-up do not make the next one a press. Every ``true``
+after a press is a *refresh* of the same hold until it is released. A hold on at a stopping
+event (a stop, an e-stop, a fault: the operator's, the drive's own, a watchdog's, a lost couch
+state), or begun while an e-stop or fault was latched, never enables motion: its refreshes are
+refused with the reason (they keep the hold going, so they are no release either), after a
+reset too, until it is released and the enable pressed again. A reset itself never enables.
 
 Pure code, no ROS; times are arguments.
 """
@@ -311,8 +323,15 @@ class Supervisor:
         self.settings = settings
         self.state = MotionState.DISABLED
         self.reason = 'not enabled yet'
-        self.enabled_until_s = -math.inf
+        self.enabled_until_s = -math.inf  # motion stays enabled until then without a refresh
+        # The hold of the enable: on from a true (taken or refused) until a false, or until a
+        # tick finds it not refreshed by held_until_s. A true while it is off is a press.
         self.enable_held = False
+        self.held_until_s = -math.inf
+        # Why the present hold may not enable motion (it was on at a stopping event, or
+        # began while an e-stop or fault was latched); None when it may. Cleared only when
+        # the hold ends.
+        self.held_across: str | None = None
         self.transitions: deque[Transition] = deque(maxlen=1000)
         self.drive_actions: deque[DriveAction] = deque()
         self._fault_cause: str | None = None
@@ -333,6 +352,25 @@ class Supervisor:
             self.drive_actions.append(DriveAction.STOP)
         self._go(now_s, new, reason)
 
+    def _release(self) -> None:
+        """The enable was released (a false, or not refreshed within the timeout): the next
+        true is a press."""
+        self.enable_held = False
+        self.held_across = None
+
+    def _stopping_event(self, event: str) -> None:
+        """A stop, e-stop or fault: a hold on now may not start motion again."""
+        if self.enable_held and self.held_across is None:
+            self.held_across = (f'the enable has been held since before the {event}: '
+                                'release it and press it again')
+
+    def _pressed_during(self, event: str) -> None:
+        """A true refused while ``event`` is latched: its hold may not start motion once
+        reset (a reset must not start the couch)."""
+        if self.held_across is None:
+            self.held_across = (f'the enable was pressed during the {event} and held since: '
+                                'release it and press it again')
+
     @property
     def may_move(self) -> bool:
         return self.state in ACTIVE
@@ -342,25 +380,32 @@ class Supervisor:
         """The hold-to-run input (/couch/enable). Returns (success, message).
 
         ``state_ok``: whether couch state is arriving; without it motion cannot be enabled.
+        A true refreshes the hold whether it is taken or refused (see the module docstring:
+        a hold that was on at a stopping event is refused until released and pressed again).
         """
         if not on:
-            self.enable_held = False
+            self._release()
             if self.state in ACTIVE:
                 self._soft_stop(now_s, MotionState.DISABLED, 'enable released')
             elif self.state is MotionState.STOPPED:
                 self._go(now_s, MotionState.DISABLED, 'enable released after a stop')
             return True, f'motion disabled ({self.state.value})'
+        self.enable_held = True
+        self.held_until_s = now_s + self.settings.enable_timeout_s
+        again = 'then release the enable and press it again'
         if self.state is MotionState.ESTOP:
-            return False, 'e-stop latched: reset first'
+            self._pressed_during('e-stop')
+            return False, f'e-stop latched: reset first, {again}'
         if self.state is MotionState.FAULT:
-            return False, f'fault: {self.reason}; reset first'
-        if self.state is MotionState.STOPPED and self.enable_held:
-            return False, 'stopped: release the enable and press it again, or reset'
+            self._pressed_during('fault')
+            return False, f'fault: {self.reason}; reset first, {again}'
+        if self.held_across is not None:
+            return False, self.held_across
         if not state_ok and self.state not in ACTIVE:
             return False, 'no couch state arriving: cannot enable'
-        self.enabled_until_s = now_s + self.settings.enable_timeout_s
-        self.enable_held = True
+        self.enabled_until_s = self.held_until_s
         if self.state in (MotionState.DISABLED, MotionState.STOPPED):
+            # A press (a hold on at the stop was refused above): the drive runs again.
             self.drive_actions.append(DriveAction.RESET)
             self.corrections_this_press = 0
             self._go(now_s, MotionState.IDLE, 'enabled')
@@ -368,6 +413,7 @@ class Supervisor:
 
     def stop(self, now_s: float, reason: str = 'stop requested') -> tuple[bool, str]:
         """Soft stop (/couch/stop): decelerate at the acceleration limit and hold."""
+        self._stopping_event('stop')
         if self.state is MotionState.ESTOP:
             return True, 'e-stop already latched'
         if self.state in ACTIVE:
@@ -378,13 +424,18 @@ class Supervisor:
 
     def estop(self, now_s: float, reason: str = 'e-stop requested') -> tuple[bool, str]:
         """Emergency stop (/couch/estop): stop commanding at once, latched until reset."""
+        self._stopping_event('e-stop')
         self.drive_actions.append(DriveAction.ESTOP)
         self.latch.estop(now_s)
         self._go(now_s, MotionState.ESTOP, reason)
         return True, 'e-stop latched until reset'
 
     def reset(self, now_s: float, state_ok: bool = True) -> tuple[bool, str]:
-        """Reset (/couch/reset): leave e-stop, fault or stop; motion needs enable again."""
+        """Reset (/couch/reset): leave e-stop, fault or stop for ``disabled``.
+
+        It never enables motion: an enable held since before the stop, e-stop or fault (or
+        pressed while it was latched) stays refused until released and pressed again.
+        """
         if self.state is MotionState.FAULT and self._fault_cause and not state_ok:
             return False, f'cannot reset: {self._fault_cause} persists'
         if self.state is MotionState.ESTOP:
@@ -394,8 +445,10 @@ class Supervisor:
         if self.state in (MotionState.ESTOP, MotionState.FAULT, MotionState.STOPPED):
             self.drive_actions.append(DriveAction.RESET)
             self._fault_cause = None
-            self.enable_held = False
             self._go(now_s, MotionState.DISABLED, 'reset')
+            if self.held_across is not None:
+                return True, ('reset: motion disabled until the enable is released and '
+                              'pressed again')
             return True, 'reset: motion disabled until enabled'
         return True, f'nothing to reset ({self.state.value})'
 
@@ -425,6 +478,7 @@ class Supervisor:
         """A fault found outside the supervisor (for example a refused reference)."""
         if self.state in (MotionState.ESTOP, MotionState.FAULT):
             return
+        self._stopping_event('fault')
         self._fault_cause = cause
         self._soft_stop(now_s, MotionState.FAULT, cause)
 
@@ -435,11 +489,14 @@ class Supervisor:
 
         ``state_age_s``: age of the newest couch state (None: never received);
         ``following_error``: |commanded − measured| per joint while a correction runs.
+        An enable not refreshed by now was let go, in any state: the next true is a press.
         """
         if self.state in ACTIVE and now_s > self.enabled_until_s:
-            self.enable_held = False
+            self._release()
             self._soft_stop(now_s, MotionState.DISABLED,
                             f'enable not refreshed within {self.settings.enable_timeout_s:g} s')
+        if self.enable_held and now_s > self.held_until_s:
+            self._release()
         if self.state in ACTIVE:
             if state_age_s is None or state_age_s > self.settings.state_timeout_s:
                 age = 'never received' if state_age_s is None else f'{state_age_s:.2f} s old'

@@ -799,3 +799,137 @@ def test_a_malformed_tumour_position_is_counted_as_refused() -> None:
     room.ready()
     assert room.take(room.ex.tumour_malformed('frame map', room.t)) == []
     assert room.ex.gate.consecutive == 1 and room.ex.gate.counts.count == 1
+
+
+# ---------------------------------------------------------------- no restart without a press
+
+
+def answer_calls(room: Room) -> list[Action]:
+    """The drive answers every call on its way (taken), and the ones sent meanwhile."""
+    out: list[Action] = []
+    while room.calls:
+        out += room.answer(room.calls[0].action)
+    return out
+
+
+def stream(room: Room, seconds: float, position_m: Sequence[float]) -> list[Action]:
+    """Fresh tumour positions at 20 Hz for ``seconds``, ticking (and refreshing a held
+    enable) between them; all the actions."""
+    out: list[Action] = []
+    for _ in range(round(seconds / 0.05)):
+        out += tumour(room, position_m)
+        out += room.run(0.05)
+    return out
+
+
+#: Each stopping event while tracking (the operator's, the drive's own, a watchdog's, the
+#: tumour input's), whether it needs a reset, and the refusal's reason after it.
+EVENTS = {
+    'e-stop': (True, 'held since before the e-stop'),
+    'stop': (False, 'held since before the stop'),
+    'stop, reset': (True, 'held since before the stop'),
+    "the drive's e-stop": (True, 'held since before the e-stop'),
+    "the drive's stop": (False, 'held since before the stop'),
+    "the drive's fault": (True, 'held since before the fault'),
+    'couch state lost': (True, 'held since before the fault'),
+    'tumour positions refused': (False, 'held since before the stop'),
+}
+
+
+def stop_tracking(room: Room, event: str) -> str:
+    """Track (the enable held and refreshed), then ``event``, and its reset if it needs one
+    (1.2 s later, past the e-stop's reset hold), the refreshes going on. Returns the reason
+    the refreshes are refused with now."""
+    room.ready()
+    stream(room, 0.2, [0.0, 0.0, 0.0])
+    assert room.ex.supervisor.state is MotionState.TRACKING
+    needs_reset, why = EVENTS[event]
+    if event == 'e-stop':
+        room.take(room.ex.estop(room.t).actions)
+    elif event.startswith('stop'):
+        room.take(room.ex.stop(room.t).actions)
+    elif event.startswith("the drive's"):
+        state = {'e-stop': 'estop', 'stop': 'stopped', 'fault': 'fault'}[event.split()[-1]]
+        room.drive_report(state, count=1)  # after the press's reset (count 0 → 1)
+    elif event == 'couch state lost':
+        room.couch = 'silent'
+        stream(room, 0.6, [0.0, 0.0, 0.0])
+        room.couch = 'follow'
+    else:
+        for _ in range(3):
+            room.t += 0.05
+            tumour(room, [0.0, 0.06, 0.0])  # 60 mm: implausible
+    assert room.ex.supervisor.state not in (MotionState.IDLE, MotionState.TRACKING)
+    answer_calls(room)
+    stream(room, 1.2, [0.0, 0.003, 0.0])  # the tumour moves on; the couch must not
+    if needs_reset:
+        reply = room.ex.reset(room.t)
+        assert reply.success, reply.message
+        room.take(reply.actions)
+        answer_calls(room)
+    return why
+
+
+@pytest.mark.parametrize('event', EVENTS)
+def test_tracking_does_not_restart_on_a_refresh_of_an_enable_held_across_a_stop(
+        event: str) -> None:
+    room = Room()
+    why = stop_tracking(room, event)
+    start = len(room.log)
+    for _ in range(4):  # for 2 s, fresh positions 3 mm off and the enable refreshed
+        reply = room.ex.enable(True, room.t)
+        assert not reply.success and why in reply.message, reply.message
+        assert 'release it and press it again' in reply.message
+        room.take(reply.actions)
+        stream(room, 0.5, [0.0, 0.003, 0.0])
+    after = room.log[start:]
+    assert room.ex.supervisor.state not in (MotionState.IDLE, MotionState.TRACKING)
+    assert not [a for a in after if isinstance(a, PublishReference | PublishSetpoint)]
+    assert DriveAction.RESET not in drive_calls(after)  # nor is the drive made to run
+    assert transitions(after) == []
+    assert result(room.request(UP_2MM), CorrectionResult.REJECTED).values[StatusKey.RETRY] == 'true'
+
+
+@pytest.mark.parametrize('event', EVENTS)
+def test_tracking_restarts_after_the_enable_is_released_and_pressed_again(event: str) -> None:
+    room = Room()
+    stop_tracking(room, event)
+    room.take(room.ex.enable(False, room.t).actions)
+    answer_calls(room)
+    room.press()
+    answer_calls(room)
+    actions = stream(room, 0.2, [0.0, 0.003, 0.0])
+    assert ('idle', 'tracking') in transitions(actions)
+    assert [a for a in actions if isinstance(a, PublishReference)]
+
+
+@pytest.mark.parametrize('event', EVENTS)
+def test_tracking_restarts_after_the_enable_is_let_go_and_pressed_again(event: str) -> None:
+    room = Room()
+    stop_tracking(room, event)
+    room.holding = False  # not refreshed for longer than the timeout (0.5 s)
+    let_go = stream(room, 0.7, [0.0, 0.003, 0.0])
+    assert not [a for a in let_go if isinstance(a, PublishReference | PublishSetpoint)]
+    room.press()
+    answer_calls(room)
+    actions = stream(room, 0.2, [0.0, 0.003, 0.0])
+    assert ('idle', 'tracking') in transitions(actions)
+    assert [a for a in actions if isinstance(a, PublishReference)]
+
+
+def test_a_correction_does_not_start_on_a_refresh_after_an_estop_and_its_reset() -> None:
+    room = Room()
+    start_a_long_move(room)
+    room.take(room.ex.estop(room.t).actions)
+    answer_calls(room)
+    room.run(1.2)
+    room.take(room.ex.reset(room.t).actions)
+    answer_calls(room)
+    room.run(0.3)  # refreshed
+    refused = result(room.request(UP_2MM), CorrectionResult.REJECTED)
+    assert refused.values[StatusKey.REASON].startswith('motion not allowed: couch disabled')
+    assert not setpoints(room.run(1.0))
+    room.take(room.ex.enable(False, room.t).actions)
+    room.press()
+    answer_calls(room)
+    assert result(room.request(UP_2MM), CorrectionResult.ACCEPTED)

@@ -165,9 +165,10 @@ def test_estop_latches_until_reset() -> None:
     ok, message = s.reset(0.35)  # 0.25 s after the e-stop: within the hold (1 s)
     assert not ok and 'e-stop 0.2 s ago' in message and s.state is MotionState.ESTOP
     assert s.drive_actions[-1] == 'estop'
+    s.tick(0.8, 0.01)  # not refreshed since 0.2 s: the enable was let go
     assert s.reset(1.1)[0] and s.state is MotionState.DISABLED
     assert s.drive_actions[-1] == 'reset'
-    assert s.enable(1.2, True)[0] and s.state is MotionState.IDLE
+    assert s.enable(1.2, True)[0] and s.state is MotionState.IDLE  # a new press
 
 
 def test_watchdogs_fault() -> None:
@@ -178,6 +179,7 @@ def test_watchdogs_fault() -> None:
     assert s.state is MotionState.FAULT and 'couch state not arriving' in s.reason
     assert not s.reset(0.2, state_ok=False)[0]
     assert s.reset(0.3, state_ok=True)[0]
+    s.enable(0.3, False)  # released and pressed again: the hold was on at the fault
     s.enable(0.3, True)
     s.begin(0.3, MotionState.MOVING)
     s.tick(0.4, 0.01, np.array([0.0, 0.02, 0, 0, 0, 0]))
@@ -190,6 +192,8 @@ def test_no_enable_without_couch_state() -> None:
     s = sup()
     ok, message = s.enable(0.0, True, state_ok=False)
     assert not ok and 'no couch state' in message and s.state is MotionState.DISABLED
+    # Nothing was stopped: the hold pressed before the couch state came enables once it has.
+    assert s.enable(0.2, True)[0] and s.state is MotionState.IDLE
 
 
 def test_one_correction_per_press_of_the_enable() -> None:
@@ -216,6 +220,172 @@ def test_a_correction_cut_short_still_used_the_press() -> None:
     s.reset(0.3)
     with pytest.raises(MotionRefused, match='disabled'):
         s.begin(0.4, MotionState.MOVING)
-    s.enable(0.4, True)  # after a reset the enable is pressed anew
+    s.enable(0.4, False)  # after a reset the enable is released and pressed anew
+    s.enable(0.4, True)
     s.begin(0.4, MotionState.MOVING)
     assert s.state is MotionState.MOVING
+
+
+# ---------------------------------------------------------------- no restart without a press
+
+#: The stopping events, each from a held enable at 0.0 s with motion under way, with what
+#: the refreshes of that hold are refused with once it is over (after its reset, where it
+#: needs one), and the state it leaves.
+STOPPING_EVENTS = ('stop', 'stop, reset', 'e-stop, reset', 'fault, reset',
+                   'couch state lost, reset', 'following error, reset')
+
+
+def stopped_by(s: Supervisor, event: str, mode: MotionState) -> tuple[float, str]:
+    """Enable at 0.0 s, begin ``mode``, then ``event`` while the enable is refreshed every
+    0.2 s (ticks every 0.1 s). Returns the time it is over and the refusal's reason."""
+    assert s.enable(0.0, True)[0]
+    s.begin(0.0, mode)
+    t = 0.1
+    if event.startswith('stop'):
+        s.stop(t)
+        why = 'held since before the stop'
+    elif event.startswith('e-stop'):
+        s.estop(t)
+        why = 'held since before the e-stop'
+    elif event.startswith('fault'):
+        s.fault(t, 'an outside fault')
+        why = 'held since before the fault'
+    elif event.startswith('couch state lost'):
+        s.tick(t, 0.3)  # older than the state timeout (0.25 s)
+        why = 'held since before the fault'
+    else:
+        s.tick(t, 0.01, np.array([0.0, 0.02, 0, 0, 0, 0]) if mode is MotionState.MOVING
+               else None)
+        if s.state is not MotionState.FAULT:  # tracking has no following-error watchdog
+            s.fault(t, 'following error')
+        why = 'held since before the fault'
+    assert s.state not in ACTIVE_STATES
+    until = 1.2 if event.endswith('reset') else 0.4  # past the e-stop's reset hold (1 s)
+    while t < until - 1e-9:
+        t = round(t + 0.1, 6)
+        if round(t * 10) % 2 == 0:
+            ok, message = s.enable(t, True)
+            assert not ok, message
+        s.tick(t, 0.01)
+    if event.endswith('reset'):
+        ok, message = s.reset(t)
+        assert ok and s.state is MotionState.DISABLED, message
+        assert message == 'reset: motion disabled until the enable is released and pressed again'
+    return t, why
+
+
+ACTIVE_STATES = (MotionState.IDLE, MotionState.MOVING, MotionState.TRACKING)
+
+
+@pytest.mark.parametrize('mode', [MotionState.MOVING, MotionState.TRACKING])
+@pytest.mark.parametrize('event', STOPPING_EVENTS)
+def test_a_refresh_of_an_enable_held_across_a_stopping_event_is_refused(
+        event: str, mode: MotionState) -> None:
+    s = sup()
+    t, why = stopped_by(s, event, mode)
+    left = s.state
+    # The refreshes go on, every 0.2 s for 3 s (six enable timeouts): each is refused with
+    # the reason and keeps the hold on; nothing may begin.
+    for _ in range(15):
+        t = round(t + 0.1, 6)
+        s.tick(t, 0.01)
+        t = round(t + 0.1, 6)
+        ok, message = s.enable(t, True)
+        assert not ok and why in message and 'release it and press it again' in message
+        s.tick(t, 0.01)
+        for begun in (MotionState.MOVING, MotionState.TRACKING):
+            with pytest.raises(MotionRefused, match='motion not allowed'):
+                s.begin(t, begun)
+        assert s.state is left
+    # The drive was reset by the first press and by the reset, if any; never by a refresh.
+    assert list(s.drive_actions).count('reset') == (2 if event.endswith('reset') else 1)
+
+
+@pytest.mark.parametrize('event', STOPPING_EVENTS)
+def test_released_and_pressed_again_after_a_stopping_event_moves(event: str) -> None:
+    s = sup()
+    t, _ = stopped_by(s, event, MotionState.MOVING)
+    assert s.enable(t + 0.05, False)[0]
+    ok, message = s.enable(t + 0.1, True)
+    assert ok and s.state is MotionState.IDLE, message
+    assert s.drive_actions[-1] == 'reset'
+    s.begin(t + 0.1, MotionState.MOVING)  # a new press: a correction of its own
+    assert s.state is MotionState.MOVING
+
+
+@pytest.mark.parametrize('event', STOPPING_EVENTS)
+def test_let_go_longer_than_the_timeout_and_pressed_again_after_a_stopping_event_moves(
+        event: str) -> None:
+    s = sup()
+    t, _ = stopped_by(s, event, MotionState.TRACKING)
+    # Not refreshed: the hold ends once a tick finds it older than the timeout (0.5 s).
+    t = round(t + 0.1, 6)
+    s.tick(t, 0.01)
+    assert not s.enable(t, True)[0]  # still held: refused, and the hold goes on from here
+    last_refresh = t
+    while t < last_refresh + 0.6 - 1e-9:
+        t = round(t + 0.1, 6)
+        s.tick(t, 0.01)
+    ok, message = s.enable(t, True)
+    assert ok and s.state is MotionState.IDLE, message
+    s.begin(t, MotionState.TRACKING)
+    assert s.state is MotionState.TRACKING
+
+
+def test_a_gap_seen_by_no_tick_is_no_release() -> None:
+    """The watchdog tick finds a let-go enable: a node held up between two refreshes (no
+    tick between them) does not take the late refresh for a press; the refreshes sent
+    meanwhile may still be on their way in."""
+    s = sup()
+    s.enable(0.0, True)
+    s.begin(0.0, MotionState.TRACKING)
+    s.estop(0.1)
+    for t in (0.3, 0.5, 0.7, 0.9, 1.1):
+        s.enable(t, True)
+        s.tick(t, 0.01)
+    assert s.reset(1.1)[0]
+    ok, message = s.enable(2.0, True)  # 0.9 s after the last refresh, and no tick between
+    assert not ok and 'held since before the e-stop' in message
+    s.tick(2.05, 0.01)
+    assert not s.enable(2.1, True)[0]
+    s.tick(2.7, 0.01)  # this tick finds the enable let go
+    assert s.enable(2.8, True)[0] and s.state is MotionState.IDLE
+
+
+def test_an_enable_pressed_during_an_estop_and_held_through_its_reset_is_refused() -> None:
+    """A reset must not start the couch: a press while the e-stop is latched, held on until
+    a reset (a second operator's), does not enable; released and pressed after it does."""
+    s = sup()
+    s.enable(0.0, True)
+    s.estop(0.1)
+    s.enable(0.2, False)
+    t = 0.2
+    while t < 1.2 - 1e-9:
+        t = round(t + 0.1, 6)
+        if round(t * 10) % 2 == 0:
+            ok, message = s.enable(t, True)
+            assert not ok and message == ('e-stop latched: reset first, then release the '
+                                          'enable and press it again')
+        s.tick(t, 0.01)
+    assert s.reset(t)[0]
+    ok, message = s.enable(t + 0.1, True)
+    assert not ok and message == ('the enable was pressed during the e-stop and held since: '
+                                  'release it and press it again')
+    assert s.state is MotionState.DISABLED
+    s.enable(t + 0.2, False)
+    assert s.enable(t + 0.3, True)[0] and s.state is MotionState.IDLE
+
+
+def test_a_stop_while_held_is_left_only_by_a_new_press_a_reset_disables() -> None:
+    s = sup()
+    s.enable(0.0, True)
+    s.begin(0.0, MotionState.TRACKING)
+    s.stop(0.1)
+    ok, message = s.enable(0.2, True)
+    assert not ok and message == ('the enable has been held since before the stop: release it '
+                                  'and press it again')
+    ok, message = s.reset(0.3)
+    assert ok and s.state is MotionState.DISABLED
+    assert not s.enable(0.4, True)[0]  # the reset did not make the refresh a press
+    s.enable(0.5, False)
+    assert s.enable(0.6, True)[0] and s.state is MotionState.IDLE

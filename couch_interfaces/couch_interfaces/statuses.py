@@ -85,7 +85,7 @@ class MotionState(enum.StrEnum):
     IDLE = 'idle'  # enabled, holding
     MOVING = 'moving'  # a correction
     TRACKING = 'tracking'  # following the tumour
-    STOPPED = 'stopped'  # soft-stopped: release and press the enable again, or reset
+    STOPPED = 'stopped'  # soft-stopped: release and press the enable again
     FAULT = 'fault'  # a watchdog tripped: reset once the cause is gone
     ESTOP = 'estop'  # latched until reset
 
