@@ -168,7 +168,12 @@ def test_enable_timeout_stop_estop_and_reset(room: Callable[..., Probe]) -> None
     assert probe.still(0.5) == 0.0
     probe.spin(lambda: False, max(0.0, 1.1 - (time.monotonic() - estopped_at)))
     assert probe.call('reset').success
-    assert probe.spin(lambda: probe.motion_state() == 'idle', 5)  # held enable re-arms it
+    # The reset does not re-arm the enable held since before the e-stop (it did: a refresh
+    # counted as a press); released and pressed again, it does.
+    refreshed = probe.press(True)
+    assert not refreshed.success and 'held since before the e-stop' in refreshed.message
+    assert probe.motion_state() == 'disabled'
+    probe.repress()
     stamp = probe.request(pose_from_correction([0.0, 0.0, 0.003], [0, 0, 0]))
     assert probe.result(stamp, (CorrectionResult.SETTLED,), 30).values['result'] == CorrectionResult.SETTLED
 

@@ -1,0 +1,102 @@
+"""No restart without a new press, across processes: a refresh of the enable is not a press.
+
+The probe of issue 30, replayed against the plant node and the controller (the PPS, whose
+servo rests exactly where it is held): tracking, an e-stop and a reset from a second client
+while the first keeps refreshing its enable, never released. Tracking restarted within
+0.1 s of the reset and moved the couch 3 mm: the refresh counted as a press. Now the couch
+must hold (1 µm on the plant's own joint states) for 2 s after the reset, every refresh must
+be refused with the reason, and only a release and a new press lets tracking resume.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from typing import TYPE_CHECKING
+
+from std_srvs.srv import SetBool, Trigger
+
+from couch_interfaces import names
+from couch_interfaces.statuses import StatusName
+
+if TYPE_CHECKING:
+    from conftest import Probe  # test/conftest.py
+
+#: Largest motion allowed where the couch must hold, m or rad.
+HOLD = 1e-6
+#: Where the tumour goes once the e-stop is latched, m: tracking would follow it.
+AWAY_M = (0.0, 0.003, 0.0)
+STARTED = 'idle → tracking: tracking started'
+
+
+def transitions(probe: Probe) -> list[str]:
+    return [s.message for s in probe.statuses if s.name == StatusName.MOTION]
+
+
+def refreshing(probe: Probe, seconds: float, position_m: object) -> list[SetBool.Response]:
+    """For ``seconds``: a tumour position and a refresh of the enable (true, from the first
+    client) every 0.1 s. Returns the refreshes' answers."""
+    calls = []
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        probe.tumour(position_m)
+        calls.append(probe.enable.call_async(SetBool.Request(data=True)))
+        probe.spin(lambda: False, 0.1)
+    assert probe.spin(lambda: all(c.done() for c in calls), 10)
+    return [c.result() for c in calls]
+
+
+def call(probe: Probe, client: object) -> Trigger.Response:
+    future = client.call_async(Trigger.Request())
+    assert probe.spin(future.done, 10)
+    return future.result()
+
+
+def test_a_refresh_after_an_estop_and_a_second_clients_reset_does_not_restart_tracking(
+        room: Callable[..., Probe]) -> None:
+    # A 2 s enable timeout: the refreshes come from this process, which also streams the
+    # tumour; held up past 0.5 s on a busy machine, it would really have let go, and its
+    # next refresh would rightly be a press.
+    probe = room('pps', 'enable_timeout_s:=2.0')
+    second = {s: probe.node.create_client(Trigger, getattr(names, f'SERVICE_{s.upper()}'))
+              for s in ('estop', 'reset')}
+    assert probe.spin(lambda: all(c.service_is_ready() for c in second.values()), 10)
+    probe.holding = True
+    assert probe.spin(lambda: probe.motion_state() == 'idle', 10)
+    probe.holding = False  # from here on refreshing() refreshes, and reads every answer
+    refreshing(probe, 1.0, (0.0, 0.0, 0.0))  # about a zero displacement: the couch stays
+    assert probe.motion_state() == 'tracking', transitions(probe)
+
+    assert call(probe, second['estop']).success
+    assert probe.spin(lambda: probe.motion_state() == 'estop', 5), transitions(probe)
+    latched = refreshing(probe, 1.2, AWAY_M)  # past the reset hold (1 s); the tumour moves
+    assert latched and all(not r.success and r.message.startswith('e-stop latched')
+                           for r in latched), {r.message for r in latched}
+    reset = call(probe, second['reset'])
+    assert reset.success, reset.message
+    assert reset.message == 'reset: motion disabled until the enable is released and pressed again'
+    start, seen = len(probe.joints), len(transitions(probe))
+
+    after = refreshing(probe, 2.0, AWAY_M)
+    moved = probe.moved_since(start)
+    assert moved <= HOLD, f'the couch moved {moved * 1e3:.3f} mm after the reset'
+    assert len(probe.joints) - start > 100  # the plant went on reporting
+    assert after and all(not r.success for r in after), [r.message for r in after]
+    reasons = {r.message for r in after}
+    assert reasons == {'the enable has been held since before the e-stop: release it and press '
+                       'it again'}, reasons
+    assert STARTED not in transitions(probe)[seen:]
+    assert probe.motion_state() == 'disabled', transitions(probe)[seen:]
+
+    # Released and pressed again: tracking resumes and follows the tumour (3 mm).
+    assert probe.press(False).success
+    pressed = probe.press(True)
+    assert pressed.success, pressed.message
+    start, seen = len(probe.joints), len(transitions(probe))
+    resumed = refreshing(probe, 2.5, AWAY_M)
+    assert all(r.success for r in resumed), {r.message for r in resumed}
+    assert STARTED in transitions(probe)[seen:], transitions(probe)[seen:]
+    moved = probe.moved_since(start)
+    assert 0.002 < moved < 0.004, f'tracking moved the couch {moved * 1e3:.3f} mm'
+    for name, process in probe.processes.items():
+        assert process.returncode is None, f'{name} died:\n{process.output()}'
