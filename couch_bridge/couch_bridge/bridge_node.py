@@ -251,14 +251,14 @@ class BridgeNode(CouchNode):
         except ContractError as err:
             self.refuse('setpoint', err)
             return
-        unarmed = self.gate.refusal(names.TOPIC_SETPOINT)
-        if unarmed is not None:
-            self.refuse('setpoint', unarmed)
-            return
         try:  # what the protocol cannot carry (beyond ±2147 m or rad, say) is not sent
             payload = joints_payload(sample.position)
         except ProtocolError as err:
             self.refuse('setpoint', err)
+            return
+        unarmed = self.gate.refusal(names.TOPIC_SETPOINT)
+        if unarmed is not None:
+            self.refuse('setpoint', unarmed)
             return
         # Joint limits are the device's to check: it refuses with NACK 4, reported here.
         self.send(T.SETPOINT, payload, 'setpoint')
@@ -270,14 +270,14 @@ class BridgeNode(CouchNode):
         except ContractError as err:
             self.refuse('pose reference', err)
             return
-        unarmed = self.gate.refusal(names.TOPIC_REFERENCE_POSE)
-        if unarmed is not None:
-            self.refuse('pose reference', unarmed)
-            return
         try:
             payload = pose_payload(pose.translation_m, pose.rotation.as_rotvec())
         except ProtocolError as err:
             self.refuse('pose reference', err)
+            return
+        unarmed = self.gate.refusal(names.TOPIC_REFERENCE_POSE)
+        if unarmed is not None:
+            self.refuse('pose reference', unarmed)
             return
         # The couch converts pose references itself (its internal controller's reference
         # conversion, Jöhl et al. Fig. 4): the device answers NACK 4 for an unreachable pose.

@@ -295,7 +295,7 @@ def test_a_live_arm_sent_again_and_a_forged_one_arm_nothing(
     assert probe.spin(lambda: plant_value(probe, 'arms_refused') >= before + 3, 5)
     status = probe.diagnostic('couch_plant')
     assert status is not None and status.values['armed'] == 'false', status
-    assert plant_value(probe, 'arms_refused.forged') >= 2
+    assert plant_value(probe, 'arms_refused.forged') >= 2, status
     alive(probe)
 
 
