@@ -164,3 +164,23 @@ def _spin_until(node: Any, condition: Callable[[], bool], timeout_s: float) -> b
 def spin_until() -> Callable[[object, Callable[[], bool], float], bool]:
     """``spin_until(node, condition, timeout_s)``: spin until the condition holds."""
     return _spin_until
+
+
+@pytest.fixture
+def arm_drives(spin_until: Callable[[object, Callable[[], bool], float], bool]
+               ) -> Callable[..., object]:
+    """``arm_drives(node, *publishers)``: ``node`` arms the suite's drives under the test
+    process's room key for the rest of the test (50 Hz, as a controller whose enable is
+    held), naming ``publishers`` as the ones whose commands they may follow; it returns
+    once a drive subscribes to the arms, and a few have gone."""
+    from couch_interfaces import names
+    from couch_interfaces.drive_arm import ArmStream, read_room_key
+
+    def arm(node: Any, *publishers: Any) -> ArmStream:
+        stream = ArmStream(node, read_room_key(), list(publishers))
+        node.create_timer(0.02, lambda: stream.arm(names.DRIVE_NODES))
+        assert spin_until(node, lambda: stream.publisher.get_subscription_count() > 0, 30)
+        sent = stream.sent
+        assert spin_until(node, lambda: stream.sent >= sent + 5, 10)
+        return stream
+    return arm

@@ -149,7 +149,9 @@ class Probe:
                         and s.values.get('result') in results):
                     return s
             return None
-        assert self.spin(lambda: match() is not None, timeout_s), self.story()
+        assert self.spin(lambda: match() is not None, timeout_s), self.story() + ''.join(
+            f'\n--- {name}:\n{process.output()[-3000:]}' for name, process in
+            self.processes.items())
         return match()
 
     def story(self, last: int = 20) -> str:
@@ -202,11 +204,16 @@ def room(suite_process: Callable[..., NodeProcess], ros_node: object,
         one from them. Its steps are then later (p99 about 0.3 ms instead of 0.05 ms), and
         simulated time is just as exact.
         """
-        plant_args = ['--ros-args', '-p', f'model:={model}', '-p', 'busy_wait_s:=0.0']
+        # The room's priorities (room.yaml): the plant's loop at SCHED_FIFO 50, the
+        # controller at 40. The controller arms the drive at 50 Hz and each arm lasts 0.1 s;
+        # at the default policy, beside the suite's other workers, a controller once went
+        # without the processor for longer, the plant rightly braked, and the test failed.
+        plant_args = ['--ros-args', '-p', f'model:={model}', '-p', 'busy_wait_s:=0.0',
+                      '-p', 'thread_priority:=50']
         for p in plant_params:
             plant_args += ['-p', p]
         plant = suite_process('couch_sim', 'couch_plant', *plant_args)
-        args = ['--ros-args', '-p', f'model:={model}']
+        args = ['--ros-args', '-p', f'model:={model}', '-p', 'thread_priority:=40']
         for p in params:
             args += ['-p', p]
         controller = suite_process('couch_controller', 'couch_controller', *args)

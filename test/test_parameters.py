@@ -156,7 +156,7 @@ class _ParameterClient:
 
 def test_the_ideal_plant_takes_integers_for_floats_and_checks_changes_at_run_time(
         suite_process: Callable[..., NodeProcess], ros_node: object,
-        spin_until: Callable[..., bool]) -> None:
+        spin_until: Callable[..., bool], arm_drives: Callable[..., object]) -> None:
     """Integers given for its float parameters at start are taken, as floats (the declared
     type), and work; at run time a value out of range, a wrong type, a change to a
     start-only parameter and a raised setpoint age (a safety bound) are refused with the
@@ -180,6 +180,7 @@ def test_the_ideal_plant_takes_integers_for_floats_and_checks_changes_at_run_tim
     setpoints = node.create_publisher(JointState, names.TOPIC_SETPOINT, qos.COMMAND)
     assert spin_until(node, lambda: params.ready() and len(stamps_ns) > 10
                       and setpoints.get_subscription_count() > 0, 60), plant.output()
+    arm_drives(node, setpoints)
 
     def period_s(count: int = 6) -> float:
         """The median publishing period over the next ``count`` joint states."""

@@ -51,6 +51,7 @@ def test_bad_setpoints_are_refused_and_joints_hold(
     suite_process: Callable[..., NodeProcess],
     ros_node: object,
     spin_until: Callable[..., bool],
+    arm_drives: Callable[..., object],
 ) -> None:
     """One plant, every kind of bad setpoint in turn: each refused with its reason, and the
     joints hold where the last good setpoint put them."""
@@ -69,6 +70,7 @@ def test_bad_setpoints_are_refused_and_joints_hold(
     node.create_subscription(DiagnosticArray, names.TOPIC_DIAGNOSTICS, on_diag, qos.STATE)
     pub = node.create_publisher(JointState, names.TOPIC_SETPOINT, qos.COMMAND)
     assert spin_until(node, lambda: states and pub.get_subscription_count() > 0, 30), plant.output()
+    arm_drives(node, pub)  # a drive follows only the commands of who armed it
 
     now_ns = node.get_clock().now().nanoseconds
     pub.publish(joint_state_to_msg(JointSample(names=HEXAPOD, position=GOOD, stamp_ns=now_ns)))
@@ -102,6 +104,7 @@ def test_setpoint_outside_the_joint_limits_is_refused_and_joints_hold(
     suite_process: Callable[..., NodeProcess],
     ros_node: object,
     spin_until: Callable[..., bool],
+    arm_drives: Callable[..., object],
 ) -> None:
     joints = names.joint_names(model)
     good = np.full(len(joints), 0.001)
@@ -117,6 +120,7 @@ def test_setpoint_outside_the_joint_limits_is_refused_and_joints_hold(
         status_from_msg(s).message for s in m.status), qos.STATE)
     pub = node.create_publisher(JointState, names.TOPIC_SETPOINT, qos.COMMAND)
     assert spin_until(node, lambda: states and pub.get_subscription_count() > 0, 60), plant.output()
+    arm_drives(node, pub)
 
     pub.publish(joint_state_to_msg(JointSample(
         names=joints, position=good, stamp_ns=node.get_clock().now().nanoseconds)))

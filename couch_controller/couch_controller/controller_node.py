@@ -235,6 +235,11 @@ HELP = NodeHelp(
 )
 
 
+#: A drive's report that it is not armed counts only this long after the controller began
+#: arming it (a report published before the first arm arrived says so too), s.
+ARM_REPORT_GRACE_S = 0.3
+
+
 class ControllerNode(CouchNode):
     """See the module docstring. The decisions are the executor's
     (:class:`~couch_controller.executor.CorrectionExecutor`); this node converts and
@@ -340,6 +345,7 @@ class ControllerNode(CouchNode):
         self.room_key = self.arms.signer.key
         self.armed = False
         self.press = 0  # the enable's presses that armed the drives
+        self.armed_since_s = -math.inf
         self.conflict = ''  # why another commander keeps this one from enabling ('' none)
         self.other_arm_s = -math.inf  # monotonic-ish ROS time of another commander's arm
         self.other_arm_by = ''
@@ -454,6 +460,7 @@ class ControllerNode(CouchNode):
         active = self.core.supervisor.may_move and not self.conflict
         if active and not self.armed:
             self.press += 1  # a new press of the enable: a drive whose arm lapsed takes it
+            self.armed_since_s = self.now_s()
         if active or self.armed:
             self.arms.arm(self.drives, armed=active, press=self.press)
         self.armed = active
@@ -472,6 +479,24 @@ class ControllerNode(CouchNode):
         if arm.verify(self.room_key) and arm.expires_ns > arm_clock_ns():
             self.other_arm_s = self.now_s()
             self.other_arm_by = arm.holder
+
+    def _check_arm_report(self, raw: DiagnosticStatus) -> None:
+        """A drive of ours that says it is not armed while this controller arms it (for
+        longer than an arm takes to arrive): the arm lapsed there, and the drive braked.
+        The controller stops too, with the reason: it must not carry on as if moving."""
+        if not self.armed or self.now_s() - self.armed_since_s < ARM_REPORT_GRACE_S:
+            return
+        if raw.name.split(':')[0] not in self.drives:
+            return
+        armed = next((kv.value for kv in raw.values if kv.key == 'armed'), None)
+        if armed != 'false':
+            return
+        why = next((kv.value for kv in raw.values if kv.key == 'last_arm_refusal'), '')
+        reason = (f'{raw.name} lost its arm (no arm of this controller reached it within '
+                  f'0.1 s){": " + why if why else ""}; release the enable and press it again')
+        self.get_logger().error(reason)
+        self.perform(self.core.arm_lost(reason, self.now_s()))
+        self.on_arm_tick()
 
     def check_commanders(self) -> None:
         """Another node of this name, or another controller arming the drives: this one
@@ -515,6 +540,7 @@ class ControllerNode(CouchNode):
         not followed: logged, at most once a second."""
         reports = []
         for raw in msg.status:
+            self._check_arm_report(raw)
             if not any(pair.key == names.DRIVE_STATE_KEY for pair in raw.values):
                 continue
             try:

@@ -708,6 +708,15 @@ class CorrectionExecutor:
         success, message = self.supervisor.reset(now_s, self.state_ok(now_s))
         return self._after_operator(success, message, now_s)
 
+    def arm_lost(self, reason: str, now_s: float) -> list[Action]:
+        """A drive reports that this controller's arm of it lapsed (the arms did not reach
+        it in time: a stall, a lost link): a soft stop with ``reason``; motion needs the
+        enable released and pressed again, as after any stop."""
+        self._start()
+        self.supervisor.stop(now_s, reason)
+        self._after_supervisor(now_s)
+        return self._take()
+
     def _after_operator(self, success: bool, message: str, now_s: float) -> Reply:
         self._after_supervisor(now_s)
         return Reply(success, message, self._take())

@@ -21,8 +21,9 @@ import os
 import secrets
 import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
+from typing import Any
 
 from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
 from rclpy.node import Node
@@ -147,8 +148,15 @@ class DriveGate:
         node.create_subscription(DiagnosticStatus, names.TOPIC_DRIVE_ARM, self.on_arm, qos.COMMAND)
         node.create_timer(LAPSE_CHECK_S, self.check_lapse)
 
-    def on_arm(self, msg: DiagnosticStatus) -> None:
-        """An arm from the graph: taken, or refused with the reason (logged once a second)."""
+    def on_arm(self, msg: DiagnosticStatus, info: Mapping[str, Any] | None = None) -> None:
+        """An arm from the graph: taken, or refused with the reason (logged once a second).
+
+        Its arrival is the middleware's reception time (``info``, system time), not this
+        callback's: an executor held up behind other callbacks shortens no arm's life.
+        """
+        received = info.get('received_timestamp') if info else None
+        arrived_ns = int(received) if isinstance(received, int) and received > 0 else now_ns()
+        arrived_ns = min(arrived_ns, now_ns())
         if len(msg.values) > MAX_ARM_VALUES:
             with self.lock:
                 self.guard.refused['malformed'] = self.guard.refused.get('malformed', 0) + 1
@@ -159,7 +167,7 @@ class DriveGate:
         values = {kv.key: kv.value for kv in msg.values if kv.key in FIELDS}
         with self.lock:
             before = self.guard.describe(now_ns())
-            taken, reason = self.guard.offer_fields(msg.name, msg.message, values, now_ns())
+            taken, reason = self.guard.offer_fields(msg.name, msg.message, values, arrived_ns)
             after = self.guard.describe(now_ns())
         if not taken and not reason.startswith('arm for drive'):
             self._warn(reason)
@@ -199,6 +207,7 @@ class DriveGate:
             return {
                 'armed': str(guard.armed(now_ns())).lower(),
                 'arm': state,
+                'armed_by': guard.holder.name if guard.armed(now_ns()) and guard.holder else '',
                 'arms_taken': str(guard.taken),
                 'arms_refused': str(refused),
                 **{f'arms_refused.{k}': str(v) for k, v in sorted(guard.refused.items())},
