@@ -88,7 +88,7 @@ from couch_controller.tracking import (
 )
 from couch_controller.tumour_input import TumourGate, TumourLimits
 from couch_interfaces import names, qos
-from couch_interfaces.arming import Arm, ArmError
+from couch_interfaces.arming import Arm, ArmError, ended_text
 from couch_interfaces.conversions import (
     JointSample,
     StampedTransform,
@@ -235,11 +235,6 @@ HELP = NodeHelp(
 )
 
 
-#: A drive's report that it is not armed counts only this long after the controller began
-#: arming it (a report published before the first arm arrived says so too), s.
-ARM_REPORT_GRACE_S = 0.3
-
-
 class ControllerNode(CouchNode):
     """See the module docstring. The decisions are the executor's
     (:class:`~couch_controller.executor.CorrectionExecutor`); this node converts and
@@ -343,9 +338,10 @@ class ControllerNode(CouchNode):
                               [self.setpoint_pub, self.reference_pub])
         self.arms.resolve()  # RoomKeyError (no start) if another node of this name publishes
         self.room_key = self.arms.signer.key
+        self.arm_holder = Arm((), self.get_fully_qualified_name(), self.arms.signer.session, 0,
+                              0, (), True).holder  # how the drives name this controller
         self.armed = False
         self.press = 0  # the enable's presses that armed the drives
-        self.armed_since_s = -math.inf
         self.conflict = ''  # why another commander keeps this one from enabling ('' none)
         self.other_arm_s = -math.inf  # monotonic-ish ROS time of another commander's arm
         self.other_arm_by = ''
@@ -460,7 +456,6 @@ class ControllerNode(CouchNode):
         active = self.core.supervisor.may_move and not self.conflict
         if active and not self.armed:
             self.press += 1  # a new press of the enable: a drive whose arm lapsed takes it
-            self.armed_since_s = self.now_s()
         if active or self.armed:
             self.arms.arm(self.drives, armed=active, press=self.press)
         self.armed = active
@@ -481,19 +476,17 @@ class ControllerNode(CouchNode):
             self.other_arm_by = arm.holder
 
     def _check_arm_report(self, raw: DiagnosticStatus) -> None:
-        """A drive of ours that says it is not armed while this controller arms it (for
-        longer than an arm takes to arrive): the arm lapsed there, and the drive braked.
-        The controller stops too, with the reason: it must not carry on as if moving."""
-        if not self.armed or self.now_s() - self.armed_since_s < ARM_REPORT_GRACE_S:
+        """A drive that reports this controller's arm of the present press ended while the
+        controller still arms it: the arms did not reach it in time (a stall, a lost link)
+        and the drive braked. The controller stops too, with the reason: it must not carry
+        on as if moving, and the drive takes no arm of this press again."""
+        if not self.armed or raw.name.split(':')[0] not in self.drives:
             return
-        if raw.name.split(':')[0] not in self.drives:
+        ended = next((kv.value for kv in raw.values if kv.key == 'arm_ended'), None)
+        if ended != ended_text(self.arm_holder, self.press):
             return
-        armed = next((kv.value for kv in raw.values if kv.key == 'armed'), None)
-        if armed != 'false':
-            return
-        why = next((kv.value for kv in raw.values if kv.key == 'last_arm_refusal'), '')
         reason = (f'{raw.name} lost its arm (no arm of this controller reached it within '
-                  f'0.1 s){": " + why if why else ""}; release the enable and press it again')
+                  f'0.1 s); release the enable and press it again')
         self.get_logger().error(reason)
         self.perform(self.core.arm_lost(reason, self.now_s()))
         self.on_arm_tick()

@@ -300,6 +300,11 @@ class ArmSigner:
                    armed, press).signed(self.key)
 
 
+def ended_text(holder: str, press: int) -> str:
+    """How a drive names an arm that ended (``holder`` as :attr:`Arm.holder`)."""
+    return f'{holder} press {press}'
+
+
 @dataclass(frozen=True)
 class Holder:
     """Who holds a drive armed, until when, and whose commands it follows."""
@@ -337,6 +342,8 @@ class ArmGuard:
     #: Refused arms by reason kind (malformed, forged, expired, future, replayed, taken).
     refused: dict[str, int] = field(default_factory=dict)
     last_refusal: str = ''
+    #: Whose arm ended last, and of which press (:func:`ended_text`; '' before any).
+    ended: str = ''
     _counters: OrderedDict[str, int] = field(default_factory=OrderedDict)
     _lapse_pending: bool = False
 
@@ -418,9 +425,12 @@ class ArmGuard:
                                  holder.publishers, holder.press)
 
     def lapsed(self, now_ns: int) -> bool:
-        """True once after an arm ended (expired or disarmed): the drive then brakes."""
+        """True once after an arm ended (expired or disarmed): the drive then brakes.
+        :attr:`ended` then names whose arm, and of which press."""
         if self._lapse_pending and not self.armed(now_ns):
             self._lapse_pending = False
+            if self.holder is not None:
+                self.ended = ended_text(self.holder.name, self.holder.press)
             return True
         return False
 

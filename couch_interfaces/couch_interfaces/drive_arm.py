@@ -213,6 +213,7 @@ class DriveGate:
                 **{f'arms_refused.{k}': str(v) for k, v in sorted(guard.refused.items())},
                 'last_arm_refusal': guard.last_refusal,
                 'arm_lapses': str(self.lapses),
+                'arm_ended': guard.ended,
                 'commands_refused_unarmed': str(self.refused_unarmed),
                 'commands_refused_foreign': str(self.refused_foreign),
             }

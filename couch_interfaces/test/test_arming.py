@@ -229,3 +229,11 @@ def test_an_arm_that_ended_is_not_renewed_by_the_same_press() -> None:
     # A new session (a restarted controller) starts its own presses.
     other = signer('4' * 16)
     assert g.offer(other.make(('couch_plant',), later + 4 * MS, (GID,), press=1), later + 4 * MS)[0]
+
+
+def test_the_guard_names_the_arm_that_ended() -> None:
+    g, s = guard(), signer()
+    assert g.ended == ''
+    g.offer(s.make(('couch_plant',), T0, (GID,), press=3), T0)
+    assert g.lapsed(T0 + ARM_LIFETIME_NS)
+    assert g.ended == '/couch_controller#00000000 press 3'
