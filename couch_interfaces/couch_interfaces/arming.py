@@ -405,7 +405,12 @@ class ArmGuard:
             if holder is not None and holder.session == arm.session:
                 self._end(now_ns)
             return True, f'disarmed by {arm.holder}'
-        until = min(arm.expires_ns, now_ns + self.lifetime_ns)
+        # The arm holds for its lifetime from its arrival: the drive brakes when no arm has
+        # reached it for that long (a hold-to-run timed where the couch is). An arm delivered
+        # late (a busy machine) still counts from its arrival, so late delivery alone does not
+        # stop a healthy room; one that arrives expired is refused above, which bounds what a
+        # held-back copy can add to at most one lifetime past its own expiry.
+        until = now_ns + self.lifetime_ns
         self.holder = Holder(arm.controller, arm.session, until, frozenset(arm.publishers),
                              arm.press)
         self._lapse_pending = True

@@ -121,12 +121,17 @@ def test_an_arm_holds_for_its_lifetime_and_then_lapses_once() -> None:
     assert g.lapsed(T0 + ARM_LIFETIME_NS) and not g.lapsed(T0 + ARM_LIFETIME_NS + 1)
 
 
-def test_an_arm_lasts_from_its_arrival_at_most_the_lifetime() -> None:
+def test_an_arm_lasts_its_lifetime_from_its_arrival() -> None:
     """An arm whose expiry is a little ahead of the drive's clock (skew) still ends within
-    the lifetime of its arrival."""
+    the lifetime of its arrival; one delivered late (not yet expired) counts from its
+    arrival too."""
     g = guard()
     assert g.offer(signer().make(('couch_plant',), T0 + 40 * MS, (GID,)), T0)[0]
     assert g.holder is not None and g.holder.until_ns == T0 + ARM_LIFETIME_NS
+    late = signer('5' * 16)
+    h = guard()
+    assert h.offer(late.make(('couch_plant',), T0, (GID,)), T0 + 90 * MS)[0]
+    assert h.holder is not None and h.holder.until_ns == T0 + 90 * MS + ARM_LIFETIME_NS
 
 
 def test_a_disarm_ends_the_arm_at_once() -> None:
