@@ -45,10 +45,11 @@ SETTLED = re.compile(r'settled: residual ([\d.]+) mm, ([\d.]+)° after ([\d.]+) 
                                                      ('hexapod', None)])
 def test_correction_lands_within_tolerance(suite_process: Callable[..., NodeProcess],
                                           model: str, time_factor: float | None) -> None:
+    # As the room fixture's (conftest): the room's priorities.
     plant = suite_process('couch_sim', 'couch_plant', '--ros-args', '-p', f'model:={model}',
-                          '-p', 'busy_wait_s:=0.0')  # as the room fixture's (conftest)
+                          '-p', 'busy_wait_s:=0.0', '-p', 'thread_priority:=50')
     controller = suite_process('couch_controller', 'couch_controller', '--ros-args',
-                               '-p', f'model:={model}')
+                               '-p', f'model:={model}', '-p', 'thread_priority:=40')
     client = suite_process('couch_controller', 'couch_send_correction', '--translation-mm',
                            '4', '-12', '6', '--rotation-deg', '1.5', '0.4', '-0.6', '--wait',
                            '--hold-enable', '--timeout-s', '40')
@@ -202,7 +203,13 @@ def test_a_held_up_controller_holds_its_state_and_a_silent_couch_faults(
     freeze(probe.processes['controller'], probe, 1.3)  # > enable (1 s) and state (0.5 s) timeouts
     probe.spin(lambda: False, 1.0)
     motion = [s.message for s in probe.statuses if s.name == StatusName.MOTION]
-    assert probe.motion_state() == 'idle', motion
+    # Held up past its arm's life (0.1 s), it lost the drive (issue 30: a lost link is a
+    # stop, and motion needs a new press), but it blames neither the couch's states nor the
+    # enables waiting in its queue.
+    assert probe.motion_state() == 'stopped', motion
+    assert 'lost its arm' in motion[-1], motion
+    assert not any('not arriving' in m or 'not refreshed' in m for m in motion), motion
+    probe.repress()
     # Silent for three times the state timeout: a busy machine can hold the controller's own
     # ticks up too, and those judge the world as at the last punctual tick.
     freeze(probe.processes['plant'], probe, 1.5)
