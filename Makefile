@@ -36,6 +36,10 @@ $(STAMP): requirements.txt constraints.txt Makefile \
 	$(VENV)/bin/python -c "from couch_sim.plant.core import Plant; \
 		from couch_sim.plant.parameters import PlantParameters; \
 		[Plant(PlantParameters.load(model=m)).step() for m in ('tilt_roll', 'hexapod', 'pps')]"
+	# The room key that authenticates arming (couch_interfaces.arming): mode 0600, made
+	# unless there is one ($$COUCH_ROOM_KEY_FILE, else ~/.config/couch/room_key).
+	$(VENV)/bin/python -c "from couch_interfaces.drive_arm import read_room_key, room_key_path; \
+		read_room_key(); print('room key:', room_key_path())"
 	touch $@
 
 # The packages' byte code, written once (compileall redoes only what changed since). The
