@@ -61,7 +61,11 @@ def test_handshake_and_a_correction_through_the_bridge(
     # up for the device's host timeout (0.5 s) during the move, and the device faulted.
     bridge = suite_process('couch_bridge', 'couch_bridge', '--ros-args', '-p', f'port:={link}',
                            '-p', 'thread_priority:=50')
-    controller = suite_process('couch_controller', 'couch_controller')
+    # The controller at the room's priority: it arms the drive at 50 Hz, each arm lasting
+    # 0.1 s, and at the default policy a busy machine held it up for longer (the bridge
+    # rightly stopped the device, and the controller the move).
+    controller = suite_process('couch_controller', 'couch_controller', '--ros-args',
+                               '-p', 'thread_priority:=40')
     assert bridge.wait_for_line(f'link connected: hexapod;couch-mock-{device.pid};',
                                 timeout_s=30), bridge.output()
     client = suite_process('couch_controller', 'couch_send_correction', '--translation-mm', '3',
