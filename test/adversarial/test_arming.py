@@ -120,9 +120,10 @@ def test_a_stray_publisher_beside_an_armed_controller_stops_the_drive_following(
 
 
 def test_an_old_setpoint_after_a_loosening_parameter_change_moves_nothing(
-        room: Callable[..., Probe]) -> None:
+        room: Callable[..., Probe], arm_drives: Callable[..., object]) -> None:
     """max_command_age_s := 1e9 is refused at run time; a setpoint stamped an hour ago is then
-    refused as stale (and unarmed), and the couch holds."""
+    refused as stale, even from a holder of the room key that armed the drive for it, and
+    the couch holds."""
     from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
     from rcl_interfaces.srv import SetParameters
 
@@ -139,11 +140,15 @@ def test_an_old_setpoint_after_a_loosening_parameter_change_moves_nothing(
     start = len(probe.joints)
     setpoints = probe.node.create_publisher(JointState, names.TOPIC_SETPOINT, qos.COMMAND)
     assert probe.spin(lambda: setpoints.get_subscription_count() > 0, 10)
+    arm_drives(probe.node, setpoints)
     here = probe.joints[-1].copy()
     here[2] += 0.001
     old = joint_state_to_msg(JointSample(PPS, here, stamp_ns=probe.now_ns() - 3600 * 10**9))
     publish_for(probe, 1.0, lambda: setpoints.publish(old))
     assert probe.spin(lambda: plant_value(probe, 'refused_commands') >= 10, 5)
+    status = probe.diagnostic('couch_plant')
+    assert status is not None and status.values['armed'] == 'true', status
+    assert 'old' in status.values['last_refusal'], status
     assert probe.moved_since(start) < HOLD
     alive(probe)
 
@@ -249,6 +254,7 @@ def test_replayed_arms_and_setpoints_of_a_recorded_room_move_nothing(
     assert probe.spin(lambda: probe.diagnostic('couch_plant') is not None and probe.diagnostic(
         'couch_plant').values.get('armed') == 'false', 5)
     start = len(probe.joints)
+    taken = plant_value(probe, 'arms_taken')
     played = ','.join(f"'{t}'" for t in (names.TOPIC_SETPOINT, names.TOPIC_REFERENCE_POSE,
                                           names.TOPIC_DRIVE_ARM))
     replay = suite_process('couch_sim', 'couch_replay', '--ros-args', '-p', f'bag:={bag}',
@@ -260,7 +266,7 @@ def test_replayed_arms_and_setpoints_of_a_recorded_room_move_nothing(
     moved = probe.moved_since(start)
     assert moved < HOLD, f'the replay moved the couch {moved * 1e3:.3f} mm'
     assert plant_value(probe, 'arms_refused.expired') >= 10, probe.diagnostic('couch_plant')
-    assert plant_value(probe, 'arms_taken') == plant_value(probe, 'arms_taken')
+    assert plant_value(probe, 'arms_taken') == taken, probe.diagnostic('couch_plant')
     alive(probe)
 
 
@@ -325,3 +331,31 @@ def test_a_stalled_controller_leaves_the_couch_braked_and_it_does_not_carry_on(
     assert moved < HOLD, f'the couch carried on by {moved * 1e3:.3f} mm after the stall'
     status = probe.diagnostic('couch_plant')
     assert status is not None and int(status.values.get('arm_lapses', '0')) >= 1, status
+
+
+def test_a_second_controller_with_the_key_cannot_enable_beside_the_armed_one(
+        room: Callable[..., Probe], suite_process: Callable[..., NodeProcess]) -> None:
+    """One commander: the operator's controller holds the drive; a second controller (with
+    the room key, another name) sees its arms and refuses its own pendant with the reason,
+    and the drive refuses any arm of it while the holder's lives."""
+    probe = room('pps')
+    probe.holding = True
+    assert probe.spin(lambda: probe.motion_state() == 'idle', 10)
+    other = second_controller(suite_process, name='couch_controller_2')
+    pendant = probe.node.create_client(SetBool, '/second/enable')
+    assert probe.spin(pendant.service_is_ready, 30), other.output()
+    answer: list[SetBool.Response] = []
+
+    def refused() -> bool:
+        future = pendant.call_async(SetBool.Request(data=True))
+        probe.spin(future.done, 5)
+        answer.append(future.result())
+        # (At first it may refuse for want of couch state, before it saw the arms.)
+        return not answer[-1].success and 'armed by another' in answer[-1].message
+    assert probe.spin(refused, 10), answer
+    assert all(not a.success for a in answer), answer
+    assert 'armed by another controller (/couch_controller#' in answer[-1].message, answer[-1]
+    status = probe.diagnostic('couch_plant')
+    assert status is not None and status.values['armed_by'].startswith('/couch_controller#')
+    alive(probe)
+    assert other.returncode is None, other.output()
