@@ -38,8 +38,12 @@ from couch_kinematics.poses import pose_from_correction
 if TYPE_CHECKING:
     from conftest import Probe  # test/conftest.py
 
-#: Largest motion allowed where the couch must hold, m or rad.
-HOLD = 1e-6
+#: Largest motion allowed where the couch must hold, m or rad: none. The PPS servo at rest
+#: holds its joints exactly (0.0 in every run of these tests); the issue's target is 0 µm.
+HOLD = 0.0
+#: After a move the servo still settles by nanometres (6 nm seen 1 s after a correction,
+#: 0.24 µm after a stopped one): the bound there, m or rad.
+SETTLING = 1e-6
 PPS = names.joint_names('pps')
 
 
@@ -91,7 +95,7 @@ def test_a_stray_publisher_moves_nothing_while_nobody_holds_the_enable(
                                      poses.publish(two_mm_up(probe))))
     assert probe.spin(lambda: plant_value(probe, 'commands_refused_unarmed') >= 50, 5)
     only_the_plant_publishes_joint_states(probe)
-    assert probe.moved_since(start) < HOLD
+    assert probe.moved_since(start) <= HOLD
     status = probe.diagnostic('couch_plant')
     assert status is not None and 'not armed' in status.values['last_refusal'], status
     alive(probe)
@@ -115,7 +119,7 @@ def test_a_stray_publisher_beside_an_armed_controller_stops_the_drive_following(
     status = probe.diagnostic('couch_plant')
     assert status is not None and 'couch_test_probe' in status.values['last_refusal'], status
     only_the_plant_publishes_joint_states(probe)
-    assert probe.moved_since(start) < HOLD
+    assert probe.moved_since(start) <= HOLD
     alive(probe)
 
 
@@ -149,7 +153,7 @@ def test_an_old_setpoint_after_a_loosening_parameter_change_moves_nothing(
     status = probe.diagnostic('couch_plant')
     assert status is not None and status.values['armed'] == 'true', status
     assert 'old' in status.values['last_refusal'], status
-    assert probe.moved_since(start) < HOLD
+    assert probe.moved_since(start) <= HOLD
     alive(probe)
 
 
@@ -194,7 +198,7 @@ def test_a_second_controller_without_the_room_key_moves_nothing(
     assert probe.spin(lambda: plant_value(probe, 'arms_refused.forged') >= 10, 5), \
         probe.diagnostic('couch_plant')
     only_the_plant_publishes_joint_states(probe)
-    assert probe.moved_since(start) < HOLD
+    assert probe.moved_since(start) <= HOLD
     alive(probe)
     assert other.returncode is None, other.output()
 
@@ -224,7 +228,7 @@ def test_a_second_controller_of_the_same_name_keeps_both_from_moving(
     start = len(probe.joints)
     probe.request(pose_from_correction([0.0, 0.0, 0.003], [0, 0, 0]))
     probe.spin(lambda: False, 2.0)
-    assert probe.moved_since(start) < HOLD
+    assert probe.moved_since(start) <= HOLD
     if other.returncode is None:
         assert refused
 
@@ -264,7 +268,7 @@ def test_replayed_arms_and_setpoints_of_a_recorded_room_move_nothing(
     probe.spin(lambda: False, 0.5)
     only_the_plant_publishes_joint_states(probe)
     moved = probe.moved_since(start)
-    assert moved < HOLD, f'the replay moved the couch {moved * 1e3:.3f} mm'
+    assert moved <= SETTLING, f'the replay moved the couch {moved * 1e3:.3f} mm'
     assert plant_value(probe, 'arms_refused.expired') >= 10, probe.diagnostic('couch_plant')
     assert plant_value(probe, 'arms_taken') == taken, probe.diagnostic('couch_plant')
     alive(probe)
@@ -322,13 +326,13 @@ def test_a_stalled_controller_leaves_the_couch_braked_and_it_does_not_carry_on(
         stopped_at = len(probe.joints)
         probe.spin(lambda: False, 3.0)
         window = np.array(probe.joints[stopped_at:])
-        assert np.abs(window[-1] - window[-20]).max() < HOLD, 'the couch did not come to rest'
+        assert np.abs(window[-1] - window[-20]).max() < 1e-6, 'the couch did not come to rest'
         rest = len(probe.joints)
     finally:
         os.kill(controller.pid, signal.SIGCONT)
     probe.spin(lambda: False, 2.0)  # the enable refreshed all along by the probe
     moved = probe.moved_since(rest)
-    assert moved < HOLD, f'the couch carried on by {moved * 1e3:.3f} mm after the stall'
+    assert moved <= SETTLING, f'the couch carried on by {moved * 1e3:.3f} mm after the stall'
     status = probe.diagnostic('couch_plant')
     assert status is not None and int(status.values.get('arm_lapses', '0')) >= 1, status
 
