@@ -163,6 +163,72 @@ def test_estop_brakes_at_once_and_refuses_until_reset() -> None:
     np.testing.assert_allclose(plant.joints, frozen, atol=2e-5)  # holds where it stopped
 
 
+# ---------------------------------------------------------------- stops within the limits
+
+MODELS = ('tilt_roll', 'hexapod', 'pps')
+#: The peak |measured joint acceleration| of a stop, relative to the joint's acceleration
+#: limit: the drives follow the trajectory generator with some lag (bench/bench_stops.py).
+MEASURED_MARGIN = 1.1
+
+
+def _at_full_speed(model: str, synchronize: bool = True) -> Plant:
+    """A couch of ``model`` on a move of every joint, 0.3 s after its leading joint reached
+    the speed limit (joints running forward and backward)."""
+    params = default_parameters(model).with_values(synchronize=synchronize)
+    plant = Plant(params)
+    if model == 'hexapod':
+        goal = plant.kinematics.inverse(pose_from_correction([0.02, 0.08, 0.03], np.radians([1.0, -0.5, 1.5])))
+    else:
+        goal = np.array([1.0, -0.7, 0.5, -0.85, 0.4, -0.6]) * params.speed_limit * 3.0
+    plant.set_joint_reference(goal)
+    ramp_s = float(np.max(params.speed_limit / params.accel_limit))
+    plant.run(round((params.command_delay_s + ramp_s + 0.3) / params.step_s))
+    assert np.max(np.abs(plant.trajectory_velocity) / params.speed_limit) == pytest.approx(1.0)
+    return plant
+
+
+def _record(plant: Plant, steps: int) -> tuple[np.ndarray, np.ndarray]:
+    """The measured and the trajectory generator's joint velocities, now and after each of
+    ``steps`` steps: (steps + 1, 6) each."""
+    measured, trajectory = [plant.joint_velocities[0].copy()], [plant.trajectory_velocity[0].copy()]
+    for _ in range(steps):
+        plant.step()
+        measured.append(plant.joint_velocities[0].copy())
+        trajectory.append(plant.trajectory_velocity[0].copy())
+    return np.array(measured), np.array(trajectory)
+
+
+def _peaks(plant: Plant, *records: tuple[np.ndarray, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """Peak |measured| and |trajectory| joint acceleration over consecutive records, per
+    joint, relative to the joints' acceleration limits."""
+    limit = plant.params.accel_limit * plant.params.step_s
+    measured = np.concatenate([r[0][1:] if k else r[0] for k, r in enumerate(records)])
+    trajectory = np.concatenate([r[1][1:] if k else r[1] for k, r in enumerate(records)])
+    return (np.abs(np.diff(measured, axis=0)).max(axis=0) / limit,
+            np.abs(np.diff(trajectory, axis=0)).max(axis=0) / limit)
+
+
+def _at_rest(plant: Plant) -> bool:
+    return bool((np.abs(plant.joint_velocities) < 0.01 * plant.params.speed_limit).all()
+                and (plant.trajectory_velocity == 0.0).all())
+
+
+@pytest.mark.parametrize('synchronize', [True, False], ids=['synchronized', 'unsynchronized'])
+@pytest.mark.parametrize('model', MODELS)
+def test_a_stop_at_full_speed_brakes_within_the_joints_limits(model: str, synchronize: bool) -> None:
+    plant = _at_full_speed(model, synchronize)
+    start, velocity = plant.trajectory_position.copy(), plant.trajectory_velocity.copy()
+    plant.stop()
+    measured_peak, trajectory_peak = _peaks(plant, _record(plant, 3000))
+    assert trajectory_peak.max() <= 1.0 + 1e-9
+    assert measured_peak.max() <= MEASURED_MARGIN, measured_peak
+    assert _at_rest(plant)
+    np.testing.assert_allclose(plant.trajectory_position, plant.reference, rtol=0, atol=1e-12)
+    if synchronize:  # on its path: every joint covered the same share of its velocity
+        share = (plant.trajectory_position - start) / velocity
+        np.testing.assert_allclose(share, share[0, 0], rtol=1e-6)
+
+
 @pytest.mark.parametrize('model', ['pps', 'tilt_roll'])
 def test_serial_plants_follow_joint_setpoints(model: str) -> None:
     plant = Plant(default_parameters(model))

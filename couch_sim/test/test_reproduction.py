@@ -34,12 +34,27 @@ def test_phase_at_a_tenth_of_a_hertz(metrics: tuple[str, dict[str, float]]) -> N
     assert m['phase_deg'] == pytest.approx(PAPER_PHASE_DEG[direction], abs=2.0)
 
 
+#: Below Table 1's band since the trajectory generator keeps its acceleration limit when a
+#: synchronized speed limit falls (issue 30): the packaged fit was made with a generator that
+#: then jumped to the new limit within a step (in the vertical chirp's fast end 368 steps
+#: beyond the acceleration limit, up to 83 times), and those jumps lifted the vertical maximum
+#: into the band (60.4 mm/s²; now 54.6, the band from 58.6). Until a new fit: expected to fail,
+#: and the test says so when it passes again.
+ACCEL_BELOW_THE_BAND = {'vertical'}
+
+
 def test_base_leg_maxima_of_table_1(metrics: tuple[str, dict[str, float]]) -> None:
     direction, m = metrics
     speed, speed_sd = PAPER_SPEED_MM_S[direction]
     accel, accel_sd = PAPER_ACCEL_MM_S2[direction]
     assert m['max_speed_mm_s'] == pytest.approx(speed, abs=max(1.3, 2 * speed_sd))
-    assert m['max_accel_mm_s2'] == pytest.approx(accel, abs=2 * accel_sd + 2.0)
+    in_band = m['max_accel_mm_s2'] == pytest.approx(accel, abs=2 * accel_sd + 2.0)
+    if direction in ACCEL_BELOW_THE_BAND:
+        assert not in_band, f'{direction} acceleration back in the band: drop the exception'
+        pytest.xfail(f'{direction} base-leg acceleration {m["max_accel_mm_s2"]:.1f} mm/s² below '
+                     f'the band {accel - 2 * accel_sd - 2.0:.1f}-{accel + 2 * accel_sd + 2.0:.1f} '
+                     'until a new fit (ACCEL_BELOW_THE_BAND)')
+    assert in_band
 
 
 @pytest.mark.parametrize('direction', ['longitudinal', 'vertical'])

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from couch_sim.plant.kernels import trajectory_synchronized
-from couch_sim.plant.trajectory import TrajectoryGenerator
+from couch_sim.plant.trajectory import TrajectoryGenerator, braking_target
 
 T = 0.001
 V, U = 0.02009, 0.07293
@@ -80,6 +80,61 @@ def test_unsynchronized_joints_each_go_their_fastest() -> None:
         trajectory_synchronized(position, velocity, last, target, np.full(2, V), np.full(2, U), T, False)
     assert position[1] == pytest.approx(0.005, abs=1e-12)  # the short move is done
     assert position[0] < 0.02
+
+
+@pytest.mark.parametrize('direction', [1.0, -1.0], ids=['forward', 'backward'])
+def test_a_speed_limit_lowered_while_moving_is_reached_within_the_acceleration_limit(
+        direction: float) -> None:
+    """As the synchronized generator's scaled limits are lowered while a joint moves (a
+    stop's braking target): backward it snapped to the new limit within a step."""
+    tg = TrajectoryGenerator(V, U, T, (1,))
+    tg.velocity[...] = direction * V
+    tg.last_reference[...] = direction
+    tg.speed_limit[...] = V / 4
+    velocity = [tg.velocity[0]]
+    for _ in range(400):
+        tg.step([direction])
+        velocity.append(tg.velocity[0])
+    assert np.abs(np.diff(velocity)).max() <= U * T * (1 + 1e-9)
+    assert velocity[-1] == pytest.approx(direction * V / 4, abs=1e-15)
+
+
+def test_a_synchronized_joint_whose_share_falls_slows_at_its_own_limit() -> None:
+    """A new reference close by for one joint lowers its synchronized speed limit far below
+    its speed: it slows at its own acceleration limit (not the scaled one, which is near
+    zero and would let it run on far past the reference), and never faster."""
+    position, velocity = np.zeros(2), np.array([V, -V])
+    last = np.array([0.5, -0.5])
+    target = np.array([0.5, -0.001])
+    speeds = [velocity.copy()]
+    for _ in range(600):
+        trajectory_synchronized(position, velocity, last, target, np.full(2, V), np.full(2, U), T, True)
+        speeds.append(velocity.copy())
+    change = np.abs(np.diff(np.array(speeds), axis=0))
+    assert change.max() <= U * T * (1 + 1e-9)
+    assert change[0, 1] == pytest.approx(U * T, rel=1e-9)  # at once, at the full limit
+
+
+@pytest.mark.parametrize('synchronize', [True, False], ids=['synchronized', 'unsynchronized'])
+def test_the_braking_target_is_reached_within_the_limits_without_overshoot(synchronize: bool) -> None:
+    # Not all alike, but one ratio V/U, as in every model's joint_limits: with unequal ratios
+    # the synchronized generator keeps the joints only roughly in proportion (braking_target).
+    speed, accel = np.array([V, 2 * V, 0.5 * V]), np.array([U, 2 * U, 0.5 * U])
+    position, velocity = np.array([0.01, -0.02, 0.0]), np.array([0.9 * V, -1.5 * V, 0.2 * V])
+    target = braking_target(position, velocity, speed, accel, synchronize)
+    last = target.copy()
+    rows = [(position.copy(), velocity.copy())]
+    for _ in range(1000):
+        trajectory_synchronized(position, velocity, last, target, speed, accel, T, synchronize)
+        rows.append((position.copy(), velocity.copy()))
+    path, speeds = np.array([r[0] for r in rows]), np.array([r[1] for r in rows])
+    assert (np.abs(np.diff(speeds, axis=0)) <= accel * T * (1 + 1e-9)).all()
+    np.testing.assert_allclose(path[-1], target, rtol=0, atol=1e-15)
+    beyond = (path - target) * np.sign(speeds[0])
+    assert beyond.max() <= 1e-15  # no joint passes its target and comes back
+    if synchronize:  # on the path: the joints arrive together, in proportion
+        share = (path - path[0]) / (target - path[0])
+        assert np.ptp(share, axis=1).max() < 0.01
 
 
 def test_limits_must_be_positive() -> None:

@@ -37,6 +37,7 @@ from couch_sim.plant.kernels import ControllerParameters, ControllerState, Joint
 from couch_sim.plant.mechanics import PARALLEL_FROM, Mechanics, make_mechanics
 from couch_sim.plant.parameters import PlantParameters, default_parameters
 from couch_sim.plant.pid import filter_coefficient
+from couch_sim.plant.trajectory import braking_target
 
 
 class PlantMode(enum.Enum):
@@ -192,15 +193,21 @@ class Plant:
         self.reference = q.copy()
 
     def stop(self) -> None:
-        """Controlled stop: decelerate at the acceleration limits and hold; refuse references.
+        """Controlled stop: decelerate to rest within the acceleration limits and hold;
+        refuse references until ``reset_mode``.
 
-        It acts at once (it bypasses the command delay).
+        It acts at once (it bypasses the command delay): the reference becomes the
+        trajectory generator's braking target (``trajectory.braking_target``: each joint at
+        its own limit, or, synchronized, all of one couch together on their path) at rest.
         """
         if self.mode is PlantMode.ESTOPPED:
             return
-        v = self.trajectory_velocity
-        braking = np.sign(v) * v * v / (2.0 * self.params.accel_limit)
-        self._hold(self.trajectory_position + braking)
+        p = self.params
+        target = braking_target(self.trajectory_position, self.trajectory_velocity,
+                                p.speed_limit, p.accel_limit, p.synchronize)
+        # The reference is at rest there from now on, not moving from the last one to it.
+        self.control.last_reference[...] = target
+        self._hold(target)
         self.mode = PlantMode.STOPPED
 
     def estop(self) -> None:

@@ -35,8 +35,13 @@ from numba import njit, prange
 
 @njit(cache=True)
 def trajectory_step(position: float, velocity: float, last_reference: float, reference: float,
-                    speed_limit: float, accel_limit: float, step_s: float) -> tuple[float, float]:
+                    speed_limit: float, accel_limit: float, step_s: float,
+                    brake_limit: float = 0.0) -> tuple[float, float]:
     """One step of the time-optimal speed/acceleration limiter (see ``couch_sim.plant.trajectory``).
+
+    ``brake_limit``: the deceleration back to a speed limit lowered while moving (the
+    signal's own acceleration limit, when ``accel_limit`` is a synchronized share of it);
+    never less than ``accel_limit``.
 
     Returns:
         (new position, new velocity).
@@ -52,7 +57,15 @@ def trajectory_step(position: float, velocity: float, last_reference: float, ref
     relative = velocity - ref_velocity
     low = max(relative - ut, -speed_limit - ref_velocity)
     high = min(relative + ut, speed_limit - ref_velocity)
-    high = max(high, low)  # beyond the speed limit (limit lowered while moving): brake
+    if high < low:
+        # Beyond the speed limit by more than U·T (the limit lowered while moving: the
+        # synchronized scale fell): back toward it, in either direction, as fast as the
+        # brake limit allows.
+        bt = max(brake_limit, accel_limit) * step_s
+        if relative - ut > speed_limit - ref_velocity:  # too fast forward
+            low = high = max(relative - bt, speed_limit - ref_velocity)
+        else:  # too fast backward
+            low = high = min(relative + bt, -speed_limit - ref_velocity)
     new_velocity = ref_velocity + min(max(w_best, low), high)
     return position + new_velocity * step_s, new_velocity
 
@@ -120,7 +133,7 @@ def trajectory_synchronized(position: np.ndarray, velocity: np.ndarray,
             scale = max(abs(reference[j] - position[j]) / speed_limit[j] / largest, 1e-9)
         position[j], velocity[j] = trajectory_step(
             position[j], velocity[j], last_reference[j], reference[j],
-            speed_limit[j] * scale, accel_limit[j] * scale, step_s)
+            speed_limit[j] * scale, accel_limit[j] * scale, step_s, accel_limit[j])
         last_reference[j] = reference[j]
 
 

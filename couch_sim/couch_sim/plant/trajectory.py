@@ -12,7 +12,12 @@ relative to the reference, the error evolves as E ← E - w·T. The generator pi
 w toward the reference from which it can still stop on it without overshoot, decelerating
 by U·T per step: with W = |w|/(U·T) = n + f (n integer, 0 <= f < 1), the distance needed is
 U·T²·(n(n+1)/2 + f(n+1)) <= |E|, solved in closed form. Then w is clipped so that
-|v_k - v_{k-1}| <= U·T and |v_k| <= V, and x_k = x_{k-1} + v_k·T.
+|v_k - v_{k-1}| <= U·T and |v_k| <= V, and x_k = x_{k-1} + v_k·T. A velocity beyond V by more
+than U·T (V lowered while moving, as the synchronized scale of a joint's limits is when the
+reference changes) is brought back to it, in either direction, at the signal's own
+acceleration limit (for a synchronized joint, its unscaled one): within the limit, and soon
+enough that the joints keep their proportions. (It used to jump to V within a step when
+moving backward: in the hexapod's vertical chirp 368 steps beyond the limit, up to 83 times.)
 
 A reference that respects the limits and starts on the output gives w = 0 every step, so
 the output equals the input (to rounding); a step is reached in minimum time (bang-bang
@@ -88,3 +93,39 @@ class TrajectoryGenerator:
                           self.speed_limit.reshape(-1), self.accel_limit.reshape(-1),
                           self.step_s, out.reshape(-1, m))
         return out
+
+
+def braking_target(position: npt.ArrayLike, velocity: npt.ArrayLike, speed_limit: npt.ArrayLike,
+                   accel_limit: npt.ArrayLike, synchronize: bool) -> np.ndarray:
+    """Where a trajectory generator at ``position`` and ``velocity`` (..., m) comes to rest,
+    braking within ``speed_limit`` and ``accel_limit`` (m,): the reference of a controlled
+    stop.
+
+    Unsynchronized, each signal brakes at its own limit: x + v·|v|/(2U).
+
+    Synchronized (``trajectory_synchronized``), the signals of one couch brake together, in
+    T_b = max_j(V_j/U_j) · max_k(|v_k|/V_k), each at the constant deceleration |v_j|/T_b,
+    which is at most U_j: x + v·T_b/2. The synchronized generator scales signal j's limits by
+    its share of the motion still to go, (|d_j|/V_j) / max_k(|d_k|/V_k) = r_j/r_max with
+    r = |v|/V; the scaled acceleration limit U_j·r_j/r_max is then at least the deceleration
+    V_j·r_j/T_b the stop needs, and for signals of one ratio V/U (every model's joint_limits)
+    exactly that: each signal brakes at a constant deceleration along its straight line to
+    the target, and all arrive together (the couch stops on its path). With the
+    unsynchronized targets the scaled limits are below what each signal needs (for one ratio
+    V/U, by the factor (r_j/r_max)²): the signals overshoot their targets and come back.
+
+    With unequal ratios the synchronized generator keeps signals only roughly in proportion,
+    on any move: one that arrives early gets the smallest scale, and a stop's can be left
+    oscillating about its target by about U·T² (ratios 1 and 2/3: 0.1 µm, with no end).
+    """
+    x = np.asarray(position, dtype=np.float64)
+    v = np.asarray(velocity, dtype=np.float64)
+    speed = np.asarray(speed_limit, dtype=np.float64)
+    accel = np.asarray(accel_limit, dtype=np.float64)
+    target: np.ndarray
+    if synchronize:
+        braking_s = np.max(speed / accel) * np.max(np.abs(v) / speed, axis=-1, keepdims=True)
+        target = x + 0.5 * v * braking_s
+    else:
+        target = x + v * np.abs(v) / (2.0 * accel)
+    return target

@@ -1,5 +1,8 @@
 # couch_fit_plant's short experiments at the packaged values (params/hexapod.yaml);
 # the full 200 s chirps are in the README.
+# As fitted, before issue 30's fix of the trajectory generator (it no longer jumps to a
+# lowered synchronized speed limit within a step); with it the accelerations are
+# longitudinal 61.51, vertical 54.55 (below Table 1's band) and both 61.96 mm/s².
 fitted:
   command_delay_s: 0.005
   kp: 44000.0
