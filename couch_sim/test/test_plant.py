@@ -229,6 +229,78 @@ def test_a_stop_at_full_speed_brakes_within_the_joints_limits(model: str, synchr
         np.testing.assert_allclose(share, share[0, 0], rtol=1e-6)
 
 
+@pytest.mark.parametrize('delay_ms', [1, 10, 100])
+@pytest.mark.parametrize('model', MODELS)
+def test_a_reset_during_braking_keeps_the_ramp(model: str, delay_ms: int) -> None:
+    """Issue 30's probe: a stop and a reset back to back stopped the hexapod at 626 mm/s²
+    (its limit 72.93): the reset froze the trajectory at the measured joints, at rest."""
+    plant, stopped = _at_full_speed(model), _at_full_speed(model)
+    plant.stop()
+    stopped.stop()
+    braking = _record(plant, delay_ms)
+    plant.reset_mode()
+    assert plant.mode is PlantMode.RUNNING
+    measured_peak, trajectory_peak = _peaks(plant, braking, _record(plant, 3000 - delay_ms))
+    assert trajectory_peak.max() <= 1.0 + 1e-9
+    assert measured_peak.max() <= MEASURED_MARGIN, measured_peak
+    assert _at_rest(plant)
+    stopped.run(3000)
+    # It braked as the stop alone did, to the same place, and holds there.
+    np.testing.assert_array_equal(plant.trajectory_position, stopped.trajectory_position)
+    np.testing.assert_allclose(plant.joints, stopped.joints, rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize('model', MODELS)
+def test_after_a_reset_during_braking_a_new_reference_is_followed_within_the_limits(model: str) -> None:
+    plant = _at_full_speed(model)
+    plant.stop()
+    braking = _record(plant, 10)
+    plant.reset_mode()
+    plant.set_joint_reference(np.zeros(6))  # back where the move began
+    _, trajectory_peak = _peaks(plant, braking, _record(plant, 6000))
+    assert trajectory_peak.max() <= 1.0 + 1e-9
+    np.testing.assert_allclose(plant.joints, 0.0, rtol=0, atol=1e-5)
+
+
+@pytest.mark.parametrize('model', MODELS)
+def test_a_halt_brakes_within_the_limits_and_still_takes_references(model: str) -> None:
+    plant, stopped = _at_full_speed(model), _at_full_speed(model)
+    plant.halt()
+    stopped.stop()
+    assert plant.mode is PlantMode.RUNNING
+    measured_peak, trajectory_peak = _peaks(plant, _record(plant, 3000))
+    assert trajectory_peak.max() <= 1.0 + 1e-9
+    assert measured_peak.max() <= MEASURED_MARGIN, measured_peak
+    assert _at_rest(plant)
+    stopped.run(3000)
+    np.testing.assert_array_equal(plant.trajectory_position, stopped.trajectory_position)
+    plant.set_joint_reference(np.zeros(6))  # accepted: the couch is running
+    plant.run(6000)
+    np.testing.assert_allclose(plant.joints, 0.0, rtol=0, atol=1e-5)
+
+
+def test_a_halt_mid_braking_and_a_new_reference_follow_from_the_motion() -> None:
+    """A reference after a halt, while the couch still brakes, starts from that motion: no
+    jump of the trajectory's velocity."""
+    plant = _at_full_speed('hexapod')
+    plant.halt()
+    braking = _record(plant, 100)
+    plant.set_joint_reference(np.zeros(6))
+    measured_peak, trajectory_peak = _peaks(plant, braking, _record(plant, 4000))
+    assert trajectory_peak.max() <= 1.0 + 1e-9
+    assert measured_peak.max() <= MEASURED_MARGIN, measured_peak
+
+
+def test_a_halt_does_not_release_an_estop() -> None:
+    plant = _at_full_speed('pps')
+    plant.estop()
+    frozen = plant.joints.copy()
+    plant.halt()
+    assert plant.mode is PlantMode.ESTOPPED
+    plant.run(100)
+    assert np.array_equal(plant.joints, frozen)
+
+
 @pytest.mark.parametrize('model', ['pps', 'tilt_roll'])
 def test_serial_plants_follow_joint_setpoints(model: str) -> None:
     plant = Plant(default_parameters(model))

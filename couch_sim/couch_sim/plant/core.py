@@ -196,19 +196,33 @@ class Plant:
         """Controlled stop: decelerate to rest within the acceleration limits and hold;
         refuse references until ``reset_mode``.
 
+        It acts at once (it bypasses the command delay), braking as ``halt`` does.
+        """
+        if self.mode is PlantMode.ESTOPPED:
+            return
+        self._brake()
+        self.mode = PlantMode.STOPPED
+
+    def halt(self) -> None:
+        """Decelerate to rest within the acceleration limits and hold, in the mode the couch
+        is in: running, it still takes references (a later one is followed from the motion
+        state it finds, within the limits). For a drive whose arm expired.
+
         It acts at once (it bypasses the command delay): the reference becomes the
         trajectory generator's braking target (``trajectory.braking_target``: each joint at
         its own limit, or, synchronized, all of one couch together on their path) at rest.
         """
         if self.mode is PlantMode.ESTOPPED:
             return
+        self._brake()
+
+    def _brake(self) -> None:
         p = self.params
         target = braking_target(self.trajectory_position, self.trajectory_velocity,
                                 p.speed_limit, p.accel_limit, p.synchronize)
         # The reference is at rest there from now on, not moving from the last one to it.
         self.control.last_reference[...] = target
         self._hold(target)
-        self.mode = PlantMode.STOPPED
 
     def estop(self) -> None:
         """Emergency stop: brakes on (all velocities zero now), hold; refuse references."""
@@ -218,8 +232,18 @@ class Plant:
         self.mode = PlantMode.ESTOPPED
 
     def reset_mode(self) -> None:
-        """Leave STOPPED or ESTOPPED: hold where the couch is, accept references again."""
-        self._freeze_at(self.joints.copy())
+        """Leave STOPPED or ESTOPPED: accept references again.
+
+        After an e-stop (the brakes stopped everything) the couch holds where it stands.
+        After a stop (and when running) the internal controller keeps its state: the
+        trajectory generator's position, velocity and reference, the braking target, so a
+        couch still braking goes on braking to rest within the limits and holds there, and a
+        reference commanded after the reset is followed from that motion state, within the
+        limits. (Frozen at the measured joints at rest, the trajectory would stop the
+        braking couch at once, by whatever the drives' forces give.)
+        """
+        if self.mode is PlantMode.ESTOPPED:
+            self._freeze_at(self.joints.copy())
         self.mode = PlantMode.RUNNING
 
     def _freeze_at(self, here: np.ndarray) -> None:
