@@ -102,6 +102,49 @@ def test_host_silence_stops_the_couch_and_reports_it() -> None:
     assert 90 <= len(statuses) <= 110  # 100 Hz
 
 
+def _moving(dev: CouchDevice, dec: Decoder) -> None:
+    """Enabled, on a move of every joint, 0.3 s after the leading joint reached full speed."""
+    params = dev.plant.params
+    send(dev, dec, T.HELLO, 1, b'\x01')
+    send(dev, dec, T.ENABLE, 2, b'\x01')
+    goal = np.array([1.0, -0.7, 0.5, -0.85, 0.4, -0.6]) * params.speed_limit * 3.0
+    (answer,) = send(dev, dec, T.SETPOINT, 3, joints_payload(goal))
+    assert answer.type == T.ACK
+    dev.plant.run(round((params.command_delay_s + 0.5 + 0.3) / params.step_s))
+    assert np.max(np.abs(dev.plant.trajectory_velocity) / params.speed_limit) == pytest.approx(1.0)
+
+
+def _braking_peak(dev: CouchDevice, steps: int) -> float:
+    """The peak |measured joint acceleration| over ``steps`` steps, relative to the limits."""
+    plant = dev.plant
+    velocity = [plant.joint_velocities[0].copy()]
+    for _ in range(steps):
+        plant.step()
+        velocity.append(plant.joint_velocities[0].copy())
+    acceleration = np.abs(np.diff(velocity, axis=0)) / plant.params.step_s
+    return float((acceleration / plant.params.accel_limit).max())
+
+
+@pytest.mark.parametrize('commands', [(T.STOP, T.RESET), (T.ENABLE,), (T.RESET,)],
+                         ids=['stop then reset', 'enable 0', 'reset while enabled'])
+def test_the_commands_that_disable_a_moving_couch_brake_it_within_its_limits(
+        commands: tuple[T, ...]) -> None:
+    """Issue 30: the device's RESET (and ENABLE 0, a stop and a reset in one) froze the
+    plant's trajectory at the measured joints, and the couch stopped at 40 times its
+    acceleration limit."""
+    dev, dec = device()
+    _moving(dev, dec)
+    peak = 0.0
+    for seq, command in enumerate(commands, start=4):
+        (answer,) = send(dev, dec, command, seq, b'\x00' if command is T.ENABLE else b'')
+        assert answer.type == T.ACK
+        peak = max(peak, _braking_peak(dev, 10))
+    peak = max(peak, _braking_peak(dev, 2000))
+    assert peak <= 1.1
+    assert dev.state is DeviceState.DISABLED and dev.plant.mode is PlantMode.RUNNING
+    assert (np.abs(dev.plant.joint_velocities) < 0.01 * dev.plant.params.speed_limit).all()
+
+
 def test_pose_references_are_converted_by_the_device() -> None:
     from couch_bridge.messages import pose_payload
 

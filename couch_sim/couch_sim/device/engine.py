@@ -150,9 +150,8 @@ class CouchDevice:
             if self.state is not DeviceState.ESTOPPED:
                 self.state = DeviceState.STOPPED
         elif ftype is T.RESET:
-            plant.reset_mode()
+            self._disable()
             self.faults = 0
-            self.state = DeviceState.DISABLED
         elif ftype is T.ENABLE:
             if len(payload) != 1:
                 raise _Refused(Nack.BAD_PAYLOAD, 'ENABLE takes one byte')
@@ -161,9 +160,7 @@ class CouchDevice:
                     raise _Refused(Nack.NOT_ALLOWED, f'{self.state.name.lower()}: reset first')
                 self.state = DeviceState.ENABLED
             else:
-                plant.stop()
-                plant.reset_mode()
-                self.state = DeviceState.DISABLED
+                self._disable()
         elif ftype is T.SETPOINT:
             if self.state is not DeviceState.ENABLED:
                 raise _Refused(Nack.NOT_ALLOWED, f'device {self.state.name.lower()}, not enabled')
@@ -196,6 +193,16 @@ class CouchDevice:
                 self.status_rate_hz = status_rate_from(payload)
             except PayloadError as err:
                 raise _Refused(Nack.BAD_PAYLOAD, str(err)) from err
+
+    def _disable(self) -> None:
+        """To DISABLED (RESET, ENABLE 0): a couch still moving brakes to rest within its
+        limits and holds, one braking after a stop goes on braking (``Plant.reset_mode``),
+        one e-stopped holds where the brakes stopped it."""
+        if self.plant.mode is PlantMode.RUNNING:
+            self.plant.halt()
+        else:
+            self.plant.reset_mode()
+        self.state = DeviceState.DISABLED
 
     def _hello_ack(self) -> bytes:
         identity = f'{self.plant.params.model};{self.device_id};couch_sim mock 1'
