@@ -145,6 +145,23 @@ def test_the_commands_that_disable_a_moving_couch_brake_it_within_its_limits(
     assert (np.abs(dev.plant.joint_velocities) < 0.01 * dev.plant.params.speed_limit).all()
 
 
+def test_enable_0_does_not_release_an_estop() -> None:
+    """ENABLE 0 did: its reset of the plant released the brakes, and ENABLE 1 then enabled
+    the couch without a RESET."""
+    dev, dec = device()
+    send(dev, dec, T.HELLO, 1, b'\x01')
+    send(dev, dec, T.ENABLE, 2, b'\x01')
+    send(dev, dec, T.ESTOP, 3)
+    (answer,) = send(dev, dec, T.ENABLE, 4, b'\x00')
+    assert answer.type == T.ACK  # disabled it is
+    assert dev.state is DeviceState.ESTOPPED and dev.plant.mode is PlantMode.ESTOPPED
+    (answer,) = send(dev, dec, T.ENABLE, 5, b'\x01')
+    assert unpack_nack(answer.payload)[1] is Nack.NOT_ALLOWED
+    send(dev, dec, T.RESET, 6)
+    (answer,) = send(dev, dec, T.ENABLE, 7, b'\x01')
+    assert answer.type == T.ACK and dev.state is DeviceState.ENABLED
+
+
 def test_pose_references_are_converted_by_the_device() -> None:
     from couch_bridge.messages import pose_payload
 

@@ -159,7 +159,7 @@ class CouchDevice:
                 if self.state in (DeviceState.ESTOPPED, DeviceState.FAULT, DeviceState.STOPPED):
                     raise _Refused(Nack.NOT_ALLOWED, f'{self.state.name.lower()}: reset first')
                 self.state = DeviceState.ENABLED
-            else:
+            elif self.state is not DeviceState.ESTOPPED:  # only RESET releases the brakes
                 self._disable()
         elif ftype is T.SETPOINT:
             if self.state is not DeviceState.ENABLED:
