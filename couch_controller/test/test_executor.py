@@ -451,6 +451,28 @@ def test_a_released_enable_aborts_the_correction() -> None:
     assert drive_calls(actions) == [DriveAction.STOP]
 
 
+def test_a_release_and_a_new_press_mid_move_stop_and_reset_the_drive_and_command_nothing() -> None:
+    """What the drive's braking relies on (issue 30): from the release of the enable mid-move
+    to the next correction no setpoint goes out (one where the couch stands would be a new
+    target, overshot and come back to), and the new press only resets the drive, which
+    goes on braking to rest (``couch_sim.plant.core.Plant.reset_mode``)."""
+    room = Room()
+    start_a_long_move(room)
+    room.holding = False
+    released = room.take(room.ex.enable(False, room.t).actions)
+    assert drive_calls(released) == [DriveAction.STOP]
+    assert result(released, CorrectionResult.ABORTED).values[StatusKey.REASON] == 'enable released'
+    after = room.step()
+    after += room.press()  # 10 ms later: the reset waits for the stop's answer
+    after += room.answer(DriveAction.STOP)
+    after += room.answer(DriveAction.RESET)
+    after += room.run(1.0)
+    assert drive_calls(after) == [DriveAction.RESET]
+    assert room.ex.supervisor.state is MotionState.IDLE and room.ex.drive_ready
+    assert not setpoints(released + after)
+    assert not [a for a in released + after if isinstance(a, PublishReference)]
+
+
 def test_the_estop_goes_at_once_past_the_queue_and_again_after_a_reset_answer() -> None:
     room = Room()
     room.drive_report()
