@@ -10,8 +10,9 @@ and late steps every second.
 
 Inputs are validated by couch_interfaces and the kinematics; a refused setpoint or pose
 reference is logged and reported on ``/diagnostics`` and the couch holds its reference.
-``/couch/drive/stop`` decelerates and holds, ``/couch/drive/estop`` brakes at once, ``/couch/drive/reset``
-clears either; while stopped or e-stopped, references are refused.
+``/couch/drive/stop`` decelerates within the acceleration limits and holds, ``/couch/drive/estop``
+brakes at once, ``/couch/drive/reset`` clears either (a stop's braking goes on); while stopped or
+e-stopped, references are refused.
 """
 
 from __future__ import annotations
@@ -308,7 +309,8 @@ class PlantNode(CouchNode):
         return response
 
     def on_reset(self, _request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
-        """Leave stop or e-stop, holding where the couch is (nothing to do when running)."""
+        """Leave stop or e-stop (nothing to do when running): after a stop the couch goes on
+        braking to rest within its limits, after an e-stop it holds where it stands."""
         if self.plant.mode is PlantMode.ESTOPPED:
             released, why = self.latch.reset(time.monotonic())
             if not released:
