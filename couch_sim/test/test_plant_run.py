@@ -1,9 +1,9 @@
 """``Plant.run(k)``, one compiled call, is ``k`` calls of ``Plant.step()`` to the bit.
 
 Two plants of one model get the same seeded random references; one advances by ``run(k)``,
-the other by ``k`` steps, in chunks that cross the hexapod's refreshes, through stop, e-stop
-and reset_mode, with and without a command delay, and into a fault. After every chunk every
-state array is exactly equal (``np.array_equal``), and so are the poses.
+the other by ``k`` steps, in chunks that cross the hexapod's refreshes, through stop, halt,
+e-stop and reset_mode, with and without a command delay, and into a fault. After every chunk
+every state array is exactly equal (``np.array_equal``), and so are the poses.
 """
 
 from __future__ import annotations
@@ -105,6 +105,9 @@ def test_run_equals_steps(model: str, n: int, delay_s: float | None) -> None:
     for plant in (ran, stepped):
         plant.reset_mode()
     in_chunks(ran, stepped, rng, 'after the stop')
+    for plant in (ran, stepped):
+        plant.halt()
+    in_chunks(ran, stepped, rng, 'halted')
     for plant in (ran, stepped):
         plant.estop()
     in_chunks(ran, stepped, rng, 'e-stopped')
