@@ -163,6 +163,144 @@ def test_estop_brakes_at_once_and_refuses_until_reset() -> None:
     np.testing.assert_allclose(plant.joints, frozen, atol=2e-5)  # holds where it stopped
 
 
+# ---------------------------------------------------------------- stops within the limits
+
+MODELS = ('tilt_roll', 'hexapod', 'pps')
+#: The peak |measured joint acceleration| of a stop, relative to the joint's acceleration
+#: limit: the drives follow the trajectory generator with some lag (bench/bench_stops.py).
+MEASURED_MARGIN = 1.1
+
+
+def _at_full_speed(model: str, synchronize: bool = True) -> Plant:
+    """A couch of ``model`` on a move of every joint, 0.3 s after its leading joint reached
+    the speed limit (joints running forward and backward)."""
+    params = default_parameters(model).with_values(synchronize=synchronize)
+    plant = Plant(params)
+    if model == 'hexapod':
+        goal = plant.kinematics.inverse(pose_from_correction([0.02, 0.08, 0.03], np.radians([1.0, -0.5, 1.5])))
+    else:
+        goal = np.array([1.0, -0.7, 0.5, -0.85, 0.4, -0.6]) * params.speed_limit * 3.0
+    plant.set_joint_reference(goal)
+    ramp_s = float(np.max(params.speed_limit / params.accel_limit))
+    plant.run(round((params.command_delay_s + ramp_s + 0.3) / params.step_s))
+    assert np.max(np.abs(plant.trajectory_velocity) / params.speed_limit) == pytest.approx(1.0)
+    return plant
+
+
+def _record(plant: Plant, steps: int) -> tuple[np.ndarray, np.ndarray]:
+    """The measured and the trajectory generator's joint velocities, now and after each of
+    ``steps`` steps: (steps + 1, 6) each."""
+    measured, trajectory = [plant.joint_velocities[0].copy()], [plant.trajectory_velocity[0].copy()]
+    for _ in range(steps):
+        plant.step()
+        measured.append(plant.joint_velocities[0].copy())
+        trajectory.append(plant.trajectory_velocity[0].copy())
+    return np.array(measured), np.array(trajectory)
+
+
+def _peaks(plant: Plant, *records: tuple[np.ndarray, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """Peak |measured| and |trajectory| joint acceleration over consecutive records, per
+    joint, relative to the joints' acceleration limits."""
+    limit = plant.params.accel_limit * plant.params.step_s
+    measured = np.concatenate([r[0][1:] if k else r[0] for k, r in enumerate(records)])
+    trajectory = np.concatenate([r[1][1:] if k else r[1] for k, r in enumerate(records)])
+    return (np.abs(np.diff(measured, axis=0)).max(axis=0) / limit,
+            np.abs(np.diff(trajectory, axis=0)).max(axis=0) / limit)
+
+
+def _at_rest(plant: Plant) -> bool:
+    return bool((np.abs(plant.joint_velocities) < 0.01 * plant.params.speed_limit).all()
+                and (plant.trajectory_velocity == 0.0).all())
+
+
+@pytest.mark.parametrize('synchronize', [True, False], ids=['synchronized', 'unsynchronized'])
+@pytest.mark.parametrize('model', MODELS)
+def test_a_stop_at_full_speed_brakes_within_the_joints_limits(model: str, synchronize: bool) -> None:
+    plant = _at_full_speed(model, synchronize)
+    start, velocity = plant.trajectory_position.copy(), plant.trajectory_velocity.copy()
+    plant.stop()
+    measured_peak, trajectory_peak = _peaks(plant, _record(plant, 3000))
+    assert trajectory_peak.max() <= 1.0 + 1e-9
+    assert measured_peak.max() <= MEASURED_MARGIN, measured_peak
+    assert _at_rest(plant)
+    np.testing.assert_allclose(plant.trajectory_position, plant.reference, rtol=0, atol=1e-12)
+    if synchronize:  # on its path: every joint covered the same share of its velocity
+        share = (plant.trajectory_position - start) / velocity
+        np.testing.assert_allclose(share, share[0, 0], rtol=1e-6)
+
+
+@pytest.mark.parametrize('delay_ms', [1, 10, 100])
+@pytest.mark.parametrize('model', MODELS)
+def test_a_reset_during_braking_keeps_the_ramp(model: str, delay_ms: int) -> None:
+    """Issue 30's probe: a stop and a reset back to back stopped the hexapod at 626 mm/s²
+    (its limit 72.93): the reset froze the trajectory at the measured joints, at rest."""
+    plant, stopped = _at_full_speed(model), _at_full_speed(model)
+    plant.stop()
+    stopped.stop()
+    braking = _record(plant, delay_ms)
+    plant.reset_mode()
+    assert plant.mode is PlantMode.RUNNING
+    measured_peak, trajectory_peak = _peaks(plant, braking, _record(plant, 3000 - delay_ms))
+    assert trajectory_peak.max() <= 1.0 + 1e-9
+    assert measured_peak.max() <= MEASURED_MARGIN, measured_peak
+    assert _at_rest(plant)
+    stopped.run(3000)
+    # It braked as the stop alone did, to the same place, and holds there.
+    np.testing.assert_array_equal(plant.trajectory_position, stopped.trajectory_position)
+    np.testing.assert_allclose(plant.joints, stopped.joints, rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize('model', MODELS)
+def test_after_a_reset_during_braking_a_new_reference_is_followed_within_the_limits(model: str) -> None:
+    plant = _at_full_speed(model)
+    plant.stop()
+    braking = _record(plant, 10)
+    plant.reset_mode()
+    plant.set_joint_reference(np.zeros(6))  # back where the move began
+    _, trajectory_peak = _peaks(plant, braking, _record(plant, 6000))
+    assert trajectory_peak.max() <= 1.0 + 1e-9
+    np.testing.assert_allclose(plant.joints, 0.0, rtol=0, atol=1e-5)
+
+
+@pytest.mark.parametrize('model', MODELS)
+def test_a_halt_brakes_within_the_limits_and_still_takes_references(model: str) -> None:
+    plant, stopped = _at_full_speed(model), _at_full_speed(model)
+    plant.halt()
+    stopped.stop()
+    assert plant.mode is PlantMode.RUNNING
+    measured_peak, trajectory_peak = _peaks(plant, _record(plant, 3000))
+    assert trajectory_peak.max() <= 1.0 + 1e-9
+    assert measured_peak.max() <= MEASURED_MARGIN, measured_peak
+    assert _at_rest(plant)
+    stopped.run(3000)
+    np.testing.assert_array_equal(plant.trajectory_position, stopped.trajectory_position)
+    plant.set_joint_reference(np.zeros(6))  # accepted: the couch is running
+    plant.run(6000)
+    np.testing.assert_allclose(plant.joints, 0.0, rtol=0, atol=1e-5)
+
+
+def test_a_halt_mid_braking_and_a_new_reference_follow_from_the_motion() -> None:
+    """A reference after a halt, while the couch still brakes, starts from that motion: no
+    jump of the trajectory's velocity."""
+    plant = _at_full_speed('hexapod')
+    plant.halt()
+    braking = _record(plant, 100)
+    plant.set_joint_reference(np.zeros(6))
+    measured_peak, trajectory_peak = _peaks(plant, braking, _record(plant, 4000))
+    assert trajectory_peak.max() <= 1.0 + 1e-9
+    assert measured_peak.max() <= MEASURED_MARGIN, measured_peak
+
+
+def test_a_halt_does_not_release_an_estop() -> None:
+    plant = _at_full_speed('pps')
+    plant.estop()
+    frozen = plant.joints.copy()
+    plant.halt()
+    assert plant.mode is PlantMode.ESTOPPED
+    plant.run(100)
+    assert np.array_equal(plant.joints, frozen)
+
+
 @pytest.mark.parametrize('model', ['pps', 'tilt_roll'])
 def test_serial_plants_follow_joint_setpoints(model: str) -> None:
     plant = Plant(default_parameters(model))
