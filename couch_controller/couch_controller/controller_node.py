@@ -235,6 +235,13 @@ HELP = NodeHelp(
 )
 
 
+#: Another controller's arm keeps this one from enabling for this long after it was seen, s.
+OTHER_ARM_MEMORY_S = 0.5
+#: A controller enables only once it has listened this long for another's arms, s (they come
+#: at 20 Hz or more, once discovery has matched: 0.5 s announcements here).
+LISTEN_BEFORE_ENABLE_S = 1.0
+
+
 class ControllerNode(CouchNode):
     """See the module docstring. The decisions are the executor's
     (:class:`~couch_controller.executor.CorrectionExecutor`); this node converts and
@@ -345,6 +352,8 @@ class ControllerNode(CouchNode):
         self.conflict = ''  # why another commander keeps this one from enabling ('' none)
         self.other_arm_s = -math.inf  # monotonic-ish ROS time of another commander's arm
         self.other_arm_by = ''
+        self.same_name = 1  # nodes of this controller's name on the graph, itself included
+        self.started_s = self.now_s()
         self.create_subscription(DiagnosticStatus, names.TOPIC_DRIVE_ARM, self.on_arm_seen,
                                  qos.COMMAND)
         self.create_timer(1.0 / p['arm_rate_hz'], self.on_arm_tick)
@@ -442,8 +451,9 @@ class ControllerNode(CouchNode):
         response.success, response.message = reply.success, reply.message
 
     def on_enable(self, request: SetBool.Request, response: SetBool.Response) -> SetBool.Response:
-        if request.data and self.conflict:
-            response.success, response.message = False, f'cannot enable: {self.conflict}'
+        conflict = self.commander_conflict() if request.data else ''
+        if conflict:
+            response.success, response.message = False, f'cannot enable: {conflict}'
             self.get_logger().warning(response.message, throttle_duration_sec=1.0)
             return response
         self._answer(self.core.enable(bool(request.data), self.now_s()), response)
@@ -491,17 +501,31 @@ class ControllerNode(CouchNode):
         self.perform(self.core.arm_lost(reason, self.now_s()))
         self.on_arm_tick()
 
+    def commander_conflict(self) -> str:
+        """Why another commander keeps this controller from enabling now ('' if none):
+        another node of its name (always), or, unless this controller holds the drives
+        already, another controller's genuine live arm, or a start too recent to have heard
+        one."""
+        if self.same_name > 1:
+            return (f'{self.same_name} nodes named {self.get_fully_qualified_name()} on the '
+                    'graph: one commander at a time (stop the other, or rename one)')
+        if self.armed:
+            return ''  # the holder: the drives refuse the other's arms
+        if self.now_s() - self.other_arm_s < OTHER_ARM_MEMORY_S:
+            return f'the drives are armed by another controller ({self.other_arm_by})'
+        if self.now_s() - self.started_s < LISTEN_BEFORE_ENABLE_S:
+            return ('starting: listening for another controller\'s arms for '
+                    f'{LISTEN_BEFORE_ENABLE_S:g} s')
+        return ''
+
     def check_commanders(self) -> None:
         """Another node of this name, or another controller arming the drives: this one
         then neither enables nor arms (and lets go if it was enabled)."""
         me = self.get_name(), self.get_namespace()
-        same = sum(1 for n in self.get_node_names_and_namespaces() if n == me)
-        conflict = ''
-        if same > 1:
-            conflict = (f'{same} nodes named {self.get_fully_qualified_name()} on the graph: '
-                        'one commander at a time (stop the other, or rename one)')
-        elif self.now_s() - self.other_arm_s < 0.5:
-            conflict = f'the drives are armed by another controller ({self.other_arm_by})'
+        self.same_name = sum(1 for n in self.get_node_names_and_namespaces() if n == me)
+        conflict = self.commander_conflict()
+        if conflict.startswith('starting'):
+            conflict = ''
         if conflict and conflict != self.conflict:
             self.get_logger().error(f'{conflict}: not enabling')
             if self.core.supervisor.may_move:

@@ -62,12 +62,16 @@ def alive(probe: Probe) -> None:
         assert process.returncode is None, f'{name} died:\n{process.output()}'
 
 
-def publish_for(probe: Probe, seconds: float, send: Callable[[], None],
-                rate_hz: float = 50.0) -> None:
+def publish_for(probe: Probe, seconds: float, send: Callable[[], object],
+                rate_hz: float = 50.0) -> int:
+    """Call ``send`` at ``rate_hz`` for ``seconds``, spinning between; how often it was."""
     end = time.monotonic() + seconds
+    count = 0
     while time.monotonic() < end:
         send()
+        count += 1
         probe.spin(lambda: False, 1.0 / rate_hz)
+    return count
 
 
 def two_mm_setpoint(probe: Probe) -> JointState:
@@ -91,9 +95,10 @@ def test_a_stray_publisher_moves_nothing_while_nobody_holds_the_enable(
     poses = probe.node.create_publisher(PoseStamped, names.TOPIC_REFERENCE_POSE, qos.COMMAND)
     assert probe.spin(lambda: setpoints.get_subscription_count() > 0
                       and poses.get_subscription_count() > 0, 10)
-    publish_for(probe, 1.5, lambda: (setpoints.publish(two_mm_setpoint(probe)),
-                                     poses.publish(two_mm_up(probe))))
-    assert probe.spin(lambda: plant_value(probe, 'commands_refused_unarmed') >= 50, 5)
+    sent = publish_for(probe, 1.5, lambda: (setpoints.publish(two_mm_setpoint(probe)),
+                                            poses.publish(two_mm_up(probe))))
+    assert probe.spin(lambda: plant_value(probe, 'commands_refused_unarmed') >= 2 * sent, 5), \
+        (sent, probe.diagnostic('couch_plant'))
     only_the_plant_publishes_joint_states(probe)
     assert probe.moved_since(start) <= HOLD
     status = probe.diagnostic('couch_plant')
@@ -114,8 +119,9 @@ def test_a_stray_publisher_beside_an_armed_controller_stops_the_drive_following(
     start = len(probe.joints)
     setpoints = probe.node.create_publisher(JointState, names.TOPIC_SETPOINT, qos.COMMAND)
     assert probe.spin(lambda: setpoints.get_subscription_count() > 0, 10)
-    publish_for(probe, 1.5, lambda: setpoints.publish(two_mm_setpoint(probe)))
-    assert probe.spin(lambda: plant_value(probe, 'commands_refused_foreign') >= 20, 5)
+    sent = publish_for(probe, 1.5, lambda: setpoints.publish(two_mm_setpoint(probe)))
+    assert probe.spin(lambda: plant_value(probe, 'commands_refused_foreign') >= sent, 5), \
+        (sent, probe.diagnostic('couch_plant'))
     status = probe.diagnostic('couch_plant')
     assert status is not None and 'couch_test_probe' in status.values['last_refusal'], status
     only_the_plant_publishes_joint_states(probe)
@@ -357,7 +363,7 @@ def test_a_second_controller_with_the_key_cannot_enable_beside_the_armed_one(
         # (At first it may refuse for want of couch state, before it saw the arms.)
         return not answer[-1].success and 'armed by another' in answer[-1].message
     assert probe.spin(refused, 10), answer
-    assert all(not a.success for a in answer), answer
+    assert all(not a.success for a in answer), answer  # never enabled, not for a moment
     assert 'armed by another controller (/couch_controller#' in answer[-1].message, answer[-1]
     status = probe.diagnostic('couch_plant')
     assert status is not None and status.values['armed_by'].startswith('/couch_controller#')
