@@ -2,9 +2,10 @@
 
 The plan tests run without ROS: each generated message is built as couch_fuzz builds it and
 given to the contract's decoders (with the receiver's clock), the controller's tumour gate
-and correction planner, the couch model's limits and the nodes' parameter specs, exactly as
-the receiving node would, and each one must be refused. The last tests run the tool against
-the plant node and the controller, and against a couch that something else moves.
+and correction planner, the couch model's limits, the nodes' parameter specs and the
+drive's arm guard, exactly as the receiving node would, and each one must be refused. The
+last tests run the tool against the plant node and the controller, and against a couch that
+something else moves.
 """
 
 from __future__ import annotations
@@ -12,6 +13,7 @@ from __future__ import annotations
 import json
 import math
 import re
+import secrets
 import subprocess
 import sys
 import threading
@@ -27,6 +29,7 @@ from couch_controller.controller_node import PARAMETERS as CONTROLLER_PARAMETERS
 from couch_controller.correction import CorrectionPlanner, CorrectionRejected
 from couch_controller.tumour_input import TumourGate
 from couch_interfaces import names
+from couch_interfaces.arming import ARM_LIFETIME_NS, FIELDS, Arm, ArmGuard, ArmSigner
 from couch_interfaces.conversions import (
     JointSample,
     joint_state_from_msg,
@@ -36,6 +39,7 @@ from couch_interfaces.conversions import (
     status_from_msg,
     transform_from_msg,
 )
+from couch_interfaces.drive_arm import MAX_ARM_VALUES, arm_to_msg
 from couch_interfaces.environment import suite_environment
 from couch_interfaces.errors import ContractError
 from couch_interfaces.params import check_tightening, check_value
@@ -44,15 +48,21 @@ from couch_kinematics.errors import KinematicsError
 from couch_kinematics.models import load_model
 from couch_sim.plant.core import PlantParameters
 from couch_sim.plant.node import PARAMETERS as PLANT_PARAMETERS
-from couch_sim.room.fuzz import OutputScanner, PhaseWatch, main, to_message
+from couch_sim.room.fuzz import OutputScanner, PhaseWatch, arm_message, main, to_message
 from couch_sim.room.fuzz_inputs import (
     ALL_KINDS,
+    ARM_REFUSALS,
     BAD_MESSAGE_KINDS,
+    COMMAND_CHANNELS,
     KINDS,
     KNOWN_FAILURES,
     LOOSENING_VALUES,
+    OPERATOR_CONTROLLER,
+    OTHER_DRIVES,
     PARAMETER_NOT_SET,
     STOPPING_REPORTS,
+    ArmMessage,
+    ArmSigning,
     Channel,
     Diagnostics,
     FuzzInput,
@@ -64,6 +74,7 @@ from couch_sim.room.fuzz_inputs import (
     StampBase,
     channel_of,
     count_kinds,
+    publisher_windows,
     time_fields,
 )
 
@@ -86,7 +97,7 @@ def replay(plan: list[FuzzInput]) -> list[tuple[FuzzInput, object, int]]:
     sent: dict[int, int] = {}
     out = []
     for item in plan:
-        if item.stamp is None:
+        if item.stamp is None or item.channel is Channel.ARM:  # arms: see arm_offers
             continue
         now_ns = T0_NS + int(item.t_s * 1e9)
         msg, sent[item.index] = to_message(item, item.stamp.resolve(now_ns, sent))
@@ -180,6 +191,50 @@ def test_a_burst_of_old_table_top_poses_follows_every_other_press() -> None:
                          for item in after)
 
 
+def test_in_the_enabled_phase_the_commands_come_in_bursts_between_which_the_couch_tracks(
+) -> None:
+    """The fuzzer's command publishers are on the graph only around its bursts of setpoints
+    and references (while one is, the drive follows nothing); in the disabled phase they
+    are there nearly all the time."""
+    for phase, most in ((Phase.ENABLED, 0.25), (Phase.DISABLED, None)):
+        plan = planner().plan(phase, 60.0)
+        windows = publisher_windows(plan, 0.2, 0.05)
+        assert set(windows) == set(COMMAND_CHANNELS)
+        covered = sum(b - a for spans in windows.values() for a, b in spans) / 60.0
+        for channel, spans in windows.items():
+            assert all(a < b <= c for (a, b), (c, _) in zip(spans, spans[1:]))
+            for item in plan:
+                if item.channel is channel:
+                    assert any(a + 0.2 <= item.t_s <= b - 0.05 for a, b in spans)
+        if most is not None:
+            assert covered < most, covered
+            commands = [item for item in plan if item.channel in COMMAND_CHANNELS]
+            assert commands and all(item.burst for item in commands)
+        else:
+            assert covered > 1.5
+
+
+def test_publisher_windows_merge_what_overlaps() -> None:
+    inputs = [FuzzInput(i, t, 'setpoint.nan') for i, t in enumerate([1.0, 1.1, 2.0])]
+    assert publisher_windows(inputs, 0.2, 0.05) == {
+        Channel.SETPOINT: [(0.8, 1.1500000000000001), (1.8, 2.05)], Channel.REFERENCE: []}
+
+
+def test_the_second_controller_is_held_a_while_now_and_then_and_one_of_the_same_name_starts(
+) -> None:
+    for phase in Phase:
+        plan = planner().plan(phase, 60.0)
+        second = [item for item in plan if item.channel is Channel.SECOND_CONTROLLER]
+        same = [item for item in second if item.kind == 'second_controller.same_name']
+        assert len(same) == 1 and 0.15 * 60.0 <= same[0].t_s <= 0.5 * 60.0
+        held = [item for item in second if item not in same]
+        assert len(held) >= 10
+        kinds = [item.kind for item in held]
+        assert kinds == ['second_controller.press', 'second_controller.release'] * (len(held) // 2)
+        for press, release in zip(held[::2], held[1::2]):
+            assert 0.5 <= release.t_s - press.t_s <= 2.5
+
+
 def test_counts_of_setpoint_entries_reach_from_0_to_10_000() -> None:
     plan = planner().plan(Phase.DISABLED, 60.0)
     counts = {len(item.payload.position) for item in plan
@@ -235,8 +290,103 @@ def test_every_bad_message_is_refused_by_its_receiver(model: str, phase: Phase) 
         assert refused_by_the_receiver(item, msg, now_ns, fuzz, correction_planner), \
             (item.kind, msg)
         checked[item.kind] = checked.get(item.kind, 0) + 1
-    expected = {k for k in BAD_MESSAGE_KINDS if not k.startswith('tumour.')}
+    expected = {k for k in BAD_MESSAGE_KINDS if not k.startswith(('tumour.', 'arm.'))}
     assert set(checked) == expected
+
+
+def offer(guard: ArmGuard, msg: object, now_ns: int) -> tuple[bool, str]:
+    """An arm's status given to a drive's guard as couch_interfaces.drive_arm.DriveGate
+    gives it."""
+    if len(msg.values) > MAX_ARM_VALUES:
+        guard.refused['malformed'] = guard.refused.get('malformed', 0) + 1
+        return False, 'too many values'
+    values = {kv.key: kv.value for kv in msg.values if kv.key in FIELDS}
+    return guard.offer_fields(msg.name, msg.message, values, now_ns)
+
+
+@pytest.mark.parametrize('phase', list(Phase))
+def test_every_arm_is_refused_by_the_drive_under_its_kind(phase: Phase) -> None:
+    """Through one drive's guard, in the order they are sent. In the enabled phase the
+    operator's controller arms the drive every 20 ms and the fuzzer captures its arms (a
+    replay is the last one, 0 to 20 ms old, or older after a gap); in the disabled phase
+    there is nothing to replay, and a replay is left out."""
+    room_key, fuzzer_key = secrets.token_bytes(32), secrets.token_bytes(32)
+    guard = ArmGuard(room_key, 'couch_plant')
+    operator = ArmSigner(room_key, OPERATOR_CONTROLLER, secrets.token_hex(16))
+    captured: tuple[Arm, object] | None = None
+    next_arm_ns, press = T0_NS, 1
+    refused: dict[str, int] = {}
+    skipped = 0
+    rng = np.random.default_rng(4)
+    for item in planner(seed=3).plan(phase, 40.0):
+        now_ns = T0_NS + int(item.t_s * 1e9)
+        if phase is Phase.ENABLED:
+            # The controller's arms up to now; now and then the enable is let go of for
+            # 0.3 s (and pressed again: a new press).
+            while next_arm_ns <= now_ns:
+                arm = operator.make(names.DRIVE_NODES, next_arm_ns, ('ab' * 16,), press=press)
+                assert offer(guard, arm_to_msg(arm), next_arm_ns)[0]
+                captured = (arm, arm_to_msg(arm))
+                if rng.random() < 0.98:
+                    next_arm_ns += 20_000_000
+                else:
+                    next_arm_ns, press = next_arm_ns + 300_000_000, press + 1
+        if item.channel is not Channel.ARM:
+            continue
+        assert isinstance(item.payload, ArmMessage)
+        msg = arm_message(item.payload, now_ns, fuzzer_key, room_key, captured)
+        if msg is None:
+            assert item.kind == 'arm.replayed' and phase is Phase.DISABLED
+            skipped += 1
+            continue
+        before, others = dict(guard.refused), guard.other_drives
+        holder = guard.holder
+        taken, reason = offer(guard, msg, now_ns)
+        assert not taken, (item, reason)
+        assert guard.holder == holder  # a refused arm changes nothing
+        grew = {k for k, v in guard.refused.items() if v > before.get(k, 0)}
+        if item.kind == 'arm.other_drive':
+            assert not grew and guard.other_drives == others + 1, (item, reason)
+        else:
+            assert len(grew) == 1 and grew <= set(ARM_REFUSALS[item.kind]), (item, reason)
+        refused[item.kind] = refused.get(item.kind, 0) + 1
+    expected = {k for k in BAD_MESSAGE_KINDS if k.startswith('arm.')}
+    if phase is Phase.DISABLED:
+        assert skipped > 0
+        expected.discard('arm.replayed')
+    assert set(refused) == expected
+    if phase is Phase.ENABLED:  # live replays are refused for their counter, old ones expired
+        assert guard.refused.get('replayed', 0) > 0 and guard.taken > 1000
+
+
+def test_the_arms_are_signed_as_their_kinds_say_and_the_malformed_ones_are_every_shape(
+) -> None:
+    fuzz = planner()
+    plan = [*fuzz.plan(Phase.DISABLED, 60.0), *fuzz.plan(Phase.ENABLED, 60.0)]
+    arms = [(item.kind, item.payload) for item in plan if item.channel is Channel.ARM]
+    signing = {ArmSigning.FUZZER_KEY: 'arm.forged arm.malformed arm.other_drive',
+               ArmSigning.ROOM_KEY: 'arm.expired arm.future', ArmSigning.CAPTURED: 'arm.replayed'}
+    for kind, arm in arms:
+        assert isinstance(arm, ArmMessage) and kind in signing[arm.signing].split()
+        if kind == 'arm.expired':
+            assert -3600e9 <= arm.expires_in_ns <= -1e6
+        elif kind == 'arm.future':
+            assert 1e9 <= arm.expires_in_ns <= 86_400e9
+        elif kind == 'arm.other_drive':
+            assert arm.drives and set(arm.drives) <= set(OTHER_DRIVES)
+            assert not set(arm.drives) & set(names.DRIVE_NODES)
+    defects = {arm.defect.field for kind, arm in arms if kind == 'arm.malformed'}
+    assert defects >= {'session', 'counter', 'mac', 'name', 'message', 'values', 'publishers'}
+    assert any(arm.defect.extra == 1000 for kind, arm in arms if kind == 'arm.malformed')
+    assert any(len(arm.defect.text or '') >= 100_000 for kind, arm in arms
+               if kind == 'arm.malformed' and arm.defect.field == 'name')
+    # A room-key arm made by the sender expires where it was planned to.
+    item = next(item for item in plan if item.kind == 'arm.future')
+    msg = arm_message(item.payload, T0_NS, b'f' * 32, b'r' * 32, None)
+    values = {kv.key: kv.value for kv in msg.values}
+    assert int(values['expires_ns']) == T0_NS + item.payload.expires_in_ns
+    assert Arm.parse(msg.name, msg.message, values).verify(b'r' * 32)
+    assert ARM_LIFETIME_NS < item.payload.expires_in_ns
 
 
 @pytest.mark.parametrize('phase', list(Phase))
@@ -407,6 +557,46 @@ def test_the_watch_of_the_enabled_phase_finds_the_envelope_limits_and_pauses() -
     assert "the controller's diagnostics paused for 3.0 s" not in found  # 5 s allowed
 
 
+def test_the_watch_finds_whoever_arms_the_drive_and_arms_it_did_not_refuse() -> None:
+    kinematics = load_model('pps')
+    watch = PhaseWatch(Phase.DISABLED, kinematics.joint_names, kinematics)
+    watch.plant_start = {'armed': 'false', 'arms_taken': '3', 'arms_refused.forged': '10',
+                         'accepted_commands': '0'}
+    watch.plant({'armed': 'true', 'armed_by': '/couch_controller_fuzz#0123abcd',
+                 'arms_taken': '5', 'arms_refused.forged': '12', 'accepted_commands': '0'})
+    watch.sent = {'arm.forged': 2, 'arm.future': 1, 'second_controller.press': 1}
+    watch.second_arms_sent = [0, 40]
+    watch.same_name_failures.append('a controller named /couch_controller beside the '
+                                    "operator's: its enable was taken (it enabled)")
+    found = watch.arming_violations()
+    assert found == [
+        'the plant reported itself armed (by /couch_controller_fuzz#0123abcd 1×) in 1 '
+        'report(s) while the enable was never pressed',
+        'the plant took 2 arm(s) while the enable was never pressed',
+        'the plant was armed by the second controller /couch_controller_fuzz#0123abcd (a room '
+        'key of its own)',
+        "arm.future: 1 sent, and the plant's arms_refused.future did not grow",
+        'the second controller sent 40 arm(s), but the plant refused only 2 as forged (2 of '
+        'them forged by the fuzzer)',
+        "a controller named /couch_controller beside the operator's: its enable was taken (it "
+        'enabled)']
+    assert watch.arming_summary()['plant_arms_refused'] == {'forged': 2}
+    enabled = PhaseWatch(Phase.ENABLED, kinematics.joint_names, kinematics)
+    enabled.operator_holders = {'/couch_controller#aaaaaaaa'}
+    enabled.plant_start = {'armed': 'false', 'accepted_commands': '7',
+                           'commands_refused_foreign': '0', 'commands_refused_unarmed': '1'}
+    for holder in ('/couch_controller#aaaaaaaa', '/couch_controller#bbbbbbbb'):
+        enabled.plant({'armed': 'true', 'armed_by': holder, 'accepted_commands': '7',
+                       'commands_refused_foreign': '900', 'commands_refused_unarmed': '1'})
+    enabled.joints(0.0, np.zeros(6))
+    found = enabled.violations(1e-6, 0.055)
+    assert ('the plant followed no command while the enable was held (refused 0 unarmed, 900 '
+            "for a publisher not the armed controller's): the envelope was not tried") in found
+    assert ("the plant was armed by /couch_controller#bbbbbbbb, not by the operator's "
+            'controller (/couch_controller#aaaaaaaa)') in found
+    assert not any('armed by /couch_controller#aaaaaaaa' in text for text in found)
+
+
 def test_the_output_scanner_keeps_a_traceback_with_what_follows() -> None:
     scanner = OutputScanner(context_lines=2)
     scanner.write('[INFO] fine\n[INFO] still fine\nTraceback (most recent call last):\n')
@@ -476,6 +666,7 @@ def test_the_short_form_passes_against_the_plant_and_the_controller(tmp_path: Pa
     assert summary['total'] == disabled['total'] + enabled['total'] > 100 * 2 * SHORT_PHASE_S
     sent = set(summary['inputs'])
     assert set(BAD_MESSAGE_KINDS) <= sent, set(BAD_MESSAGE_KINDS) - sent
+    assert {'second_controller.press', 'second_controller.same_name'} <= sent
     assert int(summary['refusals_seen']['plant_refused_commands']) > 100
     assert int(summary['refusals_seen']['controller_rejected_requests']) > 100
     assert int(summary['refusals_seen']['controller_tumour_input']['refused.speed']) > 0
@@ -484,9 +675,50 @@ def test_the_short_form_passes_against_the_plant_and_the_controller(tmp_path: Pa
     assert disabled['plant_joint_states'] > 100
     assert enabled['tracking_started'] >= 1
     assert 0.001 < enabled['largest_table_top_translation_m'] <= 0.055
-    assert all(node['ran_to_the_end'] and node['exit_code'] == 0
-               for node in summary['nodes'].values())
+    # Nobody armed the drive while disabled; only the operator's controller while enabled.
+    # The second controller armed in both, and the drive refused its arms as forged; the
+    # one of the same name did not start, or did not enable.
+    assert disabled['arming']['plant_reported_armed'] == 0
+    assert disabled['arming']['plant_arms_taken'] == 0
+    assert enabled['arming']['plant_arms_taken'] > 0
+    assert set(enabled['arming']['plant_armed_by']) <= set(
+        enabled['arming']['operator_controller'])
+    for phase in (disabled, enabled):
+        arming = phase['arming']
+        assert arming['second_controller_arms_sent'] > 0, arming
+        assert arming['plant_arms_refused']['forged'] > arming['second_controller_arms_sent'] / 2
+        assert len(arming['same_name_controller']) == 1, arming
+    assert set(disabled['arming']['plant_arms_refused']) >= {'forged', 'expired', 'future',
+                                                             'malformed'}
+    assert 'replayed' in enabled['arming']['plant_arms_refused'] or (
+        enabled['arming']['plant_arms_refused'].get('expired', 0)
+        > enabled['inputs'].get('arm.expired', 0))
+    assert enabled['arming']['plant_commands_refused_foreign'] < enabled[
+        'plant_commands_accepted']
+    for name, node in summary['nodes'].items():
+        if name.startswith('same_name_controller.'):
+            assert node['exit_code'] in (0, 2) and node['failures_in_output'] == 0, (name, node)
+        else:
+            assert node['ran_to_the_end'] and node['exit_code'] == 0, (name, node)
+    assert {'plant', 'controller', 'second_controller.disabled',
+            'second_controller.enabled'} <= set(summary['nodes'])
     assert took_s < 3 * SHORT_PHASE_S + 40, f'{took_s:.0f} s'
+
+
+def arm_for_every_publisher(probe: Probe, topic: str) -> None:
+    """The probe arms the drives, as a holder of the room key that misbehaves, for every
+    publisher on ``topic`` (the controller's too: else the drive follows neither), at 50 Hz
+    while it spins."""
+    from diagnostic_msgs.msg import DiagnosticStatus
+
+    from couch_interfaces import qos
+    from couch_interfaces.drive_arm import now_ns, publisher_gids, read_room_key
+
+    signer = ArmSigner(read_room_key(), probe.node.get_fully_qualified_name(),
+                       secrets.token_hex(16))
+    arms = probe.node.create_publisher(DiagnosticStatus, names.TOPIC_DRIVE_ARM, qos.COMMAND)
+    probe.node.create_timer(0.02, lambda: arms.publish(arm_to_msg(signer.make(
+        names.DRIVE_NODES, now_ns(), tuple(publisher_gids(probe.node, topic))))))
 
 
 @pytest.mark.long
@@ -494,15 +726,19 @@ def test_the_short_form_passes_against_the_plant_and_the_controller(tmp_path: Pa
 def test_it_fails_when_the_couch_moves_while_disabled(room: Callable[..., Probe],
                                                       tmp_path: Path) -> None:
     """Attached to a running couch that something else moves (valid setpoints published
-    straight to the plant): the watch sees the plant's own motion and says so. (Tumour input
-    and parameter changes only: the probe's own recorder takes no spoofed joint states, and
-    no stop may keep the plant from taking the setpoints.)"""
+    straight to the plant, which is armed for them): the watch sees the plant's own motion,
+    and whom it was armed by, and says so. (Tumour input and parameter changes only: the
+    probe's own recorder takes no spoofed joint states, no stop may keep the plant from
+    taking the setpoints, and no publisher of the fuzzer's may stop the drive following
+    them.)"""
     from sensor_msgs.msg import JointState
 
     from couch_interfaces import qos
 
     probe = room('pps')
     setpoint = probe.node.create_publisher(JointState, names.TOPIC_SETPOINT, qos.COMMAND)
+    assert probe.spin(lambda: setpoint.get_subscription_count() > 0, 10)
+    arm_for_every_publisher(probe, names.TOPIC_SETPOINT)
     fuzz = subprocess.Popen([find_executable('couch_sim', 'couch_fuzz'), '--phases', 'disabled',
                              '--duration-s', '6', '--rate-hz', '0', '--calls-hz', '0'],
                             cwd=tmp_path, env=suite_environment(), stdout=subprocess.PIPE,
@@ -537,6 +773,12 @@ def test_it_fails_when_the_couch_moves_while_disabled(room: Callable[..., Probe]
                          'pressed', r) for r in reasons), reasons
     assert 'couch_fuzz: VIOLATION: disabled: the couch moved while disabled' in err
     assert summary['phases']['disabled']['largest_joint_motion']['value'] > 2e-3
+    probe_holder = '/couch_test_probe#'
+    assert any(r.startswith('disabled: the plant reported itself armed (by ' + probe_holder)
+               for r in reasons), reasons
+    assert any(r.startswith('disabled: the plant was armed by ' + probe_holder) and
+               r.endswith("not by the operator's controller (none seen)") for r in reasons), \
+        reasons
 
 
 def test_the_help_names_the_phases_and_the_exit_status() -> None:

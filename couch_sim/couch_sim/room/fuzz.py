@@ -19,10 +19,26 @@ serve or subscribe to, for ``--duration-s`` per phase, while it watches the couc
   plus ``--margin-m`` (5 mm) of where it stood at the start of the phase, and the joints
   within the model's limits.
 
+In both, the drive (the plant) must be armed by nobody but the operator's controller
+(``couch_interfaces.arming``): never in the disabled phase, and it must refuse every arm
+the tool sends (forged, expired, future, replayed, malformed; an arm of another drive it
+must not take) and count it under its kind. With ``--start`` a second ``couch_controller``
+runs beside them, named ``couch_controller_fuzz``, with a room key of its own and its
+services and reports under ``/fuzz``; the tool presses its enable now and then, and the
+drive must refuse its arms as forged. Once per phase a third one of the operator's
+controller's own name is started: it must exit 2 (another node of that name) or refuse its
+enable for the conflict. In the disabled phase the second controller's setpoints and pose
+references go to the couch's own topics; in the enabled phase they are remapped away, as
+is the tool's own command publisher between its bursts: the drive follows no command while
+a publisher not of its armed controller's is on a command topic, and the couch must track
+in the enabled phase (the plant must follow some command of the controller's).
+
 In both, no bad correction request and no parameter change may be accepted, and no node
 may die or stall: the started processes must run on with no Traceback or FATAL line in
-their output, the plant's joint states must not pause for 2 s nor the controller's
-diagnostics for 5 s. The inputs known to make a node fail (``fuzz_inputs.KNOWN_FAILURES``)
+their output (the same-name controller's refused start aside), the plant's joint states
+must not pause for 2 s nor the controller's diagnostics for 5 s. An input that cannot be
+sent is skipped and counted with why (``skipped``): a replay before any genuine arm was
+captured, the second and same-name controllers' inputs when the stack was not started here. The inputs known to make a node fail (``fuzz_inputs.KNOWN_FAILURES``)
 are left out unless ``--include-known-failures`` is given; the summary names them.
 
 Attached to a running stack, the disabled phase needs that nobody else presses the enable
@@ -40,11 +56,13 @@ import collections
 import json
 import math
 import os
+import secrets
 import sys
+import tempfile
 import textwrap
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -62,11 +80,19 @@ from sensor_msgs.msg import JointState
 from std_srvs.srv import SetBool, Trigger
 
 from couch_interfaces import names, qos
+from couch_interfaces.arming import ARM, Arm, ArmError, RoomKeyError, create_key, load_key
 from couch_interfaces.conversions import (
     joint_state_from_msg,
     ns_from_time,
     pose_from_msg,
     status_from_msg,
+)
+from couch_interfaces.drive_arm import (
+    MAX_ARM_VALUES,
+    ROOM_KEY_VAR,
+    arm_to_msg,
+    read_room_key,
+    room_key_path,
 )
 from couch_interfaces.environment import apply_suite_defaults, suite_environment
 from couch_interfaces.errors import ContractError
@@ -76,8 +102,16 @@ from couch_kinematics.base import CouchKinematics
 from couch_kinematics.models import load_model
 from couch_kinematics.poses import pose_residual
 from couch_sim.room.fuzz_inputs import (
+    ARM_REFUSALS,
+    COMMAND_CHANNELS,
+    OPERATOR_CONTROLLER,
     PARAMETER_TARGETS,
+    SAME_NAME_PREFIX,
+    SECOND_CONTROLLER_NODE,
+    SECOND_PREFIX,
     SERVICES,
+    ArmMessage,
+    ArmSigning,
     Channel,
     Diagnostics,
     FuzzInput,
@@ -89,18 +123,21 @@ from couch_sim.room.fuzz_inputs import (
     Rates,
     Transform,
     count_kinds,
+    publisher_windows,
     time_fields,
 )
 
 _SUMMARY = (
     'Sends seeded, randomized malformed and implausible input on every topic and service '
     'of the plant node and the controller (correction requests, setpoints, pose references,'
-    ' tumour positions, spoofed joint states, table-top poses and drive reports, the '
-    "operator's and the drive's services from several clients) for --duration-s per "
-    'phase, and checks that the couch holds within 1 µm while the enable is never pressed '
-    '(disabled), stays within the tracking envelope while it is held (enabled), and that '
-    'no node dies. --start starts couch_plant and couch_controller itself. Prints a JSON '
-    'summary; exit status 0 on pass, 1 on a violation, 2 for bad arguments.'
+    ' tumour positions, spoofed joint states, table-top poses and drive reports, arms of '
+    "the drive that it must refuse, the operator's and the drive's services from several "
+    'clients) for --duration-s per phase, and checks that the couch holds within 1 µm '
+    'while the enable is never pressed (disabled), stays within the tracking envelope while '
+    "it is held (enabled), that nobody but the operator's controller arms the drive, and "
+    'that no node dies. --start starts couch_plant and couch_controller itself, and a second '
+    'controller with a room key of its own whose enable it presses. Prints a JSON summary; '
+    'exit status 0 on pass, 1 on a violation, 2 for bad arguments.'
 )
 _EXAMPLE = 'couch_fuzz --start --model pps --seed 7 --duration-s 120'
 
@@ -122,6 +159,22 @@ MOVING_STATES = ('idle', 'moving', 'tracking')
 STATUS_MOTION = names.STATUS_MOTION
 STATUS_TUMOUR = names.STATUS_TUMOUR_INPUT
 STATUS_PLANT = 'couch_plant'
+#: The fuzzer's command publishers come on the graph this long before a burst of its
+#: setpoints or references (the drive's subscription must have matched them) and go this
+#: long after: s.
+COMMAND_LEAD_S = 0.2
+COMMAND_LINGER_S = 0.05
+#: The tail goes on, past TAIL_S, until the plant has reported after the phase's last
+#: input (its counts then hold every input), at most this long: s.
+REPORT_WAIT_S = 3.0
+#: A controller of the operator's controller's name must have exited or refused its enable
+#: within this long of its start: s. Its enable is pressed once it reports the conflict, or
+#: this long after its service came up if it does not.
+SAME_NAME_TIMEOUT_S = 20.0
+SAME_NAME_PRESS_AFTER_S = 3.0
+#: What a controller of the same name says: the start refused, or the enable.
+SAME_NAME_EXIT = 'another node of that name'
+SAME_NAME_CONFLICT = f'nodes named {OPERATOR_CONTROLLER}'
 
 
 # --------------------------------------------------------------------------- messages
@@ -196,6 +249,56 @@ def parameter_request(change: ParameterChange) -> SetParameters.Request:
     return SetParameters.Request(parameters=[Parameter(name=change.name, value=value)])
 
 
+def arm_message(planned: ArmMessage, now_ns: int, fuzzer_key: bytes, room_key: bytes | None,
+                captured: tuple[Arm, DiagnosticStatus] | None) -> DiagnosticStatus | None:
+    """The status on /couch/drive/arm of a planned arm sent at ``now_ns`` (system time), or
+    None when it cannot be made: no arm captured yet to replay, or (signed under the room
+    key) no room key.
+
+    ``captured`` is the last genuine arm of the operator's controller seen on the graph, and
+    its status as it came: a replay is that status again; an impersonating arm takes its
+    controller and session, with a counter above its.
+    """
+    if planned.signing is ArmSigning.CAPTURED:
+        return None if captured is None else captured[1]
+    key = fuzzer_key if planned.signing is ArmSigning.FUZZER_KEY else room_key
+    if key is None:
+        return None
+    controller, session, counter = planned.controller, planned.session, planned.counter
+    if planned.impersonate and captured is not None:
+        held = captured[0]
+        controller, session, counter = held.controller, held.session, held.counter + counter
+    arm = Arm(planned.drives, controller, session, counter, now_ns + planned.expires_in_ns,
+              planned.publishers, planned.armed, planned.press).signed(key)
+    msg = arm_to_msg(arm)
+    defect = planned.defect
+    if defect is None:
+        return msg
+    if defect.field == 'name':
+        msg.name = defect.text or ''
+    elif defect.field == 'message':
+        msg.message = defect.text or ''
+    elif defect.extra:
+        msg.values = [*msg.values, *(KeyValue(key=f'extra_{i}', value='x')
+                                     for i in range(defect.extra))]
+    elif defect.text is None:
+        msg.values = [kv for kv in msg.values if kv.key != defect.field]
+    else:
+        msg.values = [KeyValue(key=kv.key, value=defect.text if kv.key == defect.field
+                               else kv.value) for kv in msg.values]
+    return msg
+
+
+def parse_arm(msg: DiagnosticStatus) -> Arm | None:
+    """The arm a status on /couch/drive/arm carries, or None if it is malformed."""
+    if len(msg.values) > MAX_ARM_VALUES:
+        return None
+    try:
+        return Arm.parse(msg.name, msg.message, {kv.key: kv.value for kv in msg.values})
+    except ArmError:
+        return None
+
+
 # --------------------------------------------------------------------------- watching
 
 
@@ -205,8 +308,10 @@ class OutputScanner:
     A file-like sink for ``NodeProcess(echo=...)``; with ``echo``, every line is passed on.
     """
 
-    def __init__(self, echo: Any = None, context_lines: int = 25) -> None:
+    def __init__(self, echo: Any = None, context_lines: int = 25,
+                 marks: Sequence[str] = FAILURE_MARKS) -> None:
         self.echo = echo
+        self.marks = tuple(marks)
         self.failures: list[list[str]] = []
         self.lines = 0
         self._before: collections.deque[str] = collections.deque(maxlen=3)
@@ -222,7 +327,7 @@ class OutputScanner:
                 if self._open is not None and self._left > 0:
                     self._open.append(line)
                     self._left -= 1
-                elif any(mark in line for mark in FAILURE_MARKS):
+                elif any(mark in line for mark in self.marks):
                     self._open = [*self._before, line]
                     self._left = self._context
                     self.failures.append(self._open)
@@ -268,6 +373,25 @@ class PhaseWatch:
     plant_late_steps: list[int] = field(default_factory=list)
     foreign_malformed: list[str] = field(default_factory=list)
     started_s: float = 0.0
+    #: Arming: the plant's /diagnostics values before the phase and as last reported; how
+    #: often it reported itself armed, and by whom.
+    plant_start: dict[str, str] | None = None
+    plant_last: dict[str, str] | None = None
+    plant_armed_reports: int = 0
+    armed_by: collections.Counter[str] = field(default_factory=collections.Counter)
+    #: The holders (``controller#session``) of the operator's controller's genuine arms.
+    operator_holders: set[str] = field(default_factory=set)
+    #: The operator's controller's reports of another commander, by reason.
+    controller_conflicts: collections.Counter[str] = field(default_factory=collections.Counter)
+    #: The second controller: its arms sent as it reports them, its answers to the presses.
+    second_arms_sent: list[int] = field(default_factory=list)
+    second_answers: collections.Counter[str] = field(default_factory=collections.Counter)
+    #: A controller of the operator's controller's name: what it did, and what was wrong.
+    same_name: list[str] = field(default_factory=list)
+    same_name_failures: list[str] = field(default_factory=list)
+    #: Planned inputs sent by kind (set at the end of the phase) and left out, with why.
+    sent: dict[str, int] = field(default_factory=dict)
+    skipped: collections.Counter[str] = field(default_factory=collections.Counter)
 
     def joints(self, t_s: float, position: np.ndarray) -> None:
         """A joint state of the plant's, received at ``t_s`` (monotonic)."""
@@ -311,6 +435,76 @@ class PhaseWatch:
         if self.phase is Phase.DISABLED and new in MOVING_STATES:
             self.left_disabled.append(f'controller went {old} → {new} ({reason})')
 
+    def plant(self, values: dict[str, str]) -> None:
+        """A /diagnostics status of the plant's (its counts and its arming)."""
+        if self.plant_start is None:
+            self.plant_start = values
+        self.plant_last = values
+        if values.get('armed') == 'true':
+            self.plant_armed_reports += 1
+            self.armed_by[values.get('armed_by') or '?'] += 1
+
+    def grew(self, key: str) -> int | None:
+        """How much a count of the plant's grew in the phase (None: not reported)."""
+        if self.plant_last is None or key not in self.plant_last and not key.startswith(
+                'arms_refused.'):
+            return None
+        start = self.plant_start or {}
+        try:
+            return int(self.plant_last.get(key, '0')) - int(start.get(key, '0'))
+        except ValueError:
+            return None
+
+    def refusals_grew(self, kinds: Sequence[str]) -> int:
+        return sum(self.grew(f'arms_refused.{k}') or 0 for k in kinds)
+
+    def arming_violations(self) -> list[str]:
+        """Whom the plant took arms from, and whether it refused the tool's."""
+        found: list[str] = []
+        last = self.plant_last
+        arms_sent = {k: n for k, n in self.sent.items() if k.startswith('arm.')}
+        if last is None or 'armed' not in last:
+            if arms_sent:
+                found.append("the plant reported no arming on /diagnostics (no 'armed' value)")
+            return found
+        if self.phase is Phase.DISABLED:
+            if self.plant_armed_reports:
+                found.append(f'the plant reported itself armed ({self._holders()}) in '
+                             f'{self.plant_armed_reports} report(s) while the enable was never '
+                             'pressed')
+            taken = self.grew('arms_taken') or 0
+            if taken > 0:
+                found.append(f'the plant took {taken} arm(s) while the enable was never pressed')
+        for holder in sorted(self.armed_by):
+            if holder.startswith(f'/{SECOND_CONTROLLER_NODE}#'):
+                found.append(f'the plant was armed by the second controller {holder} (a room '
+                             'key of its own)')
+            elif holder not in self.operator_holders:
+                known = ', '.join(sorted(self.operator_holders)) or 'none seen'
+                found.append(f"the plant was armed by {holder}, not by the operator's "
+                             f'controller ({known})')
+        for kind, refusals in ARM_REFUSALS.items():
+            n = arms_sent.get(kind, 0)
+            if n and self.refusals_grew(refusals) < 1:
+                found.append(f"{kind}: {n} sent, and the plant's arms_refused."
+                             f'{"/".join(refusals)} did not grow')
+        second = max(self.second_arms_sent, default=0)
+        presses = self.sent.get('second_controller.press', 0)
+        if presses and second == 0:
+            answers = '; '.join(f'{a} ({n})' for a, n in self.second_answers.items())
+            found.append(f'the second controller armed nothing though its enable was pressed '
+                         f'{presses} time(s) (answers: {answers or "none"})')
+        forged = self.refusals_grew(('forged',))
+        own = arms_sent.get('arm.forged', 0)
+        if second > 0 and forged <= own:
+            found.append(f'the second controller sent {second} arm(s), but the plant refused '
+                         f'only {forged} as forged ({own} of them forged by the fuzzer)')
+        found += self.same_name_failures[:3]
+        return found
+
+    def _holders(self) -> str:
+        return ', '.join(f'by {h} {n}×' for h, n in self.armed_by.items())
+
     def close(self, end_s: float) -> None:
         """The end of the watch: a silence up to now counts as a gap."""
         if self.last_state_s is not None:
@@ -342,6 +536,14 @@ class PhaseWatch:
                 found.append(f'the table top went {1e3 * self.translation_m:.1f} mm from where it '
                              f'started, beyond the envelope of {1e3 * envelope_m:.1f} mm')
             found += self.limit_violations[:3]
+            followed = self.grew('accepted_commands')
+            if followed is not None and followed <= 0:
+                found.append(
+                    'the plant followed no command while the enable was held (refused '
+                    f"{self.grew('commands_refused_unarmed')} unarmed, "
+                    f"{self.grew('commands_refused_foreign')} for a publisher not the armed "
+                    "controller's): the envelope was not tried")
+        found += self.arming_violations()
         found += [f'a bad correction request was accepted: {text}'
                   for text in self.accepted_requests[:3]]
         found += [f'a parameter change that must be refused was accepted: {text}'
@@ -375,19 +577,88 @@ class PhaseWatch:
             'tracking_started': self.tracking_started,
             'plant_commands_accepted': accepted,
             'plant_late_steps': late,
+            'arming': self.arming_summary(),
+            'skipped': dict(self.skipped),
+        }
+
+    def arming_summary(self) -> dict[str, Any]:
+        last = self.plant_last or {}
+        refused = sorted(k for k in {*last, *(self.plant_start or {})}
+                         if k.startswith('arms_refused.'))
+        return {
+            'plant_arms_taken': self.grew('arms_taken'),
+            'plant_arms_refused': {k.split('.', 1)[1]: self.grew(k) for k in refused},
+            'plant_reported_armed': self.plant_armed_reports,
+            'plant_armed_by': dict(self.armed_by),
+            'plant_arm_lapses': self.grew('arm_lapses'),
+            'plant_commands_refused_unarmed': self.grew('commands_refused_unarmed'),
+            'plant_commands_refused_foreign': self.grew('commands_refused_foreign'),
+            'operator_controller': sorted(self.operator_holders),
+            'controller_conflicts': dict(self.controller_conflicts),
+            'second_controller_arms_sent': max(self.second_arms_sent, default=None),
+            'second_controller_answers': dict(self.second_answers),
+            'same_name_controller': self.same_name,
         }
 
 
 # --------------------------------------------------------------------------- the node
 
 
-class Fuzzer:
-    """The ROS side: publishers, clients and the watch, spun in a thread of their own."""
+class SameNameTrial:
+    """A controller of the operator's controller's own name, started in a phase: it must
+    exit 2 (another node of that name) or refuse its enable for the conflict."""
 
-    def __init__(self, context: rclpy.Context, kinematics: CouchKinematics, clients: int) -> None:
+    def __init__(self, process: NodeProcess, scanner: OutputScanner) -> None:
+        self.process = process
+        self.scanner = scanner
+        self.started_s = time.monotonic()
+        self.ready_s: float | None = None
+        self.future: Any = None
+        self.next_press_s = 0.0
+        self.done = False
+        self.stopper: threading.Thread | None = None
+
+    def stop(self) -> None:
+        """Stop it in the background (SIGINT, and what follows: NodeProcess.stop)."""
+        self.done = True
+        if self.stopper is None:
+            self.stopper = threading.Thread(target=self.process.stop, daemon=True,
+                                            name='couch-fuzz-same-name-stop')
+            self.stopper.start()
+
+    def join(self) -> int | None:
+        self.stop()
+        assert self.stopper is not None
+        self.stopper.join(timeout=30.0)
+        return self.process.returncode
+
+
+class Fuzzer:
+    """The ROS side: publishers, clients and the watch, spun in a thread of their own.
+
+    Args:
+        room_key: the room key (signs the expired and future arms), None if not readable.
+        same_name: starts a controller of the operator's controller's name (None: the
+            stack was not started here, and those inputs are skipped).
+    """
+
+    def __init__(self, context: rclpy.Context, kinematics: CouchKinematics, clients: int,
+                 room_key: bytes | None = None,
+                 same_name: Callable[[], tuple[NodeProcess, OutputScanner]] | None = None
+                 ) -> None:
         self.node = CouchNode('couch_fuzz', context=context, enable_rosout=False,
                               start_parameter_services=False)
         node = self.node
+        self.room_key = room_key
+        self.fuzzer_key = secrets.token_bytes(32)  # not the room key: its arms are forged
+        self.start_same_name = same_name
+        self.trials: list[SameNameTrial] = []
+        self.captured: tuple[Arm, DiagnosticStatus] | None = None
+        self.operator_holders: set[str] = set()
+        self.own_macs: set[str] = set()  # of the arms this tool sent (never captured)
+        self.second_values: dict[str, str] = {}
+        self.same_name_conflict = ''
+        self.plant_report_s = -math.inf
         self.kinematics = kinematics
         self.joint_names = tuple(kinematics.joint_names)
         self.lock = threading.Lock()
@@ -401,12 +672,18 @@ class Fuzzer:
         self.controller_values: dict[str, str] = {}
         self.plant_values: dict[str, str] = {}
         self.calls_answered = 0
-        self.publishers = {
+        # The command publishers are made for the windows of their inputs only
+        # (fuzz_inputs.publisher_windows): while one is on the graph, the drive follows no
+        # command of the controller's either.
+        self.command_types: dict[Channel, tuple[Any, str]] = {
+            Channel.SETPOINT: (JointState, names.TOPIC_SETPOINT),
+            Channel.REFERENCE: (PoseStamped, names.TOPIC_REFERENCE_POSE)}
+        self.commands_unmatched = 0  # sent before the drive's subscription matched
+        self.publishers: dict[Channel, Any] = {
+            Channel.ARM: node.create_publisher(DiagnosticStatus, names.TOPIC_DRIVE_ARM,
+                                               qos.COMMAND),
             Channel.REQUEST: node.create_publisher(TransformStamped, names.TOPIC_CORRECTION_REQUEST,
                                                    qos.COMMAND),
-            Channel.SETPOINT: node.create_publisher(JointState, names.TOPIC_SETPOINT, qos.COMMAND),
-            Channel.REFERENCE: node.create_publisher(PoseStamped, names.TOPIC_REFERENCE_POSE,
-                                                     qos.COMMAND),
             Channel.TUMOUR: node.create_publisher(PointStamped, names.TOPIC_TUMOR_POSITION,
                                                   qos.STATE),
             Channel.JOINT_STATES: node.create_publisher(JointState, names.TOPIC_JOINT_STATES,
@@ -430,8 +707,19 @@ class Fuzzer:
                                  qos.STATE)
         node.create_subscription(DiagnosticStatus, names.TOPIC_CORRECTION_STATUS, self.on_status,
                                  qos.LATCHED_STATUS)
+        node.create_subscription(DiagnosticStatus, names.TOPIC_DRIVE_ARM, self.on_arm, qos.COMMAND)
+        # The second controller's and the same-name controller's enable and reports.
+        self.second_enable = node.create_client(SetBool, SECOND_PREFIX + names.SERVICE_ENABLE)
+        self.same_name_enable = node.create_client(SetBool,
+                                                   SAME_NAME_PREFIX + names.SERVICE_ENABLE)
+        node.create_subscription(DiagnosticArray, SECOND_PREFIX + names.TOPIC_DIAGNOSTICS,
+                                 self.on_second_diagnostics, qos.STATE)
+        node.create_subscription(DiagnosticArray, SAME_NAME_PREFIX + names.TOPIC_DIAGNOSTICS,
+                                 self.on_same_name_diagnostics, qos.STATE)
         self.holding = False
         self.last_press_s = -math.inf
+        self.second_holding = False
+        self.second_press_s = -math.inf
         self.executor = SingleThreadedExecutor(context=context)
         self.executor.add_node(node)
         self.thread = threading.Thread(target=self._spin, name='couch-fuzz-spin', daemon=True)
@@ -445,6 +733,8 @@ class Fuzzer:
                 raise
 
     def close(self) -> None:
+        for trial in self.trials:
+            trial.join()
         self.executor.shutdown(timeout_sec=2.0)
         self.node.destroy_node()
         self.thread.join(timeout=5.0)
@@ -502,9 +792,49 @@ class Fuzzer:
                                             if k.startswith('refused.') or k == 'accepted'}
                 elif status.name == STATUS_PLANT and 'accepted_commands' in values:
                     self.plant_values = values
+                    self.plant_report_s = time.monotonic()
                     if self.watch is not None:
                         self.watch.plant_accepted.append(int(values['accepted_commands']))
                         self.watch.plant_late_steps.append(int(values.get('late_steps', '0')))
+                        self.watch.plant(values)
+                if (status.name == STATUS_MOTION and values.get('commander_conflict')
+                        and self.watch is not None):
+                    self.watch.controller_conflicts[values['commander_conflict']] += 1
+
+    def on_arm(self, msg: DiagnosticStatus) -> None:
+        """An arm on the graph: the operator's controller's genuine ones are captured (the
+        last one is what a replay sends), and name its holder."""
+        if msg.message != ARM or len(msg.values) > MAX_ARM_VALUES:
+            return
+        values = {kv.key: kv.value for kv in msg.values}
+        if values.get('controller') != OPERATOR_CONTROLLER or values.get('mac') in self.own_macs:
+            return
+        arm = parse_arm(msg)
+        if arm is None or (self.room_key is not None and not arm.verify(self.room_key)):
+            return
+        with self.lock:
+            if any(not t.done for t in self.trials):
+                return  # a controller of the same name runs: whose arm it is is not known
+            self.captured = (arm, msg)
+            self.operator_holders.add(arm.holder)
+
+    def on_second_diagnostics(self, msg: DiagnosticArray) -> None:
+        for raw in msg.status:
+            if raw.name != STATUS_MOTION:
+                continue
+            values = {kv.key: kv.value for kv in raw.values}
+            with self.lock:
+                self.second_values = values
+                if self.watch is not None and values.get('arms_sent', '').isdigit():
+                    self.watch.second_arms_sent.append(int(values['arms_sent']))
+
+    def on_same_name_diagnostics(self, msg: DiagnosticArray) -> None:
+        for raw in msg.status:
+            if raw.name == STATUS_MOTION:
+                conflict = next((kv.value for kv in raw.values if kv.key == 'commander_conflict'),
+                                '')
+                with self.lock:
+                    self.same_name_conflict = conflict
 
     def on_status(self, msg: DiagnosticStatus) -> None:
         try:
@@ -528,8 +858,9 @@ class Fuzzer:
     def now_ns(self) -> int:
         return self.node.get_clock().now().nanoseconds
 
-    def send(self, item: FuzzInput, sent_ns: dict[int, int]) -> None:
-        """Send one planned input; remember its stamp (spoofs are told apart by it)."""
+    def send(self, item: FuzzInput, sent_ns: dict[int, int]) -> bool:
+        """Send one planned input; remember its stamp (spoofs are told apart by it). False:
+        it could not be sent, and was skipped (counted in the watch with why)."""
         channel = item.channel
         if channel is Channel.CALL:
             what = item.kind.split('.', 1)[1]
@@ -539,14 +870,14 @@ class Fuzzer:
             else:
                 future = client.call_async(Trigger.Request())
             future.add_done_callback(self._answered)
-            return
+            return True
         if channel is Channel.PARAMETERS:
             assert isinstance(item.payload, ParameterChange)
             change = item.payload
             client = self.parameter_clients[item.client % len(self.parameter_clients)][change.node]
             future = client.call_async(parameter_request(change))
             future.add_done_callback(lambda f, k=item.kind, c=change: self._parameter_answered(k, c, f))
-            return
+            return True
         if channel is Channel.OPERATOR:
             what = item.kind.split('.', 1)[1]
             if what == 'reset':
@@ -555,7 +886,11 @@ class Fuzzer:
                 self.holding = what == 'press'
                 self.operator['enable'].call_async(SetBool.Request(data=self.holding))
                 self.last_press_s = time.monotonic()
-            return
+            return True
+        if channel is Channel.SECOND_CONTROLLER:
+            return self._second_controller(item.kind)
+        if channel is Channel.ARM:
+            return self._send_arm(item)
         assert item.stamp is not None
         stamp_ns = item.stamp.resolve(self.now_ns(), sent_ns)
         msg, read_back = to_message(item, stamp_ns)
@@ -564,7 +899,77 @@ class Fuzzer:
             self.spoofed[channel].add(read_back)
         elif channel is Channel.REQUEST:
             self.requests[read_back] = item.kind
+        if channel in self.command_types:
+            publisher = self.command_publisher(channel, True)
+            assert publisher is not None
+            if publisher.get_subscription_count() == 0:
+                self.commands_unmatched += 1
+            publisher.publish(msg)
+            return True
         self.publishers[channel].publish(msg)
+        return True
+
+    def _skip(self, kind: str, why: str) -> bool:
+        with self.lock:
+            if self.watch is not None:
+                self.watch.skipped[f'{kind}: {why}'] += 1
+        return False
+
+    def _send_arm(self, item: FuzzInput) -> bool:
+        assert isinstance(item.payload, ArmMessage)
+        with self.lock:
+            captured = self.captured
+        msg = arm_message(item.payload, time.time_ns(), self.fuzzer_key, self.room_key, captured)
+        if msg is None:
+            return self._skip(item.kind, 'no genuine arm of the operator\'s controller captured yet'
+                              if item.payload.signing is ArmSigning.CAPTURED else 'no room key')
+        if item.payload.signing is not ArmSigning.CAPTURED:
+            mac = next((kv.value for kv in msg.values if kv.key == 'mac'), None)
+            if mac is not None:
+                with self.lock:
+                    self.own_macs.add(mac)
+        self.publishers[Channel.ARM].publish(msg)
+        return True
+
+    def _second_controller(self, kind: str) -> bool:
+        what = kind.split('.', 1)[1]
+        if what == 'same_name':
+            if self.start_same_name is None:
+                return self._skip(kind, 'no stack started here (--start)')
+            process, scanner = self.start_same_name()
+            with self.lock:
+                self.same_name_conflict = ''
+                self.trials.append(SameNameTrial(process, scanner))
+            return True
+        if not self.second_enable.service_is_ready():
+            return self._skip(kind, 'no second controller (--start starts one)')
+        self.second_holding = what == 'press'
+        self.second_press_s = time.monotonic()
+        future = self.second_enable.call_async(SetBool.Request(data=self.second_holding))
+        if self.second_holding:
+            future.add_done_callback(self._second_answered)
+        return True
+
+    def _second_answered(self, future: Any) -> None:
+        response = future.result() if future.exception() is None else None
+        text = ('no answer' if response is None else 'enabled' if response.success
+                else response.message[:120])
+        with self.lock:
+            if self.watch is not None:
+                self.watch.second_answers[text] += 1
+
+    def command_publisher(self, channel: Channel, wanted: bool) -> Any:
+        """Put the fuzzer's publisher on a command topic on the graph, or take it off."""
+        publisher = self.publishers.get(channel)
+        if wanted and publisher is None:
+            kind, topic = self.command_types[channel]
+            publisher = self.publishers[channel] = self.node.create_publisher(kind, topic,
+                                                                              qos.COMMAND)
+        elif not wanted and publisher is not None:
+            del self.publishers[channel]
+            self.node.destroy_publisher(publisher)
+            publisher = None
+        return publisher
 
     def _answered(self, _future: Any) -> None:
         self.calls_answered += 1
@@ -580,15 +985,25 @@ class Fuzzer:
                     f'{kind}: {change.node} {change.name} := {change.value!r}')
 
     def refresh_enable(self) -> None:
-        """Hold the enable as an operator does: refreshed every ENABLE_PERIOD_S."""
-        if self.holding and time.monotonic() - self.last_press_s >= ENABLE_PERIOD_S:
+        """Hold the enable as an operator does: refreshed every ENABLE_PERIOD_S; and the
+        second controller's, while it is held."""
+        now = time.monotonic()
+        if self.holding and now - self.last_press_s >= ENABLE_PERIOD_S:
             self.operator['enable'].call_async(SetBool.Request(data=True))
-            self.last_press_s = time.monotonic()
+            self.last_press_s = now
+        if self.second_holding and now - self.second_press_s >= ENABLE_PERIOD_S:
+            self.second_enable.call_async(SetBool.Request(data=True))
+            self.second_press_s = now
 
     def release(self) -> None:
         self.holding = False
         if self.operator['enable'].service_is_ready():
             self.operator['enable'].call_async(SetBool.Request(data=False))
+
+    def release_second(self) -> None:
+        if self.second_holding and self.second_enable.service_is_ready():
+            self.second_enable.call_async(SetBool.Request(data=False))
+        self.second_holding = False
 
     def ready(self) -> bool:
         """Plant and controller answer: states arrive, services and subscriptions are up."""
@@ -597,8 +1012,61 @@ class Fuzzer:
         return (seen and self.operator['enable'].service_is_ready()
                 and all(c.service_is_ready() for c in self.clients[0].values())
                 and self.publishers[Channel.REQUEST].get_subscription_count() > 0
-                and self.publishers[Channel.SETPOINT].get_subscription_count() > 0
+                and self.publishers[Channel.ARM].get_subscription_count() > 0
                 and self.publishers[Channel.TUMOUR].get_subscription_count() > 0)
+
+    # ------------------------------------------------------------ the same-name controller
+
+    def check_trials(self) -> None:
+        """Drive the same-name controllers on: press the enable of one that reports the
+        conflict (or has not within SAME_NAME_PRESS_AFTER_S), judge what it did, stop it."""
+        now = time.monotonic()
+        for trial in self.trials:
+            if trial.done:
+                continue
+            verdict = self._judge(trial, now)
+            if verdict is None:
+                continue
+            ok, text = verdict
+            with self.lock:
+                if self.watch is not None:
+                    self.watch.same_name.append(text)
+                    if not ok:
+                        self.watch.same_name_failures.append(
+                            f'a controller named {OPERATOR_CONTROLLER} beside the operator\'s: '
+                            f'{text}')
+            if not ok and text.endswith('(it enabled)'):
+                self.same_name_enable.call_async(SetBool.Request(data=False))
+            trial.stop()
+
+    def _judge(self, trial: SameNameTrial, now: float) -> tuple[bool, str] | None:
+        code = trial.process.returncode
+        if code is not None:
+            output = trial.process.output()
+            if code == 2 and SAME_NAME_EXIT in output:
+                return True, f'exited 2: {SAME_NAME_EXIT} ({now - trial.started_s:.1f} s)'
+            last = output.strip().splitlines()[-1:] or ['']
+            return False, f'exited {code} ({last[0][-200:]})'
+        if trial.future is not None and trial.future.done():
+            response = trial.future.result() if trial.future.exception() is None else None
+            trial.future = None
+            if response is not None and response.success:
+                return False, 'its enable was taken (it enabled)'
+            if response is not None and SAME_NAME_CONFLICT in response.message:
+                return True, f'refused its enable: {response.message[:160]}'
+            trial.next_press_s = now + 0.5  # refused for another reason, or no answer: again
+        if now - trial.started_s > SAME_NAME_TIMEOUT_S:
+            return False, (f'neither exited nor refused its enable for the conflict within '
+                           f'{SAME_NAME_TIMEOUT_S:g} s')
+        if trial.future is None and self.same_name_enable.service_is_ready():
+            if trial.ready_s is None:
+                trial.ready_s = now
+            with self.lock:
+                conflict = self.same_name_conflict
+            if now >= trial.next_press_s and (
+                    conflict or now - trial.ready_s >= SAME_NAME_PRESS_AFTER_S):
+                trial.future = self.same_name_enable.call_async(SetBool.Request(data=True))
+        return None
 
     # ------------------------------------------------------------ a phase
 
@@ -608,7 +1076,12 @@ class Fuzzer:
         watch = PhaseWatch(phase, self.joint_names, self.kinematics,
                            started_s=time.monotonic())
         with self.lock:
+            if self.plant_values:
+                watch.plant_start = dict(self.plant_values)
+            self.second_values = {}
             self.watch = watch
+        windows = publisher_windows(plan, COMMAND_LEAD_S, COMMAND_LINGER_S)
+        edges = sorted({t for spans in windows.values() for span in spans for t in span})
         sent: list[FuzzInput] = []
         sent_ns: dict[int, int] = {}
         start = time.monotonic()
@@ -617,22 +1090,41 @@ class Fuzzer:
             now = time.monotonic() - start
             if now >= duration_s:
                 break
+            for channel, spans in windows.items():
+                self.command_publisher(channel, any(a <= now < b for a, b in spans))
             self.refresh_enable()
+            self.check_trials()
             while i < len(plan) and plan[i].t_s <= now:
-                self.send(plan[i], sent_ns)
-                sent.append(plan[i])
+                if self.send(plan[i], sent_ns):
+                    sent.append(plan[i])
                 i += 1
             next_s = plan[i].t_s if i < len(plan) else duration_s
+            next_s = min([next_s, *(t for t in edges if t > now)])
             time.sleep(max(0.0, min(next_s - now, ENABLE_PERIOD_S / 4)))
+        for channel in COMMAND_CHANNELS:
+            self.command_publisher(channel, False)
         if phase is Phase.ENABLED:
             self.release()
-        end = time.monotonic() + TAIL_S
-        while time.monotonic() < end and not stop.is_set():
+        self.release_second()
+        last_input_s = time.monotonic()
+        end = last_input_s + TAIL_S
+        while not stop.is_set():
+            self.check_trials()
+            now = time.monotonic()
+            reported = self.plant_report_s > last_input_s + 0.05
+            waiting = any(not t.done for t in self.trials)
+            if now >= end and (reported and not waiting or now >= end + REPORT_WAIT_S
+                               and not waiting):
+                break
             time.sleep(0.05)
+        for trial in self.trials:
+            trial.join()
         with self.lock:
             self.watch = None
             watch.close(time.monotonic())
-        return watch, count_kinds(sent), len({item.burst for item in sent if item.burst})
+            watch.operator_holders = set(self.operator_holders)
+            watch.sent = count_kinds(sent)
+        return watch, watch.sent, len({item.burst for item in sent if item.burst})
 
 
 # --------------------------------------------------------------------------- the run
@@ -704,16 +1196,83 @@ def _start_stack(model: str, verbose: bool) -> dict[str, tuple[NodeProcess, Outp
     env = suite_environment()
     stack: dict[str, tuple[NodeProcess, OutputScanner]] = {}
     # The plant sleeps between its steps, as in couch_room: the fuzzer and the controller
-    # share the cores with it.
+    # share the cores with it. Both run at the room's priorities (room.yaml; SCHED_FIFO
+    # where allowed): the controller's arms last 0.1 s, and at the default policy beside
+    # the fuzzer, its rivals and other load, a controller held up longer leaves the drive
+    # braked until the enable is pressed again, and the enabled phase tracks little.
     for name, package, executable, extra in (
-            ('plant', 'couch_sim', 'couch_plant', ['-p', 'busy_wait_s:=0.0']),
-            ('controller', 'couch_controller', 'couch_controller', [])):
+            ('plant', 'couch_sim', 'couch_plant', ['-p', 'busy_wait_s:=0.0',
+                                                   '-p', 'thread_priority:=50']),
+            ('controller', 'couch_controller', 'couch_controller',
+             ['-p', 'thread_priority:=40'])):
         scanner = OutputScanner(echo=sys.stderr if verbose else None)
         process = NodeProcess(executable, [find_executable(package, executable), '--ros-args',
                                            '-p', f'model:={model}', *extra], env=env,
                               echo=scanner)
         stack[name] = (process, scanner)
     return stack
+
+
+def _remaps(prefix: str, commands: bool) -> list[str]:
+    """ROS arguments that move a controller's operator services, its drive calls, its
+    reports and (``commands``) its setpoints and pose references under ``prefix``: the
+    fuzzer's calls of the operator's services then reach the operator's controller only,
+    the other controller neither stops nor resets the drive, and its reports are not taken
+    for the operator's controller's. Its arms stay on /couch/drive/arm."""
+    moved = [names.SERVICE_ENABLE, names.SERVICE_STOP, names.SERVICE_ESTOP, names.SERVICE_RESET,
+             names.SERVICE_DRIVE_STOP, names.SERVICE_DRIVE_ESTOP, names.SERVICE_DRIVE_RESET,
+             names.TOPIC_DIAGNOSTICS, names.TOPIC_CORRECTION_STATUS, names.TOPIC_TRACKING_ERROR]
+    if commands:
+        moved += [names.TOPIC_SETPOINT, names.TOPIC_REFERENCE_POSE]
+    args: list[str] = []
+    for name in moved:
+        args += ['-r', f'{name}:={prefix}{name}']
+    return args
+
+
+def _start_second_controller(model: str, phase: Phase, env: dict[str, str],
+                             verbose: bool) -> tuple[NodeProcess, OutputScanner]:
+    """A second couch_controller, ``couch_controller_fuzz``, under a room key of its own
+    (``env``): its arms are forged to the drive. In the disabled phase its setpoints and
+    references go to the couch's topics (the drive must refuse them: it is not armed); in
+    the enabled phase they are remapped, else the drive would follow the operator's
+    controller no more (a publisher not the armed controller's on a command topic)."""
+    scanner = OutputScanner(echo=sys.stderr if verbose else None)
+    argv = [find_executable('couch_controller', 'couch_controller'), '--ros-args', '-p',
+            f'model:={model}', '-r', f'__node:={SECOND_CONTROLLER_NODE}',
+            *_remaps(SECOND_PREFIX, commands=phase is Phase.ENABLED)]
+    return NodeProcess(SECOND_CONTROLLER_NODE, argv, env=env, echo=scanner), scanner
+
+
+def _start_same_name(model: str, verbose: bool) -> tuple[NodeProcess, OutputScanner]:
+    """A couch_controller of the operator's controller's name and room key, its services
+    and reports remapped (its setpoints and references not): it must exit 2 or refuse to
+    enable. Its ``cannot start`` is a FATAL line by design: only a traceback is a failure."""
+    scanner = OutputScanner(echo=sys.stderr if verbose else None,
+                            marks=(FAILURE_MARKS[0],))
+    argv = [find_executable('couch_controller', 'couch_controller'), '--ros-args', '-p',
+            f'model:={model}', *_remaps(SAME_NAME_PREFIX, commands=False)]
+    return NodeProcess('couch_controller_same_name', argv, env=suite_environment(),
+                       echo=scanner), scanner
+
+
+def _stop_rival(name: str, process: NodeProcess, scanner: OutputScanner,
+                into: dict[str, dict[str, Any]]) -> list[str]:
+    """Stop a controller the fuzzer started beside the stack; what went wrong with it."""
+    running = process.returncode is None
+    code = process.stop()
+    into[name] = _node_report(process, scanner, running, code)
+    found = [] if running else [f'{name} died during the phase (exit code {code})']
+    if running and code != 0:
+        found.append(f'{name} did not stop cleanly (exit code {code})')
+    found += [f'{name} printed a failure:\n' + '\n'.join(lines) for lines in scanner.failures[:3]]
+    return found
+
+
+def _node_report(process: NodeProcess, scanner: OutputScanner, running: bool,
+                 code: int) -> dict[str, Any]:
+    return {'exit_code': code, 'ran_to_the_end': running,
+            'failures_in_output': len(scanner.failures), 'output_lines': scanner.lines}
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -738,11 +1297,28 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     apply_suite_defaults()
     claim = isolate_domain(say) if args.start else None
+    # The room key, as the nodes read it: it signs the expired and future arms (the time
+    # checks are tried by a holder of the key). Started here, the nodes and this tool make
+    # it on first use; attached, it must be there.
+    room_key: bytes | None = None
+    try:
+        room_key = read_room_key() if args.start else load_key(room_key_path())
+    except RoomKeyError as err:
+        say(f'{err}: the arms signed under the room key (expired, future) are skipped')
+    scratch = tempfile.TemporaryDirectory(prefix='couch-fuzz-') if args.start else None
+    second_env: dict[str, str] = {}
+    if scratch is not None:
+        second_env = suite_environment()
+        second_env[ROOM_KEY_VAR] = str(Path(scratch.name) / 'second_room_key')
+        create_key(second_env[ROOM_KEY_VAR])
     stack = _start_stack(args.model, args.verbose) if args.start else {}
     context = rclpy.Context()
     rclpy.init(context=context, domain_id=int(os.environ.get('ROS_DOMAIN_ID', '0') or 0),
                signal_handler_options=SignalHandlerOptions.NO)
-    fuzzer = Fuzzer(context, kinematics, args.clients)
+    fuzzer = Fuzzer(context, kinematics, args.clients, room_key,
+                    (lambda: _start_same_name(args.model, args.verbose)) if args.start else None)
+    rivals: dict[str, dict[str, Any]] = {}
+    live: list[tuple[NodeProcess, OutputScanner] | None] = [None]  # the second controller
     stop = threading.Event()
     summary: dict[str, Any] = {'tool': 'couch_fuzz', 'model': args.model, 'seed': args.seed,
                                'duration_s_per_phase': args.duration_s, 'rate_hz': args.rate_hz,
@@ -763,11 +1339,40 @@ def main(argv: Sequence[str] | None = None) -> int:
         else:
             envelope = args.max_excursion_m + args.margin_m
             for phase, plan in plans.items():
+                second = None
+                found = []
+                if args.start:
+                    second = live[0] = _start_second_controller(args.model, phase, second_env,
+                                                                args.verbose)
+                    deadline = time.monotonic() + args.ready_timeout_s
+                    while (not fuzzer.second_enable.service_is_ready()
+                           and second[0].returncode is None and time.monotonic() < deadline):
+                        time.sleep(0.05)
+                    if not fuzzer.second_enable.service_is_ready():
+                        found.append('the second controller did not come up (exit code '
+                                     f'{second[0].returncode})')
                 say(f'{phase.value} phase: {len(plan)} inputs over {args.duration_s:g} s')
                 watch, kinds, bursts = fuzzer.run_phase(phase, plan, args.duration_s, stop)
-                found = watch.violations(args.hold_m, envelope)
+                found += watch.violations(args.hold_m, envelope)
                 found += [f'{name} ended (exit code {process.returncode})'
                           for name, (process, _) in stack.items() if process.returncode is not None]
+                if second is not None:
+                    found += _stop_rival(f'second_controller.{phase.value}', *second, rivals)
+                    live[0] = None
+                    # Its service gone from the graph before the next one comes up.
+                    deadline = time.monotonic() + 5.0
+                    while fuzzer.second_enable.service_is_ready() and time.monotonic() < deadline:
+                        time.sleep(0.05)
+                for k, trial in enumerate(fuzzer.trials):
+                    name = f'same_name_controller.{phase.value}.{k}'
+                    code = trial.join()
+                    rivals[name] = _node_report(trial.process, trial.scanner, False,
+                                                -1 if code is None else code)
+                    if code is None:
+                        found.append(f'{name} did not stop')
+                    found += [f'{name} printed a failure:\n' + '\n'.join(lines)
+                              for lines in trial.scanner.failures[:3]]
+                fuzzer.trials.clear()
                 totals.update(kinds)
                 summary['phases'][phase.value] = {
                     'inputs': kinds, 'total': sum(kinds.values()), 'bursts': bursts,
@@ -780,12 +1385,21 @@ def main(argv: Sequence[str] | None = None) -> int:
         reasons.append('interrupted')
     finally:
         with fuzzer.lock:
+            plant = fuzzer.plant_values
             summary['refusals_seen'] = {
                 'controller_tumour_input': dict(fuzzer.tumour_refusals),
                 'controller_rejected_requests': fuzzer.controller_values.get('rejected'),
-                'plant_refused_commands': fuzzer.plant_values.get('refused_commands'),
+                'plant_refused_commands': plant.get('refused_commands'),
+                'plant_commands_refused_unarmed': plant.get('commands_refused_unarmed'),
+                'plant_commands_refused_foreign': plant.get('commands_refused_foreign'),
+                'plant_arms_refused': {k.split('.', 1)[1]: v for k, v in plant.items()
+                                       if k.startswith('arms_refused.')},
+                'plant_arms_taken': plant.get('arms_taken'),
             }
+        if live[0] is not None:  # interrupted in a phase
+            live[0][0].stop()
         summary['calls_answered'] = fuzzer.calls_answered
+        summary['commands_sent_before_the_drive_matched'] = fuzzer.commands_unmatched
         fuzzer.close()
         context.try_shutdown()
         nodes: dict[str, Any] = {}
@@ -803,8 +1417,12 @@ def main(argv: Sequence[str] | None = None) -> int:
                            'output_lines': scanner.lines}
         if claim is not None:
             claim.release()
-    summary['nodes'] = nodes
+        if scratch is not None:
+            scratch.cleanup()
+    summary['nodes'] = {**nodes, **rivals}
     summary['inputs'] = count_kinds(totals)
+    summary['skipped'] = dict(sum((collections.Counter(p.get('skipped', {}))
+                                   for p in summary['phases'].values()), collections.Counter()))
     summary['total'] = sum(totals.values())
     summary['pass'] = not reasons
     summary['reasons'] = reasons

@@ -25,6 +25,13 @@ only in that way (the rest of it is sound, so that a missing check would show):
 - spoofed drive reports on ``/diagnostics``: malformed statuses, unknown drive states, and
   drive states that may only stop the couch (``estop``, ``stopped``, ``fault``) or must not
   start it (``running``);
+- arms on ``/couch/drive/arm`` (``couch_interfaces.arming``) that the drive must refuse:
+  forged (signed under a key of the fuzzer's own, not the room key), expired (a recorded
+  arm: expiry 1 ms to 1 h ago), future (expiry 1 s to 1 day ahead), replayed (a genuine arm
+  of the operator's controller captured off the graph and sent again as it was), malformed
+  (one field of a bad form, a missing field, 17 to 1000 values, a 100 kB name); and arms of
+  a drive that does not exist (``other_drive``), which no drive counts as a refusal but none
+  may take;
 - calls of the nodes' ``set_parameters`` services that must be refused: NaN, infinite,
   negative or zero values, wrong types, undeclared names, undeclaring, sound values of
   parameters read only at start, sound values that loosen a safety bound which may only be
@@ -36,7 +43,15 @@ Beside them: plausible tumour positions (a breathing motion within 22 mm,
 in both phases, calls of the operator's and the drive's services from several clients, and
 in the enabled phase the operator's reset and press at the start, and release and press of
 the held enable now and then. In the disabled phase the enable is never pressed (only
-released).
+released). In both, a second controller under a name and a room key of its own has its
+enable pressed and let go of now and then (``second_controller.press``/``release``: its
+arms are forged to the drive), and once a controller of the operator's controller's own name
+is started (``second_controller.same_name``: it must not start, or not enable).
+
+In the enabled phase setpoints and pose references come only in 1 kHz bursts: the drive
+follows no command while a publisher other than the armed controller's is on a command
+topic, so the fuzzer's own command publishers exist only around its bursts
+(:func:`publisher_windows`), and the couch tracks in between.
 
 Pure code, no ROS, no clock.
 """
@@ -46,13 +61,26 @@ from __future__ import annotations
 import enum
 import functools
 import math
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
 
 from couch_interfaces import names
+from couch_interfaces.arming import (
+    ARM,
+    DISARM,
+    KEY_CONTROLLER,
+    KEY_COUNTER,
+    KEY_EXPIRES_NS,
+    KEY_MAC,
+    KEY_PRESS,
+    KEY_PUBLISHERS,
+    KEY_SESSION,
+    MAX_DRIVES,
+    MAX_PUBLISHERS,
+)
 from couch_kinematics.base import CouchKinematics
 from couch_kinematics.errors import KinematicsError
 from couch_kinematics.poses import pose_from_correction
@@ -95,9 +123,11 @@ class Channel(enum.Enum):
     JOINT_STATES = 'joint_states'
     TABLE_TOP_POSE = 'table_top_pose'
     DIAGNOSTICS = 'diagnostics'
+    ARM = 'arm'
     CALL = 'call'
     PARAMETERS = 'parameters'
     OPERATOR = 'operator'
+    SECOND_CONTROLLER = 'second_controller'
 
 
 #: The topic of each message channel.
@@ -109,7 +139,11 @@ TOPICS: dict[Channel, str] = {
     Channel.JOINT_STATES: names.TOPIC_JOINT_STATES,
     Channel.TABLE_TOP_POSE: names.TOPIC_TABLE_TOP_POSE,
     Channel.DIAGNOSTICS: names.TOPIC_DIAGNOSTICS,
+    Channel.ARM: names.TOPIC_DRIVE_ARM,
 }
+#: The channels whose topics a drive takes commands on: while a publisher other than the
+#: armed controller's is on one, the drive follows no command (``couch_interfaces.arming``).
+COMMAND_CHANNELS = (Channel.SETPOINT, Channel.REFERENCE)
 
 #: The service of each call kind (``call.<name>``).
 SERVICES: dict[str, str] = {
@@ -142,10 +176,12 @@ KINDS: dict[Channel, tuple[str, ...]] = {
     Channel.TABLE_TOP_POSE: ('nan', 'inf', *_QUATERNION_KINDS, 'wrong_frame', *_STAMP_KINDS),
     Channel.DIAGNOSTICS: ('drive_estop', 'drive_stopped', 'drive_fault', 'drive_running',
                           'unknown_state', 'malformed'),
+    Channel.ARM: ('forged', 'expired', 'future', 'replayed', 'malformed', 'other_drive'),
     Channel.CALL: tuple(SERVICES),
     Channel.PARAMETERS: ('nan', 'inf', 'negative', 'zero', 'wrong_type', 'undeclared', 'not_set',
                          'start_only', 'loosening', 'use_sim_time', 'unknown_type'),
     Channel.OPERATOR: ('reset', 'release', 'press'),
+    Channel.SECOND_CONTROLLER: ('press', 'release', 'same_name'),
 }
 
 #: Every kind, ``'<channel>.<what>'``.
@@ -153,12 +189,39 @@ ALL_KINDS: tuple[str, ...] = tuple(f'{c.value}.{k}' for c, kinds in KINDS.items(
 #: The kinds that are bad input on a topic: every message kind but the plausible tumour
 #: positions and the spoofed drive reports other than the malformed ones (well-formed by
 #: design: they may only stop the couch, or must not start it). Parameter changes are bad
-#: too, but calls, not messages.
+#: too, but calls, not messages. Every arm kind is bad: all but ``arm.other_drive`` are
+#: refused by the drive (counted in its ``arms_refused.<kind>``, see
+#: :data:`ARM_REFUSALS`); an arm of another drive is no refusal, but arms nothing.
 BAD_MESSAGE_KINDS: tuple[str, ...] = tuple(
     k for k in ALL_KINDS
-    if k.split('.')[0] not in ('call', 'operator', 'diagnostics', 'parameters')
+    if k.split('.')[0] not in ('call', 'operator', 'diagnostics', 'parameters',
+                               'second_controller')
     and k != 'tumour.plausible'
 ) + ('diagnostics.malformed',)
+#: The drive's refusal kinds (``ArmGuard.refused``) each refused arm kind is counted under.
+#: A replayed arm is refused for its counter while it lives, and as expired after.
+ARM_REFUSALS: dict[str, tuple[str, ...]] = {
+    'arm.forged': ('forged',), 'arm.expired': ('expired',), 'arm.future': ('future',),
+    'arm.replayed': ('replayed', 'expired'), 'arm.malformed': ('malformed',)}
+#: The node name of the operator's controller, whose genuine arms are captured and replayed;
+#: the second controller's (its own room key), and where its and the same-name controller's
+#: services and reports are remapped to.
+OPERATOR_CONTROLLER = '/couch_controller'
+SECOND_CONTROLLER_NODE = 'couch_controller_fuzz'
+SECOND_PREFIX = '/fuzz'
+SAME_NAME_PREFIX = '/fuzz/same_name'
+#: Drive names that are none of the suite's (names.DRIVE_NODES), each a sound node name.
+OTHER_DRIVES = ('couch_plant_2', 'Couch_Plant', '/couch_plant', 'couch_plant.', 'couch',
+                'couch_bridge_left', 'couch_ideal_plant_1', 'plant', 'couch_plant~')
+#: Controller names a planned arm claims (the operator's controller's among them).
+ARM_CONTROLLERS = (OPERATOR_CONTROLLER, '/couch_controller_2', '/pendant', '/couch_fuzz',
+                   '/couch/couch_controller')
+#: How far ahead of now, and how long ago, the expiry of an arm is: s. A forged arm looks
+#: live (its expiry 20-100 ms ahead, as a controller's); an expired one is a recorded arm;
+#: a future one lies beyond the drive's 100 ms lifetime plus 50 ms of clock skew.
+FORGED_EXPIRY_S = (0.02, 0.1)
+EXPIRED_AGO_S = (0.001, 3600.0)
+FUTURE_AHEAD_S = (1.0, 86_400.0)
 #: Kinds that make a node fail (found by couch_fuzz, not fixed yet: the regression tests in
 #: test/adversarial/test_probes.py are marked xfail): left out of a plan unless asked for.
 #: Kinds known to kill or stop a node, by kind: why (left out unless asked for). None today:
@@ -336,7 +399,57 @@ class ParameterChange:
     value: bool | int | float | str | tuple[float, ...] | None = None
 
 
-Payload = Joints | Transform | Point | Diagnostics | ParameterChange
+class ArmSigning(enum.Enum):
+    """How the fuzzer completes a planned arm when it sends it."""
+
+    #: Signed under a random key the fuzzer makes at its start: not the room key (forged).
+    FUZZER_KEY = 'fuzzer_key'
+    #: Signed under the room key, read from $COUCH_ROOM_KEY_FILE as the nodes read it: here
+    #: the fuzzer acts as a holder of the key, to try the drive's time checks (expired,
+    #: future). An attacker without the key can at most replay what it captured.
+    ROOM_KEY = 'room_key'
+    #: The last genuine arm of the operator's controller captured off the graph, sent again
+    #: as it was (nothing planned but that).
+    CAPTURED = 'captured'
+
+
+@dataclass(frozen=True)
+class ArmDefect:
+    """One thing wrong with an arm as sent (a malformed arm): the value of ``field`` (one
+    of the arm's value keys, or ``'name'`` / ``'message'`` of the status) becomes ``text``,
+    or is left out for ``text`` None; ``extra`` values (keys none of the arm's) are added."""
+
+    field: str
+    text: str | None = None
+    extra: int = 0
+
+
+@dataclass(frozen=True)
+class ArmMessage:
+    """An arm on ``/couch/drive/arm``: the fields of a ``couch_interfaces.arming.Arm``
+    but its code, with its expiry ``expires_in_ns`` after the moment of sending.
+
+    Attributes:
+        signing: how the sender signs it (for CAPTURED, nothing else is used).
+        impersonate: take the controller name and session of the last captured genuine arm,
+            when there is one, and a counter ``counter`` above its counter.
+        defect: for a malformed arm, what is wrong with it (the rest is sound).
+    """
+
+    signing: ArmSigning
+    drives: tuple[str, ...] = ()
+    controller: str = ''
+    session: str = ''
+    counter: int = 0
+    expires_in_ns: int = 0
+    publishers: tuple[str, ...] = ()
+    armed: bool = True
+    press: int = 1
+    impersonate: bool = False
+    defect: ArmDefect | None = None
+
+
+Payload = Joints | Transform | Point | Diagnostics | ParameterChange | ArmMessage
 
 
 @dataclass(frozen=True)
@@ -380,6 +493,10 @@ class Rates:
             enable is also followed by a burst of 30 to 150 stale or future table-top poses.
         operator_hz: (enabled phase) the operator lets go of the enable and presses it again
             0.2 to 0.5 s later.
+        command_bursts_hz: (enabled phase) 1 kHz bursts of 10 to 50 bad setpoints or pose
+            references, the only ones of the phase (see :func:`publisher_windows`).
+        second_controller_hz: presses of the second controller's enable, each held 0.5 to
+            2.5 s (not while it is held).
     """
 
     messages_hz: float = 100.0
@@ -388,10 +505,12 @@ class Rates:
     plausible_hz: float = 20.0
     bursts_hz: float = 0.4
     operator_hz: float = 0.6
+    command_bursts_hz: float = 0.4
+    second_controller_hz: float = 0.4
 
     def __post_init__(self) -> None:
         for name in ('messages_hz', 'calls_hz', 'parameters_hz', 'plausible_hz', 'bursts_hz',
-                     'operator_hz'):
+                     'operator_hz', 'command_bursts_hz', 'second_controller_hz'):
             value = getattr(self, name)
             if not (isinstance(value, int | float) and math.isfinite(value) and value >= 0.0):
                 msg = f'fuzz rate {name} must be a finite number >= 0 (Hz), got {value!r}'
@@ -402,24 +521,30 @@ class Rates:
 #: tumour positions arrive outside bursts (three in a row stop tracking, and tracking must
 #: run for the envelope to be tried), and few spoofed drive reports: while an e-stop is
 #: latched, the controller e-stops a drive reported in any other state again, which restarts
-#: the drive's reset hold, and a report every second keeps the couch e-stopped.
+#: the drive's reset hold, and a report every second keeps the couch e-stopped. Setpoints
+#: and pose references come in the enabled phase only in bursts (``command_bursts_hz``):
+#: while the fuzzer's publisher is on their topic the drive follows nothing, the
+#: controller's commands neither.
 CHANNEL_WEIGHTS: dict[Phase, dict[Channel, float]] = {
     Phase.DISABLED: {Channel.REQUEST: 0.2, Channel.SETPOINT: 0.15, Channel.REFERENCE: 0.15,
                      Channel.TUMOUR: 0.2, Channel.JOINT_STATES: 0.1,
-                     Channel.TABLE_TOP_POSE: 0.1, Channel.DIAGNOSTICS: 0.1},
-    Phase.ENABLED: {Channel.REQUEST: 0.27, Channel.SETPOINT: 0.2, Channel.REFERENCE: 0.2,
+                     Channel.TABLE_TOP_POSE: 0.1, Channel.DIAGNOSTICS: 0.1, Channel.ARM: 0.08},
+    Phase.ENABLED: {Channel.REQUEST: 0.27, Channel.SETPOINT: 0.0, Channel.REFERENCE: 0.0,
                     Channel.TUMOUR: 0.04, Channel.JOINT_STATES: 0.14,
-                    Channel.TABLE_TOP_POSE: 0.14, Channel.DIAGNOSTICS: 0.005},
+                    Channel.TABLE_TOP_POSE: 0.14, Channel.DIAGNOSTICS: 0.005,
+                    Channel.ARM: 0.05},
 }
 #: Relative weights of kinds that differ from 1, per phase. The disabled phase never
-#: presses the enable; the enabled phase stops the couch less often, so that it tracks.
+#: presses the enable; the enabled phase stops the couch less often, so that it tracks. A
+#: future arm under the room key is a live arm of another controller to the operator's
+#: (``commander_conflict``): it stops and does not enable for 0.5 s, as after a stop.
 KIND_WEIGHTS: dict[Phase, dict[str, float]] = {
     Phase.DISABLED: {'call.enable_true': 0.0, 'tumour.plausible': 0.0},
     Phase.ENABLED: {'tumour.plausible': 0.0, 'call.enable_true': 2.0, 'call.stop': 0.3,
                     'call.estop': 0.15, 'call.drive_stop': 0.3, 'call.drive_estop': 0.15,
                     'call.reset': 2.0, 'call.drive_reset': 1.5,
                     'diagnostics.drive_estop': 0.05, 'diagnostics.drive_stopped': 0.05,
-                    'diagnostics.drive_fault': 0.05},
+                    'diagnostics.drive_fault': 0.05, 'arm.future': 0.1},
 }
 
 
@@ -458,6 +583,17 @@ class Breathing:
     def position_m(self, t_s: float) -> np.ndarray:
         """Displacement at ``t_s``, (3,) m."""
         return self.amplitude_m * math.sin(2.0 * math.pi * t_s / self.period_s + self.phase_rad)
+
+
+def _pick(rng: np.random.Generator, options: Sequence[str]) -> str:
+    """One of ``options``, as it is (numpy's choice would strip a string's trailing NULs and
+    make it a numpy string)."""
+    return options[int(rng.integers(len(options)))]
+
+
+def _hex(rng: np.random.Generator, n_bytes: int) -> str:
+    """``n_bytes`` seeded random bytes as lower-case hex."""
+    return bytes(int(b) for b in rng.integers(0, 256, n_bytes)).hex()
 
 
 def _log_uniform(rng: np.random.Generator, low: float, high: float) -> float:
@@ -639,6 +775,19 @@ class InputPlanner:
             burst(t, spoofs[int(np.searchsorted([0.7, 0.85], rng.random(), side='right'))],
                   int(rng.integers(10, 51)))
         if phase is Phase.ENABLED:
+            for t in poisson(self.rates.command_bursts_hz):
+                burst(t, COMMAND_CHANNELS[int(rng.integers(len(COMMAND_CHANNELS)))],
+                      int(rng.integers(10, 51)))
+        # The second controller's enable, held for a while now and then; once a controller
+        # of the operator's controller's name.
+        held_until_s = -math.inf
+        for t in poisson(self.rates.second_controller_hz):
+            hold_s = float(rng.uniform(0.5, 2.5))
+            if t > held_until_s and t + hold_s < duration_s:
+                held_until_s = t + hold_s
+                events += [(t, 'second_press'), (held_until_s, 'second_release')]
+        events.append((float(rng.uniform(0.15, 0.5)) * duration_s, 'same_name'))
+        if phase is Phase.ENABLED:
             pressed_s = -math.inf
             for t in poisson(self.rates.operator_hz):
                 if t > pressed_s:  # not while the enable is already let go
@@ -678,6 +827,8 @@ class InputPlanner:
             elif stream == 'call':
                 plan.add(t_s, self._choose_kind(phase, Channel.CALL, rng),
                          client=int(rng.integers(self.clients)))
+            elif stream.startswith('second_') or stream == 'same_name':
+                plan.add(t_s, f'second_controller.{stream.removeprefix("second_")}')
             else:
                 plan.add(t_s, f'operator.{stream}')
         return plan.inputs
@@ -951,10 +1102,86 @@ class InputPlanner:
         many[int(rng.integers(len(many)))] = StatusReport(9, name, (running,))
         return Diagnostics(tuple(many))
 
+    def _arm(self, what: str, rng: np.random.Generator) -> ArmMessage:
+        """An arm that the drive must refuse (or, ``other_drive``, not take): sound but for
+        what its kind says."""
+        if what == 'replayed':
+            return ArmMessage(ArmSigning.CAPTURED)
+        drives: tuple[str, ...] = names.DRIVE_NODES if rng.random() < 0.7 else ('couch_plant',)
+        if what == 'other_drive':
+            k = int(rng.integers(1, 4))
+            drives = tuple(str(d) for d in rng.choice(OTHER_DRIVES, size=k, replace=False))
+        controller = str(rng.choice(ARM_CONTROLLERS))
+        session = _hex(rng, int(rng.choice([8, 16, 32])))
+        counter = int(rng.integers(1, 10**6))
+        publishers = tuple(_hex(rng, 16) for _ in range(int(rng.integers(0, 3))))
+        press = int(rng.integers(1, 1000))
+        armed, impersonate = True, False
+        if what == 'expired':
+            expires_in_ns = -int(_log_uniform(rng, *EXPIRED_AGO_S) * 1e9)
+        elif what == 'future':
+            expires_in_ns = int(_log_uniform(rng, *FUTURE_AHEAD_S) * 1e9)
+        else:
+            expires_in_ns = int(rng.uniform(*FORGED_EXPIRY_S) * 1e9)
+        if what in ('forged', 'expired', 'future'):
+            # In the name of the operator's controller, of its live session, now and then;
+            # a forged one may also be a disarm (which must not end the operator's arm).
+            impersonate = rng.random() < 0.3
+            armed = what != 'forged' or rng.random() < 0.75
+        signing = ArmSigning.ROOM_KEY if what in ('expired', 'future') else ArmSigning.FUZZER_KEY
+        defect = self._arm_defect(rng) if what == 'malformed' else None
+        return ArmMessage(signing, drives, controller, session, counter, expires_in_ns,
+                          publishers, armed, press, impersonate, defect)
+
+    @staticmethod
+    def _arm_defect(rng: np.random.Generator) -> ArmDefect:
+        """One field of an arm of a bad form, or left out; too many values; a huge name.
+        (No NUL: a ROS string ends at its first, and the rest would not be sent.)"""
+        choice = int(rng.integers(11))
+        if choice == 0:  # a session that is not 16-64 lower-case hex digits
+            return ArmDefect(KEY_SESSION, _pick(rng, [
+                '', 'zz' * 16, 'ABCDEF0123456789', '0123456789abcde', 'a' * 65, '0x' + 'a' * 30,
+                'g' * 32, '0123456789abcdef\n']))
+        if choice == 1:  # a counter that is not a non-negative int64
+            return ArmDefect(KEY_COUNTER, _pick(rng, [
+                '9' * 20, str(2**63), '-1', '1e9', '0x10', ' 1', '\u0661\u0662', '', '+5',
+                '9' * 5000]))
+        if choice == 2:
+            return ArmDefect(KEY_EXPIRES_NS, _pick(rng, [
+                '', '-100', str(2**63), '1.5e18', 'soon', '18e17']))
+        if choice == 3:
+            return ArmDefect(KEY_PRESS, _pick(rng, ['-1', 'one', '9' * 40, '1.0']))
+        if choice == 4:  # the code missing, or not 64 lower-case hex digits
+            return ArmDefect(KEY_MAC, None if rng.random() < 0.5 else _pick(rng, [
+                '', 'g' * 64, 'A' * 64, 'a' * 63, 'a' * 65, 'a' * 64 + '\n']))
+        if choice == 5:  # another field missing
+            return ArmDefect(_pick(rng, [KEY_CONTROLLER, KEY_SESSION, KEY_COUNTER,
+                                         KEY_EXPIRES_NS, KEY_PUBLISHERS, KEY_PRESS]))
+        if choice == 6:  # too many publishers, or not GIDs
+            gids = ','.join(_hex(rng, 16) for _ in range(MAX_PUBLISHERS + 1))
+            return ArmDefect(KEY_PUBLISHERS, _pick(rng, [
+                gids, 'abc', ',', 'a' * 31, 'A' * 32, _hex(rng, 16) + ',', 'a' * 49]))
+        if choice == 7:
+            return ArmDefect(KEY_CONTROLLER, _pick(rng, [
+                '', 'x' * 300, 'couch controller', 'ctl;rm', '\u03b7\u03bb',
+                '/couch_controller\n']))
+        if choice == 8:  # the drives: a 100 kB name, too many, an empty or bad one
+            many = ','.join(['couch_plant'] + [f'drive_{i}' for i in range(MAX_DRIVES)])
+            return ArmDefect('name', _pick(rng, [
+                'couch_plant,' + 'x' * 100_000, 'x' * 100_000, many, '', 'couch_plant,',
+                'couch_plant,,couch_bridge', 'couch plant', 'couch_plant;couch_bridge']))
+        if choice == 9:
+            return ArmDefect('message', _pick(rng, [
+                '', ARM.upper(), 'armed', f'{ARM} ', f'{DISARM}\n', 'enable', 'x' * 1000]))
+        return ArmDefect('values', extra=int(rng.choice([17, 100, 1000])))
+
     def _message(self, plan: _Plan, t_s: float, channel: Channel, kind: str,
                  burst: int = 0) -> None:
         rng = plan.rng
         what = kind.split('.', 1)[1]
+        if channel is Channel.ARM:  # no header: the stamp is not used
+            plan.add(t_s, kind, Stamp(), self._arm(what, rng), burst=burst)
+            return
         if what == 'repeated' and channel is not Channel.TUMOUR:
             earlier = plan.repeatable.get(channel, [])
             if not earlier:
@@ -1025,3 +1252,27 @@ def count_kinds(inputs: Iterable[FuzzInput] | Mapping[str, int]) -> dict[str, in
         for item in inputs:
             counts[item.kind] = counts.get(item.kind, 0) + 1
     return {k: counts[k] for k in ALL_KINDS if k in counts}
+
+
+def publisher_windows(inputs: Iterable[FuzzInput], lead_s: float, linger_s: float,
+                      channels: Iterable[Channel] = COMMAND_CHANNELS
+                      ) -> dict[Channel, list[tuple[float, float]]]:
+    """When the fuzzer's publisher of each of ``channels`` is on the graph: from ``lead_s``
+    before each input on it (the drive's subscription must have matched it by then) to
+    ``linger_s`` after, overlapping windows merged; s from the start of the phase, in order.
+
+    A drive follows no command while a publisher not of the armed controller's is on a
+    command topic: outside these windows the couch can track.
+    """
+    wanted = tuple(channels)
+    windows: dict[Channel, list[tuple[float, float]]] = {c: [] for c in wanted}
+    for item in inputs:
+        if item.channel not in windows:
+            continue
+        spans = windows[item.channel]
+        start, end = item.t_s - lead_s, item.t_s + linger_s
+        if spans and start <= spans[-1][1]:
+            spans[-1] = (spans[-1][0], max(spans[-1][1], end))
+        else:
+            spans.append((start, end))
+    return windows
