@@ -1,12 +1,15 @@
 #!/usr/bin/env python3
 """The adversarial fuzzer, the long form: ``couch_fuzz --start`` for minutes per phase.
 
-Starts ``couch_plant`` and ``couch_controller`` (PPS) through ``couch_fuzz --start`` and
-lets it send its seeded plan of malformed and implausible input for ``--phase-s`` in each
-phase (disabled: the couch must hold within 1 µm; enabled: it must stay within the tracking
-envelope), then prints one JSON object: the inputs tried in all and by kind, per phase the
-largest motion seen and the verdict, the refusals the nodes reported, and pass or fail with
-the reasons. The test suite runs the short form (``test/adversarial/test_fuzz.py``).
+Starts ``couch_plant`` and ``couch_controller`` (PPS) through ``couch_fuzz --start`` (with
+a second controller under a room key of its own, and once per phase one of the operator's
+controller's name) and lets it send its seeded plan of malformed and implausible input,
+arms of the drive among it, for ``--phase-s`` in each phase (disabled: the couch must hold
+within 1 µm and the drive must never be armed; enabled: it must stay within the tracking
+envelope, armed by the operator's controller only), then prints one JSON object: the inputs
+tried in all and by kind, per phase the largest motion seen, the drive's arming and the
+verdict, the refusals the nodes reported, and pass or fail with the reasons. The test suite
+runs the short form (``test/adversarial/test_fuzz.py``).
 
     .venv/bin/python bench/bench_fuzz.py [--phase-s 120] [--seed 1] [--model pps]
 
@@ -55,6 +58,9 @@ def main() -> int:
             'tracking_started': phase['tracking_started'],
             'plant_joint_states': phase['plant_joint_states'],
             'plant_late_steps': phase['plant_late_steps'],
+            'plant_commands_accepted': phase['plant_commands_accepted'],
+            'arming': phase['arming'],
+            'skipped': phase['skipped'],
             'pass': phase['pass'],
             'violations': phase['violations'],
         }
@@ -65,6 +71,7 @@ def main() -> int:
         'inputs': summary['total'],
         'kinds': len(summary['inputs']),
         'inputs_by_kind': summary['inputs'],
+        'skipped': summary['skipped'],
         'known_failures_left_out': sorted(summary['known_failures_left_out']),
         'phases': phases,
         'refusals_seen': summary['refusals_seen'],
