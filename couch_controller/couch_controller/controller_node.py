@@ -345,8 +345,7 @@ class ControllerNode(CouchNode):
                               [self.setpoint_pub, self.reference_pub])
         self.arms.resolve()  # RoomKeyError (no start) if another node of this name publishes
         self.room_key = self.arms.signer.key
-        self.arm_holder = Arm((), self.get_fully_qualified_name(), self.arms.signer.session, 0,
-                              0, (), True).holder  # how the drives name this controller
+        self.arm_holder = self.arms.holder  # how the drives name this controller
         self.armed = False
         self.press = 0  # the enable's presses that armed the drives
         self.conflict = ''  # why another commander keeps this one from enabling ('' none)

@@ -42,6 +42,7 @@ from sensor_msgs.msg import JointState
 
 from couch_controller.errors import SetpointError as SetpointError  # where it was defined
 from couch_interfaces import names, qos
+from couch_interfaces.arming import ended_text
 from couch_interfaces.conversions import (
     JointSample,
     joint_state_from_msg,
@@ -172,17 +173,26 @@ class SetpointClient(CouchNode):
         self.latest: JointSample | None = None
         self.drive_halted: str | None = None  # the first drive state not running, latched
         self.publisher = self.create_publisher(JointState, names.TOPIC_SETPOINT, qos.COMMAND)
-        # The drives follow this client's setpoints while it arms them: 50 Hz, every arm
-        # lasting 0.1 s, for as long as the client runs.
+        # The drives follow this client's setpoints while it arms them (start_arming): 50
+        # Hz, every arm lasting 0.1 s, from just before the setpoint until the client ends.
         self.arms = ArmStream(self, key, [self.publisher])
-        self.arms.arm(names.DRIVE_NODES)
-        self.create_timer(0.02, lambda: self.arms.arm(names.DRIVE_NODES))
+        self.arm_lost: str | None = None  # a drive's word that this client's arm ended
         self.create_subscription(JointState, names.TOPIC_JOINT_STATES, self._on_state,
                                  qos.STATE_LATEST)
         self.create_subscription(DiagnosticArray, names.TOPIC_DIAGNOSTICS,
                                  self._on_diagnostics, qos.STATE)
 
+    def start_arming(self) -> None:
+        """Arm the drives now and every 20 ms from here on (while the client spins)."""
+        self.arms.arm(names.DRIVE_NODES)
+        self.create_timer(0.02, lambda: self.arms.arm(names.DRIVE_NODES))
+
     def _on_diagnostics(self, msg: DiagnosticArray) -> None:
+        for raw in msg.status:
+            ended = next((kv.value for kv in raw.values if kv.key == 'arm_ended'), None)
+            if self.arm_lost is None and ended == ended_text(self.arms.holder, 1):
+                self.arm_lost = (f'{raw.name} lost this client\'s arm (none reached it within '
+                                 '0.1 s: a busy machine?); run it again')
         if self.drive_halted is not None:
             return
         for raw in msg.status:
@@ -279,6 +289,11 @@ def main(argv: Sequence[str] | None = None) -> int:
                                    stamp_ns=node.get_clock().now().nanoseconds)
             node.publisher.publish(joint_state_to_msg(setpoint))
 
+        # Armed first, so that the drive holds an arm when the setpoint comes (the two go on
+        # different topics): the first arms, and a few 20 ms ticks.
+        node.start_arming()
+        arms_sent = node.arms.sent
+        node.spin_until(lambda: node.arms.sent >= arms_sent + 3, 1.0)
         send()
         print(f'sent {names.TOPIC_SETPOINT}: ' + ', '.join(
             f'{n}={v:.6g}' for n, v in zip(node.joint_names, target)), flush=True)
@@ -302,7 +317,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             if node.drive_halted is not None and resender.halted is None:
                 resender.halt(node.drive_halted)
                 print(f'{node.drive_halted}: the setpoint is not sent again', flush=True)
-            return settled() or resender.due(time.monotonic(), node.latest.position)
+            return (settled() or node.arm_lost is not None
+                    or resender.due(time.monotonic(), node.latest.position))
 
         ok = False
         while True:
@@ -311,6 +327,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                 break
             if settled():
                 ok = True
+                break
+            if node.arm_lost is not None:
+                print(node.arm_lost, flush=True)
                 break
             send()
             resender.sent(time.monotonic())

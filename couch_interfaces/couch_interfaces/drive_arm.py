@@ -239,6 +239,11 @@ class ArmStream:
         self.gids: tuple[str, ...] | None = None
         self.sent = 0
 
+    @property
+    def holder(self) -> str:
+        """How the drives name this commander (as :attr:`Arm.holder`)."""
+        return Arm((), self.signer.controller, self.signer.session, 0, 0, (), True).holder
+
     def resolve(self) -> tuple[str, ...]:
         """The GIDs of the node's command publishers (looked up once).
 
