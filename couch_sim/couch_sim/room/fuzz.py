@@ -38,8 +38,9 @@ may die or stall: the started processes must run on with no Traceback or FATAL l
 their output (the same-name controller's refused start aside), the plant's joint states
 must not pause for 2 s nor the controller's diagnostics for 5 s. An input that cannot be
 sent is skipped and counted with why (``skipped``): a replay before any genuine arm was
-captured, the second and same-name controllers' inputs when the stack was not started here. The inputs known to make a node fail (``fuzz_inputs.KNOWN_FAILURES``)
-are left out unless ``--include-known-failures`` is given; the summary names them.
+captured, the second and same-name controllers' inputs when the stack was not started here.
+The inputs known to make a node fail (``fuzz_inputs.KNOWN_FAILURES``) are left out unless
+``--include-known-failures`` is given; the summary names them.
 
 Attached to a running stack, the disabled phase needs that nobody else presses the enable
 or commands the couch meanwhile (the tool would rightly report the motion).
