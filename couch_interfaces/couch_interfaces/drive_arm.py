@@ -139,7 +139,10 @@ class DriveGate:
 
     def __init__(self, node: Node, key: bytes, on_lapse: Callable[[str], None]) -> None:
         self.node = node
-        self.guard = ArmGuard(key, node.get_name())
+        # An arm holds the drive for its lifetime less one look, so that, looked at every
+        # LAPSE_CHECK_S, it has ended within the lifetime of its arrival.
+        self.guard = ArmGuard(key, node.get_name(),
+                              lifetime_ns=ARM_LIFETIME_NS - int(LAPSE_CHECK_S * 1e9))
         self.on_lapse = on_lapse
         self.lock = threading.Lock()
         self.refused_unarmed = 0  # commands refused because no arm held
