@@ -26,6 +26,12 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split('\n')[0])
     parser.add_argument('--requests', type=int, default=100)
     parser.add_argument('--model', default='pps')
+    parser.add_argument('--after-press-s', type=float, default=0.0,
+                        help='wait this long after each press before the request (0: at once, '
+                             'racing the drive reset the press sends: such a request waits for '
+                             'its answer, and starts at a control tick)')
+    parser.add_argument('--thread-priority', type=int, default=0,
+                        help='the controller\'s thread_priority (the room: 40; 0: default policy)')
     args = parser.parse_args()
 
     import rclpy
@@ -49,7 +55,8 @@ def main() -> int:
         NodeProcess('plant', [find_executable('couch_sim', 'couch_plant'), *ros_args], env=env,
                     echo=None),
         NodeProcess('controller', [find_executable('couch_controller', 'couch_controller'),
-                                   *ros_args], env=env, echo=None),
+                                   *ros_args, '-p', f'thread_priority:={args.thread_priority}'],
+                    env=env, echo=None),
     ]
     context = rclpy.Context()
     rclpy.init(context=context, domain_id=int(env['ROS_DOMAIN_ID']))
@@ -109,6 +116,7 @@ def main() -> int:
             spin(lambda seen=seen: any(s.values.get('from') == 'disabled'
                                        and s.values.get('to') == 'idle'
                                        for s in statuses[seen:]), 5.0)
+            spin(lambda: False, args.after_press_s)
     finally:
         node.destroy_node()
         context.try_shutdown()
@@ -118,6 +126,8 @@ def main() -> int:
     print(json.dumps({
         'model': args.model,
         'requests': args.requests,
+        'after_press_s': args.after_press_s,
+        'thread_priority': args.thread_priority,
         'outcomes': {o or 'no answer': outcomes.count(o) for o in set(outcomes)},
         'latency_ms': {'p50': float(np.percentile(lat_ms, 50)), 'p99': float(np.percentile(lat_ms, 99)),
                        'max': float(lat_ms.max()), 'count': int(lat_ms.size)},
