@@ -44,9 +44,9 @@ from couch_interfaces.params import ParameterSpec
 #: The environment variable naming the room key file (a parameter ``room_key_file`` given
 #: to a node wins over it).
 ROOM_KEY_VAR = 'COUCH_ROOM_KEY_FILE'
-#: How often a drive looks whether its arm lapsed, s (the brake comes at most this late
-#: after the arm's expiry).
-LAPSE_CHECK_S = 0.005
+#: A drive takes an arm for its lifetime less this, s: the margin for the arm's callback to
+#: come after its reception (the watchdog that brakes is restarted in the callback).
+LAPSE_MARGIN_S = 0.005
 #: The most values an arm's status may carry (its six fields and a few more are allowed).
 MAX_ARM_VALUES = 16
 
@@ -139,17 +139,21 @@ class DriveGate:
 
     def __init__(self, node: Node, key: bytes, on_lapse: Callable[[str], None]) -> None:
         self.node = node
-        # An arm holds the drive for its lifetime less one look, so that, looked at every
-        # LAPSE_CHECK_S, it has ended within the lifetime of its arrival.
-        self.guard = ArmGuard(key, node.get_name(),
-                              lifetime_ns=ARM_LIFETIME_NS - int(LAPSE_CHECK_S * 1e9))
+        # An arm holds the drive for its lifetime less a margin, and a watchdog timer of that
+        # period, restarted by every arm taken, brakes the drive when none came: within the
+        # lifetime of the last arm's arrival. A timer only while armed, and one that does not
+        # fire while arms come: a 200 Hz look cost the plant 7 % of a core and its 1 kHz loop
+        # a p99 lateness of 600 µs instead of 155 (bench/bench_plant.py).
+        lifetime_ns = ARM_LIFETIME_NS - int(LAPSE_MARGIN_S * 1e9)
+        self.guard = ArmGuard(key, node.get_name(), lifetime_ns=lifetime_ns)
         self.on_lapse = on_lapse
         self.lock = threading.Lock()
         self.refused_unarmed = 0  # commands refused because no arm held
         self.refused_foreign = 0  # commands refused because of a publisher not the armer's
         self.lapses = 0
         node.create_subscription(DiagnosticStatus, names.TOPIC_DRIVE_ARM, self.on_arm, qos.COMMAND)
-        node.create_timer(LAPSE_CHECK_S, self.check_lapse)
+        self.watchdog = node.create_timer(lifetime_ns * 1e-9, self.check_lapse)
+        self.watchdog.cancel()  # started by the first arm taken
 
     def on_arm(self, msg: DiagnosticStatus, info: Mapping[str, Any] | None = None) -> None:
         """An arm from the graph: taken, or refused with the reason (logged once a second).
@@ -172,6 +176,11 @@ class DriveGate:
             before = self.guard.describe(now_ns())
             taken, reason = self.guard.offer_fields(msg.name, msg.message, values, arrived_ns)
             after = self.guard.describe(now_ns())
+            armed = self.guard.armed(now_ns())
+        if taken and armed:
+            self.watchdog.reset()  # its period from now on
+        elif taken:
+            self.check_lapse()  # a disarm: brake now
         if not taken and not reason.startswith('arm for drive'):
             self._warn(reason)
         elif after != before:
@@ -181,10 +190,13 @@ class DriveGate:
         self.node.get_logger().warning(text, throttle_duration_sec=1.0)
 
     def check_lapse(self) -> None:
-        """The timer: an arm that ended since the last look brakes the drive."""
+        """The watchdog (or a disarm): an arm that ended brakes the drive. While one still
+        holds (it came after the watchdog's restart), the watchdog goes on."""
         with self.lock:
             lapsed = self.guard.lapsed(now_ns())
             holder = self.guard.holder
+            if not self.guard.armed(now_ns()):
+                self.watchdog.cancel()
         if lapsed:
             self.lapses += 1
             who = holder.name if holder is not None else 'the controller'
