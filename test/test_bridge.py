@@ -570,3 +570,43 @@ def test_a_device_with_no_host_waits_rather_than_spins(
     share = (cpu_s() - start_cpu) / (time.monotonic() - start)
     assert share < 0.4, f'{share:.0%} of a core with no host'
     assert device.returncode is None
+
+
+def test_the_bridge_follows_only_while_armed_and_stops_the_device_when_the_arm_ends(
+        suite_process: Callable[..., NodeProcess], ros_node: object,
+        spin_until: Callable[..., bool], tmp_path: Path) -> None:
+    """Issue 30 through the bridge: an unarmed setpoint is refused with the reason and never
+    reaches the device; armed, it moves the couch; when the arms stop, the bridge stops the
+    device (STOP: decelerate at its limits and hold) within the arm's life."""
+    from couch_interfaces.drive_arm import ArmStream, read_room_key
+
+    log = tmp_path / 'executed.txt'
+    device, link = mock(suite_process, tmp_path, '--log-commands', str(log))
+    bridge = suite_process('couch_bridge', 'couch_bridge', '--ros-args', '-p', f'port:={link}',
+                           '-p', 'thread_priority:=50')
+    probe = BridgeProbe(ros_node, spin_until)
+    probe.wait_ready(bridge)
+    here = probe.joints[-1].copy()
+    goal = here + 0.001
+
+    def send() -> None:
+        probe.setpoint_pub.publish(joint_state_to_msg(JointSample(HEXAPOD, goal,
+                                                                  stamp_ns=probe.now_ns())))
+    send()
+    assert probe.spin(lambda: probe.find(0, last_refusal='setpoint refused: the drive is not '
+                                         'armed (no operator\'s controller holds the enable)')
+                      is not None, 10), bridge.output()
+    probe.spin(lambda: False, 0.5)
+    assert np.abs(probe.joints[-1] - here).max() == 0.0
+    stream = ArmStream(ros_node, read_room_key(), [probe.setpoint_pub, probe.pose_pub])
+    timer = ros_node.create_timer(0.02, lambda: stream.arm(names.DRIVE_NODES))  # type: ignore[attr-defined]
+    assert probe.spin(lambda: probe.find(0, armed='true') is not None or stream.sent > 10, 10)
+    send()
+    assert probe.spin(lambda: np.abs(probe.joints[-1] - goal).max() < 1e-5, 20), bridge.output()
+    timer.cancel()
+    ended = len(probe.diags)
+    assert probe.spin(lambda: probe.find(ended, arm_lapses='1', device_state='stopped')
+                      is not None, 5), bridge.output()
+    device.stop()  # its command log is written out as it ends
+    executed = [line.split()[1] for line in log.read_text().splitlines()]
+    assert executed.count('SETPOINT') == 1 and 'STOP' in executed, executed  # the armed one

@@ -369,3 +369,50 @@ def test_a_second_controller_with_the_key_cannot_enable_beside_the_armed_one(
     assert status is not None and status.values['armed_by'].startswith('/couch_controller#')
     alive(probe)
     assert other.returncode is None, other.output()
+
+
+@pytest.mark.parametrize('executable', [('couch_sim', 'couch_plant'),
+                                        ('couch_sim', 'couch_ideal_plant'),
+                                        ('couch_controller', 'couch_controller')])
+def test_a_node_refuses_to_start_on_a_room_key_others_can_read(
+        suite_process: Callable[..., NodeProcess], tmp_path: Path,
+        executable: tuple[str, str]) -> None:
+    key = tmp_path / 'room_key'
+    create_key(key)
+    os.chmod(key, 0o644)
+    node = suite_process(*executable, '--ros-args', '-p', f'room_key_file:={key}')
+    assert node.wait(timeout_s=60) == 2, node.output()
+    assert 'has mode 0644: others can read or change it' in node.output(), node.output()
+
+
+def test_a_drive_stop_and_reset_back_to_back_brake_within_the_limits(
+        room: Callable[..., Probe]) -> None:
+    """The probe's case: a drive stop and a drive reset back to back at speed halted the
+    hexapod at 626 mm/s² against its 72.93 mm/s². Measured on the plant's own joint states
+    (velocities, and stamps in simulated time: no load can bend them)."""
+    from couch_kinematics.models import load_model
+    from std_srvs.srv import Trigger
+
+    probe = room('hexapod', 'following_error_m:=0.05')
+    samples: list[tuple[int, np.ndarray]] = []
+    probe.node.create_subscription(JointState, names.TOPIC_JOINT_STATES, lambda m: samples.append(
+        (m.header.stamp.sec * 10**9 + m.header.stamp.nanosec, np.array(m.velocity))), qos.STATE)
+    stop = probe.node.create_client(Trigger, names.SERVICE_DRIVE_STOP)
+    reset = probe.node.create_client(Trigger, names.SERVICE_DRIVE_RESET)
+    probe.holding = True
+    assert probe.spin(lambda: probe.motion_state() == 'idle', 10)
+    stamp = probe.request(pose_from_correction([0.0, 0.03, 0.0], [0, 0, 0]))
+    probe.result(stamp, ('accepted',))
+    assert probe.spin(lambda: len(samples) > 2 and np.abs(samples[-1][1]).max() > 0.015, 10)
+    start = len(samples)
+    stop.call_async(Trigger.Request())
+    reset.call_async(Trigger.Request())
+    probe.spin(lambda: False, 1.5)
+    window = samples[start - 1:]
+    t = np.array([s for s, _ in window], dtype=float) * 1e-9
+    v = np.array([q for _, q in window])
+    against = -np.sign(v[:-1]) * np.diff(v, axis=0) / np.diff(t)[:, None]
+    limits = np.asarray(load_model('hexapod').acceleration_limits, dtype=float)
+    peak = float(np.max(np.max(against, axis=0) / limits))
+    assert peak <= 1.1, f'braked at {peak:.2f} x the legs\' acceleration limit'
+    assert np.abs(v[-1]).max() < 0.005, 'still moving 1.5 s after the stop'
