@@ -390,8 +390,9 @@ def test_a_drive_stop_and_reset_back_to_back_brake_within_the_limits(
     """The probe's case: a drive stop and a drive reset back to back at speed halted the
     hexapod at 626 mm/s² against its 72.93 mm/s². Measured on the plant's own joint states
     (velocities, and stamps in simulated time: no load can bend them)."""
-    from couch_kinematics.models import load_model
     from std_srvs.srv import Trigger
+
+    from couch_kinematics.models import load_model
 
     probe = room('hexapod', 'following_error_m:=0.05')
     samples: list[tuple[int, np.ndarray]] = []
