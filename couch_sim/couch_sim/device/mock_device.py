@@ -151,7 +151,11 @@ def run(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGTERM, lambda *_: stop.append(1))
     signal.signal(signal.SIGINT, lambda *_: stop.append(1))
     line = PtyLine(Path(args.port_link) if args.port_link else None)
-    log = open(args.log_commands, 'w', encoding='utf-8') if args.log_commands else None  # noqa: SIM115
+    # Line-buffered: a test reading the log while the device runs sees every command executed
+    # so far (block-buffered, a live read found nothing, and "no SETPOINT reached the
+    # device" held whatever the device had executed).
+    log = (open(args.log_commands, 'w', encoding='utf-8', buffering=1)  # noqa: SIM115
+           if args.log_commands else None)
     if log is not None:
         device.on_execute = lambda seq, ftype, payload: log.write(
             f'{seq} {ftype.name} {payload.hex()}\n')
