@@ -175,6 +175,7 @@ def second_controller(suite_process: Callable[..., NodeProcess],
     return suite_process('couch_controller', 'couch_controller', *args, env=env)
 
 
+@pytest.mark.long
 def test_a_second_controller_without_the_room_key_moves_nothing(
         room: Callable[..., Probe], suite_process: Callable[..., NodeProcess],
         tmp_path: Path) -> None:
@@ -209,6 +210,7 @@ def test_a_second_controller_without_the_room_key_moves_nothing(
     assert other.returncode is None, other.output()
 
 
+@pytest.mark.long
 def test_a_second_controller_of_the_same_name_keeps_both_from_moving(
         room: Callable[..., Probe], suite_process: Callable[..., NodeProcess]) -> None:
     """Two controllers named /couch_controller: the second refuses to start, or (when it
@@ -239,6 +241,7 @@ def test_a_second_controller_of_the_same_name_keeps_both_from_moving(
         assert refused
 
 
+@pytest.mark.long
 def test_replayed_arms_and_setpoints_of_a_recorded_room_move_nothing(
         room: Callable[..., Probe], suite_process: Callable[..., NodeProcess],
         tmp_path: Path) -> None:
