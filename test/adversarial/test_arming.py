@@ -231,14 +231,18 @@ def test_a_second_controller_of_the_same_name_keeps_both_from_moving(
     probe.holding = False
     assert probe.spin(conflict, 20), other.output()
     if other.returncode is not None:
+        # It saw the first's publishers under its name at start and never ran: the operator's
+        # controller is then the one commander, and may go on.
         assert other.returncode == 2 and 'another node of that name' in other.output(), \
             other.output()
+        return
+    # Both run: neither enables, and a request moves nothing.
+    assert refused
     start = len(probe.joints)
     probe.request(pose_from_correction([0.0, 0.0, 0.003], [0, 0, 0]))
     probe.spin(lambda: False, 2.0)
     assert probe.moved_since(start) <= HOLD
-    if other.returncode is None:
-        assert refused
+    assert other.returncode is None, other.output()
 
 
 @pytest.mark.long
