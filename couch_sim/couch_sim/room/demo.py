@@ -94,7 +94,10 @@ def _run(args: argparse.Namespace, model: names.CouchModel) -> int:
         client = NodeProcess(
             'client',
             [find_executable('couch_controller', 'couch_send_setpoint'),
-             *demo_arguments(model), '--wait', '--timeout-s', str(args.timeout_s)],
+             *demo_arguments(model), '--wait', '--timeout-s', str(args.timeout_s),
+             # The room's commanders' priority: its arms last 0.1 s (a loaded machine held
+             # the client up for longer, and the plant rightly braked).
+             '--thread-priority', '40'],
         )
         try:
             code = client.wait(timeout_s=args.timeout_s + 10.0)
