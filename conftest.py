@@ -178,7 +178,10 @@ def arm_drives(spin_until: Callable[[object, Callable[[], bool], float], bool]
 
     def arm(node: Any, *publishers: Any) -> ArmStream:
         stream = ArmStream(node, read_room_key(), list(publishers))
-        node.create_timer(0.02, lambda: stream.arm(names.DRIVE_NODES))
+        # Each arm a press of its own: this process runs at the default policy, and on a
+        # loaded machine it went without the processor for longer than an arm lasts; the
+        # drive then takes no arm of that press again (as it must for a controller).
+        node.create_timer(0.02, lambda: stream.arm(names.DRIVE_NODES, press=stream.sent + 1))
         assert spin_until(node, lambda: stream.publisher.get_subscription_count() > 0, 30)
         sent = stream.sent
         assert spin_until(node, lambda: stream.sent >= sent + 5, 10)

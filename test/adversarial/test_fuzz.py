@@ -717,8 +717,12 @@ def arm_for_every_publisher(probe: Probe, topic: str) -> None:
     signer = ArmSigner(read_room_key(), probe.node.get_fully_qualified_name(),
                        secrets.token_hex(16))
     arms = probe.node.create_publisher(DiagnosticStatus, names.TOPIC_DRIVE_ARM, qos.COMMAND)
+    # Each arm a press of its own: a holder of the key that misbehaves, and this process (at
+    # the default policy) may go without the processor for longer than an arm lasts on a
+    # loaded machine; the drive would then take no arm of that press again.
     probe.node.create_timer(0.02, lambda: arms.publish(arm_to_msg(signer.make(
-        names.DRIVE_NODES, now_ns(), tuple(publisher_gids(probe.node, topic))))))
+        names.DRIVE_NODES, now_ns(), tuple(publisher_gids(probe.node, topic)),
+        press=signer.counter + 1))))
 
 
 @pytest.mark.long
