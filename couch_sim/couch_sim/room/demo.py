@@ -86,9 +86,15 @@ def _run(args: argparse.Namespace, model: names.CouchModel) -> int:
         return run_room_demo(model.value, args.hardware, out, args.trace_s, 90.0, args.verbose)
 
     executable = 'couch_plant' if args.plant == 'simulated' else 'couch_ideal_plant'
+    # The simulated couch at the room's priority (room.yaml), sleeping between its steps: at
+    # the default policy, beside real-time processes, its middleware took the client's arms
+    # more than their 0.1 s late, and it rightly braked.
+    realtime = (['-p', 'thread_priority:=50', '-p', 'busy_wait_s:=0.0']
+                if executable == 'couch_plant' else [])
     plant = NodeProcess(
         'plant',
-        [find_executable('couch_sim', executable), '--ros-args', '-p', f'model:={model.value}'],
+        [find_executable('couch_sim', executable), '--ros-args', '-p', f'model:={model.value}',
+         *realtime],
     )
     try:
         client = NodeProcess(
