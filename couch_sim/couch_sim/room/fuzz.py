@@ -364,6 +364,7 @@ class PhaseWatch:
     last_state_s: float | None = None
     longest_state_gap_s: float = 0.0
     last_controller_s: float | None = None
+    last_controller_stamp_s: float | None = None
     longest_controller_gap_s: float = 0.0
     controller_states: collections.Counter[str] = field(default_factory=collections.Counter)
     left_disabled: list[str] = field(default_factory=list)
@@ -419,12 +420,21 @@ class PhaseWatch:
         self.rotation_rad = max(self.rotation_rad, rotation)
         self.poses += 1
 
-    def controller(self, t_s: float, state: str) -> None:
-        """The controller's periodic report (its motion state) received at ``t_s``."""
+    def controller(self, t_s: float, state: str, stamp_s: float | None = None) -> None:
+        """The controller's periodic report (its motion state) received at ``t_s`` and
+        stamped ``stamp_s`` by the controller (its clock, s).
+
+        A pause is measured between the controller's own stamps when they are given: the
+        controller is judged by when it reported, not by when this process, at the default
+        policy beside the real-time room, got to read the reports (in two runs of the suite
+        the fuzzer read none for 5.7 and 7.3 s, while the controller's loop ran on)."""
         if self.last_controller_s is not None:
-            self.longest_controller_gap_s = max(self.longest_controller_gap_s,
-                                                t_s - self.last_controller_s)
+            since = (stamp_s - self.last_controller_stamp_s
+                     if stamp_s is not None and self.last_controller_stamp_s is not None
+                     else t_s - self.last_controller_s)
+            self.longest_controller_gap_s = max(self.longest_controller_gap_s, since)
         self.last_controller_s = t_s
+        self.last_controller_stamp_s = stamp_s
         self.controller_states[state] += 1
         if self.phase is Phase.DISABLED and state in MOVING_STATES:
             self.left_disabled.append(f'controller reports state {state!r}')
@@ -787,7 +797,8 @@ class Fuzzer:
                     self.controller_seen = True
                     self.controller_values = values
                     if self.watch is not None:
-                        self.watch.controller(time.monotonic(), values['state'])
+                        self.watch.controller(time.monotonic(), values['state'],
+                                              ns_from_time(msg.header.stamp) * 1e-9)
                 elif status.name == STATUS_TUMOUR:
                     self.tumour_refusals = {k: v for k, v in values.items()
                                             if k.startswith('refused.') or k == 'accepted'}
