@@ -43,6 +43,18 @@ def tracking(probe: Probe, seconds: float, position_m: object = (0.0, 0.0, 0.0),
         probe.spin(lambda: False, 1.0 / rate_hz)
 
 
+def tracking_starts(probe: Probe, timeout_s: float = 5.0,
+                    position_m: object = (0.0, 0.0, 0.0)) -> bool:
+    """Publish ``position_m`` at 10 Hz until the controller tracks (True) or ``timeout_s``
+    passes: the positions come from this process, which a loaded machine holds up."""
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        if probe.motion_state() == 'tracking':
+            return True
+        tracking(probe, 0.1, position_m)
+    return probe.motion_state() == 'tracking'
+
+
 def transitions(probe: Probe) -> list[str]:
     return [s.message for s in probe.statuses if s.name == StatusName.MOTION]
 
@@ -98,11 +110,13 @@ def test_tracking_after_an_aborted_correction_stays_where_the_couch_stopped(
 
 def test_implausible_tumour_positions_are_refused_and_then_tracking_stops(
         room: Callable[..., Probe]) -> None:
-    probe = room('pps')
+    # A 2 s enable timeout: the presses come from this process, which also streams the
+    # tumour, and a loaded suite's run held it up past the default 0.5 s mid-tracking.
+    probe = room('pps', 'enable_timeout_s:=2.0')
     probe.holding = True
     assert probe.spin(lambda: probe.motion_state() == 'idle', 10)
-    tracking(probe, 1.0)
-    assert probe.motion_state() == 'tracking', transitions(probe)
+    assert tracking_starts(probe), transitions(probe)
+    tracking(probe, 0.5)
     start = len(probe.joints)
     probe.tumour((0.0, 0.05, 0.0))  # one 50 mm sample
     tracking(probe, 1.0)
@@ -167,8 +181,7 @@ def test_tracking_resumed_after_a_release_does_not_walk_the_couch_away(
     probe.holding = True
     assert probe.spin(lambda: probe.motion_state() == 'idle', 10)
     start = probe.joints[-1].copy()
-    tracking(probe, 1.0)
-    assert probe.motion_state() == 'tracking', transitions(probe)
+    assert tracking_starts(probe), transitions(probe)
     for k in range(1, 6):  # to 20 mm towards the gantry at 40 mm/s
         tracking(probe, 0.1, (0.0, 0.004 * k, 0.0))
     tumour = (0.0, 0.02, 0.0)
@@ -176,6 +189,7 @@ def test_tracking_resumed_after_a_release_does_not_walk_the_couch_away(
     longitudinal = [float(probe.joints[-1][1] - start[1])]
     for _ in range(2):
         probe.repress()
+        assert tracking_starts(probe, position_m=tumour), transitions(probe)
         tracking(probe, 2.5, tumour)
         assert probe.motion_state() == 'tracking', transitions(probe)
         longitudinal.append(float(probe.joints[-1][1] - start[1]))
