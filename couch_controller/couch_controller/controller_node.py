@@ -65,6 +65,7 @@ from couch_controller.motion import (
     SupervisorSettings,
     ZoneGuard,
 )
+from couch_controller.plausibility import PlausibilitySettings
 from couch_controller.prediction import (
     PREDICTOR_ALIASES,
     PREDICTORS,
@@ -211,6 +212,24 @@ PARAMETERS = (
                   'baseline are refused', unit='m', exclusive_minimum=0.0),
     ParameterSpec('tumour_max_refusals', 3, 'after this many refused tumour positions or '
                   'references in a row, tracking soft-stops', minimum=1),
+    ParameterSpec('state_margin', 1.5, 'couch states are believed only if consistent with the '
+                  'joints\' speed and acceleration limits times this since the last believed '
+                  'one', minimum=1.0, maximum=10.0),
+    ParameterSpec('state_noise_m', 2e-5, 'position allowance of a prismatic joint\'s measure',
+                  unit='m', exclusive_minimum=0.0, maximum=0.01),
+    ParameterSpec('state_noise_rad', 2e-5, 'position allowance of a revolute joint\'s '
+                  'measure', unit='rad', exclusive_minimum=0.0, maximum=0.01),
+    ParameterSpec('state_fault_after_s', 0.05, 'implausible couch states in a row over this '
+                  'long (by their stamps) are an encoder fault', unit='s', exclusive_minimum=0.0,
+                  maximum=1.0),
+    ParameterSpec('state_confirm_s', 0.1, 'a correction is planned, and settled, only from '
+                  'couch states consistent over this long', unit='s', exclusive_minimum=0.0,
+                  maximum=2.0),
+    ParameterSpec('pose_discrepancy_m', 1e-3, 'the table-top pose farther than this from the '
+                  'forward kinematics of the joints is refused; a run of them faults', unit='m',
+                  exclusive_minimum=0.0, maximum=0.05),
+    ParameterSpec('pose_discrepancy_deg', 0.25, 'and rotated farther than this', unit='deg',
+                  exclusive_minimum=0.0, maximum=10.0),
     ROOM_KEY_PARAMETER,
     ParameterSpec('drives', names.DRIVE_NODES, 'node names of the drives this controller arms '
                   'while the enable is held', min_items=1, max_items=8, unique=True),
@@ -297,7 +316,12 @@ class ControllerNode(CouchNode):
             settings = ExecutorSettings(
                 tolerance_m=p['tolerance_m'], tolerance_rad=p['tolerance_rad'],
                 settle_hold_s=p['settle_hold_s'], settle_timeout_s=p['settle_timeout_s'],
-                following_lag_s=p['following_lag_s'], tracking_enabled=p['tracking_enabled'])
+                following_lag_s=p['following_lag_s'], tracking_enabled=p['tracking_enabled'],
+                plausibility=PlausibilitySettings(
+                    margin=p['state_margin'], noise_m=p['state_noise_m'],
+                    noise_rad=p['state_noise_rad'], fault_after_s=p['state_fault_after_s'],
+                    confirm_s=p['state_confirm_s'], pose_bound_m=p['pose_discrepancy_m'],
+                    pose_bound_rad=math.radians(p['pose_discrepancy_deg'])))
         except SettingsError as err:
             raise ContractError(f'couch_controller parameters: {err}') from err
         # The pure core that decides (``self.executor`` is rclpy's: what spins this node).
@@ -577,9 +601,8 @@ class ControllerNode(CouchNode):
         except ContractError as err:
             self.get_logger().warning(f'joint state ignored: {err}', throttle_duration_sec=5.0)
             return
-        why = self.core.joint_state(joints.position, joints.stamp_ns, self.now_s())
-        if why is not None:
-            self.get_logger().warning(f'joint state ignored: {why}', throttle_duration_sec=5.0)
+        outcome = self.core.joint_state(joints.position, joints.stamp_ns, self.now_s())
+        self.perform(outcome.actions)  # a refusal is logged there, an encoder fault stops
 
     def on_pose(self, msg: PoseStamped) -> None:
         try:
@@ -587,9 +610,8 @@ class ControllerNode(CouchNode):
         except ContractError as err:
             self.get_logger().warning(f'table-top pose ignored: {err}', throttle_duration_sec=5.0)
             return
-        why = self.core.table_top_pose(pose.matrix, pose.stamp_ns, self.now_s())
-        if why is not None:
-            self.get_logger().warning(f'table-top pose ignored: {why}', throttle_duration_sec=5.0)
+        outcome = self.core.table_top_pose(pose.matrix, pose.stamp_ns, self.now_s())
+        self.perform(outcome.actions)
 
     def on_request(self, msg: TransformStamped) -> None:
         now_ns = self.now_ns()
@@ -629,6 +651,18 @@ class ControllerNode(CouchNode):
         return status_to_msg(Status(Level.WARN if recent else Level.OK, StatusName.TUMOUR_INPUT,
                                     message, self.model, values))
 
+    def state_values(self) -> dict[str, str]:
+        """What the controller believes of the couch's state (plausibility.py)."""
+        states, poses = self.core.states, self.core.poses
+        return {'states_accepted': str(states.accepted), 'states_refused': str(states.refused),
+                'state_faults': str(states.faults),
+                'last_state_refusal': states.last_refusal or '',
+                'state_confirmed': str(self.core.state_unconfirmed is None).lower(),
+                'state_unconfirmed': self.core.state_unconfirmed or '',
+                'poses_accepted': str(poses.accepted), 'poses_refused': str(poses.refused),
+                'poses_unpaired': str(poses.unpaired),
+                'last_pose_refusal': poses.last_refusal or ''}
+
     def publish_diagnostics(self) -> None:
         ex = self.core
         sup = ex.supervisor
@@ -641,7 +675,8 @@ class ControllerNode(CouchNode):
                   'armed': str(self.armed).lower(),
                   'arms_sent': str(self.arms.sent),
                   'arm_press': str(self.press),
-                  'commander_conflict': self.conflict}
+                  'commander_conflict': self.conflict,
+                  **self.state_values()}
         response = ex.tracking.compensation
         if response is not None:
             # The identified couch response, per axis (lateral, longitudinal, vertical).

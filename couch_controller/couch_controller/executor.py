@@ -53,6 +53,12 @@ from couch_controller.correction import CorrectionPlan, CorrectionPlanner
 from couch_controller.drive_reports import HEAR_S, DriveReport, DriveReports
 from couch_controller.errors import CorrectionRejected, MotionRefused, SettingsError
 from couch_controller.motion import DriveAction, MotionState, Supervisor
+from couch_controller.plausibility import (
+    PlausibilitySettings,
+    PoseCrossCheck,
+    StateCheck,
+    Verdict,
+)
 from couch_controller.repeats import RepeatedRejections
 from couch_controller.tracking import TrackingController
 from couch_controller.tumour_input import Refusal, TumourGate
@@ -144,6 +150,15 @@ Action = PublishSetpoint | PublishReference | PublishTrackingError | PublishStat
 
 
 @dataclass(frozen=True)
+class StateOutcome:
+    """What became of a couch state: ``why`` it was ignored or refused (None: believed),
+    and the actions to carry out (an encoder fault's stop and status)."""
+
+    why: str | None
+    actions: list[Action]
+
+
+@dataclass(frozen=True)
 class Reply:
     """The answer to an operator's service call and the actions to carry out before it."""
 
@@ -175,6 +190,8 @@ class ExecutorSettings:
     goal_repeat_s: float = GOAL_REPEAT_S
     # Couch states stamped further ahead of the node's clock are ignored, s.
     max_future_s: float = MAX_FUTURE_S
+    # Which couch states are believed (couch_controller.plausibility).
+    plausibility: PlausibilitySettings = PlausibilitySettings()
 
     def __post_init__(self) -> None:
         for name in ('tolerance_m', 'tolerance_rad', 'settle_hold_s', 'settle_timeout_s',
@@ -228,12 +245,21 @@ class CorrectionExecutor:
         self._following_limit: FloatArray = np.asarray(supervisor.settings.following_error,
                                                        dtype=float)
         self._out: list[Action] = []
-        # The couch: its measured joints (and their stamp), when they last arrived, its pose.
+        # The couch: its measured joints (and their stamp) as believed, when a joint state
+        # last arrived (believed or not), its table-top pose as believed.
         self._joints: FloatArray | None = None
         self._joints_stamp_ns = 0
         self._joints_received_s: float | None = None
+        self._newest_joints_ns: int | None = None  # the newest joint state offered
         self._pose: FloatArray | None = None
-        self._pose_stamp_ns: int | None = None
+        self._pose_stamp_ns: int | None = None  # the newest pose offered
+        # Which of them are believed: physically possible joints, a pose that agrees.
+        limits = planner.speed_limit, planner.accel_limit
+        self.states = StateCheck(self.joint_names, self.joint_units, *limits,
+                                 settings.plausibility)
+        self.poses = PoseCrossCheck(self.kinematics.forward, settings.plausibility)
+        self._refusal_logged_s = -math.inf
+        self._refusals_held = 0
         # The correction executing.
         self.plan: CorrectionPlan | None = None
         self._request_stamp_ns: int | None = None
@@ -308,28 +334,79 @@ class CorrectionExecutor:
                         f'{self._state_timeout_s:g} s is accepted')
         return None
 
-    def joint_state(self, position: FloatArray, stamp_ns: int, now_s: float) -> str | None:
+    def joint_state(self, position: FloatArray, stamp_ns: int, now_s: float) -> StateOutcome:
         """Measured joints (shape (n,), m or rad, in contract order, checked by the node)
-        stamped ``stamp_ns``, arrived at ``now_s``. Returns why they are ignored, or None."""
-        newest = None if self._joints is None else self._joints_stamp_ns
-        why = self._old_state(stamp_ns, newest, now_s)
+        stamped ``stamp_ns``, arrived at ``now_s``: believed if the couch could have reported
+        them (:class:`~couch_controller.plausibility.StateCheck`), else refused; a run of
+        refusals is an encoder fault (a soft stop, with the reason in the status)."""
+        self._start()
+        why = self._old_state(stamp_ns, self._newest_joints_ns, now_s)
         if why is not None:
-            return why
-        if newest is None or stamp_ns >= newest:
-            self._joints, self._joints_stamp_ns = np.asarray(position, dtype=float), stamp_ns
+            return StateOutcome(why, self._take())
         self._joints_received_s = now_s
-        return None
+        if self._newest_joints_ns is not None and stamp_ns <= self._newest_joints_ns:
+            return StateOutcome(None, self._take())  # out of order: the newer one stands
+        self._newest_joints_ns = stamp_ns
+        q = np.asarray(position, dtype=float)
+        verdict = self.states.offer(q, stamp_ns)
+        if verdict.accepted:
+            self._joints, self._joints_stamp_ns = q, stamp_ns
+            self._pose_verdict(self.poses.joints(stamp_ns, q), now_s)
+        else:
+            self._settled_since_s = None  # settling is timed on believed states only
+            self._state_fault(verdict, 'implausible couch state', now_s)
+        return StateOutcome(None if verdict.accepted else verdict.reason, self._take())
 
     def table_top_pose(self, table_top2room: FloatArray, stamp_ns: int,
-                       now_s: float) -> str | None:
-        """The measured table-top pose (4, 4), stamped ``stamp_ns``, arrived at ``now_s``.
-        Returns why it is ignored, or None."""
+                       now_s: float) -> StateOutcome:
+        """The measured table-top pose (4, 4), stamped ``stamp_ns``, arrived at ``now_s``:
+        believed once it agrees with the believed joints of its stamp
+        (:class:`~couch_controller.plausibility.PoseCrossCheck`)."""
+        self._start()
         why = self._old_state(stamp_ns, self._pose_stamp_ns, now_s)
         if why is not None:
-            return why
-        if self._pose_stamp_ns is None or stamp_ns >= self._pose_stamp_ns:
-            self._pose, self._pose_stamp_ns = np.asarray(table_top2room, dtype=float), stamp_ns
-        return None
+            return StateOutcome(why, self._take())
+        if self._pose_stamp_ns is not None and stamp_ns <= self._pose_stamp_ns:
+            return StateOutcome(None, self._take())
+        self._pose_stamp_ns = stamp_ns
+        verdict = self.poses.pose(stamp_ns, np.asarray(table_top2room, dtype=float))
+        self._pose_verdict(verdict, now_s)
+        return StateOutcome(None if verdict is None or verdict.accepted else verdict.reason,
+                            self._take())
+
+    def _pose_verdict(self, verdict: Verdict | None, now_s: float) -> None:
+        if verdict is None:
+            return
+        if verdict.accepted:
+            believed = self.poses.believed
+            assert believed is not None  # an accepted pose is believed
+            self._pose = believed[1]
+        else:
+            self._state_fault(verdict, 'table-top pose refused', now_s)
+
+    def _state_fault(self, verdict: Verdict, what: str, now_s: float) -> None:
+        """A refused couch state: logged (once a second at most, with the number held
+        back: a glitching encoder at 100 Hz must not flood the log); an encoder fault it
+        completes stops the couch."""
+        if now_s - self._refusal_logged_s >= 1.0:
+            held = self._refusals_held
+            more = f' ({held} more refused since the last report)' if held else ''
+            self._log(LogSeverity.WARNING, f'{what}: {verdict.reason}{more}')
+            self._refusal_logged_s, self._refusals_held = now_s, 0
+        else:
+            self._refusals_held += 1
+        if verdict.fault is None or self.supervisor.state is MotionState.FAULT:
+            return
+        self.supervisor.fault(now_s, f'encoder fault: {verdict.fault}')
+        self._after_supervisor(now_s)
+
+    @property
+    def state_unconfirmed(self) -> str | None:
+        """Why the couch's state is not confirmed for planning or settling, or None."""
+        why = self.states.unconfirmed_reason()
+        if why is None and self.poses.fault is not None:
+            why = f'table-top pose fault: {self.poses.fault}'
+        return why
 
     def _measured_at_s(self, now_s: float) -> float:
         """When the latest joint state was measured (its stamp), s.
@@ -409,10 +486,12 @@ class CorrectionExecutor:
         elif self._pending is not None:
             self._reject(now_s, 'couch busy: another request waits for the drive', stamp_ns,
                          retry=True)
-        elif not self.drive_ready or not self.state_ok(now_s):
+        elif not self.drive_ready or not self.state_ok(now_s) or self.state_unconfirmed:
             # The drive is answering the reset that enabling sent: plan when it has. Or the
             # couch state looks old: on a busy machine this request may be handled late, with
-            # the fresh states still queued behind it; the next punctual tick decides.
+            # the fresh states still queued behind it; the next punctual tick decides. Or
+            # the couch's state is not confirmed (an implausible one came lately): plan from
+            # one confirmed, not from a glitch.
             self._pending = (request, now_s)
         else:
             self._start_correction(request, now_s)
@@ -431,8 +510,19 @@ class CorrectionExecutor:
         if self._joints is None or self._pose is None or not self.state_ok(now_s):
             self._reject(now_s, 'no current couch state', stamp_ns, retry=True)
             return
+        unconfirmed = self.state_unconfirmed
+        if unconfirmed is not None:
+            self._reject(now_s, unconfirmed, stamp_ns, retry=True)
+            return
         try:
-            plan = self.planner.plan(request.correction, self._pose, self._joints, now_s)
+            # From the pose of the believed joints, which settling is judged on: the table
+            # top's own (the hexapod's extension) differs from it only while moving.
+            start_pose = self.kinematics.forward(self._joints)
+        except KinematicsError as err:
+            self._reject(now_s, f'the couch\'s joints have no pose: {err}', stamp_ns, retry=True)
+            return
+        try:
+            plan = self.planner.plan(request.correction, start_pose, self._joints, now_s)
         except CorrectionRejected as err:
             self._reject(now_s, str(err), stamp_ns)
             return
@@ -457,14 +547,19 @@ class CorrectionExecutor:
         if self._pending is None:
             return
         request, since_s = self._pending
-        if self.drive_ready:
+        unconfirmed = self.state_unconfirmed
+        waited_s = now_s - max(since_s, self._reset_sent_s)
+        if self.drive_ready and (unconfirmed is None or not self.supervisor.may_move
+                                 or self.states.fault is not None):
             self._pending = None
-            self._start_correction(request, now_s)
-        elif now_s - max(since_s, self._reset_sent_s) > self.settings.drive_timeout_s:
+            self._start_correction(request, now_s)  # it says why if it cannot start
+        elif waited_s > self.settings.drive_timeout_s:
             self._pending = None
-            self._reject(now_s, f'the drive did not answer its reset within '
-                                f'{self.settings.drive_timeout_s:g} s',
-                         request.stamp_ns, retry=True)
+            reason = (f'the drive did not answer its reset within '
+                      f'{self.settings.drive_timeout_s:g} s' if not self.drive_ready else
+                      f'no confirmed couch state within {self.settings.drive_timeout_s:g} s: '
+                      f'{unconfirmed}')
+            self._reject(now_s, reason, request.stamp_ns, retry=True)
 
     # ------------------------------------------------------------ the loop
 
@@ -549,7 +644,8 @@ class CorrectionExecutor:
         except KinematicsError:
             return
         translation, rotation = pose_residual(plan.target_pose, pose)
-        if translation <= s.tolerance_m and rotation <= s.tolerance_rad:
+        if (translation <= s.tolerance_m and rotation <= s.tolerance_rad
+                and self.state_unconfirmed is None):
             # Settling is timed on the couch's measurements, so the reported move time is
             # the couch's, not the node's tick and the state's transport on top of it.
             measured_s = self._measured_at_s(now_s)
@@ -638,7 +734,7 @@ class CorrectionExecutor:
                     f'tracking input stale ({age:.2f} s > {trk.stale_after_s:g} s): holding')
             return
         if (sup.state is MotionState.IDLE and fresh and self.settings.tracking_enabled
-                and self.drive_ready and pose is not None):
+                and self.drive_ready and pose is not None and self.state_unconfirmed is None):
             baseline = self._tracking_baseline(pose)
             try:
                 sup.begin(now_s, MotionState.TRACKING)
@@ -705,7 +801,14 @@ class CorrectionExecutor:
         """``/couch/reset``: leave an e-stop, fault or stop for ``disabled`` (motion needs a
         new press of the enable: one held since before the stop stays refused)."""
         self._start()
+        faulted = self.supervisor.state is MotionState.FAULT
         success, message = self.supervisor.reset(now_s, self.state_ok(now_s))
+        if success and faulted and (self.states.fault is not None or self.poses.fault is not None):
+            # The operator acknowledged the encoder fault: the states are judged afresh from
+            # the next one, confirmed over a window before anything is planned from them.
+            self.states.reseed()
+            self.poses.reseed()
+            self._log(LogSeverity.INFO, 'encoder fault reset: couch states judged afresh')
         return self._after_operator(success, message, now_s)
 
     def arm_lost(self, reason: str, now_s: float) -> list[Action]:

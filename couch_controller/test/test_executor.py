@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
+from typing import overload
 
 import numpy as np
 import pytest
@@ -30,6 +31,7 @@ from couch_controller.executor import (
     PublishSetpoint,
     PublishStatus,
     PublishTrackingError,
+    StateOutcome,
 )
 from couch_controller.motion import (
     DriveAction,
@@ -71,23 +73,40 @@ def make_executor(zones: Sequence[KeepOutZone] = (),
 class Room:
     """The executor's world: a couch, an operator holding the enable, a drive, a clock.
 
-    ``couch``: ``'follow'`` (the joints are the plan's at each tick, plus ``offset``),
+    ``couch``: ``'follow'`` (the joints are the plan's at each tick, plus ``offset``, which
+    the couch comes to within its limits),
     ``'still'`` (they do not move) or ``'silent'`` (no state arrives any more).
     """
 
-    def __init__(self, ex: CorrectionExecutor | None = None) -> None:
+    def __init__(self, ex: CorrectionExecutor | None = None,
+                 table_top: np.ndarray | None = None) -> None:
         self.ex = ex or make_executor()
         self.t = T0_S
-        self.q = KIN.inverse(np.eye(4))
+        self.q = KIN.inverse(np.eye(4) if table_top is None else table_top)
         self.offset = np.zeros(6)
+        self.applied = np.zeros(6)  # the offset as far as the couch has come to it
         self.couch = 'follow'
         self.holding = False
         self.pressed_s = -math.inf
         self.calls: list[CallDrive] = []  # drive calls not answered yet
         self.log: list[Action] = []  # every action, in order
+        # The couch has reported for a while (its state is confirmed: plausibility.py).
+        for k in range(10, 0, -1):
+            self.t = T0_S - k * TICK_S
+            self.feed()
+        self.t = T0_S
         self.feed()
 
-    def take(self, actions: list[Action]) -> list[Action]:
+    @overload
+    def take(self, actions: list[Action]) -> list[Action]: ...
+
+    @overload
+    def take(self, actions: StateOutcome) -> StateOutcome: ...
+
+    def take(self, actions: list[Action] | StateOutcome) -> list[Action] | StateOutcome:
+        if isinstance(actions, StateOutcome):
+            self.take(actions.actions)
+            return actions
         self.log.extend(actions)
         self.calls.extend(a for a in actions if isinstance(a, CallDrive))
         return actions
@@ -95,8 +114,9 @@ class Room:
     def feed(self) -> None:
         """The couch's joints and pose arrive, stamped now."""
         stamp_ns = round(self.t * 1e9)
-        assert self.ex.joint_state(self.q, stamp_ns, self.t) is None
-        assert self.ex.table_top_pose(KIN.forward(self.q), stamp_ns, self.t) is None
+        joints = self.take(self.ex.joint_state(self.q, stamp_ns, self.t))
+        pose = self.take(self.ex.table_top_pose(KIN.forward(self.q), stamp_ns, self.t))
+        assert joints.why is None and pose.why is None, (joints.why, pose.why)
 
     def drive_report(self, state: str = 'running', count: int = 0) -> list[Action]:
         report = DriveReport('couch_plant', state, ResetCount('run-a', count))
@@ -132,7 +152,9 @@ class Room:
         actions: list[Action] = []
         plan = self.ex.plan
         if self.couch == 'follow' and plan is not None:
-            self.q = plan.move.position(self.t) + self.offset
+            # The offset comes on as a couch would come to it: at 2 mm/s (mrad/s) at most.
+            self.applied += np.clip(self.offset - self.applied, -0.002 * dt_s, 0.002 * dt_s)
+            self.q = plan.move.position(self.t) + self.applied
         if self.couch != 'silent':
             self.feed()
         if self.holding and self.t - self.pressed_s >= 0.15:
@@ -518,12 +540,12 @@ def test_old_or_future_couch_states_are_ignored() -> None:
     room = Room()
     newest_ns = round(room.t * 1e9)
     q = room.q + 0.01
-    old = room.ex.joint_state(q, newest_ns - 600_000_000, room.t)
+    old = room.ex.joint_state(q, newest_ns - 600_000_000, room.t).why
     assert old == 'stamped 0.600 s before the newest couch state; at most 0.5 s is accepted'
-    ahead = room.ex.table_top_pose(np.eye(4), newest_ns + 100_000_000, room.t)
+    ahead = room.ex.table_top_pose(np.eye(4), newest_ns + 100_000_000, room.t).why
     assert ahead is not None and 'ahead of this node\'s clock' in ahead
     # A state a little older than the newest is taken as arriving, not as where the couch is.
-    assert room.ex.joint_state(q, newest_ns - 1000, room.t) is None
+    assert room.ex.joint_state(q, newest_ns - 1000, room.t).why is None
     room.ready()
     room.request()
     plan = room.ex.plan
@@ -532,7 +554,9 @@ def test_old_or_future_couch_states_are_ignored() -> None:
 
 def test_a_request_without_a_table_top_pose_is_refused_for_now() -> None:
     ex = make_executor()
-    ex.joint_state(KIN.inverse(np.eye(4)), round(T0_S * 1e9), T0_S)  # joints, no pose
+    for k in range(11):  # confirmed joints, no pose
+        t_s = T0_S - 0.1 + k * TICK_S
+        ex.joint_state(KIN.inverse(np.eye(4)), round(t_s * 1e9), t_s)
     ex.drive_reported([DriveReport('couch_plant', 'running', ResetCount('r', 0))], T0_S)
     (call,) = [a for a in ex.enable(True, T0_S).actions if isinstance(a, CallDrive)]
     ex.drive_answered(call, True, T0_S)
@@ -803,9 +827,7 @@ def test_tracking_after_an_aborted_correction_starts_where_the_couch_stands() ->
 
 
 def test_a_tracking_reference_out_of_reach_is_refused_and_soon_stops_tracking() -> None:
-    room = Room()
-    room.q = KIN.inverse(pose_from_correction([0.0, 0.0, 0.275], [0, 0, 0]))  # 5 mm from the top
-    room.feed()
+    room = Room(table_top=pose_from_correction([0.0, 0.0, 0.275], [0, 0, 0]))  # 5 mm from the top
     room.ready()
     tumour(room, [0.0, 0.0, -0.01])  # the couch would go up 10 mm: beyond its stroke
     actions = room.run(0.03)
