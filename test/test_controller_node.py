@@ -104,6 +104,12 @@ def test_bad_requests_are_rejected_and_the_couch_holds(room: Callable[..., Probe
         assert re.search(match, status.message, re.IGNORECASE), status.message
     stamp = probe.request(ok, frame_id='table_top')
     assert 'frame' in probe.result(stamp, (CorrectionResult.REJECTED,)).message
+    # A 1 MB frame id: refused, and the refusal quotes a hundred characters of it, not 2 MB.
+    stamp = probe.request(ok, frame_id='x' * 1_000_000)
+    huge = probe.result(stamp, (CorrectionResult.REJECTED,))
+    assert "header.frame_id is 'xxx" in huge.message and '(999900 more characters)' in huge.message
+    assert len(huge.message) < 400 and all(len(v) < 400 for v in huge.values.values()), \
+        (len(huge.message), {k: len(v) for k, v in huge.values.items()})
     stamp = probe.request(ok, stamp_ns=probe.now_ns() - 2 * 10**9)
     assert 'old' in probe.result(stamp, (CorrectionResult.REJECTED,)).message
     stamp = probe.request(pose_from_correction([0.0, 0.0, 0.2], [0, 0, 0]))

@@ -50,6 +50,7 @@ PURE_MODULES = [
     'couch_interfaces/couch_interfaces/names.py',
     'couch_interfaces/couch_interfaces/checks.py',
     'couch_interfaces/couch_interfaces/errors.py',
+    'couch_interfaces/couch_interfaces/quoting.py',
     'couch_interfaces/couch_interfaces/environment.py',
     'couch_interfaces/couch_interfaces/processes.py',
     'couch_interfaces/couch_interfaces/conversions.py',
@@ -66,6 +67,7 @@ PURE_MODULES = [
     'couch_controller/couch_controller/tumour_input.py',
     'couch_controller/couch_controller/drive_reports.py',
     'couch_controller/couch_controller/repeats.py',
+    'couch_controller/couch_controller/plausibility.py',
     # framing, messages, link protocol, link health, device clock
     'couch_bridge/couch_bridge/errors.py',
     'couch_bridge/couch_bridge/framing.py',

@@ -5,9 +5,15 @@ with one ``except ProtocolError`` and still report the specific reason; ``except
 BridgeError`` catches whatever the package raises.
 """
 
+from couch_interfaces.quoting import bounded_args
+
 
 class BridgeError(Exception):
-    """The root of every error couch_bridge raises."""
+    """The root of every error couch_bridge raises; its message is bounded
+    (``couch_interfaces.quoting``)."""
+
+    def __init__(self, *args: object) -> None:
+        super().__init__(*bounded_args(args))
 
 
 class ProtocolError(BridgeError, ValueError):

@@ -8,10 +8,15 @@ still catch it; a refused motion is not (nothing is wrong with the values asked 
 from __future__ import annotations
 
 from couch_interfaces.errors import ContractError
+from couch_interfaces.quoting import bounded_args
 
 
 class ControllerError(Exception):
-    """The root of the controller's errors."""
+    """The root of the controller's errors; its message is bounded
+    (``couch_interfaces.quoting``)."""
+
+    def __init__(self, *args: object) -> None:
+        super().__init__(*bounded_args(args))
 
 
 class SettingsError(ControllerError, ValueError):

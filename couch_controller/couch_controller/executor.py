@@ -64,6 +64,7 @@ from couch_controller.tracking import TrackingController
 from couch_controller.tumour_input import Refusal, TumourGate
 from couch_interfaces.checks import MAX_FUTURE_S
 from couch_interfaces.names import DriveState, joint_names
+from couch_interfaces.quoting import MAX_TEXT, quote
 from couch_interfaces.statuses import CorrectionResult, Level, StatusKey, StatusName
 from couch_kinematics.errors import KinematicsError
 from couch_kinematics.poses import pose_residual
@@ -441,6 +442,7 @@ class CorrectionExecutor:
         """Refuse a request. ``retry``: the request is sound, the couch could not take it
         now (motion not enabled, busy, one correction per press): send it again later."""
         self.rejected += 1
+        reason = quote(reason, MAX_TEXT)  # a reason may quote the request (quoting.py)
         held = self.repeats.report(stamp_ns, reason, now_s)
         if held is None:
             return  # the same request refused for the same reason within a second: counted

@@ -51,14 +51,11 @@ import numpy as np
 import numpy.typing as npt
 
 from couch_controller.errors import SettingsError
+from couch_interfaces.quoting import quote
 from couch_kinematics.errors import KinematicsError
 from couch_kinematics.poses import pose_residual
 
 FloatArray = npt.NDArray[np.float64]
-
-#: Refusals and faults quote at most this many characters of what they describe.
-MAX_QUOTE = 300
-
 
 @dataclass(frozen=True)
 class PlausibilitySettings:
@@ -96,13 +93,6 @@ class PlausibilitySettings:
             if not (isinstance(value, int) and value >= 1):
                 raise SettingsError(f'plausibility setting {name} must be an integer >= 1, '
                                     f'got {value!r}')
-
-
-def quote(text: str, limit: int = MAX_QUOTE) -> str:
-    """``text`` cut to ``limit`` characters, saying how much was left out."""
-    if len(text) <= limit:
-        return text
-    return f'{text[:limit]}… ({len(text) - limit} more characters)'
 
 
 @dataclass(frozen=True)

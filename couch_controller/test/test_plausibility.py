@@ -9,13 +9,7 @@ import pytest
 
 from couch_controller.errors import SettingsError
 from couch_controller.motion import JointMove
-from couch_controller.plausibility import (
-    MAX_QUOTE,
-    PlausibilitySettings,
-    PoseCrossCheck,
-    StateCheck,
-    quote,
-)
+from couch_controller.plausibility import PlausibilitySettings, PoseCrossCheck, StateCheck
 from couch_kinematics.models import load_model
 from couch_kinematics.poses import pose_from_correction
 
@@ -169,12 +163,6 @@ def test_the_settings_are_checked() -> None:
         PlausibilitySettings(confirm_s=math.nan)
     with pytest.raises(SettingsError, match='fault_count must be an integer >= 1'):
         PlausibilitySettings(fault_count=0)
-
-
-def test_quotes_are_bounded() -> None:
-    assert quote('x' * 10) == 'x' * 10
-    long = quote('y' * 1_000_000)
-    assert len(long) < MAX_QUOTE + 40 and long.endswith('(999700 more characters)')
 
 
 # ---------------------------------------------------------------- the table-top pose

@@ -20,6 +20,7 @@ from couch_interfaces.errors import (
     QuaternionNormError,
     StampError,
 )
+from couch_interfaces.quoting import quoted
 
 #: Largest accepted | ||q|| - 1 | of an incoming quaternion; within it, q is renormalized.
 #: 1e-6 admits quaternions that passed through float32 (about 1e-7 relative error) and
@@ -108,7 +109,7 @@ def check_frame_id(actual: str, expected: str, what: str = 'header.frame_id') ->
         FrameIdError: otherwise.
     """
     if actual != expected:
-        msg = f'{what} is {actual!r}; expected {expected!r}'
+        msg = f'{what} is {quoted(actual)}; expected {expected!r}'
         raise FrameIdError(msg)
     return actual
 

@@ -40,6 +40,7 @@ from couch_interfaces.errors import (
     NonFiniteError,
 )
 from couch_interfaces.names import DRIVE_RESETS_KEY, FRAME_ROOM, FRAME_TABLE_TOP
+from couch_interfaces.quoting import MAX_TEXT, quote
 from couch_interfaces.statuses import Level as Level  # here too, where it always was
 
 _NS_PER_S = 1_000_000_000
@@ -466,10 +467,12 @@ def status_to_msg(status: Status) -> DiagnosticStatus:
     """Return a ``diagnostic_msgs/DiagnosticStatus``."""
     msg = DiagnosticStatus()
     msg.level = bytes([int(status.level)])
-    msg.name = status.name
-    msg.message = status.message
-    msg.hardware_id = status.hardware_id
-    msg.values = [KeyValue(key=k, value=v) for k, v in status.values.items()]
+    # Bounded (quoting.py): a status never carries a huge input back whole.
+    msg.name = quote(status.name, MAX_TEXT)
+    msg.message = quote(status.message, MAX_TEXT)
+    msg.hardware_id = quote(status.hardware_id, MAX_TEXT)
+    msg.values = [KeyValue(key=quote(k, MAX_TEXT), value=quote(v, MAX_TEXT))
+                  for k, v in status.values.items()]
     return msg
 
 

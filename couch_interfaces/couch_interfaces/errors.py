@@ -4,9 +4,15 @@ Every error is a ``ContractError`` (itself a ``ValueError``), so a node can refu
 input with one ``except`` and still report the specific reason.
 """
 
+from couch_interfaces.quoting import bounded_args
+
 
 class ContractError(ValueError):
-    """A value or message does not satisfy the couch interface contract."""
+    """A value or message does not satisfy the couch interface contract. Its message is
+    bounded (``couch_interfaces.quoting``): it never carries a huge input back whole."""
+
+    def __init__(self, *args: object) -> None:
+        super().__init__(*bounded_args(args))
 
 
 class JointNameError(ContractError):
