@@ -44,6 +44,24 @@ class BagError(SimError, RuntimeError):
     """A bag that cannot be written or read; the message names the bag, topic and reason."""
 
 
+class BagWriteError(BagError):
+    """A write to a bag that failed: the storage file, metadata or scratch folder at ``path``
+    could not be written, opened, closed, moved or removed, for ``reason`` (the operating
+    system's error as a rule: no space left on the device, an I/O error, a folder removed).
+
+    A recorder stops on it: the messages not yet in a closed file of the bag are lost, and it
+    says so, rather than going on and dropping more of them unnoticed.
+    """
+
+    def __init__(self, path: str | Path, reason: str) -> None:
+        self.path = str(path)
+        self.reason = reason
+        super().__init__(f'{self.path}: {reason}')
+
+    def __reduce__(self) -> tuple[type[BagWriteError], tuple[str, str]]:
+        return type(self), (self.path, self.reason)
+
+
 class TraceFormatError(SimError, ValueError):
     """A trace file that cannot be read; the message names the file and line."""
 

@@ -24,6 +24,7 @@ Pure code (no rclpy, no clock).
 
 from __future__ import annotations
 
+import errno
 import os
 import queue
 import shutil
@@ -39,7 +40,7 @@ from rosbags.rosbag2 import Reader, StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
 from rosbags.typesys.msg import get_types_from_msg
 
-from couch_sim.errors import BagError
+from couch_sim.errors import BagError, BagWriteError
 
 # PyYAML's libyaml (C) loader and dumper where the wheel has them: a split of the recorder
 # reads the split's metadata and writes the bag's at every split (0.9 s in the room), and
@@ -65,6 +66,8 @@ class _Topic:
 
 @dataclass
 class WriterStats:
+    #: Messages handed to the writer, per topic: in the bag, in the split being written, or
+    #: lost to a failed write.
     messages: dict[str, int] = field(default_factory=dict)
     bytes_written: int = 0
     files: list[str] = field(default_factory=list)
@@ -72,10 +75,43 @@ class WriterStats:
 
 #: The scratch folder of a bag being written: ``.<bag name>.recording-<writer pid>``.
 SCRATCH_MARK = '.recording-'
+#: The longest an error's own text is quoted in a BagWriteError, characters.
+REASON_CHARS = 300
 
 
-def _clear_dead_scratch(parent: Path) -> None:
-    """Remove scratch folders in ``parent`` whose writer process is gone."""
+def error_reason(err: BaseException) -> str:
+    """An error as one line of at most ``REASON_CHARS`` characters: an OSError's number, name
+    and text (``[Errno 28] No space left on device (ENOSPC)``), else its type and message
+    (rosbags' and sqlite3's errors)."""
+    if isinstance(err, OSError) and err.errno is not None:
+        text = f'[Errno {err.errno}] {err.strerror} ({errno.errorcode.get(err.errno, "?")})'
+    else:
+        text = f'{type(err).__name__}: {err}'
+    line = ' '.join(text.split())
+    return line if len(line) <= REASON_CHARS else line[:REASON_CHARS - 3] + '...'
+
+
+def _remove_tree(path: Path) -> None:
+    """Remove a folder (or file) that may be gone already.
+
+    Raises:
+        BagWriteError: it is there and cannot be removed.
+    """
+    try:
+        if path.is_dir() and not path.is_symlink():
+            shutil.rmtree(path)
+        else:
+            path.unlink()
+    except FileNotFoundError:
+        pass
+    except OSError as err:
+        raise BagWriteError(path, f'cannot remove it: {error_reason(err)}') from err
+
+
+def _clear_dead_scratch(parent: Path) -> list[str]:
+    """Remove scratch folders in ``parent`` whose writer process is gone; what could not be
+    removed, said in a line each (left behind: no data of this bag is lost by it)."""
+    problems = []
     for folder in parent.glob(f'.*{SCRATCH_MARK}*'):
         pid = folder.name.rpartition(SCRATCH_MARK)[2]
         if not pid.isdigit() or int(pid) == os.getpid():
@@ -83,13 +119,28 @@ def _clear_dead_scratch(parent: Path) -> None:
         try:
             os.kill(int(pid), 0)
         except ProcessLookupError:
-            shutil.rmtree(folder, ignore_errors=True)
+            try:
+                _remove_tree(folder)
+            except BagWriteError as err:
+                problems.append(f'the scratch folder of a writer that died is left: {err}')
         except PermissionError:
             pass  # alive, someone else's
+    return problems
 
 
 class SplitBagWriter:
-    """A rosbag2 bag written in closed splits; see the module docstring."""
+    """A rosbag2 bag written in closed splits; see the module docstring.
+
+    A write that fails (the split cannot be opened, written, closed or moved into the bag, the
+    bag's ``metadata.yaml`` cannot be written, a scratch folder cannot be removed) raises
+    :class:`BagWriteError` with the path and the reason, and the writer stops there: the split
+    being written is given up (its partial file removed: rosbags could not read it) and its
+    messages are lost, every later ``write`` is refused, and the bag keeps the files closed
+    before, each listed in ``metadata.yaml`` with the counts a reader finds in it.
+    ``received_messages == recorded_messages + pending_messages + lost_messages`` at every
+    moment; after ``close()`` nothing is pending. ``notes`` says what the writer did about a
+    failure (what it removed, what it could not).
+    """
 
     def __init__(self, path: str | Path, storage: str = 'mcap', split_duration_s: float = 1.0,
                  split_size_bytes: int = 0) -> None:
@@ -105,29 +156,76 @@ class SplitBagWriter:
         self.split_ns = int(split_duration_s * 1e9)
         self.split_size_bytes = split_size_bytes
         self.typestore = jazzy_typestore()
-        self.path.mkdir(parents=True)
+        #: The first failed write, once there was one: the writer takes nothing after it.
+        self.failure: BagWriteError | None = None
+        #: What the writer did about a failure, or could not do, a line each.
+        self.notes: list[str] = []
+        try:
+            self.path.mkdir(parents=True)
+        except OSError as err:
+            raise BagWriteError(self.path, f'cannot create the bag folder: '
+                                f'{error_reason(err)}') from err
         # The split being written lives beside the bag, not in it: a SIGKILL must leave the
         # bag folder a bag. A writer that starts clears what dead writers left beside it.
-        _clear_dead_scratch(self.path.parent)
+        self.notes += _clear_dead_scratch(self.path.parent)
         self._scratch = self.path.parent / f'.{self.path.name}{SCRATCH_MARK}{os.getpid()}'
-        shutil.rmtree(self._scratch, ignore_errors=True)
-        self._scratch.mkdir()
+        _remove_tree(self._scratch)
+        try:
+            self._scratch.mkdir()
+        except OSError as err:
+            raise BagWriteError(self._scratch, f'cannot create the scratch folder: '
+                                f'{error_reason(err)}') from err
         self._topics: dict[str, _Topic] = {}
-        self._files: list[dict] = []
-        self._closed_counts: dict[str, int] = {}
+        self._files: list[dict] = []  # the files metadata.yaml lists, as it lists them
+        self._file_counts: list[dict[str, int]] = []  # messages per topic in each of them
         self._topic_metadata: dict[str, dict] = {}
         self._writer: Writer | None = None
         self._connections: dict[str, Connection] = {}
         self._split_start_ns: int | None = None
         self._split_bytes = 0
-        self._split_messages = 0
+        self._split_counts: dict[str, int] = {}  # messages per topic in the split being written
         self._index = 0
+        self._closed = False
         self.stats = WriterStats()
-        self._write_metadata()
+        self._write_metadata(self._files, self._file_counts)
+
+    # -- counts
+    @property
+    def received_messages(self) -> int:
+        """Every message handed to ``write``."""
+        return sum(self.stats.messages.values())
+
+    @property
+    def recorded_messages(self) -> int:
+        """The messages in the bag's closed files: what ``metadata.yaml`` counts."""
+        return sum(sum(counts.values()) for counts in self._file_counts)
+
+    @property
+    def pending_messages(self) -> int:
+        """The messages of the split being written (in the bag once it closes)."""
+        return sum(self._split_counts.values())
+
+    @property
+    def lost_messages(self) -> int:
+        """The messages handed to ``write`` that are neither in the bag nor pending: those of a
+        split that failed, and those refused after a failure."""
+        return self.received_messages - self.recorded_messages - self.pending_messages
+
+    def recorded_by_topic(self) -> dict[str, int]:
+        counts: dict[str, int] = {}
+        for file_counts in self._file_counts:
+            for topic, count in file_counts.items():
+                counts[topic] = counts.get(topic, 0) + count
+        return counts
 
     # -- topics
     def add_topic(self, name: str, msgtype: str, qos: Sequence[Any] = ()) -> None:
-        """Declare a topic (its type must be known to the Jazzy typestore)."""
+        """Declare a topic (its type must be known to the Jazzy typestore).
+
+        Raises:
+            BagError: the type is not known (the topic is not added).
+            BagWriteError: the split being written could not take it (the writer stops).
+        """
         if name in self._topics:
             return
         if msgtype not in self.typestore.fielddefs:
@@ -136,7 +234,11 @@ class SplitBagWriter:
         self._topics[name] = _Topic(name, msgtype, tuple(qos))
         self.stats.messages[name] = 0
         if self._writer is not None:
-            self._add_connection(self._topics[name])
+            try:
+                self._add_connection(self._topics[name])
+            except Exception as err:  # noqa: BLE001 - rosbags and sqlite3 raise several types
+                raise self._fail(BagWriteError(self._split_file(), f'cannot add topic {name} '
+                                               f'to split {self._index}: {error_reason(err)}')) from err
 
     def _add_connection(self, topic: _Topic) -> None:
         assert self._writer is not None
@@ -144,23 +246,48 @@ class SplitBagWriter:
             topic.name, topic.msgtype, typestore=self.typestore, offered_qos_profiles=topic.qos)
 
     # -- writing
+    def _split_folder(self) -> Path:
+        return self._scratch / f'split_{self._index}'
+
+    def _split_file(self) -> Path:
+        return self._split_folder() / f'split_{self._index}{self.suffix}'
+
     def _open_split(self, t_ns: int) -> None:
-        folder = self._scratch / f'split_{self._index}'
-        shutil.rmtree(folder, ignore_errors=True)  # what an interrupted opening left
-        writer = Writer(folder, version=9, storage_plugin=self.plugin)
-        writer.open()
+        folder = self._split_folder()
+        try:
+            _remove_tree(folder)  # what an interrupted opening left
+            writer = Writer(folder, version=9, storage_plugin=self.plugin)
+            writer.open()
+        except BagWriteError as err:
+            raise self._fail(err) from err
+        except Exception as err:  # noqa: BLE001 - rosbags and sqlite3 raise several types
+            raise self._fail(BagWriteError(folder, f'cannot open split {self._index}: '
+                                           f'{error_reason(err)}')) from err
         self._writer = writer  # only once it is open: an interrupt in open() leaves none
         self._connections = {}
-        for topic in self._topics.values():
-            self._add_connection(topic)
         self._split_start_ns = t_ns
         self._split_bytes = 0
-        self._split_messages = 0
+        self._split_counts = {}
+        try:
+            for topic in self._topics.values():
+                self._add_connection(topic)
+        except Exception as err:  # noqa: BLE001 - rosbags and sqlite3 raise several types
+            raise self._fail(BagWriteError(self._split_file(), f'cannot open split '
+                                           f'{self._index}: {error_reason(err)}')) from err
 
     def write(self, topic: str, t_ns: int, raw: bytes) -> None:
-        """Write one serialized (CDR) message received at ``t_ns``."""
+        """Write one serialized (CDR) message received at ``t_ns``.
+
+        Raises:
+            BagError: the topic was not added.
+            BagWriteError: the message could not be written, or the split before it could
+                not be closed, or the writer failed before (the message is counted as lost).
+        """
         if topic not in self._topics:
             raise BagError(f'topic {topic} was not added')
+        self.stats.messages[topic] += 1  # received: from here on in the bag, pending or lost
+        if self.failure is not None:
+            raise self.failure
         if self._writer is not None and self._split_start_ns is not None and (
                 t_ns - self._split_start_ns >= self.split_ns
                 or (self.split_size_bytes and self._split_bytes >= self.split_size_bytes)):
@@ -168,53 +295,118 @@ class SplitBagWriter:
         if self._writer is None:
             self._open_split(t_ns)
         assert self._writer is not None
-        self._writer.write(self._connections[topic], t_ns, raw)
+        try:
+            self._writer.write(self._connections[topic], t_ns, raw)
+        except Exception as err:  # noqa: BLE001 - rosbags and sqlite3 raise several types
+            raise self._fail(BagWriteError(self._split_file(), f'cannot write a message of '
+                                           f'{topic}: {error_reason(err)}')) from err
         self._topics[topic].count += 1
-        self.stats.messages[topic] += 1
+        self._split_counts[topic] = self._split_counts.get(topic, 0) + 1
         self._split_bytes += len(raw)
-        self._split_messages += 1
         self.stats.bytes_written += len(raw)
 
-    def _close_split(self) -> None:
+    def _fail(self, err: BagWriteError) -> BagWriteError:
+        """Stop the writer at its first failed write ``err`` (returned, to be raised): give up
+        the split being written, whose partial file no reader could read."""
+        if self.failure is None:
+            self.failure = err
+        self._abandon_split()
+        return err
+
+    def _abandon_split(self) -> None:
+        """Drop the split being written (its messages become lost) and its scratch folder."""
+        folder = self._split_folder()
         writer, self._writer = self._writer, None
+        pending = self.pending_messages
+        self._split_counts = {}
+        self._split_start_ns = None
+        if writer is not None:
+            try:
+                writer.abort()  # closes its file without writing more: frees the space
+            except Exception as err:  # noqa: BLE001 - the split is given up either way
+                self.notes.append(f'closing the split given up failed too: {error_reason(err)}')
+        if folder.exists():
+            try:
+                _remove_tree(folder)
+                self.notes.append(f'removed the unfinished split {folder} ({pending} messages '
+                                  'lost): no reader could read it')
+            except BagWriteError as err:
+                self.notes.append(f'the unfinished split is left: {err}')
+        self._index += 1
+
+    def _close_split(self) -> None:
+        writer = self._writer
         if writer is None:
             return
-        folder = self._scratch / f'split_{self._index}'
+        index, folder = self._index, self._split_folder()
         try:
             writer.close()
-        except Exception:  # noqa: BLE001 - interrupted mid-write: this split is lost, not the bag
-            shutil.rmtree(folder, ignore_errors=True)
-            self._index += 1
-            return
-        meta = yaml.load((folder / 'metadata.yaml').read_text(), Loader=_LOADER)  # noqa: S506 - safe
-        meta = meta['rosbag2_bagfile_information']
-        name = f'{self.path.name}_{self._index}{self.suffix}'
-        src = folder / meta['relative_file_paths'][0]
-        os.replace(src, self.path / name)
-        shutil.rmtree(folder, ignore_errors=True)
-        entry = dict(meta['files'][0])
+        except Exception as err:  # noqa: BLE001 - rosbags and sqlite3 raise several types
+            raise self._fail(BagWriteError(self._split_file(), f'cannot close split {index}: '
+                                           f'{error_reason(err)}')) from err
+        self._writer = None  # closed: nothing to abort
+        try:
+            meta = yaml.load((folder / 'metadata.yaml').read_text(), Loader=_LOADER)  # noqa: S506 - safe
+            meta = meta['rosbag2_bagfile_information']
+            src = folder / meta['relative_file_paths'][0]
+            entry = dict(meta['files'][0])
+            counts = {t['topic_metadata']['name']: int(t['message_count'])
+                      for t in meta['topics_with_message_count']}
+        except Exception as err:  # noqa: BLE001 - OSError, YAML or a missing key
+            raise self._fail(BagWriteError(folder / 'metadata.yaml', f'cannot read the '
+                                           f'metadata of split {index}: {error_reason(err)}')) from err
+        name = f'{self.path.name}_{index}{self.suffix}'
+        try:
+            os.replace(src, self.path / name)
+        except OSError as err:
+            raise self._fail(BagWriteError(self.path / name, f'cannot move split {index} '
+                                           f'into the bag: {error_reason(err)}')) from err
         entry['path'] = name
+        try:
+            self._write_metadata([*self._files, entry], [*self._file_counts, counts])
+        except BagWriteError as err:
+            # metadata.yaml is the one before (replaced atomically), which does not list the
+            # file: it goes, so that the bag holds what its metadata says.
+            try:
+                _remove_tree(self.path / name)
+                self.notes.append(f'removed {self.path / name} ({sum(counts.values())} '
+                                  'messages lost): metadata.yaml could not list it')
+            except BagWriteError as left:
+                self.notes.append(f'{left}; metadata.yaml does not list it')
+            raise self._fail(err) from err
         self._files.append(entry)
+        self._file_counts.append(counts)
         for t in meta['topics_with_message_count']:
-            name = t['topic_metadata']['name']
-            self._closed_counts[name] = self._closed_counts.get(name, 0) + t['message_count']
-            self._topic_metadata.setdefault(name, t['topic_metadata'])
+            self._topic_metadata.setdefault(t['topic_metadata']['name'], t['topic_metadata'])
+        self._split_counts = {}
+        self._split_start_ns = None
         self._index += 1
         self.stats.files.append(name)
-        self._write_metadata()
+        try:
+            _remove_tree(folder)
+        except BagWriteError as err:
+            raise self._fail(err) from err
 
-    def _write_metadata(self) -> None:
-        files = self._files
+    def _write_metadata(self, files: list[dict], file_counts: list[dict[str, int]]) -> None:
+        """Write ``metadata.yaml`` listing ``files`` (atomically: a reader finds the one
+        before or this one).
+
+        Raises:
+            BagWriteError: it could not be written (the one before stays).
+        """
         start = min((f['starting_time']['nanoseconds_since_epoch'] for f in files), default=0)
         end = max((f['starting_time']['nanoseconds_since_epoch'] + f['duration']['nanoseconds']
                    for f in files), default=0)
+        closed: dict[str, int] = {}
+        for counts in file_counts:
+            for topic, count in counts.items():
+                closed[topic] = closed.get(topic, 0) + count
         topics = []  # the counts of the closed files only: what a reader will find
         for t in self._topics.values():
             meta = self._topic_metadata.get(t.name) or {
                 'name': t.name, 'type': t.msgtype, 'serialization_format': 'cdr',
                 'offered_qos_profiles': [], 'type_description_hash': ''}
-            topics.append({'topic_metadata': meta,
-                           'message_count': self._closed_counts.get(t.name, 0)})
+            topics.append({'topic_metadata': meta, 'message_count': closed.get(t.name, 0)})
         info = {
             'version': 9,
             'storage_identifier': self.storage,
@@ -230,24 +422,93 @@ class SplitBagWriter:
             'ros_distro': 'jazzy',
         }
         tmp = self.path / '.metadata.yaml.tmp'
-        tmp.write_text(yaml.dump({'rosbag2_bagfile_information': info}, Dumper=_DUMPER,
-                                 sort_keys=False))
-        os.replace(tmp, self.path / 'metadata.yaml')
+        try:
+            tmp.write_text(yaml.dump({'rosbag2_bagfile_information': info}, Dumper=_DUMPER,
+                                     sort_keys=False))
+            os.replace(tmp, self.path / 'metadata.yaml')
+        except OSError as err:
+            failure = BagWriteError(self.path / 'metadata.yaml', f'cannot write it: '
+                                    f'{error_reason(err)}')
+            try:
+                _remove_tree(tmp)
+            except BagWriteError as left:
+                self.notes.append(str(left))
+            raise failure from err
 
     def flush(self) -> None:
-        """Close the current split now (its messages become readable)."""
+        """Close the current split now (its messages become readable).
+
+        Raises:
+            BagWriteError: it could not be closed (the writer stops).
+        """
         self._close_split()
 
     def maybe_split(self, now_ns: int) -> None:
         """Close the split if it is older than the split duration (call it periodically,
-        so that a quiet topic does not keep a split open)."""
+        so that a quiet topic does not keep a split open).
+
+        Raises:
+            BagWriteError: it could not be closed (the writer stops).
+        """
         if self._writer is not None and self._split_start_ns is not None \
                 and now_ns - self._split_start_ns >= self.split_ns:
             self.flush()
 
     def close(self) -> None:
-        self.flush()
-        shutil.rmtree(self._scratch, ignore_errors=True)
+        """Close the split being written, and remove the scratch folder; idempotent.
+
+        After a failure, the bag is made to list only the files that are still there (the
+        bag folder removed: none), so that its metadata counts what a reader finds.
+
+        Raises:
+            BagWriteError: the close itself failed (not raised again for a failure of before,
+                which ``failure`` holds).
+        """
+        if self._closed:
+            return
+        self._closed = True
+        failed_before = self.failure is not None
+        try:
+            if not failed_before:
+                self.flush()
+        except BagWriteError:
+            pass  # self.failure: raised below, once the bag is settled
+        self._abandon_split()  # nothing, unless a failure left a split
+        if self.failure is not None:
+            self._keep_what_is_there()
+        try:
+            _remove_tree(self._scratch)
+        except BagWriteError as err:
+            if self.failure is None:
+                self.failure = err
+            else:
+                self.notes.append(str(err))
+        if self.failure is not None and not failed_before:
+            raise self.failure
+
+    def _keep_what_is_there(self) -> None:
+        """After a failure: the files listed that are gone are dropped from the counts (and
+        from ``metadata.yaml`` when the folder is still there)."""
+        if not self.path.is_dir():
+            if self._files:
+                self.notes.append(f'the bag folder {self.path} is gone: its {len(self._files)} '
+                                  f'file(s), {self.recorded_messages} messages, are lost')
+            self._files, self._file_counts = [], []
+            return
+        kept = [k for k, f in enumerate(self._files) if (self.path / f['path']).is_file()]
+        if len(kept) == len(self._files):
+            return
+        gone = [self._files[k]['path'] for k in range(len(self._files)) if k not in kept]
+        files = [self._files[k] for k in kept]
+        counts = [self._file_counts[k] for k in kept]
+        lost = self.recorded_messages - sum(sum(c.values()) for c in counts)
+        self._files, self._file_counts = files, counts
+        self.notes.append(f'{len(gone)} file(s) of the bag are gone ({", ".join(gone)[:200]}): '
+                          f'{lost} messages lost')
+        try:
+            self._write_metadata(files, counts)
+        except BagWriteError as err:
+            self.notes.append(f'{err}: it still lists the files that are gone')
 
     def __enter__(self) -> SplitBagWriter:
         return self
