@@ -151,6 +151,7 @@ def test_metadata_that_cannot_be_written_takes_its_file_out_of_the_bag(
     assert k == 30 and err.path == str(bag / 'metadata.yaml')
     assert err.reason.startswith('cannot write it: [Errno 28]')
     assert any(f'removed {bag / "bag_2.mcap"} (10 messages lost)' in n for n in writer.notes)
+    assert not any('unfinished split' in n for n in writer.notes), writer.notes  # said once
     writer.close()
     assert (writer.received_messages, writer.recorded_messages, writer.lost_messages) == (31, 20, 11)
     # The metadata is the one of before, whole: it lists the two files that are there.

@@ -328,10 +328,11 @@ class SplitBagWriter:
         if folder.exists():
             try:
                 _remove_tree(folder)
-                self.notes.append(f'removed the unfinished split {folder} ({pending} messages '
-                                  'lost): no reader could read it')
+                if pending:
+                    self.notes.append(f'removed the unfinished split {folder} ({pending} '
+                                      'messages lost): no reader could read it')
             except BagWriteError as err:
-                self.notes.append(f'the unfinished split is left: {err}')
+                self.notes.append(f'the scratch folder of split {self._index} is left: {err}')
         self._index += 1
 
     def _close_split(self) -> None:
@@ -373,6 +374,7 @@ class SplitBagWriter:
                                   'messages lost): metadata.yaml could not list it')
             except BagWriteError as left:
                 self.notes.append(f'{left}; metadata.yaml does not list it')
+            self._split_counts = {}  # lost with the file: not pending any more
             raise self._fail(err) from err
         self._files.append(entry)
         self._file_counts.append(counts)
