@@ -84,6 +84,8 @@ PURE_MODULES = [
     'couch_sim/couch_sim/plant/chirp.py',
     'couch_sim/couch_sim/device/engine.py',
     'couch_sim/couch_sim/bags/traces.py',
+    'couch_sim/couch_sim/bags/record_watch.py',
+    'couch_sim/couch_sim/bags/storage.py',
     'couch_sim/couch_sim/evaluation/evaluate.py',
     'couch_sim/couch_sim/evaluation/references.py',
     'couch_sim/couch_sim/evaluation/study.py',
@@ -108,6 +110,8 @@ CLOCK_FREE_MODULES = [
     'couch_sim/couch_sim/device/engine.py',
     'couch_sim/couch_sim/evaluation/references.py',
     'couch_sim/couch_sim/room/fuzz_inputs.py',
+    'couch_sim/couch_sim/bags/record_watch.py',
+    'couch_sim/couch_sim/bags/storage.py',
 ]
 CLOCKS = {'time', 'datetime'}
 

@@ -124,6 +124,8 @@ class CouchNode(Node):
     def __init__(self, *args: Any, **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
         self.destroying = False  # set once destroy_node() destroys the node's entities
+        #: Set by ``finish``: ``run_node`` ends the spin and exits with it.
+        self.exit_status: int | None = None
         for service in self.services:
             if service.srv_type in (SetParameters, SetParametersAtomically):
                 service.callback = _guard_parameter_values(service.callback,
@@ -173,6 +175,12 @@ class CouchNode(Node):
                 report()
             seen[0] = count
         self.create_timer(period_s, check)
+
+    def finish(self, status: int) -> None:
+        """End the node by itself with exit ``status`` (a recorder whose disk failed):
+        ``run_node`` ends the spin within ``STOP_POLL_S``, destroys the node and returns
+        ``exit_status``, which ``destroy_node`` may still change."""
+        self.exit_status = status
 
     def destroy_node(self) -> None:
         """Destroy the node's entities; threads that still publish through
@@ -430,7 +438,8 @@ def run_node(factory: Callable[[], Node], args: Sequence[str] | None = None,
     Returns:
         The process exit code: 0 after a requested shutdown or the help, 2 for ROS
         arguments rcl refuses, a parameter of the wrong type, not allowed or missing, or
-        parameters the node refused.
+        parameters the node refused; the node's ``exit_status`` when it set one
+        (``CouchNode.finish``, or in its ``destroy_node``).
     """
     executable = node_help.executable if node_help else os.path.basename(sys.argv[0])
     if node_help is not None and wants_help(sys.argv[1:] if args is None else args):
@@ -484,7 +493,8 @@ def _init_and_spin(executable: str, factory: Callable[[], Node],
         # message to rosout: publisher's context is invalid"). Here the signal only sets a
         # flag; the spin ends between callbacks (within STOP_POLL_S), the node is destroyed
         # (its threads stopped) and only then is the context shut down.
-        while not stop.requested.is_set() and node.context.ok():
+        while (not stop.requested.is_set() and node.context.ok()
+               and getattr(node, 'exit_status', None) is None):
             executor.spin_once(timeout_sec=STOP_POLL_S)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
@@ -499,7 +509,7 @@ def _init_and_spin(executable: str, factory: Callable[[], Node],
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()
-    return 0
+    return int(getattr(node, 'exit_status', None) or 0)
 
 
 def domain_is_quiet(domain_id: int, listen_s: float = 0.5) -> bool:

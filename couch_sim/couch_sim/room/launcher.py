@@ -1,7 +1,8 @@
 """``couch_room``: start the treatment room, one process per node, and supervise it.
 
     couch_room [--params room.yaml] [--model hexapod] [--hardware plant|bridge]
-               [--record BAG] [--replay BAG] [--no-imaging] [--no-controller] [--for-s S]
+               [--record BAG [--stop-on-recorder-failure]] [--replay BAG] [--no-imaging]
+               [--no-controller] [--for-s S]
 
 There is no ``ros2 launch`` in the PyPI wheels: this starts each node of the suite as its
 own process with ``--ros-args --params-file FILE`` (a ROS 2 parameter file: one section per
@@ -13,7 +14,13 @@ own process group and is stopped with SIGTERM, then SIGKILL). ``--hardware plant
 ``couch_bridge``. ``couch_sim/room/launch/room.launch.py`` mirrors it for a full Jazzy install.
 The packaged parameter file is ``couch_sim/room/config/room.yaml``.
 
-Exit status: 0 after a requested shutdown (or ``--for-s``), 1 when a node died.
+A recorder that stops at a failed write (disk full, I/O error, its folder removed: exit
+status 3, ``couch_sim.bags.record_watch``) is reported with the reason and the counts it
+printed; the room goes on without a recording, or, with ``--stop-on-recorder-failure``,
+shuts down as when a node dies (the controller stops, and the drives, unarmed, brake).
+
+Exit status: 0 after a requested shutdown (or ``--for-s``), 1 when a node died, 3 when the
+recording failed and the room went on.
 """
 
 from __future__ import annotations
@@ -30,6 +37,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from couch_interfaces.processes import NodeProcess, find_executable
+from couch_sim.bags.record_watch import EXIT_WRITE_FAILED, failure_reason
 
 #: What --help says it does, and its example command line.
 _SUMMARY = (
@@ -37,8 +45,11 @@ _SUMMARY = (
     'launch in the PyPI wheels): each node gets --ros-args --params-file FILE plus the '
     'chosen model, its output is prefixed with its name, and when a node dies, or on SIGINT'
     ' or SIGTERM, everything shuts down in order. --hardware plant runs couch_plant, '
-    '--hardware bridge couch_mock_device behind a pty and couch_bridge. Exit status 0 after'
-    ' a requested shutdown (or --for-s), 1 when a node died.'
+    '--hardware bridge couch_mock_device behind a pty and couch_bridge. A recorder that '
+    'stops at a failed write (disk full) is reported with its reason and the room goes on '
+    'without a recording, unless --stop-on-recorder-failure. Exit status 0 after a '
+    'requested shutdown (or --for-s), 1 when a node died, 3 when the recording failed and '
+    'the room went on.'
 )
 _EXAMPLE = 'couch_room --hardware bridge --record room_bag --for-s 60'
 
@@ -55,6 +66,7 @@ class NodeSpec:
     ros: bool = True  # takes --ros-args
     essential: bool = True  # the room stops when it dies
     expected_exit: bool = False  # may end by itself (a replay)
+    tolerated: bool = False  # its end is reported, and the room goes on (a recorder)
 
 
 def _bridge_parameter(params: Path, name: str, default: int) -> int:
@@ -76,12 +88,15 @@ def bridge_priority(params: Path) -> int:
 
 
 def room_nodes(model: str, hardware: str, params: Path, work: Path, record: str | None,
-               replay: str | None, imaging: bool, controller: bool) -> list[NodeSpec]:
-    """What the room runs, in start order."""
+               replay: str | None, imaging: bool, controller: bool,
+               stop_on_recorder_failure: bool = False) -> list[NodeSpec]:
+    """What the room runs, in start order; the recorder's end stops the room only with
+    ``stop_on_recorder_failure``."""
     nodes: list[NodeSpec] = []
     if record:
         nodes.append(NodeSpec('couch_record', 'couch_sim', 'couch_record',
-                              ('-p', f'output:={record}')))
+                              ('-p', f'output:={record}'),
+                              tolerated=not stop_on_recorder_failure))
     if hardware == 'plant':
         nodes.append(NodeSpec('couch_plant', 'couch_sim', 'couch_plant', ('-p', f'model:={model}')))
     else:
@@ -120,16 +135,31 @@ def command(spec: NodeSpec, params: Path) -> list[str]:
     return [*argv, *spec.args]
 
 
+def describe_end(code: int, lines: Sequence[str]) -> str:
+    """How a node ended, for the operator: the signal, or the exit code and, for a recorder
+    that stopped at a failed write, the reason and the counts its last line gave."""
+    if code < 0:
+        return f'killed by signal {-code}'
+    reason = failure_reason(lines) if code == EXIT_WRITE_FAILED else None
+    if reason is not None:
+        return f'exited with code {code}: recording failed: {reason}'
+    return f'exited with code {code}'
+
+
 class Room:
     """The started processes; ``watch()`` until one dies or a stop is asked."""
 
     def __init__(self, specs: Sequence[NodeSpec], params: Path, echo: bool = True,
-                 grace_s: float = 2.0) -> None:
+                 grace_s: float = 2.0,
+                 argv: Callable[[NodeSpec, Path], list[str]] = command) -> None:
         self.specs = list(specs)
         self.params = params
+        self.argv = argv  # the command line of a node (tests give stand-ins)
         self.processes: dict[str, NodeProcess] = {}
         self.stopping = False
         self.died: tuple[str, int] | None = None
+        #: Tolerated nodes that ended, with how (describe_end), in the order they ended.
+        self.failed: dict[str, str] = {}
         self.echo = echo
         self.grace_s = grace_s  # after a node died, the others run on this long (the
         # recorder records how the rest of the room reacted), then all stop
@@ -147,7 +177,7 @@ class Room:
         """Start one more node of the room (``start()`` starts those given)."""
         if spec not in self.specs:
             self.specs.append(spec)
-        self.processes[spec.name] = NodeProcess(spec.name, command(spec, self.params),
+        self.processes[spec.name] = NodeProcess(spec.name, self.argv(spec, self.params),
                                                 echo=sys.stdout if self.echo else None)
         print(f'couch_room: started {spec.name} (pid {self.processes[spec.name].pid})',
               flush=True)
@@ -158,11 +188,32 @@ class Room:
             process = self.processes.get(spec.name)
             if process is None or process.returncode is None:
                 continue
-            if spec.expected_exit and process.returncode == 0:
+            if spec.tolerated or (spec.expected_exit and process.returncode == 0):
                 continue
             if spec.essential or process.returncode != 0:
                 return spec.name, process.returncode
         return None
+
+    def report_tolerated(self) -> list[str]:
+        """Report each tolerated node (the recorder) that ended since the last call, once,
+        with how it ended; returns their names."""
+        ended = []
+        for spec in self.specs:
+            process = self.processes.get(spec.name)
+            if (not spec.tolerated or spec.name in self.failed or process is None
+                    or process.returncode is None):
+                continue
+            code = process.returncode
+            if code == 0 and self.stopping:
+                continue  # stopped with the room
+            process.wait(timeout_s=5.0)  # its last lines read
+            self.failed[spec.name] = describe_end(code, list(process.lines))
+            then = ('' if self.stopping else '; the room goes on without it '
+                    '(--stop-on-recorder-failure stops the room instead)')
+            print(f'couch_room: {spec.name} {self.failed[spec.name]}{then}', file=sys.stderr,
+                  flush=True)
+            ended.append(spec.name)
+        return ended
 
     def stop(self) -> None:
         self.stopping = True
@@ -177,10 +228,12 @@ class Room:
               done: Callable[[], bool] = lambda: False) -> int:
         deadline = None if until_s is None else time.monotonic() + until_s
         while not self.stopping:
+            self.report_tolerated()
             died = self.dead()
             if died is not None:
                 name, code = died
-                how = f'killed by signal {-code}' if code < 0 else f'exited with code {code}'
+                self.processes[name].wait(timeout_s=5.0)  # its last lines read
+                how = describe_end(code, list(self.processes[name].lines))
                 print(f'couch_room: {name} {how}; shutting the room down in '
                       f'{self.grace_s:.1f} s', file=sys.stderr, flush=True)
                 self.died = died
@@ -204,6 +257,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument('--model', default='hexapod', choices=('tilt_roll', 'hexapod', 'pps'))
     parser.add_argument('--hardware', default='plant', choices=('plant', 'bridge'))
     parser.add_argument('--record', help='record every topic of the suite to this new bag')
+    parser.add_argument('--stop-on-recorder-failure', action='store_true',
+                        help='when the recorder stops at a failed write (disk full), shut the '
+                        'room down as when a node dies (default: report it and go on)')
     parser.add_argument('--replay', help='play this bag (for example a trace) into the room')
     parser.add_argument('--no-imaging', action='store_true')
     parser.add_argument('--no-controller', action='store_true')
@@ -216,7 +272,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     work = Path(tempfile.mkdtemp(prefix='couch-room-'))
     specs = room_nodes(args.model, args.hardware, args.params, work, args.record, args.replay,
-                       not args.no_imaging, not args.no_controller)
+                       not args.no_imaging, not args.no_controller,
+                       args.stop_on_recorder_failure)
     room = Room(specs, args.params, grace_s=args.grace_s)
     stop = lambda *_: setattr(room, 'stopping', True)  # noqa: E731
     signal.signal(signal.SIGINT, stop)
@@ -228,9 +285,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         code = room.watch(args.for_s)
     finally:
         room.stop()
+        room.report_tolerated()  # one that failed as the room stopped
         shutil.rmtree(work, ignore_errors=True)  # the pty's link
         what = f'{room.died[0]} died' if room.died else 'clean shutdown'
+        what += ''.join(f'; {name} {how}' for name, how in room.failed.items())
         print(f'couch_room: stopped ({what}); every process ended', flush=True)
+    if code == 0 and room.failed:
+        code = EXIT_WRITE_FAILED
     return code
 
 

@@ -80,7 +80,9 @@ def run_room_demo(model: str, hardware: str, out_dir: Path, trace_s: float,
     trace = load_trace(TRACE, 'kim').head(trace_s)
     write_trace_bag(trace, trace_bag, time.time_ns())
     work = Path(tempfile.mkdtemp(prefix='couch-room-'))
-    specs = room_nodes(model, hardware, DEFAULT_PARAMS, work, str(bag), None, True, True)
+    # The demo's result is read from its bag: a recording that fails ends the demo.
+    specs = room_nodes(model, hardware, DEFAULT_PARAMS, work, str(bag), None, True, True,
+                       stop_on_recorder_failure=True)
     room = Room(specs, DEFAULT_PARAMS, echo=echo)
     init_ros()
     node = CouchNode('couch_demo_operator')
