@@ -3,12 +3,16 @@
 ``room(model, *params)`` starts the plant node and the controller and returns a
 :class:`Probe`: an operator (enable, stop, e-stop, reset), an imaging system (correction
 requests, tumour positions) and a recorder (joint states, statuses, tracking errors).
+``small_tmpfs`` is a 3 MB file system that fills (the recorder's tests of a full disk).
 """
 
 from __future__ import annotations
 
+import os
+import subprocess
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -222,3 +226,20 @@ def room(suite_process: Callable[..., NodeProcess], ros_node: object,
         probe.wait_ready()
         return probe
     return start
+
+
+@pytest.fixture
+def small_tmpfs(tmp_path: Path) -> Iterator[Path]:
+    """A 3 MB tmpfs, unmounted after the test; skipped where it cannot be mounted."""
+    if os.geteuid() != 0:
+        pytest.skip('mounting a tmpfs needs root')
+    mount = tmp_path / 'small'
+    mount.mkdir()
+    done = subprocess.run(['mount', '-t', 'tmpfs', '-o', 'size=3m', 'tmpfs', str(mount)],
+                          capture_output=True, text=True, check=False)
+    if done.returncode != 0:
+        pytest.skip(f'cannot mount a tmpfs: {(done.stderr or done.stdout).strip()[:200]}')
+    try:
+        yield mount
+    finally:
+        subprocess.run(['umount', '-l', str(mount)], capture_output=True, check=False)

@@ -10,17 +10,14 @@ with its estimate of the minutes left.
 
 from __future__ import annotations
 
-import os
 import re
 import shutil
-import subprocess
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
-import pytest
 import yaml
 from diagnostic_msgs.msg import DiagnosticArray
 from rosbags.highlevel import AnyReader
@@ -39,23 +36,6 @@ FINAL = re.compile(r'couch_record: recording failed: (?P<why>.*); (?P<received>\
                    r'received, (?P<recorded>\d+) recorded in (?P<bag>.*), (?P<lost>\d+) lost$')
 #: A test's recorder ends within this long of the failure (1 s of ERROR reports, then exit).
 END_S = 15.0
-
-
-@pytest.fixture
-def small_tmpfs(tmp_path: Path) -> Iterator[Path]:
-    """A 3 MB tmpfs, unmounted after the test; skipped where it cannot be mounted."""
-    if os.geteuid() != 0:
-        pytest.skip('mounting a tmpfs needs root')
-    mount = tmp_path / 'small'
-    mount.mkdir()
-    done = subprocess.run(['mount', '-t', 'tmpfs', '-o', 'size=3m', 'tmpfs', str(mount)],
-                          capture_output=True, text=True, check=False)
-    if done.returncode != 0:
-        pytest.skip(f'cannot mount a tmpfs: {(done.stderr or done.stdout).strip()[:200]}')
-    try:
-        yield mount
-    finally:
-        subprocess.run(['umount', '-l', str(mount)], capture_output=True, check=False)
 
 
 def leave_free(mount: Path, free_bytes: int) -> None:

@@ -206,3 +206,33 @@ def test_ctrl_c_while_the_nodes_start_is_a_clean_stop(
     assert room.wait(timeout_s=60) == 0, room.output()
     assert 'Traceback' not in room.output(), room.output()
     assert not room_processes(), room_processes()
+
+
+def test_a_recorder_whose_disk_fills_stops_the_room_when_asked(
+        small_tmpfs: Path, suite_process: Callable[..., NodeProcess]) -> None:
+    """--stop-on-recorder-failure: the recorder's failed write (a real full disk) is reported
+    with its reason and counts, and the room shuts down as when a node dies."""
+    import shutil
+
+    import yaml
+
+    # About 250 kB left: the plant's 100 Hz states fill it within seconds.
+    with (small_tmpfs / 'filler').open('wb') as f:
+        f.write(b'\0' * (shutil.disk_usage(small_tmpfs).free - 250_000))
+    bag = small_tmpfs / 'bag'
+    room = suite_process('couch_sim', 'couch_room', '--hardware', 'plant', '--no-imaging',
+                         '--no-controller', '--record', str(bag), '--stop-on-recorder-failure',
+                         '--grace-s', '0.5')
+    assert room.wait(timeout_s=60) == 1, room.output()[-3000:]
+    text = room.output()
+    reported = [line for line in text.splitlines()
+                if line.startswith('couch_room: couch_record exited with code 3: recording failed:')]
+    assert reported and 'No space left on device' in reported[0], text[-3000:]
+    assert reported[0].endswith('; shutting the room down in 0.5 s'), reported[0]
+    assert 'stopped (couch_record died); every process ended' in text, text[-2000:]
+    assert not room_processes(), room_processes()
+    # What the recorder says it kept is what the bag holds.
+    recorded = int(reported[0].split(' recorded in ')[0].rsplit(' ', 1)[1])
+    info = yaml.safe_load((bag / 'metadata.yaml').read_text())['rosbag2_bagfile_information']
+    counts, _ = bag_counts(bag)
+    assert info['message_count'] == recorded == sum(counts.values()) > 0, (info, counts)
