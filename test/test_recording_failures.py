@@ -18,6 +18,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
+import pytest
 import yaml
 from diagnostic_msgs.msg import DiagnosticArray
 from rosbags.highlevel import AnyReader
@@ -108,10 +109,12 @@ def line_time(process: NodeProcess, text: str, timeout_s: float) -> list[float]:
 
 def record_until_it_stops(suite_process: Callable[..., NodeProcess], ros_node: object,
                           spin_until: Callable[..., bool], bag: Path,
-                          during: Callable[[NodeProcess, JointStream], None] = lambda p, s: None
+                          during: Callable[[NodeProcess, JointStream], None] = lambda p, s: None,
+                          storage: str = 'mcap'
                           ) -> tuple[NodeProcess, Reports, JointStream, list[float], float]:
     recorder = suite_process('couch_sim', 'couch_record', '--ros-args', '-p', f'output:={bag}',
-                             '-p', 'discovery_period_s:=0.2', '-p', f'split_duration_s:={SPLIT_S}')
+                             '-p', 'discovery_period_s:=0.2', '-p', f'split_duration_s:={SPLIT_S}',
+                             '-p', f'storage:={storage}')
     assert recorder.wait_for_line('recording to', timeout_s=30), recorder.output()
     reports = Reports(ros_node)
     stream = JointStream(ros_node)
@@ -155,21 +158,24 @@ def mcap_count(bag: Path) -> int:
     return count
 
 
+@pytest.mark.parametrize('storage', ['mcap', 'sqlite3'])
 def test_a_full_disk_stops_the_recorder_with_an_error_and_a_readable_bag(
         small_tmpfs: Path, suite_process: Callable[..., NodeProcess], ros_node: object,
-        spin_until: Callable[..., bool]) -> None:
+        spin_until: Callable[..., bool], storage: str) -> None:
     # 1.5 MB left: at 1 kHz (about 0.3 MB/s of bag) some five seconds, well under the
     # warning's 5 minutes from the first estimate on.
     leave_free(small_tmpfs, 1_500_000)
     bag = small_tmpfs / 'bag'
     recorder, reports, stream, failed_at, took_s = record_until_it_stops(
-        suite_process, ros_node, spin_until, bag)
+        suite_process, ros_node, spin_until, bag, storage=storage)
     out = recorder.output()
     assert recorder.wait(timeout_s=10) == EXIT_WRITE_FAILED, out[-3000:]
     # The error: the path (on the tmpfs) and the reason.
     error = next(line for line in out.splitlines() if 'recording stopped: write failed:' in line)
     assert '[ERROR]' in error and str(small_tmpfs) in error, error
-    assert 'No space left on device (ENOSPC)' in error, error
+    # The OS's words, or SQLite's for the same (it reports a full disk as its own error).
+    assert ('No space left on device (ENOSPC)' in error
+            or 'OperationalError: database or disk is full' in error), error
     # The warning came first, with the estimate.
     warned = [s for s in reports.at(1) if 'disk nearly full' in s.message]
     assert warned, [s.message for _, s in reports.statuses][:5]
@@ -183,14 +189,18 @@ def test_a_full_disk_stops_the_recorder_with_an_error_and_a_readable_bag(
     assert errors, [s.message for _, s in reports.statuses][-5:]
     assert (errors[-1].values['received'], errors[-1].values['recorded'],
             errors[-1].values['lost_write']) == (str(received), str(recorded), str(lost))
-    assert 'No space left on device' in errors[-1].message
+    assert error.split('write failed: ')[1] in errors[-1].message
     # The bag holds exactly what its metadata counts, readable by rosbags and mcap.
     info, back = read_bag(bag)
+    assert info['storage_identifier'] == storage
+    assert all(f.endswith('.mcap' if storage == 'mcap' else '.db3')
+               for f in info['relative_file_paths'])
     assert info['message_count'] == recorded == sum(len(v) for v in back.values())
     assert {t['topic_metadata']['name']: t['message_count']
             for t in info['topics_with_message_count'] if t['message_count']} == \
         {topic: len(msgs) for topic, msgs in back.items()}
-    assert mcap_count(bag) == recorded
+    if storage == 'mcap':
+        assert mcap_count(bag) == recorded
     assert sorted(p.name for p in bag.iterdir()) == sorted(['metadata.yaml',
                                                             *info['relative_file_paths']])
     assert not list(small_tmpfs.glob('.bag.recording-*'))
@@ -201,9 +211,9 @@ def test_a_full_disk_stops_the_recorder_with_an_error_and_a_readable_bag(
     end_s = (info['starting_time']['nanoseconds_since_epoch'] + info['duration']['nanoseconds']) / 1e9
     assert failed_at, out[-2000:]
     latency_s = failed_at[0] - end_s
-    print(f'\nfull disk: sent {stream.sent}, received {received}, recorded {recorded}, lost '
+    print(f'\nfull disk ({storage}): sent {stream.sent}, received {received}, recorded {recorded}, lost '
           f'{lost}; error line {latency_s:.3f} s after the last message that fit '
-          f'(split {SPLIT_S} s); {took_s:.1f} s of recording')
+          f'(split {SPLIT_S} s); {took_s:.1f} s of recording; {len(info["files"])} files')
     assert 0.0 < latency_s < SPLIT_S + 1.5, latency_s
 
 
