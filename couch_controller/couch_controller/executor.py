@@ -251,9 +251,7 @@ class CorrectionExecutor:
         self._joints: FloatArray | None = None
         self._joints_stamp_ns = 0
         self._joints_received_s: float | None = None
-        self._newest_joints_ns: int | None = None  # the newest joint state offered
         self._pose: FloatArray | None = None
-        self._pose_stamp_ns: int | None = None  # the newest pose offered
         # Which of them are believed: physically possible joints, a pose that agrees.
         limits = planner.speed_limit, planner.accel_limit
         self.states = StateCheck(self.joint_names, self.joint_units, *limits,
@@ -341,13 +339,16 @@ class CorrectionExecutor:
         them (:class:`~couch_controller.plausibility.StateCheck`), else refused; a run of
         refusals is an encoder fault (a soft stop, with the reason in the status)."""
         self._start()
-        why = self._old_state(stamp_ns, self._newest_joints_ns, now_s)
+        # Compared with the newest *believed* state: a refused one (a spoof stamped ahead of
+        # the couch's clock) must not make the couch's own states look out of order.
+        believed = self.states.last
+        newest_ns = None if believed is None else believed[0]
+        why = self._old_state(stamp_ns, newest_ns, now_s)
         if why is not None:
             return StateOutcome(why, self._take())
         self._joints_received_s = now_s
-        if self._newest_joints_ns is not None and stamp_ns <= self._newest_joints_ns:
+        if newest_ns is not None and stamp_ns <= newest_ns:
             return StateOutcome(None, self._take())  # out of order: the newer one stands
-        self._newest_joints_ns = stamp_ns
         q = np.asarray(position, dtype=float)
         verdict = self.states.offer(q, stamp_ns)
         if verdict.accepted:
@@ -364,12 +365,13 @@ class CorrectionExecutor:
         believed once it agrees with the believed joints of its stamp
         (:class:`~couch_controller.plausibility.PoseCrossCheck`)."""
         self._start()
-        why = self._old_state(stamp_ns, self._pose_stamp_ns, now_s)
+        believed = self.poses.believed
+        newest_ns = None if believed is None else believed[0]
+        why = self._old_state(stamp_ns, newest_ns, now_s)
         if why is not None:
             return StateOutcome(why, self._take())
-        if self._pose_stamp_ns is not None and stamp_ns <= self._pose_stamp_ns:
+        if newest_ns is not None and stamp_ns <= newest_ns:
             return StateOutcome(None, self._take())
-        self._pose_stamp_ns = stamp_ns
         verdict = self.poses.pose(stamp_ns, np.asarray(table_top2room, dtype=float))
         self._pose_verdict(verdict, now_s)
         return StateOutcome(None if verdict is None or verdict.accepted else verdict.reason,

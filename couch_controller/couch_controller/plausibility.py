@@ -269,17 +269,15 @@ class StateCheck:
         if bad.size == 0:
             return None
         j = int(bad[np.argmax(np.abs(step[bad]) - speed_reach[bad])])
-        scale, unit = (1e3, 'mm') if self.units[j] == 'm' else (math.degrees(1.0), '°')
-        name = self.names[j]
+        scale, unit = (1e3, ' mm') if self.units[j] == 'm' else (math.degrees(1.0), '°')
+        name, margin = self.names[j], self.settings.margin
         if too_fast[j]:
-            return (f'joint {name} moved {scale * step[j]:.3f} {unit} in {dt * 1e3:.1f} ms of '
-                    f'stamps, {abs(step[j]) / dt * scale:.1f} {unit}/s against its limit of '
-                    f'{self.speed[j] / self.settings.margin * scale:.1f} {unit}/s '
-                    f'(× {self.settings.margin:g} allowed)')
-        return (f'joint {name} moved {scale * step[j]:.3f} {unit} in {dt * 1e3:.1f} ms of stamps '
-                f'where its acceleration limit (× {self.settings.margin:g}) allows '
-                f'{scale * low[j]:.3f} to {scale * high[j]:.3f} {unit} from its last speed of '
-                f'{scale * v0[j]:.1f} {unit}/s')
+            return (f'joint {name} moved {scale * step[j]:.3f}{unit} in {dt * 1e3:.1f} ms of '
+                    f'stamps, {abs(step[j]) / dt * scale:.1f}{unit}/s against its limit of '
+                    f'{self.speed[j] / margin * scale:.1f}{unit}/s (× {margin:g} allowed)')
+        return (f'joint {name} moved {scale * step[j]:.3f}{unit} in {dt * 1e3:.1f} ms of stamps '
+                f'where its acceleration limit (× {margin:g}) allows {scale * low[j]:.3f} to '
+                f'{scale * high[j]:.3f}{unit} from its last speed of {scale * v0[j]:.1f}{unit}/s')
 
 
 class PoseCrossCheck:

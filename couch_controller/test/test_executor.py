@@ -977,3 +977,21 @@ def test_a_correction_does_not_start_on_a_refresh_after_an_estop_and_its_reset()
     room.press()
     answer_calls(room)
     assert result(room.request(UP_2MM), CorrectionResult.ACCEPTED)
+
+
+def test_a_refused_state_stamped_ahead_does_not_hide_the_couch_s_own() -> None:
+    """A spoofed joint state and pose 10 mm off, stamped 40 ms ahead of the couch: refused,
+    and the couch's own states after it, stamped before it, are still believed."""
+    room = Room()
+    room.ready()
+    ahead_ns = round((room.t + 0.04) * 1e9)
+    spoof = room.q + 0.01
+    joints = room.take(room.ex.joint_state(spoof, ahead_ns, room.t))
+    assert joints.why is not None and joints.why.startswith('joint ') and ' moved ' in joints.why
+    pose = room.take(room.ex.table_top_pose(KIN.forward(spoof), ahead_ns, room.t))
+    assert pose.why is None  # its joint state was refused: it never pairs, never believed
+    room.run(0.03)
+    believed = room.ex.states.last
+    assert believed is not None and believed[0] == round(room.t * 1e9) < ahead_ns
+    assert room.ex.table_top2room == pytest.approx(KIN.forward(room.q))
+    assert room.ex.supervisor.state is MotionState.IDLE
