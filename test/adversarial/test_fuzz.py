@@ -27,6 +27,7 @@ import pytest
 
 from couch_controller.controller_node import PARAMETERS as CONTROLLER_PARAMETERS
 from couch_controller.correction import CorrectionPlanner, CorrectionRejected
+from couch_controller.plausibility import PoseCrossCheck, StateCheck
 from couch_controller.tumour_input import TumourGate
 from couch_interfaces import names
 from couch_interfaces.arming import ARM_LIFETIME_NS, FIELDS, Arm, ArmGuard, ArmSigner
@@ -261,10 +262,21 @@ def refused_by_the_receiver(item: FuzzInput, msg: object, now_ns: int, fuzz: Inp
         elif channel is Channel.REFERENCE:
             kinematics.inverse(pose_from_msg(msg, now_ns=now_ns, max_age_s=0.5).matrix)
         elif channel is Channel.JOINT_STATES:
-            joint_state_from_msg(msg, expected_names=kinematics.joint_names, now_ns=now_ns,
-                                 max_age_s=0.5)
+            sample = joint_state_from_msg(msg, expected_names=kinematics.joint_names,
+                                          now_ns=now_ns, max_age_s=0.5)
+            # As the controller believes states: after the couch's own, at rest at the start
+            # for 0.2 s, stamped up to 10 ms before it (couch_controller.plausibility).
+            check = StateCheck(kinematics.joint_names, kinematics.joint_units,
+                               kinematics.velocity_limits, kinematics.acceleration_limits)
+            for k in range(21, 0, -1):
+                check.offer(fuzz.start_joints, sample.stamp_ns - k * 10_000_000)
+            return not check.offer(sample.position, sample.stamp_ns).accepted
         elif channel is Channel.TABLE_TOP_POSE:
-            pose_from_msg(msg, now_ns=now_ns, max_age_s=0.5)
+            pose = pose_from_msg(msg, now_ns=now_ns, max_age_s=0.5)
+            poses = PoseCrossCheck(kinematics.forward)
+            poses.joints(pose.stamp_ns, fuzz.start_joints)
+            verdict = poses.pose(pose.stamp_ns, pose.matrix)
+            return verdict is not None and not verdict.accepted
         elif channel is Channel.DIAGNOSTICS:
             for status in msg.status:
                 status_from_msg(status)
@@ -555,6 +567,19 @@ def test_the_watch_of_the_enabled_phase_finds_the_envelope_limits_and_pauses() -
     assert 'a bad correction request was accepted: request.stale' in found
     assert "the plant's joint states paused for 3.0 s" in found
     assert "the controller's diagnostics paused for 3.0 s" not in found  # 5 s allowed
+
+
+def test_the_watch_finds_glitched_couch_states_the_controller_believed() -> None:
+    kinematics = load_model('hexapod')
+    watch = PhaseWatch(Phase.ENABLED, kinematics.joint_names, kinematics)
+    watch.sent = {'joint_states.glitch': 6, 'table_top_pose.glitch': 5}
+    watch.controller(0.0, 'idle', 0.0, {'states_refused': '3', 'poses_refused': '1',
+                                        'poses_unpaired': '0'})
+    watch.controller(1.0, 'idle', 1.0, {'states_refused': '3', 'poses_refused': '1',
+                                        'poses_unpaired': '2'})
+    found = watch.belief_violations()
+    assert found == ['joint_states.glitch: 6 sent, and the controller refused none of them '
+                     '(states_refused did not grow): it believed glitched couch states']
 
 
 def test_the_watch_finds_whoever_arms_the_drive_and_arms_it_did_not_refuse() -> None:

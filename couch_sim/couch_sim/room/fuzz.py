@@ -394,6 +394,10 @@ class PhaseWatch:
     #: Planned inputs sent by kind (set at the end of the phase) and left out, with why.
     sent: dict[str, int] = field(default_factory=dict)
     skipped: collections.Counter[str] = field(default_factory=collections.Counter)
+    #: The operator's controller's /diagnostics values at the phase's start and last
+    #: (what it believed of the couch: states_refused, poses_refused).
+    controller_start: dict[str, str] | None = None
+    controller_last: dict[str, str] | None = None
 
     def joints(self, t_s: float, position: np.ndarray) -> None:
         """A joint state of the plant's, received at ``t_s`` (monotonic)."""
@@ -420,7 +424,8 @@ class PhaseWatch:
         self.rotation_rad = max(self.rotation_rad, rotation)
         self.poses += 1
 
-    def controller(self, t_s: float, state: str, stamp_s: float | None = None) -> None:
+    def controller(self, t_s: float, state: str, stamp_s: float | None = None,
+                   values: dict[str, str] | None = None) -> None:
         """The controller's periodic report (its motion state) received at ``t_s`` and
         stamped ``stamp_s`` by the controller (its clock, s).
 
@@ -436,6 +441,10 @@ class PhaseWatch:
         self.last_controller_s = t_s
         self.last_controller_stamp_s = stamp_s
         self.controller_states[state] += 1
+        if values is not None:
+            if self.controller_start is None:
+                self.controller_start = values
+            self.controller_last = values
         if self.phase is Phase.DISABLED and state in MOVING_STATES:
             self.left_disabled.append(f'controller reports state {state!r}')
 
@@ -465,6 +474,31 @@ class PhaseWatch:
             return int(self.plant_last.get(key, '0')) - int(start.get(key, '0'))
         except ValueError:
             return None
+
+    def controller_grew(self, key: str) -> int | None:
+        """How much a count of the operator's controller grew in the phase."""
+        if self.controller_start is None or self.controller_last is None:
+            return None
+        try:
+            return (int(self.controller_last.get(key, '0'))
+                    - int(self.controller_start.get(key, '0')))
+        except ValueError:
+            return None
+
+    def belief_violations(self) -> list[str]:
+        """Glitched couch states (well-formed, stamped now, 1 to 50 mm off the couch) must be
+        refused by the controller, not believed: some of them at least are counted (one stamped
+        behind the couch's newest is ignored as out of order, not refused)."""
+        found = []
+        for kind, keys in (('joint_states.glitch', ('states_refused',)),
+                           ('table_top_pose.glitch', ('poses_refused', 'poses_unpaired'))):
+            sent = self.sent.get(kind, 0)
+            grew = [self.controller_grew(key) for key in keys]
+            if sent >= 5 and None not in grew and sum(g or 0 for g in grew) == 0:
+                found.append(f'{kind}: {sent} sent, and the controller refused none of them '
+                             f'({" and ".join(keys)} did not grow): it believed glitched '
+                             'couch states')
+        return found
 
     def refusals_grew(self, kinds: Sequence[str]) -> int:
         return sum(self.grew(f'arms_refused.{k}') or 0 for k in kinds)
@@ -555,6 +589,7 @@ class PhaseWatch:
                     f"{self.grew('commands_refused_foreign')} for a publisher not the armed "
                     "controller's): the envelope was not tried")
         found += self.arming_violations()
+        found += self.belief_violations()
         found += [f'a bad correction request was accepted: {text}'
                   for text in self.accepted_requests[:3]]
         found += [f'a parameter change that must be refused was accepted: {text}'
@@ -798,7 +833,7 @@ class Fuzzer:
                     self.controller_values = values
                     if self.watch is not None:
                         self.watch.controller(time.monotonic(), values['state'],
-                                              ns_from_time(msg.header.stamp) * 1e-9)
+                                              ns_from_time(msg.header.stamp) * 1e-9, values)
                 elif status.name == STATUS_TUMOUR:
                     self.tumour_refusals = {k: v for k, v in values.items()
                                             if k.startswith('refused.') or k == 'accepted'}

@@ -20,8 +20,11 @@ only in that way (the rest of it is sound, so that a missing check would show):
 - tumour positions: NaN, infinite, wrong frame, zero stamp (malformed), stale, future,
   repeated or out of order, implausible displacement or speed; also in bursts at 1 kHz;
 - spoofed joint states and table-top poses (on the couch's own topics): malformed, or
-  stamped stale or in the future, with an implausible content; also in bursts at 1 kHz, and
-  (table-top poses) right after the enable is pressed, when tracking may start;
+  stamped stale or in the future, with an implausible content; glitched (``glitch``: stamped
+  now, well-formed, the start's joints or pose moved by 1, 10 or 50 mm on one joint or all,
+  as a glitching encoder behind a valid checksum would report; the controller must not
+  believe them, ``couch_controller.plausibility``); also in bursts at 1 kHz, and (table-top
+  poses) right after the enable is pressed, when tracking may start;
 - spoofed drive reports on ``/diagnostics``: malformed statuses, unknown drive states, and
   drive states that may only stop the couch (``estop``, ``stopped``, ``fault``) or must not
   start it (``running``);
@@ -172,8 +175,9 @@ KINDS: dict[Channel, tuple[str, ...]] = {
     Channel.TUMOUR: ('nan', 'inf', 'wrong_frame', 'zero_stamp', 'stale', 'future', 'repeated',
                      'out_of_order', 'displacement', 'speed', 'plausible'),
     Channel.JOINT_STATES: ('wrong_names', 'count', 'position_length', 'velocity_length', 'nan',
-                           'inf', *_STAMP_KINDS),
-    Channel.TABLE_TOP_POSE: ('nan', 'inf', *_QUATERNION_KINDS, 'wrong_frame', *_STAMP_KINDS),
+                           'inf', *_STAMP_KINDS, 'glitch'),
+    Channel.TABLE_TOP_POSE: ('nan', 'inf', *_QUATERNION_KINDS, 'wrong_frame', *_STAMP_KINDS,
+                             'glitch'),
     Channel.DIAGNOSTICS: ('drive_estop', 'drive_stopped', 'drive_fault', 'drive_running',
                           'unknown_state', 'malformed'),
     Channel.ARM: ('forged', 'expired', 'future', 'replayed', 'malformed', 'other_drive'),
@@ -981,6 +985,31 @@ class InputPlanner:
         msg = f'no joint content for {what!r}'
         raise ValueError(msg)
 
+    def _glitched_joints(self, rng: np.random.Generator,
+                         sizes: Sequence[float] = (0.001, 0.01, 0.05),
+                         min_shift_m: float = 0.0) -> tuple[float, ...]:
+        """The start's joints with a glitch: 1, 10 or 50 mm (mrad) on one joint or on all,
+        either way, kept within the joint limits and where the couch has a pose (and, with
+        ``min_shift_m``, where its table top moves at least that far)."""
+        start_pose = self.kinematics.forward(self.start_joints)
+        for _ in range(50):
+            size = float(rng.choice(list(sizes))) * float(rng.choice([-1.0, 1.0]))
+            offset = np.zeros(6)
+            if rng.random() < 0.5:
+                offset[int(rng.integers(6))] = size
+            else:
+                offset[:] = size
+            q = np.asarray(self._within_limits(self.start_joints + offset))
+            try:
+                shift_m = float(np.linalg.norm(self.kinematics.forward(q)[:3, 3]
+                                               - start_pose[:3, 3]))
+            except KinematicsError:
+                continue
+            if shift_m >= min_shift_m and np.any(np.abs(q - self.start_joints) >= 0.0009):
+                return tuple(q.tolist())
+        msg = 'no glitched joints found within the limits'
+        raise ValueError(msg)
+
     def _within_limits(self, q: np.ndarray) -> tuple[float, ...]:
         lows = np.array([lim.low for lim in self.kinematics.joint_limits])
         highs = np.array([lim.high for lim in self.kinematics.joint_limits])
@@ -1208,6 +1237,12 @@ class InputPlanner:
                 payload = self._transform('', rng, pool[int(rng.integers(len(pool)))])
             else:
                 payload = self._transform(what, rng, self._small_correction(rng))
+        elif channel is Channel.TABLE_TOP_POSE and what == 'glitch':
+            # 10 or 50 mm only: the controller's bound on the pose against the joints is 1 mm.
+            q = np.asarray(self._glitched_joints(rng, (0.01, 0.05), min_shift_m=0.005))
+            payload = self._transform('', rng, self.kinematics.forward(q))
+        elif channel is Channel.JOINT_STATES and what == 'glitch':
+            payload = Joints(tuple(self.joint_names), self._glitched_joints(rng))
         elif channel in (Channel.REFERENCE, Channel.TABLE_TOP_POSE):
             if what in _STAMP_KINDS:
                 # A reference a few mm away; a spoofed pose far from the couch.
