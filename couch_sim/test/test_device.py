@@ -182,8 +182,8 @@ def test_a_status_that_does_not_encode_is_not_sent_and_the_device_lives() -> Non
     assert [f for f in dec.feed(dev.outgoing()) if f.type == T.STATUS]  # one, as it should
     honest = dev.status
 
-    def beyond(now_s: float) -> Status:  # a plant state no int32 of µm carries
-        s = honest(now_s)
+    def beyond() -> Status:  # a plant state no int32 of µm carries
+        s = honest()
         return Status(s.time_us, s.state, s.faults, np.full(6, 3000.0), s.velocities,
                       s.translation_m, s.rotvec_rad)
 
@@ -201,6 +201,76 @@ def test_a_status_that_does_not_encode_is_not_sent_and_the_device_lives() -> Non
     dev.status = honest  # type: ignore[method-assign]
     dev.tick(0.5)
     assert [f for f in dec.feed(dev.outgoing()) if f.type == T.STATUS]
+
+
+def _on_a_move() -> tuple[CouchDevice, Decoder]:
+    """A device enabled and sent a setpoint at device time 0 that moves every joint at its
+    speed limit for seconds; its host watchdog out of the way (10 s)."""
+    dev, dec = CouchDevice(Plant(default_parameters('pps')), host_timeout_s=10.0), Decoder()
+    send(dev, dec, T.HELLO, 1, b'\x01')
+    send(dev, dec, T.ENABLE, 2, b'\x01')
+    goal = np.array([1.0, -0.7, 0.5, -0.85, 0.4, -0.6]) * dev.plant.params.speed_limit * 3.0
+    (answer,) = send(dev, dec, T.SETPOINT, 3, joints_payload(goal))
+    assert answer.type == T.ACK
+    return dev, dec
+
+
+def test_after_a_hold_up_each_status_has_the_positions_of_its_stamp() -> None:
+    """Issue 31: the device's loop held up 0.3 s (no step, no tick), then late by a few ms
+    at every pass: every status carries the positions a device never held up had at the
+    time it is stamped, and the first one after the hold-up is stamped at its end (the
+    plant stepped through it), not with the positions of before it."""
+    steady, _ = _on_a_move()
+    at_step = [steady.plant.joints[0].copy()]  # the couch after each step k, at k ms
+    for _ in range(1500):
+        steady.plant.step()
+        at_step.append(steady.plant.joints[0].copy())
+    held, dec = _on_a_move()
+    times = [k * 1e-3 for k in range(401)]  # on time up to 0.4 s
+    times += [0.7, 0.7034, 0.7101, 0.7168]  # held up 0.3 s, then passes a few ms late
+    times += [0.72 + 0.0067 * k for k in range(100)]
+    statuses = []
+    for now_s in times:
+        held.tick(now_s)
+        statuses += [Status.unpack(f.payload) for f in dec.feed(held.outgoing())
+                     if f.type == T.STATUS]
+        if statuses and statuses[-1].time_us > round(now_s * 1e6):
+            pytest.fail(f'a status stamped {statuses[-1].time_us} µs at {now_s} s')
+    assert len(statuses) > 100
+    for status in statuses:
+        k, rest = divmod(status.time_us, 1000)  # the stamp is a step's time, to the µs
+        assert rest == 0, status.time_us
+        # To the µm: the protocol's resolution.
+        assert np.abs(status.positions - at_step[k]).max() <= 0.51e-6, (status.time_us,
+                                                                        status.positions, at_step[k])
+    after = next(s for s in statuses if s.time_us > 400_000)
+    assert after.time_us == 700_000  # the hold-up's end, not its start
+    # What the hold-up would have hidden: the couch moved on by centimetres meanwhile.
+    assert np.abs(after.positions - at_step[400]).max() > 0.01
+
+
+def test_a_command_after_a_hold_up_acts_on_the_couch_of_its_arrival() -> None:
+    """An e-stop that arrives after a hold-up brakes the couch where it is then, not where it
+    was before the hold-up."""
+    steady, _ = _on_a_move()
+    steady.plant.run(700)
+    here = steady.plant.joints[0].copy()
+    held, dec = _on_a_move()
+    held.tick(0.4)
+    send(held, dec, T.ESTOP, 4, now=0.7)
+    assert held.plant.steps == 700 and held.plant.mode is PlantMode.ESTOPPED
+    assert np.array_equal(held.plant.joints[0], here)
+
+
+def test_the_plant_catches_up_at_most_max_catch_up_s_at_once() -> None:
+    """A device time far ahead (a clock that leaps) steps the plant by at most 1 s per call,
+    and the status says the plant's time, not the device's."""
+    dev, dec = device()
+    send(dev, dec, T.HELLO, 1, b'\x01')
+    dev.tick(100.0)
+    (status,) = [Status.unpack(f.payload) for f in dec.feed(dev.outgoing()) if f.type == T.STATUS]
+    assert dev.plant.steps == 1000 and status.time_us == 1_000_000
+    assert dev.advance(100.0) == 1000 and dev.advance(0.5) == 0  # never stepped back
 
 
 @pytest.mark.parametrize('rate', [0, 1001, 70_000])

@@ -10,10 +10,23 @@ HEARTBEAT every 100 ms. It never dies on what it encodes: its configuration is c
 against the protocol's fields when it is made, and a status it cannot encode (a plant state
 beyond an int32 of µ units, or NaN) is not sent, but counted in ``encode_errors`` with the
 reason in ``last_encode_error``; the host then sees the status stream late.
+
+**Time.** The device steps its plant itself (``advance``): the plant's step ``k`` is at
+``k × step_s`` of the device's time (the ``now_s`` of ``receive`` and ``tick``, seconds since
+the device started). Before anything reads or changes the plant at ``now_s`` — a command
+executed, a status built — the plant is stepped through the time up to ``now_s`` (at most
+``max_catch_up_s`` at once), and a status carries the time of the plant's last step, the
+time its positions belong to. A real drive does the same: its servo loop and its encoders
+run on their own hardware, so the axes go on moving while the communication firmware is
+held up, and a status reads the encoders and the clock together. Issue 31: the mock device's
+loop, held up 0.3 s, sent its first status after the hold-up stamped with the present time
+but with the positions of before it (its loop abandoned the pacer's wait when the host's
+bytes came, and so had not stepped), and the host saw a couch move 5.7 mm in 2.7 ms.
 """
 
 from __future__ import annotations
 
+import math
 from collections import deque
 from collections.abc import Callable
 
@@ -42,16 +55,22 @@ from couch_sim.errors import CommandError, SimError
 from couch_sim.plant.core import Plant, PlantMode
 
 HEARTBEAT_PERIOD_S = 0.1
+#: The longest stretch of time the plant is stepped through in one call, s: a hold-up of the
+#: device's loop (a busy machine, SIGSTOP) is caught up in one go (1 s of the hexapod's 1 kHz
+#: plant takes about 1.5 ms), and a clock that leaps far ahead cannot keep the loop stepping.
+#: Beyond it the plant's time lags the device's, and the statuses say so in their stamps.
+MAX_CATCH_UP_S = 1.0
 _URGENT = {int(T.ACK), int(T.NACK), int(T.HELLO_ACK)}  # the type byte of an encoded frame
 
 
 class CouchDevice:
     def __init__(self, plant: Plant, device_id: str = 'couch-mock-1', status_rate_hz: int = 100,
-                 host_timeout_s: float = 0.5) -> None:
+                 host_timeout_s: float = 0.5, max_catch_up_s: float = MAX_CATCH_UP_S) -> None:
         """Raises: EncodeError: a status rate outside 1..1000 Hz, or an identity (model and
         ``device_id``) too long for HELLO_ACK."""
         status_rate_payload(status_rate_hz)
         self.plant = plant
+        self.max_catch_up_steps = max(1, int(max_catch_up_s / plant.params.step_s))
         self.device_id = device_id
         self.status_rate_hz = status_rate_hz
         self.host_timeout_s = host_timeout_s
@@ -97,6 +116,10 @@ class CouchDevice:
         frames = self.decoder.feed(data)
         # E-stop first: anything queued behind it in this read waits.
         frames.sort(key=lambda f: f.type != T.ESTOP)
+        if frames:
+            # A command acts on the couch as it is when the command arrives, not as it was
+            # before a hold-up of the device's loop (an e-stop brakes a couch that has moved on).
+            self.advance(now_s)
         for frame in frames:
             self.last_host_s = now_s
             self._handle(frame, now_s)
@@ -209,8 +232,27 @@ class CouchDevice:
         return HelloAck(PROTOCOL_VERSION, 6, self.status_rate_hz, identity).pack()
 
     # -- time
+    def advance(self, now_s: float) -> int:
+        """Step the plant through the time up to ``now_s`` (its step ``k`` is at ``k ×
+        step_s``), at most ``max_catch_up_steps`` at once; return how many steps it took.
+        A plant ahead of ``now_s`` waits (it is never stepped back).
+
+        Raises:
+            PlantFault: the simulation left its valid range (the plant is as the faulting
+                step left it).
+        """
+        plant = self.plant
+        # The 1e-6 of a step absorbs the rounding of now_s / step_s (0.3 / 0.001 is 299.99…).
+        due = math.floor(now_s / plant.params.step_s + 1e-6) - plant.steps
+        due = min(due, self.max_catch_up_steps)
+        if due <= 0:
+            return 0
+        plant.run(due)
+        return due
+
     def tick(self, now_s: float) -> None:
-        """Watchdog, status and heartbeat; call after stepping the plant."""
+        """Watchdog, status and heartbeat at ``now_s``, the plant first stepped up to it."""
+        self.advance(now_s)
         if (self.greeted and self.last_host_s is not None
                 and now_s - self.last_host_s > self.host_timeout_s
                 and not self.faults & FAULT_HEARTBEAT):
@@ -224,7 +266,7 @@ class CouchDevice:
         if now_s >= self._next_status_s:
             self._next_status_s = max(self._next_status_s + 1.0 / self.status_rate_hz, now_s - 0.05)
             try:
-                payload = self.status(now_s).pack()
+                payload = self.status().pack()
             except ValueError as err:  # EncodeError, scipy refusing a NaN rotation, PlantFault
                 # Nothing is sent rather than a state that is not the couch's.
                 self.encode_errors += 1
@@ -235,10 +277,12 @@ class CouchDevice:
             self._next_heartbeat_s = now_s + HEARTBEAT_PERIOD_S
             self._send(T.DEVICE_HEARTBEAT)
 
-    def status(self, now_s: float) -> Status:
+    def status(self) -> Status:
+        """The couch as the plant's last step left it, stamped with that step's time: the
+        positions and the time in one status always belong together (PROTOCOL.md)."""
         plant = self.plant
         pose = plant.table_top_poses()[0]
-        return Status(int(now_s * 1e6), self.state, self.faults, plant.joints[0].copy(),
+        return Status(round(plant.time_s * 1e6), self.state, self.faults, plant.joints[0].copy(),
                       plant.joint_velocities[0].copy(), pose[:3, 3].copy(),
                       Rotation.from_matrix(pose[:3, :3]).as_rotvec())
 

@@ -230,14 +230,16 @@ def run(args: argparse.Namespace) -> int:
             urgent.clear()
             bulk.clear()
             print(f'couch_mock_device: back on {line.path}', flush=True)
-        # The plant in real time, on the pacer's grid of its steps (caught up when late);
-        # the wait reads the line, and a pass runs as soon as the host's input arrives.
-        for _ in range(pacer.wait(wait_on_line)):
-            plant.step()
-        # Catching up can take a while on a busy machine: the host-silence watchdog and
-        # what goes out go by the time after it, and what the host sent meanwhile is read
-        # first (a pass that found its deadline passed did not wait on the line, and the
-        # watchdog would count frames waiting in the pty as never sent).
+        # A pass per step of the plant, on the pacer's grid (it counts the late ones); the
+        # wait reads the line, and a pass runs as soon as the host's input arrives. The
+        # device steps its plant itself, up to the time it is given (``CouchDevice.advance``:
+        # its receive and its tick), so that what it executes and reports is the couch at
+        # that time however late the pass (issue 31: a pass whose wait the host's bytes ended
+        # after a hold-up stepped nothing, and its status had the positions of before it).
+        pacer.wait(wait_on_line)
+        # What the host sent meanwhile is read first (a pass that found its deadline passed
+        # did not wait on the line, and the watchdog would count frames waiting in the pty
+        # as never sent).
         read_line(0.0)
         now = time.monotonic()
         t = now - start
