@@ -66,13 +66,14 @@ PURE_MODULES = [
     'couch_controller/couch_controller/tumour_input.py',
     'couch_controller/couch_controller/drive_reports.py',
     'couch_controller/couch_controller/repeats.py',
-    # framing, messages, link protocol, link health, device clock
+    # framing, messages, link protocol, link health, device clock, status plausibility
     'couch_bridge/couch_bridge/errors.py',
     'couch_bridge/couch_bridge/framing.py',
     'couch_bridge/couch_bridge/link.py',
     'couch_bridge/couch_bridge/messages.py',
     'couch_bridge/couch_bridge/health.py',
     'couch_bridge/couch_bridge/device_clock.py',
+    'couch_bridge/couch_bridge/plausibility.py',
     # plant core, device engine, trace formats, offline evaluation and studies, fuzz plans
     'couch_sim/couch_sim/errors.py',
     'couch_sim/couch_sim/plant/core.py',
@@ -103,6 +104,7 @@ CLOCK_FREE_MODULES = [
     'couch_bridge/couch_bridge/messages.py',
     'couch_bridge/couch_bridge/health.py',
     'couch_bridge/couch_bridge/device_clock.py',
+    'couch_bridge/couch_bridge/plausibility.py',
     'couch_bridge/couch_bridge/link.py',
     'couch_sim/couch_sim/plant/core.py',
     'couch_sim/couch_sim/device/engine.py',
