@@ -227,7 +227,9 @@ def test_after_a_hold_up_each_status_has_the_positions_of_its_stamp() -> None:
         at_step.append(steady.plant.joints[0].copy())
     held, dec = _on_a_move()
     times = [k * 1e-3 for k in range(401)]  # on time up to 0.4 s
-    times += [0.7, 0.7034, 0.7101, 0.7168]  # held up 0.3 s, then passes a few ms late
+    # Held up 0.3 s, then passes a few ms late and two within one step (the stream, behind
+    # after the hold-up, is due at each).
+    times += [0.7, 0.7034, 0.7036, 0.7101, 0.7168]
     times += [0.72 + 0.0067 * k for k in range(100)]
     statuses = []
     for now_s in times:
@@ -237,6 +239,8 @@ def test_after_a_hold_up_each_status_has_the_positions_of_its_stamp() -> None:
         if statuses and statuses[-1].time_us > round(now_s * 1e6):
             pytest.fail(f'a status stamped {statuses[-1].time_us} µs at {now_s} s')
     assert len(statuses) > 100
+    stamps = [s.time_us for s in statuses]
+    assert stamps == sorted(set(stamps))  # each later than the last: none out of order
     for status in statuses:
         k, rest = divmod(status.time_us, 1000)  # the stamp is a step's time, to the µs
         assert rest == 0, status.time_us

@@ -83,6 +83,7 @@ class CouchDevice:
         self.executed_counts: dict[int, int] = {}  # per sequence number, for tests
         self.last_host_s: float | None = None
         self._next_status_s = 0.0
+        self._status_step: int | None = None  # the plant step of the last status built
         self._next_heartbeat_s = 0.0
         self._own_seq = 0
         self.encode_errors = 0
@@ -263,7 +264,11 @@ class CouchDevice:
                 self.state = DeviceState.FAULT
         if not self.greeted:
             return
-        if now_s >= self._next_status_s:
+        # One status per plant step at most: two of one step would carry the same stamp (a
+        # pass whose wait the host's bytes ended, while the stream catches up after a
+        # hold-up), and the host refuses a status stamped at or before the last one.
+        if now_s >= self._next_status_s and self.plant.steps != self._status_step:
+            self._status_step = self.plant.steps
             self._next_status_s = max(self._next_status_s + 1.0 / self.status_rate_hz, now_s - 0.05)
             try:
                 payload = self.status().pack()
