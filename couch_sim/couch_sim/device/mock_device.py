@@ -163,11 +163,9 @@ def run(args: argparse.Namespace) -> int:
     from_host = Faults(args.ber, args.drop_rate, args.seed + 1)
     print(f'couch_mock_device: {args.model} couch on {line.path} ({line.slave_name}), '
           f'{args.baud} baud, {realtime.describe()}', flush=True)
-    start = time.monotonic()
     step_s = params.step_s
     bytes_per_s = args.baud / 10.0
     budget = 0.0
-    last = start
     pending: deque[tuple[float, bool, bytes]] = deque()  # (due time, urgent, frame) for latency
     urgent: deque[bytes] = deque()  # answers go before the status stream, frame by frame
     bulk: deque[bytes] = deque()
@@ -182,6 +180,14 @@ def run(args: argparse.Namespace) -> int:
     freeze_startup_heap()
     collector = CollectorWatch().install()
     pacer = Pacer(int(round(step_s * 1e9)))
+    # The device's time starts on the pacer's grid, so that a pass on time builds its status
+    # as its plant's step is due. Started before the collection above (about 80 ms), the
+    # grid lay a random fraction of a step after the plant's: every status went out that much
+    # after its stamp but those built in a pass the host's bytes woke, and after a hold-up
+    # such a pass moved the host's estimate of the device's clock by up to that fraction
+    # (0.27 to 0.29 ms in three runs of the freeze test, 0.16 to 0.20 ms since).
+    start = pacer.start_ns * 1e-9
+    last = start
 
     def read_line(timeout_s: float) -> bool:
         """Take the host's input, waiting at most ``timeout_s`` for it (or sleep that long
