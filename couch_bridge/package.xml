@@ -8,6 +8,7 @@
   <license>Apache-2.0</license>
 
   <exec_depend>couch_interfaces</exec_depend>
+  <exec_depend>couch_kinematics</exec_depend>
   <exec_depend>rclpy</exec_depend>
   <exec_depend>sensor_msgs</exec_depend>
   <exec_depend>geometry_msgs</exec_depend>

@@ -24,7 +24,7 @@ GRAPH = {
     'couch_interfaces': set(),
     'couch_kinematics': set(),
     'couch_controller': {'couch_interfaces', 'couch_kinematics'},
-    'couch_bridge': {'couch_interfaces'},
+    'couch_bridge': {'couch_interfaces', 'couch_kinematics'},
     'couch_sim': {'couch_interfaces', 'couch_kinematics', 'couch_controller', 'couch_bridge'},
 }
 DEPLOYABLE = [p for p in OURS if p != 'couch_sim']

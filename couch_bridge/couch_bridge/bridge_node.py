@@ -17,6 +17,17 @@ and reported on ``/diagnostics``, nothing is sent, and the couch holds. A reset 
 device's state and a recent refusal (``couch_bridge.health``), at every change of either
 and every second; on a lost link it sends STOP when it still can, reports a fault, keeps
 running and shakes hands again when the device returns.
+
+A status is published only if the couch could have sent it (``couch_bridge.plausibility``):
+its positions no further from the last accepted status's than the joints' speed limits
+(the couch model's, 1.5 times) allow in the time between the device's stamps, and stamped
+after it. A refused status is counted (``statuses_refused_implausible``,
+``statuses_refused_out_of_order``) and reported with its reason (``last_status_refusal``);
+its state and fault bits are still taken (a refusal of positions must not hide an e-stop).
+Ten refused in a row are a device fault: ERROR on ``/diagnostics`` and STOP to the device,
+as on a lost link (the bridge no longer sees the couch); it ends with the first status
+consistent with the last accepted one, and a new handshake or a reset of the drive that
+goes through starts the check again from the next status.
 """
 
 from __future__ import annotations
@@ -48,6 +59,7 @@ from couch_bridge.messages import (
     joints_payload,
     pose_payload,
 )
+from couch_bridge.plausibility import MotionCheck
 from couch_interfaces import names, qos
 from couch_interfaces.collector import freeze_startup_heap
 from couch_interfaces.conversions import (
@@ -73,6 +85,8 @@ from couch_interfaces.node_support import (
 )
 from couch_interfaces.params import NodeHelp, ParameterSpec
 from couch_interfaces.realtime import realtime_parameters, request_from_parameters
+from couch_kinematics.errors import KinematicsError
+from couch_kinematics.models import load_model
 
 #: How long a drive service waits for each answer of the device, s (the driver gives up on a
 #: command after its retries, 1.35 s).
@@ -92,6 +106,8 @@ PARAMETERS = (
     ParameterSpec('baud', 115200, 'line rate', unit='baud', exclusive_minimum=0),
     ParameterSpec('model', 'hexapod', 'couch model (the joint names of the topics); a device '
                   'of another model is refused at the handshake', choices=names.MODEL_NAMES),
+    ParameterSpec('geometry_file', '', 'couch geometry YAML, with the joints\' speed limits '
+                  'by which statuses are judged (empty: the packaged one; the controller\'s)'),
     ParameterSpec('device_id', '', 'the device id (serial number) of the couch to drive; '
                   'empty: the first device that answers, and after a reconnect only that one'),
     ParameterSpec('status_rate_hz', 0, 'status stream rate asked of the device after each '
@@ -117,7 +133,10 @@ HELP = NodeHelp(
     'POSE commands, publishes /couch/joint_states and /couch/table_top_pose from the '
     'device\'s status stream, and serves /couch/drive/stop, /couch/drive/estop and '
     '/couch/drive/reset, exactly as the plant node does. A command with a value the protocol '
-    'cannot carry is refused, never sent; a reset right after an e-stop is refused. '
+    'cannot carry is refused, never sent; a reset right after an e-stop is refused. A status '
+    'whose positions imply joints faster than 1.5 times their limits by the device\'s stamps, '
+    'or stamped out of order, is refused (not published), counted and reported; ten in a row '
+    'are a device fault, and the bridge stops the couch. '
     'Refusals, the link state (connecting, connected, degraded, lost) and the device state '
     'go to /diagnostics; on a lost link it sends STOP when it can and shakes hands again '
     'when the device returns.',
@@ -135,6 +154,19 @@ class BridgeNode(CouchNode):
         self.max_age_s = float(p['max_command_age_s'])
         self.refusal_report_s = p['refusal_report_s']
         self.joint_names = names.joint_names(self.model)
+        try:
+            kinematics = load_model(self.model, p['geometry_file'] or None)
+        except (KinematicsError, OSError) as err:
+            raise ContractError(f'couch_bridge parameters: {err}') from err
+        # Statuses the couch could not have sent are refused (judged in the driver's thread;
+        # the counts and the last reason are read here for /diagnostics).
+        self.motion = MotionCheck(kinematics.velocity_limits, kinematics.joint_names,
+                                  kinematics.joint_units)
+        self.reseed = False  # a reset went through: the next status seeds the check
+        self.status_refusals: deque[str] = deque()  # log lines, to the node's thread
+        self.last_status_refusal_s: float | None = None  # monotonic
+        self.status_stops = 0  # STOPs sent for a run of refused statuses
+        self.status_fault_shown = False  # the last /diagnostics said the stream is a fault
         key = read_room_key(p['room_key_file'])  # refused if others can read it
         self.refused = 0
         self.last_refusal = ''
@@ -201,13 +233,14 @@ class BridgeNode(CouchNode):
         clock."""
         if state is LinkState.CONNECTING:
             self.device_clock.reset()
+            self.motion.reseed()  # its first status is taken as it is
         self.changes.append((state, reason))
 
     def on_status(self, status: Status) -> None:
         """From the driver's thread: publish the couch's state (rclpy publishers are
-        thread-safe), stamped when the device measured it; nothing once a stop signal has
-        shut the context down."""
-        stamp = self.device_clock.stamp_ns(status.time_us, self.get_clock().now().nanoseconds)
+        thread-safe), stamped when the device measured it, if the couch could have sent
+        it; nothing once a stop signal has shut the context down."""
+        arrival_ns = self.get_clock().now().nanoseconds
         if self.reset_taken:
             self.reset_taken, self.resets = False, self.resets.taken()
         if (status.state, status.faults) != self.seen_device:
@@ -215,6 +248,19 @@ class BridgeNode(CouchNode):
             self.device_changes.append((status.state, status.faults, self.resets))
         if status.positions.size != len(self.joint_names):
             return
+        if self.reseed:
+            self.reseed = False
+            self.motion.reseed()
+        judged = self.motion.judge(status.time_us, status.positions)
+        if not judged.accepted:
+            # Told in the node's thread: the first of a run, and the one that makes it a
+            # fault, are logged; each is counted and on /diagnostics.
+            if self.motion.consecutive_refusals == 1 or judged.fault_began:
+                self.status_refusals.append(judged.reason)
+            self.last_status_refusal_s = time.monotonic()
+            return
+        # Only statuses taken feed the clock's estimate (a refused one's stamp may be the lie).
+        stamp = self.device_clock.stamp_ns(status.time_us, arrival_ns)
         if not publish_unless_shut_down(self, self.state_pub, joint_state_to_msg(JointSample(
                 self.joint_names, status.positions, status.velocities, None, stamp))):
             return
@@ -367,6 +413,8 @@ class BridgeNode(CouchNode):
         else:
             await self._call(T.RESET, response, T.ENABLE)
         self.reset_taken = self.reset_taken or response.success
+        # A reset of the drive is where a device faulted by its statuses is believed again.
+        self.reseed = self.reseed or response.success
         return response
 
     # -- link supervision
@@ -402,6 +450,9 @@ class BridgeNode(CouchNode):
             else:
                 self.get_logger().info(text)
             self.publish_diagnostics(device=(device, faults), resets=resets)
+        self.report_status_refusals()
+        if self.status_fault_shown and not self.motion.faulted:
+            self.publish_diagnostics()  # the run of refusals ended: said now, not in a second
         if self.refusal_shown and self.last_refusal_s is not None and \
                 time.monotonic() - self.last_refusal_s >= self.refusal_report_s:
             self.publish_diagnostics()  # the refusal ages out of the level now, not in a second
@@ -413,6 +464,34 @@ class BridgeNode(CouchNode):
                 self.refuse(what, f'device: {cmd.result}')
         self.pending = still[-200:]
         self.deliver_results()  # the deadlines of the drive services' waits
+
+    def status_fault(self) -> str:
+        """What makes the status stream a device fault now, empty if nothing does."""
+        m = self.motion
+        if not m.faulted:
+            return ''
+        return (f'device fault: {m.consecutive_refusals} statuses in a row refused, none '
+                f'published; the last: {m.last_reason}')
+
+    def report_status_refusals(self) -> None:
+        """In the node's thread: log the refused statuses the driver's thread noted, stop
+        the couch when they make a fault, and report both on /diagnostics."""
+        if not self.status_refusals:
+            return
+        while self.status_refusals:
+            reason = self.status_refusals.popleft()
+            self.get_logger().warning(f'status refused: {reason}; not published')
+        fault = self.status_fault()
+        if fault and self.motion.faults > self.status_stops:
+            self.status_stops = self.motion.faults
+            # As on a lost link: the bridge no longer sees the couch, and nobody should
+            # command it blind.
+            if self.driver.state in (LinkState.CONNECTED, LinkState.DEGRADED):
+                self.halts += 1  # a reset and enable under way do not enable after it
+                self.driver.command(T.STOP)
+                fault += '; STOP sent'
+            self.get_logger().error(fault)
+        self.publish_diagnostics()
 
     def publish_diagnostics(self, link: tuple[LinkState, str] | None = None,
                             device: tuple[DeviceState, int] | None = None,
@@ -426,11 +505,16 @@ class BridgeNode(CouchNode):
         if device is None and latest is not None:
             device = (latest.state, latest.faults)
         now_s = time.monotonic()
+        m = self.motion
+        fault = self.status_fault()
+        self.status_fault_shown = bool(fault)
         health = bridge_health(
             state, reason, None if device is None else device[0],
             0 if device is None else device[1], self.last_refusal,
             None if self.last_refusal_s is None else now_s - self.last_refusal_s,
-            self.refusal_report_s)
+            self.refusal_report_s, m.last_reason,
+            None if self.last_status_refusal_s is None else now_s - self.last_status_refusal_s,
+            fault)
         self.refusal_shown = health.refusal_shown
         s = d.stats
         values = {'link': state.value, 'reason': reason, 'sent': str(s.sent),
@@ -438,6 +522,9 @@ class BridgeNode(CouchNode):
                   'timeouts': str(s.timeouts), 'statuses': str(s.statuses),
                   'bad_frames': str(s.bad_frames), 'reconnects': str(s.reconnects),
                   'refused': str(self.refused), 'last_refusal': self.last_refusal,
+                  'statuses_refused_implausible': str(m.refused_implausible),
+                  'statuses_refused_out_of_order': str(m.refused_out_of_order),
+                  'status_faults': str(m.faults), 'last_status_refusal': m.last_reason,
                   'estop_latched': str(self.latch.latched).lower(),
                   'realtime': d.realtime_policy.describe() if d.realtime_policy else 'starting',
                   names.DRIVE_STATE_KEY: drive_state(

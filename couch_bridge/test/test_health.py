@@ -72,3 +72,28 @@ def test_a_refusal_never_lowers_an_error() -> None:
                            'reset refused: e-stop 0.3 s ago', 0.1, 5.0)
     assert health.level is Level.ERROR
     assert 'device estopped' in health.message and 'reset refused' in health.message
+
+
+STATUS_REFUSAL = ('status at 1.002700 s implausible: base_leg_4 moved 0.005700 m in 2.700 ms '
+                  'of device time (2.111 m/s), beyond 1.5 × its limit of 0.02009 m/s')
+
+
+@pytest.mark.parametrize(('age_s', 'shown'), [(0.0, True), (4.99, True), (5.0, False),
+                                              (None, False)])
+def test_a_refused_status_warns_until_it_ages_out(age_s: float | None, shown: bool) -> None:
+    health = bridge_health(LinkState.CONNECTED, REASON, DeviceState.ENABLED,
+                           status_refusal=STATUS_REFUSAL, status_refusal_age_s=age_s)
+    assert health.refusal_shown is shown
+    assert health.level is (Level.WARN if shown else Level.OK)
+    assert (STATUS_REFUSAL in health.message) is shown
+
+
+def test_a_run_of_refused_statuses_is_an_error_while_it_lasts() -> None:
+    fault = f'device fault: 10 statuses in a row refused, the last: {STATUS_REFUSAL}'
+    health = bridge_health(LinkState.CONNECTED, REASON, DeviceState.ENABLED,
+                           status_refusal=STATUS_REFUSAL, status_refusal_age_s=60.0,
+                           status_fault=fault)
+    assert health.level is Level.ERROR and health.message.endswith(fault)
+    # Once the fault is over, the refusal ages out as any.
+    assert bridge_health(LinkState.CONNECTED, REASON, DeviceState.ENABLED,
+                         status_refusal=STATUS_REFUSAL, status_refusal_age_s=60.0).level is Level.OK
