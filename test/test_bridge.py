@@ -312,10 +312,10 @@ class BridgeProbe:
     def __init__(self, node: object, spin_until: Callable[..., bool]) -> None:
         self.node, self._spin = node, spin_until
         self.joints: list[np.ndarray] = []
+        self.stamps: list[int] = []  # of each of ``joints``, ns (the device's time, as host time)
         self.diags: list[tuple[int, Status]] = []  # (header stamp ns, couch_bridge's status)
         node.create_subscription(  # type: ignore[attr-defined]
-            JointState, names.TOPIC_JOINT_STATES, lambda m: self.joints.append(
-                joint_state_from_msg(m, expected_names=HEXAPOD, now_ns=None).position), qos.STATE)
+            JointState, names.TOPIC_JOINT_STATES, self._on_joints, qos.STATE)
         node.create_subscription(  # type: ignore[attr-defined]
             DiagnosticArray, names.TOPIC_DIAGNOSTICS, self._on_diag, qos.STATE)
         self.setpoint_pub = node.create_publisher(  # type: ignore[attr-defined]
@@ -324,6 +324,11 @@ class BridgeProbe:
             PoseStamped, names.TOPIC_REFERENCE_POSE, qos.COMMAND)
         self.services = {s: node.create_client(  # type: ignore[attr-defined]
             Trigger, getattr(names, f'SERVICE_DRIVE_{s.upper()}')) for s in ('stop', 'estop', 'reset')}
+
+    def _on_joints(self, msg: JointState) -> None:
+        sample = joint_state_from_msg(msg, expected_names=HEXAPOD, now_ns=None)
+        self.joints.append(sample.position)
+        self.stamps.append(sample.stamp_ns)
 
     def _on_diag(self, msg: DiagnosticArray) -> None:
         for raw in msg.status:
@@ -610,3 +615,83 @@ def test_the_bridge_follows_only_while_armed_and_stops_the_device_when_the_arm_e
     device.stop()  # its command log is written out as it ends
     executed = [line.split()[1] for line in log.read_text().splitlines()]
     assert executed.count('SETPOINT') == 1 and 'STOP' in executed, executed  # the armed one
+
+
+def step_ratios(stamps_ns: list[int], joints: list[np.ndarray], limits: np.ndarray,
+                allowance: float = 2e-6) -> np.ndarray:
+    """Each step of a joint stream as a multiple of the joints' speed limits by the stream's
+    own stamps: its largest joint's move, less ``allowance`` (m or rad, the protocol's
+    rounding to the µ), over the time between the stamps (inf for a move between equal or
+    decreasing stamps)."""
+    moved = np.abs(np.diff(np.array(joints), axis=0)) - allowance
+    dt_s = np.diff(np.array(stamps_ns, dtype=np.int64)) * 1e-9
+    with np.errstate(divide='ignore', invalid='ignore'):
+        ratios = np.where(moved > 0.0, moved / (limits * dt_s[:, None]), 0.0)
+    return np.max(np.where(np.isnan(ratios) | (ratios < 0.0), np.inf, ratios), axis=1)
+
+
+def test_a_device_held_up_while_moving_never_shows_a_step_beyond_the_joint_limits(
+        suite_process: Callable[..., NodeProcess], ros_node: object,
+        spin_until: Callable[..., bool], arm_drives: Callable[..., object],
+        tmp_path: Path) -> None:
+    """Issue 31: the mock device frozen 0.3 s (SIGSTOP, SIGCONT) five times while the
+    hexapod moves at its legs' speed limit. Its first status after each freeze carried the
+    present device time with the positions of before the freeze, and the bridge's joint
+    stream showed 13 steps faster than 1.5 times the limit by its own stamps (the largest
+    5.7 mm in 2.7 ms; here, before the fix, 11 and 12 steps, the largest 93 and 131 times
+    the limit). Now no step of the stream is beyond 1.5 times the limit (1.00 to 1.21 in
+    eight runs, one beside the other tests of this file: the largest are statuses 1 ms apart
+    after a freeze, whose stamps the bridge's estimate of the device clock moved by up to
+    0.3 ms), and the bridge refuses no status of the device: it is honest. (The old device
+    behind the new bridge: 49 statuses refused, and the couch stopped for the fault.)"""
+    from couch_kinematics.models import load_model
+
+    # The room's priorities: the device's loop and the bridge's I/O at SCHED_FIFO 50, so that
+    # only the freezes hold the device up, not the machine's load.
+    device, link = mock(suite_process, tmp_path, '--thread-priority', '50')
+    bridge = suite_process('couch_bridge', 'couch_bridge', '--ros-args', '-p', f'port:={link}',
+                           '-p', 'thread_priority:=50')
+    probe = BridgeProbe(ros_node, spin_until)
+    probe.wait_ready(bridge)
+    arm_drives(ros_node, probe.setpoint_pub)
+    here = probe.joints[-1].copy()
+    # 70 mm sideways: four legs 70 mm out or in at their speed limit (20 mm/s), 3.5 s, the
+    # freezes within it.
+    kinematics = load_model('hexapod')
+    pose = kinematics.forward(here)
+    pose[1, 3] += 0.07
+    goal = kinematics.inverse(pose)
+    probe.setpoint_pub.publish(joint_state_to_msg(JointSample(HEXAPOD, goal,
+                                                              stamp_ns=probe.now_ns())))
+    assert probe.spin(lambda: np.abs(probe.joints[-1] - here).max() > 0.005, 10), bridge.output()
+    first = len(probe.joints) - 1
+    for _ in range(5):
+        os.kill(device.pid, signal.SIGSTOP)
+        try:
+            probe.spin(lambda: False, 0.3)
+        finally:
+            os.kill(device.pid, signal.SIGCONT)
+        probe.spin(lambda: False, 0.3)
+    # Until the stream has caught up with the end of the last freeze (this process, at the
+    # default policy, reads it late on a busy machine).
+    end_ns = probe.now_ns()
+    assert probe.spin(lambda: probe.stamps[-1] >= end_ns, 10), device.output() + bridge.output()
+    stamps, joints = probe.stamps[first:], probe.joints[first:]
+    limits = kinematics.velocity_limits
+    ratios = step_ratios(stamps, joints, limits)
+    k = int(np.argmax(ratios))
+    ratio, steps_beyond = float(ratios[k]), int(np.sum(ratios > 1.5))
+    assert probe.spin(lambda: probe.diags[-1][0] >= end_ns, 5), bridge.output()
+    values = probe.diags[-1][1].values
+    said = (f'{len(joints)} joint states, the steepest step {ratio:.2f} x the limit '
+            f'({np.abs(joints[k + 1] - joints[k]).max() * 1e3:.2f} mm in '
+            f'{(stamps[k + 1] - stamps[k]) * 1e-6:.2f} ms), {steps_beyond} beyond 1.5 x; '
+            f'statuses refused: {values["statuses_refused_implausible"]} implausible, '
+            f'{values["statuses_refused_out_of_order"]} out of order '
+            f'({values["last_status_refusal"]})')
+    # The couch moved through the freezes: 3 s at 20 mm/s is 60 mm.
+    assert np.abs(joints[-1] - joints[0]).max() > 0.04, said
+    assert ratio <= 1.5 and steps_beyond == 0, said
+    # Nothing of an honest device is refused.
+    assert values['statuses_refused_implausible'] == '0', said
+    assert values['statuses_refused_out_of_order'] == '0', said
