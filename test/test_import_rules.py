@@ -24,7 +24,7 @@ GRAPH = {
     'couch_interfaces': set(),
     'couch_kinematics': set(),
     'couch_controller': {'couch_interfaces', 'couch_kinematics'},
-    'couch_bridge': {'couch_interfaces'},
+    'couch_bridge': {'couch_interfaces', 'couch_kinematics'},
     'couch_sim': {'couch_interfaces', 'couch_kinematics', 'couch_controller', 'couch_bridge'},
 }
 DEPLOYABLE = [p for p in OURS if p != 'couch_sim']
@@ -68,13 +68,14 @@ PURE_MODULES = [
     'couch_controller/couch_controller/drive_reports.py',
     'couch_controller/couch_controller/repeats.py',
     'couch_controller/couch_controller/plausibility.py',
-    # framing, messages, link protocol, link health, device clock
+    # framing, messages, link protocol, link health, device clock, status plausibility
     'couch_bridge/couch_bridge/errors.py',
     'couch_bridge/couch_bridge/framing.py',
     'couch_bridge/couch_bridge/link.py',
     'couch_bridge/couch_bridge/messages.py',
     'couch_bridge/couch_bridge/health.py',
     'couch_bridge/couch_bridge/device_clock.py',
+    'couch_bridge/couch_bridge/plausibility.py',
     # plant core, device engine, trace formats, offline evaluation and studies, fuzz plans
     'couch_sim/couch_sim/errors.py',
     'couch_sim/couch_sim/plant/core.py',
@@ -107,6 +108,7 @@ CLOCK_FREE_MODULES = [
     'couch_bridge/couch_bridge/messages.py',
     'couch_bridge/couch_bridge/health.py',
     'couch_bridge/couch_bridge/device_clock.py',
+    'couch_bridge/couch_bridge/plausibility.py',
     'couch_bridge/couch_bridge/link.py',
     'couch_sim/couch_sim/plant/core.py',
     'couch_sim/couch_sim/device/engine.py',
