@@ -89,7 +89,7 @@ from couch_controller.tracking import (
 )
 from couch_controller.tumour_input import TumourGate, TumourLimits
 from couch_interfaces import names, qos
-from couch_interfaces.arming import Arm, ArmError, ended_text
+from couch_interfaces.arming import ARM_LIFETIME_NS, Arm, ArmError, ended_text
 from couch_interfaces.conversions import (
     JointSample,
     StampedTransform,
@@ -372,6 +372,7 @@ class ControllerNode(CouchNode):
         self.arm_holder = self.arms.holder  # how the drives name this controller
         self.armed = False
         self.press = 0  # the enable's presses that armed the drives
+        self.last_arm_ns = 0  # when the last arm (or disarm) was sent, on the arms' clock
         self.conflict = ''  # why another commander keeps this one from enabling ('' none)
         self.other_arm_s = -math.inf  # monotonic-ish ROS time of another commander's arm
         self.other_arm_by = ''
@@ -485,12 +486,27 @@ class ControllerNode(CouchNode):
     # ------------------------------------------------------------ arming
 
     def on_arm_tick(self) -> None:
-        """Arm the drives while motion may be commanded; disarm once when it may not."""
+        """Arm the drives while motion may be commanded; disarm once when it may not.
+
+        A controller that sent no arm for longer than an arm lives (it was held up: a stall,
+        a SIGSTOP, a machine too busy) stops at once, before it arms again: its drives'
+        arms have lapsed, or are about to, and a drive takes no arm of that press again. It
+        does not wait for a drive to report the lapse, which took up to a second more (the
+        report published while it was held up was not always delivered)."""
+        now_ns = arm_clock_ns()
+        gap_s = (now_ns - self.last_arm_ns) * 1e-9
+        if self.armed and gap_s > ARM_LIFETIME_NS * 1e-9:
+            reason = (f'held up {gap_s:.2f} s, this controller lost its arm of the drives (no '
+                      f'arm of it reached them within {ARM_LIFETIME_NS * 1e-9:g} s); release '
+                      'the enable and press it again')
+            self.get_logger().error(reason)
+            self.perform(self.core.arm_lost(reason, self.now_s()))
         active = self.core.supervisor.may_move and not self.conflict
         if active and not self.armed:
             self.press += 1  # a new press of the enable: a drive whose arm lapsed takes it
         if active or self.armed:
             self.arms.arm(self.drives, armed=active, press=self.press)
+            self.last_arm_ns = now_ns
         self.armed = active
 
     def on_arm_seen(self, msg: DiagnosticStatus) -> None:
