@@ -448,4 +448,4 @@ def test_recorder_takes_a_backlog_in_batches_and_loses_none_of_it(
         connections = [c for c in reader.connections if c.topic == names.TOPIC_TABLE_TOP_POSE]
         seconds = sorted(reader.deserialize(raw, c.msgtype).header.stamp.sec
                          for c, _, raw in reader.messages(connections=connections))
-    assert seconds == list(range(1, 401))
+    assert seconds == list(range(1, 401)), (len(seconds), recorder.returncode, recorder.output()[-2000:])
