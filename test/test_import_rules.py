@@ -94,6 +94,7 @@ PURE_MODULES = [
     'couch_sim/couch_sim/evaluation/study.py',
     'couch_sim/couch_sim/evaluation/study_executors.py',
     'couch_sim/couch_sim/evaluation/study_report.py',
+    'couch_sim/couch_sim/evaluation/glitches.py',
     'couch_sim/couch_sim/room/fuzz_inputs.py',
 ]
 
@@ -116,6 +117,9 @@ CLOCK_FREE_MODULES = [
     'couch_sim/couch_sim/room/fuzz_inputs.py',
     'couch_sim/couch_sim/bags/record_watch.py',
     'couch_sim/couch_sim/bags/storage.py',
+    'couch_controller/couch_controller/plausibility.py',
+    'couch_interfaces/couch_interfaces/quoting.py',
+    'couch_sim/couch_sim/evaluation/glitches.py',
 ]
 CLOCKS = {'time', 'datetime'}
 
