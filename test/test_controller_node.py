@@ -225,11 +225,13 @@ def test_a_held_up_controller_holds_its_state_and_a_silent_couch_faults(
     assert 'couch state not arriving' in motion[-1], motion
 
 
-def test_a_controller_held_up_again_and_again_still_finds_a_silent_couch(
+def test_a_controller_held_up_again_and_again_stops_and_still_finds_a_silent_couch(
         room: Callable[..., Probe]) -> None:
-    """Each hold-up lets the watchdogs judge the world as at the last punctual tick for a
-    while; hold-ups that keep coming (0.3 s each, 50 ms apart) must not hide a couch that
-    stopped sending its state."""
+    """Hold-ups that keep coming (0.3 s each, 50 ms apart) beside a couch that stopped
+    sending its state: each is longer than an arm lives, so the controller stops at the
+    first (its drive's arm lapsed), and the silent couch is still found: a press is refused
+    for it. (That the hold-ups' grace cannot hide a silent couch from the watchdog while
+    moving is the executor's, couch_controller/test/test_executor.py.)"""
     # The enable is not what is tested: a 2 s timeout, so that the probe's presses, late
     # on a busy machine around the hold-ups, do not disable the couch before the state's
     # watchdog judges it (a full run: "enable not refreshed within 0.5 s", no fault).
@@ -239,15 +241,22 @@ def test_a_controller_held_up_again_and_again_still_finds_a_silent_couch(
     plant, controller = probe.processes['plant'], probe.processes['controller']
     os.killpg(plant.pid, signal.SIGSTOP)  # the couch falls silent
     try:
-        deadline = time.monotonic() + 6.0
-        while time.monotonic() < deadline and probe.motion_state() != 'fault':
+        deadline = time.monotonic() + 3.0
+        while time.monotonic() < deadline:
             freeze(controller, probe, 0.3)  # > state_timeout_s / 2: a hold-up each time
-            probe.spin(lambda: probe.motion_state() == 'fault', 0.05)
+            probe.spin(lambda: False, 0.05)
+        motion = [s.message for s in probe.statuses if s.name == StatusName.MOTION]
+        assert probe.spin(lambda: probe.motion_state() in ('stopped', 'fault'), 2), motion
+        motion = [s.message for s in probe.statuses if s.name == StatusName.MOTION]
+        assert ('lost its arm' in motion[1] or 'couch state not arriving' in motion[1]), motion
+        probe.holding = False
+        probe.press(False)
+        answer = probe.press(True)
+        assert not answer.success, answer.message
+        assert 'no couch state arriving' in answer.message or 'reset first' in answer.message, \
+            answer.message
     finally:
         os.killpg(plant.pid, signal.SIGCONT)
-    motion = [s.message for s in probe.statuses if s.name == StatusName.MOTION]
-    assert probe.spin(lambda: probe.motion_state() == 'fault', 2), motion
-    assert 'couch state not arriving' in motion[-1], motion
 
 
 @pytest.mark.long

@@ -995,3 +995,24 @@ def test_a_refused_state_stamped_ahead_does_not_hide_the_couch_s_own() -> None:
     assert believed is not None and believed[0] == round(room.t * 1e9) < ahead_ns
     assert room.ex.table_top2room == pytest.approx(KIN.forward(room.q))
     assert room.ex.supervisor.state is MotionState.IDLE
+
+
+def test_hold_ups_that_keep_coming_do_not_hide_a_silent_couch_from_the_watchdog() -> None:
+    """Each hold-up (a tick more than half the state timeout after the last) lets the
+    watchdogs judge the world as at the last punctual tick for one state timeout; hold-ups
+    of 0.3 s every 0.35 s must not extend it: a couch silent while moving faults within
+    three state timeouts (and a hold-up's step)."""
+    room = Room()
+    room.ready()
+    room.request(pose_from_correction([0.0, 0.05, 0.0], [0.0, 0.0, 0.0]))
+    assert room.ex.supervisor.state is MotionState.MOVING
+    room.couch = 'silent'
+    silent_s, faulted_s = room.t, None
+    while room.t - silent_s < 3.0:
+        room.step(0.3)  # a hold-up
+        room.step(0.05)
+        if room.ex.supervisor.state is MotionState.FAULT:
+            faulted_s = room.t
+            break
+    assert faulted_s is not None and faulted_s - silent_s <= 1.5 + 0.35, faulted_s
+    assert 'couch state not arriving' in room.ex.supervisor.reason
