@@ -56,6 +56,32 @@ def test_split_writer_round_trip(tmp_path: Path, storage: str) -> None:
     assert [m.data for t, _, m in rows if t == '/late'] == ['late']
 
 
+@pytest.mark.parametrize('storage', ['mcap', 'sqlite3'])
+def test_a_bag_of_one_split_with_offered_qos_reads_whole(tmp_path: Path, storage: str) -> None:
+    """The first split's metadata.yaml named the topics with a bare stand-in (no offered QoS,
+    no type hash): rosbags matched none of the mcap's channels to them and read a recorded
+    backlog of 400 messages as none (test_recording, twice in a bare clone)."""
+    from rosbags.rosbag2.metadata import (
+        Qos,
+        QosDurability,
+        QosHistory,
+        QosLiveliness,
+        QosReliability,
+        QosTime,
+    )
+
+    never = QosTime(9223372036, 854775807)
+    qos = Qos(QosHistory.UNKNOWN, 0, QosReliability.RELIABLE, QosDurability.VOLATILE, never,
+              never, QosLiveliness.AUTOMATIC, never, False)
+    bag = tmp_path / 'bag'
+    with SplitBagWriter(bag, storage, split_duration_s=10.0) as writer:
+        writer.add_topic('/a', STRING, [qos])
+        for k in range(400):
+            writer.write('/a', 10**18 + k * 1_000_000, string_cdr(f'm{k}'))
+    assert len(list(bag.glob('bag_*'))) == 1
+    assert [m.data for _, _, m in read_all(bag)] == [f'm{k}' for k in range(400)]
+
+
 def test_unclosed_split_is_lost_but_the_rest_reads(tmp_path: Path) -> None:
     bag = tmp_path / 'bag'
     writer = SplitBagWriter(bag, split_duration_s=1.0)

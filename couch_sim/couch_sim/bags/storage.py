@@ -363,6 +363,11 @@ class SplitBagWriter:
             raise self._fail(BagWriteError(self.path / name, f'cannot move split {index} '
                                            f'into the bag: {error_reason(err)}')) from err
         entry['path'] = name
+        # The split's own topic metadata (offered QoS, type hash) goes into metadata.yaml from
+        # the first split on: rosbags matches the mcap's channels to the metadata's topics by
+        # it, and a bag of one split, listed with a bare stand-in, read as no messages at all.
+        for t in meta['topics_with_message_count']:
+            self._topic_metadata.setdefault(t['topic_metadata']['name'], t['topic_metadata'])
         try:
             self._write_metadata([*self._files, entry], [*self._file_counts, counts])
         except BagWriteError as err:
@@ -378,8 +383,6 @@ class SplitBagWriter:
             raise self._fail(err) from err
         self._files.append(entry)
         self._file_counts.append(counts)
-        for t in meta['topics_with_message_count']:
-            self._topic_metadata.setdefault(t['topic_metadata']['name'], t['topic_metadata'])
         self._split_counts = {}
         self._split_start_ns = None
         self._index += 1
