@@ -85,8 +85,10 @@ def test_a_future_stamped_tumour_position_neither_tracks_nor_blocks(
 def test_tracking_after_an_aborted_correction_stays_where_the_couch_stopped(
         room: Callable[..., Probe]) -> None:
     # About the tracking baseline, not the following error: on a loaded machine the simulated
-    # couch can fall behind the 80 mm move by more than the default 10 mm.
-    probe = room('pps', 'following_error_m:=0.05')
+    # couch can fall behind the 80 mm move by more than the default 10 mm. Nor the enable: a
+    # 2 s timeout, since the presses come from this process, which a loaded suite's run held
+    # up past the default 0.5 s in the first correction (it aborted, and never settled).
+    probe = room('pps', 'following_error_m:=0.05', 'enable_timeout_s:=2.0')
     probe.holding = True
     assert probe.spin(lambda: probe.motion_state() == 'idle', 10)
     first = probe.request(pose_from_correction([0.0, 0.0, 0.003], [0, 0, 0]))
