@@ -282,7 +282,10 @@ def test_replayed_arms_and_setpoints_of_a_recorded_room_move_nothing(
     only_the_plant_publishes_joint_states(probe)
     moved = probe.moved_since(start)
     assert moved <= SETTLING, f'the replay moved the couch {moved * 1e3:.3f} mm'
-    assert plant_value(probe, 'arms_refused.expired') >= 10, probe.diagnostic('couch_plant')
+    # The plant reports its counts once a second: the report after the replay may be on its
+    # way (a loaded bare-clone run read the one before: 0).
+    assert probe.spin(lambda: plant_value(probe, 'arms_refused.expired') >= 10, 5), \
+        probe.diagnostic('couch_plant')
     assert plant_value(probe, 'arms_taken') == taken, probe.diagnostic('couch_plant')
     alive(probe)
 
