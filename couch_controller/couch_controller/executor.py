@@ -353,7 +353,7 @@ class CorrectionExecutor:
         verdict = self.states.offer(q, stamp_ns)
         if verdict.accepted:
             self._joints, self._joints_stamp_ns = q, stamp_ns
-            self._pose_verdict(self.poses.joints(stamp_ns, q), now_s)
+            self._pose_verdicts(self.poses.joints(stamp_ns, q), now_s)
         else:
             self._settled_since_s = None  # settling is timed on believed states only
             self._state_fault(verdict, 'implausible couch state', now_s)
@@ -372,20 +372,22 @@ class CorrectionExecutor:
             return StateOutcome(why, self._take())
         if newest_ns is not None and stamp_ns <= newest_ns:
             return StateOutcome(None, self._take())
-        verdict = self.poses.pose(stamp_ns, np.asarray(table_top2room, dtype=float))
-        self._pose_verdict(verdict, now_s)
-        return StateOutcome(None if verdict is None or verdict.accepted else verdict.reason,
-                            self._take())
+        verdicts = self.poses.pose(stamp_ns, np.asarray(table_top2room, dtype=float))
+        self._pose_verdicts(verdicts, now_s)
+        refused = [v.reason for v in verdicts if not v.accepted]
+        return StateOutcome(refused[-1] if refused else None, self._take())
 
-    def _pose_verdict(self, verdict: Verdict | None, now_s: float) -> None:
-        if verdict is None:
-            return
-        if verdict.accepted:
+    def _pose_verdicts(self, verdicts: list[Verdict], now_s: float) -> None:
+        """The verdicts on the poses that paired: the newest agreeing one is believed; a
+        refusal is logged, and a fault among them stops the couch."""
+        if any(v.accepted for v in verdicts):
             believed = self.poses.believed
             assert believed is not None  # an accepted pose is believed
             self._pose = believed[1]
-        else:
-            self._state_fault(verdict, 'table-top pose refused', now_s)
+        refused = [v for v in verdicts if not v.accepted]
+        if refused:
+            faulted = [v for v in refused if v.fault is not None]
+            self._state_fault((faulted or refused)[-1], 'table-top pose refused', now_s)
 
     def _state_fault(self, verdict: Verdict, what: str, now_s: float) -> None:
         """A refused couch state: logged (once a second at most, with the number held

@@ -286,9 +286,12 @@ class PoseCrossCheck:
 
     A pose is believed once the joint state it pairs with was accepted and the two agree
     within the bound; one that disagrees is refused, and a run of refusals (as for joint
-    states) is a fault. The bound allows for what lies between the joints and the table top:
-    the hexapod's extension turns on its hinge under acceleration (0.35 mm, 0.07° in a
-    correction of 4, −12, 6 mm and 1.5, 0.4, −0.6°), which no joint measures.
+    states) is a fault. The question is whether the drive's pose agrees with its joints: a
+    stamp at which one pose agreed does not count towards the run when another pose of it
+    (a spoof stamped alike, on the drive's topic) disagrees. The bound allows for what lies
+    between the joints and the table top: the hexapod's extension turns on its hinge under
+    acceleration (0.35 mm, 0.07° in a correction of 4, −12, 6 mm and 1.5, 0.4, −0.6°), which
+    no joint measures.
 
     Args:
         forward: the model's forward kinematics (joints → (4, 4)); it raises
@@ -311,41 +314,44 @@ class PoseCrossCheck:
         self.fault: str | None = None
         self._run = 0
         self._run_start_ns: int | None = None
+        self._agreed: deque[int] = deque(maxlen=self.KEPT)  # joint stamps a pose agreed with
 
     def reseed(self) -> None:
         self._joints.clear()
         self._poses.clear()
+        self._agreed.clear()
         self.fault, self._run, self._run_start_ns = None, 0, None
 
-    def joints(self, stamp_ns: int, q: FloatArray) -> Verdict | None:
-        """An accepted joint state; returns the verdict on a pose it pairs with, if any."""
+    def joints(self, stamp_ns: int, q: FloatArray) -> list[Verdict]:
+        """An accepted joint state; returns the verdicts on the poses it pairs with."""
         self._joints.append((stamp_ns, np.asarray(q, dtype=float)))
         return self._pair()
 
-    def pose(self, stamp_ns: int, table_top2room: FloatArray) -> Verdict | None:
-        """A reported table-top pose (4, 4); returns its verdict once it pairs (now or with a
-        later joint state), else None."""
+    def pose(self, stamp_ns: int, table_top2room: FloatArray) -> list[Verdict]:
+        """A reported table-top pose (4, 4); returns the verdicts of the poses that paired
+        now (with a joint state come before; an unpaired one waits for a later one)."""
         self._poses.append((stamp_ns, np.asarray(table_top2room, dtype=float)))
         return self._pair()
 
-    def _pair(self) -> Verdict | None:
+    def _pair(self) -> list[Verdict]:
         match_ns = round(self.settings.pose_match_s * 1e9)
-        verdict = None
+        verdicts = []
         newest_joints_ns = self._joints[-1][0] if self._joints else None
         kept: deque[tuple[int, FloatArray]] = deque(maxlen=self.KEPT)
         for stamp_ns, pose in self._poses:
             joints = min(self._joints, key=lambda j: abs(j[0] - stamp_ns), default=None)
             if joints is not None and abs(joints[0] - stamp_ns) <= match_ns:
-                verdict = self._compare(stamp_ns, pose, joints[1])
+                verdicts.append(self._compare(stamp_ns, pose, joints))
             elif newest_joints_ns is not None and newest_joints_ns - stamp_ns > match_ns:
                 self.unpaired += 1  # its joint state was refused, or never came
             else:
                 kept.append((stamp_ns, pose))
         self._poses = kept
-        return verdict
+        return verdicts
 
-    def _compare(self, stamp_ns: int, pose: FloatArray, q: FloatArray) -> Verdict:
+    def _compare(self, stamp_ns: int, pose: FloatArray, joints: tuple[int, FloatArray]) -> Verdict:
         s = self.settings
+        joints_ns, q = joints
         try:
             translation_m, rotation_rad = pose_residual(self.forward(q), pose)
         except KinematicsError as err:
@@ -354,6 +360,7 @@ class PoseCrossCheck:
             if translation_m <= s.pose_bound_m and rotation_rad <= s.pose_bound_rad:
                 self.accepted += 1
                 self._run, self._run_start_ns = 0, None
+                self._agreed.append(joints_ns)
                 if self.believed is None or stamp_ns >= self.believed[0]:
                     self.believed = (stamp_ns, pose)
                 return Verdict(True)
@@ -363,6 +370,8 @@ class PoseCrossCheck:
                    f'{math.degrees(s.pose_bound_rad):g}°)')
         self.refused += 1
         self.last_refusal = quote(why)
+        if joints_ns in self._agreed:
+            return Verdict(False, self.last_refusal)  # the drive's own pose of it agreed
         self._run += 1
         if self._run_start_ns is None:
             self._run_start_ns = stamp_ns

@@ -172,20 +172,22 @@ def test_a_pose_that_agrees_with_its_joints_is_believed_and_one_that_does_not_fa
     poses = PoseCrossCheck(KIN.forward)
     q = KIN.inverse(pose_from_correction([0.0, 0.01, 0.0], [0.0, 0.0, 0.0]))
     pose = KIN.forward(q)
-    assert poses.pose(ns(0.0), pose) is None  # waits for its joint state
-    verdict = poses.joints(ns(0.0), q)
-    assert verdict is not None and verdict.accepted
+    assert poses.pose(ns(0.0), pose) == []  # waits for its joint state
+    (verdict,) = poses.joints(ns(0.0), q)
+    assert verdict.accepted
     believed = poses.believed
     assert believed is not None and believed[1] == pytest.approx(pose)
     off = pose.copy()
     off[2, 3] += 0.002
     verdicts = []
     for k in range(1, 8):
-        poses.joints(ns(0.01 * k), q)
-        verdicts.append(poses.pose(ns(0.01 * k), off))
-    assert all(v is not None and not v.accepted for v in verdicts)
+        assert poses.joints(ns(0.01 * k), q) == []
+        (verdict,) = poses.pose(ns(0.01 * k), off)
+        verdicts.append(verdict)
+    assert all(not v.accepted for v in verdicts)
+    assert verdicts[-1].fault is not None
     first = verdicts[0]
-    assert first is not None and first.reason is not None
+    assert first.reason is not None
     assert first.reason.startswith('table-top pose 2.000 mm, 0.000° from the forward kinematics')
     assert poses.fault is not None and 'disagree with the joints' in poses.fault
     believed = poses.believed
@@ -195,5 +197,31 @@ def test_a_pose_that_agrees_with_its_joints_is_believed_and_one_that_does_not_fa
 def test_a_pose_whose_joint_state_never_came_is_counted_unpaired() -> None:
     poses = PoseCrossCheck(KIN.forward)
     poses.pose(ns(0.0), KIN.forward(HOME))
-    assert poses.joints(ns(0.01), HOME) is None
+    assert poses.joints(ns(0.01), HOME) == []
     assert poses.unpaired == 1 and poses.believed is None
+
+
+def test_spoofed_poses_beside_the_drive_s_own_are_refused_but_are_no_fault() -> None:
+    """A burst of spoofed poses (a publisher on the drive's topic, stamped alike) beside the
+    drive's own, which agree: each spoof is refused, and none counts towards a fault; a
+    batch of spoofs and the drive's pose paired at once yields every verdict."""
+    poses = PoseCrossCheck(KIN.forward)
+    q = HOME
+    good, far = KIN.forward(q), KIN.forward(q).copy()
+    far[0, 3] += 0.02
+    refused = 0
+    for k in range(30):  # 0.3 s: the drive's pose every 10 ms, spoofs at 1 kHz around it
+        stamp = ns(0.01 * k)
+        for j in range(3):  # spoofs stamped like the joint state, before its own pose
+            verdicts = poses.pose(stamp + j * 100_000, far)
+            assert verdicts == []
+        verdicts = poses.joints(stamp, q) + poses.pose(stamp, good)
+        assert [v.accepted for v in verdicts] == [False, False, False, True], verdicts
+        refused += 3
+        for j in range(3):  # and after it
+            (late,) = poses.pose(stamp + (j + 1) * 300_000, far)
+            assert not late.accepted and late.fault is None
+            refused += 1
+    assert poses.fault is None and poses.refused == refused
+    believed = poses.believed
+    assert believed is not None and believed[1] == pytest.approx(good)

@@ -275,8 +275,8 @@ def refused_by_the_receiver(item: FuzzInput, msg: object, now_ns: int, fuzz: Inp
             pose = pose_from_msg(msg, now_ns=now_ns, max_age_s=0.5)
             poses = PoseCrossCheck(kinematics.forward)
             poses.joints(pose.stamp_ns, fuzz.start_joints)
-            verdict = poses.pose(pose.stamp_ns, pose.matrix)
-            return verdict is not None and not verdict.accepted
+            verdicts = poses.pose(pose.stamp_ns, pose.matrix)
+            return bool(verdicts) and not verdicts[0].accepted
         elif channel is Channel.DIAGNOSTICS:
             for status in msg.status:
                 status_from_msg(status)

@@ -542,8 +542,9 @@ CHANNEL_WEIGHTS: dict[Phase, dict[Channel, float]] = {
 #: presses the enable; the enabled phase stops the couch less often, so that it tracks. A
 #: future arm under the room key is a live arm of another controller to the operator's
 #: (``commander_conflict``): it stops and does not enable for 0.5 s, as after a stop. Fewer
-#: glitched couch states in the enabled phase: five runs of them within a second are an
-#: encoder fault, which stops tracking until a reset.
+#: glitched and future-stamped joint states in the enabled phase: the controller refuses
+#: them (they are not where the couch could be), and five runs of refusals within a second
+#: are an encoder fault, which stops tracking until a reset.
 KIND_WEIGHTS: dict[Phase, dict[str, float]] = {
     Phase.DISABLED: {'call.enable_true': 0.0, 'tumour.plausible': 0.0},
     Phase.ENABLED: {'tumour.plausible': 0.0, 'call.enable_true': 2.0, 'call.stop': 0.3,
@@ -551,7 +552,8 @@ KIND_WEIGHTS: dict[Phase, dict[str, float]] = {
                     'call.reset': 2.0, 'call.drive_reset': 1.5,
                     'diagnostics.drive_estop': 0.05, 'diagnostics.drive_stopped': 0.05,
                     'diagnostics.drive_fault': 0.05, 'arm.future': 0.1,
-                    'joint_states.glitch': 0.3, 'table_top_pose.glitch': 0.3},
+                    'joint_states.glitch': 0.3, 'table_top_pose.glitch': 0.3,
+                    'joint_states.future': 0.3},
 }
 
 
