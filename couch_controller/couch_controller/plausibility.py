@@ -330,7 +330,14 @@ class PoseCrossCheck:
     def pose(self, stamp_ns: int, table_top2room: FloatArray) -> list[Verdict]:
         """A reported table-top pose (4, 4); returns the verdicts of the poses that paired
         now (with a joint state come before; an unpaired one waits for a later one)."""
-        self._poses.append((stamp_ns, np.asarray(table_top2room, dtype=float)))
+        poses = self._poses
+        if len(poses) == poses.maxlen:
+            # Full (a flood of poses stamped ahead, on the drive's topic): the one stamped
+            # farthest ahead goes, not the oldest, which is the drive's own waiting for its
+            # joint state (a flood once pushed those out, and the drive's pose seemed never
+            # to agree with its joints).
+            poses.remove(max(poses, key=lambda p: p[0]))
+        poses.append((stamp_ns, np.asarray(table_top2room, dtype=float)))
         return self._pair()
 
     def _pair(self) -> list[Verdict]:

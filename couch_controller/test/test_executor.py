@@ -1016,3 +1016,35 @@ def test_hold_ups_that_keep_coming_do_not_hide_a_silent_couch_from_the_watchdog(
             break
     assert faulted_s is not None and faulted_s - silent_s <= 1.5 + 0.35, faulted_s
     assert 'couch state not arriving' in room.ex.supervisor.reason
+
+
+def test_spoofed_future_poses_in_bursts_neither_fault_nor_block_the_couch() -> None:
+    """Bursts of table-top poses 2 cm off, stamped a few ms ahead (a publisher on the drive's
+    topic), beside the drive's own states: each spoof is refused, none is believed, and
+    corrections are still planned: a pose fault, when there is one, is always the
+    supervisor's (it once stayed in the cross-check alone and refused every correction as
+    unconfirmed, silently)."""
+    room = Room()
+    room.ready()
+    for k in range(30):
+        now_ns = round(room.t * 1e9)
+        # The drive's pose before its joint state (the executor may take them in either
+        # order), then a flood of spoofs stamped 5 to 45 ms ahead, then the joint state.
+        next_ns = now_ns + 10_000_000
+        pose = KIN.forward(room.q)
+        room.t += TICK_S
+        room.take(room.ex.table_top_pose(pose, next_ns, room.t))
+        for j in range(20):
+            far = pose.copy()
+            far[0, 3] += 0.02
+            room.take(room.ex.table_top_pose(far, next_ns + (5 + 2 * j) * 1_000_000, room.t))
+        room.take(room.ex.joint_state(room.q, next_ns, room.t))
+        room.take(room.ex.tick(room.t))
+        if k % 10 == 0:
+            room.take(room.ex.enable(True, room.t).actions)
+        assert room.ex.poses.fault is None or room.ex.supervisor.state is MotionState.FAULT
+    assert room.ex.poses.refused > 0 and room.ex.poses.fault is None
+    assert room.ex.table_top2room == pytest.approx(KIN.forward(room.q))
+    assert room.ex.state_unconfirmed is None
+    room.request()
+    assert room.ex.plan is not None
