@@ -29,6 +29,7 @@ from couch_interfaces.conversions import JointSample, joint_state_to_msg, status
 from couch_interfaces.processes import NodeProcess
 from couch_sim.bags.record_watch import EXIT_WRITE_FAILED
 from couch_sim.bags.storage import jazzy_typestore
+from couch_sim.bags.storage import mcap_message_count as mcap_count
 
 HEXAPOD = names.joint_names('hexapod')
 RATE_HZ = 1000.0
@@ -146,16 +147,6 @@ def read_bag(bag: Path) -> tuple[dict, dict[str, list]]:
         for conn, _, raw in reader.messages():
             out.setdefault(conn.topic, []).append(reader.deserialize(raw, conn.msgtype))
     return info, out
-
-
-def mcap_count(bag: Path) -> int:
-    import mcap.reader
-
-    count = 0
-    for f in sorted(bag.glob('*.mcap')):
-        with f.open('rb') as fh:
-            count += sum(1 for _ in mcap.reader.make_reader(fh).iter_messages())
-    return count
 
 
 @pytest.mark.parametrize('storage', ['mcap', 'sqlite3'])

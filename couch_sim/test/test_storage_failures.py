@@ -16,6 +16,7 @@ from rosbags.rosbag2 import Writer
 
 from couch_sim.bags import storage
 from couch_sim.bags.storage import SplitBagWriter, error_reason, jazzy_typestore
+from couch_sim.bags.storage import mcap_message_count as mcap_count
 from couch_sim.errors import BagError, BagWriteError
 
 STORE = jazzy_typestore()
@@ -35,16 +36,6 @@ def metadata(bag: Path) -> dict:
 def read_back(bag: Path) -> list[str]:
     with AnyReader([bag], default_typestore=STORE) as reader:
         return [reader.deserialize(raw, c.msgtype).data for c, _, raw in reader.messages()]
-
-
-def mcap_count(bag: Path) -> int:
-    import mcap.reader
-
-    count = 0
-    for f in sorted(bag.glob('*.mcap')):
-        with f.open('rb') as fh:
-            count += sum(1 for _ in mcap.reader.make_reader(fh).iter_messages())
-    return count
 
 
 def assert_consistent(writer: SplitBagWriter, bag: Path) -> list[str]:

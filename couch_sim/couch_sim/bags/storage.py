@@ -542,6 +542,19 @@ class TopicSelection(NamedTuple):
     held_back: tuple[str, ...]
 
 
+def mcap_message_count(bag: Path) -> int:
+    """The messages in a bag's mcap files, counted by the ``mcap`` library's own reader: a
+    second reader beside rosbags, to check that every message ``metadata.yaml`` counts is in
+    the files (the recorder's failure tests)."""
+    import mcap.reader  # noqa: PLC0415 - the mcap library only where a count is asked for
+
+    count = 0
+    for f in sorted(Path(bag).glob('*.mcap')):
+        with f.open('rb') as fh:
+            count += sum(1 for _ in mcap.reader.make_reader(fh).iter_messages())
+    return count
+
+
 def select_topics(bag_topics: Sequence[str], named: Sequence[str] = (),
                   held_back: Collection[str] = ()) -> TopicSelection:
     """The topics of a bag to play.
