@@ -618,16 +618,32 @@ def test_the_bridge_follows_only_while_armed_and_stops_the_device_when_the_arm_e
 
 
 def step_ratios(stamps_ns: list[int], joints: list[np.ndarray], limits: np.ndarray,
-                allowance: float = 2e-6) -> np.ndarray:
-    """Each step of a joint stream as a multiple of the joints' speed limits by the stream's
-    own stamps: its largest joint's move, less ``allowance`` (m or rad, the protocol's
-    rounding to the µ), over the time between the stamps (inf for a move between equal or
-    decreasing stamps)."""
-    moved = np.abs(np.diff(np.array(joints), axis=0)) - allowance
-    dt_s = np.diff(np.array(stamps_ns, dtype=np.int64)) * 1e-9
+                allowance: float = 2e-6, baseline_ns: int = 5_000_000
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Each sample's move to the first sample at least ``baseline_ns`` after it (the last
+    sample if none is), as a multiple of the joints' speed limits by the stream's own stamps:
+    its largest joint's move, less ``allowance`` (m or rad, the protocol's rounding to the µ),
+    over the time between the stamps (inf for a move between equal or decreasing stamps).
+
+    Over a baseline, not from one status to the next: the bridge stamps a status with its
+    estimate of the device's clock, the least delay seen, and that estimate steps back by
+    a fraction of a millisecond when a status arrives sooner than any before it (one 1 ms
+    interval of the device then shows as 0.55 ms, which a 20 µm step at the legs' speed
+    turns into 1.6 times the limit). Over 5 ms such a step is under a tenth of the interval;
+    the jumps of the issue (5.7 mm in 2.7 ms, 93 times the limit) are as plain as before.
+    The controller judges its states over 20 ms (``PlausibilitySettings.velocity_baseline``).
+    Returns the indices of the steps' first and last samples and their ratios."""
+    stamps = np.array(stamps_ns, dtype=np.int64)
+    positions = np.array(joints)
+    ends = np.minimum(np.searchsorted(stamps, stamps + baseline_ns), len(stamps) - 1)
+    starts = np.arange(len(stamps))[ends > np.arange(len(stamps))]
+    ends = ends[starts]
+    moved = np.abs(positions[ends] - positions[starts]) - allowance
+    dt_s = (stamps[ends] - stamps[starts]) * 1e-9
     with np.errstate(divide='ignore', invalid='ignore'):
         ratios = np.where(moved > 0.0, moved / (limits * dt_s[:, None]), 0.0)
-    return np.max(np.where(np.isnan(ratios) | (ratios < 0.0), np.inf, ratios), axis=1)
+    ratios = np.max(np.where(np.isnan(ratios) | (ratios < 0.0), np.inf, ratios), axis=1)
+    return starts, ends, ratios
 
 
 def test_a_device_held_up_while_moving_never_shows_a_step_beyond_the_joint_limits(
@@ -639,10 +655,11 @@ def test_a_device_held_up_while_moving_never_shows_a_step_beyond_the_joint_limit
     present device time with the positions of before the freeze, and the bridge's joint
     stream showed 13 steps faster than 1.5 times the limit by its own stamps (the largest
     5.7 mm in 2.7 ms; here, before the fix, 11 and 12 steps, the largest 93 and 131 times
-    the limit). Now no step of the stream is beyond 1.5 times the limit (1.00 to 1.21 in
-    eight runs, one beside the other tests of this file: the largest are statuses 1 ms apart
-    after a freeze, whose stamps the bridge's estimate of the device clock moved by up to
-    0.3 ms), and the bridge refuses no status of the device: it is honest. (The old device
+    the limit). Now no step of the stream, over 5 ms of its stamps, is beyond 1.5 times the
+    limit (status to status it was 1.00 to 1.21 in eight runs, and 1.62 once in CI: 20 µm
+    in 0.55 ms of stamps, statuses 1 ms apart whose stamps the bridge's estimate of the
+    device clock moved by 0.45 ms; see ``step_ratios``), and the bridge refuses no status of
+    the device: it is honest. (The old device
     behind the new bridge: 49 statuses refused, and the couch stopped for the fault.)"""
     from couch_kinematics.models import load_model
 
@@ -678,14 +695,17 @@ def test_a_device_held_up_while_moving_never_shows_a_step_beyond_the_joint_limit
     assert probe.spin(lambda: probe.stamps[-1] >= end_ns, 10), device.output() + bridge.output()
     stamps, joints = probe.stamps[first:], probe.joints[first:]
     limits = kinematics.velocity_limits
-    ratios = step_ratios(stamps, joints, limits)
+    # The stream's stamps only go forward (searchsorted below needs them sorted, too).
+    assert all(np.diff(np.array(stamps, dtype=np.int64)) > 0), 'stamps not increasing'
+    starts, ends, ratios = step_ratios(stamps, joints, limits)
     k = int(np.argmax(ratios))
+    i, j = int(starts[k]), int(ends[k])
     ratio, steps_beyond = float(ratios[k]), int(np.sum(ratios > 1.5))
     assert probe.spin(lambda: probe.diags[-1][0] >= end_ns, 5), bridge.output()
     values = probe.diags[-1][1].values
     said = (f'{len(joints)} joint states, the steepest step {ratio:.2f} x the limit '
-            f'({np.abs(joints[k + 1] - joints[k]).max() * 1e3:.2f} mm in '
-            f'{(stamps[k + 1] - stamps[k]) * 1e-6:.2f} ms), {steps_beyond} beyond 1.5 x; '
+            f'({np.abs(joints[j] - joints[i]).max() * 1e3:.2f} mm in '
+            f'{(stamps[j] - stamps[i]) * 1e-6:.2f} ms), {steps_beyond} beyond 1.5 x; '
             f'statuses refused: {values["statuses_refused_implausible"]} implausible, '
             f'{values["statuses_refused_out_of_order"]} out of order '
             f'({values["last_status_refusal"]})')

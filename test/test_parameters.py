@@ -190,7 +190,11 @@ def test_the_ideal_plant_takes_integers_for_floats_and_checks_changes_at_run_tim
 
     assert params.get('publish_rate_hz') == (ParameterType.PARAMETER_DOUBLE, 50.0)
     assert params.get('max_setpoint_age_s') == (ParameterType.PARAMETER_DOUBLE, 2.0)
-    assert period_s() == pytest.approx(0.02, abs=0.01)
+    # The rate given took effect: not the default's 10 ms. A timer never fires early, so
+    # the period is not shorter than 20 ms (the clock's resolution aside); it is longer when
+    # the plant is scheduled late (a median of 37 ms once in CI, the machine busy with the
+    # suite), so only a loose upper bound.
+    assert 0.018 <= period_s() <= 0.06
 
     assert params.set('publish_rate_hz', 0.0) == (
         False, 'parameter publish_rate_hz must be > 0 and <= 1000 Hz, got 0.0')
