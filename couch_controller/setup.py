@@ -23,6 +23,7 @@ setup(
             'couch_send_setpoint = couch_controller.entry:couch_send_setpoint',
             'couch_controller = couch_controller.entry:couch_controller',
             'couch_send_correction = couch_controller.entry:couch_send_correction',
+            'couch_state_relay = couch_controller.entry:couch_state_relay',
         ],
     },
 )

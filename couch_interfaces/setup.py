@@ -7,7 +7,7 @@ setup(
     version='0.1.0',
     packages=find_packages(exclude=['test']),
     # py.typed: type checkers read the annotations; the Fast DDS profile: see environment.py.
-    package_data={package_name: ['py.typed', 'fastdds_profile.xml']},
+    package_data={package_name: ['py.typed', 'fastdds_profile.xml', 'fastdds_drive_profile.xml']},
     data_files=[
         ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
         ('share/' + package_name, ['package.xml']),

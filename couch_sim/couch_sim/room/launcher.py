@@ -3,6 +3,7 @@
     couch_room [--params room.yaml] [--model hexapod] [--hardware plant|bridge]
                [--record BAG [--stop-on-recorder-failure]] [--replay BAG] [--no-imaging]
                [--no-controller] [--for-s S]
+               [--host console|couch --peer ADDRESS [--discovery static_peers|server]]
 
 There is no ``ros2 launch`` in the PyPI wheels: this starts each node of the suite as its
 own process with ``--ros-args --params-file FILE`` (a ROS 2 parameter file: one section per
@@ -19,6 +20,13 @@ status 3, ``couch_sim.bags.record_watch``) is reported with the reason and the c
 printed; the room goes on without a recording, or, with ``--stop-on-recorder-failure``,
 shuts down as when a node dies (the controller stops, and the drives, unarmed, brake).
 
+With ``--host``, it starts one half of a room on two hosts (``couch_interfaces.hosts``): the
+couch's (the drive, bound to the loopback interface; the controller; ``couch_state_relay``;
+the recorder) or the console's (the imaging, which sees the table top through the relay;
+the replayed tumour positions; a recorder if asked). ``--peer`` is the other host's address;
+every node gets the discovery settings of ``RoomHosts.environment``. With ``--discovery
+server`` the couch half also runs the Fast DDS discovery server.
+
 Exit status: 0 after a requested shutdown (or ``--for-s``), 1 when a node died, 3 when the
 recording failed and the room went on.
 """
@@ -26,6 +34,7 @@ recording failed and the room went on.
 from __future__ import annotations
 
 import argparse
+import os
 import shutil
 import signal
 import sys
@@ -36,6 +45,16 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+from couch_interfaces.errors import ContractError
+from couch_interfaces.hosts import (
+    CONSOLE,
+    COUCH,
+    DEFAULT_SERVER_PORT,
+    DISCOVERY_MODES,
+    DISCOVERY_SERVER,
+    HOSTS,
+    RoomHosts,
+)
 from couch_interfaces.processes import NodeProcess, find_executable
 from couch_sim.bags.record_watch import EXIT_WRITE_FAILED, failure_reason
 
@@ -119,6 +138,50 @@ def room_nodes(model: str, hardware: str, params: Path, work: Path, record: str 
     return nodes
 
 
+#: The nodes of each half of a room on two hosts (the others are left out of that half).
+HOST_NODES = {
+    COUCH: frozenset({'couch_record', 'couch_plant', 'couch_mock_device', 'couch_bridge',
+                      'couch_controller', 'couch_state_relay', 'fast-discovery-server'}),
+    CONSOLE: frozenset({'couch_imaging', 'couch_replay', 'couch_record'}),
+}
+#: The console's nodes see the table top through the couch host's relay.
+RELAYED_POSE_REMAP = ('-r', '/couch/table_top_pose:=/couch/relayed/table_top_pose')
+
+
+def host_nodes(hosts: RoomHosts, specs: Sequence[NodeSpec]) -> list[NodeSpec]:
+    """The half of ``specs`` (a one-host room's, ``room_nodes``) that runs on ``hosts.host``,
+    with what a two-host room adds: on the couch host the relay of the drive's state (and
+    the discovery server if asked), on the console the imaging's view through the relay."""
+    mine = [spec for spec in specs if spec.name in HOST_NODES[hosts.host]]
+    if hosts.host == COUCH:
+        relay = NodeSpec('couch_state_relay', 'couch_controller', 'couch_state_relay')
+        at = next((i + 1 for i, s in enumerate(mine) if s.name in ('couch_plant', 'couch_bridge')),
+                  len(mine))
+        mine.insert(at, relay)
+        if hosts.discovery == DISCOVERY_SERVER:
+            mine.insert(0, NodeSpec('fast-discovery-server', 'fastrtps', 'fast-discovery-server',
+                                    ('-i', '0', '-p', str(hosts.server_port)), ros=False))
+    else:
+        mine = [NodeSpec(s.name, s.package, s.executable, (*s.args, *RELAYED_POSE_REMAP),
+                         s.ros, s.essential, s.expected_exit, s.tolerated)
+                if s.name == 'couch_imaging' else s for s in mine]
+    return mine
+
+
+def host_environment(hosts: RoomHosts, spec: NodeSpec) -> dict[str, str]:
+    """The environment of one node of a two-host room's half."""
+    env = hosts.environment(spec.executable)
+    if spec.executable == 'fast-discovery-server':
+        env.pop('ROS_DISCOVERY_SERVER', None)  # it is the server
+        # The PyPI wheels ship the server's libraries beside the venv's, not on its path (a
+        # Jazzy install has them on it already).
+        libs = [Path(sys.prefix) / 'lib', *Path(sys.prefix).glob('lib/python*/site-packages/'
+                                                               'ros_fastrtps.libs')]
+        env['LD_LIBRARY_PATH'] = os.pathsep.join(
+            [str(p) for p in libs] + list(filter(None, [env.get('LD_LIBRARY_PATH')])))
+    return env
+
+
 def replay_spec(bag: str, recording: bool) -> NodeSpec:
     """A restamped replay of ``bag`` that ends by itself; with a recorder it waits until
     the recorder subscribes too, so that none of the bag is lost from the recording."""
@@ -151,10 +214,12 @@ class Room:
 
     def __init__(self, specs: Sequence[NodeSpec], params: Path, echo: bool = True,
                  grace_s: float = 2.0,
-                 argv: Callable[[NodeSpec, Path], list[str]] = command) -> None:
+                 argv: Callable[[NodeSpec, Path], list[str]] = command,
+                 env: Callable[[NodeSpec], dict[str, str]] | None = None) -> None:
         self.specs = list(specs)
         self.params = params
         self.argv = argv  # the command line of a node (tests give stand-ins)
+        self.env = env  # the environment of a node (None: the suite's)
         self.processes: dict[str, NodeProcess] = {}
         self.stopping = False
         self.died: tuple[str, int] | None = None
@@ -177,8 +242,10 @@ class Room:
         """Start one more node of the room (``start()`` starts those given)."""
         if spec not in self.specs:
             self.specs.append(spec)
-        self.processes[spec.name] = NodeProcess(spec.name, self.argv(spec, self.params),
-                                                echo=sys.stdout if self.echo else None)
+        self.processes[spec.name] = NodeProcess(
+            spec.name, self.argv(spec, self.params),
+            env=None if self.env is None else self.env(spec),
+            echo=sys.stdout if self.echo else None)
         print(f'couch_room: started {spec.name} (pid {self.processes[spec.name].pid})',
               flush=True)
 
@@ -266,22 +333,45 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument('--for-s', type=float, help='stop after this long')
     parser.add_argument('--grace-s', type=float, default=2.0,
                         help='when a node dies, let the others run this long before stopping')
+    parser.add_argument('--host', choices=HOSTS,
+                        help='start this half of a room on two hosts (needs --peer)')
+    parser.add_argument('--peer', help="with --host: the other host's IP address on the link")
+    parser.add_argument('--discovery', choices=DISCOVERY_MODES, default='static_peers',
+                        help='with --host: how the hosts find each other (default: static '
+                        'peers; server: a Fast DDS discovery server on the couch host)')
+    parser.add_argument('--server-port', type=int, default=DEFAULT_SERVER_PORT,
+                        help='with --discovery server: its UDP port')
     args = parser.parse_args(argv)
     if not args.params.is_file():
         print(f'couch_room: no parameter file {args.params}', file=sys.stderr)
         return 2
+    hosts = None
+    if args.host or args.peer:
+        if not (args.host and args.peer):
+            print('couch_room: --host and --peer go together', file=sys.stderr)
+            return 2
+        try:
+            hosts = RoomHosts(args.host, args.peer, args.discovery, args.server_port)
+        except ContractError as err:
+            print(f'couch_room: {err}', file=sys.stderr)
+            return 2
     work = Path(tempfile.mkdtemp(prefix='couch-room-'))
     specs = room_nodes(args.model, args.hardware, args.params, work, args.record, args.replay,
                        not args.no_imaging, not args.no_controller,
                        args.stop_on_recorder_failure)
-    room = Room(specs, args.params, grace_s=args.grace_s)
+    if hosts is not None:
+        specs = host_nodes(hosts, specs)
+    room = Room(specs, args.params, grace_s=args.grace_s,
+                env=None if hosts is None else (lambda spec: host_environment(hosts, spec)))
     stop = lambda *_: setattr(room, 'stopping', True)  # noqa: E731
     signal.signal(signal.SIGINT, stop)
     signal.signal(signal.SIGTERM, stop)
     code = 0
     try:
         room.start()
-        print('couch_room: running ' + ', '.join(s.name for s in specs), flush=True)
+        where = '' if hosts is None else (f' on the {hosts.host} host (peer {hosts.peer}, '
+                                          f'{hosts.discovery})')
+        print(f'couch_room: running{where} ' + ', '.join(s.name for s in specs), flush=True)
         code = room.watch(args.for_s)
     finally:
         room.stop()
