@@ -10,6 +10,10 @@ each it measures the time from publishing the request to receiving the first
 and prints JSON with p50/p99/max in ms.
 
     .venv/bin/python bench/bench_controller.py [--requests 100] [--model pps]
+
+With ``--external-room`` it starts nothing: the plant and the controller run elsewhere (the
+couch host of ``bench/bench_two_hosts.py``, this process on the console: the latency then
+includes the request's way over the link and the setpoint's way back).
 """
 
 from __future__ import annotations
@@ -32,6 +36,8 @@ def main() -> int:
                              'its answer, and starts at a control tick)')
     parser.add_argument('--thread-priority', type=int, default=0,
                         help='the controller\'s thread_priority (the room: 40; 0: default policy)')
+    parser.add_argument('--external-room', action='store_true',
+                        help='start no plant or controller: they run elsewhere (another host)')
     args = parser.parse_args()
 
     import rclpy
@@ -51,7 +57,7 @@ def main() -> int:
     env.setdefault('ROS_DOMAIN_ID', str(80 + os.getpid() % 10))
     os.environ['ROS_DOMAIN_ID'] = env['ROS_DOMAIN_ID']
     ros_args = ['--ros-args', '-p', f'model:={args.model}']
-    processes = [
+    processes = [] if args.external_room else [
         NodeProcess('plant', [find_executable('couch_sim', 'couch_plant'), *ros_args], env=env,
                     echo=None),
         NodeProcess('controller', [find_executable('couch_controller', 'couch_controller'),
@@ -96,7 +102,8 @@ def main() -> int:
         ready = spin(lambda: pub.get_subscription_count() > 0 and any(
             s.values.get('to') == 'idle' for s in statuses), 60)
         if not ready:
-            raise RuntimeError('controller did not become ready:\n' + processes[1].output())
+            raise RuntimeError('controller did not become ready:\n'
+                               + (processes[1].output() if processes else ''))
         for k in range(args.requests):
             dz = 0.0005 if k % 2 == 0 else -0.0005
             stamp = node.get_clock().now().nanoseconds

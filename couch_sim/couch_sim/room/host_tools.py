@@ -60,6 +60,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         return {'count': _count, 'publish': _publish, 'operator': _operator,
                 'rogue': _rogue}[args.tool](node, args)
+    except KeyboardInterrupt:  # stopped by its test or benchmark (SIGINT)
+        _say(f'{args.tool} stopped')
+        return 0
     finally:
         node.destroy_node()
         rclpy.try_shutdown()

@@ -23,8 +23,10 @@ import shutil
 import subprocess
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 
-from couch_interfaces.hosts import CONSOLE, COUCH, HOSTS
+from couch_interfaces.hosts import CONSOLE, COUCH, HOSTS, STATIC_PEERS, RoomHosts
+from couch_interfaces.processes import NodeProcess
 
 #: The hosts' addresses on the link.
 ADDRESSES = {CONSOLE: '10.254.0.1', COUCH: '10.254.0.2'}
@@ -61,7 +63,9 @@ class TwoHosts:
     """
 
     tag: str = field(default_factory=lambda: str(os.getpid() % 1_000_000))
+    discovery: str = STATIC_PEERS
     holders: dict[str, subprocess.Popen[str]] = field(default_factory=dict)
+    processes: list[NodeProcess] = field(default_factory=list)
     link_up: bool = False
 
     def __post_init__(self) -> None:
@@ -127,6 +131,16 @@ class TwoHosts:
         return ['nsenter', '-t', str(holder.pid), '--net', '--mount', '--uts',
                 f'--wd={os.getcwd()}', '--', *argv]
 
+    def start(self, host: str, argv: Sequence[str], name: str | None = None) -> NodeProcess:
+        """Run ``argv`` on ``host`` with the environment of a two-host room there
+        (``RoomHosts.environment``); ``down()`` stops it."""
+        executable = Path(argv[0]).name
+        env = RoomHosts(host, self.peer_of(host), self.discovery).environment(executable)
+        process = NodeProcess(name or f'{host}:{executable}', self.command(host, argv),
+                              env=env, echo=None)
+        self.processes.append(process)
+        return process
+
     def cut(self) -> None:
         """The link down (the console's end: a pulled cable, both sides see it)."""
         _run('ip', '-n', self.namespace(CONSOLE), 'link', 'set', self.interface(CONSOLE), 'down')
@@ -140,7 +154,10 @@ class TwoHosts:
     def down(self) -> None:
         """Remove the hosts: their holders, namespaces and link (deleting a namespace
         deletes its end of the veth, and with it the pair). Processes started on a host
-        must be stopped first (they hold its namespaces too)."""
+        are stopped first (they hold its namespaces too)."""
+        for process in reversed(self.processes):
+            process.stop()
+        self.processes.clear()
         for holder in self.holders.values():
             if holder.poll() is None:
                 holder.kill()

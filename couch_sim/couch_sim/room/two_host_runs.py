@@ -1,0 +1,211 @@
+"""The runs of a room on two hosts that the tests assert on and ``bench/bench_two_hosts.py``
+reports: tracking across the link (or on one host, for the comparison), the link cut at full
+speed, and a rogue on the console. Each returns its figures as a dict; each starts its
+processes on the bed (``TwoHosts.start``) and stops them before it returns.
+
+The couch host runs ``couch_room --host couch --hardware plant --record BAG``; the figures
+come from that bag (the couch's joint states, the controller's statuses, the console's
+topics as the couch host received them). All hosts of a bed share the machine's clock.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from couch_interfaces import names
+from couch_interfaces.hosts import CONSOLE, COUCH
+from couch_interfaces.processes import NodeProcess, find_executable
+from couch_sim.bags.report import summarize
+from couch_sim.bags.trace_to_bag import write_trace_bag
+from couch_sim.bags.traces import load_trace
+from couch_sim.room.two_hosts import TwoHosts
+
+#: Faster than this, a joint moves (m/s): far above the plant's noise at rest.
+MOVING_M_S = 1e-4
+
+
+def tool(*args: str) -> list[str]:
+    """A tool of ``couch_sim.room.host_tools`` (a counter, a publisher, the operator, a
+    rogue)."""
+    return [sys.executable, '-m', 'couch_sim.room.host_tools', *args]
+
+
+def room(host: str | None, *args: str) -> list[str]:
+    """``couch_room`` for ``host`` (None: the whole room on one host)."""
+    where = [] if host is None else ['--host', host]
+    return [find_executable('couch_sim', 'couch_room'), *where, *args]
+
+
+def wait_for(condition: Callable[[], bool], timeout_s: float) -> bool:
+    end = time.monotonic() + timeout_s
+    while not condition():
+        if time.monotonic() > end:
+            return False
+        time.sleep(0.05)
+    return True
+
+
+def joint_positions(bag: Path) -> tuple[np.ndarray, np.ndarray]:
+    """(stamps s, positions) of the couch's joint states in ``bag``."""
+    _, data, _ = summarize(bag)
+    msgs = [m for _, m in data[names.TOPIC_JOINT_STATES]]
+    stamps = np.array([m.header.stamp.sec + m.header.stamp.nanosec * 1e-9 for m in msgs])
+    return stamps, np.array([list(m.position) for m in msgs])
+
+
+def start_couch(bed: TwoHosts, bag: Path, *args: str) -> NodeProcess:
+    """The couch host's half, recording to ``bag``, once it runs."""
+    couch = bed.start(COUCH, room(COUCH, '--peer', bed.peer_of(COUCH), '--hardware', 'plant',
+                                  '--record', str(bag), *args))
+    if not couch.wait_for_line('couch_room: running', 30):
+        raise RuntimeError('the couch half did not start:\n' + couch.output())
+    return couch
+
+
+class _Local:
+    """The bed's ``start`` on this host alone (one-host runs)."""
+
+    def __init__(self) -> None:
+        self.processes: list[NodeProcess] = []
+
+    def start(self, host: str, argv: Sequence[str], name: str | None = None) -> NodeProcess:
+        process = NodeProcess(name or Path(argv[0]).name, list(argv), echo=None)
+        self.processes.append(process)
+        return process
+
+    def stop(self) -> None:
+        for process in reversed(self.processes):
+            process.stop()
+
+
+def tracking_run(bed: TwoHosts | None, work: Path, trace_file: Path,
+                 trace_s: float = 60.0) -> dict[str, Any]:
+    """A correction (4, −12, 6 mm) then ``trace_s`` of the liver trace tracked, the operator
+    and the tumour source on the console, the rest on the couch host (``bed`` None: all on
+    this host, LOCALHOST). Returns the tracking reduction and what the couch host recorded."""
+    work.mkdir(parents=True, exist_ok=True)
+    trace = load_trace(trace_file, 'kim').head(trace_s)
+    trace_bag, bag = work / 'trace', work / 'room'
+    write_trace_bag(trace, trace_bag, time.time_ns())
+    local = _Local()
+    hosts: Any = bed if bed is not None else local
+    try:
+        if bed is not None:
+            couch = start_couch(bed, bag)
+        else:
+            couch = local.start(COUCH, room(None, '--hardware', 'plant', '--no-imaging',
+                                             '--record', str(bag)))
+            if not couch.wait_for_line('couch_room: running', 30):
+                raise RuntimeError('the room did not start:\n' + couch.output())
+        operator = hosts.start(CONSOLE, tool('operator', str(trace_s + 25), '--correction-mm',
+                                             '4', '-12', '6'))
+        if not couch.wait_for_line('correction settled', 40):
+            raise RuntimeError('the correction did not settle:\n' + operator.output()
+                               + couch.output())
+        replay = hosts.start(CONSOLE, [find_executable('couch_sim', 'couch_replay'), '--ros-args',
+                                       '-p', f'bag:={trace_bag}', '-p', 'restamp:=true'])
+        if replay.wait(trace_s + 60) != 0:
+            raise RuntimeError('the replay failed:\n' + replay.output())
+        time.sleep(0.5)
+        operator.stop()
+        couch.stop()
+    finally:
+        local.stop()
+        if bed is not None:
+            for process in reversed(bed.processes):
+                process.stop()
+    summary, _, _ = summarize(bag)
+    return {'reduction': summary['tracking']['reduction'],
+            'e_rms_static_mm': summary['tracking']['e_rms_static_mm'],
+            'e_rms_tracking_mm': summary['tracking']['e_rms_tracking_mm'],
+            'trace_samples': int(trace.t_s.size),
+            'tumour_positions_recorded': summary['topics'].get(
+                names.TOPIC_TUMOR_POSITION, {}).get('count', 0),
+            'requests_recorded': summary['topics'].get(
+                names.TOPIC_CORRECTION_REQUEST, {}).get('count', 0),
+            'operator': operator.output(), 'couch': couch.output()}
+
+
+def link_cut_run(bed: TwoHosts, work: Path, cut_after_s: float = 1.0, down_s: float = 3.0,
+                 watch_s: float = 3.0) -> dict[str, Any]:
+    """A 60 mm sideways correction (the legs at full speed), the link cut ``cut_after_s``
+    into it and restored ``down_s`` later; the operator's pendant refreshing all along.
+    Returns when the couch was at rest after the cut, when the refreshes were heard (and
+    refused) again after the link returned, the motion from rest until ``watch_s`` after
+    that, and whether a new press (release, press) enabled motion again."""
+    work.mkdir(parents=True, exist_ok=True)
+    bag = work / 'room'
+    couch = start_couch(bed, bag)
+    operator = bed.start(CONSOLE, tool('operator', '60', '--correction-mm', '0', '60', '0'))
+    try:
+        if not couch.wait_for_line('correction started', 30):
+            raise RuntimeError('no correction:\n' + operator.output() + couch.output())
+        time.sleep(cut_after_s)
+        cut_s = time.time()
+        bed.cut()
+        stopped = couch.wait_for_line('enable not refreshed', 5)
+        time.sleep(down_s - (time.time() - cut_s))
+        restored_s = time.time()
+        bed.restore()
+        heard = wait_for(lambda: 'lapsed' in operator.output(), 10)
+        back_s = time.time()
+        time.sleep(watch_s)
+        still_s = time.time()
+        operator.stop()
+        again = bed.start(CONSOLE, tool('operator', '3', '--release-first'), name='new press')
+        again.wait(20)
+        couch.stop()
+    finally:
+        for process in reversed(bed.processes):
+            process.stop()
+    stamps, positions = joint_positions(bag)
+    speed = np.abs(np.diff(positions, axis=0)).max(axis=1) / np.maximum(np.diff(stamps), 1e-6)
+    moving = stamps[1:][speed > MOVING_M_S]
+    before = moving[moving < cut_s]
+    during = moving[moving < restored_s]
+    last_motion = float(during.max()) if during.size else cut_s
+    rest = positions[(stamps > last_motion) & (stamps < still_s)]
+    return {'moved_before_cut': bool(before.size),
+            'stop_reported': stopped,
+            'at_rest_after_cut_s': last_motion - cut_s,
+            'refreshes_heard_again': heard,
+            'discovery_back_s': back_s - restored_s,
+            'moved_after_rest_um': float(np.abs(rest - rest[0]).max() * 1e6) if rest.size else 0.0,
+            'new_press_enabled': 'enable ok' in again.output(),
+            'operator': operator.output(), 'couch': couch.output(), 'again': again.output()}
+
+
+def rogue_run(bed: TwoHosts, work: Path, seconds: float = 6.0) -> dict[str, Any]:
+    """A rogue on the console for ``seconds`` (setpoints, reference poses, arms signed with
+    the room key, the drive's services), then the operator pressing the enable. Returns the
+    couch's motion, the drive services the rogue reached, and whether the operator was
+    heard."""
+    work.mkdir(parents=True, exist_ok=True)
+    bag = work / 'room'
+    couch = start_couch(bed, bag)
+    try:
+        time.sleep(2.0)
+        rogue = bed.start(CONSOLE, tool('rogue', str(seconds)))
+        rogue.wait(seconds + 30)
+        operator = bed.start(CONSOLE, tool('operator', '2'))
+        operator.wait(20)
+        couch.stop()
+    finally:
+        for process in reversed(bed.processes):
+            process.stop()
+    _, positions = joint_positions(bag)
+    said = rogue.output()
+    return {'moved_um': float(np.abs(positions - positions[0]).max() * 1e6),
+            'joint_states': len(positions),
+            'reached': [line.split()[1] for line in said.splitlines() if line.startswith('reached ')],
+            'unreachable': [line.split()[1] for line in said.splitlines()
+                            if line.startswith('unreachable ')],
+            'room_key_read': 'room key read' in said,
+            'operator_heard': 'enable ok' in operator.output(),
+            'rogue': said, 'operator': operator.output(), 'couch': couch.output()}
