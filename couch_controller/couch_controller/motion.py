@@ -19,16 +19,21 @@ and shared by setup correction and tumour tracking:
   (:class:`DriveAction`: ``stop``, ``estop``, ``reset`` of the plant or bridge) are queued.
 
 No restart without a new press (IEC 60204-1, IEC 60601-2-1: motion stopped does not start
-again without a new deliberate action). A *press* is a ``true`` on the enable after it was
-released: by a ``false``, or by not being refreshed for longer than ``enable_timeout_s``
-(the hold-to-run button let go). The watchdog tick finds that, at the time it is handed (the
-executor hands it the last punctual tick's for a while after a hold-up of the node), so that
-refreshes still queued behind a hold-up do not make the next one a press. Every ``true``
-after a press is a *refresh* of the same hold until it is released. A hold on at a stopping
+again without a new deliberate action). A *press* is a ``true`` on the enable after a
+``false`` (the release), or the first ``true`` since the start. Every ``true`` after a press
+is a *refresh* of the same hold until the ``false``. A hold that is not refreshed within
+``enable_timeout_s`` has *lapsed* (a lost link, a stopped client): that is no release.
+While motion may be commanded it soft-stops, as a release does; in any state, from then on
+every ``true`` is refused with the reason, and neither refreshes the hold nor ends the
+lapse, until a ``false`` arrives; the ``true`` after that ``false`` is a press. So the
+refreshes of a pendant held through a cut link, arriving when the link returns, do not
+start the couch again. The watchdog tick finds a lapse, at the time it is handed (the
+executor hands it the last punctual tick's for a while after a hold-up of the node), so
+that refreshes still queued behind a hold-up do not make a lapse. A hold on at a stopping
 event (a stop, an e-stop, a fault: the operator's, the drive's own, a watchdog's, a lost couch
 state), or begun while an e-stop or fault was latched, never enables motion: its refreshes are
-refused with the reason (they keep the hold going, so they are no release either), after a
-reset too, until it is released and the enable pressed again. A reset itself never enables.
+refused with the reason (they keep the hold going), after a reset too, until it is released
+and the enable pressed again. A reset itself never enables.
 
 Pure code, no ROS; times are arguments.
 """
@@ -325,9 +330,13 @@ class Supervisor:
         self.reason = 'not enabled yet'
         self.enabled_until_s = -math.inf  # motion stays enabled until then without a refresh
         # The hold of the enable: on from a true (taken or refused) until a false, or until a
-        # tick finds it not refreshed by held_until_s. A true while it is off is a press.
+        # tick finds it not refreshed by held_until_s (a lapse). A true while it is off and
+        # no lapse stands is a press.
         self.enable_held = False
         self.held_until_s = -math.inf
+        # Why every true is refused since the hold lapsed; None when it did not. Cleared
+        # only by a false: a lapse is no release.
+        self.lapsed: str | None = None
         # Why the present hold may not enable motion (it was on at a stopping event, or
         # began while an e-stop or fault was latched); None when it may. Cleared only when
         # the hold ends.
@@ -353,10 +362,19 @@ class Supervisor:
         self._go(now_s, new, reason)
 
     def _release(self) -> None:
-        """The enable was released (a false, or not refreshed within the timeout): the next
-        true is a press."""
+        """The enable was released (a false): the next true is a press."""
         self.enable_held = False
         self.held_across = None
+        self.lapsed = None
+
+    def _lapse(self) -> None:
+        """The hold was not refreshed within the timeout: it ended, but it was no release;
+        every true is refused until a false."""
+        self.enable_held = False
+        self.held_across = None  # the lapse refuses the trues now, until the same false
+        self.lapsed = (f'the enable lapsed (not refreshed within '
+                       f'{self.settings.enable_timeout_s:g} s: a lost link or a stopped '
+                       'client); release it and press it again')
 
     def _stopping_event(self, event: str) -> None:
         """A stop, e-stop or fault: a hold on now may not start motion again."""
@@ -380,8 +398,11 @@ class Supervisor:
         """The hold-to-run input (/couch/enable). Returns (success, message).
 
         ``state_ok``: whether couch state is arriving; without it motion cannot be enabled.
-        A true refreshes the hold whether it is taken or refused (see the module docstring:
-        a hold that was on at a stopping event is refused until released and pressed again).
+        A false is the release: it ends the hold and a lapse, and the next true is a press.
+        After a lapse (a hold a tick found not refreshed within the timeout) every true is
+        refused with the reason, and leaves the lapse as it is, until a false. Otherwise a
+        true refreshes the hold whether it is taken or refused (see the module docstring: a
+        hold that was on at a stopping event is refused until released and pressed again).
         """
         if not on:
             self._release()
@@ -390,6 +411,8 @@ class Supervisor:
             elif self.state is MotionState.STOPPED:
                 self._go(now_s, MotionState.DISABLED, 'enable released after a stop')
             return True, f'motion disabled ({self.state.value})'
+        if self.lapsed is not None:
+            return False, self.lapsed  # no press, no refresh: the lapse stands
         self.enable_held = True
         self.held_until_s = now_s + self.settings.enable_timeout_s
         again = 'then release the enable and press it again'
@@ -446,7 +469,7 @@ class Supervisor:
             self.drive_actions.append(DriveAction.RESET)
             self._fault_cause = None
             self._go(now_s, MotionState.DISABLED, 'reset')
-            if self.held_across is not None:
+            if self.held_across is not None or self.lapsed is not None:
                 return True, ('reset: motion disabled until the enable is released and '
                               'pressed again')
             return True, 'reset: motion disabled until enabled'
@@ -489,14 +512,15 @@ class Supervisor:
 
         ``state_age_s``: age of the newest couch state (None: never received);
         ``following_error``: |commanded − measured| per joint while a correction runs.
-        An enable not refreshed by now was let go, in any state: the next true is a press.
+        An enable not refreshed by now has lapsed, in any state: motion soft-stops, and
+        every true is refused until a false (no true after a lapse is a press).
         """
         if self.state in ACTIVE and now_s > self.enabled_until_s:
-            self._release()
+            self._lapse()
             self._soft_stop(now_s, MotionState.DISABLED,
                             f'enable not refreshed within {self.settings.enable_timeout_s:g} s')
         if self.enable_held and now_s > self.held_until_s:
-            self._release()
+            self._lapse()
         if self.state in ACTIVE:
             if state_age_s is None or state_age_s > self.settings.state_timeout_s:
                 age = 'never received' if state_age_s is None else f'{state_age_s:.2f} s old'

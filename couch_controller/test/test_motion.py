@@ -157,6 +157,8 @@ def test_stop_needs_release_and_press_again() -> None:
 
 
 def test_estop_latches_until_reset() -> None:
+    """The enable, not refreshed after the e-stop, lapses: a lapse is no release (issue
+    32), so the new press after the reset comes after a false."""
     s = sup()
     s.enable(0.0, True)
     s.estop(0.1)
@@ -165,9 +167,11 @@ def test_estop_latches_until_reset() -> None:
     ok, message = s.reset(0.35)  # 0.25 s after the e-stop: within the hold (1 s)
     assert not ok and 'e-stop 0.2 s ago' in message and s.state is MotionState.ESTOP
     assert s.drive_actions[-1] == 'estop'
-    s.tick(0.8, 0.01)  # not refreshed since 0.2 s: the enable was let go
+    s.tick(0.8, 0.01)  # not refreshed since 0.2 s: the enable lapsed
     assert s.reset(1.1)[0] and s.state is MotionState.DISABLED
     assert s.drive_actions[-1] == 'reset'
+    assert not s.enable(1.15, True)[0]  # the lapse stands
+    s.enable(1.15, False)
     assert s.enable(1.2, True)[0] and s.state is MotionState.IDLE  # a new press
 
 
@@ -275,6 +279,9 @@ def stopped_by(s: Supervisor, event: str, mode: MotionState) -> tuple[float, str
 
 
 ACTIVE_STATES = (MotionState.IDLE, MotionState.MOVING, MotionState.TRACKING)
+#: What a true after a lapse of the enable (0.5 s) is refused with.
+LAPSED = ('the enable lapsed (not refreshed within 0.5 s: a lost link or a stopped client); '
+          'release it and press it again')
 
 
 @pytest.mark.parametrize('mode', [MotionState.MOVING, MotionState.TRACKING])
@@ -314,11 +321,14 @@ def test_released_and_pressed_again_after_a_stopping_event_moves(event: str) -> 
 
 
 @pytest.mark.parametrize('event', STOPPING_EVENTS)
-def test_let_go_longer_than_the_timeout_and_pressed_again_after_a_stopping_event_moves(
+def test_let_go_longer_than_the_timeout_then_released_and_pressed_after_a_stopping_event_moves(
         event: str) -> None:
+    """Not refreshed longer than the timeout, the hold held across a stopping event lapses;
+    a lapse is no release (issue 32: it was, and the next true a press), so its trues stay
+    refused, now for the lapse, until a false; the true after the false moves."""
     s = sup()
     t, _ = stopped_by(s, event, MotionState.TRACKING)
-    # Not refreshed: the hold ends once a tick finds it older than the timeout (0.5 s).
+    # Not refreshed: the hold lapses once a tick finds it older than the timeout (0.5 s).
     t = round(t + 0.1, 6)
     s.tick(t, 0.01)
     assert not s.enable(t, True)[0]  # still held: refused, and the hold goes on from here
@@ -327,15 +337,20 @@ def test_let_go_longer_than_the_timeout_and_pressed_again_after_a_stopping_event
         t = round(t + 0.1, 6)
         s.tick(t, 0.01)
     ok, message = s.enable(t, True)
+    assert not ok and message == LAPSED, message
+    assert s.state is not MotionState.IDLE
+    assert s.enable(t, False)[0]
+    ok, message = s.enable(t, True)
     assert ok and s.state is MotionState.IDLE, message
     s.begin(t, MotionState.TRACKING)
     assert s.state is MotionState.TRACKING
 
 
 def test_a_gap_seen_by_no_tick_is_no_release() -> None:
-    """The watchdog tick finds a let-go enable: a node held up between two refreshes (no
-    tick between them) does not take the late refresh for a press; the refreshes sent
-    meanwhile may still be on their way in."""
+    """The watchdog tick finds a lapsed enable: a node held up between two refreshes (no
+    tick between them) does not take the late refresh for a press, nor for a lapse; the
+    refreshes sent meanwhile may still be on their way in. Once a tick finds the lapse, its
+    trues are refused until a false (issue 32: the true after the lapse was a press)."""
     s = sup()
     s.enable(0.0, True)
     s.begin(0.0, MotionState.TRACKING)
@@ -348,8 +363,10 @@ def test_a_gap_seen_by_no_tick_is_no_release() -> None:
     assert not ok and 'held since before the e-stop' in message
     s.tick(2.05, 0.01)
     assert not s.enable(2.1, True)[0]
-    s.tick(2.7, 0.01)  # this tick finds the enable let go
-    assert s.enable(2.8, True)[0] and s.state is MotionState.IDLE
+    s.tick(2.7, 0.01)  # this tick finds the enable lapsed
+    assert s.enable(2.8, True) == (False, LAPSED)
+    s.enable(2.85, False)
+    assert s.enable(2.9, True)[0] and s.state is MotionState.IDLE
 
 
 def test_an_enable_pressed_during_an_estop_and_held_through_its_reset_is_refused() -> None:
@@ -389,3 +406,138 @@ def test_a_stop_while_held_is_left_only_by_a_new_press_a_reset_disables() -> Non
     assert not s.enable(0.4, True)[0]  # the reset did not make the refresh a press
     s.enable(0.5, False)
     assert s.enable(0.6, True)[0] and s.state is MotionState.IDLE
+
+
+# ---------------------------------------------------------------- a lapse is no release
+
+
+def refused_for_the_lapse(s: Supervisor, t: float) -> None:
+    """A true at ``t`` is refused for the lapse and changes nothing: no press (no state
+    change, no drive reset), no refresh (the hold stays off), the lapse stands."""
+    state, reason, actions = s.state, s.reason, list(s.drive_actions)
+    assert s.enable(t, True) == (False, LAPSED)
+    assert (s.state, s.reason, list(s.drive_actions)) == (state, reason, actions)
+    assert not s.enable_held and s.lapsed == LAPSED
+    for mode in (MotionState.MOVING, MotionState.TRACKING):
+        with pytest.raises(MotionRefused, match='motion not allowed'):
+            s.begin(t, mode)
+
+
+@pytest.mark.parametrize('mode', [MotionState.MOVING, MotionState.TRACKING])
+def test_a_lapse_while_moving_soft_stops_and_the_trues_after_it_are_refused(
+        mode: MotionState) -> None:
+    """Issue 32: the link cut while the operator holds the pendant; when it returns, the
+    pendant's refreshes arrive. They are no press: refused, until a false and a true."""
+    s = sup()
+    assert s.enable(0.0, True)[0]
+    s.begin(0.0, mode)
+    s.drive_actions.clear()
+    s.tick(0.4, 0.01)
+    assert s.state is mode
+    s.tick(0.6, 0.01)  # no refresh since 0.0 s: lapsed
+    assert s.state is MotionState.DISABLED
+    assert s.reason == 'enable not refreshed within 0.5 s'
+    assert list(s.drive_actions) == ['stop']
+    t = 0.6
+    for _ in range(20):  # the refreshes after the link is back, every 0.1 s for 2 s
+        t = round(t + 0.1, 6)
+        refused_for_the_lapse(s, t)
+        s.tick(t, 0.01)
+    assert list(s.drive_actions) == ['stop']  # no reset of the drive: nothing restarts
+    assert s.enable(t + 0.1, False)[0]
+    assert s.lapsed is None
+    ok, message = s.enable(t + 0.2, True)
+    assert ok and s.state is MotionState.IDLE, message
+    assert list(s.drive_actions) == ['stop', 'reset']
+    s.begin(t + 0.2, MotionState.MOVING)  # a new press: a correction of its own
+    assert s.state is MotionState.MOVING
+
+
+def test_a_lapse_while_idle_disables_until_released_and_pressed() -> None:
+    s = sup()
+    assert s.enable(0.0, True)[0]
+    s.enable(0.3, True)
+    s.tick(0.7, 0.01)
+    assert s.state is MotionState.IDLE  # refreshed at 0.3 s: held until 0.8 s
+    s.tick(0.81, 0.01)
+    assert s.state is MotionState.DISABLED and 'not refreshed within 0.5 s' in s.reason
+    assert s.drive_actions[-1] == 'stop'
+    refused_for_the_lapse(s, 0.9)
+    s.enable(1.0, False)
+    assert s.enable(1.1, True)[0] and s.state is MotionState.IDLE
+
+
+@pytest.mark.parametrize('event', STOPPING_EVENTS)
+def test_a_hold_refused_across_a_stopping_event_that_lapses_stays_refused_until_a_false(
+        event: str) -> None:
+    """A hold already refused (held since before a stopping event) that lapses is refused
+    for the lapse from then on, after a reset too, until a false."""
+    s = sup()
+    t, why = stopped_by(s, event, MotionState.TRACKING)
+    ok, message = s.enable(t, True)
+    assert not ok and why in message
+    s.tick(round(t + 0.6, 6), 0.01)  # not refreshed since t: lapsed
+    assert s.lapsed == LAPSED and s.held_across is None
+    t = round(t + 0.6, 6)
+    for _ in range(10):
+        t = round(t + 0.1, 6)
+        refused_for_the_lapse(s, t)
+        s.tick(t, 0.01)
+    if s.state is MotionState.STOPPED:
+        ok, message = s.reset(t)
+        assert ok and message == ('reset: motion disabled until the enable is released and '
+                                  'pressed again')
+    refused_for_the_lapse(s, t)  # a reset does not end the lapse
+    s.enable(t + 0.05, False)
+    ok, message = s.enable(t + 0.1, True)
+    assert ok and s.state is MotionState.IDLE, message
+
+
+def test_a_lapse_while_disabled_is_refused_until_a_false() -> None:
+    """A hold refused for want of couch state lapses too: no true after it is a press."""
+    s = sup()
+    assert not s.enable(0.0, True, state_ok=False)[0]
+    s.tick(0.6, None)
+    assert s.state is MotionState.DISABLED and s.lapsed == LAPSED
+    refused_for_the_lapse(s, 0.7)
+    assert not s.drive_actions
+    s.enable(0.8, False)
+    assert s.enable(0.9, True)[0] and s.state is MotionState.IDLE
+
+
+def test_a_lapse_during_an_estop_is_refused_before_the_estop() -> None:
+    s = sup()
+    s.enable(0.0, True)
+    s.estop(0.1)
+    s.tick(0.6, 0.01)
+    assert s.lapsed == LAPSED
+    refused_for_the_lapse(s, 0.7)
+    s.enable(0.8, False)
+    ok, message = s.enable(0.9, True)  # a press, but during the e-stop: refused for it
+    assert not ok and message.startswith('e-stop latched')
+    assert s.lapsed is None
+
+
+def test_the_first_true_ever_is_a_press() -> None:
+    s = sup()
+    assert s.lapsed is None and not s.enable_held
+    ok, message = s.enable(0.0, True)
+    assert ok and s.state is MotionState.IDLE, message
+    assert list(s.drive_actions) == ['reset']
+
+
+def test_a_true_refused_for_the_lapse_neither_refreshes_nor_clears_it() -> None:
+    """The trues after a lapse do not start a hold: were they a refresh, a tick between
+    them would find no lapse, and were they a press the couch would move."""
+    s = sup()
+    s.enable(0.0, True)
+    s.tick(0.6, 0.01)
+    t = 0.6
+    for _ in range(12):  # 0.05 s apart, well within the timeout, for 0.6 s
+        t = round(t + 0.05, 6)
+        refused_for_the_lapse(s, t)
+        s.tick(t, 0.01)
+    assert s.held_until_s == 0.5  # the last refresh taken, at 0.0 s
+    ok, message = s.reset(t)
+    assert ok and message == 'nothing to reset (disabled)'
+    refused_for_the_lapse(s, t)

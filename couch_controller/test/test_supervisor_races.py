@@ -13,7 +13,10 @@ interleaving:
 - no restart without a new press: while the enable is held since before a stop, e-stop or
   fault (or was pressed while an e-stop or fault was latched), the supervisor may not move,
   whatever resets came meanwhile; the hold ends only with a false or a tick that finds it
-  not refreshed within the timeout, and a press after that, couch state arriving, enables.
+  not refreshed within the timeout (a lapse), and a press after that, couch state arriving,
+  enables;
+- a lapse is no release (issue 32): after it every true is refused with the lapse's reason,
+  and the supervisor may not move, until a false.
 """
 
 from __future__ import annotations
@@ -50,6 +53,8 @@ class SupervisorRaces(RuleBasedStateMachine):
         self.held = False
         self.last_true_s = -np.inf
         self.across = False
+        # A tick found the hold not refreshed within the timeout; ended only by a false.
+        self.lapsed = False
 
     def stopping_event(self) -> None:
         if self.held:
@@ -77,8 +82,12 @@ class SupervisorRaces(RuleBasedStateMachine):
                 self.sup.state is MotionState.IDLE:
             self.begun_this_press = 0
         if not on:
-            self.held = self.across = False
+            self.held = self.across = self.lapsed = False
             return
+        if self.lapsed:
+            assert not accepted and message.startswith('the enable lapsed'), message
+            assert self.sup.state is before
+            return  # no press, no refresh
         self.held, self.last_true_s = True, self.t
         if before in (MotionState.ESTOP, MotionState.FAULT):
             self.across = True
@@ -113,7 +122,8 @@ class SupervisorRaces(RuleBasedStateMachine):
         before = self.sup.state
         self.sup.tick(self.t, age, error)
         if self.held and self.t > self.last_true_s + TIMEOUT_S:
-            self.held = self.across = False  # let go
+            self.held = self.across = False  # lapsed: no release
+            self.lapsed = True
         if self.sup.state is MotionState.FAULT and before is not MotionState.FAULT:
             self.stopping_event()
 
@@ -125,6 +135,7 @@ class SupervisorRaces(RuleBasedStateMachine):
             return
         assert not self.latched
         assert not self.across
+        assert not self.lapsed
         if mode is MotionState.MOVING:
             self.begun_this_press += 1
             assert self.begun_this_press <= 1
@@ -149,10 +160,11 @@ class SupervisorRaces(RuleBasedStateMachine):
 
     @invariant()
     def no_restart_without_a_new_press(self) -> None:
-        if self.across:
+        if self.across or self.lapsed:
             assert self.sup.state not in ACTIVE
         assert self.sup.enable_held == self.held
         assert (self.sup.held_across is not None) == self.across
+        assert (self.sup.lapsed is not None) == self.lapsed
 
 
 TestSupervisorRaces = SupervisorRaces.TestCase
