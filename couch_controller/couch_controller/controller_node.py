@@ -692,6 +692,8 @@ class ControllerNode(CouchNode):
                   'arms_sent': str(self.arms.sent),
                   'arm_press': str(self.press),
                   'commander_conflict': self.conflict,
+                  # Why every true is refused until a false (the enable lapsed), or ''.
+                  'enable_lapsed': sup.lapsed or '',
                   **self.state_values()}
         response = ex.tracking.compensation
         if response is not None:

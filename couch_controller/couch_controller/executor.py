@@ -28,11 +28,14 @@ correction request and its result, as ``motion.Supervisor`` holds the motion sta
   enable: after a stop, an e-stop or a fault (the operator's, the drive's own as reported,
   the watchdogs', too many refused tumour positions) and its reset, neither tracking nor a
   correction moves the couch while the enable held since before it is refreshed; it must be
-  released and pressed again (:class:`~couch_controller.motion.Supervisor`).
+  released and pressed again (:class:`~couch_controller.motion.Supervisor`). So too after a
+  lapse of the enable (not refreshed within its timeout: a lost link, a stopped client),
+  however fresh the tumour positions: the trues that arrive after it are refused until a
+  false.
 - After a hold-up of the node (a tick more than half the state timeout after the last), the
   watchdogs judge the world as at the last punctual tick for one state timeout, and a waiting
   request waits for a punctual tick: the couch states and enables that arrived meanwhile are
-  still on their way in.
+  still on their way in (a held enable is not taken for lapsed).
 
 Times are arguments (s, on the node's clock; stamps in ns); nothing here imports rclpy or
 reads a clock, so every path runs in plain pytest (``couch_controller/test/test_executor.py``).

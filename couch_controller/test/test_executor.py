@@ -948,17 +948,92 @@ def test_tracking_restarts_after_the_enable_is_released_and_pressed_again(event:
 
 
 @pytest.mark.parametrize('event', EVENTS)
-def test_tracking_restarts_after_the_enable_is_let_go_and_pressed_again(event: str) -> None:
+def test_tracking_restarts_after_the_enable_is_let_go_released_and_pressed_again(
+        event: str) -> None:
+    """Let go (not refreshed for longer than the timeout), the hold lapses; a lapse is no
+    release (issue 32: the next true was a press), so a true is refused until a false, and
+    the true after the false restarts tracking."""
     room = Room()
     stop_tracking(room, event)
     room.holding = False  # not refreshed for longer than the timeout (0.5 s)
     let_go = stream(room, 0.7, [0.0, 0.003, 0.0])
     assert not [a for a in let_go if isinstance(a, PublishReference | PublishSetpoint)]
+    assert room.ex.enable(True, room.t).message == LAPSED
+    room.take(room.ex.enable(False, room.t).actions)
+    answer_calls(room)
     room.press()
     answer_calls(room)
     actions = stream(room, 0.2, [0.0, 0.003, 0.0])
     assert ('idle', 'tracking') in transitions(actions)
     assert [a for a in actions if isinstance(a, PublishReference)]
+
+
+#: What a true after a lapse of the enable (0.5 s) is refused with.
+LAPSED = ('the enable lapsed (not refreshed within 0.5 s: a lost link or a stopped client); '
+          'release it and press it again')
+
+
+def test_tracking_does_not_restart_on_the_trues_after_a_lapse_of_the_enable() -> None:
+    """Issue 32: the link from the console is cut while the operator holds the pendant and
+    the couch tracks; the hold lapses and tracking soft-stops. The tumour positions keep
+    arriving fresh (the imaging is on the couch's side of the cut), and when the link
+    returns the pendant's refreshes arrive: they are no press. Tracking does not restart,
+    no reference goes out and the drive is not reset, until a false and a true."""
+    room = Room()
+    room.ready()
+    stream(room, 0.2, [0.0, 0.0, 0.0])
+    assert room.ex.supervisor.state is MotionState.TRACKING
+    room.holding = False  # the link is cut: no refresh reaches the controller
+    start = len(room.log)
+    cut = stream(room, 0.7, [0.0, 0.003, 0.0])
+    assert ('tracking', 'disabled') in transitions(cut)
+    assert room.ex.supervisor.reason == 'enable not refreshed within 0.5 s'
+    assert DriveAction.STOP in drive_calls(cut)
+    answer_calls(room)
+    for _ in range(20):  # the link is back: the pendant's refreshes, for 2 s
+        reply = room.ex.enable(True, room.t)
+        assert (reply.success, reply.message, reply.actions) == (False, LAPSED, [])
+        stream(room, 0.1, [0.0, 0.003, 0.0])
+    after = room.log[start:]
+    (lapse,) = statuses(after, StatusName.MOTION)  # tracking → disabled
+    since = after[after.index(lapse):]
+    assert not [a for a in since if isinstance(a, PublishReference | PublishSetpoint)]
+    assert DriveAction.RESET not in drive_calls(after)
+    assert room.ex.supervisor.state is MotionState.DISABLED
+    assert transitions(after) == [('tracking', 'disabled')]
+    refused = result(room.request(UP_2MM), CorrectionResult.REJECTED)
+    assert refused.values[StatusKey.REASON].startswith('motion not allowed: couch disabled')
+    # Released and pressed again: tracking resumes.
+    room.take(room.ex.enable(False, room.t).actions)
+    assert room.ex.supervisor.lapsed is None
+    room.press()
+    assert DriveAction.RESET in drive_calls(room.log[-3:])
+    answer_calls(room)
+    actions = stream(room, 0.2, [0.0, 0.003, 0.0])
+    assert ('idle', 'tracking') in transitions(actions)
+    assert [a for a in actions if isinstance(a, PublishReference)]
+
+
+def test_refreshes_queued_behind_a_hold_up_of_the_node_are_no_lapse() -> None:
+    """The node held up 0.7 s (longer than the enable timeout) while the operator held the
+    enable: the refreshes sent meanwhile arrive after the tick that ends the hold-up, which
+    judges the enable as at the last punctual tick. No lapse, no stop."""
+    room = Room()
+    room.ready()
+    stream(room, 0.2, [0.0, 0.0, 0.0])
+    assert room.ex.supervisor.state is MotionState.TRACKING
+    room.t += 0.7
+    held_up = room.take(room.ex.tick(room.t))
+    # The tumour positions are 0.7 s old: tracking holds (ends), motion stays enabled.
+    assert transitions(held_up) == [('tracking', 'idle')]
+    reply = room.ex.enable(True, room.t)  # the queued refreshes come in
+    assert reply.success, reply.message
+    room.take(reply.actions)
+    room.pressed_s = room.t
+    actions = stream(room, 1.0, [0.0, 0.0, 0.0])
+    assert room.ex.supervisor.lapsed is None
+    assert transitions(actions) == [('idle', 'tracking')]  # with the fresh positions
+    assert DriveAction.STOP not in drive_calls(held_up + actions)
 
 
 def test_a_correction_does_not_start_on_a_refresh_after_an_estop_and_its_reset() -> None:
