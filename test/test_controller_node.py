@@ -123,6 +123,10 @@ def test_bad_requests_are_rejected_and_the_couch_holds(room: Callable[..., Probe
 
 
 def test_enable_timeout_stop_estop_and_reset(room: Callable[..., Probe]) -> None:
+    """The enable not refreshed (a lapse), stop, e-stop and reset, as the README says. A
+    lapse is no release (issue 32: the refreshes after it counted as a press and moved the
+    couch again): the trues after it are refused until a false, so the probe sends one
+    before it holds the enable again."""
     # The test is about the operator's inputs, not the following error: on a loaded machine
     # the simulated couch can fall behind an 80 mm move by more than the default 10 mm.
     probe = room('pps', 'following_error_m:=0.05')
@@ -143,6 +147,12 @@ def test_enable_timeout_stop_estop_and_reset(room: Callable[..., Probe]) -> None
     assert moved < 1e-5
     y = probe.joints[-1][1]
     assert 0.0 < y < 0.08 - 1e-3  # stopped part way
+    # The lapse stands: a true is refused for it, and /diagnostics says so, until a false.
+    refused = probe.press(True)
+    assert not refused.success and refused.message == LAPSED, refused.message
+    assert probe.spin(lambda: lapse_reported(probe) == LAPSED, 5)
+    assert probe.press(False).success
+    assert probe.spin(lambda: lapse_reported(probe) == '', 5)
     # Stop while held: stopped, enable must be released and pressed again.
     probe.holding = True
     assert probe.spin(lambda: probe.motion_state() == 'idle', 5)
@@ -186,6 +196,43 @@ def test_enable_timeout_stop_estop_and_reset(room: Callable[..., Probe]) -> None
     probe.repress()
     stamp = probe.request(pose_from_correction([0.0, 0.0, 0.003], [0, 0, 0]))
     assert probe.result(stamp, (CorrectionResult.SETTLED,), 30).values['result'] == CorrectionResult.SETTLED
+
+
+#: What a true after a lapse of the enable (0.5 s) is refused with.
+LAPSED = ('the enable lapsed (not refreshed within 0.5 s: a lost link or a stopped client); '
+          'release it and press it again')
+
+
+def lapse_reported(probe: Probe) -> str | None:
+    """The controller's ``enable_lapsed`` on its latest /diagnostics (None: none yet)."""
+    status = probe.diagnostic(names.STATUS_MOTION)
+    return None if status is None else status.values.get('enable_lapsed')
+
+
+def test_couch_send_correction_held_up_past_the_enable_timeout_stops_and_says_so(
+        room: Callable[..., Probe], suite_process: Callable[..., NodeProcess]) -> None:
+    """Issue 32: ``couch_send_correction --hold-enable`` held up mid-move (SIGSTOP, 2.5 s:
+    a stopped client, as a cut link would be) lets its hold lapse; the move soft-stops.
+    Resumed, its refreshes are no press: it is refused, reports the controller's reason and
+    exits 1, and it sends the false, so no lapse is left for the next operator."""
+    probe = room('pps', 'following_error_m:=0.05')
+    client = suite_process('couch_controller', 'couch_send_correction', '--translation-mm',
+                           '0', '80', '0', '--wait', '--hold-enable', '--timeout-s', '40')
+    assert probe.spin(lambda: probe.motion_state() == 'moving', 60), client.output()
+    freeze(client, probe, 2.5)
+    assert probe.spin(lambda: client.returncode is not None, 30), client.output()
+    output = client.output()
+    assert client.returncode == 1, output
+    assert f'the controller refused a refresh of the held enable: {LAPSED}' in output, output
+    motion = [s.message for s in probe.statuses if s.name == StatusName.MOTION]
+    assert any('enable not refreshed within 0.5 s' in m for m in motion), motion
+    # While it was held up, the controller said the enable had lapsed; its false ended that.
+    said = [s.values.get('enable_lapsed') for s in probe.diagnostics
+            if s.name == names.STATUS_MOTION]
+    assert LAPSED in said, said
+    assert probe.spin(lambda: lapse_reported(probe) == '', 5)
+    assert probe.press(True).success  # a press: nothing of the client's hold is left
+    assert probe.spin(lambda: probe.motion_state() == 'idle', 5)
 
 
 def freeze(process: NodeProcess, probe: Probe, seconds: float) -> None:

@@ -298,6 +298,8 @@ class DriveAction(enum.StrEnum):
 
 #: States in which motion may be commanded.
 ACTIVE = (MotionState.IDLE, MotionState.MOVING, MotionState.TRACKING)
+#: How the refusal of a true after a lapse of the enable begins.
+ENABLE_LAPSED = 'the enable lapsed'
 
 
 @dataclass(frozen=True)
@@ -372,7 +374,7 @@ class Supervisor:
         every true is refused until a false."""
         self.enable_held = False
         self.held_across = None  # the lapse refuses the trues now, until the same false
-        self.lapsed = (f'the enable lapsed (not refreshed within '
+        self.lapsed = (f'{ENABLE_LAPSED} (not refreshed within '
                        f'{self.settings.enable_timeout_s:g} s: a lost link or a stopped '
                        'client); release it and press it again')
 

@@ -11,10 +11,15 @@ couch_kinematics' ``pose_from_correction``), waits for the controller's status a
 it (accepted with the predicted move time, or rejected with the reason). With ``--wait`` it
 also waits until the couch has settled and prints the final residual, checked against the
 tolerances given here as well. ``--hold-enable`` keeps ``/couch/enable`` pressed while it
-runs (a hold-to-run pendant), and releases it at the end.
+runs (a hold-to-run pendant), and releases it (a false) at the end, on every way out once a
+true of its own may have started a hold. A refresh the controller refuses (the enable
+lapsed: not refreshed within the controller's timeout, as when the link or this process
+was held up; or held since before a stop) ends the run with the controller's reason: the
+couch does not move on that hold again. A press refused because the enable lapsed before
+this run held it is not retried, and that lapse is not released here: it is its holder's.
 
-Exit status: 0 on success, 1 on rejection, abort or timeout (with the reason), 2 for
-invalid arguments.
+Exit status: 0 on success, 1 on rejection, abort, timeout or a refused refresh of the held
+enable (with the reason), 2 for invalid arguments.
 """
 
 from __future__ import annotations
@@ -25,6 +30,7 @@ import sys
 import textwrap
 import time
 from collections.abc import Callable, Sequence
+from typing import Any
 
 import numpy as np
 import rclpy
@@ -32,6 +38,7 @@ from diagnostic_msgs.msg import DiagnosticStatus
 from geometry_msgs.msg import TransformStamped
 from std_srvs.srv import SetBool
 
+from couch_controller.motion import ENABLE_LAPSED
 from couch_interfaces import names, qos
 from couch_interfaces.conversions import (
     StampedTransform,
@@ -49,8 +56,9 @@ _SUMMARY = (
     'the table top in iec_fixed: translation, then ROT about the vertical, PITCH about the '
     "lateral and ROLL about the longitudinal axis), prints the controller's answer "
     '(accepted with the predicted move time, or rejected with the reason) and, with --wait,'
-    ' the settled residual. --hold-enable keeps /couch/enable pressed while it runs. Exit '
-    'status 0 on success, 1 on rejection, abort or timeout, 2 for invalid arguments.'
+    ' the settled residual. --hold-enable keeps /couch/enable pressed while it runs (a '
+    'refresh the controller refuses ends the run). Exit status 0 on success, 1 on '
+    'rejection, abort, timeout or a refused refresh, 2 for invalid arguments.'
 )
 _EXAMPLE = ('couch_send_correction --translation-mm 3 -2 4 --rotation-deg 1 0.5 -0.8 --wait'
             ' --hold-enable')
@@ -63,6 +71,50 @@ EXIT_INVALID = 2
 ENABLE_PERIOD_S = 0.15
 
 
+class HeldEnable:
+    """What the controller's answers to this run's trues say (no ROS: the answers are
+    read from futures as they complete).
+
+    ``held``: a true of this run's was taken, or refused with the hold going on, or its call
+    ended without an answer (it may have been taken): a false is owed at the end, as a hold
+    left to lapse would refuse the next operator's press. A true refused for a lapse is
+    no hold of this run's, unless it held before (then the lapse is its own).
+    ``refused``: why the controller refused the first refused refresh (None: none was).
+    """
+
+    def __init__(self) -> None:
+        self.held = False
+        self.refused: str | None = None
+        self._unanswered: list[tuple[Any, bool]] = []  # (future, whether a refresh)
+
+    def sent(self, future: Any, refresh: bool) -> None:
+        self._unanswered.append((future, refresh))
+
+    @property
+    def waiting(self) -> bool:
+        """A true is not answered yet."""
+        return bool(self._unanswered)
+
+    @property
+    def owes_release(self) -> bool:
+        """A hold of this run's may be on: send the false."""
+        return self.held or self.waiting
+
+    def collect(self) -> None:
+        """Read the answers that have come."""
+        for entry in [e for e in self._unanswered if e[0].done()]:
+            self._unanswered.remove(entry)
+            future, refresh = entry
+            answer = future.result()
+            if answer is None:  # the call ended without an answer: it may have been taken
+                self.held = True
+                continue
+            if answer.success or not answer.message.startswith(ENABLE_LAPSED):
+                self.held = True
+            if refresh and not answer.success and self.refused is None:
+                self.refused = answer.message
+
+
 class CorrectionClient(CouchNode):
     def __init__(self) -> None:
         super().__init__('couch_send_correction')
@@ -72,7 +124,8 @@ class CorrectionClient(CouchNode):
         self.create_subscription(DiagnosticStatus, names.TOPIC_CORRECTION_STATUS, self._on_status,
                                  qos.LATCHED_STATUS)
         self.enable = self.create_client(SetBool, names.SERVICE_ENABLE)
-        self.holding = False
+        self.holding = False  # refreshing the enable
+        self.answers = HeldEnable()
         self._last_enable = -math.inf
 
     def _on_status(self, msg: DiagnosticStatus) -> None:
@@ -84,16 +137,40 @@ class CorrectionClient(CouchNode):
     def press(self, on: bool):  # noqa: ANN201 - an rclpy Future or None
         if self.enable.service_is_ready():
             self._last_enable = time.monotonic()
-            return self.enable.call_async(SetBool.Request(data=on))
+            future = self.enable.call_async(SetBool.Request(data=on))
+            if on:
+                self.answers.sent(future, refresh=self.holding)
+            return future
         return None
 
+    @property
+    def refused(self) -> str | None:
+        """Why the controller refused a refresh of the held enable (None: it did not)."""
+        return self.answers.refused
+
     def _refresh_enable(self) -> None:
-        if self.holding and time.monotonic() - self._last_enable >= ENABLE_PERIOD_S:
+        self.answers.collect()
+        if (self.holding and self.refused is None
+                and time.monotonic() - self._last_enable >= ENABLE_PERIOD_S):
             self.press(True)
 
     def spin_until(self, condition: Callable[[], bool], timeout_s: float) -> bool:
-        """Spin (refreshing a held enable) until ``condition()`` or ``timeout_s``."""
-        return spin_until(self, condition, timeout_s, 0.02, self._refresh_enable)
+        """Spin (refreshing a held enable) until ``condition()``, a refused refresh or
+        ``timeout_s``."""
+        return spin_until(self, lambda: self.refused is not None or condition(), timeout_s,
+                          0.02, self._refresh_enable)
+
+    def release(self) -> None:
+        """Stop refreshing, read the answers still due (0.5 s at most) and, if a true of
+        this run's may have started a hold, send the false and wait for it (1 s at most)."""
+        self.holding = False
+        answers = self.answers
+        spin_until(self, lambda: not answers.waiting, 0.5, 0.02, answers.collect)
+        answers.collect()
+        if answers.owes_release:
+            future = self.press(False)
+            if future is not None:
+                spin_until(self, future.done, 1.0, 0.02)
 
     def status_for(self, stamp_ns: int, results: Sequence[str]):  # noqa: ANN201
         for status in self.statuses:
@@ -132,72 +209,88 @@ def main(argv: Sequence[str] | None = None) -> int:
     init_ros()
     node = CorrectionClient()
     log_environment(node)
+    code = EXIT_FAILED
     try:
-        if not node.spin_until(lambda: node.publisher.get_subscription_count() > 0,
-                               min(args.timeout_s, 10.0)):
-            print(f'couch_send_correction: nobody subscribes to '
-                  f'{names.TOPIC_CORRECTION_REQUEST} (is couch_controller running?)',
-                  file=sys.stderr)
-            return EXIT_FAILED
-        if args.hold_enable:
-            if not node.spin_until(node.enable.service_is_ready, 10.0):
-                print(f'couch_send_correction: no {names.SERVICE_ENABLE} service',
-                      file=sys.stderr)
-                return EXIT_FAILED
-            # Press until the controller accepts (it refuses while it has no couch state).
-            deadline = time.monotonic() + 10.0
-            while True:
-                future = node.press(True)
-                if future is not None:
-                    node.spin_until(future.done, 2.0)
-                if future is not None and future.done() and future.result().success:
-                    break
-                if time.monotonic() > deadline:
-                    reason = future.result().message if future and future.done() else 'no answer'
-                    print(f'couch_send_correction: motion not enabled: {reason}', file=sys.stderr)
-                    return EXIT_FAILED
-                node.spin_until(lambda: False, 0.2)
-            node.holding = True
-        stamp_ns = node.get_clock().now().nanoseconds
-        node.publisher.publish(transform_to_msg(StampedTransform.from_matrix(correction, stamp_ns)))
-        found = node.spin_until(
-            lambda: node.status_for(stamp_ns, ANSWERS) is not None, 5.0)
-        if not found:
-            print('couch_send_correction: no answer from the controller within 5 s',
-                  file=sys.stderr)
-            return EXIT_FAILED
-        answer = node.status_for(stamp_ns, ANSWERS)
-        print(answer.message)
-        if answer.values[StatusKey.RESULT] == CorrectionResult.REJECTED:
-            return EXIT_FAILED
-        if not args.wait:
-            return EXIT_OK
-        if not node.spin_until(lambda: node.status_for(stamp_ns, OUTCOMES) is not None,
-                               args.timeout_s):
-            print(f'couch_send_correction: not settled within {args.timeout_s:g} s',
-                  file=sys.stderr)
-            return EXIT_FAILED
-        final = node.status_for(stamp_ns, OUTCOMES)
-        print(final.message)
-        if final.values[StatusKey.RESULT] != CorrectionResult.SETTLED:
-            return EXIT_FAILED
-        residual_mm = float(final.values['residual_mm'])
-        residual_deg = float(final.values['residual_deg'])
-        ok = residual_mm <= args.tolerance_mm and residual_deg <= args.tolerance_deg
-        print(f'residual {residual_mm:.4f} mm, {residual_deg:.5f} deg: '
-              + ('within' if ok else 'OUTSIDE') + f' {args.tolerance_mm:g} mm, '
-              f'{args.tolerance_deg:g} deg')
-        return EXIT_OK if ok else EXIT_FAILED
+        code = _correct(node, args, correction)
     except KeyboardInterrupt:
-        return EXIT_FAILED
+        pass
     finally:
-        if node.holding:
-            node.holding = False
-            node.press(False)
-            node.spin_until(lambda: False, 0.1)
-        node.destroy_node()
-        rclpy.try_shutdown()
+        try:
+            node.release()
+        finally:
+            node.destroy_node()
+            rclpy.try_shutdown()
+    if node.refused is not None:
+        print(f'couch_send_correction: the controller refused a refresh of the held enable: '
+              f'{node.refused}', file=sys.stderr)
+        code = EXIT_FAILED
+    return code
 
+
+def _correct(node: CorrectionClient, args: argparse.Namespace, correction: np.ndarray) -> int:
+    """Send the correction and follow it; the exit status (the caller releases the enable)."""
+    if not node.spin_until(lambda: node.publisher.get_subscription_count() > 0,
+                           min(args.timeout_s, 10.0)):
+        print(f'couch_send_correction: nobody subscribes to '
+              f'{names.TOPIC_CORRECTION_REQUEST} (is couch_controller running?)',
+              file=sys.stderr)
+        return EXIT_FAILED
+    if args.hold_enable:
+        if not node.spin_until(node.enable.service_is_ready, 10.0):
+            print(f'couch_send_correction: no {names.SERVICE_ENABLE} service', file=sys.stderr)
+            return EXIT_FAILED
+        # Press until the controller accepts (it refuses while it has no couch state); a
+        # lapse before this run held the enable is not retried: it stands until a false.
+        deadline = time.monotonic() + 10.0
+        while True:
+            future = node.press(True)
+            if future is not None:
+                node.spin_until(future.done, 2.0)
+            answer = future.result() if future is not None and future.done() else None
+            if answer is not None and answer.success:
+                break
+            lapsed = answer is not None and answer.message.startswith(ENABLE_LAPSED)
+            if lapsed or time.monotonic() > deadline:
+                reason = answer.message if answer is not None else 'no answer'
+                node.answers.collect()
+                if lapsed and not node.answers.held:
+                    reason += ' (a hold from before this run: a false on /couch/enable ends it)'
+                print(f'couch_send_correction: motion not enabled: {reason}', file=sys.stderr)
+                return EXIT_FAILED
+            node.spin_until(lambda: False, 0.2)
+        node.holding = True
+    stamp_ns = node.get_clock().now().nanoseconds
+    node.publisher.publish(transform_to_msg(StampedTransform.from_matrix(correction, stamp_ns)))
+    found = node.spin_until(lambda: node.status_for(stamp_ns, ANSWERS) is not None, 5.0)
+    if node.refused is not None:
+        return EXIT_FAILED  # main says why
+    if not found:
+        print('couch_send_correction: no answer from the controller within 5 s', file=sys.stderr)
+        return EXIT_FAILED
+    answer = node.status_for(stamp_ns, ANSWERS)
+    print(answer.message)
+    if answer.values[StatusKey.RESULT] == CorrectionResult.REJECTED:
+        return EXIT_FAILED
+    if not args.wait:
+        return EXIT_OK
+    found = node.spin_until(lambda: node.status_for(stamp_ns, OUTCOMES) is not None,
+                            args.timeout_s)
+    if node.refused is not None:
+        return EXIT_FAILED
+    if not found:
+        print(f'couch_send_correction: not settled within {args.timeout_s:g} s', file=sys.stderr)
+        return EXIT_FAILED
+    final = node.status_for(stamp_ns, OUTCOMES)
+    print(final.message)
+    if final.values[StatusKey.RESULT] != CorrectionResult.SETTLED:
+        return EXIT_FAILED
+    residual_mm = float(final.values['residual_mm'])
+    residual_deg = float(final.values['residual_deg'])
+    ok = residual_mm <= args.tolerance_mm and residual_deg <= args.tolerance_deg
+    print(f'residual {residual_mm:.4f} mm, {residual_deg:.5f} deg: '
+          + ('within' if ok else 'OUTSIDE') + f' {args.tolerance_mm:g} mm, '
+          f'{args.tolerance_deg:g} deg')
+    return EXIT_OK if ok else EXIT_FAILED
 
 if __name__ == '__main__':
     raise SystemExit(main())
