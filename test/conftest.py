@@ -8,6 +8,7 @@ requests, tumour positions) and a recorder (joint states, statuses, tracking err
 
 from __future__ import annotations
 
+import collections
 import os
 import subprocess
 import time
@@ -35,7 +36,14 @@ from couch_interfaces.processes import NodeProcess
 
 
 class Probe:
-    """The test's side of the room: an operator, an imaging system and a recorder."""
+    """The test's side of the room: an operator, an imaging system and a recorder.
+
+    ``holding``: the probe refreshes the enable (every 0.15 s, while it spins). A hold let
+    go of for longer than the controller's timeout has lapsed, and a lapse is no release:
+    the refreshes after it are refused until a false (``press(False)``, or ``repress()``).
+    The refused refreshes are counted by reason (``refresh_refusals``) and told in
+    ``story()``: a hold that lapsed unintended (the test process held up) shows there.
+    """
 
     def __init__(self, node: object, spin_until: Callable[..., bool], model: str) -> None:
         self.node, self._spin = node, spin_until
@@ -46,6 +54,8 @@ class Probe:
         self.errors: list[tuple[int, np.ndarray]] = []
         self.holding = False
         self._last_press = -1e9
+        self._refreshes: list = []  # the refreshes not answered yet
+        self.refresh_refusals: collections.Counter[str] = collections.Counter()
         self.processes: dict[str, NodeProcess] = {}
         node.create_subscription(JointState, names.TOPIC_JOINT_STATES, self._on_joints, qos.STATE)
         # The newest motion status and /diagnostics status per name, kept as they arrive:
@@ -100,11 +110,20 @@ class Probe:
 
     def spin(self, condition: Callable[[], bool], timeout_s: float) -> bool:
         def check() -> bool:
+            if self._refreshes and self._refreshes[0].done():
+                self._read_refreshes()
             if self.holding and time.monotonic() - self._last_press > 0.15:
-                self.enable.call_async(SetBool.Request(data=True))
+                self._refreshes.append(self.enable.call_async(SetBool.Request(data=True)))
                 self._last_press = time.monotonic()
             return condition()
         return self._spin(self.node, check, timeout_s)
+
+    def _read_refreshes(self) -> None:
+        for future in [f for f in self._refreshes if f.done()]:
+            self._refreshes.remove(future)
+            answer = future.result()
+            if answer is not None and not answer.success:
+                self.refresh_refusals[answer.message] += 1
 
     def tumour(self, position_m: object, stamp_ns: int | None = None) -> None:
         """Publish one tumour position (displacement, m), stamped now unless given."""
@@ -170,8 +189,12 @@ class Probe:
                 runs[-1][2] += 1
             else:
                 runs.append([shape, s.message, 1])
-        return '\n'.join(m if n == 1 else f'{m} (and {n - 1} more like it)'
-                         for _, m, n in runs[-last:])
+        told = '\n'.join(m if n == 1 else f'{m} (and {n - 1} more like it)'
+                          for _, m, n in runs[-last:])
+        self._read_refreshes()
+        refused = ''.join(f'\nrefresh of the enable refused {n}×: {m}'
+                          for m, n in self.refresh_refusals.items())
+        return told + refused
 
     def motion_state(self) -> str:
         return self._motion

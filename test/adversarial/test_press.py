@@ -6,6 +6,12 @@ while the first keeps refreshing its enable, never released. Tracking restarted 
 0.1 s of the reset and moved the couch 3 mm: the refresh counted as a press. Now the couch
 must hold (1 µm on the plant's own joint states) for 2 s after the reset, every refresh must
 be refused with the reason, and only a release and a new press lets tracking resume.
+
+And the probe of issue 32: the link from the console cut while the operator holds the
+pendant and the couch tracks (no refresh reaches the controller for 1.5 s, the tumour
+positions keep coming). The hold lapses and tracking stops; when the link returns, the
+pendant's refreshes must not restart it: each is refused for the lapse, the couch holds,
+and only a release and a new press lets tracking resume.
 """
 
 from __future__ import annotations
@@ -55,8 +61,8 @@ def call(probe: Probe, client: object) -> Trigger.Response:
 def test_a_refresh_after_an_estop_and_a_second_clients_reset_does_not_restart_tracking(
         room: Callable[..., Probe]) -> None:
     # A 2 s enable timeout: the refreshes come from this process, which also streams the
-    # tumour; held up past 0.5 s on a busy machine, it would really have let go, and its
-    # next refresh would rightly be a press.
+    # tumour; held up past 0.5 s on a busy machine, its hold would really have lapsed, and
+    # its refreshes would rightly be refused for that.
     probe = room('pps', 'enable_timeout_s:=2.0')
     second = {s: probe.node.create_client(Trigger, getattr(names, f'SERVICE_{s.upper()}'))
               for s in ('estop', 'reset')}
@@ -87,6 +93,54 @@ def test_a_refresh_after_an_estop_and_a_second_clients_reset_does_not_restart_tr
                        'it again'}, reasons
     assert STARTED not in transitions(probe)[seen:]
     assert probe.motion_state() == 'disabled', transitions(probe)[seen:]
+
+    # Released and pressed again: tracking resumes and follows the tumour (3 mm).
+    assert probe.press(False).success
+    pressed = probe.press(True)
+    assert pressed.success, pressed.message
+    start, seen = len(probe.joints), len(transitions(probe))
+    resumed = refreshing(probe, 2.5, AWAY_M)
+    assert all(r.success for r in resumed), {r.message for r in resumed}
+    assert STARTED in transitions(probe)[seen:], transitions(probe)[seen:]
+    moved = probe.moved_since(start)
+    assert 0.002 < moved < 0.004, f'tracking moved the couch {moved * 1e3:.3f} mm'
+    for name, process in probe.processes.items():
+        assert process.returncode is None, f'{name} died:\n{process.output()}'
+
+
+def streaming(probe: Probe, seconds: float, position_m: object) -> None:
+    """For ``seconds``: a tumour position every 0.1 s, and no refresh of the enable."""
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        probe.tumour(position_m)
+        probe.spin(lambda: False, 0.1)
+
+
+def test_the_refreshes_after_a_lapse_of_the_enable_do_not_restart_tracking(
+        room: Callable[..., Probe]) -> None:
+    # A 1 s enable timeout, for the same reason as above: only the cut may lapse the hold.
+    probe = room('pps', 'enable_timeout_s:=1.0')
+    lapsed = ('the enable lapsed (not refreshed within 1 s: a lost link or a stopped '
+              'client); release it and press it again')
+    probe.holding = True
+    assert probe.spin(lambda: probe.motion_state() == 'idle', 10)
+    probe.holding = False  # refreshing() refreshes, and reads every answer
+    refreshing(probe, 1.0, (0.0, 0.0, 0.0))
+    assert probe.motion_state() == 'tracking', transitions(probe)
+
+    streaming(probe, 1.5, (0.0, 0.0, 0.0))  # the link is cut: no refresh arrives
+    assert probe.motion_state() == 'disabled', transitions(probe)
+    assert 'tracking → disabled: enable not refreshed within 1 s' in transitions(probe)
+    assert probe.brakes_on(5.0) or probe.still(0.5) < HOLD
+    start, seen = len(probe.joints), len(transitions(probe))
+    after = refreshing(probe, 2.0, AWAY_M)  # the link is back; the tumour moves 3 mm
+    moved = probe.moved_since(start)
+    assert moved <= HOLD, f'the couch moved {moved * 1e3:.3f} mm after the link returned'
+    assert after and {(r.success, r.message) for r in after} == {(False, lapsed)}, \
+        {r.message for r in after}
+    assert transitions(probe)[seen:] == []
+    status = probe.diagnostic(names.STATUS_MOTION)
+    assert status is not None and status.values.get('enable_lapsed') == lapsed, status
 
     # Released and pressed again: tracking resumes and follows the tumour (3 mm).
     assert probe.press(False).success

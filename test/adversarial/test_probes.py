@@ -139,8 +139,9 @@ def test_implausible_tumour_positions_are_refused_and_then_tracking_stops(
 def test_a_repeated_request_executes_once_and_a_flood_moves_one_correction(
         room: Callable[..., Probe]) -> None:
     # A 2 s enable timeout: the test's presses come from a process that floods requests at
-    # 200 Hz, and on a busy machine a press once came 0.5 s late; the lapse released the
-    # enable, the next press was a new one and rightly took a second correction.
+    # 200 Hz, and on a busy machine a press once came 0.5 s late; the lapse then released
+    # the enable, and the next refresh, a new press, took a second correction (a lapse is
+    # no release now: the refreshes after it are refused until a false, issue 32).
     probe = room('pps', 'enable_timeout_s:=2.0')
     probe.holding = True
     assert probe.spin(lambda: probe.motion_state() == 'idle', 10)

@@ -26,6 +26,7 @@ from pathlib import Path
 
 import yaml
 
+from couch_controller.motion import ENABLE_LAPSED
 from couch_interfaces import names, qos
 from couch_interfaces.processes import NodeProcess, find_executable
 from couch_interfaces.realtime import RealtimeRequest, make_process_ordinary, make_process_realtime
@@ -104,6 +105,11 @@ def run_room_demo(model: str, hardware: str, out_dir: Path, trace_s: float,
     # and move buttons of a clinical couch: after each correction the operator lets go of
     # the enable and presses it again for the next (RELEASE_S later).
     release_until = [-math.inf]
+    # The refreshes sent since the last release, not answered yet. A hold not refreshed
+    # within the controller's timeout (this process held up, as on a busy machine) has
+    # lapsed, and a lapse is no release: the controller refuses every true until a false.
+    # The operator then does what it says: lets go of the enable and presses it again.
+    refreshes: list = []
 
     def on_correction(msg: DiagnosticStatus) -> None:
         values = status_from_msg(msg).values
@@ -114,6 +120,7 @@ def run_room_demo(model: str, hardware: str, out_dir: Path, trace_s: float,
         if result in OUTCOMES or (
                 result == CorrectionResult.REJECTED and values.get(StatusKey.RETRY) == 'true'):
             release_until[0] = time.monotonic() + RELEASE_S
+            refreshes.clear()
             if enable.service_is_ready():
                 enable.call_async(SetBool.Request(data=False))
 
@@ -122,8 +129,18 @@ def run_room_demo(model: str, hardware: str, out_dir: Path, trace_s: float,
 
     def hold_enable() -> None:
         now = time.monotonic()
+        for future in [f for f in refreshes if f.done()]:
+            refreshes.remove(future)
+            answer = future.result()
+            if (answer is not None and not answer.success
+                    and answer.message.startswith(ENABLE_LAPSED) and now >= release_until[0]):
+                say(f'operator: {answer.message}')
+                refreshes.clear()  # answers to trues sent before this release
+                release_until[0] = now + RELEASE_S
+                enable.call_async(SetBool.Request(data=False))
+                return
         if enable.service_is_ready() and now >= release_until[0] and now - last_press[0] > 0.15:
-            enable.call_async(SetBool.Request(data=True))
+            refreshes.append(enable.call_async(SetBool.Request(data=True)))
             last_press[0] = now
 
     def spin(seconds: float, until=lambda: False) -> bool:  # noqa: ANN001
