@@ -10,6 +10,8 @@ topics as the couch host received them). All hosts of a bed share the machine's 
 
 from __future__ import annotations
 
+import math
+import re
 import sys
 import time
 from collections.abc import Callable, Sequence
@@ -57,6 +59,15 @@ def joint_positions(bag: Path) -> tuple[np.ndarray, np.ndarray]:
     msgs = [m for _, m in data[names.TOPIC_JOINT_STATES]]
     stamps = np.array([m.header.stamp.sec + m.header.stamp.nanosec * 1e-9 for m in msgs])
     return stamps, np.array([list(m.position) for m in msgs])
+
+
+def _logged_s(process: NodeProcess, text: str) -> float | None:
+    """The ROS log time (s since the epoch) of the first line of ``process`` with ``text``."""
+    for line in list(process.lines):
+        found = re.search(r'\[(\d+\.\d+)\]', line)
+        if text in line and found:
+            return float(found.group(1))
+    return None
 
 
 def start_couch(bed: TwoHosts, bag: Path, *args: str) -> NodeProcess:
@@ -150,6 +161,7 @@ def link_cut_run(bed: TwoHosts, work: Path, cut_after_s: float = 1.0, down_s: fl
         cut_s = time.time()
         bed.cut()
         stopped = couch.wait_for_line('enable not refreshed', 5)
+        stop_s = _logged_s(couch, 'enable not refreshed') or math.inf
         time.sleep(down_s - (time.time() - cut_s))
         restored_s = time.time()
         bed.restore()
@@ -170,9 +182,11 @@ def link_cut_run(bed: TwoHosts, work: Path, cut_after_s: float = 1.0, down_s: fl
     before = moving[moving < cut_s]
     during = moving[moving < restored_s]
     last_motion = float(during.max()) if during.size else cut_s
-    rest = positions[(stamps > last_motion) & (stamps < still_s)]
+    # From the link's return until the new press: the pendant's refreshes, refused.
+    rest = positions[(stamps > restored_s) & (stamps < still_s)]
     return {'moved_before_cut': bool(before.size),
             'stop_reported': stopped,
+            'stop_after_cut_s': stop_s - cut_s,
             'at_rest_after_cut_s': last_motion - cut_s,
             'refreshes_heard_again': heard,
             'discovery_back_s': back_s - restored_s,
