@@ -12,7 +12,8 @@ Builds two simulated hosts (``couch_sim.room.two_hosts``: network namespaces wit
 - tracking: a correction and ``--trace-s`` of the demo's liver trace tracked, the operator
   and the tumour source on the console, the reduction from the couch host's bag; the same on
   one host;
-- the link cut at full speed (``--cuts`` times): time to rest after the cut, discovery back
+- the link cut (``--cuts`` times, a correction at full speed and tracking in turn): the
+  controller's stop and the couch at rest after the cut, discovery back
   after the link returns, motion from rest until a new press, the new press taken;
 - a rogue on the console (setpoints, reference poses, arms signed with the room key, the
   drive's services): the couch's motion and the drive services it reached.
@@ -92,7 +93,8 @@ def main() -> int:
                                                 if not isinstance(v, str)}
                 cuts = []
                 for k in range(args.cuts):
-                    cut = link_cut_run(bed, work / f'cut{k}')
+                    during = 'correction' if k % 2 == 0 else 'tracking'
+                    cut = link_cut_run(bed, work / f'cut{k}', during, TRACE)
                     cuts.append({k: v for k, v in cut.items() if not isinstance(v, str)})
                 result['link_cuts'] = cuts
                 rogue = rogue_run(bed, work / 'rogue')

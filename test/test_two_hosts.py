@@ -97,20 +97,23 @@ def test_a_correction_and_a_minute_of_tracking_across_the_link(bed: TwoHosts,
         answers
 
 
+@pytest.mark.parametrize('during', ['correction', 'tracking'])
 def test_a_cut_link_stops_the_couch_and_it_does_not_move_again_until_a_new_press(
-        bed: TwoHosts, tmp_path: Path) -> None:
-    """A long correction (60 mm, the legs at full speed) and the link cut 1 s into it. The
+        bed: TwoHosts, tmp_path: Path, during: str) -> None:
+    """A long correction (60 mm, the legs at full speed), or tracking the liver trace, and
+    the link cut 1 s into it. The
     enable held across the link expires within its 0.5 s: the controller stops the couch,
     which brakes to rest; the operator's pendant goes on refreshing. The link back, the
     refreshes reach the controller again (discovery back within 5 s) and are refused (the
-    enable lapsed): 0 µm of motion until the operator releases and presses again, and then
-    motion is enabled.
+    enable lapsed): 0 µm of motion until the operator releases and presses again (tracking
+    does not restart, though fresh tumour positions arrive from the console again), and
+    then motion is enabled.
 
     At rest (every joint under 0.1 mm/s) 1.9 s after the cut, not the issue's 1.0 s: the
     stop 0.45 s after the cut, the trajectory's braking 0.27 s, then the simulated Protura's
     servo catching up its following error (2.8 mm at 20 mm/s) for a second; the bound here
     is that figure with margin, until the plant brakes from its measured state (issue 33)."""
-    run = link_cut_run(bed, tmp_path)
+    run = link_cut_run(bed, tmp_path, during, TRACE)
     said = run['couch'][-4000:]
     assert run['moved_before_cut'] and run['stop_reported'], said
     # The enable's 0.5 s, less the last refresh's age, plus a control tick; margin for load.

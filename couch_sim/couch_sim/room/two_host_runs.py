@@ -143,26 +143,40 @@ def tracking_run(bed: TwoHosts | None, work: Path, trace_file: Path,
             'operator': operator.output(), 'couch': couch.output()}
 
 
-def link_cut_run(bed: TwoHosts, work: Path, cut_after_s: float = 1.0, down_s: float = 3.0,
-                 watch_s: float = 3.0) -> dict[str, Any]:
-    """A 60 mm sideways correction (the legs at full speed), the link cut ``cut_after_s``
-    into it and restored ``down_s`` later; the operator's pendant refreshing all along.
-    Returns when the couch was at rest after the cut, when the refreshes were heard (and
-    refused) again after the link returned, the motion from rest until ``watch_s`` after
-    that, and whether a new press (release, press) enabled motion again."""
+def link_cut_run(bed: TwoHosts, work: Path, during: str = 'correction',
+                 trace_file: Path | None = None, cut_after_s: float = 1.0,
+                 down_s: float = 3.0, watch_s: float = 3.0) -> dict[str, Any]:
+    """The link cut ``cut_after_s`` into a motion and restored ``down_s`` later, the
+    operator's pendant refreshing all along. ``during``: ``correction``, a 60 mm sideways
+    correction (the legs at full speed); ``tracking``, the liver trace ``trace_file`` replayed
+    on the console and tracked (its tumour positions go on arriving after the link returns).
+    Returns when the controller stopped and the couch was at rest after the cut, when the
+    refreshes were heard (and refused) again after the link returned, the motion from then
+    until ``watch_s`` later, and whether a new press (release, press) enabled motion again."""
+    if during not in ('correction', 'tracking'):
+        raise ValueError(f'during must be correction or tracking, got {during!r}')
     work.mkdir(parents=True, exist_ok=True)
     bag = work / 'room'
     couch = start_couch(bed, bag)
-    operator = bed.start(CONSOLE, tool('operator', '60', '--correction-mm', '0', '60', '0'))
+    correction = ('--correction-mm', '0', '60', '0') if during == 'correction' else ()
+    operator = bed.start(CONSOLE, tool('operator', '60', *correction))
     try:
-        if not couch.wait_for_line('correction started', 30):
-            raise RuntimeError('no correction:\n' + operator.output() + couch.output())
+        if during == 'tracking':
+            if trace_file is None:
+                raise ValueError('tracking needs a trace_file')
+            trace_bag = work / 'trace'
+            write_trace_bag(load_trace(trace_file, 'kim').head(40.0), trace_bag, time.time_ns())
+            bed.start(CONSOLE, [find_executable('couch_sim', 'couch_replay'), '--ros-args',
+                                '-p', f'bag:={trace_bag}', '-p', 'restamp:=true'])
+        started = 'correction started' if during == 'correction' else 'tracking started'
+        if not couch.wait_for_line(started, 30):
+            raise RuntimeError(f'no {during}:\n' + operator.output() + couch.output())
         time.sleep(cut_after_s)
         cut_s = time.time()
         bed.cut()
         stopped = couch.wait_for_line('enable not refreshed', 5)
         stop_s = _logged_s(couch, 'enable not refreshed') or math.inf
-        time.sleep(down_s - (time.time() - cut_s))
+        time.sleep(max(down_s - (time.time() - cut_s), 0.0))
         restored_s = time.time()
         bed.restore()
         heard = wait_for(lambda: 'lapsed' in operator.output(), 10)
@@ -180,11 +194,12 @@ def link_cut_run(bed: TwoHosts, work: Path, cut_after_s: float = 1.0, down_s: fl
     speed = np.abs(np.diff(positions, axis=0)).max(axis=1) / np.maximum(np.diff(stamps), 1e-6)
     moving = stamps[1:][speed > MOVING_M_S]
     before = moving[moving < cut_s]
-    during = moving[moving < restored_s]
-    last_motion = float(during.max()) if during.size else cut_s
+    during_cut = moving[moving < restored_s]
+    last_motion = float(during_cut.max()) if during_cut.size else cut_s
     # From the link's return until the new press: the pendant's refreshes, refused.
     rest = positions[(stamps > restored_s) & (stamps < still_s)]
-    return {'moved_before_cut': bool(before.size),
+    return {'during': during,
+            'moved_before_cut': bool(before.size),
             'stop_reported': stopped,
             'stop_after_cut_s': stop_s - cut_s,
             'at_rest_after_cut_s': last_motion - cut_s,
