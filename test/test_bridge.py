@@ -604,7 +604,11 @@ def test_the_bridge_follows_only_while_armed_and_stops_the_device_when_the_arm_e
     probe.spin(lambda: False, 0.5)
     assert np.abs(probe.joints[-1] - here).max() == 0.0
     stream = ArmStream(ros_node, read_room_key(), [probe.setpoint_pub, probe.pose_pub])
-    timer = ros_node.create_timer(0.02, lambda: stream.arm(names.DRIVE_NODES))  # type: ignore[attr-defined]
+    # Each arm a press of its own, as conftest's arm_drives: this process runs at the
+    # default policy, and on a loaded machine went without the processor for longer than an
+    # arm lasts; the drive then takes no arm of that press again (as it must).
+    timer = ros_node.create_timer(  # type: ignore[attr-defined]
+        0.02, lambda: stream.arm(names.DRIVE_NODES, press=stream.sent + 1))
     assert probe.spin(lambda: probe.find(0, armed='true') is not None or stream.sent > 10, 10)
     send()
     assert probe.spin(lambda: np.abs(probe.joints[-1] - goal).max() < 1e-5, 20), bridge.output()

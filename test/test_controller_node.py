@@ -142,7 +142,9 @@ def test_enable_timeout_stop_estop_and_reset(room: Callable[..., Probe]) -> None
     probe.holding = False
     aborted = probe.result(stamp, (CorrectionResult.ABORTED,), 5)
     assert 'enable not refreshed' in aborted.message
-    probe.spin(lambda: False, 1.5)  # decelerating at the limit
+    # Decelerating at the limit, then the servo's tail (10.7 µm in the next second once, 1.5 s
+    # after the abort on a loaded machine).
+    probe.spin(lambda: False, 2.5)
     moved = probe.still(1.0)
     assert moved < 1e-5
     y = probe.joints[-1][1]

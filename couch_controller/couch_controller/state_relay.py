@@ -27,8 +27,8 @@ from sensor_msgs.msg import JointState
 from couch_interfaces import names, qos
 from couch_interfaces.conversions import Level, Status, status_to_msg
 from couch_interfaces.hosts import RELAYED_PREFIX
-from couch_interfaces.node_support import CouchNode, run_node
-from couch_interfaces.params import NodeHelp
+from couch_interfaces.node_support import CouchNode, declare_parameters, run_node
+from couch_interfaces.params import NodeHelp, ParameterSpec
 
 #: The drive's topics the console needs, each with its message type.
 RELAYED = ((names.TOPIC_JOINT_STATES, JointState), (names.TOPIC_TABLE_TOP_POSE, PoseStamped))
@@ -39,6 +39,9 @@ def relayed_name(topic: str) -> str:
     return RELAYED_PREFIX + topic.removeprefix('/couch')
 
 
+#: It has none: it relays what it is given, as it is.
+PARAMETERS: tuple[ParameterSpec, ...] = ()
+
 HELP = NodeHelp(
     'couch_state_relay',
     'On the couch host of a room on two hosts: republishes the drive\'s /couch/joint_states '
@@ -46,7 +49,7 @@ HELP = NodeHelp(
     '/couch/relayed/table_top_pose for the console (the drive itself is bound to the '
     'loopback interface). One way: it subscribes to nothing else and serves nothing. '
     'Reports its counts on /diagnostics each second.',
-    (),
+    PARAMETERS,
     'couch_state_relay',
 )
 
@@ -54,6 +57,7 @@ HELP = NodeHelp(
 class StateRelay(CouchNode):
     def __init__(self) -> None:
         super().__init__('couch_state_relay')
+        declare_parameters(self, PARAMETERS)
         self.counts = {topic: 0 for topic, _ in RELAYED}
         self.last_s: dict[str, float] = {}
         for topic, kind in RELAYED:

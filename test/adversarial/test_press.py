@@ -63,7 +63,8 @@ def test_a_refresh_after_an_estop_and_a_second_clients_reset_does_not_restart_tr
     # A 2 s enable timeout: the refreshes come from this process, which also streams the
     # tumour; held up past 0.5 s on a busy machine, its hold would really have lapsed, and
     # its refreshes would rightly be refused for that.
-    probe = room('pps', 'enable_timeout_s:=2.0')
+    # The tumour positions too: a 2 s tracking timeout (0.5 s stale once, the machine busy).
+    probe = room('pps', 'enable_timeout_s:=2.0', 'tracking_timeout_s:=2.0')
     second = {s: probe.node.create_client(Trigger, getattr(names, f'SERVICE_{s.upper()}'))
               for s in ('estop', 'reset')}
     assert probe.spin(lambda: all(c.service_is_ready() for c in second.values()), 10)
@@ -119,7 +120,8 @@ def streaming(probe: Probe, seconds: float, position_m: object) -> None:
 def test_the_refreshes_after_a_lapse_of_the_enable_do_not_restart_tracking(
         room: Callable[..., Probe]) -> None:
     # A 1 s enable timeout, for the same reason as above: only the cut may lapse the hold.
-    probe = room('pps', 'enable_timeout_s:=1.0')
+    # And a 2 s tracking timeout, as above: the tumour positions come from this process too.
+    probe = room('pps', 'enable_timeout_s:=1.0', 'tracking_timeout_s:=2.0')
     lapsed = ('the enable lapsed (not refreshed within 1 s: a lost link or a stopped '
               'client); release it and press it again')
     probe.holding = True

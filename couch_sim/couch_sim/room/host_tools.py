@@ -7,10 +7,13 @@ to read.
     python -m couch_sim.room.host_tools publish TOPIC SECONDS
         publishes an empty JointState on TOPIC at 100 Hz
     python -m couch_sim.room.host_tools operator SECONDS [--correction-mm X Y Z] [--release-first]
+                                                 [--press-again] [--priority 35]
         the operator's pendant: holds /couch/enable (a true every 0.1 s) for SECONDS and
         prints each answer that differs from the last (``enable ok|refused|unreachable
         MESSAGE``); with ``--correction-mm`` it requests that correction once the enable is
-        taken; with ``--release-first`` it sends a false before its first true (a new press)
+        taken; with ``--release-first`` it sends a false before its first true (a new press);
+        with ``--press-again`` it lets go and presses again after a refusal for a lapse (a
+        person at the pendant). It runs at SCHED_FIFO 35 where allowed, as the demo's operator
     python -m couch_sim.room.host_tools rogue SECONDS
         a rogue: for SECONDS publishes setpoints 2 mm from the couch's zero, reference
         poses 2 mm up, arms signed with the room key (when it can read one) naming every
@@ -47,6 +50,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     operator.add_argument('seconds', type=float)
     operator.add_argument('--correction-mm', type=float, nargs=3)
     operator.add_argument('--release-first', action='store_true')
+    operator.add_argument('--press-again', action='store_true',
+                          help='when a refresh is refused for a lapse of the enable, let go '
+                          'and press again (a person at the pendant; without it, the lapse holds)')
+    operator.add_argument('--priority', type=int, default=35,
+                          help='SCHED_FIFO priority where allowed (0: the default policy); a '
+                          "pendant's switch is not delayed by a busy computer")
     rogue = sub.add_parser('rogue')
     rogue.add_argument('seconds', type=float)
     args = parser.parse_args(argv)
@@ -110,22 +119,28 @@ def _operator(node: Any, args: argparse.Namespace) -> int:
 
     from couch_interfaces import names, qos
     from couch_interfaces.conversions import StampedTransform, transform_to_msg
+    from couch_interfaces.realtime import RealtimeRequest, make_process_realtime
     from couch_kinematics.poses import pose_from_correction
 
+    if args.priority:
+        for problem in make_process_realtime(RealtimeRequest(priority=args.priority)).problems:
+            _say(f'operator: {problem}')
     enable = node.create_client(SetBool, names.SERVICE_ENABLE)
     requests = node.create_publisher(TransformStamped, names.TOPIC_CORRECTION_REQUEST,
                                      qos.COMMAND)
     state: dict[str, Any] = {'last': '', 'taken': False, 'sent': not args.correction_mm, 'pending': None,
              'released': not args.release_first, 'next_s': 0.0}
 
-    def answer(future: Any) -> None:
+    def answer(future: Any, on: bool) -> None:
         state['pending'] = None
         result = future.result()
         line = f'enable {"ok" if result.success else "refused"} {result.message}'
         if line.split(' until ')[0] != state['last'].split(' until ')[0]:
             _say(line)
         state['last'] = line
-        state['taken'] = state['taken'] or (result.success and state['released'])
+        state['taken'] = state['taken'] or (result.success and on)
+        if args.press_again and not result.success and 'lapsed' in result.message:
+            state['released'] = False  # the next call is a false, then a press
 
     def each() -> None:
         now = time.monotonic()
@@ -151,7 +166,7 @@ def _operator(node: Any, args: argparse.Namespace) -> int:
         on = state['released']
         state['released'] = True
         future = enable.call_async(SetBool.Request(data=on))
-        future.add_done_callback(answer)
+        future.add_done_callback(lambda done, on=on: answer(done, on))
         state['pending'] = future
         state['next_s'] = now + 0.1
 

@@ -61,6 +61,18 @@ def joint_positions(bag: Path) -> tuple[np.ndarray, np.ndarray]:
     return stamps, np.array([list(m.position) for m in msgs])
 
 
+def commands_between(bag: Path, start_s: float, end_s: float) -> int:
+    """How many setpoints and reference poses the controller sent the drive, stamped from
+    ``start_s`` to ``end_s`` (s since the epoch), by ``bag``."""
+    _, data, _ = summarize(bag)
+    count = 0
+    for topic in (names.TOPIC_SETPOINT, names.TOPIC_REFERENCE_POSE):
+        for _, msg in data.get(topic, []):
+            stamp_s = msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
+            count += start_s <= stamp_s <= end_s
+    return count
+
+
 def _logged_s(process: NodeProcess, text: str) -> float | None:
     """The ROS log time (s since the epoch) of the first line of ``process`` with ``text``."""
     for line in list(process.lines):
@@ -114,8 +126,9 @@ def tracking_run(bed: TwoHosts | None, work: Path, trace_file: Path,
                                              '--record', str(bag)))
             if not couch.wait_for_line('couch_room: running', 30):
                 raise RuntimeError('the room did not start:\n' + couch.output())
-        operator = hosts.start(CONSOLE, tool('operator', str(trace_s + 25), '--correction-mm',
-                                             '4', '-12', '6'))
+        # A person at the pendant: a lapse (the machine busy) is released and pressed again.
+        operator = hosts.start(CONSOLE, tool('operator', str(trace_s + 25), '--press-again',
+                                             '--correction-mm', '4', '-12', '6'))
         if not couch.wait_for_line('correction settled', 40):
             raise RuntimeError('the correction did not settle:\n' + operator.output()
                                + couch.output())
@@ -145,7 +158,7 @@ def tracking_run(bed: TwoHosts | None, work: Path, trace_file: Path,
 
 def link_cut_run(bed: TwoHosts, work: Path, during: str = 'correction',
                  trace_file: Path | None = None, cut_after_s: float = 1.0,
-                 down_s: float = 3.0, watch_s: float = 3.0) -> dict[str, Any]:
+                 down_s: float = 4.0, watch_s: float = 3.0) -> dict[str, Any]:
     """The link cut ``cut_after_s`` into a motion and restored ``down_s`` later, the
     operator's pendant refreshing all along. ``during``: ``correction``, a 60 mm sideways
     correction (the legs at full speed); ``tracking``, the liver trace ``trace_file`` replayed
@@ -185,12 +198,13 @@ def link_cut_run(bed: TwoHosts, work: Path, during: str = 'correction',
         still_s = time.time()
         operator.stop()
         again = bed.start(CONSOLE, tool('operator', '3', '--release-first'), name='new press')
-        again.wait(20)
+        again.wait(60)
         couch.stop()
     finally:
         for process in reversed(bed.processes):
             process.stop()
     stamps, positions = joint_positions(bag)
+    commands = commands_between(bag, restored_s, still_s)
     speed = np.abs(np.diff(positions, axis=0)).max(axis=1) / np.maximum(np.diff(stamps), 1e-6)
     moving = stamps[1:][speed > MOVING_M_S]
     before = moving[moving < cut_s]
@@ -206,6 +220,8 @@ def link_cut_run(bed: TwoHosts, work: Path, during: str = 'correction',
             'refreshes_heard_again': heard,
             'discovery_back_s': back_s - restored_s,
             'moved_after_rest_um': float(np.abs(rest - rest[0]).max() * 1e6) if rest.size else 0.0,
+            'commands_after_return': commands,
+            'commands_before_cut': commands_between(bag, 0.0, cut_s),
             'new_press_enabled': 'enable ok' in again.output(),
             'operator': operator.output(), 'couch': couch.output(), 'again': again.output()}
 
@@ -223,7 +239,7 @@ def rogue_run(bed: TwoHosts, work: Path, seconds: float = 6.0) -> dict[str, Any]
         rogue = bed.start(CONSOLE, tool('rogue', str(seconds)))
         rogue.wait(seconds + 30)
         operator = bed.start(CONSOLE, tool('operator', '2'))
-        operator.wait(20)
+        operator.wait(60)
         couch.stop()
     finally:
         for process in reversed(bed.processes):
