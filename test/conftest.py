@@ -43,6 +43,11 @@ class Probe:
     the refreshes after it are refused until a false (``press(False)``, or ``repress()``).
     The refused refreshes are counted by reason (``refresh_refusals``) and told in
     ``story()``: a hold that lapsed unintended (the test process held up) shows there.
+    While ``holding``, a refresh refused for a lapse is followed by a release and a new
+    press, as a person at the pendant would do (``press_again``, default True): this test
+    process runs at the default policy, and a busy machine held it up past the 0.5 s
+    (a test then waited for a press that never came). A test of the lapse itself holds the
+    enable by hand (``holding`` False) or sets ``press_again`` False.
     """
 
     def __init__(self, node: object, spin_until: Callable[..., bool], model: str) -> None:
@@ -53,6 +58,9 @@ class Probe:
         self.diagnostics: list = []  # every status of every /diagnostics array
         self.errors: list[tuple[int, np.ndarray]] = []
         self.holding = False
+        self.press_again = True
+        self._let_go = 0  # the probe's own let-goes after a lapse
+        self._sent_after: dict[int, int] = {}  # a refresh's id: the let-goes before it
         self._last_press = -1e9
         self._refreshes: list = []  # the refreshes not answered yet
         self.refresh_refusals: collections.Counter[str] = collections.Counter()
@@ -113,7 +121,9 @@ class Probe:
             if self._refreshes and self._refreshes[0].done():
                 self._read_refreshes()
             if self.holding and time.monotonic() - self._last_press > 0.15:
-                self._refreshes.append(self.enable.call_async(SetBool.Request(data=True)))
+                future = self.enable.call_async(SetBool.Request(data=True))
+                self._sent_after[id(future)] = self._let_go
+                self._refreshes.append(future)
                 self._last_press = time.monotonic()
             return condition()
         return self._spin(self.node, check, timeout_s)
@@ -124,6 +134,15 @@ class Probe:
             answer = future.result()
             if answer is not None and not answer.success:
                 self.refresh_refusals[answer.message] += 1
+                # Only for a true sent since the last let-go: the answers of those sent
+                # before it are no news, and a second let-go would undo the new press.
+                if (self.holding and self.press_again and 'enable lapsed' in answer.message
+                        and self._sent_after.get(id(future)) == self._let_go):
+                    # Let go, and press again at the next refresh (a false, then a true).
+                    self._let_go += 1
+                    self._refreshes.append(self.enable.call_async(SetBool.Request(data=False)))
+                    self._last_press = time.monotonic()
+            self._sent_after.pop(id(future), None)
 
     def tumour(self, position_m: object, stamp_ns: int | None = None) -> None:
         """Publish one tumour position (displacement, m), stamped now unless given."""

@@ -30,6 +30,8 @@ from couch_sim.room.two_hosts import TwoHosts
 
 #: Faster than this, a joint moves (m/s): far above the plant's noise at rest.
 MOVING_M_S = 1e-4
+#: Slower than this, a joint has all but stopped (5 % of the hexapod's 20 mm/s).
+SLOW_M_S = 1e-3
 
 
 def tool(*args: str) -> list[str]:
@@ -210,6 +212,8 @@ def link_cut_run(bed: TwoHosts, work: Path, during: str = 'correction',
     before = moving[moving < cut_s]
     during_cut = moving[moving < restored_s]
     last_motion = float(during_cut.max()) if during_cut.size else cut_s
+    fast = stamps[1:][(speed > SLOW_M_S) & (stamps[1:] < restored_s)]
+    last_fast = float(fast.max()) if fast.size else cut_s
     # From the link's return until the new press: the pendant's refreshes, refused.
     rest = positions[(stamps > restored_s) & (stamps < still_s)]
     return {'during': during,
@@ -217,6 +221,7 @@ def link_cut_run(bed: TwoHosts, work: Path, during: str = 'correction',
             'stop_reported': stopped,
             'stop_after_cut_s': stop_s - cut_s,
             'at_rest_after_cut_s': last_motion - cut_s,
+            'under_1_mm_s_after_cut_s': last_fast - cut_s,
             'refreshes_heard_again': heard,
             'discovery_back_s': back_s - restored_s,
             'moved_after_rest_um': float(np.abs(rest - rest[0]).max() * 1e6) if rest.size else 0.0,
