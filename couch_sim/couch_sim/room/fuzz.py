@@ -1031,12 +1031,23 @@ class Fuzzer:
                 self.watch.accepted_parameters.append(
                     f'{kind}: {change.node} {change.name} := {change.value!r}')
 
+    def _refresh_answered(self, future: object) -> None:
+        """A refresh refused for a lapse of the enable (this process held up past the
+        controller's 0.5 s on a busy machine): let go and press again at the next refresh,
+        as an operator would; the trues after a lapse are refused until a false."""
+        answer = future.result()  # type: ignore[attr-defined]
+        if (answer is not None and not answer.success and 'enable lapsed' in answer.message
+                and self.holding):
+            self.operator['enable'].call_async(SetBool.Request(data=False))
+            self.last_press_s = time.monotonic()
+
     def refresh_enable(self) -> None:
         """Hold the enable as an operator does: refreshed every ENABLE_PERIOD_S; and the
         second controller's, while it is held."""
         now = time.monotonic()
         if self.holding and now - self.last_press_s >= ENABLE_PERIOD_S:
-            self.operator['enable'].call_async(SetBool.Request(data=True))
+            future = self.operator['enable'].call_async(SetBool.Request(data=True))
+            future.add_done_callback(self._refresh_answered)
             self.last_press_s = now
         if self.second_holding and now - self.second_press_s >= ENABLE_PERIOD_S:
             self.second_enable.call_async(SetBool.Request(data=True))
