@@ -733,7 +733,9 @@ def test_the_short_form_passes_against_the_plant_and_the_controller(tmp_path: Pa
             assert node['ran_to_the_end'] and node['exit_code'] == 0, (name, node)
     assert {'plant', 'controller', 'second_controller.disabled',
             'second_controller.enabled'} <= set(summary['nodes'])
-    assert took_s < 3 * SHORT_PHASE_S + 40, f'{took_s:.0f} s'
+    # It ends by itself: three phases and the start-up (75 s once, in a bare-clone run beside
+    # two model fits on the 2-core machine; about 30 s idle).
+    assert took_s < 3 * SHORT_PHASE_S + 90, f'{took_s:.0f} s'
 
 
 def arm_for_every_publisher(probe: Probe, topic: str) -> None:
