@@ -120,10 +120,15 @@ def test_a_stray_publisher_beside_an_armed_controller_stops_the_drive_following(
     setpoints = probe.node.create_publisher(JointState, names.TOPIC_SETPOINT, qos.COMMAND)
     assert probe.spin(lambda: setpoints.get_subscription_count() > 0, 10)
     sent = publish_for(probe, 1.5, lambda: setpoints.publish(two_mm_setpoint(probe)))
-    assert probe.spin(lambda: plant_value(probe, 'commands_refused_foreign') >= sent, 5), \
+    # Every one refused: for its publisher, or, where this process's hold lapsed on a loaded
+    # machine and the drive was unarmed meanwhile (7 of them once), as unarmed.
+    assert probe.spin(lambda: plant_value(probe, 'commands_refused_foreign')
+                      + plant_value(probe, 'commands_refused_unarmed') >= sent, 5), \
         (sent, probe.diagnostic('couch_plant'))
     status = probe.diagnostic('couch_plant')
-    assert status is not None and 'couch_test_probe' in status.values['last_refusal'], status
+    assert status is not None and plant_value(probe, 'commands_refused_foreign') > 0, status
+    assert ('couch_test_probe' in status.values['last_refusal']
+            or 'not armed' in status.values['last_refusal']), status
     only_the_plant_publishes_joint_states(probe)
     assert probe.moved_since(start) <= HOLD
     alive(probe)
