@@ -718,8 +718,8 @@ def test_the_short_form_passes_against_the_plant_and_the_controller(tmp_path: Pa
     assert 'replayed' in enabled['arming']['plant_arms_refused'] or (
         enabled['arming']['plant_arms_refused'].get('expired', 0)
         > enabled['inputs'].get('arm.expired', 0))
-    # The plant followed the controller (the envelope was tried), for half a second of
-    # commands at least. Not more than it refused for the fuzzer's publishers: on a loaded
+    # The plant followed the controller (the envelope was tried), for a quarter of a second
+    # of commands at least. Not more than it refused for the fuzzer's publishers: on a loaded
     # machine the publishers' windows last longer and the controller, held up past its arms'
     # life, stops until the next press (two loaded bare-clone runs: 252 and 307 refused for a
     # publisher, 89 and 82 followed; idle: about 80 and 300-400; beside two model fits: 243
