@@ -88,7 +88,8 @@ def test_tracking_after_an_aborted_correction_stays_where_the_couch_stopped(
     # couch can fall behind the 80 mm move by more than the default 10 mm. Nor the enable: a
     # 2 s timeout, since the presses come from this process, which a loaded suite's run held
     # up past the default 0.5 s in the first correction (it aborted, and never settled).
-    probe = room('pps', 'following_error_m:=0.05', 'enable_timeout_s:=2.0')
+    probe = room('pps', 'following_error_m:=0.05', 'enable_timeout_s:=2.0',
+                 'tracking_timeout_s:=2.0')
     probe.holding = True
     assert probe.spin(lambda: probe.motion_state() == 'idle', 10)
     first = probe.request(pose_from_correction([0.0, 0.0, 0.003], [0, 0, 0]))
@@ -114,7 +115,8 @@ def test_implausible_tumour_positions_are_refused_and_then_tracking_stops(
         room: Callable[..., Probe]) -> None:
     # A 2 s enable timeout: the presses come from this process, which also streams the
     # tumour, and a loaded suite's run held it up past the default 0.5 s mid-tracking.
-    probe = room('pps', 'enable_timeout_s:=2.0')
+    probe = room('pps', 'enable_timeout_s:=2.0',
+                 'tracking_timeout_s:=2.0')
     probe.holding = True
     assert probe.spin(lambda: probe.motion_state() == 'idle', 10)
     assert tracking_starts(probe), transitions(probe)
@@ -179,8 +181,10 @@ def test_tracking_resumed_after_a_release_does_not_walk_the_couch_away(
     20 mm off, the couch belongs 20 mm off; every release and press of the enable walked it
     another 20 mm."""
     # A 2 s enable timeout: the presses come from this process, which also streams the
-    # tumour, and an idle suite's run once held it up past the default 0.5 s mid-tracking.
-    probe = room('pps', 'enable_timeout_s:=2.0')
+    # tumour, and an idle suite's run once held it up past the default 0.5 s mid-tracking;
+    # a 2 s tracking timeout for the same stream (0.51 s stale once, beside a model fit).
+    probe = room('pps', 'enable_timeout_s:=2.0',
+                 'tracking_timeout_s:=2.0')
     probe.holding = True
     assert probe.spin(lambda: probe.motion_state() == 'idle', 10)
     start = probe.joints[-1].copy()
