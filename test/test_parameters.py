@@ -225,8 +225,15 @@ def test_the_ideal_plant_takes_integers_for_floats_and_checks_changes_at_run_tim
         stamp_ns = node.get_clock().now().nanoseconds - 1_500_000_000  # type: ignore[attr-defined]
         setpoints.publish(joint_state_to_msg(JointSample(HEXAPOD, position, stamp_ns=stamp_ns)))
 
-    publish_old_setpoint(good)
-    assert spin_until(node, lambda: np.array_equal(positions[-1], good), 10), plant.output()
+    # Sent again until taken: this process's arms, at the default policy beside the suite's
+    # real-time rooms, lapsed once just before the one setpoint (refused: not armed).
+    def taken_again(position: np.ndarray) -> bool:
+        if np.array_equal(positions[-1], position):
+            return True
+        publish_old_setpoint(position)
+        return False
+
+    assert spin_until(node, lambda: taken_again(good), 10), plant.output()
     assert params.set('max_setpoint_age_s', 3.0) == (
         False, 'parameter max_setpoint_age_s is a safety bound: at run time it may only be '
                'lowered (now 2 s, asked 3 s); restart couch_ideal_plant with --ros-args -p '

@@ -764,6 +764,7 @@ class Fuzzer:
                                  self.on_same_name_diagnostics, qos.STATE)
         self.holding = False
         self.last_press_s = -math.inf
+        self.let_go = 0  # the operator's let-goes after a lapse of its enable
         self.second_holding = False
         self.second_press_s = -math.inf
         self.executor = SingleThreadedExecutor(context=context)
@@ -1031,13 +1032,16 @@ class Fuzzer:
                 self.watch.accepted_parameters.append(
                     f'{kind}: {change.node} {change.name} := {change.value!r}')
 
-    def _refresh_answered(self, future: object) -> None:
+    def _refresh_answered(self, future: object, let_go: int) -> None:
         """A refresh refused for a lapse of the enable (this process held up past the
         controller's 0.5 s on a busy machine): let go and press again at the next refresh,
-        as an operator would; the trues after a lapse are refused until a false."""
+        as an operator would; the trues after a lapse are refused until a false. Only for a
+        refresh sent since the last such let-go (``let_go``): the answers of those sent
+        before it are no news, and another let-go would undo the new press."""
         answer = future.result()  # type: ignore[attr-defined]
         if (answer is not None and not answer.success and 'enable lapsed' in answer.message
-                and self.holding):
+                and self.holding and let_go == self.let_go):
+            self.let_go += 1
             self.operator['enable'].call_async(SetBool.Request(data=False))
             self.last_press_s = time.monotonic()
 
@@ -1047,7 +1051,7 @@ class Fuzzer:
         now = time.monotonic()
         if self.holding and now - self.last_press_s >= ENABLE_PERIOD_S:
             future = self.operator['enable'].call_async(SetBool.Request(data=True))
-            future.add_done_callback(self._refresh_answered)
+            future.add_done_callback(lambda done, n=self.let_go: self._refresh_answered(done, n))
             self.last_press_s = now
         if self.second_holding and now - self.second_press_s >= ENABLE_PERIOD_S:
             self.second_enable.call_async(SetBool.Request(data=True))

@@ -53,6 +53,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     operator.add_argument('--press-again', action='store_true',
                           help='when a refresh is refused for a lapse of the enable, let go '
                           'and press again (a person at the pendant; without it, the lapse holds)')
+    operator.add_argument('--subscribers', type=int, default=1,
+                          help='request the correction once this many subscribe to it (the '
+                          'controller; 2 with a recorder, which records it then)')
     operator.add_argument('--priority', type=int, default=35,
                           help='SCHED_FIFO priority where allowed (0: the default policy); a '
                           "pendant's switch is not delayed by a busy computer")
@@ -144,7 +147,8 @@ def _operator(node: Any, args: argparse.Namespace) -> int:
 
     def each() -> None:
         now = time.monotonic()
-        if state['taken'] and not state['sent']:
+        if (state['taken'] and not state['sent']
+                and requests.get_subscription_count() >= args.subscribers):
             pose = pose_from_correction(np.asarray(args.correction_mm) * 1e-3, np.zeros(3))
             stamp_ns = node.get_clock().now().nanoseconds
             requests.publish(transform_to_msg(StampedTransform.from_matrix(pose, stamp_ns)))

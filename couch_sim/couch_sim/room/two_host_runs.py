@@ -129,7 +129,9 @@ def tracking_run(bed: TwoHosts | None, work: Path, trace_file: Path,
             if not couch.wait_for_line('couch_room: running', 30):
                 raise RuntimeError('the room did not start:\n' + couch.output())
         # A person at the pendant: a lapse (the machine busy) is released and pressed again.
+        # The request once the recorder subscribes too (it records it then).
         operator = hosts.start(CONSOLE, tool('operator', str(trace_s + 25), '--press-again',
+                                             '--subscribers', '2',
                                              '--correction-mm', '4', '-12', '6'))
         if not couch.wait_for_line('correction settled', 40):
             raise RuntimeError('the correction did not settle:\n' + operator.output()
