@@ -59,8 +59,7 @@ def controller_latency(bed: object | None, requests: int) -> dict[str, object]:
         text = console.output()
         return json.loads(text[text.index('{'):])
     finally:
-        for process in reversed(bed.processes):  # type: ignore[attr-defined]
-            process.stop()
+        bed.stop_processes()  # type: ignore[attr-defined]
 
 
 def main() -> int:

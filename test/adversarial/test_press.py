@@ -58,6 +58,22 @@ def call(probe: Probe, client: object) -> Trigger.Response:
     return future.result()
 
 
+def released_and_pressed_tracking_resumes(probe: Probe) -> None:
+    """Released and pressed again: tracking resumes and follows the tumour (3 mm), and every
+    node still runs."""
+    assert probe.press(False).success
+    pressed = probe.press(True)
+    assert pressed.success, pressed.message
+    start, seen = len(probe.joints), len(transitions(probe))
+    resumed = refreshing(probe, 2.5, AWAY_M)
+    assert all(r.success for r in resumed), {r.message for r in resumed}
+    assert STARTED in transitions(probe)[seen:], transitions(probe)[seen:]
+    moved = probe.moved_since(start)
+    assert 0.002 < moved < 0.004, f'tracking moved the couch {moved * 1e3:.3f} mm'
+    for name, process in probe.processes.items():
+        assert process.returncode is None, f'{name} died:\n{process.output()}'
+
+
 def test_a_refresh_after_an_estop_and_a_second_clients_reset_does_not_restart_tracking(
         room: Callable[..., Probe]) -> None:
     # A 2 s enable timeout: the refreshes come from this process, which also streams the
@@ -97,18 +113,7 @@ def test_a_refresh_after_an_estop_and_a_second_clients_reset_does_not_restart_tr
     assert STARTED not in transitions(probe)[seen:]
     assert probe.motion_state() == 'disabled', transitions(probe)[seen:]
 
-    # Released and pressed again: tracking resumes and follows the tumour (3 mm).
-    assert probe.press(False).success
-    pressed = probe.press(True)
-    assert pressed.success, pressed.message
-    start, seen = len(probe.joints), len(transitions(probe))
-    resumed = refreshing(probe, 2.5, AWAY_M)
-    assert all(r.success for r in resumed), {r.message for r in resumed}
-    assert STARTED in transitions(probe)[seen:], transitions(probe)[seen:]
-    moved = probe.moved_since(start)
-    assert 0.002 < moved < 0.004, f'tracking moved the couch {moved * 1e3:.3f} mm'
-    for name, process in probe.processes.items():
-        assert process.returncode is None, f'{name} died:\n{process.output()}'
+    released_and_pressed_tracking_resumes(probe)
 
 
 def streaming(probe: Probe, seconds: float, position_m: object) -> None:
@@ -146,15 +151,4 @@ def test_the_refreshes_after_a_lapse_of_the_enable_do_not_restart_tracking(
     status = probe.diagnostic(names.STATUS_MOTION)
     assert status is not None and status.values.get('enable_lapsed') == lapsed, status
 
-    # Released and pressed again: tracking resumes and follows the tumour (3 mm).
-    assert probe.press(False).success
-    pressed = probe.press(True)
-    assert pressed.success, pressed.message
-    start, seen = len(probe.joints), len(transitions(probe))
-    resumed = refreshing(probe, 2.5, AWAY_M)
-    assert all(r.success for r in resumed), {r.message for r in resumed}
-    assert STARTED in transitions(probe)[seen:], transitions(probe)[seen:]
-    moved = probe.moved_since(start)
-    assert 0.002 < moved < 0.004, f'tracking moved the couch {moved * 1e3:.3f} mm'
-    for name, process in probe.processes.items():
-        assert process.returncode is None, f'{name} died:\n{process.output()}'
+    released_and_pressed_tracking_resumes(probe)

@@ -146,8 +146,7 @@ def tracking_run(bed: TwoHosts | None, work: Path, trace_file: Path,
     finally:
         local.stop()
         if bed is not None:
-            for process in reversed(bed.processes):
-                process.stop()
+            bed.stop_processes()
     summary, _, _ = summarize(bag)
     return {'reduction': summary['tracking']['reduction'],
             'e_rms_static_mm': summary['tracking']['e_rms_static_mm'],
@@ -205,8 +204,7 @@ def link_cut_run(bed: TwoHosts, work: Path, during: str = 'correction',
         again.wait(60)
         couch.stop()
     finally:
-        for process in reversed(bed.processes):
-            process.stop()
+        bed.stop_processes()
     stamps, positions = joint_positions(bag)
     commands = commands_between(bag, restored_s, still_s)
     speed = np.abs(np.diff(positions, axis=0)).max(axis=1) / np.maximum(np.diff(stamps), 1e-6)
@@ -249,8 +247,7 @@ def rogue_run(bed: TwoHosts, work: Path, seconds: float = 6.0) -> dict[str, Any]
         operator.wait(60)
         couch.stop()
     finally:
-        for process in reversed(bed.processes):
-            process.stop()
+        bed.stop_processes()
     _, positions = joint_positions(bag)
     said = rogue.output()
     return {'moved_um': float(np.abs(positions - positions[0]).max() * 1e6),

@@ -141,6 +141,12 @@ class TwoHosts:
         self.processes.append(process)
         return process
 
+    def stop_processes(self) -> None:
+        """Stop every process started on the hosts, the last started first."""
+        for process in reversed(self.processes):
+            process.stop()
+        self.processes.clear()
+
     def cut(self) -> None:
         """The link down (the console's end: a pulled cable, both sides see it)."""
         _run('ip', '-n', self.namespace(CONSOLE), 'link', 'set', self.interface(CONSOLE), 'down')
@@ -155,9 +161,7 @@ class TwoHosts:
         """Remove the hosts: their holders, namespaces and link (deleting a namespace
         deletes its end of the veth, and with it the pair). Processes started on a host
         are stopped first (they hold its namespaces too)."""
-        for process in reversed(self.processes):
-            process.stop()
-        self.processes.clear()
+        self.stop_processes()
         for holder in self.holders.values():
             if holder.poll() is None:
                 holder.kill()
