@@ -34,6 +34,9 @@ from couch_interfaces.conversions import (
 )
 from couch_interfaces.processes import NodeProcess
 
+#: The controller's enable timeout in a test's room unless the test gives one, s.
+PROBE_ENABLE_TIMEOUT_S = 2.0
+
 
 class Probe:
     """The test's side of the room: an operator, an imaging system and a recorder.
@@ -245,6 +248,12 @@ def room(suite_process: Callable[..., NodeProcess], ros_node: object,
         """The plant node and the controller of ``model``; ``params`` are the controller's
         (``name:=value``), ``plant_params`` the plant's.
 
+        The controller's enable timeout is ``PROBE_ENABLE_TIMEOUT_S`` unless ``params``
+        give one: the probe's hand on the enable is this test process, at the default
+        policy, and beside the suite's real-time rooms it was held up past the default
+        0.5 s (the hold lapsed, and the test failed for what it did not test). The tests of
+        the lapse itself give ``enable_timeout_s:=0.5`` (or another) in ``params``.
+
         The plant sleeps between its steps (``busy_wait_s:=0``), as in ``couch_room``: the
         suite's workers share the machine's cores, and an active wait would take a third of
         one from them. Its steps are then later (p99 about 0.3 ms instead of 0.05 ms), and
@@ -260,6 +269,8 @@ def room(suite_process: Callable[..., NodeProcess], ros_node: object,
             plant_args += ['-p', p]
         plant = suite_process('couch_sim', 'couch_plant', *plant_args)
         args = ['--ros-args', '-p', f'model:={model}', '-p', 'thread_priority:=40']
+        if not any(p.startswith('enable_timeout_s:=') for p in params):
+            args += ['-p', f'enable_timeout_s:={PROBE_ENABLE_TIMEOUT_S}']
         for p in params:
             args += ['-p', p]
         controller = suite_process('couch_controller', 'couch_controller', *args)

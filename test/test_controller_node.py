@@ -129,7 +129,7 @@ def test_enable_timeout_stop_estop_and_reset(room: Callable[..., Probe]) -> None
     before it holds the enable again."""
     # The test is about the operator's inputs, not the following error: on a loaded machine
     # the simulated couch can fall behind an 80 mm move by more than the default 10 mm.
-    probe = room('pps', 'following_error_m:=0.05')
+    probe = room('pps', 'following_error_m:=0.05', 'enable_timeout_s:=0.5')
     big = pose_from_correction([0.0, 0.08, 0.0], [0, 0, 0])  # 80 mm: about 1.8 s of motion
     # Not enabled: refused.
     stamp = probe.request(big)
@@ -217,7 +217,7 @@ def test_couch_send_correction_held_up_past_the_enable_timeout_stops_and_says_so
     a stopped client, as a cut link would be) lets its hold lapse; the move soft-stops.
     Resumed, its refreshes are no press: it is refused, reports the controller's reason and
     exits 1, and it sends the false, so no lapse is left for the next operator."""
-    probe = room('pps', 'following_error_m:=0.05')
+    probe = room('pps', 'following_error_m:=0.05', 'enable_timeout_s:=0.5')
     client = suite_process('couch_controller', 'couch_send_correction', '--translation-mm',
                            '0', '80', '0', '--wait', '--hold-enable', '--timeout-s', '40')
     assert probe.spin(lambda: probe.motion_state() == 'moving', 60), client.output()

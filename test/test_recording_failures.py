@@ -225,7 +225,11 @@ def test_a_removed_bag_folder_stops_the_recorder_and_loses_what_it_held(
     out = recorder.output()
     assert recorder.wait(timeout_s=10) == EXIT_WRITE_FAILED, out[-3000:]
     error = next(line for line in out.splitlines() if 'recording stopped: write failed:' in line)
-    assert f'{bag}/bag_' in error and 'No such file or directory (ENOENT)' in error, error
+    # Whichever write comes first after the removal fails: a split's file or the metadata
+    # the recorder rewrites at each split.
+    failed_path = error.split('write failed: ')[1].split(':')[0]
+    assert (failed_path.startswith(f'{bag}/bag_') or failed_path == f'{bag}/metadata.yaml') \
+        and 'No such file or directory (ENOENT)' in error, error
     assert re.search(r'the bag folder .* is gone: its \d+ file\(s\), \d+ messages, are lost',
                      out), out[-2000:]
     final = final_counts(recorder)

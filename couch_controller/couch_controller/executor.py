@@ -492,6 +492,11 @@ class CorrectionExecutor:
             self._reject(now_s, 'duplicate request: this stamp was executed already'
                          if stamp_ns == executed else 'request older than the last executed one',
                          stamp_ns)
+        elif self._pending is not None and stamp_ns == self._pending[0].stamp_ns:
+            # The same request again while it waits (a repeating sender): it will execute
+            # once; a retry would only be refused again.
+            self._reject(now_s, 'duplicate request: this stamp waits to execute already',
+                         stamp_ns)
         elif self._pending is not None:
             self._reject(now_s, 'couch busy: another request waits for the drive', stamp_ns,
                          retry=True)

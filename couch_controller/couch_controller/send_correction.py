@@ -1,7 +1,7 @@
 """``couch_send_correction``: send one setup correction and report what became of it.
 
     couch_send_correction --translation-mm X Y Z --rotation-deg ROT PITCH ROLL
-                          [--wait] [--hold-enable] [--timeout-s 30]
+                          [--wait] [--hold-enable] [--thread-priority 35] [--timeout-s 30]
                           [--tolerance-mm 0.1] [--tolerance-deg 0.01]
 
 Publishes the correction on ``/couch/correction_request`` (the motion to apply to the table
@@ -17,6 +17,9 @@ lapsed: not refreshed within the controller's timeout, as when the link or this 
 was held up; or held since before a stop) ends the run with the controller's reason: the
 couch does not move on that hold again. A press refused because the enable lapsed before
 this run held it is not retried, and that lapse is not released here: it is its holder's.
+While it holds the enable the client runs under SCHED_FIFO at ``--thread-priority`` (35 by
+default, where the system allows it; 0: the default policy), as a pendant's switch is not
+delayed by a busy computer.
 
 Exit status: 0 on success, 1 on rejection, abort, timeout or a refused refresh of the held
 enable (with the reason), 2 for invalid arguments.
@@ -47,6 +50,7 @@ from couch_interfaces.conversions import (
 )
 from couch_interfaces.errors import ContractError
 from couch_interfaces.node_support import CouchNode, init_ros, log_environment, spin_until
+from couch_interfaces.realtime import OPERATOR_PRIORITY, RealtimeRequest, make_process_realtime
 from couch_interfaces.statuses import ANSWERS, OUTCOMES, CorrectionResult, StatusKey, StatusName
 from couch_kinematics.poses import pose_from_correction
 
@@ -192,6 +196,12 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument('--wait', action='store_true', help='wait until the couch has settled')
     parser.add_argument('--hold-enable', action='store_true',
                         help='hold /couch/enable while running')
+    parser.add_argument('--thread-priority', type=int, default=OPERATOR_PRIORITY,
+                        choices=range(0, 100), metavar='0-99',
+                        help='with --hold-enable: run the client under SCHED_FIFO at this '
+                             f'priority where the system allows it (default {OPERATOR_PRIORITY},'
+                             " below the room's controller at 40), so that its refreshes keep "
+                             'coming within the 0.5 s on a busy machine; 0: the default policy')
     parser.add_argument('--timeout-s', type=float, default=30.0)
     parser.add_argument('--tolerance-mm', type=float, default=0.1)
     parser.add_argument('--tolerance-deg', type=float, default=0.01)
@@ -207,6 +217,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     rot, pitch, roll = (math.radians(v) for v in args.rotation_deg)
     correction = pose_from_correction(np.asarray(args.translation_mm) * 1e-3, [rot, pitch, roll])
     init_ros()
+    if args.hold_enable and args.thread_priority:
+        # A hold-to-run switch no busy machine may delay (see OPERATOR_PRIORITY).
+        for problem in make_process_realtime(RealtimeRequest(priority=args.thread_priority)).problems:
+            print(f'couch_send_correction: {problem}', file=sys.stderr)
     node = CorrectionClient()
     log_environment(node)
     code = EXIT_FAILED

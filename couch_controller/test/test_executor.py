@@ -375,6 +375,24 @@ def test_another_request_is_refused_while_one_waits_and_the_first_is_served() ->
     assert goal == pytest.approx(KIN.inverse(UP_2MM))
 
 
+def test_the_waiting_request_sent_again_is_a_duplicate_and_executes_once() -> None:
+    # A sender that repeats its request (at 200 Hz, a probe found) while it waits for the
+    # drive's reset: each copy is refused as a duplicate, not as busy with a retry.
+    room = Room()
+    room.drive_report()
+    room.press()
+    stamp_ns = round(room.t * 1e9)
+    room.request(UP_2MM, stamp_ns)
+    again = result(room.request(UP_2MM, stamp_ns), CorrectionResult.REJECTED)
+    assert again.values[StatusKey.REASON] == 'duplicate request: this stamp waits to execute already'
+    assert StatusKey.RETRY not in again.values or again.values[StatusKey.RETRY] == 'false'
+    assert room.ex.waiting_stamp_ns == stamp_ns
+    answer = room.answer(DriveAction.RESET)
+    assert result(answer, CorrectionResult.ACCEPTED).values[StatusKey.REQUEST_STAMP_NS] == str(stamp_ns)
+    after = result(room.request(UP_2MM, stamp_ns), CorrectionResult.REJECTED)
+    assert after.values[StatusKey.REASON] == 'duplicate request: this stamp was executed already'
+
+
 def test_a_reset_the_drive_refuses_still_lets_the_waiting_request_start() -> None:
     # Refused or taken, the reset is over: the drive runs as it ran, and the request goes.
     room = Room()

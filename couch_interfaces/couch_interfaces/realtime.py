@@ -34,6 +34,14 @@ from couch_interfaces.params import ParameterSpec
 #: want more than the machine's cores (three test rooms on two cores) starve each other and
 #: everything else, which the default policy would have shared out.
 LOOP_PRIORITY = 50
+#: The SCHED_FIFO priority of an operator's client that holds the enable or arms a drive
+#: itself (the room's operator, ``couch_send_correction --hold-enable``,
+#: ``couch_send_setpoint``): above the recorder, below the controller (40) and the loops
+#: (50). A clinical couch's enable is a switch on the pendant, which no busy computer
+#: delays; a client of the default policy was starved by the real-time loops of a loaded
+#: machine for longer than the controller's 0.5 s enable timeout (or a drive's 0.1 s arm),
+#: and the couch rightly stopped half way.
+OPERATOR_PRIORITY = 35
 #: SCHED_FIFO priorities Linux allows.
 PRIORITY_MIN, PRIORITY_MAX = 1, 99
 #: prctl(2) options that set and get the calling thread's timer slack (linux/prctl.h).

@@ -167,7 +167,9 @@ COMMAND_LEAD_S = 0.2
 COMMAND_LINGER_S = 0.05
 #: The tail goes on, past TAIL_S, until the plant has reported after the phase's last
 #: input (its counts then hold every input), at most this long: s.
-REPORT_WAIT_S = 3.0
+REPORT_WAIT_S = 5.0
+#: Those reports are made this long after the last input at least, s.
+REPORT_AFTER_S = 0.2
 #: A controller of the operator's controller's name must have exited or refused its enable
 #: within this long of its start: s. Its enable is pressed once it reports the conflict, or
 #: this long after its service came up if it does not.
@@ -704,7 +706,10 @@ class Fuzzer:
         self.own_macs: set[str] = set()  # of the arms this tool sent (never captured)
         self.second_values: dict[str, str] = {}
         self.same_name_conflict = ''
-        self.plant_report_s = -math.inf
+        # The stamps (the nodes' clock, ns) of the plant's and the second controller's
+        # latest reports: a phase's tail waits for reports made after its last input.
+        self.plant_report_ns = -1
+        self.second_report_ns = -1
         self.kinematics = kinematics
         self.joint_names = tuple(kinematics.joint_names)
         self.lock = threading.Lock()
@@ -840,7 +845,7 @@ class Fuzzer:
                                             if k.startswith('refused.') or k == 'accepted'}
                 elif status.name == STATUS_PLANT and 'accepted_commands' in values:
                     self.plant_values = values
-                    self.plant_report_s = time.monotonic()
+                    self.plant_report_ns = ns_from_time(msg.header.stamp)
                     if self.watch is not None:
                         self.watch.plant_accepted.append(int(values['accepted_commands']))
                         self.watch.plant_late_steps.append(int(values.get('late_steps', '0')))
@@ -873,6 +878,7 @@ class Fuzzer:
             values = {kv.key: kv.value for kv in raw.values}
             with self.lock:
                 self.second_values = values
+                self.second_report_ns = ns_from_time(msg.header.stamp)
                 if self.watch is not None and values.get('arms_sent', '').isdigit():
                     self.watch.second_arms_sent.append(int(values['arms_sent']))
 
@@ -1169,11 +1175,17 @@ class Fuzzer:
             self.release()
         self.release_second()
         last_input_s = time.monotonic()
+        # Reports stamped after the last input (and the handling of it, REPORT_AFTER_S): on
+        # a busy machine a report that arrives after the last input can have been made
+        # before the node handled it (a forged arm not counted yet).
+        reports_after_ns = self.node.get_clock().now().nanoseconds + int(REPORT_AFTER_S * 1e9)
+        second_pressed = 'second_controller.press' in count_kinds(sent)
         end = last_input_s + TAIL_S
         while not stop.is_set():
             self.check_trials()
             now = time.monotonic()
-            reported = self.plant_report_s > last_input_s + 0.05
+            reported = (self.plant_report_ns > reports_after_ns
+                        and (not second_pressed or self.second_report_ns > reports_after_ns))
             waiting = any(not t.done for t in self.trials)
             if now >= end and (reported and not waiting or now >= end + REPORT_WAIT_S
                                and not waiting):

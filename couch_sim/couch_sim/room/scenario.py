@@ -29,19 +29,18 @@ import yaml
 from couch_controller.motion import ENABLE_LAPSED
 from couch_interfaces import names, qos
 from couch_interfaces.processes import NodeProcess, find_executable
-from couch_interfaces.realtime import RealtimeRequest, make_process_ordinary, make_process_realtime
+from couch_interfaces.realtime import (
+    OPERATOR_PRIORITY,
+    RealtimeRequest,
+    make_process_ordinary,
+    make_process_realtime,
+)
 from couch_interfaces.statuses import OUTCOMES, CorrectionResult, StatusKey, StatusName
 from couch_sim.bags.traces import Trace
 from couch_sim.room.launcher import DEFAULT_PARAMS, Room, replay_spec, room_nodes
 
 #: How long the operator lets go of the enable between two corrections, s.
 RELEASE_S = 0.3
-#: SCHED_FIFO priority of this process (the operator's hand on the enable) while the room
-#: runs: above the recorder, below the controller. A clinical couch's enable is a switch
-#: on the pendant, which no busy computer delays; simulated by a process of the default
-#: policy it was starved by the room's real-time loops on a loaded machine for longer
-#: than the controller's 0.5 s enable timeout, and the correction stopped half way.
-OPERATOR_PRIORITY = 35
 TRACE = Path(__file__).resolve().parent / 'traces' / 'LiverTraj_RegularBreathing70s_robot.txt'
 
 
