@@ -13,6 +13,7 @@ import pytest
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PointStamped, PoseStamped
 from rclpy.executors import SingleThreadedExecutor
+from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rosbags.highlevel import AnyReader
 from sensor_msgs.msg import JointState
 from std_msgs.msg import String
@@ -419,7 +420,13 @@ def test_recorder_takes_a_backlog_in_batches_and_loses_none_of_it(
     recorder = suite_process('couch_sim', 'couch_record', '--ros-args', '-p', f'output:={bag}',
                              '-p', 'discovery_period_s:=0.2')
     node = ros_node
-    poses = node.create_publisher(PoseStamped, names.TOPIC_TABLE_TOP_POSE, qos.STATE)
+    # A writer that keeps the whole backlog (the room's keep the last 100): while the
+    # recorder is stopped the messages wait in its shared-memory port, and where they did
+    # not (a run on a loaded machine recorded only the last 100), the writer resends them
+    # from its history when the recorder runs again. The test is of the recorder's batches.
+    backlog_qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000,
+                             reliability=ReliabilityPolicy.RELIABLE)
+    poses = node.create_publisher(PoseStamped, names.TOPIC_TABLE_TOP_POSE, backlog_qos)
     batches: list[int] = []
 
     def on_diagnostics(msg: DiagnosticArray) -> None:

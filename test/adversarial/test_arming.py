@@ -172,8 +172,13 @@ def test_an_old_setpoint_after_a_loosening_parameter_change_moves_nothing(
 def second_controller(suite_process: Callable[..., NodeProcess],
                       env: dict[str, str] | None = None, name: str = '') -> NodeProcess:
     """Another couch_controller whose operator's services are its own (/second/...), as an
-    engineer testing a pendant would start one; ``name`` renames its node."""
-    args = ['--ros-args', '-p', 'model:=pps']
+    engineer testing a pendant would start one; ``name`` renames its node.
+
+    Scheduled as the room's controller (SCHED_FIFO 40), with the rooms' 2 s enable timeout
+    (conftest's ``PROBE_ENABLE_TIMEOUT_S``): its pendant is this test process, at the default policy,
+    and a lapse of its hold (refused until a false) once left it sending no arms at all."""
+    args = ['--ros-args', '-p', 'model:=pps', '-p', 'thread_priority:=40',
+            '-p', 'enable_timeout_s:=2.0']
     if name:
         args += ['-r', f'__node:={name}']
     for service in ('enable', 'stop', 'estop', 'reset'):
