@@ -99,7 +99,6 @@ from couch_interfaces.environment import apply_suite_defaults, suite_environment
 from couch_interfaces.errors import ContractError
 from couch_interfaces.node_support import CouchNode, isolate_domain
 from couch_interfaces.processes import NodeProcess, find_executable
-from couch_interfaces.realtime import OPERATOR_PRIORITY, RealtimeRequest, make_process_realtime
 from couch_kinematics.base import CouchKinematics
 from couch_kinematics.models import load_model
 from couch_kinematics.poses import pose_residual
@@ -1240,11 +1239,6 @@ def build_parser() -> argparse.ArgumentParser:
                              'default; the summary names them)')
     parser.add_argument('--ready-timeout-s', type=float, default=60.0,
                         help='how long to wait for the stack to answer, s (default 60)')
-    parser.add_argument('--thread-priority', type=int, default=OPERATOR_PRIORITY,
-                        choices=range(0, 100), metavar='0-99',
-                        help='run the fuzzer (the operator holding the enable) under SCHED_FIFO'
-                             f' at this priority where the system allows it (default '
-                             f'{OPERATOR_PRIORITY}); 0: the default policy')
     parser.add_argument('--json', type=Path, help='also write the summary to this file')
     parser.add_argument('--verbose', action='store_true',
                         help="pass the started nodes' output on to stderr")
@@ -1392,14 +1386,6 @@ def main(argv: Sequence[str] | None = None) -> int:
         second_env[ROOM_KEY_VAR] = str(Path(scratch.name) / 'second_room_key')
         create_key(second_env[ROOM_KEY_VAR])
     stack = _start_stack(args.model, args.verbose) if args.start else {}
-    if args.thread_priority:
-        # The fuzzer is the operator too (it holds the enable), as the demo's operator and
-        # couch_send_correction --hold-enable are: at the default policy, beside the room's
-        # real-time loops on a loaded machine, it read none of the controller's reports for
-        # a whole 8 s phase. The controllers it starts later inherit the priority, below
-        # the room's controller's 40.
-        for line in make_process_realtime(RealtimeRequest(priority=args.thread_priority)).problems:
-            say(line)
     context = rclpy.Context()
     rclpy.init(context=context, domain_id=int(os.environ.get('ROS_DOMAIN_ID', '0') or 0),
                signal_handler_options=SignalHandlerOptions.NO)
