@@ -41,7 +41,7 @@ from rclpy.task import Future
 from sensor_msgs.msg import JointState
 from std_srvs.srv import SetBool, Trigger
 
-from couch_controller.correction import CorrectionPlanner
+from couch_controller.correction import MOVE_RESPONSE_TIME_CONSTANT_S, CorrectionPlanner
 from couch_controller.drive_reports import DriveReport
 from couch_controller.errors import SettingsError
 from couch_controller.executor import (
@@ -154,6 +154,9 @@ PARAMETERS = (
                   exclusive_minimum=0.0),
     ParameterSpec('settle_timeout_s', 5.0, 'not settled this long after the predicted end: '
                   'reported', unit='s', exclusive_minimum=0.0),
+    ParameterSpec('move_response_time_constant_s', -1.0, 'the couch\'s lag behind a planned '
+                  'move (first order), in the predicted move time; negative: the model\'s '
+                  'figure (hexapod 0.27 s, others 0)', unit='s', minimum=-1.0, maximum=5.0),
     ParameterSpec('max_translation_m', 0.1, 'largest accepted correction translation',
                   unit='m', exclusive_minimum=0.0),
     ParameterSpec('max_rotation_deg', 10.0, 'largest accepted correction rotation', unit='deg',
@@ -283,7 +286,9 @@ class ControllerNode(CouchNode):
         planner = CorrectionPlanner(self.kinematics, self.kinematics.velocity_limits,
                                     self.kinematics.acceleration_limits,
                                     guard, p['max_translation_m'],
-                                    math.radians(p['max_rotation_deg']))
+                                    math.radians(p['max_rotation_deg']),
+                                    self._move_response_time_constant_s(p),
+                                    p['tolerance_m'], p['tolerance_rad'])
         following = np.array([p['following_error_m'] if u == 'm' else p['following_error_rad']
                               for u in self.kinematics.joint_units])
         try:
@@ -396,6 +401,11 @@ class ControllerNode(CouchNode):
     def _declare_parameters(self) -> dict:
         # Every value is checked against its spec (ranges, choices, finite floats).
         return declare_parameters(self, PARAMETERS)
+
+    def _move_response_time_constant_s(self, p: dict) -> float:
+        """The couch's lag for the predicted move time: the parameter, or the model's."""
+        value = float(p['move_response_time_constant_s'])
+        return value if value >= 0.0 else MOVE_RESPONSE_TIME_CONSTANT_S.get(self.model, 0.0)
 
     @staticmethod
     def _tumour_limits(p: dict) -> TumourLimits:

@@ -23,6 +23,15 @@ from couch_kinematics.base import CouchKinematics
 from couch_kinematics.errors import KinematicsError
 from couch_kinematics.poses import check_pose, pose_residual
 
+#: How the couch's own position loops follow a planned move, as a first-order lag time
+#: constant (``JointMove.response_s``), s, per couch model; a model not named follows its
+#: trajectory closely (the PPS and the tilt-and-roll table, with velocity and acceleration
+#: feedforward, settle within 10 % of it). The Protura-type hexapod's drives have no velocity
+#: feedforward (Jöhl et al.'s feedforward is static) and lag: 0.27 s puts the README's
+#: correction and ten random ones within 5 mm / 2° at 0.90-1.11 of the settle time measured
+#: on the simulated couch (couch_sim's plant; doc/controller.md).
+MOVE_RESPONSE_TIME_CONSTANT_S: dict[str, float] = {'hexapod': 0.27}
+
 
 @dataclass(frozen=True)
 class CorrectionPlan:
@@ -33,10 +42,14 @@ class CorrectionPlan:
     target_pose: np.ndarray  # (4, 4)
     move: JointMove
     in_buffer: bool  # the path passes a keep-out buffer: speed limited
+    #: When the couch will be there (within the settle tolerance), s after the move's start:
+    #: the trajectory and the couch's response to it (``JointMove.response_s``).
+    response_s: float | None = None
 
     @property
     def predicted_s(self) -> float:
-        return self.move.duration_s
+        """The predicted move time, s: the couch's response if known, else the trajectory's."""
+        return self.move.duration_s if self.response_s is None else self.response_s
 
     def describe(self, joint_names: tuple[str, ...], units: tuple[str, ...]) -> dict[str, str]:
         """Key/values for the status message: target joints, predicted time."""
@@ -52,8 +65,16 @@ class CorrectionPlanner:
 
     def __init__(self, kinematics: CouchKinematics, speed_limit: np.ndarray,
                  accel_limit: np.ndarray, guard: ZoneGuard | None = None,
-                 max_translation_m: float = 0.1, max_rotation_rad: float = math.radians(10.0)):
+                 max_translation_m: float = 0.1, max_rotation_rad: float = math.radians(10.0),
+                 response_time_constant_s: float = 0.0, tolerance_m: float = 1e-4,
+                 tolerance_rad: float = math.radians(0.01)):
+        """``response_time_constant_s``: the couch's lag behind its trajectory
+        (``MOVE_RESPONSE_TIME_CONSTANT_S``), and the settle tolerances the predicted move
+        time is for."""
         self.kinematics = kinematics
+        self.response_time_constant_s = response_time_constant_s
+        self.tolerance_m = tolerance_m
+        self.tolerance_rad = tolerance_rad
         self.speed_limit = np.broadcast_to(np.asarray(speed_limit, dtype=float), (6,)).copy()
         self.accel_limit = np.broadcast_to(np.asarray(accel_limit, dtype=float), (6,)).copy()
         self.guard = guard or ZoneGuard()
@@ -91,4 +112,11 @@ class CorrectionPlanner:
         if in_buffer:
             move = JointMove(start, goal, self.speed_limit, self.accel_limit, now_s,
                              speed_scale=self.guard.buffer_speed_scale)
-        return CorrectionPlan(correction, np.array(current_pose), target, move, in_buffer)
+        # The tolerance as a share of the motion: the residual shrinks with the joints' lag
+        # (to first order in the small motion of a correction).
+        travel_m, travel_rad = pose_residual(target, current_pose)
+        fraction = min(1.0, self.tolerance_m / max(travel_m, 1e-12),
+                       self.tolerance_rad / max(travel_rad, 1e-12))
+        response = move.response_s(self.response_time_constant_s, fraction)
+        return CorrectionPlan(correction, np.array(current_pose), target, move, in_buffer,
+                              response)

@@ -164,6 +164,43 @@ class JointMove:
                 best, best_norm = error, norm
         return best
 
+    def response_s(self, time_constant_s: float, fraction: float, step_s: float = 1e-3) -> float:
+        """When a couch whose joints follow this move with a first-order lag is there, s
+        after ``t0_s``.
+
+        The couch's position loops follow the planned profile s(t) as y' = (s − y)/τ; the
+        move counts as there once 1 − y ≤ ``fraction`` (the tolerance as a share of the
+        motion). τ = 0 (drives that follow their trajectory closely) gives
+        ``duration_s``. During the profile y is stepped exactly for s held over each
+        ``step_s``; after it, 1 − y decays as exp(−t/τ), solved in closed form.
+
+        Raises:
+            SettingsError: a negative or non-finite τ, a fraction outside (0, 1], or a
+                step that is not positive.
+        """
+        if not (math.isfinite(time_constant_s) and time_constant_s >= 0.0):
+            raise SettingsError(f'response time constant must be finite and >= 0 s, got '
+                                f'{time_constant_s!r}')
+        if not 0.0 < fraction <= 1.0:
+            raise SettingsError(f'response fraction must be in (0, 1], got {fraction!r}')
+        if not step_s > 0.0:
+            raise SettingsError(f'response step must be > 0 s, got {step_s!r}')
+        duration = self.duration_s
+        if time_constant_s == 0.0 or duration == 0.0:
+            return duration
+        decay = math.exp(-step_s / time_constant_s)
+        y = 0.0
+        steps = int(math.ceil(duration / step_s))
+        for k in range(steps):
+            s = self.fraction(self.t0_s + (k + 0.5) * step_s)
+            y = s + (y - s) * decay
+            if 1.0 - y <= fraction and s >= 1.0:
+                return (k + 1) * step_s
+        left = 1.0 - y
+        if left <= fraction:
+            return steps * step_s
+        return steps * step_s + time_constant_s * math.log(left / fraction)
+
     def path(self, samples: int) -> np.ndarray:
         """``samples`` joint vectors evenly spaced along the path (both ends included)."""
         s = np.linspace(0.0, 1.0, max(samples, 2))

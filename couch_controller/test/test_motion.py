@@ -7,7 +7,12 @@ import math
 import numpy as np
 import pytest
 
-from couch_controller.correction import CorrectionPlanner, CorrectionRejected
+from couch_controller.correction import (
+    MOVE_RESPONSE_TIME_CONSTANT_S,
+    CorrectionPlanner,
+    CorrectionRejected,
+)
+from couch_controller.errors import SettingsError
 from couch_controller.motion import (
     JointMove,
     KeepOutZone,
@@ -541,3 +546,56 @@ def test_a_true_refused_for_the_lapse_neither_refreshes_nor_clears_it() -> None:
     ok, message = s.reset(t)
     assert ok and message == 'nothing to reset (disabled)'
     refused_for_the_lapse(s, t)
+
+
+# ---------------------------------------------------------------- the couch's response
+
+
+def _move(distance_m: float = 0.01) -> JointMove:
+    return JointMove(np.zeros(6), np.full(6, distance_m), np.full(6, 0.02), np.full(6, 0.07))
+
+
+def test_response_without_lag_is_the_trajectory() -> None:
+    move = _move()
+    assert move.response_s(0.0, 0.01) == move.duration_s
+
+
+def test_response_of_a_lagging_couch() -> None:
+    move = _move()
+    # A first-order lag of time constant τ behind the profile: the closer the tolerance and
+    # the slower the couch, the later it is there; and never before the trajectory ends.
+    fast, slow = move.response_s(0.1, 0.01), move.response_s(0.3, 0.01)
+    assert move.duration_s < fast < slow
+    assert move.response_s(0.3, 0.001) > slow
+    # After the profile the lag decays as exp(-t/τ): a tenth of the fraction costs τ·ln 10.
+    assert move.response_s(0.3, 0.001) - slow == pytest.approx(0.3 * math.log(10.0), abs=2e-3)
+
+
+def test_response_of_no_move_is_zero() -> None:
+    assert JointMove(np.zeros(6), np.zeros(6), np.full(6, 0.02), np.full(6, 0.07)
+                     ).response_s(0.27, 0.01) == 0.0
+
+
+@pytest.mark.parametrize(('tau', 'fraction', 'step', 'match'), [
+    (-0.1, 0.01, 1e-3, 'time constant'), (math.nan, 0.01, 1e-3, 'time constant'),
+    (0.1, 0.0, 1e-3, 'fraction'), (0.1, 1.5, 1e-3, 'fraction'), (0.1, 0.01, 0.0, 'step')])
+def test_response_refuses_bad_arguments(tau: float, fraction: float, step: float,
+                                        match: str) -> None:
+    with pytest.raises(SettingsError, match=match):
+        _move().response_s(tau, fraction, step)
+
+
+def test_hexapod_prediction_includes_the_couch_response() -> None:
+    kin = load_model('hexapod')
+    correction = pose_from_correction([0.004, -0.012, 0.006], np.radians([1.5, 0.4, -0.6]))
+    plain = CorrectionPlanner(kin, kin.velocity_limits, kin.acceleration_limits).plan(
+        correction, np.eye(4), np.zeros(6), 0.0)
+    lagging = CorrectionPlanner(kin, kin.velocity_limits, kin.acceleration_limits,
+                                response_time_constant_s=MOVE_RESPONSE_TIME_CONSTANT_S['hexapod']
+                                ).plan(correction, np.eye(4), np.zeros(6), 0.0)
+    assert plain.predicted_s == plain.move.duration_s
+    # 2.41 s against the trajectory's 1.58 s; the simulated couch settles at 2.54 s
+    # (couch_sim/test/test_reproduction.py checks the plant against the prediction).
+    assert lagging.predicted_s == pytest.approx(2.406, abs=0.01)
+    assert lagging.describe(kin.joint_names, kin.joint_units)['predicted_move_time_s'] == \
+        f'{lagging.predicted_s:.3f}'

@@ -76,3 +76,33 @@ def test_both_directions_lose_magnitude_earlier() -> None:
 
 def test_step_without_overshoot() -> None:
     assert step_overshoot_m(PARAMS) < 5e-5
+
+
+def test_hexapod_correction_settles_when_the_controller_predicts() -> None:
+    # The README's correction on the simulated couch, settled as the executor judges it
+    # (table-top residual within 0.1 mm and 0.01° for 0.1 s), against the controller's
+    # predicted move time, which includes the couch's lag (couch_controller.correction).
+    from couch_controller.correction import MOVE_RESPONSE_TIME_CONSTANT_S, CorrectionPlanner
+    from couch_kinematics.poses import pose_from_correction, pose_residual
+    from couch_sim.plant.core import Plant
+
+    plant = Plant(PARAMS)
+    kin = plant.kinematics
+    target = pose_from_correction([0.004, -0.012, 0.006], np.radians([1.5, 0.4, -0.6]))
+    plan = CorrectionPlanner(kin, kin.velocity_limits, kin.acceleration_limits,
+                             response_time_constant_s=MOVE_RESPONSE_TIME_CONSTANT_S['hexapod']
+                             ).plan(target, np.eye(4), np.zeros(6), 0.0)
+    plant.set_joint_reference(plan.move.goal)
+    since = None
+    for k in range(1, 800):
+        plant.run(10)
+        t_s = k * 0.01
+        translation, rotation = pose_residual(target, kin.forward(plant.joints[0]))
+        if translation <= 1e-4 and rotation <= np.radians(0.01):
+            since = t_s if since is None else since
+            if t_s - since >= 0.1:
+                break
+        else:
+            since = None
+    assert since is not None
+    assert since == pytest.approx(plan.predicted_s, rel=0.1)
