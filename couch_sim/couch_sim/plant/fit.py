@@ -2,56 +2,54 @@
 
 Jöhl et al. identified the speed and acceleration limits from the chirps (20.09 mm/s,
 72.93 mm/s², which the plant uses as they are), then the friction coefficients and PID
-parameters. The paper publishes neither; this script finds values that reproduce what it
-does publish, by least squares (scipy.optimize.least_squares on log-parameters):
+parameters, which they do not publish. This tool finds values that reproduce what they do
+publish (``params/paper_figures.yaml``, each figure with the sentence it comes from), by
+least squares on the full 200 s chirps of the paper (x, z and xz, 10 mm), the experiment
+itself rather than a shortened one:
 
-- the phase at 0.10 Hz of each chirp direction: longitudinal -4.31°, vertical -6.65°,
-  both -7.05° (weight 1 per degree);
-- the maximum base-leg speed and acceleration of each chirp, Table 1's means (weights 1 per
-  mm/s and 1 per 5 mm/s²), plus steep penalties beyond 70 % of the accepted bands
-  (mean ± max(1.3 mm/s, 2 sd) and mean ± (2 sd + 2 mm/s²): 1 per 0.1 mm/s, 1 per 0.5 mm/s²);
-- the magnitude at 0.30 Hz of the single directions within ±1 dB (1 per 0.2 dB beyond
-  ±0.7 dB);
-- no overshoot of a 10 mm vertical step (1 per 0.02 mm beyond 0.02 mm).
+- Table 1's twelve means (platform and base-leg maximum speed and acceleration), each
+  weighted by its standard deviation (1.3 mm/s and 4 mm/s² where the sd is smaller);
+- the phase points of Fig. 7–9 (the 0.10 Hz ones to ±0.5°, the others, in the speed-limited
+  range, to ±2°), the magnitude points to ±1 dB and the lateral peak of Fig. 10 to ±3 dB:
+  the tolerances of issue 33's targets stand in for the sds the paper does not give;
+- no overshoot of a 10 mm vertical step (the couch positions a patient).
 
-For speed each evaluation runs short experiments rather than three 200 s chirps: a 0.10 Hz
-sine of the chirp's amplitude for the phase, a 0.30 Hz one for the magnitude, and the
-chirp's last part (0.4 → 1 Hz at the full chirp's sweep rate, 121 s), where the maxima
-occur. ``couch_chirp`` then checks the result on the full chirps. Fitted, within physical
-bounds: the command delay, PID gains, the Coulomb friction, the viscous friction of the side
-legs and of the end legs 1 and 4 (which slide laterally on guides of their own; the paper
-singles them out), and a velocity feedforward on the side legs. Masses stay as assumed (a
-free platform mass runs off to a few kg).
+Every residual is (simulation − paper) / scale, "in sds". Fitted, in log space within
+physical bounds: kp, ki, kd (one for all legs: the paper's six PIDs are one design), the
+viscous friction of leg 1, of leg 4 (the end legs, which slide laterally on guides of their
+own), of the front side legs 2 and 6 and of the rear side legs 3 and 5, and the Coulomb
+friction of the end legs and of the side legs. The command delay stays as given (a few ms
+move the 0.10 Hz phases by 0.04° each, as kp does: the data cannot tell them apart).
 
-    couch_fit_plant --out fitted.yaml [--params start.yaml] [--max-evaluations 80]
+The fit starts from the given parameters and from two other fixed points (``STARTS``:
+deterministic, so the same command gives the same file) and keeps the best. The report
+(Markdown) gives each figure's residual, the singular values of the weighted Jacobian at
+the optimum (its conditioning) and the parameters the data do not pin down (those with the
+largest share in the directions of the smallest singular values, and their standard
+errors); a Bode plot shows the simulation against the paper's points.
 
-Reproducible: the experiments are deterministic and the fit starts from the given (default:
-the packaged) parameters. The packaged values (``params/hexapod_fit_result.yaml`` holds
-their short-experiment figures) came from successive runs: from hand-set values (delay
-0.09 s, kp 1.2e5, ki 1e5, kd 1.2e4, viscous 300 N·s/m, Coulomb 15 N) to a point that met
-everything but the longitudinal and combined accelerations; 80 evaluations with the band
-penalties from there. When the internal controller's gravity compensation moved from the
-trajectory generator's pose to the measured pose (see couch_sim.plant.kernels.hexapod_refresh),
-the phases came together, and a scan of kp, the side legs' velocity feedforward and the
-delay on the short experiments, checked on the full chirps, gave the packaged kp 44 000 N/m,
-no feedforward and 5 ms. The fit's weighted cost is not the acceptance test: a run from the
-packaged values may trade inside the bands (its penalties start at 70 % of them); check any
-new result with ``couch_chirp``.
+    couch_fit_plant --out fitted.yaml --report report.md --plot bode.png [--params start.yaml]
+                    [--max-evaluations 40] [--check]
+
+``--check`` evaluates the given parameters only (no fit) and writes the report: the
+reproduction table of doc/plant.md is ``couch_fit_plant --check --report ...``.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import math
 import multiprocessing
 import os
+import re
 import sys
 import textwrap
 from collections.abc import Sequence
-from typing import Any
+from importlib import resources
+from typing import Any, NamedTuple
 
 import numpy as np
+import numpy.typing as npt
 import yaml
 from scipy.optimize import least_squares
 
@@ -61,6 +59,7 @@ from couch_sim.plant.chirp import (
     Chirp,
     ChirpRun,
     Direction,
+    analyse,
     bode,
     local_derivatives,
     run_chirp,
@@ -69,52 +68,98 @@ from couch_sim.plant.core import Plant, PlantParameters, default_parameters
 
 #: What --help says it does, and its example command line.
 _SUMMARY = (
-    'Identifies the plant parameters Jöhl et al. do not publish (command delay, PID gains, '
-    'friction, feedforward) by least squares against what they do publish (chirp phases at '
-    "0.10 Hz, Table 1's base-leg speed and acceleration maxima, magnitudes at 0.30 Hz, no "
-    'step overshoot), on short deterministic experiments, and writes the fitted parameters '
-    'as YAML. Check a result with couch_chirp.'
+    'Identifies the plant parameters Jöhl et al. do not publish (PID gains, per-leg viscous '
+    'and Coulomb friction) by least squares (several starts) against what they do publish '
+    "(Table 1's maxima weighted by their sds, the Bode points of Fig. 7-10, the lateral "
+    'peak), on the full 200 s chirps, and writes the parameter file and a report (residuals '
+    'in sds, the Jacobian\'s conditioning, what the data do not pin down, a Bode plot). '
+    'Deterministic.'
 )
-_EXAMPLE = 'couch_fit_plant --out fitted.yaml --max-evaluations 80'
+_EXAMPLE = 'couch_fit_plant --out fitted.yaml --report fit.md --plot fit.png --max-evaluations 40'
 
-#: The paper's figures: Bode phase at 0.10 Hz (deg), Table 1 base-leg maxima (mm/s, mm/s²).
-PAPER_PHASE_DEG = {'longitudinal': -4.31, 'vertical': -6.65, 'both': -7.05}
-PAPER_SPEED_MM_S = {'longitudinal': (20.09, 1.28), 'vertical': (19.37, 1.29), 'both': (18.79, 0.29)}
-PAPER_ACCEL_MM_S2 = {'longitudinal': (56.18, 4.78), 'vertical': (72.93, 6.16), 'both': (55.80, 4.13)}
 
-#: Fitted parameters, in this order.
-FITTED = ('command_delay_s', 'kp', 'ki', 'kd', 'viscous_friction_side_n_s_m',
-          'viscous_friction_end_n_s_m', 'coulomb_friction_n', 'velocity_feedforward_side_n_s_m')
-#: Physical bounds of the fitted parameters (the fit stays inside them).
-BOUNDS = ((0.0, 0.3), (1e3, 1e7), (1.0, 1e7), (10.0, 1e6), (10.0, 2e4), (10.0, 2e4), (0.1, 500.0),
-          (1.0, 5e3))
-END_LEGS = (0, 3)  # legs 1 and 4
+def load_paper_figures() -> dict[str, Any]:
+    """The paper's figures (``params/paper_figures.yaml``)."""
+    text = (resources.files('couch_sim.plant') / 'params' / 'paper_figures.yaml').read_text()
+    data: dict[str, Any] = yaml.safe_load(text)
+    return data
+
+
+PAPER = load_paper_figures()
+#: Table 1 (mean, sd) and the phases at 0.10 Hz, by direction (kept for their users).
+PAPER_PHASE_DEG = {d: float(PAPER['phase_deg'][d][0][1]) for d in DIRECTIONS}
+PAPER_SPEED_MM_S = {d: tuple(PAPER['table_1']['base_leg_speed_mm_s'][d]) for d in DIRECTIONS}
+PAPER_ACCEL_MM_S2 = {d: tuple(PAPER['table_1']['base_leg_accel_mm_s2'][d]) for d in DIRECTIONS}
+#: The smallest scale of a Table 1 residual (issue 33: where the paper's sd is smaller).
+SD_FLOOR = {'speed': 1.3, 'accel': 4.0}
+#: Scales of the Bode residuals (the targets' tolerances), deg and dB.
+PHASE_SCALE_DEG = {'low': 0.5, 'high': 2.0}
+MAGNITUDE_SCALE_DB = 1.0
+LATERAL_SCALE_DB = 3.0
+#: Lateral peak: searched over this band of the xz chirp, Hz.
+LATERAL_BAND_HZ = (0.15, 0.6)
+
+
+class Fitted(NamedTuple):
+    """A fitted parameter: its name, the bounds of its value, and how to read it."""
+
+    name: str
+    low: float
+    high: float
+
+
+#: The fitted parameters, in this order (legs numbered 1-6 as the paper's).
+FITTED = (
+    Fitted('kp_n_m', 5e3, 5e5),
+    Fitted('ki_n_m_s', 1.0, 2e5),
+    Fitted('kd_n_s_m', 10.0, 5e4),
+    Fitted('viscous_leg1_n_s_m', 100.0, 5e4),
+    Fitted('viscous_leg4_n_s_m', 100.0, 5e4),
+    Fitted('viscous_front_side_n_s_m', 100.0, 5e4),  # legs 2, 6
+    Fitted('viscous_rear_side_n_s_m', 100.0, 5e4),  # legs 3, 5
+    Fitted('coulomb_end_n', 0.1, 300.0),  # legs 1, 4
+    Fitted('coulomb_side_n', 0.1, 300.0),  # legs 2, 3, 5, 6
+)
+#: Leg indices (0-based) of each friction class.
+LEG1, LEG4, FRONT_SIDE, REAR_SIDE = (0,), (3,), (1, 5), (2, 4)
+END_LEGS = (0, 3)
+
+#: The other starting points (the given parameters are the first): per-leg viscous friction
+#: on the lateral guides (the linear model's fit of the phases and the lateral peak), and
+#: friction of the end legs mostly Coulomb with a stronger integrator.
+STARTS = (
+    (34286.0, 427.0, 6473.7, 18556.0, 12641.0, 3919.0, 4135.0, 0.37, 0.37),
+    (34286.0, 5000.0, 6473.7, 6000.0, 6000.0, 3919.0, 4135.0, 40.0, 0.37),
+)
 
 
 def get_values(params: PlantParameters) -> np.ndarray:
-    """The fitted parameters' current values."""
+    """The fitted parameters' values in ``params`` (the order of ``FITTED``)."""
     mech = params.mechanics
     viscous = np.broadcast_to(np.asarray(mech['viscous_friction_n_s_m'], dtype=float), (6,))
     coulomb = np.broadcast_to(np.asarray(mech['coulomb_friction_n'], dtype=float), (6,))
-    return np.array([params.command_delay_s, params.kp[0], params.ki[0], params.kd[0],
-                     viscous[1], viscous[0], coulomb[0], params.kv[1]], dtype=np.float64)
+    return np.array([params.kp[0], params.ki[0], params.kd[0], viscous[0], viscous[3],
+                     viscous[1], viscous[2], coulomb[0], coulomb[1]], dtype=np.float64)
 
 
-def with_values(params: PlantParameters, values: Sequence[float]) -> PlantParameters:
-    """``params`` with the fitted parameters set to ``values``."""
-    delay, kp, ki, kd, viscous_side, viscous_end, coulomb, kv_side = (float(v) for v in values)
-    viscous = [viscous_end if i in END_LEGS else viscous_side for i in range(6)]
-    kv = np.array([0.0 if i in END_LEGS else kv_side for i in range(6)])
+def with_values(params: PlantParameters, values: npt.ArrayLike) -> PlantParameters:
+    """``params`` with the fitted parameters set to ``values`` (the order of ``FITTED``)."""
+    kp, ki, kd, v1, v4, v_front, v_rear, c_end, c_side = (float(v) for v in np.ravel(values))
+    viscous = [v1, v_front, v_rear, v4, v_rear, v_front]
+    coulomb = [c_end if i in END_LEGS else c_side for i in range(6)]
     mech = {**params.mechanics, 'viscous_friction_n_s_m': viscous, 'coulomb_friction_n': coulomb}
     full = lambda v: np.full(6, v)  # noqa: E731
-    return params.with_values(command_delay_s=delay, kp=full(kp), ki=full(ki), kd=full(kd),
-                              kv=kv, mechanics=mech)
+    return params.with_values(kp=full(kp), ki=full(ki), kd=full(kd), mechanics=mech)
+
+
+# ---------------------------------------------------------------- experiments
 
 
 def direction_metrics(params: PlantParameters, direction: Direction,
                       amplitude_m: float = 0.01) -> dict[str, float]:
-    """Phase at 0.10 Hz and base-leg speed/acceleration maxima of one direction."""
-    # A 0.10 Hz sine for 20 s; the phase from its last 10 s (the first 10 s settle).
+    """Phase at 0.10 Hz and base-leg speed/acceleration maxima of one direction, on short
+    runs (the tests' check): a 0.10 Hz sine, a 0.30 Hz one, and the chirp's 0.4 → 1 Hz end
+    at the full chirp's sweep rate, where the maxima occur."""
     sine = Chirp(amplitude_m=amplitude_m, f0_hz=0.1, f1_hz=0.1 + 1e-12, duration_s=20.0)
     run = run_chirp(params, direction, sine)
     late = run.t_s > 10.0 - 1e-9
@@ -124,13 +169,10 @@ def direction_metrics(params: PlantParameters, direction: Direction,
     axis = 1 if direction == 'longitudinal' else 2
     _, phase = bode(trimmed, trimmed.platform_m[:, axis], np.array([0.1]), min_window_s=9.99,
                     centre_s=15.0)
-    # A 0.30 Hz sine: the magnitude must stay within ±1 dB there (single directions).
     sine3 = Chirp(amplitude_m=amplitude_m, f0_hz=0.3, f1_hz=0.3 + 1e-12, duration_s=12.0)
     run3 = run_chirp(params, direction, sine3)
     mag3, _ = bode(run3, run3.platform_m[:, axis], np.array([0.3]), min_window_s=5.99,
                    centre_s=9.0)
-    # The end of the chirp, where the maxima are: 0.4 -> 1 Hz at the full chirp's sweep rate
-    # (a faster sweep changes the measured maxima by a few mm/s²).
     full = Chirp(amplitude_m=amplitude_m)
     tail = Chirp(amplitude_m=amplitude_m, f0_hz=0.4, f1_hz=1.0,
                  duration_s=full.time_of(1.0) - full.time_of(0.4))
@@ -151,107 +193,333 @@ def step_overshoot_m(params: PlantParameters, height_m: float = 0.01) -> float:
     plant = Plant(params)
     plant.set_pose_reference(pose_from_correction([0.0, 0.0, height_m], [0.0, 0.0, 0.0]))
     highest = 0.0
-    for _ in range(4000):
-        plant.step()
+    for _ in range(400):
+        plant.run(10)
         highest = max(highest, float(plant.platform_poses()[0, 2, 3]))
     return max(highest - height_m, 0.0)
 
 
-def quick_metrics(params: PlantParameters, pool: Any = None) -> dict[str, dict[str, float]]:
-    """``direction_metrics`` of the three directions (in a process pool if given), and the
-    overshoot of a 10 mm vertical step."""
+def _frequencies() -> np.ndarray:
+    """The Bode frequencies of the report: the paper's points and a log grid, Hz."""
+    points = {round(f, 4) for d in DIRECTIONS for key in ('phase_deg', 'magnitude_db')
+              for f, _ in PAPER[key][d]}
+    grid = np.round(np.geomspace(0.02, 0.95, 48), 4)
+    band = np.round(np.arange(LATERAL_BAND_HZ[0], LATERAL_BAND_HZ[1] + 1e-9, 0.01), 4)
+    return np.array(sorted(points | set(grid.tolist()) | set(band.tolist())))
+
+
+def chirp_report(params: PlantParameters, direction: Direction) -> dict[str, Any]:
+    """``couch_chirp``'s analysis of the full 200 s chirp at the report's frequencies."""
+    return analyse(run_chirp(params, direction, Chirp()), _frequencies())
+
+
+def evaluate(params: PlantParameters, pool: Any = None) -> dict[str, Any]:
+    """The three full chirps (in ``pool`` if given) and the step overshoot."""
     if pool is None:
-        results = [direction_metrics(params, d) for d in DIRECTIONS]
+        reports = [chirp_report(params, d) for d in DIRECTIONS]
     else:
-        results = pool.starmap(direction_metrics, [(params, d) for d in DIRECTIONS])
-    metrics: dict[str, dict[str, float]] = dict(zip(DIRECTIONS, results))
-    metrics['step'] = {'overshoot_mm': step_overshoot_m(params) * 1e3}
-    return metrics
+        reports = pool.starmap(chirp_report, [(params, d) for d in DIRECTIONS])
+    out: dict[str, Any] = dict(zip(DIRECTIONS, reports))
+    out['step_overshoot_mm'] = step_overshoot_m(params) * 1e3
+    return out
 
 
-def speed_band_mm_s(direction: str) -> float:
-    """Half-width of the accepted band around Table 1's maximum base-leg speed, mm/s."""
-    return max(1.3, 2.0 * PAPER_SPEED_MM_S[direction][1])
+# ---------------------------------------------------------------- figures
 
 
-def accel_band_mm_s2(direction: str) -> float:
-    """Half-width of the accepted band around Table 1's maximum base-leg acceleration."""
-    return 2.0 * PAPER_ACCEL_MM_S2[direction][1] + 2.0
+class Figure(NamedTuple):
+    """One published figure against the simulation."""
+
+    name: str
+    paper: float
+    simulated: float
+    scale: float  # the residual's unit ("one sd")
+    unit: str
+
+    @property
+    def residual(self) -> float:
+        """(simulated − paper) / scale."""
+        return (self.simulated - self.paper) / self.scale
 
 
-def _beyond(value: float, band: float) -> float:
-    """How far |value| exceeds ``band`` (0 inside)."""
-    return max(abs(value) - band, 0.0)
+def _at(report: dict[str, Any], key: str, field: str, f_hz: float) -> float:
+    f = np.asarray(report[key]['f_hz'])
+    return float(np.interp(f_hz, f, np.asarray(report[key][field])))
 
 
-def residuals(metrics: dict[str, dict[str, float]]) -> np.ndarray:
-    """Weighted misfits to the paper's figures (deg, mm/s, 5 mm/s², 0.02 mm of overshoot),
-    plus steep penalties for leaving 70 % of the accepted bands (speed, acceleration)."""
-    out = []
+def lateral_peak(report: dict[str, Any]) -> tuple[float, float]:
+    """(peak magnitude dB, its frequency Hz) of the lateral motion within LATERAL_BAND_HZ."""
+    f = np.asarray(report['lateral_bode']['f_hz'])
+    mag = np.asarray(report['lateral_bode']['mag_db'])
+    inside = (f >= LATERAL_BAND_HZ[0]) & (f <= LATERAL_BAND_HZ[1])
+    k = int(np.argmax(np.where(inside, mag, -np.inf)))
+    return float(mag[k]), float(f[k])
+
+
+def figures(evaluation: dict[str, Any]) -> list[Figure]:
+    """Every published figure with its simulated value (the order is the residuals')."""
+    out: list[Figure] = []
+    table = PAPER['table_1']
+    for key, part, field, floor, unit in (
+            ('platform_speed_mm_s', 'platform', 'max_speed_mm_s', SD_FLOOR['speed'], 'mm/s'),
+            ('platform_accel_mm_s2', 'platform', 'max_accel_mm_s2', SD_FLOOR['accel'], 'mm/s²'),
+            ('base_leg_speed_mm_s', 'base_leg', 'max_speed_mm_s', SD_FLOOR['speed'], 'mm/s'),
+            ('base_leg_accel_mm_s2', 'base_leg', 'max_accel_mm_s2', SD_FLOOR['accel'], 'mm/s²')):
+        for d in DIRECTIONS:
+            mean, sd = table[key][d]
+            out.append(Figure(f'{part} max {field.split("_")[1]} {d}', float(mean),
+                              float(evaluation[d][part][field]), max(float(sd), floor), unit))
     for d in DIRECTIONS:
-        m = metrics[d]
-        speed_error = m['max_speed_mm_s'] - PAPER_SPEED_MM_S[d][0]
-        accel_error = m['max_accel_mm_s2'] - PAPER_ACCEL_MM_S2[d][0]
-        out += [m['phase_deg'] - PAPER_PHASE_DEG[d], speed_error, accel_error / 5.0,
-                _beyond(speed_error, 0.7 * speed_band_mm_s(d)) / 0.1,
-                _beyond(accel_error, 0.7 * accel_band_mm_s2(d)) / 0.5]
-        if d != 'both':  # within ±1 dB up to 0.3 Hz: 1 per 0.2 dB beyond ±0.7 dB
-            out.append(max(abs(m['mag_db_0_3_hz']) - 0.7, 0.0) / 0.2)
-    out.append(max(metrics['step']['overshoot_mm'] - 0.02, 0.0) / 0.02)
-    return np.array(out)
+        for f_hz, phase in PAPER['phase_deg'][d]:
+            scale = PHASE_SCALE_DEG['low'] if f_hz <= 0.1 + 1e-9 else PHASE_SCALE_DEG['high']
+            out.append(Figure(f'phase {d} {f_hz:.2f} Hz', float(phase),
+                              _at(evaluation[d], 'bode', 'phase_deg', f_hz), scale, '°'))
+        for f_hz, mag in PAPER['magnitude_db'][d]:
+            out.append(Figure(f'magnitude {d} {f_hz:.2f} Hz', float(mag),
+                              _at(evaluation[d], 'bode', 'mag_db', f_hz), MAGNITUDE_SCALE_DB,
+                              'dB'))
+    peak, _ = lateral_peak(evaluation['both'])
+    out.append(Figure('lateral peak (xz)', float(PAPER['lateral_peak']['measurement']['mag_db']),
+                      peak, LATERAL_SCALE_DB, 'dB'))
+    return out
 
 
-def cost(metrics: dict[str, dict[str, float]]) -> float:
-    """Sum of squared weighted misfits."""
-    return float((residuals(metrics) ** 2).sum())
+def residuals(evaluation: dict[str, Any]) -> np.ndarray:
+    """Every figure's residual in sds, then the step overshoot beyond 0.02 mm (per 0.02 mm)."""
+    r = [fig.residual for fig in figures(evaluation)]
+    r.append(max(evaluation['step_overshoot_mm'] - 0.02, 0.0) / 0.02)
+    return np.array(r)
+
+
+# ---------------------------------------------------------------- the fit
+
+
+def _bounds() -> tuple[np.ndarray, np.ndarray]:
+    return (np.log([p.low for p in FITTED]), np.log([p.high for p in FITTED]))
 
 
 def fit(start: PlantParameters, max_evaluations: int, log: Any = sys.stderr,
-        pool: Any = None) -> tuple[PlantParameters, dict]:
-    """Least squares (scipy, trust region) on log-parameters from ``start``."""
-    x0 = np.log(np.maximum(get_values(start), 1e-6))  # a zero delay sits on its bound
-    best: dict[str, Any] = {'cost': math.inf, 'x': x0, 'metrics': {}}
+        pool: Any = None, starts: Sequence[npt.ArrayLike] = STARTS) -> dict[str, Any]:
+    """Least squares (scipy's trust-region reflective, on log-parameters, within ``FITTED``'s
+    bounds) from ``start`` and each of ``starts``; the best of them, with its Jacobian."""
+    low, high = _bounds()
+    size = len(residuals(evaluate(start, pool)))
 
     def objective(x: np.ndarray) -> np.ndarray:
         try:
-            metrics = quick_metrics(with_values(start, np.exp(x)), pool)
+            return residuals(evaluate(with_values(start, np.exp(x)), pool))
         except Exception as err:  # noqa: BLE001 - an unstable candidate is just a bad one
             print(f'  candidate refused: {err}', file=log)
-            return np.full(18, 1e3)
-        r = residuals(metrics)
-        value = float((r**2).sum())
-        if value < best['cost']:
-            best.update(cost=value, x=x.copy(), metrics=metrics)
-            print(f'  cost {value:9.3f}  ' + json.dumps(
-                {d: {k: round(v, 2) for k, v in m.items()} for d, m in metrics.items()}), file=log)
-            log.flush()
-        return r
+            return np.full(size, 1e3)
 
-    low = np.log([max(b[0], 1e-6) for b in BOUNDS])
-    high = np.log([b[1] for b in BOUNDS])
-    least_squares(objective, np.clip(x0, low + 1e-9, high - 1e-9), method='trf', diff_step=0.05,
-                  max_nfev=max_evaluations, x_scale=1.0, bounds=(low, high))
-    return with_values(start, np.exp(best['x'])), best
+    runs = []
+    for k, values in enumerate([get_values(start), *map(np.asarray, starts)]):
+        x0 = np.clip(np.log(np.maximum(values, 1e-9)), low + 1e-9, high - 1e-9)
+        result = least_squares(objective, x0, method='trf', diff_step=0.02, x_scale=1.0,
+                               bounds=(low, high), max_nfev=max_evaluations)
+        cost = float((result.fun ** 2).sum())
+        print(f'start {k}: cost {cost:.3f} after {result.nfev} evaluations: '
+              + json.dumps(dict(zip((p.name for p in FITTED),
+                                    (round(float(v), 4) for v in np.exp(result.x))))), file=log)
+        log.flush()
+        runs.append({'start': k, 'cost': cost, 'x': result.x, 'jac': result.jac,
+                     'evaluations': int(result.nfev)})
+    best = min(runs, key=lambda r: r['cost'])
+    return {'best': best, 'runs': runs}
+
+
+def conditioning(jac: np.ndarray) -> dict[str, Any]:
+    """What the weighted Jacobian (residuals in sds against log-parameters) says.
+
+    Returns the singular values, the condition number, each parameter's standard error
+    (relative, from (JᵀJ)⁻¹ at unit residual variance) and the parameters the data do not
+    pin down: a relative standard error above 0.5, or most of their weight in a singular
+    direction weaker than 1e-3 of the strongest.
+    """
+    jac = np.asarray(jac, dtype=float)
+    _, s, vt = np.linalg.svd(jac, full_matrices=False)
+    weak = s < 1e-3 * s[0]
+    covariance = vt.T @ np.diag(1.0 / np.maximum(s, 1e-12 * s[0]) ** 2) @ vt
+    relative_error = np.sqrt(np.diag(covariance))
+    loose = []
+    for i, p in enumerate(FITTED):
+        share = float((vt[weak, i] ** 2).sum())
+        if relative_error[i] > 0.5 or share > 0.5:
+            loose.append(p.name)
+    return {'singular_values': s.tolist(), 'condition_number': float(s[0] / max(s[-1], 1e-300)),
+            'relative_standard_error': dict(zip((p.name for p in FITTED),
+                                                relative_error.tolist())),
+            'not_pinned_down': loose}
+
+
+# ---------------------------------------------------------------- outputs
+
+
+def write_parameters(values: npt.ArrayLike, path: str, template: str | None = None) -> None:
+    """The parameter file: the packaged (or ``template``) file with the fitted lines replaced,
+    its comments kept."""
+    if template is None:
+        text = (resources.files('couch_sim.plant') / 'params' / 'hexapod.yaml').read_text()
+    else:
+        with open(template, encoding='utf-8') as f:
+            text = f.read()
+    kp, ki, kd, v1, v4, v_front, v_rear, c_end, c_side = (float(v) for v in np.ravel(values))
+    viscous = [v1, v_front, v_rear, v4, v_rear, v_front]
+    coulomb = [c_end if i in END_LEGS else c_side for i in range(6)]
+    lists = lambda xs: '[' + ', '.join(f'{x:.6g}' for x in xs) + ']'  # noqa: E731
+    for key, value, note in (
+            ('kp', f'{kp:.6g}', 'fit (couch_fit_plant): N/m'),
+            ('ki', f'{ki:.6g}', 'fit: N/(m s)'),
+            ('kd', f'{kd:.6g}', 'fit: N s/m'),
+            ('viscous_friction_n_s_m', lists(viscous), 'fit: legs 1-6'),
+            ('coulomb_friction_n', lists(coulomb), 'fit: legs 1-6')):
+        pattern = re.compile(rf'^(  {key}:) [^\n]*$', re.MULTILINE)
+        if not pattern.search(text):
+            msg = f'parameter template has no line "  {key}:"'
+            raise ValueError(msg)
+        text = pattern.sub(f'\\g<1> {value}  # {note}', text, count=1)
+    with open(path, 'w', encoding='utf-8') as f:
+        f.write(text)
+
+
+def report_markdown(evaluation: dict[str, Any], outcome: dict[str, Any] | None,
+                    values: npt.ArrayLike) -> str:
+    """The report: every figure (paper, simulation, residual in sds), the fit's starts, the
+    Jacobian's conditioning and what the data do not pin down."""
+    lines = ['| figure | paper | simulation | residual (sds) | scale |', '|---|---|---|---|---|']
+    figs = figures(evaluation)
+    for fig in figs:
+        lines.append(f'| {fig.name} | {fig.paper:.2f} {fig.unit} | {fig.simulated:.2f} {fig.unit} '
+                     f'| {fig.residual:+.2f} | {fig.scale:g} {fig.unit} |')
+    _, f_peak = lateral_peak(evaluation['both'])
+    within = sum(abs(f.residual) <= 1.0 for f in figs[:12])
+    out = ['## Reproduction of Jöhl et al. 2016 (full 200 s chirps, 10 mm)', '',
+           *lines, '',
+           f'Table 1 means within 1 sd: {within} of 12. Lateral peak at {f_peak:.2f} Hz '
+           '(paper: 0.36 Hz). 10 mm vertical step overshoot: '
+           f'{evaluation["step_overshoot_mm"]:.3f} mm.', '',
+           '## Parameters', '', '| parameter | value |', '|---|---|']
+    out += [f'| {p.name} | {v:.6g} |' for p, v in zip(FITTED, np.ravel(values))]
+    if outcome is not None:
+        out += ['', '## Fit', '', '| start | evaluations | cost (sum of squared sds) |',
+                '|---|---|---|']
+        out += [f'| {r["start"]} | {r["evaluations"]} | {r["cost"]:.3f} |' for r in outcome['runs']]
+        cond = conditioning(outcome['best']['jac'])
+        out += ['', f'Condition number of the weighted Jacobian at the optimum: '
+                f'{cond["condition_number"]:.3g} (singular values '
+                + ', '.join(f'{s:.3g}' for s in cond['singular_values']) + ').', '',
+                '| parameter | relative standard error |', '|---|---|']
+        out += [f'| {k} | {v:.3g} |' for k, v in cond['relative_standard_error'].items()]
+        out += ['', 'Not pinned down by the data: '
+                + (', '.join(cond['not_pinned_down']) or 'none') + '.']
+    return '\n'.join(out) + '\n'
+
+
+def plot_bode(evaluation: dict[str, Any], path: str) -> None:
+    """Bode plot: the three chirps (magnitude, phase) and the lateral motion, simulation
+    against the paper's points."""
+    import matplotlib
+
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(2, 4, figsize=(16, 6), sharex=True)
+    for col, d in enumerate(DIRECTIONS):
+        data = evaluation[d]['bode']
+        axes[0, col].semilogx(data['f_hz'], data['mag_db'], label='simulation')
+        axes[1, col].semilogx(data['f_hz'], data['phase_deg'], label='simulation')
+        f, m = zip(*PAPER['magnitude_db'][d])
+        axes[0, col].semilogx(f, m, 'o', label='paper')
+        f, p = zip(*PAPER['phase_deg'][d])
+        axes[1, col].semilogx(f, p, 'o', label='paper')
+        axes[0, col].set_title(f'{d} chirp')
+        axes[0, col].set_ylim(-12, 3)
+        axes[1, col].set_ylim(-120, 10)
+    lateral = evaluation['both']['lateral_bode']
+    axes[0, 3].semilogx(lateral['f_hz'], lateral['mag_db'], label='simulation')
+    peak = PAPER['lateral_peak']
+    axes[0, 3].semilogx([peak['measurement']['f_hz']], [peak['measurement']['mag_db']], 'o',
+                        label='Protura')
+    axes[0, 3].semilogx([peak['paper_model']['f_hz']], [peak['paper_model']['mag_db']], 's',
+                        label="paper's model")
+    axes[0, 3].set_title('lateral motion (xz chirp)')
+    axes[0, 3].set_ylim(-40, 0)
+    axes[1, 3].axis('off')
+    for ax in axes.flat:
+        ax.grid(True, which='both', linewidth=0.3)
+    axes[0, 0].set_ylabel('magnitude (dB)')
+    axes[1, 0].set_ylabel('phase (deg)')
+    for ax in axes[1, :3]:
+        ax.set_xlabel('frequency (Hz)')
+    axes[0, 3].legend()
+    axes[0, 0].legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+
+
+#: The markers of the reproduction section in doc/plant.md (``--doc``).
+DOC_BEGIN, DOC_END = '<!-- reproduction:begin -->', '<!-- reproduction:end -->'
+
+
+def replace_section(path: str, text: str) -> None:
+    """Put ``text`` between ``DOC_BEGIN`` and ``DOC_END`` in the Markdown file ``path``
+    (its headings one level down, under the file's own).
+
+    Raises:
+        ValueError: the file lacks a marker.
+    """
+    with open(path, encoding='utf-8') as f:
+        doc = f.read()
+    begin, end = doc.find(DOC_BEGIN), doc.find(DOC_END)
+    if begin < 0 or end < begin:
+        msg = f'{path}: expected {DOC_BEGIN} and after it {DOC_END}'
+        raise ValueError(msg)
+    body = text.replace('\n## ', '\n### ')
+    body = '#' + body if body.startswith('## ') else body
+    doc = doc[:begin + len(DOC_BEGIN)] + '\n' + body + doc[end:]
+    with open(path, 'w', encoding='utf-8') as f:
+        f.write(doc)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Run the fit and write the fitted values as YAML."""
+    """Run the fit (or only the check) and write the parameters, the report and the plot."""
     parser = argparse.ArgumentParser(
         prog='couch_fit_plant', description=textwrap.fill(_SUMMARY, 88),
         epilog=f'example:\n  {_EXAMPLE}', formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument('--params', help='starting parameter file (default: the packaged hexapod)')
-    parser.add_argument('--out', required=True, help='YAML file for the fitted values')
-    parser.add_argument('--max-evaluations', type=int, default=60,
-                        help='cost evaluations at most (default: %(default)s)')
+    parser.add_argument('--out', help='parameter YAML to write (the fit\'s)')
+    parser.add_argument('--report', help='Markdown report to write')
+    parser.add_argument('--plot', help='Bode plot (PNG) to write')
+    parser.add_argument('--max-evaluations', type=int, default=40,
+                        help='cost evaluations per start at most (default: %(default)s)')
+    parser.add_argument('--check', action='store_true',
+                        help='evaluate the parameters only, no fit')
+    parser.add_argument('--doc', help='Markdown file whose section between '
+                        f'{DOC_BEGIN} and {DOC_END} gets the report (doc/plant.md)')
     args = parser.parse_args(argv)
+    if not args.check and not args.out:
+        parser.error('--out is required unless --check')
     start = PlantParameters.load(args.params) if args.params else default_parameters('hexapod')
     with multiprocessing.Pool(min(2, os.cpu_count() or 1)) as pool:
-        params, best = fit(start, args.max_evaluations, pool=pool)
-    values = dict(zip(FITTED, (float(v) for v in get_values(params))))
-    with open(args.out, 'w') as f:
-        yaml.safe_dump({'fitted': values, 'cost': float(best['cost']),
-                        'metrics': best['metrics']}, f, sort_keys=False)
-    print(json.dumps({'fitted': values, 'cost': best['cost']}, indent=2))
+        outcome = None
+        values = get_values(start)
+        if not args.check:
+            outcome = fit(start, args.max_evaluations, pool=pool)
+            values = np.exp(outcome['best']['x'])
+        params = with_values(start, values)
+        evaluation = evaluate(params, pool)
+    if args.out:
+        write_parameters(values, args.out, args.params)
+    text = report_markdown(evaluation, outcome, values)
+    if args.report:
+        with open(args.report, 'w', encoding='utf-8') as f:
+            f.write(text)
+    if args.plot:
+        plot_bode(evaluation, args.plot)
+    if args.doc:
+        replace_section(args.doc, text)
+    print(text)
     return 0
 
 
