@@ -25,7 +25,7 @@ from couch_sim.plant.fit import (
     write_parameters,
 )
 
-VALUES = (50000.0, 900.0, 5000.0, 15000.0, 11000.0, 4000.0, 4200.0, 12.0, 0.5)
+VALUES = (0.012, 50000.0, 900.0, 5000.0, 15000.0, 11000.0, 4000.0, 4200.0, 12.0, 0.5)
 
 
 def test_values_round_trip() -> None:
@@ -48,13 +48,13 @@ def test_parameter_file_round_trip(tmp_path: Path) -> None:
     assert get_values(loaded) == pytest.approx(VALUES, rel=1e-5)
     assert '# Simulated Protura' in path.read_text()  # the packaged file's comments kept
     # Everything not fitted is the packaged file's.
-    assert loaded.command_delay_s == default_parameters().command_delay_s
+    assert loaded.derivative_filter_s == default_parameters().derivative_filter_s
 
 
 def test_parameter_file_needs_the_fitted_lines(tmp_path: Path) -> None:
     template = tmp_path / 'bare.yaml'
     template.write_text('model: hexapod\n')
-    with pytest.raises(ValueError, match='no line "  kp:"'):
+    with pytest.raises(ValueError, match='no line "command_delay_s:"'):
         write_parameters(VALUES, str(tmp_path / 'out.yaml'), str(template))
 
 
@@ -85,9 +85,9 @@ def test_figures_in_sds() -> None:
 def test_conditioning_names_what_the_data_do_not_pin_down() -> None:
     rng = np.random.default_rng(0)
     jac = rng.normal(size=(30, len(FITTED)))
-    jac[:, 2] = 1e-6 * rng.normal(size=30)  # kd does not change any figure
+    jac[:, 3] = 1e-6 * rng.normal(size=30)  # kd does not change any figure
     cond = conditioning(jac)
-    assert cond['not_pinned_down'] == [FITTED[2].name]
+    assert cond['not_pinned_down'] == [FITTED[3].name]
     assert cond['condition_number'] > 1e4
 
 

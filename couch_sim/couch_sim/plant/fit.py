@@ -17,9 +17,9 @@ itself rather than a shortened one:
 Every residual is (simulation − paper) / scale, "in sds". Fitted, in log space within
 physical bounds: kp, ki, kd (one for all legs: the paper's six PIDs are one design), the
 viscous friction of leg 1, of leg 4 (the end legs, which slide laterally on guides of their
-own), of the front side legs 2 and 6 and of the rear side legs 3 and 5, and the Coulomb
-friction of the end legs and of the side legs. The command delay stays as given (a few ms
-move the 0.10 Hz phases by 0.04° each, as kp does: the data cannot tell them apart).
+own), of the front side legs 2 and 6 and of the rear side legs 3 and 5, the Coulomb
+friction of the end legs and of the side legs, and the command delay (the paper's implicit
+time delay; whole steps of 1 ms in the plant, so its finite-difference step is wider).
 
 The fit starts from the given parameters and from two other fixed points (``STARTS``:
 deterministic, so the same command gives the same file) and keeps the best. The report
@@ -110,6 +110,7 @@ class Fitted(NamedTuple):
 
 #: The fitted parameters, in this order (legs numbered 1-6 as the paper's).
 FITTED = (
+    Fitted('command_delay_s', 0.001, 0.2),
     Fitted('kp_n_m', 5e3, 5e5),
     Fitted('ki_n_m_s', 1.0, 2e5),
     Fitted('kd_n_s_m', 10.0, 5e4),
@@ -128,9 +129,11 @@ END_LEGS = (0, 3)
 #: on the lateral guides (the linear model's fit of the phases and the lateral peak), and
 #: friction of the end legs mostly Coulomb with a stronger integrator.
 STARTS = (
-    (34286.0, 427.0, 6473.7, 18556.0, 12641.0, 3919.0, 4135.0, 0.37, 0.37),
-    (34286.0, 5000.0, 6473.7, 6000.0, 6000.0, 3919.0, 4135.0, 40.0, 0.37),
+    (0.005, 34286.0, 427.0, 6473.7, 18556.0, 12641.0, 3919.0, 4135.0, 0.37, 0.37),
+    (0.04, 34286.0, 5000.0, 6473.7, 3000.0, 3000.0, 2500.0, 2600.0, 40.0, 0.37),
 )
+#: The finite-difference steps of the log-parameters (the delay's covers a few steps).
+DIFF_STEP = np.array([0.3] + [0.02] * 9)
 
 
 def get_values(params: PlantParameters) -> np.ndarray:
@@ -138,18 +141,20 @@ def get_values(params: PlantParameters) -> np.ndarray:
     mech = params.mechanics
     viscous = np.broadcast_to(np.asarray(mech['viscous_friction_n_s_m'], dtype=float), (6,))
     coulomb = np.broadcast_to(np.asarray(mech['coulomb_friction_n'], dtype=float), (6,))
-    return np.array([params.kp[0], params.ki[0], params.kd[0], viscous[0], viscous[3],
+    return np.array([params.command_delay_s, params.kp[0], params.ki[0], params.kd[0], viscous[0], viscous[3],
                      viscous[1], viscous[2], coulomb[0], coulomb[1]], dtype=np.float64)
 
 
 def with_values(params: PlantParameters, values: npt.ArrayLike) -> PlantParameters:
     """``params`` with the fitted parameters set to ``values`` (the order of ``FITTED``)."""
-    kp, ki, kd, v1, v4, v_front, v_rear, c_end, c_side = (float(v) for v in np.ravel(values))
+    delay, kp, ki, kd, v1, v4, v_front, v_rear, c_end, c_side = (
+        float(v) for v in np.ravel(values))
     viscous = [v1, v_front, v_rear, v4, v_rear, v_front]
     coulomb = [c_end if i in END_LEGS else c_side for i in range(6)]
     mech = {**params.mechanics, 'viscous_friction_n_s_m': viscous, 'coulomb_friction_n': coulomb}
     full = lambda v: np.full(6, v)  # noqa: E731
-    return params.with_values(kp=full(kp), ki=full(ki), kd=full(kd), mechanics=mech)
+    return params.with_values(command_delay_s=delay, kp=full(kp), ki=full(ki), kd=full(kd),
+                              mechanics=mech)
 
 
 # ---------------------------------------------------------------- experiments
@@ -315,7 +320,7 @@ def fit(start: PlantParameters, max_evaluations: int, log: Any = sys.stderr,
     runs = []
     for k, values in enumerate([get_values(start), *map(np.asarray, starts)]):
         x0 = np.clip(np.log(np.maximum(values, 1e-9)), low + 1e-9, high - 1e-9)
-        result = least_squares(objective, x0, method='trf', diff_step=0.02, x_scale=1.0,
+        result = least_squares(objective, x0, method='trf', diff_step=DIFF_STEP, x_scale=1.0,
                                bounds=(low, high), max_nfev=max_evaluations)
         cost = float((result.fun ** 2).sum())
         print(f'start {k}: cost {cost:.3f} after {result.nfev} evaluations: '
@@ -363,19 +368,22 @@ def write_parameters(values: npt.ArrayLike, path: str, template: str | None = No
     else:
         with open(template, encoding='utf-8') as f:
             text = f.read()
-    kp, ki, kd, v1, v4, v_front, v_rear, c_end, c_side = (float(v) for v in np.ravel(values))
+    delay, kp, ki, kd, v1, v4, v_front, v_rear, c_end, c_side = (
+        float(v) for v in np.ravel(values))
     viscous = [v1, v_front, v_rear, v4, v_rear, v_front]
     coulomb = [c_end if i in END_LEGS else c_side for i in range(6)]
     lists = lambda xs: '[' + ', '.join(f'{x:.6g}' for x in xs) + ']'  # noqa: E731
     for key, value, note in (
+            ('command_delay_s', f'{round(delay, 3):g}', 'fit (couch_fit_plant): s'),
             ('kp', f'{kp:.6g}', 'fit (couch_fit_plant): N/m'),
             ('ki', f'{ki:.6g}', 'fit: N/(m s)'),
             ('kd', f'{kd:.6g}', 'fit: N s/m'),
             ('viscous_friction_n_s_m', lists(viscous), 'fit: legs 1-6'),
             ('coulomb_friction_n', lists(coulomb), 'fit: legs 1-6')):
-        pattern = re.compile(rf'^(  {key}:) [^\n]*$', re.MULTILINE)
+        indent = '' if key == 'command_delay_s' else '  '
+        pattern = re.compile(rf'^({indent}{key}:) [^\n]*$', re.MULTILINE)
         if not pattern.search(text):
-            msg = f'parameter template has no line "  {key}:"'
+            msg = f'parameter template has no line "{indent}{key}:"'
             raise ValueError(msg)
         text = pattern.sub(f'\\g<1> {value}  # {note}', text, count=1)
     with open(path, 'w', encoding='utf-8') as f:
