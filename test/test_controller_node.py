@@ -1,7 +1,7 @@
 """couch_controller with the simulated couch, across processes.
 
-Corrections land within tolerance (and, on a couch whose drives follow their trajectory
-closely, within 10 % of the predicted time); every bad request is rejected with its reason
+Corrections land within tolerance and within 10 % of the predicted time (for the hexapod,
+whose drives lag, the prediction includes their response); every bad request is rejected with its reason
 while the couch holds; enable timeout, stop, e-stop and reset behave as the README says;
 tracking a replayed trace reduces e_RMS as the offline evaluator predicts.
 """
@@ -42,7 +42,7 @@ SETTLED = re.compile(r'settled: residual ([\d.]+) mm, ([\d.]+)° after ([\d.]+) 
 
 
 @pytest.mark.parametrize(('model', 'time_factor'), [('pps', 1.1), ('tilt_roll', 1.1),
-                                                     ('hexapod', None)])
+                                                     ('hexapod', 1.1)])
 def test_correction_lands_within_tolerance(suite_process: Callable[..., NodeProcess],
                                           model: str, time_factor: float | None) -> None:
     # As the room fixture's (conftest): the room's priorities.
@@ -61,7 +61,8 @@ def test_correction_lands_within_tolerance(suite_process: Callable[..., NodeProc
     if time_factor is not None:
         # Drives with velocity and acceleration feedforward follow the time-optimal
         # trajectory closely. The Protura-type hexapod does not: its identified position
-        # loops lag (the paper's phase lag) and settle a few seconds later.
+        # loops lag (the paper's phase lag), and its predicted move time includes that lag
+        # (couch_controller.correction.MOVE_RESPONSE_TIME_CONSTANT_S).
         # The move time is timed on the couch's joint stamps from the moment the controller
         # sent the goal: the goal's delivery to the plant process is in it, and a loaded
         # machine can hold a message up for a few hundred milliseconds.
