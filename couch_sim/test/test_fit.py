@@ -14,13 +14,16 @@ from couch_sim.plant.fit import (
     DOC_END,
     FITTED,
     PAPER,
+    RESPONSE_LIMITS_S,
     STARTS,
     conditioning,
     figures,
     get_values,
+    halt_to_rest_s,
     replace_section,
     report_markdown,
     residuals,
+    settle_s,
     with_values,
     write_parameters,
 )
@@ -66,6 +69,7 @@ def _evaluation(phase_deg: float, lateral_db: float) -> dict:
                      'base_leg': {'max_speed_mm_s': 20.0, 'max_accel_mm_s2': 60.0},
                      'bode': flat, 'lateral_bode': lateral} for d in DIRECTIONS}
     out['step_overshoot_mm'] = 0.0
+    out['response'] = {'settle_s': 2.0, 'halt_to_rest_s': 2.44}
     return out
 
 
@@ -79,7 +83,10 @@ def test_figures_in_sds() -> None:
     by_name = {f.name: f for f in figs}
     assert by_name['phase longitudinal 0.10 Hz'].residual == pytest.approx(0.0, abs=1e-9)
     assert by_name['lateral peak (xz)'].residual == pytest.approx(0.0, abs=1e-9)
-    assert len(residuals(_evaluation(-4.31, -9.25))) == len(figs) + 1
+    r = residuals(_evaluation(-4.31, -9.25))
+    assert len(r) == len(figs) + 3
+    # The response figures count only beyond the packaged plant's: the halt's 0.5 s over.
+    assert r[-2:] == pytest.approx([0.0, 0.5 / 0.25])
 
 
 def test_conditioning_names_what_the_data_do_not_pin_down() -> None:
@@ -112,3 +119,10 @@ def test_doc_section_needs_its_markers(tmp_path: Path) -> None:
     doc.write_text('# Plant\n')
     with pytest.raises(ValueError, match='expected <!-- reproduction:begin -->'):
         replace_section(str(doc), 'x')
+
+
+def test_response_figures_of_the_packaged_plant() -> None:
+    params = default_parameters()
+    assert settle_s(params) == pytest.approx(RESPONSE_LIMITS_S['settle_s'], abs=0.01)
+    assert halt_to_rest_s(params) == pytest.approx(RESPONSE_LIMITS_S['halt_to_rest_s'],
+                                                   abs=0.01)

@@ -12,7 +12,12 @@ itself rather than a shortened one:
 - the phase points of Fig. 7–9 (the 0.10 Hz ones to ±0.5°, the others, in the speed-limited
   range, to ±2°), the magnitude points to ±1 dB and the lateral peak of Fig. 10 to ±3 dB:
   the tolerances of issue 33's targets stand in for the sds the paper does not give;
-- no overshoot of a 10 mm vertical step (the couch positions a patient).
+- no overshoot of a 10 mm vertical step (the couch positions a patient);
+- no loss elsewhere: the README's correction (4, −12, 6 mm; 1.5, 0.4, −0.6°) settled (the
+  controller's rule: within 0.1 mm and 0.01° for 0.1 s) and a halt at full speed (a 60 mm
+  sideways move, 2 s in) at rest (every joint under 0.1 mm/s) no later than the packaged
+  plant's 2.54 s and 1.94 s (one-sided, per 0.25 s): the paper's figures alone let a fit
+  trade them away (a Coulomb-friction optimum that creeps the last millimetres in).
 
 Every residual is (simulation − paper) / scale, "in sds". Fitted, in log space within
 physical bounds: kp, ki, kd (one for all legs: the paper's six PIDs are one design), the
@@ -39,6 +44,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import multiprocessing
 import os
 import re
@@ -53,7 +59,7 @@ import numpy.typing as npt
 import yaml
 from scipy.optimize import least_squares
 
-from couch_kinematics.poses import pose_from_correction
+from couch_kinematics.poses import pose_from_correction, pose_residual
 from couch_sim.plant.chirp import (
     DIRECTIONS,
     Chirp,
@@ -204,6 +210,50 @@ def step_overshoot_m(params: PlantParameters, height_m: float = 0.01) -> float:
     return max(highest - height_m, 0.0)
 
 
+#: The "no loss" response figures: the packaged plant's values, s, and their scale.
+RESPONSE_LIMITS_S = {'settle_s': 2.54, 'halt_to_rest_s': 1.94}
+RESPONSE_SCALE_S = 0.25
+#: The README's correction: translation m, rotation rad.
+README_CORRECTION = ((0.004, -0.012, 0.006), (math.radians(1.5), math.radians(0.4),
+                                              math.radians(-0.6)))
+
+
+def settle_s(params: PlantParameters, limit_s: float = 15.0) -> float:
+    """When the README's correction, commanded at once as the joint goal (as the controller
+    does), is settled: the platform pose of the measured joints within 0.1 mm and 0.01° of
+    the target for 0.1 s (checked every 10 ms), s; ``limit_s`` if not by then."""
+    plant = Plant(params)
+    target = pose_from_correction(*README_CORRECTION)
+    plant.set_joint_reference(plant.kinematics.inverse(target))
+    since = None
+    for k in range(1, int(round(limit_s / 0.01)) + 1):
+        plant.run(10)
+        t_s = 0.01 * k
+        translation, rotation = pose_residual(target, plant.kinematics.forward(plant.joints[0]))
+        if translation <= 1e-4 and rotation <= math.radians(0.01):
+            since = t_s if since is None else since
+            if t_s - since >= 0.1 - 1e-9:
+                return since
+        else:
+            since = None
+    return limit_s
+
+
+def halt_to_rest_s(params: PlantParameters, limit_s: float = 15.0) -> float:
+    """From a halt at full speed (a 60 mm sideways move, halted 2 s in) until every joint
+    stays under 0.1 mm/s, s (``limit_s`` if it does not by then)."""
+    plant = Plant(params)
+    plant.set_pose_reference(pose_from_correction([0.06, 0.0, 0.0], [0.0, 0.0, 0.0]))
+    plant.run(2000)
+    plant.halt()
+    last_moving = 0.0
+    for k in range(1, int(round(limit_s / plant.params.step_s)) + 1):
+        plant.step()
+        if np.abs(plant.joint_velocities[0]).max() >= 1e-4:
+            last_moving = k * plant.params.step_s
+    return last_moving
+
+
 def _frequencies() -> np.ndarray:
     """The Bode frequencies of the report: the paper's points and a log grid, Hz."""
     points = {round(f, 4) for d in DIRECTIONS for key in ('phase_deg', 'magnitude_db')
@@ -226,6 +276,7 @@ def evaluate(params: PlantParameters, pool: Any = None) -> dict[str, Any]:
         reports = pool.starmap(chirp_report, [(params, d) for d in DIRECTIONS])
     out: dict[str, Any] = dict(zip(DIRECTIONS, reports))
     out['step_overshoot_mm'] = step_overshoot_m(params) * 1e3
+    out['response'] = {'settle_s': settle_s(params), 'halt_to_rest_s': halt_to_rest_s(params)}
     return out
 
 
@@ -290,9 +341,12 @@ def figures(evaluation: dict[str, Any]) -> list[Figure]:
 
 
 def residuals(evaluation: dict[str, Any]) -> np.ndarray:
-    """Every figure's residual in sds, then the step overshoot beyond 0.02 mm (per 0.02 mm)."""
+    """Every figure's residual in sds, then the step overshoot beyond 0.02 mm (per 0.02 mm)
+    and the response figures beyond the packaged plant's (per 0.25 s)."""
     r = [fig.residual for fig in figures(evaluation)]
     r.append(max(evaluation['step_overshoot_mm'] - 0.02, 0.0) / 0.02)
+    for key, limit in RESPONSE_LIMITS_S.items():
+        r.append(max(evaluation['response'][key] - limit, 0.0) / RESPONSE_SCALE_S)
     return np.array(r)
 
 
@@ -405,7 +459,11 @@ def report_markdown(evaluation: dict[str, Any], outcome: dict[str, Any] | None,
            *lines, '',
            f'Table 1 means within 1 sd: {within} of 12. Lateral peak at {f_peak:.2f} Hz '
            '(paper: 0.36 Hz). 10 mm vertical step overshoot: '
-           f'{evaluation["step_overshoot_mm"]:.3f} mm.', '',
+           f'{evaluation["step_overshoot_mm"]:.3f} mm. The README\'s correction settled after '
+           f'{evaluation["response"]["settle_s"]:.2f} s (at most '
+           f'{RESPONSE_LIMITS_S["settle_s"]} s), a halt at full speed at rest after '
+           f'{evaluation["response"]["halt_to_rest_s"]:.2f} s (at most '
+           f'{RESPONSE_LIMITS_S["halt_to_rest_s"]} s).', '',
            '## Parameters', '', '| parameter | value |', '|---|---|']
     out += [f'| {p.name} | {v:.6g} |' for p, v in zip(FITTED, np.ravel(values))]
     if outcome is not None:
