@@ -34,6 +34,9 @@ from couch_interfaces.conversions import (
 )
 from couch_interfaces.processes import NodeProcess
 
+#: The controller's enable timeout in a test's room unless the test gives one, s.
+PROBE_ENABLE_TIMEOUT_S = 2.0
+
 
 class Probe:
     """The test's side of the room: an operator, an imaging system and a recorder.
@@ -43,6 +46,11 @@ class Probe:
     the refreshes after it are refused until a false (``press(False)``, or ``repress()``).
     The refused refreshes are counted by reason (``refresh_refusals``) and told in
     ``story()``: a hold that lapsed unintended (the test process held up) shows there.
+    While ``holding``, a refresh refused for a lapse is followed by a release and a new
+    press, as a person at the pendant would do (``press_again``, default True): this test
+    process runs at the default policy, and a busy machine held it up past the 0.5 s
+    (a test then waited for a press that never came). A test of the lapse itself holds the
+    enable by hand (``holding`` False) or sets ``press_again`` False.
     """
 
     def __init__(self, node: object, spin_until: Callable[..., bool], model: str) -> None:
@@ -53,6 +61,9 @@ class Probe:
         self.diagnostics: list = []  # every status of every /diagnostics array
         self.errors: list[tuple[int, np.ndarray]] = []
         self.holding = False
+        self.press_again = True
+        self._let_go = 0  # the probe's own let-goes after a lapse
+        self._sent_after: dict[int, int] = {}  # a refresh's id: the let-goes before it
         self._last_press = -1e9
         self._refreshes: list = []  # the refreshes not answered yet
         self.refresh_refusals: collections.Counter[str] = collections.Counter()
@@ -113,7 +124,9 @@ class Probe:
             if self._refreshes and self._refreshes[0].done():
                 self._read_refreshes()
             if self.holding and time.monotonic() - self._last_press > 0.15:
-                self._refreshes.append(self.enable.call_async(SetBool.Request(data=True)))
+                future = self.enable.call_async(SetBool.Request(data=True))
+                self._sent_after[id(future)] = self._let_go
+                self._refreshes.append(future)
                 self._last_press = time.monotonic()
             return condition()
         return self._spin(self.node, check, timeout_s)
@@ -124,6 +137,15 @@ class Probe:
             answer = future.result()
             if answer is not None and not answer.success:
                 self.refresh_refusals[answer.message] += 1
+                # Only for a true sent since the last let-go: the answers of those sent
+                # before it are no news, and a second let-go would undo the new press.
+                if (self.holding and self.press_again and 'enable lapsed' in answer.message
+                        and self._sent_after.get(id(future)) == self._let_go):
+                    # Let go, and press again at the next refresh (a false, then a true).
+                    self._let_go += 1
+                    self._refreshes.append(self.enable.call_async(SetBool.Request(data=False)))
+                    self._last_press = time.monotonic()
+            self._sent_after.pop(id(future), None)
 
     def tumour(self, position_m: object, stamp_ns: int | None = None) -> None:
         """Publish one tumour position (displacement, m), stamped now unless given."""
@@ -226,6 +248,12 @@ def room(suite_process: Callable[..., NodeProcess], ros_node: object,
         """The plant node and the controller of ``model``; ``params`` are the controller's
         (``name:=value``), ``plant_params`` the plant's.
 
+        The controller's enable timeout is ``PROBE_ENABLE_TIMEOUT_S`` unless ``params``
+        give one: the probe's hand on the enable is this test process, at the default
+        policy, and beside the suite's real-time rooms it was held up past the default
+        0.5 s (the hold lapsed, and the test failed for what it did not test). The tests of
+        the lapse itself give ``enable_timeout_s:=0.5`` (or another) in ``params``.
+
         The plant sleeps between its steps (``busy_wait_s:=0``), as in ``couch_room``: the
         suite's workers share the machine's cores, and an active wait would take a third of
         one from them. Its steps are then later (p99 about 0.3 ms instead of 0.05 ms), and
@@ -241,6 +269,8 @@ def room(suite_process: Callable[..., NodeProcess], ros_node: object,
             plant_args += ['-p', p]
         plant = suite_process('couch_sim', 'couch_plant', *plant_args)
         args = ['--ros-args', '-p', f'model:={model}', '-p', 'thread_priority:=40']
+        if not any(p.startswith('enable_timeout_s:=') for p in params):
+            args += ['-p', f'enable_timeout_s:={PROBE_ENABLE_TIMEOUT_S}']
         for p in params:
             args += ['-p', p]
         controller = suite_process('couch_controller', 'couch_controller', *args)

@@ -58,12 +58,29 @@ def call(probe: Probe, client: object) -> Trigger.Response:
     return future.result()
 
 
+def released_and_pressed_tracking_resumes(probe: Probe) -> None:
+    """Released and pressed again: tracking resumes and follows the tumour (3 mm), and every
+    node still runs."""
+    assert probe.press(False).success
+    pressed = probe.press(True)
+    assert pressed.success, pressed.message
+    start, seen = len(probe.joints), len(transitions(probe))
+    resumed = refreshing(probe, 2.5, AWAY_M)
+    assert all(r.success for r in resumed), {r.message for r in resumed}
+    assert STARTED in transitions(probe)[seen:], transitions(probe)[seen:]
+    moved = probe.moved_since(start)
+    assert 0.002 < moved < 0.004, f'tracking moved the couch {moved * 1e3:.3f} mm'
+    for name, process in probe.processes.items():
+        assert process.returncode is None, f'{name} died:\n{process.output()}'
+
+
 def test_a_refresh_after_an_estop_and_a_second_clients_reset_does_not_restart_tracking(
         room: Callable[..., Probe]) -> None:
     # A 2 s enable timeout: the refreshes come from this process, which also streams the
     # tumour; held up past 0.5 s on a busy machine, its hold would really have lapsed, and
     # its refreshes would rightly be refused for that.
-    probe = room('pps', 'enable_timeout_s:=2.0')
+    # The tumour positions too: a 2 s tracking timeout (0.5 s stale once, the machine busy).
+    probe = room('pps', 'enable_timeout_s:=2.0', 'tracking_timeout_s:=2.0')
     second = {s: probe.node.create_client(Trigger, getattr(names, f'SERVICE_{s.upper()}'))
               for s in ('estop', 'reset')}
     assert probe.spin(lambda: all(c.service_is_ready() for c in second.values()), 10)
@@ -86,7 +103,9 @@ def test_a_refresh_after_an_estop_and_a_second_clients_reset_does_not_restart_tr
     after = refreshing(probe, 2.0, AWAY_M)
     moved = probe.moved_since(start)
     assert moved <= HOLD, f'the couch moved {moved * 1e3:.3f} mm after the reset'
-    assert len(probe.joints) - start > 100  # the plant went on reporting
+    # The plant went on reporting (200 in the 2 s; fewer than 100 read once by this process
+    # at the default policy on a loaded machine).
+    assert len(probe.joints) - start > 20
     assert after and all(not r.success for r in after), [r.message for r in after]
     reasons = {r.message for r in after}
     assert reasons == {'the enable has been held since before the e-stop: release it and press '
@@ -94,18 +113,7 @@ def test_a_refresh_after_an_estop_and_a_second_clients_reset_does_not_restart_tr
     assert STARTED not in transitions(probe)[seen:]
     assert probe.motion_state() == 'disabled', transitions(probe)[seen:]
 
-    # Released and pressed again: tracking resumes and follows the tumour (3 mm).
-    assert probe.press(False).success
-    pressed = probe.press(True)
-    assert pressed.success, pressed.message
-    start, seen = len(probe.joints), len(transitions(probe))
-    resumed = refreshing(probe, 2.5, AWAY_M)
-    assert all(r.success for r in resumed), {r.message for r in resumed}
-    assert STARTED in transitions(probe)[seen:], transitions(probe)[seen:]
-    moved = probe.moved_since(start)
-    assert 0.002 < moved < 0.004, f'tracking moved the couch {moved * 1e3:.3f} mm'
-    for name, process in probe.processes.items():
-        assert process.returncode is None, f'{name} died:\n{process.output()}'
+    released_and_pressed_tracking_resumes(probe)
 
 
 def streaming(probe: Probe, seconds: float, position_m: object) -> None:
@@ -119,7 +127,8 @@ def streaming(probe: Probe, seconds: float, position_m: object) -> None:
 def test_the_refreshes_after_a_lapse_of_the_enable_do_not_restart_tracking(
         room: Callable[..., Probe]) -> None:
     # A 1 s enable timeout, for the same reason as above: only the cut may lapse the hold.
-    probe = room('pps', 'enable_timeout_s:=1.0')
+    # And a 2 s tracking timeout, as above: the tumour positions come from this process too.
+    probe = room('pps', 'enable_timeout_s:=1.0', 'tracking_timeout_s:=2.0')
     lapsed = ('the enable lapsed (not refreshed within 1 s: a lost link or a stopped '
               'client); release it and press it again')
     probe.holding = True
@@ -142,15 +151,4 @@ def test_the_refreshes_after_a_lapse_of_the_enable_do_not_restart_tracking(
     status = probe.diagnostic(names.STATUS_MOTION)
     assert status is not None and status.values.get('enable_lapsed') == lapsed, status
 
-    # Released and pressed again: tracking resumes and follows the tumour (3 mm).
-    assert probe.press(False).success
-    pressed = probe.press(True)
-    assert pressed.success, pressed.message
-    start, seen = len(probe.joints), len(transitions(probe))
-    resumed = refreshing(probe, 2.5, AWAY_M)
-    assert all(r.success for r in resumed), {r.message for r in resumed}
-    assert STARTED in transitions(probe)[seen:], transitions(probe)[seen:]
-    moved = probe.moved_since(start)
-    assert 0.002 < moved < 0.004, f'tracking moved the couch {moved * 1e3:.3f} mm'
-    for name, process in probe.processes.items():
-        assert process.returncode is None, f'{name} died:\n{process.output()}'
+    released_and_pressed_tracking_resumes(probe)

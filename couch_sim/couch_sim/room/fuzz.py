@@ -99,6 +99,7 @@ from couch_interfaces.environment import apply_suite_defaults, suite_environment
 from couch_interfaces.errors import ContractError
 from couch_interfaces.node_support import CouchNode, isolate_domain
 from couch_interfaces.processes import NodeProcess, find_executable
+from couch_interfaces.realtime import OPERATOR_PRIORITY, RealtimeRequest, make_process_realtime
 from couch_kinematics.base import CouchKinematics
 from couch_kinematics.models import load_model
 from couch_kinematics.poses import pose_residual
@@ -167,7 +168,9 @@ COMMAND_LEAD_S = 0.2
 COMMAND_LINGER_S = 0.05
 #: The tail goes on, past TAIL_S, until the plant has reported after the phase's last
 #: input (its counts then hold every input), at most this long: s.
-REPORT_WAIT_S = 3.0
+REPORT_WAIT_S = 5.0
+#: Those reports are made this long after the last input at least, s.
+REPORT_AFTER_S = 0.2
 #: A controller of the operator's controller's name must have exited or refused its enable
 #: within this long of its start: s. Its enable is pressed once it reports the conflict, or
 #: this long after its service came up if it does not.
@@ -704,7 +707,10 @@ class Fuzzer:
         self.own_macs: set[str] = set()  # of the arms this tool sent (never captured)
         self.second_values: dict[str, str] = {}
         self.same_name_conflict = ''
-        self.plant_report_s = -math.inf
+        # The stamps (the nodes' clock, ns) of the plant's and the second controller's
+        # latest reports: a phase's tail waits for reports made after its last input.
+        self.plant_report_ns = -1
+        self.second_report_ns = -1
         self.kinematics = kinematics
         self.joint_names = tuple(kinematics.joint_names)
         self.lock = threading.Lock()
@@ -764,6 +770,7 @@ class Fuzzer:
                                  self.on_same_name_diagnostics, qos.STATE)
         self.holding = False
         self.last_press_s = -math.inf
+        self.let_go = 0  # the operator's let-goes after a lapse of its enable
         self.second_holding = False
         self.second_press_s = -math.inf
         self.executor = SingleThreadedExecutor(context=context)
@@ -839,7 +846,7 @@ class Fuzzer:
                                             if k.startswith('refused.') or k == 'accepted'}
                 elif status.name == STATUS_PLANT and 'accepted_commands' in values:
                     self.plant_values = values
-                    self.plant_report_s = time.monotonic()
+                    self.plant_report_ns = ns_from_time(msg.header.stamp)
                     if self.watch is not None:
                         self.watch.plant_accepted.append(int(values['accepted_commands']))
                         self.watch.plant_late_steps.append(int(values.get('late_steps', '0')))
@@ -872,6 +879,7 @@ class Fuzzer:
             values = {kv.key: kv.value for kv in raw.values}
             with self.lock:
                 self.second_values = values
+                self.second_report_ns = ns_from_time(msg.header.stamp)
                 if self.watch is not None and values.get('arms_sent', '').isdigit():
                     self.watch.second_arms_sent.append(int(values['arms_sent']))
 
@@ -1031,12 +1039,26 @@ class Fuzzer:
                 self.watch.accepted_parameters.append(
                     f'{kind}: {change.node} {change.name} := {change.value!r}')
 
+    def _refresh_answered(self, future: object, let_go: int) -> None:
+        """A refresh refused for a lapse of the enable (this process held up past the
+        controller's 0.5 s on a busy machine): let go and press again at the next refresh,
+        as an operator would; the trues after a lapse are refused until a false. Only for a
+        refresh sent since the last such let-go (``let_go``): the answers of those sent
+        before it are no news, and another let-go would undo the new press."""
+        answer = future.result()  # type: ignore[attr-defined]
+        if (answer is not None and not answer.success and 'enable lapsed' in answer.message
+                and self.holding and let_go == self.let_go):
+            self.let_go += 1
+            self.operator['enable'].call_async(SetBool.Request(data=False))
+            self.last_press_s = time.monotonic()
+
     def refresh_enable(self) -> None:
         """Hold the enable as an operator does: refreshed every ENABLE_PERIOD_S; and the
         second controller's, while it is held."""
         now = time.monotonic()
         if self.holding and now - self.last_press_s >= ENABLE_PERIOD_S:
-            self.operator['enable'].call_async(SetBool.Request(data=True))
+            future = self.operator['enable'].call_async(SetBool.Request(data=True))
+            future.add_done_callback(lambda done, n=self.let_go: self._refresh_answered(done, n))
             self.last_press_s = now
         if self.second_holding and now - self.second_press_s >= ENABLE_PERIOD_S:
             self.second_enable.call_async(SetBool.Request(data=True))
@@ -1154,11 +1176,17 @@ class Fuzzer:
             self.release()
         self.release_second()
         last_input_s = time.monotonic()
+        # Reports stamped after the last input (and the handling of it, REPORT_AFTER_S): on
+        # a busy machine a report that arrives after the last input can have been made
+        # before the node handled it (a forged arm not counted yet).
+        reports_after_ns = self.node.get_clock().now().nanoseconds + int(REPORT_AFTER_S * 1e9)
+        second_pressed = 'second_controller.press' in count_kinds(sent)
         end = last_input_s + TAIL_S
         while not stop.is_set():
             self.check_trials()
             now = time.monotonic()
-            reported = self.plant_report_s > last_input_s + 0.05
+            reported = (self.plant_report_ns > reports_after_ns
+                        and (not second_pressed or self.second_report_ns > reports_after_ns))
             waiting = any(not t.done for t in self.trials)
             if now >= end and (reported and not waiting or now >= end + REPORT_WAIT_S
                                and not waiting):
@@ -1212,6 +1240,11 @@ def build_parser() -> argparse.ArgumentParser:
                              'default; the summary names them)')
     parser.add_argument('--ready-timeout-s', type=float, default=60.0,
                         help='how long to wait for the stack to answer, s (default 60)')
+    parser.add_argument('--thread-priority', type=int, default=OPERATOR_PRIORITY,
+                        choices=range(0, 100), metavar='0-99',
+                        help='run the fuzzer (the operator holding the enable) under SCHED_FIFO'
+                             f' at this priority where the system allows it (default '
+                             f'{OPERATOR_PRIORITY}); 0: the default policy')
     parser.add_argument('--json', type=Path, help='also write the summary to this file')
     parser.add_argument('--verbose', action='store_true',
                         help="pass the started nodes' output on to stderr")
@@ -1359,6 +1392,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         second_env[ROOM_KEY_VAR] = str(Path(scratch.name) / 'second_room_key')
         create_key(second_env[ROOM_KEY_VAR])
     stack = _start_stack(args.model, args.verbose) if args.start else {}
+    if args.thread_priority:
+        # The fuzzer is the operator too (it holds the enable), as the demo's operator and
+        # couch_send_correction --hold-enable are: at the default policy, beside the room's
+        # real-time loops on a loaded machine, it read none of the controller's reports for
+        # a whole 8 s phase. The controllers it starts later inherit the priority, below
+        # the room's controller's 40.
+        for line in make_process_realtime(RealtimeRequest(priority=args.thread_priority)).problems:
+            say(line)
     context = rclpy.Context()
     rclpy.init(context=context, domain_id=int(os.environ.get('ROS_DOMAIN_ID', '0') or 0),
                signal_handler_options=SignalHandlerOptions.NO)

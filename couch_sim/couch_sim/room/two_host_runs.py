@@ -30,6 +30,8 @@ from couch_sim.room.two_hosts import TwoHosts
 
 #: Faster than this, a joint moves (m/s): far above the plant's noise at rest.
 MOVING_M_S = 1e-4
+#: Slower than this, a joint has all but stopped (5 % of the hexapod's 20 mm/s).
+SLOW_M_S = 1e-3
 
 
 def tool(*args: str) -> list[str]:
@@ -59,6 +61,18 @@ def joint_positions(bag: Path) -> tuple[np.ndarray, np.ndarray]:
     msgs = [m for _, m in data[names.TOPIC_JOINT_STATES]]
     stamps = np.array([m.header.stamp.sec + m.header.stamp.nanosec * 1e-9 for m in msgs])
     return stamps, np.array([list(m.position) for m in msgs])
+
+
+def commands_between(bag: Path, start_s: float, end_s: float) -> int:
+    """How many setpoints and reference poses the controller sent the drive, stamped from
+    ``start_s`` to ``end_s`` (s since the epoch), by ``bag``."""
+    _, data, _ = summarize(bag)
+    count = 0
+    for topic in (names.TOPIC_SETPOINT, names.TOPIC_REFERENCE_POSE):
+        for _, msg in data.get(topic, []):
+            stamp_s = msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
+            count += start_s <= stamp_s <= end_s
+    return count
 
 
 def _logged_s(process: NodeProcess, text: str) -> float | None:
@@ -114,8 +128,11 @@ def tracking_run(bed: TwoHosts | None, work: Path, trace_file: Path,
                                              '--record', str(bag)))
             if not couch.wait_for_line('couch_room: running', 30):
                 raise RuntimeError('the room did not start:\n' + couch.output())
-        operator = hosts.start(CONSOLE, tool('operator', str(trace_s + 25), '--correction-mm',
-                                             '4', '-12', '6'))
+        # A person at the pendant: a lapse (the machine busy) is released and pressed again.
+        # The request once the recorder subscribes too (it records it then).
+        operator = hosts.start(CONSOLE, tool('operator', str(trace_s + 25), '--press-again',
+                                             '--subscribers', '2',
+                                             '--correction-mm', '4', '-12', '6'))
         if not couch.wait_for_line('correction settled', 40):
             raise RuntimeError('the correction did not settle:\n' + operator.output()
                                + couch.output())
@@ -129,8 +146,7 @@ def tracking_run(bed: TwoHosts | None, work: Path, trace_file: Path,
     finally:
         local.stop()
         if bed is not None:
-            for process in reversed(bed.processes):
-                process.stop()
+            bed.stop_processes()
     summary, _, _ = summarize(bag)
     return {'reduction': summary['tracking']['reduction'],
             'e_rms_static_mm': summary['tracking']['e_rms_static_mm'],
@@ -145,7 +161,7 @@ def tracking_run(bed: TwoHosts | None, work: Path, trace_file: Path,
 
 def link_cut_run(bed: TwoHosts, work: Path, during: str = 'correction',
                  trace_file: Path | None = None, cut_after_s: float = 1.0,
-                 down_s: float = 3.0, watch_s: float = 3.0) -> dict[str, Any]:
+                 down_s: float = 4.0, watch_s: float = 3.0) -> dict[str, Any]:
     """The link cut ``cut_after_s`` into a motion and restored ``down_s`` later, the
     operator's pendant refreshing all along. ``during``: ``correction``, a 60 mm sideways
     correction (the legs at full speed); ``tracking``, the liver trace ``trace_file`` replayed
@@ -185,17 +201,19 @@ def link_cut_run(bed: TwoHosts, work: Path, during: str = 'correction',
         still_s = time.time()
         operator.stop()
         again = bed.start(CONSOLE, tool('operator', '3', '--release-first'), name='new press')
-        again.wait(20)
+        again.wait(60)
         couch.stop()
     finally:
-        for process in reversed(bed.processes):
-            process.stop()
+        bed.stop_processes()
     stamps, positions = joint_positions(bag)
+    commands = commands_between(bag, restored_s, still_s)
     speed = np.abs(np.diff(positions, axis=0)).max(axis=1) / np.maximum(np.diff(stamps), 1e-6)
     moving = stamps[1:][speed > MOVING_M_S]
     before = moving[moving < cut_s]
     during_cut = moving[moving < restored_s]
     last_motion = float(during_cut.max()) if during_cut.size else cut_s
+    fast = stamps[1:][(speed > SLOW_M_S) & (stamps[1:] < restored_s)]
+    last_fast = float(fast.max()) if fast.size else cut_s
     # From the link's return until the new press: the pendant's refreshes, refused.
     rest = positions[(stamps > restored_s) & (stamps < still_s)]
     return {'during': during,
@@ -203,9 +221,12 @@ def link_cut_run(bed: TwoHosts, work: Path, during: str = 'correction',
             'stop_reported': stopped,
             'stop_after_cut_s': stop_s - cut_s,
             'at_rest_after_cut_s': last_motion - cut_s,
+            'under_1_mm_s_after_cut_s': last_fast - cut_s,
             'refreshes_heard_again': heard,
             'discovery_back_s': back_s - restored_s,
             'moved_after_rest_um': float(np.abs(rest - rest[0]).max() * 1e6) if rest.size else 0.0,
+            'commands_after_return': commands,
+            'commands_before_cut': commands_between(bag, 0.0, cut_s),
             'new_press_enabled': 'enable ok' in again.output(),
             'operator': operator.output(), 'couch': couch.output(), 'again': again.output()}
 
@@ -223,11 +244,10 @@ def rogue_run(bed: TwoHosts, work: Path, seconds: float = 6.0) -> dict[str, Any]
         rogue = bed.start(CONSOLE, tool('rogue', str(seconds)))
         rogue.wait(seconds + 30)
         operator = bed.start(CONSOLE, tool('operator', '2'))
-        operator.wait(20)
+        operator.wait(60)
         couch.stop()
     finally:
-        for process in reversed(bed.processes):
-            process.stop()
+        bed.stop_processes()
     _, positions = joint_positions(bag)
     said = rogue.output()
     return {'moved_um': float(np.abs(positions - positions[0]).max() * 1e6),
