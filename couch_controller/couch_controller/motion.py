@@ -49,6 +49,7 @@ from typing import Any
 
 import numpy as np
 import numpy.typing as npt
+from scipy.signal import lfilter
 
 from couch_controller.errors import MotionRefused as MotionRefused  # where it was defined
 from couch_controller.errors import SettingsError
@@ -122,6 +123,17 @@ class JointMove:
         rest = 2.0 * ramp + cruise - tau
         return 1.0 - 0.5 * a * rest * rest
 
+    def fractions(self, t_s: np.ndarray) -> np.ndarray:
+        """``fraction`` at each of the times ``t_s`` (an array)."""
+        v, a, ramp, cruise = self._profile
+        tau = np.asarray(t_s, dtype=float) - self.t0_s
+        rest = 2.0 * ramp + cruise - tau
+        out: np.ndarray = np.select(
+            [tau <= 0.0, tau >= 2.0 * ramp + cruise, tau < ramp, tau < ramp + cruise],
+            [0.0, 1.0, 0.5 * a * tau * tau, 0.5 * a * ramp * ramp + v * (tau - ramp)],
+            1.0 - 0.5 * a * rest * rest)
+        return out
+
     def position(self, t_s: float) -> np.ndarray:
         """Joint positions at ``t_s``."""
         out: np.ndarray = self.start + self.fraction(t_s) * (self.goal - self.start)
@@ -189,14 +201,16 @@ class JointMove:
         if time_constant_s == 0.0 or duration == 0.0:
             return duration
         decay = math.exp(-step_s / time_constant_s)
-        y = 0.0
         steps = int(math.ceil(duration / step_s))
-        for k in range(steps):
-            s = self.fraction(self.t0_s + (k + 0.5) * step_s)
-            y = s + (y - s) * decay
-            if 1.0 - y <= fraction and s >= 1.0:
-                return (k + 1) * step_s
-        left = 1.0 - y
+        s = self.fractions(self.t0_s + (np.arange(steps) + 0.5) * step_s)
+        # y_k = decay·y_(k-1) + (1 − decay)·s_k, y_(-1) = 0: the lag stepped exactly for s
+        # held over each step, as one filter over the whole profile (planned on the
+        # request's path: a Python loop per millisecond cost milliseconds per request).
+        y = lfilter([1.0 - decay], [1.0, -decay], s)
+        there = np.flatnonzero((1.0 - y <= fraction) & (s >= 1.0))
+        if there.size:
+            return float(there[0] + 1) * step_s
+        left = 1.0 - float(y[-1])
         if left <= fraction:
             return steps * step_s
         return steps * step_s + time_constant_s * math.log(left / fraction)

@@ -571,6 +571,26 @@ def test_response_of_a_lagging_couch() -> None:
     assert move.response_s(0.3, 0.001) - slow == pytest.approx(0.3 * math.log(10.0), abs=2e-3)
 
 
+@pytest.mark.parametrize('distance_m', [0.0005, 0.01, 0.08])  # triangular and cruising
+def test_the_profile_at_many_times_is_the_profile_at_each(distance_m: float) -> None:
+    move = _move(distance_m)
+    t = np.linspace(-0.5, move.duration_s + 0.5, 2001)
+    assert move.fractions(t) == pytest.approx([move.fraction(x) for x in t], abs=1e-15)
+
+
+def test_response_of_a_lagging_couch_solved_step_by_step() -> None:
+    # The filter over the whole profile is the recursion y += (s − y)(1 − e^(−h/τ)) stepped
+    # one millisecond at a time, then the closed-form decay.
+    move, tau, fraction, h = _move(0.03), 0.27, 0.01, 1e-3
+    y, k = 0.0, 0
+    while k * h < move.duration_s:
+        s = move.fraction((k + 0.5) * h)
+        y = s + (y - s) * math.exp(-h / tau)
+        k += 1
+    expected = k * h + tau * math.log((1.0 - y) / fraction)
+    assert move.response_s(tau, fraction, h) == pytest.approx(expected, abs=1e-12)
+
+
 def test_response_of_no_move_is_zero() -> None:
     assert JointMove(np.zeros(6), np.zeros(6), np.full(6, 0.02), np.full(6, 0.07)
                      ).response_s(0.27, 0.01) == 0.0
