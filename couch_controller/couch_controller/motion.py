@@ -49,6 +49,7 @@ from typing import Any
 
 import numpy as np
 import numpy.typing as npt
+from scipy.signal import lfilter
 
 from couch_controller.errors import MotionRefused as MotionRefused  # where it was defined
 from couch_controller.errors import SettingsError
@@ -122,6 +123,17 @@ class JointMove:
         rest = 2.0 * ramp + cruise - tau
         return 1.0 - 0.5 * a * rest * rest
 
+    def fractions(self, t_s: np.ndarray) -> np.ndarray:
+        """``fraction`` at each of the times ``t_s`` (an array)."""
+        v, a, ramp, cruise = self._profile
+        tau = np.asarray(t_s, dtype=float) - self.t0_s
+        rest = 2.0 * ramp + cruise - tau
+        out: np.ndarray = np.select(
+            [tau <= 0.0, tau >= 2.0 * ramp + cruise, tau < ramp, tau < ramp + cruise],
+            [0.0, 1.0, 0.5 * a * tau * tau, 0.5 * a * ramp * ramp + v * (tau - ramp)],
+            1.0 - 0.5 * a * rest * rest)
+        return out
+
     def position(self, t_s: float) -> np.ndarray:
         """Joint positions at ``t_s``."""
         out: np.ndarray = self.start + self.fraction(t_s) * (self.goal - self.start)
@@ -163,6 +175,45 @@ class JointMove:
             if norm < best_norm:
                 best, best_norm = error, norm
         return best
+
+    def response_s(self, time_constant_s: float, fraction: float, step_s: float = 1e-3) -> float:
+        """When a couch whose joints follow this move with a first-order lag is there, s
+        after ``t0_s``.
+
+        The couch's position loops follow the planned profile s(t) as y' = (s − y)/τ; the
+        move counts as there once 1 − y ≤ ``fraction`` (the tolerance as a share of the
+        motion). τ = 0 (drives that follow their trajectory closely) gives
+        ``duration_s``. During the profile y is stepped exactly for s held over each
+        ``step_s``; after it, 1 − y decays as exp(−t/τ), solved in closed form.
+
+        Raises:
+            SettingsError: a negative or non-finite τ, a fraction outside (0, 1], or a
+                step that is not positive.
+        """
+        if not (math.isfinite(time_constant_s) and time_constant_s >= 0.0):
+            raise SettingsError(f'response time constant must be finite and >= 0 s, got '
+                                f'{time_constant_s!r}')
+        if not 0.0 < fraction <= 1.0:
+            raise SettingsError(f'response fraction must be in (0, 1], got {fraction!r}')
+        if not step_s > 0.0:
+            raise SettingsError(f'response step must be > 0 s, got {step_s!r}')
+        duration = self.duration_s
+        if time_constant_s == 0.0 or duration == 0.0:
+            return duration
+        decay = math.exp(-step_s / time_constant_s)
+        steps = int(math.ceil(duration / step_s))
+        s = self.fractions(self.t0_s + (np.arange(steps) + 0.5) * step_s)
+        # y_k = decay·y_(k-1) + (1 − decay)·s_k, y_(-1) = 0: the lag stepped exactly for s
+        # held over each step, as one filter over the whole profile (planned on the
+        # request's path: a Python loop per millisecond cost milliseconds per request).
+        y = lfilter([1.0 - decay], [1.0, -decay], s)
+        there = np.flatnonzero((1.0 - y <= fraction) & (s >= 1.0))
+        if there.size:
+            return float(there[0] + 1) * step_s
+        left = 1.0 - float(y[-1])
+        if left <= fraction:
+            return steps * step_s
+        return steps * step_s + time_constant_s * math.log(left / fraction)
 
     def path(self, samples: int) -> np.ndarray:
         """``samples`` joint vectors evenly spaced along the path (both ends included)."""
