@@ -403,6 +403,57 @@ def test_recorder_gets_every_message_a_replay_plays(
     assert [round(m.point.x * 1e3) for m in got] == list(range(n)), recorder.output()
 
 
+def test_a_recorder_held_up_past_what_the_middleware_holds_counts_every_message_it_lost(
+        suite_process: Callable[..., NodeProcess], ros_node: object,
+        spin_until: Callable[..., bool], tmp_path: Path) -> None:
+    """A recorder stopped while 3 000 poses are published by a writer that keeps the last
+    100 (the room's state QoS) gets a few hundred of them (the shared-memory port and the
+    writer's history hold no more). Every one it never got is counted, from the
+    middleware's message-lost events: received + lost is what was sent, on /diagnostics
+    and by topic, and the bag holds what was received."""
+    import os
+
+    sent = 3000
+    bag = tmp_path / 'held_up'
+    recorder = suite_process('couch_sim', 'couch_record', '--ros-args', '-p', f'output:={bag}',
+                             '-p', 'discovery_period_s:=0.2')
+    node = ros_node
+    poses = node.create_publisher(PoseStamped, names.TOPIC_TABLE_TOP_POSE, qos.STATE)
+    reports: list[dict[str, str]] = []
+
+    def on_diagnostics(msg: DiagnosticArray) -> None:
+        reports.extend({kv.key: kv.value for kv in status.values} for status in msg.status
+                       if status.name == 'couch_record')
+    node.create_subscription(DiagnosticArray, names.TOPIC_DIAGNOSTICS, on_diagnostics, qos.STATE)
+    assert spin_until(node, lambda: poses.get_subscription_count() > 0 and reports, 60), \
+        recorder.output()
+    os.killpg(recorder.pid, signal.SIGSTOP)
+    try:
+        for k in range(sent):
+            msg = PoseStamped()
+            msg.header.frame_id = 'iec_fixed'
+            msg.header.stamp.sec = 1 + k
+            poses.publish(msg)
+    finally:
+        os.killpg(recorder.pid, signal.SIGCONT)
+    topic = names.TOPIC_TABLE_TOP_POSE
+
+    def counted() -> bool:
+        last = reports[-1]
+        return int(last.get(f'count{topic}', '0')) + int(last.get(f'lost{topic}', '0')) >= sent
+    assert spin_until(node, lambda: bool(reports) and counted(), 30), \
+        (reports[-1], recorder.output()[-2000:])
+    last = reports[-1]
+    got, lost = int(last[f'count{topic}']), int(last[f'lost{topic}'])
+    print(f'\nheld-up recorder: {sent} sent, {got} received, {lost} lost')
+    assert got + lost == sent and lost > 0, last
+    assert int(last['lost']) >= lost
+    assert recorder.stop() == 0, recorder.output()
+    # The bag holds what was received, in order, the last message among them.
+    seconds = [m.header.stamp.sec for m in read_back(bag)[topic]]
+    assert len(seconds) == got and seconds == sorted(seconds) and seconds[-1] == sent
+
+
 def test_recorder_takes_a_backlog_in_batches_and_loses_none_of_it(
         suite_process: Callable[..., NodeProcess], ros_node: object,
         spin_until: Callable[..., bool], tmp_path: Path) -> None:
