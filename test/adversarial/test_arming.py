@@ -231,16 +231,22 @@ def test_a_second_controller_of_the_same_name_keeps_both_from_moving(
     assert probe.spin(lambda: probe.motion_state() == 'idle', 10)
     other = second_controller(suite_process)
     refused = False
+    answers: list[str] = []
 
     def conflict() -> bool:
         nonlocal refused
         if other.returncode is not None:
             return True
         response = probe.press(True)
+        answers.append(response.message)
         refused = not response.success and 'nodes named /couch_controller' in response.message
         return refused
     probe.holding = False
-    assert probe.spin(conflict, 20), other.output()
+    # Up first (on a loaded machine its imports took longer than the 20 s given to the
+    # conflict once, and it had printed nothing), then the conflict found within 20 s.
+    assert probe.spin(lambda: other.returncode is not None
+                      or 'discovery range' in other.output(), 60), other.output()
+    assert probe.spin(conflict, 20), (answers[-3:], other.output())
     if other.returncode is not None:
         # It saw the first's publishers under its name at start and never ran: the operator's
         # controller is then the one commander, and may go on.

@@ -145,7 +145,8 @@ _EXAMPLE = 'couch_fuzz --start --model pps --seed 7 --duration-s 120'
 EXIT_PASS = 0
 EXIT_VIOLATION = 1
 EXIT_USAGE = 2
-#: The held enable is refreshed this often, s (the controller's timeout is 0.5 s).
+#: The held enable is refreshed this often, s (the controller's timeout: 0.5 s by default,
+#: 2 s in the stack --start starts).
 ENABLE_PERIOD_S = 0.1
 #: How long the watch goes on after a phase's last input, s (motion it caused still counts).
 TAIL_S = 1.0
@@ -171,9 +172,12 @@ REPORT_WAIT_S = 5.0
 #: Those reports are made this long after the last input at least, s.
 REPORT_AFTER_S = 0.2
 #: A controller of the operator's controller's name must have exited or refused its enable
-#: within this long of its start: s. Its enable is pressed once it reports the conflict, or
-#: this long after its service came up if it does not.
+#: within SAME_NAME_TIMEOUT_S of serving it, and exited or served it within
+#: SAME_NAME_START_S of its start (on a loaded machine its imports alone once took most of
+#: 20 s): s. Its enable is pressed once it reports the conflict, or
+#: SAME_NAME_PRESS_AFTER_S after its service came up if it does not.
 SAME_NAME_TIMEOUT_S = 20.0
+SAME_NAME_START_S = 60.0
 SAME_NAME_PRESS_AFTER_S = 3.0
 #: What a controller of the same name says: the start refused, or the enable.
 SAME_NAME_EXIT = 'another node of that name'
@@ -1123,9 +1127,12 @@ class Fuzzer:
             if response is not None and SAME_NAME_CONFLICT in response.message:
                 return True, f'refused its enable: {response.message[:160]}'
             trial.next_press_s = now + 0.5  # refused for another reason, or no answer: again
-        if now - trial.started_s > SAME_NAME_TIMEOUT_S:
+        if trial.ready_s is None and now - trial.started_s > SAME_NAME_START_S:
+            return False, (f'neither exited nor served its enable within '
+                           f'{SAME_NAME_START_S:g} s of its start')
+        if trial.ready_s is not None and now - trial.ready_s > SAME_NAME_TIMEOUT_S:
             return False, (f'neither exited nor refused its enable for the conflict within '
-                           f'{SAME_NAME_TIMEOUT_S:g} s')
+                           f'{SAME_NAME_TIMEOUT_S:g} s of serving it')
         if trial.future is None and self.same_name_enable.service_is_ready():
             if trial.ready_s is None:
                 trial.ready_s = now
@@ -1278,7 +1285,10 @@ def _start_stack(model: str, verbose: bool) -> dict[str, tuple[NodeProcess, Outp
             ('plant', 'couch_sim', 'couch_plant', ['-p', 'busy_wait_s:=0.0',
                                                    '-p', 'thread_priority:=50']),
             ('controller', 'couch_controller', 'couch_controller',
-             ['-p', 'thread_priority:=40'])):
+             # A 2 s enable timeout, as the tests' rooms give: the fuzzer is the operator, at
+             # the default policy beside the room's loops and its own bursts, and a lapse
+             # of its hold cost an enabled phase every command once.
+             ['-p', 'thread_priority:=40', '-p', 'enable_timeout_s:=2.0'])):
         scanner = OutputScanner(echo=sys.stderr if verbose else None)
         process = NodeProcess(executable, [find_executable(package, executable), '--ros-args',
                                            '-p', f'model:={model}', *extra], env=env,
