@@ -174,11 +174,10 @@ def second_controller(suite_process: Callable[..., NodeProcess],
     """Another couch_controller whose operator's services are its own (/second/...), as an
     engineer testing a pendant would start one; ``name`` renames its node.
 
-    Scheduled as the room's controller (SCHED_FIFO 40), with the rooms' 2 s enable timeout
-    (conftest's ``PROBE_ENABLE_TIMEOUT_S``): its pendant is this test process, at the default policy,
-    and a lapse of its hold (refused until a false) once left it sending no arms at all."""
-    args = ['--ros-args', '-p', 'model:=pps', '-p', 'thread_priority:=40',
-            '-p', 'enable_timeout_s:=2.0']
+    With the rooms' 2 s enable timeout (conftest's ``PROBE_ENABLE_TIMEOUT_S``): its pendant is
+    this test process, at the default policy, and a lapse of its hold (refused until a
+    false) once left it sending no arms at all."""
+    args = ['--ros-args', '-p', 'model:=pps', '-p', 'enable_timeout_s:=2.0']
     if name:
         args += ['-r', f'__node:={name}']
     for service in ('enable', 'stop', 'estop', 'reset'):
@@ -273,7 +272,7 @@ def test_replayed_arms_and_setpoints_of_a_recorded_room_move_nothing(
     recorder = suite_process('couch_sim', 'couch_record', '--ros-args', '-p', f'output:={bag}')
     assert probe.spin(lambda: all(f'recording {t} ' in recorder.output() for t in (
         names.TOPIC_DRIVE_ARM, names.TOPIC_SETPOINT)) or recorder.returncode is not None,
-                      20), recorder.output()
+                      60), recorder.output()  # 20 s once passed on a loaded machine, no line yet
     probe.holding = True
     assert probe.spin(lambda: probe.motion_state() == 'idle', 10)
     stamp = probe.request(pose_from_correction([0.0, 0.0, 0.003], [0, 0, 0]))

@@ -368,6 +368,7 @@ class PhaseWatch:
     poses: int = 0
     limit_violations: list[str] = field(default_factory=list)
     last_state_s: float | None = None
+    last_state_stamp_s: float | None = None
     longest_state_gap_s: float = 0.0
     last_controller_s: float | None = None
     last_controller_stamp_s: float | None = None
@@ -405,15 +406,24 @@ class PhaseWatch:
     controller_start: dict[str, str] | None = None
     controller_last: dict[str, str] | None = None
 
-    def joints(self, t_s: float, position: np.ndarray) -> None:
-        """A joint state of the plant's, received at ``t_s`` (monotonic)."""
+    def joints(self, t_s: float, position: np.ndarray, stamp_s: float | None = None) -> None:
+        """A joint state of the plant's, received at ``t_s`` (monotonic) and stamped
+        ``stamp_s`` by the plant (its clock, s).
+
+        A pause is measured between the plant's stamps when they are given, as the
+        controller's reports are: this process, at the default policy beside the room, once
+        read none for 2.4 s while the plant's loop ran on."""
         if self.start_joints is None:
             self.start_joints = position.copy()
         self.joint_motion = np.maximum(self.joint_motion, np.abs(position - self.start_joints))
         self.plant_states += 1
         if self.last_state_s is not None:
-            self.longest_state_gap_s = max(self.longest_state_gap_s, t_s - self.last_state_s)
+            since = (stamp_s - self.last_state_stamp_s
+                     if stamp_s is not None and self.last_state_stamp_s is not None
+                     else t_s - self.last_state_s)
+            self.longest_state_gap_s = max(self.longest_state_gap_s, since)
         self.last_state_s = t_s
+        self.last_state_stamp_s = stamp_s
         if self.phase is Phase.ENABLED and len(self.limit_violations) < 10:
             for name, limit, q in zip(self.joint_names, self.kinematics.joint_limits, position):
                 if not limit.low - 1e-9 <= q <= limit.high + 1e-9:
@@ -811,7 +821,7 @@ class Fuzzer:
         with self.lock:
             self.plant_ready = True
             if self.watch is not None:
-                self.watch.joints(time.monotonic(), sample.position)
+                self.watch.joints(time.monotonic(), sample.position, sample.stamp_ns * 1e-9)
 
     def on_pose(self, msg: PoseStamped) -> None:
         stamp = ns_from_time(msg.header.stamp)
