@@ -212,8 +212,16 @@ def test_a_second_controller_without_the_room_key_moves_nothing(
     while time.monotonic() < end:
         hold()
         probe.spin(lambda: False, 0.1)
-    assert probe.spin(lambda: plant_value(probe, 'arms_refused.forged') >= 10, 5), \
-        probe.diagnostic('couch_plant')
+    # Held on until the plant has refused ten (on a loaded machine the second controller
+    # was slow to send them, and a hold let go lapses its enable).
+    last_hold = [time.monotonic()]
+
+    def refused_ten() -> bool:
+        if time.monotonic() - last_hold[0] > 0.1:
+            hold()
+            last_hold[0] = time.monotonic()
+        return plant_value(probe, 'arms_refused.forged') >= 10
+    assert probe.spin(refused_ten, 20), probe.diagnostic('couch_plant')
     only_the_plant_publishes_joint_states(probe)
     assert probe.moved_since(start) <= HOLD
     alive(probe)

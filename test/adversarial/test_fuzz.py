@@ -688,7 +688,9 @@ def test_the_short_form_passes_against_the_plant_and_the_controller(tmp_path: Pa
     assert json.loads((tmp_path / 'summary.json').read_text()) == summary
     disabled, enabled = summary['phases']['disabled'], summary['phases']['enabled']
     # It sent what it says, of every bad kind, and the nodes saw it.
-    assert summary['total'] == disabled['total'] + enabled['total'] > 100 * 2 * SHORT_PHASE_S
+    # Idle it sends its whole plan (about 1 400 a phase); beside a model fit it once sent
+    # 615 and 386 (it runs at the default policy, and a phase ends on time): half a plan.
+    assert summary['total'] == disabled['total'] + enabled['total'] > 100 * SHORT_PHASE_S
     sent = set(summary['inputs'])
     assert set(BAD_MESSAGE_KINDS) <= sent, set(BAD_MESSAGE_KINDS) - sent
     assert {'second_controller.press', 'second_controller.same_name'} <= sent
