@@ -275,6 +275,47 @@ class PlatformArrays(NamedTuple):
     phi_dot: np.ndarray  # (n,) rad/s
 
 
+class Drives(NamedTuple):
+    """The hexapod's leg drives: motor, play and transmission per leg, and their state.
+
+    A leg whose ``stiffness`` is 0 has a rigid drive: its force acts on the slider as it
+    is (today's plant, to the bit). Otherwise the drive force moves the motor (its
+    reflected mass ``motor_mass``), which pushes the slider through a transmission with a
+    dead band of full width ``play``: beyond it a spring ``stiffness`` and a damper
+    ``damping`` (pushing only, never pulling the two apart), inside it nothing. The
+    controller reads the slider (the base-leg joint, as in the paper).
+    """
+
+    stiffness: np.ndarray  # (6,) N/m; 0: rigid drive
+    damping: np.ndarray  # (6,) N·s/m
+    play: np.ndarray  # (6,) m, full width of the dead band
+    motor_mass: np.ndarray  # (6,) kg
+    position: np.ndarray  # (n, 6) the motors' positions, m (the slider's units)
+    velocity: np.ndarray  # (n, 6) m/s
+
+
+@njit(cache=True)
+def transmitted_force(gap: float, gap_rate: float, stiffness: float, damping: float,
+                      play: float) -> float:
+    """The force a drive's transmission passes from motor to slider, N.
+
+    Args:
+        gap: motor position minus slider position, m.
+        gap_rate: its rate, m/s.
+        stiffness, damping, play: the transmission (``Drives``).
+
+    Returns:
+        0 within the dead band |gap| <= play/2; beyond it stiffness × (the gap beyond the
+        band) + damping × gap_rate, but never of the other sign (the contact pushes only).
+    """
+    half = 0.5 * play
+    if gap > half:
+        return max(stiffness * (gap - half) + damping * gap_rate, 0.0)
+    if gap < -half:
+        return min(stiffness * (gap + half) + damping * gap_rate, 0.0)
+    return 0.0
+
+
 class RefreshSchedule(NamedTuple):
     """When and how the hexapod's run refreshes the kinematics (``hexapod_refresh``)."""
 
@@ -659,8 +700,9 @@ def _delay(queue: np.ndarray, slot: int, reference: np.ndarray) -> int:
 def _hexapod_run(queue: np.ndarray, slot: int, reference: np.ndarray, steps: int,
                  braked: bool, countdown: int, joints: JointArrays, control: ControllerState,
                  platform: PlatformArrays, controller: ControllerParameters, friction: Friction,
-                 extension: ExtensionParameters, scratch: np.ndarray, legs: HexapodLegs,
-                 body: HexapodBody, refresh: RefreshSchedule) -> tuple[int, int, int, float]:
+                 extension: ExtensionParameters, drives: Drives, scratch: np.ndarray,
+                 legs: HexapodLegs, body: HexapodBody, refresh: RefreshSchedule
+                 ) -> tuple[int, int, int, float]:
     """``steps`` steps of n hexapods: command delay, trajectory generator, PID + feedforward,
     mechanics and, when ``countdown`` runs out, the refresh (``hexapod_refresh``).
 
@@ -670,7 +712,9 @@ def _hexapod_run(queue: np.ndarray, slot: int, reference: np.ndarray, steps: int
     countdown stand still. The feedforward is the gravity compensation at the measured pose
     (``platform.feedforward``, kept current by the refresh) plus kv·v and ka·a of the
     trajectory generator's output (the packaged Protura fit uses kv on the side legs only).
-    ``scratch`` (n, 4, 6) is working memory, one slice per couch so that couches can be
+    A leg with a drive of finite stiffness (``drives``) passes its force to the motor, and
+    the slider gets what the transmission passes (``transmitted_force``); the braked steps
+    hold the motors too. ``scratch`` (n, 4, 6) is working memory, one slice per couch so that couches can be
     stepped in parallel.
 
     Returns:
@@ -699,6 +743,9 @@ def _hexapod_run(queue: np.ndarray, slot: int, reference: np.ndarray, steps: int
     e_mass, e_dist, e_inertia = extension.mass, extension.cg_distance, extension.inertia
     e_k, e_k0, e_c = extension.stiffness, extension.residual_stiffness, extension.damping
     e_play = extension.play
+    d_k, d_c, d_play, d_mass = drives.stiffness, drives.damping, drives.play, drives.motor_mass
+    d_position = drives.position
+    d_velocity = drives.velocity
     step_s = controller.step_s
     n = position.shape[0]
     for done in range(steps):
@@ -718,7 +765,16 @@ def _hexapod_run(queue: np.ndarray, slot: int, reference: np.ndarray, steps: int
                                  previous_velocity)
             for j in range(6):
                 v = velocity[p, j]
-                net[j] = force[p, j] - viscous[j] * v - coulomb[j] * math.tanh(v / coulomb_velocity)
+                drive = force[p, j]
+                if d_k[j] > 0.0:
+                    # The motor moves under the drive force less what it passes on (of the
+                    # states at the step's start, as every force here); the slider gets that.
+                    passed = transmitted_force(d_position[p, j] - position[p, j],
+                                               d_velocity[p, j] - v, d_k[j], d_c[j], d_play[j])
+                    d_velocity[p, j] += (drive - passed) / d_mass[j] * step_s
+                    d_position[p, j] += d_velocity[p, j] * step_s
+                    drive = passed
+                net[j] = drive - viscous[j] * v - coulomb[j] * math.tanh(v / coulomb_velocity)
             f = phi[p]
             dead = math.copysign(max(abs(f) - 0.5 * e_play, 0.0), f)
             tau = e_k * dead + e_k0 * f + e_c * phi_dot[p]

@@ -49,6 +49,7 @@ from couch_sim.errors import ParameterError, PlantFault
 from couch_sim.plant.kernels import (
     ControllerParameters,
     ControllerState,
+    Drives,
     ExtensionParameters,
     Friction,
     HexapodBody,
@@ -265,7 +266,9 @@ class HexapodMechanics(Mechanics):
     Every ``refresh_steps`` steps the refresh updates the pose, Jacobian, inverse mass
     matrix, gravity wrench, hinge and gravity compensation from the joints. Its arrays are
     the kernels' records: ``platform`` (``PlatformArrays``), ``legs`` (``HexapodLegs``, the
-    kinematics' geometry), ``body`` (``HexapodBody``) and ``extension_parameters``.
+    kinematics' geometry), ``body`` (``HexapodBody``), ``extension_parameters`` and
+    ``drives`` (``Drives``: rigid unless the parameters give a leg's drive a stiffness; then
+    each reset seats the motors against the gravity compensation).
     """
 
     def __init__(self, kinematics: CouchKinematics, params: PlantParameters, joints: JointArrays,
@@ -283,6 +286,7 @@ class HexapodMechanics(Mechanics):
         self.friction = Friction(per_leg(mech['viscous_friction_n_s_m']),
                                  per_leg(mech['coulomb_friction_n']),
                                  float(mech['coulomb_velocity_m_s']))
+        self.drives = drives_from_dict(mech, n)
         self.extension = Extension.from_dict(params.extension)
         self.extension_parameters = self.extension.as_record()
         body = RigidBody.from_dict(mech)
@@ -305,8 +309,8 @@ class HexapodMechanics(Mechanics):
         schedule = RefreshSchedule(params.refresh_steps, params.refresh_steps * params.step_s,
                                    REFRESH_TOLERANCE_M, REFRESH_MAX_ITERATIONS)
         self._run_args = (joints, control, self.platform, controller, self.friction,
-                          self.extension_parameters, self._scratch, self.legs, self.body,
-                          schedule)
+                          self.extension_parameters, self.drives, self._scratch, self.legs,
+                          self.body, schedule)
         kernel = hexapod_run_parallel if n >= PARALLEL_FROM else hexapod_run
         self._run = specialize(kernel, np.zeros((1, n, 6)), 0, np.zeros((n, 6)), 0, False, 0,
                                *self._run_args)
@@ -326,6 +330,23 @@ class HexapodMechanics(Mechanics):
         platform.translation[...] = 0.0
         self.refresh()
         self._countdown = self.params.refresh_steps
+        self._seat_drives()
+
+    def _seat_drives(self) -> None:
+        """The motors at rest where they hold the sliders against the gravity compensation:
+        across the play on the side it pushes, by the transmission's deflection further."""
+        d = self.drives
+        load = self.platform.feedforward
+        stiff = d.stiffness > 0.0
+        offset = np.where(stiff, np.sign(load) * 0.5 * d.play
+                          + load / np.where(stiff, d.stiffness, 1.0), 0.0)
+        d.position[...] = self.joints.position + offset
+        d.velocity[...] = 0.0
+
+    def brake(self) -> None:
+        """E-stop: the brakes hold the extension and the motors too."""
+        super().brake()
+        self.drives.velocity[...] = 0.0
 
     def run(self, queue: np.ndarray, slot: int, reference: np.ndarray, steps: int,
             braked: bool = False) -> RunResult:
@@ -413,6 +434,39 @@ class HexapodMechanics(Mechanics):
         return platform2room @ tilt
 
 
+def drives_from_dict(mech: dict[str, Any], n: int) -> Drives:
+    """The leg drives of a hexapod's ``mechanics`` section, at rest (``Drives``).
+
+    ``drive_stiffness_n_m`` (default 0: rigid drives, the plant without them),
+    ``drive_damping_n_s_m``, ``drive_play_m`` (full width) and ``motor_mass_kg``, each one
+    value or one per leg.
+
+    Raises:
+        ValueError: a negative or non-finite value, or a leg with a stiff drive and no
+            motor mass.
+    """
+    def per_leg(key: str, default: float) -> np.ndarray:
+        return np.broadcast_to(np.asarray(mech.get(key, default), dtype=np.float64),
+                               (6,)).copy()
+
+    stiffness = per_leg('drive_stiffness_n_m', 0.0)
+    damping = per_leg('drive_damping_n_s_m', 0.0)
+    play = per_leg('drive_play_m', 0.0)
+    motor_mass = per_leg('motor_mass_kg', 0.0)
+    for key, values in (('drive_stiffness_n_m', stiffness), ('drive_damping_n_s_m', damping),
+                        ('drive_play_m', play), ('motor_mass_kg', motor_mass)):
+        if not (np.isfinite(values).all() and (values >= 0.0).all()):
+            msg = f'{key} = {values.tolist()} (expected finite >= 0)'
+            raise ValueError(msg)
+    massless = (stiffness > 0.0) & (motor_mass <= 0.0)
+    if massless.any():
+        msg = (f'motor_mass_kg = {motor_mass.tolist()}: legs '
+               f'{(np.flatnonzero(massless) + 1).tolist()} have a drive of finite stiffness '
+               'and need a motor mass > 0')
+        raise ValueError(msg)
+    return Drives(stiffness, damping, play, motor_mass, np.zeros((n, 6)), np.zeros((n, 6)))
+
+
 #: The mechanics of each couch model (tilt-and-roll table and PPS share the serial one).
 MECHANICS: dict[str, type[Mechanics]] = {
     'hexapod': HexapodMechanics,
@@ -443,4 +497,4 @@ def make_mechanics(kinematics: CouchKinematics, params: PlantParameters, joints:
 
 __all__ = ['MECHANICS', 'PARALLEL_FROM', 'REFRESH_MAX_ITERATIONS', 'REFRESH_TOLERANCE_M',
            'Extension', 'HexapodMechanics', 'Mechanics', 'RigidBody', 'RunResult',
-           'SerialMechanics', 'make_mechanics']
+           'SerialMechanics', 'drives_from_dict', 'make_mechanics']
