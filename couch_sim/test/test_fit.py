@@ -28,7 +28,7 @@ from couch_sim.plant.fit import (
     write_parameters,
 )
 
-VALUES = (0.012, 50000.0, 900.0, 5000.0, 15000.0, 11000.0, 4000.0, 4200.0, 12.0, 0.5)
+VALUES = (0.012, 50000.0, 900.0, 5000.0, 15000.0, 11000.0, 4000.0, 4200.0, 12.0, 0.5, 3.0, 4e-4)
 
 
 def test_values_round_trip() -> None:
@@ -36,6 +36,18 @@ def test_values_round_trip() -> None:
     assert get_values(params) == pytest.approx(VALUES)
     viscous = params.mechanics['viscous_friction_n_s_m']
     assert viscous == [15000.0, 4000.0, 4200.0, 11000.0, 4200.0, 4000.0]  # legs 1-6
+    # Play gives the end legs a drive; the side legs' stay rigid.
+    assert params.mechanics['drive_play_m'] == [4e-4, 0.0, 0.0, 4e-4, 0.0, 0.0]
+    assert params.mechanics['drive_stiffness_n_m'] == [2e6, 0.0, 0.0, 2e6, 0.0, 0.0]
+
+
+def test_no_play_leaves_the_drives_rigid() -> None:
+    packaged = default_parameters()
+    values = get_values(packaged)
+    assert values[-1] == 0.0
+    mech = with_values(packaged, values).mechanics
+    for key in ('drive_stiffness_n_m', 'drive_play_m'):
+        assert mech[key] == packaged.mechanics[key] == 0.0
 
 
 def test_starts_within_bounds() -> None:

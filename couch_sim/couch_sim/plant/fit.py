@@ -23,8 +23,11 @@ Every residual is (simulation − paper) / scale, "in sds". Fitted, in log space
 physical bounds: kp, ki, kd (one for all legs: the paper's six PIDs are one design), the
 viscous friction of leg 1, of leg 4 (the end legs, which slide laterally on guides of their
 own), of the front side legs 2 and 6 and of the rear side legs 3 and 5, the Coulomb
-friction of the end legs and of the side legs, and the command delay (the paper's implicit
-time delay; whole steps of 1 ms in the plant, so its finite-difference step is wider).
+friction of the end legs, of the front and of the rear side legs (its smoothing,
+``coulomb_velocity_m_s``, is the file's), the play in the end legs' drives (a drive of
+``DRIVE_STIFFNESS_N_M`` where the file's is rigid; none at 0) and the command delay (the
+paper's implicit time delay; whole steps of 1 ms in the plant, so its finite-difference
+step is wider).
 
 The fit starts from the given parameters and from two other fixed points (``STARTS``:
 deterministic, so the same command gives the same file) and keeps the best. The report
@@ -34,15 +37,18 @@ largest share in the directions of the smallest singular values, and their stand
 errors); a Bode plot shows the simulation against the paper's points.
 
     couch_fit_plant --out fitted.yaml --report report.md --plot bode.png [--params start.yaml]
-                    [--max-evaluations 40] [--check]
+                    [--max-evaluations 40] [--check] [--jobs 1]
 
 ``--check`` evaluates the given parameters only (no fit) and writes the report: the
-reproduction table of doc/plant.md is ``couch_fit_plant --check --report ...``.
+reproduction table of doc/plant.md is ``couch_fit_plant --check --doc doc/plant.md``.
+``--jobs`` runs the three chirps of an evaluation in that many processes (1: in this one,
+for a machine shared with other work).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import multiprocessing
@@ -125,21 +131,42 @@ FITTED = (
     Fitted('viscous_front_side_n_s_m', 100.0, 5e4),  # legs 2, 6
     Fitted('viscous_rear_side_n_s_m', 100.0, 5e4),  # legs 3, 5
     Fitted('coulomb_end_n', 0.1, 300.0),  # legs 1, 4
-    Fitted('coulomb_side_n', 0.1, 300.0),  # legs 2, 3, 5, 6
+    Fitted('coulomb_front_side_n', 0.1, 300.0),  # legs 2, 6
+    Fitted('coulomb_rear_side_n', 0.1, 300.0),  # legs 3, 5
+    Fitted('play_end_m', 1e-6, 3e-3),  # legs 1, 4: full width of their drives' dead band
 )
 #: Leg indices (0-based) of each friction class.
 LEG1, LEG4, FRONT_SIDE, REAR_SIDE = (0,), (3,), (1, 5), (2, 4)
 END_LEGS = (0, 3)
+#: The transmission stiffness an end leg's drive gets when the fit gives it play and its
+#: file has a rigid drive (``drive_stiffness_n_m`` 0), N/m: the motor mass and damping are
+#: the file's (``mechanics.motor_mass_kg``, ``drive_damping_n_s_m``).
+DRIVE_STIFFNESS_N_M = 2e6
 
-#: The other starting points (the given parameters are the first): per-leg viscous friction
-#: on the lateral guides (the linear model's fit of the phases and the lateral peak), and
-#: friction of the end legs mostly Coulomb with a stronger integrator.
+#: The other starting points (the given parameters are the first): Coulomb friction on the
+#: side legs with rear side legs dragging more than the front ones and light end legs (what
+#: separates the three lags, doc/plant.md), and per-leg viscous friction on the lateral
+#: guides (the linear model's fit of the phases and the lateral peak), each with 0.5 mm of
+#: play in the end legs' drives.
 STARTS = (
-    (0.005, 34286.0, 427.0, 6473.7, 18556.0, 12641.0, 3919.0, 4135.0, 0.37, 0.37),
-    (0.04, 34286.0, 5000.0, 6473.7, 3000.0, 3000.0, 2500.0, 2600.0, 40.0, 0.37),
+    (0.005, 44000.0, 427.0, 6473.7, 8000.0, 5000.0, 2500.0, 5500.0, 0.37, 7.0, 7.0, 0.5e-3),
+    (0.005, 34286.0, 427.0, 6473.7, 18556.0, 12641.0, 3919.0, 4135.0, 0.37, 0.37, 0.37, 0.5e-3),
 )
-#: The finite-difference steps of the log-parameters (the delay's covers a few steps).
-DIFF_STEP = np.array([0.3] + [0.02] * 9)
+#: The finite-difference steps of the log-parameters (the delay's covers a few steps, the
+#: play's a fifth of itself).
+DIFF_STEP = np.array([0.3] + [0.02] * 10 + [0.2])
+
+
+def end_leg_drives(mech: dict[str, Any], play_m: float) -> dict[str, list[float]]:
+    """The drive entries of a ``mechanics`` section with ``play_m`` of play on the end legs
+    (and ``DRIVE_STIFFNESS_N_M`` where their drive is rigid)."""
+    stiffness = np.broadcast_to(np.asarray(mech.get('drive_stiffness_n_m', 0.0), dtype=float),
+                                (6,)).tolist()
+    play = np.broadcast_to(np.asarray(mech.get('drive_play_m', 0.0), dtype=float), (6,)).tolist()
+    for i in END_LEGS:
+        stiffness[i] = stiffness[i] if stiffness[i] > 0.0 else DRIVE_STIFFNESS_N_M
+        play[i] = play_m
+    return {'drive_stiffness_n_m': stiffness, 'drive_play_m': play}
 
 
 def get_values(params: PlantParameters) -> np.ndarray:
@@ -147,17 +174,26 @@ def get_values(params: PlantParameters) -> np.ndarray:
     mech = params.mechanics
     viscous = np.broadcast_to(np.asarray(mech['viscous_friction_n_s_m'], dtype=float), (6,))
     coulomb = np.broadcast_to(np.asarray(mech['coulomb_friction_n'], dtype=float), (6,))
+    stiffness = np.broadcast_to(np.asarray(mech.get('drive_stiffness_n_m', 0.0), dtype=float), (6,))
+    play = np.broadcast_to(np.asarray(mech.get('drive_play_m', 0.0), dtype=float), (6,))
     return np.array([params.command_delay_s, params.kp[0], params.ki[0], params.kd[0], viscous[0], viscous[3],
-                     viscous[1], viscous[2], coulomb[0], coulomb[1]], dtype=np.float64)
+                     viscous[1], viscous[2], coulomb[0], coulomb[1], coulomb[2],
+                     play[0] if stiffness[0] > 0.0 else 0.0], dtype=np.float64)
 
 
 def with_values(params: PlantParameters, values: npt.ArrayLike) -> PlantParameters:
-    """``params`` with the fitted parameters set to ``values`` (the order of ``FITTED``)."""
-    delay, kp, ki, kd, v1, v4, v_front, v_rear, c_end, c_side = (
+    """``params`` with the fitted parameters set to ``values`` (the order of ``FITTED``).
+
+    A play above 0 gives the end legs a drive (``DRIVE_STIFFNESS_N_M`` where the file's is
+    rigid); 0 leaves the file's drives as they are.
+    """
+    delay, kp, ki, kd, v1, v4, v_front, v_rear, c_end, c_front, c_rear, play = (
         float(v) for v in np.ravel(values))
     viscous = [v1, v_front, v_rear, v4, v_rear, v_front]
-    coulomb = [c_end if i in END_LEGS else c_side for i in range(6)]
+    coulomb = [c_end, c_front, c_rear, c_end, c_rear, c_front]
     mech = {**params.mechanics, 'viscous_friction_n_s_m': viscous, 'coulomb_friction_n': coulomb}
+    if play > 0.0:
+        mech.update(end_leg_drives(mech, play))
     full = lambda v: np.full(6, v)  # noqa: E731
     return params.with_values(command_delay_s=delay, kp=full(kp), ki=full(ki), kd=full(kd),
                               mechanics=mech)
@@ -422,18 +458,25 @@ def write_parameters(values: npt.ArrayLike, path: str, template: str | None = No
     else:
         with open(template, encoding='utf-8') as f:
             text = f.read()
-    delay, kp, ki, kd, v1, v4, v_front, v_rear, c_end, c_side = (
+    delay, kp, ki, kd, v1, v4, v_front, v_rear, c_end, c_front, c_rear, play = (
         float(v) for v in np.ravel(values))
     viscous = [v1, v_front, v_rear, v4, v_rear, v_front]
-    coulomb = [c_end if i in END_LEGS else c_side for i in range(6)]
+    coulomb = [c_end, c_front, c_rear, c_end, c_rear, c_front]
     lists = lambda xs: '[' + ', '.join(f'{x:.6g}' for x in xs) + ']'  # noqa: E731
+    drives = []
+    if play > 0.0:
+        mech = (yaml.safe_load(text) or {}).get('mechanics') or {}
+        entries = end_leg_drives(mech, play)
+        drives = [('drive_stiffness_n_m', lists(entries['drive_stiffness_n_m']),
+                   'assumed: N/m, legs 1-6 (0: rigid drive)'),
+                  ('drive_play_m', lists(entries['drive_play_m']), 'fit: m, legs 1-6')]
     for key, value, note in (
             ('command_delay_s', f'{round(delay, 3):g}', 'fit (couch_fit_plant): s'),
             ('kp', f'{kp:.6g}', 'fit (couch_fit_plant): N/m'),
             ('ki', f'{ki:.6g}', 'fit: N/(m s)'),
             ('kd', f'{kd:.6g}', 'fit: N s/m'),
             ('viscous_friction_n_s_m', lists(viscous), 'fit: legs 1-6'),
-            ('coulomb_friction_n', lists(coulomb), 'fit: legs 1-6')):
+            ('coulomb_friction_n', lists(coulomb), 'fit: legs 1-6'), *drives):
         indent = '' if key == 'command_delay_s' else '  '
         pattern = re.compile(rf'^({indent}{key}:) [^\n]*$', re.MULTILINE)
         if not pattern.search(text):
@@ -559,6 +602,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument('--plot', help='Bode plot (PNG) to write')
     parser.add_argument('--max-evaluations', type=int, default=40,
                         help='cost evaluations per start at most (default: %(default)s)')
+    parser.add_argument('--jobs', type=int, default=min(2, os.cpu_count() or 1),
+                        help='processes for the three chirps (1: in this process; default: '
+                        '%(default)s)')
     parser.add_argument('--check', action='store_true',
                         help='evaluate the parameters only, no fit')
     parser.add_argument('--doc', help='Markdown file whose section between '
@@ -567,7 +613,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     if not args.check and not args.out:
         parser.error('--out is required unless --check')
     start = PlantParameters.load(args.params) if args.params else default_parameters('hexapod')
-    with multiprocessing.Pool(min(2, os.cpu_count() or 1)) as pool:
+    if args.jobs < 1:
+        parser.error(f'--jobs must be at least 1, got {args.jobs}')
+    with (multiprocessing.Pool(args.jobs) if args.jobs > 1 else contextlib.nullcontext()) as pool:
         outcome = None
         values = get_values(start)
         if not args.check:

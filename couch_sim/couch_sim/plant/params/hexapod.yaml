@@ -33,6 +33,14 @@ mechanics:
   viscous_friction_n_s_m: [9942.4, 6202.6, 6202.6, 9942.4, 6202.6, 6202.6]  # fit: legs 1-6
   coulomb_friction_n: 0.37          # fit (0.370)
   coulomb_velocity_m_s: 0.002      # tanh smoothing of the Coulomb friction
+  # Leg drives: 0 stiffness is a rigid drive (the force acts on the slider). Otherwise the
+  # drive force moves a motor of motor_mass_kg, which pushes the slider through a dead band
+  # of full width drive_play_m and a spring-damper beyond it. The couch's weight preloads
+  # every drive (doc/plant.md): no play opens in the paper's chirps.
+  drive_stiffness_n_m: 0.0         # assumed: rigid drives, legs 1-6
+  drive_damping_n_s_m: 4000.0      # assumed: used with a stiffness only
+  drive_play_m: 0.0                # assumed: legs 1-6
+  motor_mass_kg: 10.0              # assumed: reflected motor and spindle inertia
   gravity_m_s2: 9.81
 
 extension:
