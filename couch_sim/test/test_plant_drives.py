@@ -112,7 +112,8 @@ def test_estop_holds_the_motors() -> None:
 @pytest.mark.parametrize(('changes', 'match'), [
     ({'drive_play_m': -1e-3}, r'drive_play_m = \[-0.001, .*expected finite >= 0'),
     ({'drive_stiffness_n_m': float('nan')}, r'drive_stiffness_n_m = \[nan'),
-    ({'drive_stiffness_n_m': [1e6, 0, 0, 0, 0, 0]}, r'legs \[1\] have a drive of finite stiffness'),
+    ({'drive_stiffness_n_m': [1e6, 0, 0, 0, 0, 0], 'motor_mass_kg': 0.0},
+     r'legs \[1\] have a drive of finite stiffness'),
 ])
 def test_bad_drive_parameters_are_refused(changes: dict[str, object], match: str) -> None:
     with pytest.raises(ParameterError, match=match):
