@@ -9,8 +9,12 @@ requests, tumour positions) and a recorder (joint states, statuses, tracking err
 from __future__ import annotations
 
 import collections
+import contextlib
+import fcntl
+import functools
 import os
 import subprocess
+import tempfile
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -241,44 +245,103 @@ class Probe:
         return self.spin(frozen, timeout_s)
 
 
+#: How many of the tests' rooms (``room``) run at once across the xdist workers, beside the
+#: one of the ``room`` group's worker. A room is real-time work: its plant at SCHED_FIFO 50
+#: (about a fifth of a core) and its controller at 40 (about half a core while it runs).
+#: Three at once on two cores took them all (a controller held up 0.13 s lost its 0.1 s
+#: arm; a mock device beside them was late at 78 % of its steps): at most two now.
+ROOM_SLOTS = 1
+_SLOTS = Path(tempfile.gettempdir()) / f'couch-test-room-slots-{os.getuid()}'
+
+
+@contextlib.contextmanager
+def room_slot(timeout_s: float = 240.0) -> Iterator[None]:
+    """Hold one of the ROOM_SLOTS (an flock on a file shared by the workers) while a room runs.
+
+    Raises:
+        TimeoutError: no slot came free within ``timeout_s``.
+    """
+    _SLOTS.mkdir(exist_ok=True)
+    deadline = time.monotonic() + timeout_s
+    while True:
+        for k in range(ROOM_SLOTS):
+            handle = (_SLOTS / f'slot-{k}').open('a+')
+            try:
+                fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                handle.close()
+                continue
+            try:
+                yield
+            finally:
+                fcntl.flock(handle, fcntl.LOCK_UN)
+                handle.close()
+            return
+        if time.monotonic() > deadline:
+            msg = f'no room slot came free within {timeout_s:g} s'
+            raise TimeoutError(msg)
+        time.sleep(0.05)
+
+
+@pytest.fixture
+def room_slot_held() -> Iterator[None]:
+    """One of the ROOM_SLOTS for the whole test (its teardown after ``suite_process``'s,
+    when asked for first, as ``pytest.mark.usefixtures`` does): for tests that start a room
+    of their own (the serial bridge's chain)."""
+    with room_slot():
+        yield
+
+
 @pytest.fixture
 def room(suite_process: Callable[..., NodeProcess], ros_node: object,
-         spin_until: Callable[..., bool]) -> Callable[..., Probe]:
-    def start(model: str = 'hexapod', *params: str, plant_params: tuple[str, ...] = ()) -> Probe:
-        """The plant node and the controller of ``model``; ``params`` are the controller's
-        (``name:=value``), ``plant_params`` the plant's.
+         spin_until: Callable[..., bool]) -> Iterator[Callable[..., Probe]]:
+    started: list[NodeProcess] = []
+    with contextlib.ExitStack() as held:
+        yield functools.partial(_start_room, suite_process, ros_node, spin_until, started, held)
+        for process in reversed(started):  # stopped before the slot is given back
+            process.stop()
 
-        The controller's enable timeout is ``PROBE_ENABLE_TIMEOUT_S`` unless ``params``
-        give one: the probe's hand on the enable is this test process, at the default
-        policy, and beside the suite's real-time rooms it was held up past the default
-        0.5 s (the hold lapsed, and the test failed for what it did not test). The tests of
-        the lapse itself give ``enable_timeout_s:=0.5`` (or another) in ``params``.
 
-        The plant sleeps between its steps (``busy_wait_s:=0``), as in ``couch_room``: the
-        suite's workers share the machine's cores, and an active wait would take a third of
-        one from them. Its steps are then later (p99 about 0.3 ms instead of 0.05 ms), and
-        simulated time is just as exact.
-        """
-        # The room's priorities (room.yaml): the plant's loop at SCHED_FIFO 50, the
-        # controller at 40. The controller arms the drive at 50 Hz and each arm lasts 0.1 s;
-        # at the default policy, beside the suite's other workers, a controller once went
-        # without the processor for longer, the plant rightly braked, and the test failed.
-        plant_args = ['--ros-args', '-p', f'model:={model}', '-p', 'busy_wait_s:=0.0',
-                      '-p', 'thread_priority:=50']
-        for p in plant_params:
-            plant_args += ['-p', p]
-        plant = suite_process('couch_sim', 'couch_plant', *plant_args)
-        args = ['--ros-args', '-p', f'model:={model}', '-p', 'thread_priority:=40']
-        if not any(p.startswith('enable_timeout_s:=') for p in params):
-            args += ['-p', f'enable_timeout_s:={PROBE_ENABLE_TIMEOUT_S}']
-        for p in params:
-            args += ['-p', p]
-        controller = suite_process('couch_controller', 'couch_controller', *args)
-        probe = Probe(ros_node, spin_until, model)
-        probe.processes = {'plant': plant, 'controller': controller}
-        probe.wait_ready()
-        return probe
-    return start
+def _start_room(suite_process: Callable[..., NodeProcess], ros_node: object,
+                spin_until: Callable[..., bool], started: list[NodeProcess],
+                held: contextlib.ExitStack, model: str = 'hexapod', *params: str,
+                plant_params: tuple[str, ...] = ()) -> Probe:
+    """The plant node and the controller of ``model``; ``params`` are the controller's
+    (``name:=value``), ``plant_params`` the plant's.
+
+    The controller's enable timeout is ``PROBE_ENABLE_TIMEOUT_S`` unless ``params``
+    give one: the probe's hand on the enable is this test process, at the default
+    policy, and beside the suite's real-time rooms it was held up past the default
+    0.5 s (the hold lapsed, and the test failed for what it did not test). The tests of
+    the lapse itself give ``enable_timeout_s:=0.5`` (or another) in ``params``.
+
+    The plant sleeps between its steps (``busy_wait_s:=0``), as in ``couch_room``: the
+    suite's workers share the machine's cores, and an active wait would take a third of
+    one from them. Its steps are then later (p99 about 0.3 ms instead of 0.05 ms), and
+    simulated time is just as exact.
+    """
+    if not started:  # the test's first room: it waits for a slot, held to its end
+        held.enter_context(room_slot())
+    # The room's priorities (room.yaml): the plant's loop at SCHED_FIFO 50, the
+    # controller at 40. The controller arms the drive at 50 Hz and each arm lasts 0.1 s;
+    # at the default policy, beside the suite's other workers, a controller once went
+    # without the processor for longer, the plant rightly braked, and the test failed.
+    plant_args = ['--ros-args', '-p', f'model:={model}', '-p', 'busy_wait_s:=0.0',
+                  '-p', 'thread_priority:=50']
+    for p in plant_params:
+        plant_args += ['-p', p]
+    plant = suite_process('couch_sim', 'couch_plant', *plant_args)
+    args = ['--ros-args', '-p', f'model:={model}', '-p', 'thread_priority:=40']
+    if not any(p.startswith('enable_timeout_s:=') for p in params):
+        args += ['-p', f'enable_timeout_s:={PROBE_ENABLE_TIMEOUT_S}']
+    for p in params:
+        args += ['-p', p]
+    controller = suite_process('couch_controller', 'couch_controller', *args)
+    started += [plant, controller]
+    probe = Probe(ros_node, spin_until, model)
+    probe.processes = {'plant': plant, 'controller': controller}
+    probe.wait_ready()
+    return probe
 
 
 @pytest.fixture

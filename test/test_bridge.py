@@ -44,6 +44,11 @@ from couch_interfaces.realtime import may_use_fifo
 SETTLED = re.compile(r'settled: residual ([\d.]+) mm, ([\d.]+)°')
 
 
+# The chain (mock device and bridge at SCHED_FIFO 50, a controller at 40) is a room: one of
+# the tests' room slots for each test (conftest.room_slot).
+pytestmark = pytest.mark.usefixtures('room_slot_held')
+
+
 def mock(suite_process: Callable[..., NodeProcess], tmp_path: Path, *args: str) -> tuple[NodeProcess, Path]:
     link = tmp_path / 'couch_tty'
     device = suite_process('couch_sim', 'couch_mock_device', '--port-link', str(link), *args)
