@@ -66,6 +66,10 @@ def released_and_pressed_tracking_resumes(probe: Probe) -> None:
     assert pressed.success, pressed.message
     start, seen = len(probe.joints), len(transitions(probe))
     resumed = refreshing(probe, 2.5, AWAY_M)
+    if STARTED not in transitions(probe)[seen:]:
+        # An idle suite's run once saw no status of the controller's in those 2.5 s (this
+        # process, at the default policy beside the rooms): 3 s more of the same.
+        resumed += refreshing(probe, 3.0, AWAY_M)
     assert all(r.success for r in resumed), {r.message for r in resumed}
     assert STARTED in transitions(probe)[seen:], transitions(probe)[seen:]
     moved = probe.moved_since(start)
