@@ -263,12 +263,14 @@ def test_a_stale_table_top_pose_is_not_taken_for_where_the_couch_is(
 
 
 def set_parameter(probe: Probe, node: str, name: str, value: ParameterValue) -> object:
-    """Call ``node``'s set_parameters; the result, or None when no answer came within 3 s."""
+    """Call ``node``'s set_parameters; the result, or None when no answer came within 15 s
+    (3 s once passed unanswered beside two CPU-bound processes; a node that died never
+    answers, which the callers also check by the node's still running)."""
     client = probe.node.create_client(SetParameters, f'/{node}/set_parameters')
     assert probe.spin(client.service_is_ready, 10)
     future = client.call_async(SetParameters.Request(
         parameters=[Parameter(name=name, value=value)]))
-    probe.spin(future.done, 3.0)
+    probe.spin(future.done, 15.0)
     return future.result().results[0] if future.done() else None
 
 
