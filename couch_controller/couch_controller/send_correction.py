@@ -50,7 +50,7 @@ from couch_interfaces.conversions import (
 )
 from couch_interfaces.errors import ContractError
 from couch_interfaces.node_support import CouchNode, init_ros, log_environment, spin_until
-from couch_interfaces.realtime import OPERATOR_PRIORITY, RealtimeRequest, make_process_realtime
+from couch_interfaces.realtime import add_operator_priority_argument, make_operator_realtime
 from couch_interfaces.statuses import ANSWERS, OUTCOMES, CorrectionResult, StatusKey, StatusName
 from couch_kinematics.poses import pose_from_correction
 
@@ -196,12 +196,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument('--wait', action='store_true', help='wait until the couch has settled')
     parser.add_argument('--hold-enable', action='store_true',
                         help='hold /couch/enable while running')
-    parser.add_argument('--thread-priority', type=int, default=OPERATOR_PRIORITY,
-                        choices=range(0, 100), metavar='0-99',
-                        help='with --hold-enable: run the client under SCHED_FIFO at this '
-                             f'priority where the system allows it (default {OPERATOR_PRIORITY},'
-                             " below the room's controller at 40), so that its refreshes keep "
-                             'coming within the 0.5 s on a busy machine; 0: the default policy')
+    add_operator_priority_argument(parser, 'with --hold-enable, its refreshes keep coming within '
+                                   'the 0.5 s')
     parser.add_argument('--timeout-s', type=float, default=30.0)
     parser.add_argument('--tolerance-mm', type=float, default=0.1)
     parser.add_argument('--tolerance-deg', type=float, default=0.01)
@@ -217,10 +213,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     rot, pitch, roll = (math.radians(v) for v in args.rotation_deg)
     correction = pose_from_correction(np.asarray(args.translation_mm) * 1e-3, [rot, pitch, roll])
     init_ros()
-    if args.hold_enable and args.thread_priority:
-        # A hold-to-run switch no busy machine may delay (see OPERATOR_PRIORITY).
-        for problem in make_process_realtime(RealtimeRequest(priority=args.thread_priority)).problems:
-            print(f'couch_send_correction: {problem}', file=sys.stderr)
+    if args.hold_enable:  # a hold-to-run switch no busy machine may delay (OPERATOR_PRIORITY)
+        make_operator_realtime(args.thread_priority, 'couch_send_correction')
     node = CorrectionClient()
     log_environment(node)
     code = EXIT_FAILED

@@ -52,7 +52,7 @@ from couch_interfaces.conversions import (
 from couch_interfaces.drive_arm import ArmStream, read_room_key
 from couch_interfaces.errors import ContractError
 from couch_interfaces.node_support import CouchNode, init_ros, log_environment, spin_until
-from couch_interfaces.realtime import OPERATOR_PRIORITY, RealtimeRequest, make_process_realtime
+from couch_interfaces.realtime import add_operator_priority_argument, make_operator_realtime
 
 #: What --help says it does, and its example command line.
 _SUMMARY = (
@@ -243,12 +243,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument('--resend-s', type=float, default=1.0,
                         help='with --wait: send again when no joint moved for this long, s '
                              '(0: never)')
-    parser.add_argument('--thread-priority', type=int, default=OPERATOR_PRIORITY,
-                        choices=range(0, 100), metavar='0-99',
-                        help='run the client under SCHED_FIFO at this priority where the '
-                             f'system allows it (default {OPERATOR_PRIORITY}, below the room\'s '
-                             'controller at 40), so that its arms, which last 0.1 s, keep '
-                             'coming on a busy machine; 0: the default policy')
+    add_operator_priority_argument(parser, 'its arms, which last 0.1 s, keep coming')
     parser.add_argument('--room-key-file', default='',
                         help='the room key that arms the drives (default: '
                              '$COUCH_ROOM_KEY_FILE, else ~/.config/couch/room_key)')
@@ -274,10 +269,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f'couch_send_setpoint: {err}', file=sys.stderr)
         return EXIT_INVALID
     init_ros()
-    if args.thread_priority:
-        policy = make_process_realtime(RealtimeRequest(priority=args.thread_priority))
-        for problem in policy.problems:
-            print(f'couch_send_setpoint: {problem}', file=sys.stderr)
+    make_operator_realtime(args.thread_priority, 'couch_send_setpoint')
     node = SetpointClient(model, key)
     log_environment(node)
     try:

@@ -22,6 +22,7 @@ from __future__ import annotations
 import contextlib
 import ctypes
 import os
+import sys
 import threading
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
@@ -220,6 +221,24 @@ def make_process_realtime(request: RealtimeRequest) -> RealtimePolicy:
                 os.sched_setaffinity(tid, request.cpus)
         _each_other_thread(apply)
     return policy
+
+
+def add_operator_priority_argument(parser: Any, why: str) -> None:
+    """``--thread-priority`` (default OPERATOR_PRIORITY) on an operator's client's argparse
+    ``parser``; ``why`` ends the help: what the priority keeps coming on a busy machine."""
+    parser.add_argument('--thread-priority', type=int, default=OPERATOR_PRIORITY,
+                        choices=range(0, 100), metavar='0-99',
+                        help='run the client under SCHED_FIFO at this priority where the system '
+                             f"allows it (default {OPERATOR_PRIORITY}, below the room's "
+                             f'controller at 40), so that {why}; 0: the default policy')
+
+
+def make_operator_realtime(priority: int, prog: str) -> None:
+    """An operator's client's process under SCHED_FIFO ``priority`` (0: left as it is);
+    each refusal printed to stderr, prefixed by ``prog``."""
+    if priority:
+        for problem in make_process_realtime(RealtimeRequest(priority=priority)).problems:
+            print(f'{prog}: {problem}', file=sys.stderr)
 
 
 def make_process_ordinary() -> None:
